@@ -1,0 +1,5 @@
+import sys
+
+from clipfields.cli import main
+
+sys.exit(main())

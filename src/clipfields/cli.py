@@ -1,0 +1,81 @@
+"""The ``clipfields`` command line.
+
+Each sub-command lives in ``clipfields.commands.<name>`` and exposes ``HELP`` (one line),
+``add_arguments(parser)`` and ``run(args) -> int``; commands are thin wrappers over the library.
+User errors (:class:`~clipfields.errors.ClipFieldsError`) print one ``error:`` line and exit
+non-zero with no traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import os
+import sys
+
+from clipfields import __version__
+from clipfields.errors import ClipFieldsError
+
+COMMANDS = [
+    "ingest",
+    "label",
+    "train",
+    "build",
+    "query",
+    "segment",
+    "localize",
+    "goto",
+    "demo",
+    "eval",
+    "bench",
+    "serve",
+    "view",
+]
+
+
+def _load_commands():
+    mods = {}
+    for name in COMMANDS:
+        modname = f"clipfields.commands.{name}"
+        try:
+            mods[name] = importlib.import_module(modname)
+        except ModuleNotFoundError as e:
+            if e.name != modname:  # a real missing dependency: surface it
+                raise
+    return mods
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="clipfields", description="CLIP-Fields: a semantic spatial memory for robots."
+    )
+    parser.add_argument("--version", action="version", version=f"clipfields {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, mod in _load_commands().items():
+        p = sub.add_parser(name, help=mod.HELP, description=mod.HELP)
+        mod.add_arguments(p)
+        p.set_defaults(_run=mod.run)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "_run", None):
+        parser.print_help()
+        return 1
+    try:
+        return int(args._run(args) or 0)
+    except ClipFieldsError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return e.exit_code
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+    except BrokenPipeError:
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

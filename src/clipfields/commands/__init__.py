@@ -1,0 +1,1 @@
+"""Sub-commands of the ``clipfields`` CLI (see :mod:`clipfields.cli`)."""

@@ -1,0 +1,195 @@
+"""Pure geometry functions: camera models, pose conventions, bounds.
+
+Conventions used throughout clipfields:
+- poses are ``[4,4] float64`` camera-to-world transforms, metres;
+- camera axes are OpenCV's: x right, y down, z forward (OpenGL/ARKit cameras look down -z with
+  y up; :func:`opengl_to_opencv` converts);
+- intrinsics ``K`` are ``[3,3]`` pinhole matrices in pixels, pixel centres at integer
+  coordinates (the pixel in row v, column u is at ``(u, v)``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+# Flips the camera's y and z axes: OpenGL (x right, y up, z back) <-> OpenCV (x right, y down,
+# z forward). Its own inverse.
+_GL_CV = np.diag([1.0, -1.0, -1.0, 1.0])
+
+
+def invert_pose(T: np.ndarray) -> np.ndarray:
+    """Inverse of a rigid transform ``[4,4]`` (world-to-camera <-> camera-to-world)."""
+    T = np.asarray(T, dtype=np.float64)
+    R, t = T[:3, :3], T[:3, 3]
+    out = np.eye(4)
+    out[:3, :3] = R.T
+    out[:3, 3] = -R.T @ t
+    return out
+
+
+def opengl_to_opencv(pose: np.ndarray) -> np.ndarray:
+    """Camera-to-world pose of an OpenGL-axes camera -> the same camera in OpenCV axes."""
+    return np.asarray(pose, dtype=np.float64) @ _GL_CV
+
+
+def opencv_to_opengl(pose: np.ndarray) -> np.ndarray:
+    """Camera-to-world pose of an OpenCV-axes camera -> the same camera in OpenGL axes."""
+    return np.asarray(pose, dtype=np.float64) @ _GL_CV
+
+
+def pose_from_quaternion(q_xyzw, t) -> np.ndarray:
+    """``[4,4]`` pose from a unit quaternion ``(qx, qy, qz, qw)`` and a translation ``[3]``."""
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_quat(np.asarray(q_xyzw, dtype=np.float64)).as_matrix()
+    T[:3, 3] = np.asarray(t, dtype=np.float64)
+    return T
+
+
+def rigid_problem(T: np.ndarray, tol: float = 1e-3) -> str | None:
+    """Why ``T`` is not a valid rigid ``[4,4]`` transform, or None if it is.
+
+    Checks: shape, finite entries, last row ``[0,0,0,1]``, ``R^T R = I`` and ``det R = +1``
+    within ``tol``.
+    """
+    T = np.asarray(T)
+    if T.shape != (4, 4):
+        return f"pose has shape {T.shape}, expected (4, 4)"
+    if not np.all(np.isfinite(T)):
+        return "pose has NaN or infinite entries"
+    if np.abs(T[3] - np.array([0.0, 0.0, 0.0, 1.0])).max() > tol:
+        return f"pose last row is {T[3].tolist()}, expected [0, 0, 0, 1]"
+    R = T[:3, :3].astype(np.float64)
+    err = float(np.abs(R.T @ R - np.eye(3)).max())
+    if err > tol:
+        return f"pose is not rigid: rotation is not orthonormal (max |R^T R - I| = {err:.3g})"
+    det = float(np.linalg.det(R))
+    if abs(det - 1.0) > tol:
+        return f"pose is not rigid: rotation determinant is {det:.4g}, expected +1"
+    return None
+
+
+def intrinsics_problem(K: np.ndarray, width: int | None = None, height: int | None = None):
+    """Why ``K`` is not a plausible pinhole matrix for a ``width x height`` image, or None."""
+    K = np.asarray(K)
+    if K.shape != (3, 3):
+        return f"intrinsics have shape {K.shape}, expected (3, 3)"
+    if not np.all(np.isfinite(K)):
+        return "intrinsics have NaN or infinite entries"
+    if K[0, 0] <= 0 or K[1, 1] <= 0:
+        return f"focal lengths must be positive (fx={K[0, 0]:g}, fy={K[1, 1]:g})"
+    if np.abs(K[2] - np.array([0.0, 0.0, 1.0])).max() > 1e-6 or K[1, 0] != 0:
+        return f"intrinsics are not a pinhole matrix: {K.tolist()}"
+    if width is not None and height is not None:
+        if not (0 < K[0, 2] < width and 0 < K[1, 2] < height):
+            return (
+                f"principal point ({K[0, 2]:g}, {K[1, 2]:g}) lies outside the "
+                f"{width}x{height} image"
+            )
+    return None
+
+
+def scale_intrinsics(K: np.ndarray, sx: float, sy: float) -> np.ndarray:
+    """Intrinsics of an image resized by ``(sx, sy)`` (new size = old size * s).
+
+    Uses the pixel-centre convention: ``c' = (c + 0.5) * s - 0.5``.
+    """
+    K2 = np.asarray(K, dtype=np.float64).copy()
+    K2[0, 0] *= sx
+    K2[1, 1] *= sy
+    K2[0, 1] *= sx
+    K2[0, 2] = (K2[0, 2] + 0.5) * sx - 0.5
+    K2[1, 2] = (K2[1, 2] + 0.5) * sy - 0.5
+    return K2
+
+
+def pixel_grid(height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(u, v)`` pixel coordinates, each ``[H,W] float32`` (u = column, v = row)."""
+    v, u = np.mgrid[0:height, 0:width].astype(np.float32)
+    return u, v
+
+
+def unproject(
+    depth: np.ndarray,
+    K: np.ndarray,
+    pose: np.ndarray | None = None,
+    mask: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Back-project valid depth pixels to 3D.
+
+    Args:
+        depth: ``[H,W] float32`` metres, 0 = invalid.
+        K: ``[3,3]`` intrinsics.
+        pose: ``[4,4]`` camera-to-world; None returns camera-frame points.
+        mask: optional ``[H,W] bool``; only pixels that are True (and have depth) are kept.
+
+    Returns:
+        ``(points, flat_idx)``: ``[N,3] float32`` metres (world frame if ``pose`` is given) and
+        ``[N] int64`` indices of the kept pixels into ``depth.ravel()``.
+    """
+    depth = np.asarray(depth, dtype=np.float32)
+    valid = depth > 0
+    if mask is not None:
+        valid &= mask
+    flat_idx = np.flatnonzero(valid)
+    h, w = depth.shape
+    z = depth.ravel()[flat_idx]
+    u = (flat_idx % w).astype(np.float32)
+    v = (flat_idx // w).astype(np.float32)
+    fx, fy, cx, cy, s = K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1]
+    y = (v - cy) / fy * z
+    x = ((u - cx) - s * (v - cy) / fy) / fx * z
+    pts = np.stack([x, y, z], axis=1).astype(np.float32)
+    if pose is not None:
+        pts = transform_points(pose, pts)
+    return pts, flat_idx
+
+
+def transform_points(T: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Apply a ``[4,4]`` transform to ``[N,3]`` points; returns float32 ``[N,3]``."""
+    T = np.asarray(T, dtype=np.float32)
+    return (points @ T[:3, :3].T + T[:3, 3]).astype(np.float32)
+
+
+def project(
+    points: np.ndarray, K: np.ndarray, pose: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Project ``[N,3]`` points into a camera.
+
+    Args:
+        points: ``[N,3]`` metres, world frame if ``pose`` is given, else camera frame.
+        K: ``[3,3]`` intrinsics.
+        pose: ``[4,4]`` camera-to-world pose of the camera.
+
+    Returns:
+        ``(uv, z)``: ``[N,2] float32`` pixel coordinates and ``[N] float32`` depths (metres,
+        along the optical axis; <= 0 means behind the camera, where ``uv`` is meaningless).
+    """
+    pts = np.asarray(points, dtype=np.float32)
+    if pose is not None:
+        pts = transform_points(invert_pose(pose), pts)
+    z = pts[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        zs = np.where(np.abs(z) > 1e-12, z, 1e-12)
+        uvw = pts @ np.asarray(K, dtype=np.float32).T
+        uv = uvw[:, :2] / zs[:, None]
+    return uv.astype(np.float32), z.astype(np.float32)
+
+
+def bounds(points: np.ndarray, padding: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """Axis-aligned bounds ``(min [3], max [3])`` of ``[N,3]`` points, grown by ``padding`` m."""
+    pts = np.asarray(points)
+    if pts.size == 0:
+        raise ValueError("bounds of an empty point set")
+    lo = pts.min(axis=0).astype(np.float64) - padding
+    hi = pts.max(axis=0).astype(np.float64) + padding
+    return lo, hi
+
+
+def merge_bounds(a, b):
+    """Union of two ``(min, max)`` bounds; either may be None."""
+    if a is None:
+        return b
+    if b is None:
+        return a
+    return np.minimum(a[0], b[0]), np.maximum(a[1], b[1])

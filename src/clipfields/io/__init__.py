@@ -1,0 +1,78 @@
+"""Capture readers: one module per format, all yielding :class:`clipfields.frame.Frame`.
+
+Use :func:`open_capture` (auto-detects the format) rather than the reader classes directly.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from clipfields.errors import CaptureError
+from clipfields.io.base import Capture, CaptureOptions, FormatSpec, validate_frame
+
+FORMATS: dict[str, FormatSpec] = {}
+
+
+def register(spec: FormatSpec) -> FormatSpec:
+    """Add a format to the registry (used by each reader module at import)."""
+    FORMATS[spec.name] = spec
+    spec.reader.format = spec.name
+    return spec
+
+
+def detect_format(path: str | Path) -> str:
+    """Name of the registered format that recognises ``path``.
+
+    Raises:
+        CaptureError: if the path does not exist, or no format or several formats match.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise CaptureError("capture not found (no such file or folder)", path)
+    hits = [name for name, spec in FORMATS.items() if spec.detect(path)]
+    if not hits:
+        raise CaptureError(
+            "unrecognised capture layout; pass --format with one of: " + ", ".join(FORMATS),
+            path,
+        )
+    return hits[0]
+
+
+def open_capture(
+    path: str | Path, format: str | None = None, options: CaptureOptions | None = None, **kw
+) -> Capture:
+    """Open a capture for streaming.
+
+    Args:
+        path: capture folder or file.
+        format: a name from :data:`FORMATS`; None auto-detects.
+        options: a :class:`CaptureOptions`; or pass its fields as keyword arguments.
+    """
+    if options is None:
+        options = CaptureOptions(**kw)
+    elif kw:
+        raise TypeError("pass either options or keyword options, not both")
+    path = Path(path)
+    name = format or detect_format(path)
+    if name not in FORMATS:
+        raise CaptureError(f"unknown format {name!r}; known: {', '.join(FORMATS)}", path)
+    if not path.exists():
+        raise CaptureError("capture not found (no such file or folder)", path)
+    return FORMATS[name].reader(path, options)
+
+
+# Reader modules register themselves on import. Order matters for detection: more specific
+# layouts first.
+from clipfields.io import apc as _apc  # noqa: E402,F401
+from clipfields.io import sevenscenes as _sevenscenes  # noqa: E402,F401
+
+__all__ = [
+    "FORMATS",
+    "Capture",
+    "CaptureOptions",
+    "FormatSpec",
+    "detect_format",
+    "open_capture",
+    "register",
+    "validate_frame",
+]

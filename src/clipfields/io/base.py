@@ -1,0 +1,224 @@
+"""The reader interface every capture format implements, and the checks they share."""
+
+from __future__ import annotations
+
+import abc
+import math
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from clipfields.errors import CaptureError
+from clipfields.frame import Frame
+from clipfields.geometry import intrinsics_problem, rigid_problem
+
+
+@dataclass
+class CaptureOptions:
+    """How to read a capture.
+
+    Attributes:
+        stride: keep every ``stride``-th frame.
+        start, stop: frame range ``[start, stop)`` before the stride (stop None = to the end).
+        depth_min, depth_max: depth outside ``[depth_min, depth_max]`` metres is set to 0.
+        confidence_min: where the format has depth confidence, pixels below it are set to 0.
+        skip_bad_frames: skip frames that fail validation (recorded in ``Capture.skipped``)
+            instead of raising.
+        load_labels: also load per-pixel label maps (``Frame.labels``) where the format has them.
+    """
+
+    stride: int = 1
+    start: int = 0
+    stop: int | None = None
+    depth_min: float = 0.0
+    depth_max: float = math.inf
+    confidence_min: int | None = None
+    skip_bad_frames: bool = False
+    load_labels: bool = False
+
+    def __post_init__(self):
+        if self.stride < 1:
+            raise CaptureError(f"--stride must be >= 1, got {self.stride}")
+        if self.start < 0 or (self.stop is not None and self.stop < self.start):
+            raise CaptureError(f"bad frame range start={self.start} stop={self.stop}")
+        if not (self.depth_min >= 0 and self.depth_max > self.depth_min):
+            raise CaptureError(
+                f"bad depth range [{self.depth_min}, {self.depth_max}]: need 0 <= min < max"
+            )
+
+
+@dataclass
+class SkippedFrame:
+    index: int
+    reason: str
+
+
+class Capture(abc.ABC):
+    """A posed RGB-D capture on disk, read one frame at a time.
+
+    Subclasses implement :meth:`_num_frames` and :meth:`_read` (which decodes frame ``i`` with
+    no filtering); this class applies the frame range, validation, depth range and confidence
+    filtering, so every format behaves the same. Frames are never all held in memory.
+
+    Attributes:
+        format: registry name of the format.
+        path: the capture's root path.
+        label_names: names for the ids of ``Frame.labels["semantic"]`` (id 0 = background), or
+            empty when the capture has no semantic labels.
+        score_names: class names of ``Frame.labels["scores"]`` channels, or empty.
+        score_thresholds: per-class thresholds that turn scores into masks, if known.
+        skipped: frames skipped by ``skip_bad_frames`` during iteration.
+    """
+
+    format: str = ""
+
+    def __init__(self, path: str | Path, options: CaptureOptions | None = None):
+        self.path = Path(path)
+        self.options = options or CaptureOptions()
+        self.label_names: list[str] = []
+        self.score_names: list[str] = []
+        self.score_thresholds: dict[str, float] = {}
+        self.skipped: list[SkippedFrame] = []
+
+    # --- to implement -------------------------------------------------------------------
+    @abc.abstractmethod
+    def _num_frames(self) -> int:
+        """Number of frames in the capture, before range and stride."""
+
+    @abc.abstractmethod
+    def _read(self, i: int) -> Frame:
+        """Decode frame ``i`` (0-based position in the capture), unfiltered."""
+
+    # --- shared -------------------------------------------------------------------------
+    @property
+    def frame_ids(self) -> list[int]:
+        """Frame positions this capture yields, after range and stride."""
+        n = self._num_frames()
+        stop = n if self.options.stop is None else min(self.options.stop, n)
+        return list(range(self.options.start, stop, self.options.stride))
+
+    def __len__(self) -> int:
+        return len(self.frame_ids)
+
+    def read(self, i: int) -> Frame:
+        """Read, validate and filter frame ``i``. Raises :class:`CaptureError` on bad data."""
+        n = self._num_frames()
+        if not 0 <= i < n:
+            raise CaptureError(f"frame {i} out of range (capture has {n} frames)", self.path)
+        frame = self._read(i)
+        validate_frame(frame)
+        return self._filter(frame)
+
+    def __iter__(self) -> Iterator[Frame]:
+        self.skipped = []
+        for i in self.frame_ids:
+            try:
+                yield self.read(i)
+            except CaptureError as e:
+                if not self.options.skip_bad_frames:
+                    raise
+                self.skipped.append(SkippedFrame(i, str(e)))
+
+    def _filter(self, frame: Frame) -> Frame:
+        o = self.options
+        d = frame.depth
+        bad = (d < o.depth_min) | (d > o.depth_max)
+        if o.confidence_min is not None and frame.confidence is not None:
+            bad |= frame.confidence < o.confidence_min
+        if bad.any():
+            d = d.copy()
+            d[bad] = 0.0
+            frame.depth = d
+        return frame
+
+    def describe(self) -> str:
+        return f"{self.format} capture {self.path} ({len(self)} of {self._num_frames()} frames)"
+
+
+def validate_frame(frame: Frame) -> None:
+    """Raise :class:`CaptureError` naming the file and frame if ``frame`` is malformed."""
+
+    def fail(msg):
+        raise CaptureError(msg, frame.source or None, frame.index)
+
+    rgb, depth = frame.rgb, frame.depth
+    if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
+        fail(f"colour image must be uint8 [H,W,3], got {rgb.dtype} {list(rgb.shape)}")
+    if depth.ndim != 2 or depth.dtype != np.float32:
+        fail(f"depth must be float32 [H,W], got {depth.dtype} {list(depth.shape)}")
+    if depth.shape != rgb.shape[:2]:
+        fail(f"depth size {depth.shape[::-1]} differs from colour size {rgb.shape[1::-1]}")
+    if not np.all(np.isfinite(depth)):
+        fail(f"depth has {int((~np.isfinite(depth)).sum())} NaN or infinite pixels")
+    if (depth < 0).any():
+        fail("depth has negative values")
+    p = intrinsics_problem(frame.K, frame.width, frame.height)
+    if p:
+        fail(p)
+    p = rigid_problem(frame.pose)
+    if p:
+        fail(p)
+    for name, m in frame.labels.items():
+        if m.shape[-2:] != depth.shape:
+            fail(f"label map {name!r} has size {m.shape[-2:][::-1]}, frame is {depth.shape[::-1]}")
+
+
+# --- decoding helpers shared by readers --------------------------------------------------
+
+
+def read_image(path: Path, frame: int | None = None) -> np.ndarray:
+    """Decode a colour image to ``[H,W,3] uint8`` RGB, or raise a CaptureError naming it."""
+    if not path.is_file():
+        raise CaptureError("colour image is missing", path, frame)
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if img is None:
+        raise CaptureError("colour image cannot be decoded (truncated or corrupt?)", path, frame)
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def read_png16(path: Path, frame: int | None = None, what: str = "depth image") -> np.ndarray:
+    """Decode a single-channel 16-bit (or 8-bit) PNG unchanged, or raise naming the file."""
+    if not path.is_file():
+        raise CaptureError(f"{what} is missing", path, frame)
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise CaptureError(f"{what} cannot be decoded (truncated or corrupt?)", path, frame)
+    if img.ndim != 2:
+        raise CaptureError(
+            f"{what} must have one channel, got shape {list(img.shape)}", path, frame
+        )
+    return img
+
+
+def read_matrix(path: Path, shape: tuple[int, int], frame: int | None = None) -> np.ndarray:
+    """Read a whitespace-separated matrix text file of the given shape, as float64."""
+    if not path.is_file():
+        raise CaptureError("file is missing", path, frame)
+    try:
+        m = np.loadtxt(path, dtype=np.float64, ndmin=2)
+    except ValueError as e:
+        raise CaptureError(f"not a numeric matrix ({e})", path, frame) from None
+    if m.shape != shape:
+        raise CaptureError(f"expected a {shape[0]}x{shape[1]} matrix, got {m.shape}", path, frame)
+    return m
+
+
+def resize_depth_nearest(depth: np.ndarray, width: int, height: int) -> np.ndarray:
+    """Resample depth to ``width x height`` by nearest neighbour (never blends across edges)."""
+    if depth.shape == (height, width):
+        return depth
+    return cv2.resize(depth, (width, height), interpolation=cv2.INTER_NEAREST)
+
+
+@dataclass
+class FormatSpec:
+    """A registered capture format: its name, reader class and how to recognise it."""
+
+    name: str
+    reader: type[Capture]
+    detect: object  # Callable[[Path], bool]
+    description: str = ""
+    extensions: tuple[str, ...] = field(default_factory=tuple)

@@ -1,0 +1,28 @@
+"""Shared fixtures. Real data comes from $CLIPFIELDS_DATA or ../shared/data; when it is missing
+the tests that need it fail with a message saying where it was looked for (never skip)."""
+
+from __future__ import annotations
+
+import pytest
+
+from clipfields.errors import ClipFieldsError
+from clipfields.paths import sample_scene
+
+
+def _scene(name):
+    try:
+        return sample_scene(name)
+    except ClipFieldsError as e:
+        pytest.fail(f"real test data missing: {e}", pytrace=False)
+
+
+@pytest.fixture(scope="session")
+def kitchen_path():
+    """The 1000-frame 7-Scenes RedKitchen capture."""
+    return _scene("7scenes-redkitchen")
+
+
+@pytest.fixture(scope="session")
+def apc_path():
+    """The 15-frame APC shelf scene with ground-truth masks and FCN maps."""
+    return _scene("apc-shelf-scene-0000")

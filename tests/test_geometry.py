@@ -1,0 +1,87 @@
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.spatial.transform import Rotation
+
+from clipfields import geometry as g
+
+K = np.array([[500.0, 0, 320], [0, 510.0, 240], [0, 0, 1]])
+
+
+def _pose(seed):
+    rng = np.random.default_rng(seed)
+    T = np.eye(4)
+    T[:3, :3] = Rotation.random(random_state=seed).as_matrix()
+    T[:3, 3] = rng.normal(size=3)
+    return T
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.integers(0, 10_000))
+def test_unproject_project_roundtrip(seed):
+    rng = np.random.default_rng(seed)
+    depth = rng.uniform(0.3, 5.0, size=(48, 64)).astype(np.float32)
+    depth[rng.random(depth.shape) < 0.2] = 0
+    K2 = g.scale_intrinsics(K, 0.1, 0.2)
+    pose = _pose(seed)
+    pts, idx = g.unproject(depth, K2, pose)
+    assert len(pts) == (depth > 0).sum()
+    uv, z = g.project(pts, K2, pose)
+    np.testing.assert_allclose(uv[:, 0], idx % 64, atol=2e-3)
+    np.testing.assert_allclose(uv[:, 1], idx // 64, atol=2e-3)
+    np.testing.assert_allclose(z, depth.ravel()[idx], rtol=1e-4)
+
+
+def test_invert_pose_and_axes():
+    T = _pose(3)
+    np.testing.assert_allclose(g.invert_pose(T) @ T, np.eye(4), atol=1e-12)
+    gl = g.opencv_to_opengl(T)
+    np.testing.assert_allclose(g.opengl_to_opencv(gl), T)
+    # An OpenGL camera looks down its -z axis: the OpenCV forward axis is the GL camera's -z.
+    np.testing.assert_allclose(T[:3, 2], -gl[:3, 2])
+    np.testing.assert_allclose(T[:3, 1], -gl[:3, 1])
+
+
+def test_quaternion_pose():
+    T = g.pose_from_quaternion([0, 0, np.sin(np.pi / 4), np.cos(np.pi / 4)], [1, 2, 3])
+    np.testing.assert_allclose(T[:3, :3] @ [1, 0, 0], [0, 1, 0], atol=1e-12)
+    np.testing.assert_allclose(T[:3, 3], [1, 2, 3])
+
+
+@pytest.mark.parametrize(
+    "mutate, words",
+    [
+        (lambda T: T.__setitem__((0, 0), np.nan), "NaN"),
+        (lambda T: T.__setitem__((slice(0, 3), slice(0, 3)), T[:3, :3] * 1.5), "not orthonormal"),
+        (lambda T: T.__setitem__((slice(0, 3), 0), -T[:3, 0]), "determinant"),
+        (lambda T: T.__setitem__((3, 0), 1.0), "last row"),
+    ],
+)
+def test_rigid_problem(mutate, words):
+    T = _pose(1)
+    assert g.rigid_problem(T) is None
+    mutate(T)
+    assert words in g.rigid_problem(T)
+
+
+def test_intrinsics_problem():
+    assert g.intrinsics_problem(K, 640, 480) is None
+    assert "outside" in g.intrinsics_problem(K, 320, 240)
+    bad = K.copy()
+    bad[0, 0] = -1
+    assert "positive" in g.intrinsics_problem(bad)
+
+
+def test_scale_intrinsics_pixel_centres():
+    # Halving an image: pixel centre 0.5 of the new image is the old pixel boundary 1.5.
+    K2 = g.scale_intrinsics(K, 0.5, 0.5)
+    assert K2[0, 0] == 250 and K2[0, 2] == pytest.approx((320 + 0.5) * 0.5 - 0.5)
+
+
+def test_bounds():
+    lo, hi = g.bounds(np.array([[0, 1, 2], [3, -1, 5]], np.float32), padding=0.5)
+    np.testing.assert_allclose(lo, [-0.5, -1.5, 1.5])
+    np.testing.assert_allclose(hi, [3.5, 1.5, 5.5])
+    with pytest.raises(ValueError):
+        g.bounds(np.zeros((0, 3)))
