@@ -1,0 +1,1 @@
+"""Benchmarks: each part is a module with ``run(quick) -> dict``; ``runner`` runs them all."""

@@ -1,0 +1,137 @@
+"""``clipfields bench``: one runner for every benchmark part.
+
+Each part is a module ``clipfields.bench.<part>`` with ``run(quick: bool) -> dict``. The runner
+measures the machine's limits first (:mod:`clipfields.bench.limits`), runs the parts, writes
+``bench.json`` and ``bench.md`` to the output folder, and prints the markdown table last.
+A part that fails is reported as failed (with its error) and makes the exit code non-zero.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import importlib
+import platform
+import time
+import traceback
+from pathlib import Path
+
+from clipfields.bench import limits as _limits
+from clipfields.dataset import atomic_write_bytes, atomic_write_json
+
+PARTS = ["hashgrid", "train", "ingest", "dataset", "query", "server_load"]
+
+
+def machine_description() -> dict:
+    import os
+
+    import torch
+
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    mem = None
+    try:
+        pages = os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+        mem = round(pages / 2**30, 1)
+    except (ValueError, OSError):
+        pass
+    return {
+        "cpu": cpu,
+        "cores": os.cpu_count(),
+        "memory_gib": mem,
+        "torch": torch.__version__,
+        "torch_threads": torch.get_num_threads(),
+        "cpu_capability": torch.backends.cpu.get_cpu_capability(),
+        "python": platform.python_version(),
+    }
+
+
+def _flatten(prefix: str, obj, out: list):
+    if isinstance(obj, dict):
+        for k, v in obj.items():
+            _flatten(f"{prefix}.{k}" if prefix else str(k), v, out)
+    elif isinstance(obj, list | tuple) and len(obj) > 8:
+        out.append((prefix, f"[{len(obj)} values]"))
+    else:
+        out.append((prefix, obj))
+
+
+def _fmt(v) -> str:
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    return str(v)
+
+
+def to_markdown(result: dict) -> str:
+    lines = [
+        f"# clipfields benchmark — {result['date']}",
+        "",
+        f"Machine: {result['machine']['cpu']}, {result['machine']['cores']} cores, "
+        f"{result['machine']['memory_gib']} GiB, torch {result['machine']['torch']} "
+        f"({result['machine']['torch_threads']} threads, {result['machine']['cpu_capability']}). "
+        f"Mode: {'quick' if result['quick'] else 'full'}.",
+        "",
+        "| part | metric | value |",
+        "| --- | --- | --- |",
+    ]
+    rows: list = []
+    _flatten("", result["limits"], rows)
+    for k, v in rows:
+        lines.append(f"| limits | {k} | {_fmt(v)} |")
+    for part, res in result["parts"].items():
+        rows = []
+        _flatten("", res, rows)
+        for k, v in rows:
+            lines.append(f"| {part} | {k} | {_fmt(v)} |")
+    return "\n".join(lines) + "\n"
+
+
+def run(quick: bool = False, only: list[str] | None = None, out_dir: str | Path = "bench-out"):
+    """Run the benchmark; returns ``(result dict, markdown, ok)``."""
+    parts = only or PARTS
+    unknown = [p for p in parts if p not in PARTS and p != "limits"]
+    if unknown:
+        from clipfields.errors import ClipFieldsError
+
+        raise ClipFieldsError(f"unknown bench part(s) {unknown}; known: {', '.join(PARTS)}")
+    result = {
+        "date": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
+        "quick": quick,
+        "machine": machine_description(),
+        "limits": _limits.measure(quick=quick),
+        "parts": {},
+    }
+    ok = True
+    for part in parts:
+        if part == "limits":
+            continue
+        t0 = time.perf_counter()
+        try:
+            mod = importlib.import_module(f"clipfields.bench.{part}")
+            res = (
+                mod.run(quick=quick, limits=result["limits"])
+                if _takes_limits(mod)
+                else (mod.run(quick=quick))
+            )
+        except Exception as e:  # a failing part is reported, the others still run
+            ok = False
+            res = {"error": f"{type(e).__name__}: {e}", "traceback": traceback.format_exc()}
+        res = dict(res)
+        res["wall_s"] = round(time.perf_counter() - t0, 2)
+        result["parts"][part] = res
+    md = to_markdown(result)
+    out = Path(out_dir)
+    atomic_write_json(out / "bench.json", result)
+    atomic_write_bytes(out / "bench.md", md.encode())
+    return result, md, ok
+
+
+def _takes_limits(mod) -> bool:
+    import inspect
+
+    return "limits" in inspect.signature(mod.run).parameters

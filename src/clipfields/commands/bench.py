@@ -1,0 +1,22 @@
+"""``clipfields bench``: run the performance suite."""
+
+from __future__ import annotations
+
+HELP = "run the performance suite (writes bench.json and bench.md, prints the table)"
+
+
+def add_arguments(p):
+    p.add_argument("--quick", action="store_true", help="small sizes; a smoke test for CI")
+    p.add_argument(
+        "--only", action="append", metavar="PART", help="run only this part (repeatable)"
+    )
+    p.add_argument("-o", "--output", default="bench-out", help="output folder")
+
+
+def run(args) -> int:
+    from clipfields.bench.runner import run as run_bench
+
+    _, md, ok = run_bench(quick=args.quick, only=args.only, out_dir=args.output)
+    print(md)
+    print(f"wrote {args.output}/bench.json and {args.output}/bench.md")
+    return 0 if ok else 1
