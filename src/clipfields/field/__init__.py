@@ -1,5 +1,6 @@
 """The neural field: multi-resolution hash grid, MLP heads and the paper's losses."""
 
 from clipfields.field.hashgrid import HashGrid, HashGridConfig
+from clipfields.field.model import ClipField, FieldConfig
 
-__all__ = ["HashGrid", "HashGridConfig"]
+__all__ = ["ClipField", "FieldConfig", "HashGrid", "HashGridConfig"]

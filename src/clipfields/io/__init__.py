@@ -5,6 +5,7 @@ Use :func:`open_capture` (auto-detects the format) rather than the reader classe
 
 from __future__ import annotations
 
+import importlib
 from pathlib import Path
 
 from clipfields.errors import CaptureError
@@ -61,10 +62,13 @@ def open_capture(
     return FORMATS[name].reader(path, options)
 
 
-# Reader modules register themselves on import. Order matters for detection: more specific
-# layouts first.
-from clipfields.io import apc as _apc  # noqa: E402,F401
-from clipfields.io import sevenscenes as _sevenscenes  # noqa: E402,F401
+# Reader modules register themselves on import, in this order, which is the detection order:
+# more specific layouts first (an explicit manifest beats any guess; 7-Scenes' frame-* files
+# come last since other layouts can contain such files too). A loop, not import statements, so
+# that import sorting cannot change the order.
+READER_MODULES = ("manifest", "record3d", "apc", "scannet", "replica", "tum", "sevenscenes")
+for _name in READER_MODULES:
+    importlib.import_module(f"clipfields.io.{_name}")
 
 __all__ = [
     "FORMATS",

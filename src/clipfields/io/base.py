@@ -28,6 +28,8 @@ class CaptureOptions:
         skip_bad_frames: skip frames that fail validation (recorded in ``Capture.skipped``)
             instead of raising.
         load_labels: also load per-pixel label maps (``Frame.labels``) where the format has them.
+        format_options: options only one format understands, e.g. ``{"resolution": "depth"}``
+            for ScanNet (see docs/formats.md); a reader rejects keys it does not know.
     """
 
     stride: int = 1
@@ -38,6 +40,7 @@ class CaptureOptions:
     confidence_min: int | None = None
     skip_bad_frames: bool = False
     load_labels: bool = False
+    format_options: dict = field(default_factory=dict)
 
     def __post_init__(self):
         if self.stride < 1:
@@ -173,7 +176,20 @@ def read_image(path: Path, frame: int | None = None) -> np.ndarray:
     """Decode a colour image to ``[H,W,3] uint8`` RGB, or raise a CaptureError naming it."""
     if not path.is_file():
         raise CaptureError("colour image is missing", path, frame)
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    return decode_image(np.fromfile(path, dtype=np.uint8), path, frame)
+
+
+def decode_image(data: np.ndarray, path, frame: int | None = None) -> np.ndarray:
+    """Decode encoded image bytes (``[N] uint8``) to ``[H,W,3] uint8`` RGB.
+
+    A JPEG without its end-of-image marker is reported as truncated (libjpeg would otherwise
+    return the missing part as grey with only a warning).
+    """
+    if len(data) >= 2 and data[0] == 0xFF and data[1] == 0xD8:  # JPEG
+        tail = data[-32:].tobytes()
+        if b"\xff\xd9" not in tail:
+            raise CaptureError("colour image is a truncated JPEG (no end marker)", path, frame)
+    img = cv2.imdecode(data, cv2.IMREAD_COLOR) if len(data) else None
     if img is None:
         raise CaptureError("colour image cannot be decoded (truncated or corrupt?)", path, frame)
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
@@ -211,6 +227,49 @@ def resize_depth_nearest(depth: np.ndarray, width: int, height: int) -> np.ndarr
     if depth.shape == (height, width):
         return depth
     return cv2.resize(depth, (width, height), interpolation=cv2.INTER_NEAREST)
+
+
+def resample_nearest(img: np.ndarray, width: int, height: int) -> np.ndarray:
+    """Resample ``[h,w,...]`` to ``[height,width,...]`` by nearest neighbour, pixel centres
+    aligned (output pixel ``u`` takes source column ``floor((u + 0.5) * w / width)``), the
+    same convention as :func:`clipfields.geometry.scale_intrinsics`. Never blends values."""
+    h, w = img.shape[:2]
+    if (h, w) == (height, width):
+        return img
+    rows = np.minimum(((np.arange(height) + 0.5) * (h / height)).astype(np.intp), h - 1)
+    cols = np.minimum(((np.arange(width) + 0.5) * (w / width)).astype(np.intp), w - 1)
+    return img[rows[:, None], cols[None, :]]
+
+
+def take_format_options(options: CaptureOptions, fmt: str, allowed: dict) -> dict:
+    """Validate ``options.format_options`` for format ``fmt``.
+
+    Args:
+        allowed: ``{name: (type, default)}``; values are converted with ``type``.
+
+    Returns:
+        ``{name: value}`` for every allowed name (defaults filled in).
+
+    Raises:
+        CaptureError: on an unknown name or a value that does not convert.
+    """
+    given = dict(options.format_options or {})
+    unknown = sorted(set(given) - set(allowed))
+    if unknown:
+        known = ", ".join(sorted(allowed)) or "none"
+        raise CaptureError(f"unknown {fmt} format option(s) {unknown}; known: {known}")
+    out = {}
+    for name, (typ, default) in allowed.items():
+        if name in given and given[name] is not None:
+            try:
+                out[name] = typ(given[name])
+            except (TypeError, ValueError):
+                raise CaptureError(
+                    f"{fmt} format option {name}={given[name]!r} is not a valid {typ.__name__}"
+                ) from None
+        else:
+            out[name] = default
+    return out
 
 
 @dataclass

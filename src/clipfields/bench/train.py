@@ -1,0 +1,201 @@
+"""Benchmark of one full training step in the paper's configuration.
+
+Paper config: hash grid 18 levels x 8 features, 2**20 rows per hashed level (~490 MiB table),
+heads hidden 600, semantic 768-d (Sentence-BERT) and visual 512-d (CLIP), batch 12,544 points,
+Adam (the table's optimiser is :class:`clipfields.field.optim.TableAdam` when it exists). The
+dataset is synthetic: 40 labels with random unit 768-d text embeddings, 300 views with random
+unit 512-d CLIP embeddings, points uniform in a 4 m box.
+
+It times the *trainer's own* step (:meth:`clipfields.train.Trainer.train_step`, the code
+``clipfields train`` runs), with the breakdown that method records: grid forward, heads forward,
+losses, heads+losses backward, grid backward, optimiser. The hash grid backend is whatever
+``HashGrid(backend="auto")`` picks, so the C++ kernel is used as soon as it builds.
+
+Targets (issue 4): step <= 250 ms (>= 50,000 points/s), peak RSS <= 4 GB.
+
+Usage: ``python -m clipfields.bench.train [--quick] [--json]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import sys
+import time
+
+import numpy as np
+import torch
+
+STEP_TARGET_S = 0.250
+POINTS_PER_S_TARGET = 50_000
+RSS_TARGET_GB = 4.0
+BATCH = 12544
+
+
+def synthetic_dataset(n: int = 200_000, labels: int = 40, views: int = 300, seed: int = 0):
+    """A :class:`~clipfields.dataset.PointDataset` with the paper's embedding sizes."""
+    from clipfields.dataset import PointDataset
+
+    rng = np.random.default_rng(seed)
+    xyz = rng.uniform(-2, 2, (n, 3)).astype(np.float32)
+    text = rng.normal(size=(labels, 768)).astype(np.float32)
+    clip = rng.normal(size=(views, 512)).astype(np.float32)
+    points = {
+        "xyz": xyz,
+        "label": rng.integers(0, labels, n).astype(np.int32),
+        "confidence": rng.uniform(0.5, 1.0, n).astype(np.float32),
+        "instance": np.full(n, -1, np.int32),
+        "frame": rng.integers(0, views, n).astype(np.int32),
+        "distance": rng.uniform(0.3, 4.0, n).astype(np.float32),
+        "view": rng.integers(0, views, n).astype(np.int32),
+        "rgb": rng.integers(0, 256, (n, 3)).astype(np.uint8),
+    }
+    return PointDataset(
+        points=points,
+        vocabulary=[f"label {i}" for i in range(labels)],
+        text_embeddings=text / np.linalg.norm(text, axis=1, keepdims=True),
+        bounds=np.array([[-2, -2, -2], [2, 2, 2]], np.float64),
+        view_embeddings=clip / np.linalg.norm(clip, axis=1, keepdims=True),
+        view_frame=np.arange(views, dtype=np.int32),
+        meta={"text_encoder": {"name": "synthetic", "dim": 768}},
+    )
+
+
+def peak_rss_gb() -> float:
+    """Peak resident set size of this process so far, GB (1e9 bytes; Linux ru_maxrss is KiB)."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024 / 1e9
+
+
+def run(quick: bool = False, limits: dict | None = None, field_config=None, batch: int = BATCH):
+    """Time full training steps; returns a dict of milliseconds, points/s, RSS and target checks.
+
+    Args:
+        quick: 1 warm-up + 2 timed steps (else 2 + 5) on a smaller synthetic dataset; same
+            paper config and batch.
+        limits: the runner's machine limits (:mod:`clipfields.bench.limits`), to report the
+            heads' matmul floor beside the measured time.
+        field_config: override the field (tests use a tiny grid); default: the paper's.
+        batch: points per step (default the paper's 12,544).
+    """
+    from clipfields.field import FieldConfig
+    from clipfields.train import TrainConfig, Trainer, deterministic_mode
+
+    warmup, timed = (1, 2) if quick else (2, 5)
+    ds = synthetic_dataset(n=50_000 if quick else 200_000)
+    cfg = TrainConfig(batch_size=batch, seed=0, precision="auto")
+    with deterministic_mode():  # as `clipfields train` runs
+        t0 = time.perf_counter()
+        tr = Trainer(ds, cfg, field_config or FieldConfig())
+        setup_s = time.perf_counter() - t0
+        for k in range(warmup):
+            tr.train_step(tr.batch(k))
+        timings: dict = {}
+        steps = []
+        for k in range(warmup, warmup + timed):
+            b = tr.batch(k)
+            t = time.perf_counter()
+            loss = tr.train_step(b, timings)
+            steps.append(time.perf_counter() - t)
+    step_s = float(np.median(steps))
+    res = {
+        "config": "paper" if field_config is None else "custom",
+        "batch": batch,
+        "backend": tr.model.grid.backend,
+        "table_optimizer": tr.table_optimizer,
+        "precision_heads": tr.precision,
+        "threads": torch.get_num_threads(),
+        "timed_steps": timed,
+        "setup_s": setup_s,
+        "step_ms": step_s * 1e3,
+        "step_ms_min": min(steps) * 1e3,
+        "breakdown_ms": {k: v / timed * 1e3 for k, v in timings.items()},
+        "points_per_s": batch / step_s,
+        "peak_rss_gb": peak_rss_gb(),
+        "final_loss": loss["total"],
+        "targets": {
+            "step_ms": STEP_TARGET_S * 1e3,
+            "points_per_s": POINTS_PER_S_TARGET,
+            "peak_rss_gb": RSS_TARGET_GB,
+        },
+    }
+    b = res["breakdown_ms"]
+    res["breakdown_ms"]["grid_total"] = b["grid_fwd"] + b["grid_bwd"]
+    res["breakdown_ms"]["heads_total"] = b["heads_fwd"] + b["heads_bwd"]
+    if limits is not None and "matmul_fp32_flops" in limits:
+        from clipfields.bench.limits import heads_floor_s
+
+        dims = [tr.field_config.text_dim] + [tr.field_config.clip_dim or 0]
+        res["heads_floor_ms"] = 1e3 * heads_floor_s(
+            limits, batch, [d for d in dims if d], tr.field_config.hidden,
+            tr.model.grid.out_dim, bf16=tr.precision == "bf16",
+        )  # fmt: skip
+    if not quick:
+        res["heads_fwd_bwd_ms"] = heads_precision_ms(tr, batch)
+    res["pass"] = {
+        "step": res["step_ms"] <= STEP_TARGET_S * 1e3,
+        "points_per_s": res["points_per_s"] >= POINTS_PER_S_TARGET,
+        "peak_rss": res["peak_rss_gb"] <= RSS_TARGET_GB,
+    }
+    return res
+
+
+def heads_precision_ms(tr, batch: int, repeats: int = 3) -> dict:
+    """Heads-only forward+backward (input gradient included, as in training) in fp32 and under
+    bf16 autocast, best of ``repeats``, ms: the measurement behind ``--precision auto``."""
+    feats = torch.rand(batch, tr.model.grid.out_dim, requires_grad=True)
+    out = {}
+    prev = tr.model.bf16
+    for name, bf16 in (("fp32", False), ("bf16", True)):
+        tr.model.bf16 = bf16
+        best = float("inf")
+        for _ in range(repeats + 1):
+            t = time.perf_counter()
+            o = tr.model.decode(feats)
+            sum(v.square().mean() for v in o.values()).backward()
+            best = min(best, time.perf_counter() - t)
+            feats.grad = None
+        out[name] = best * 1e3
+    tr.model.bf16 = prev
+    tr.model.zero_grad(set_to_none=True)
+    return out
+
+
+def format_result(r: dict) -> str:
+    b = r["breakdown_ms"]
+    ok = {True: "PASS", False: "FAIL"}
+    lines = [
+        f"training step, {r['config']} config, batch {r['batch']}, grid backend {r['backend']}, "
+        f"heads {r['precision_heads']}, table optimizer {r['table_optimizer']}, "
+        f"{r['threads']} threads",
+        f"  step            {r['step_ms']:9.1f} ms (median of {r['timed_steps']}; min "
+        f"{r['step_ms_min']:.1f})   target <= {r['targets']['step_ms']:.0f} ms  "
+        f"{ok[r['pass']['step']]}",
+        f"  points/s        {r['points_per_s']:9,.0f}      target >= "
+        f"{r['targets']['points_per_s']:,}  {ok[r['pass']['points_per_s']]}",
+        f"  peak RSS        {r['peak_rss_gb']:9.2f} GB   target <= {r['targets']['peak_rss_gb']} GB"
+        f"  {ok[r['pass']['peak_rss']]}",
+        "  breakdown (mean ms):",
+    ]
+    for k in ("grid_fwd", "grid_bwd", "heads_fwd", "heads_bwd", "losses", "optimizer"):
+        lines.append(f"    {k:<12} {b[k]:9.1f}")
+    if "heads_fwd_bwd_ms" in r:
+        h = r["heads_fwd_bwd_ms"]
+        lines.append(f"  heads fwd+bwd alone: fp32 {h['fp32']:.1f} ms, bf16 {h['bf16']:.1f} ms")
+    if "heads_floor_ms" in r:
+        lines.append(f"  heads matmul floor {r['heads_floor_ms']:.1f} ms")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m clipfields.bench.train", description=__doc__)
+    p.add_argument("--quick", action="store_true", help="fewer steps (same config and batch)")
+    p.add_argument("--json", action="store_true", help="print the result as JSON")
+    args = p.parse_args(argv)
+    r = run(quick=args.quick)
+    print(json.dumps(r, indent=2) if args.json else format_result(r))
+    return 0 if all(r["pass"].values()) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

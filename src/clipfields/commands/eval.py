@@ -1,0 +1,89 @@
+"""``clipfields eval``: the paper's experiments against training-free baselines."""
+
+from __future__ import annotations
+
+import sys
+import time
+
+HELP = "run an evaluation experiment (fewshot, instance, fcn, noise, all) on the APC scene"
+
+
+def add_arguments(p):
+    from clipfields.eval.experiments import EXPERIMENTS
+
+    p.add_argument(
+        "experiment",
+        nargs="+",
+        choices=[*EXPERIMENTS, "all"],
+        help="experiment(s) to run; several share fits (fewshot and instance use the same)",
+    )
+    p.add_argument("--quick", action="store_true", help="CI mode: fewer seeds, K, steps")
+    p.add_argument("--seeds", type=int, default=None, help="number of seeds (default 3; quick 1)")
+    p.add_argument(
+        "--methods",
+        default=None,
+        help="comma-separated methods (default field,voxelmap,reprojection; the fcn "
+        "experiment adds fcn)",
+    )
+    p.add_argument("--scene", default=None, help="APC capture folder (default: the sample scene)")
+    p.add_argument(
+        "--stride",
+        type=int,
+        default=2,
+        help="keep every N-th pixel per direction of every map, for all methods (default 2)",
+    )
+    p.add_argument(
+        "--work-dir", default=None, help="keep the field's run folders here (default: deleted)"
+    )
+    p.add_argument("--field-steps", type=int, default=None, help="training steps of the field")
+    p.add_argument("-o", "--output", default="eval-out", help="report folder")
+
+
+def run(args) -> int:
+    from clipfields.errors import ClipFieldsError
+    from clipfields.eval.experiments import (
+        EXPERIMENTS,
+        METHODS,
+        Config,
+        Runner,
+        load_scene,
+        quick_config,
+        run_experiment,
+    )
+    from clipfields.eval.report import markdown, write_report
+    from clipfields.paths import sample_scene
+
+    methods = None
+    if args.methods:
+        methods = tuple(m.strip() for m in args.methods.split(",") if m.strip())
+        bad = [m for m in methods if m not in METHODS]
+        if bad:
+            raise ClipFieldsError(f"unknown method(s) {bad}; choose from {', '.join(METHODS)}")
+    if args.seeds is not None and args.seeds < 1:
+        raise ClipFieldsError("--seeds must be >= 1")
+    cfg = quick_config(methods, args.seeds) if args.quick else Config()
+    if not args.quick:
+        if methods:
+            cfg.methods = methods
+        if args.seeds:
+            cfg.seeds = args.seeds
+    if args.field_steps is not None:
+        cfg.options.field_steps = args.field_steps
+    if args.stride < 1:
+        raise ClipFieldsError("--stride must be >= 1")
+    cfg.options.work_dir = args.work_dir
+    scene = load_scene(args.scene or sample_scene("apc-shelf-scene-0000"), stride=args.stride)
+
+    def log(msg):
+        print(msg, file=sys.stderr, flush=True)
+
+    runner = Runner(scene, cfg, log)
+    names = list(EXPERIMENTS) if "all" in args.experiment else list(dict.fromkeys(args.experiment))
+    t = time.perf_counter()
+    for name in names:
+        result = run_experiment(name, scene, cfg, runner, log)
+        paths = write_report(result, args.output)
+        print(markdown(result))
+        print(f"wrote {', '.join(str(p) for p in paths)}\n", flush=True)
+    print(f"total {time.perf_counter() - t:.0f} s")
+    return 0

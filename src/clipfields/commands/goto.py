@@ -1,0 +1,52 @@
+"""``clipfields goto RUN_DIR "TEXT"``: a standing pose for a mobile robot to look at TEXT."""
+
+from __future__ import annotations
+
+import json
+
+from clipfields.commands.query import parse_vector
+from clipfields.errors import ClipFieldsError
+
+HELP = "Plan where a mobile robot should stand and look to see TEXT (or a point --xyz)."
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("run_dir", metavar="RUN_DIR")
+    parser.add_argument("text", metavar="TEXT", nargs="?", help="what to look at")
+    parser.add_argument("--xyz", help="look at this point instead, e.g. 0.1,0.2,0.9")
+    parser.add_argument("--mode", choices=["semantic", "visual", "both"], default="semantic")
+    parser.add_argument("--up", help="up vector of the world frame (default: estimated)")
+    parser.add_argument("--min-distance", type=float, default=0.5, help="m (default 0.5)")
+    parser.add_argument("--max-distance", type=float, default=1.5, help="m (default 1.5)")
+    parser.add_argument("--camera-height", type=float, default=1.3, help="m above the floor")
+    parser.add_argument("--robot-height", type=float, default=1.4, help="m (occupancy band)")
+    parser.add_argument("--robot-radius", type=float, default=0.2, help="m")
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+
+
+def run(args) -> int:
+    from clipfields.memory import load
+
+    if args.xyz is None and (args.text is None or not args.text.strip()):
+        raise ClipFieldsError("the query is empty; give TEXT or --xyz X,Y,Z")
+    target = parse_vector(args.xyz, "--xyz") if args.xyz is not None else args.text
+    mem = load(args.run_dir)
+    goal = mem.look_at(
+        target,
+        up=parse_vector(args.up),
+        mode=args.mode,
+        min_distance=args.min_distance,
+        max_distance=args.max_distance,
+        camera_height=args.camera_height,
+        robot_height=args.robot_height,
+        robot_radius=args.robot_radius,
+    )
+    if args.json:
+        print(json.dumps(goal))
+        return 0
+    t, p = goal["target"], goal["position"]
+    if "query" in goal:
+        print(f"{goal['query']!r}: target ({t[0]:.3f}, {t[1]:.3f}, {t[2]:.3f}) m")
+    print(f"stand at ({p[0]:.3f}, {p[1]:.3f}, {p[2]:.3f}) m, {goal['distance']:.2f} m away")
+    print(f"heading yaw {goal['yaw_deg']:.1f} deg, camera pitch {goal['pitch_deg']:.1f} deg")
+    return 0

@@ -1,0 +1,106 @@
+"""``clipfields label CAPTURE --labels SOURCE -o DATASET_DIR``: build a labelled point dataset."""
+
+from __future__ import annotations
+
+import math
+
+HELP = "label a capture's pixels (ground truth, score maps, LabelMe, detectors) into a dataset"
+
+
+def _frames(s: str) -> list[int]:
+    from clipfields.errors import ClipFieldsError
+
+    try:
+        return [int(x) for x in s.replace(" ", "").split(",") if x]
+    except ValueError:
+        raise ClipFieldsError(
+            f"--label-frames must be comma-separated integers, got {s!r}"
+        ) from None
+
+
+def add_arguments(p):
+    from clipfields.dataset import BuildConfig
+
+    d = BuildConfig()
+    p.add_argument("capture", metavar="CAPTURE", help="capture folder or file")
+    p.add_argument("--labels", required=True, metavar="SOURCE",
+                   help="gt | labelme:DIR | scores | owlv2 | owlvit | grounding-dino | detic")  # fmt: skip
+    p.add_argument("-o", "--output", required=True, metavar="DATASET_DIR")
+    p.add_argument("--format", default=None, help="capture format (default: auto-detect)")
+    p.add_argument("--stride", type=int, default=1, help="keep every N-th frame")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--label-frames", default=None, metavar="I,J,K",
+                   help="frames that carry labels (capture indices)")  # fmt: skip
+    g.add_argument("--num-labelled", type=int, default=None, metavar="K",
+                   help="label K frames drawn with --seed (default: every frame)")  # fmt: skip
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--vocab", default=None, metavar="FILE|a,b,c",
+                   help="label names: detector prompts (default ScanNet200) / allowed labels")  # fmt: skip
+    p.add_argument("--text-encoder", default="mpnet", metavar="mpnet|minilm|PATH")
+    p.add_argument("--clip", default=d.clip, metavar="NAME|PATH|none",
+                   help=f"CLIP for view/region embeddings (default {d.clip}; none: off)")  # fmt: skip
+    p.add_argument("--detector-model", default=None, metavar="ID|PATH")
+    p.add_argument("--detector-threshold", type=float, default=None)
+    p.add_argument("--sam", default=None, metavar="ID|PATH",
+                   help="SAM turning detector boxes into masks (default: depth-aware box mask)")  # fmt: skip
+    p.add_argument("--max-points-per-frame", type=int, default=d.max_points_per_frame)
+    p.add_argument("--subsample", type=float, default=d.subsample,
+                   help="keep each labelled pixel with this probability")  # fmt: skip
+    p.add_argument("--depth-min", type=float, default=0.0, help="metres")
+    p.add_argument("--depth-max", type=float, default=math.inf, help="metres")
+    p.add_argument("--voxel-size", type=float, default=d.voxel_size,
+                   help="scene cloud voxel, metres")  # fmt: skip
+    p.add_argument("--frames-per-shard", type=int, default=d.frames_per_shard)
+    p.add_argument("--overwrite", action="store_true", help="discard what DATASET_DIR holds")
+
+
+def format_summary(s: dict) -> str:
+    """Human-readable build summary (the dict :func:`build_dataset` returns)."""
+    lines = [
+        f"frames: {s['frames']}  labelled frames: {s['labelled_frames']}  "
+        f"labelled points: {s['points']}  views/regions: {s['views']}  "
+        f"scene points: {s['scene_points']}"
+    ]
+    if s.get("resumed_from_frame") is not None:
+        lines.append(f"resumed at frame {s['resumed_from_frame']}")
+    lines.append("labels (points):")
+    width = max((len(k) for k in s["labels"]), default=0)
+    for k, v in s["labels"].items():
+        lines.append(f"  {k:<{width}}  {v}")
+    t = s["seconds"]
+    lines.append(
+        "time (s): "
+        + ", ".join(f"{k.replace('_', '/')} {v:.2f}" for k, v in t.items() if k != "total")
+        + f"; total {t['total']:.2f}"
+    )
+    return "\n".join(lines)
+
+
+def run(args) -> int:
+    from clipfields.dataset import BuildConfig, build_dataset
+    from clipfields.labels.vocab import load_vocabulary
+
+    cfg = BuildConfig(
+        labels=args.labels,
+        format=args.format,
+        stride=args.stride,
+        label_frames=None if args.label_frames is None else _frames(args.label_frames),
+        num_labelled=args.num_labelled,
+        seed=args.seed,
+        vocabulary=load_vocabulary(args.vocab),
+        text_encoder=args.text_encoder,
+        clip=args.clip,
+        detector_model=args.detector_model,
+        sam=args.sam,
+        detector_threshold=args.detector_threshold,
+        max_points_per_frame=args.max_points_per_frame,
+        subsample=args.subsample,
+        depth_min=args.depth_min,
+        depth_max=args.depth_max,
+        voxel_size=args.voxel_size,
+        frames_per_shard=args.frames_per_shard,
+    )
+    res = build_dataset(args.capture, args.output, cfg, overwrite=args.overwrite)
+    print(format_summary(res.summary))
+    print(f"wrote {res.path}")
+    return 0

@@ -1,0 +1,86 @@
+"""``clipfields train DATASET_DIR -o RUN_DIR``: train a CLIP-Field on a labelled point dataset."""
+
+from __future__ import annotations
+
+from clipfields.train import PRESETS, TrainConfig
+
+HELP = "train a CLIP-Field on a labelled point dataset and write a run folder"
+
+_DEFAULTS = TrainConfig()
+
+
+def add_arguments(p):
+    p.add_argument("dataset", metavar="DATASET_DIR", nargs="?", help="dataset folder "
+                   "(`clipfields label`); with --resume, default: the run's own")  # fmt: skip
+    p.add_argument("-o", "--output", required=True, metavar="RUN_DIR", help="run folder")
+    p.add_argument("--steps", type=int, default=None,
+                   help=f"total optimisation steps (default {_DEFAULTS.steps}, or unlimited "
+                   "when only --minutes is given)")  # fmt: skip
+    p.add_argument("--minutes", type=float, default=None, help="time budget for this invocation")
+    p.add_argument("--batch-size", type=int, default=_DEFAULTS.batch_size, help="points per step")
+    p.add_argument("--preset", choices=sorted(PRESETS), default="paper",
+                   help="paper: the paper's hyper-parameters; fast: lr 1e-3, measured to reach "
+                   "the same held-out accuracy in ~2/3 of the steps on APC")  # fmt: skip
+    p.add_argument("--lr", type=float, default=None,
+                   help=f"Adam learning rate (default {_DEFAULTS.lr}; fast preset 1e-3)")  # fmt: skip
+    p.add_argument("--weight-decay", type=float, default=_DEFAULTS.weight_decay)
+    p.add_argument("--seed", type=int, default=_DEFAULTS.seed)
+    p.add_argument("--checkpoint-every", type=int, default=_DEFAULTS.checkpoint_every,
+                   metavar="N", help="steps between checkpoints (0: only at the end)")  # fmt: skip
+    p.add_argument("--precision", choices=["auto", "bf16", "fp32"], default="auto",
+                   help="MLP heads precision (auto: bf16 where the CPU has bf16 units)")  # fmt: skip
+    p.add_argument("--backend", choices=["auto", "cpp", "torch"], default="auto",
+                   help="hash grid implementation")  # fmt: skip
+    p.add_argument("--resume", action="store_true", help="continue the run in RUN_DIR")
+    p.add_argument("--no-instance", action="store_true", help="no instance head")
+    g = p.add_argument_group("field shape (default: the paper's)")
+    g.add_argument("--grid-levels", type=int, default=None)
+    g.add_argument("--grid-features", type=int, default=None)
+    g.add_argument("--grid-log2-table-size", type=int, default=None)
+    g.add_argument("--grid-base-resolution", type=int, default=None)
+    g.add_argument("--hidden", type=int, default=None, help="head hidden width")
+
+
+def run(args) -> int:
+    from clipfields.field import FieldConfig, HashGridConfig
+    from clipfields.train import train
+
+    steps = args.steps
+    if steps is None and args.minutes is None:
+        steps = _DEFAULTS.steps
+    extra = {} if args.lr is None else {"lr": args.lr}
+    cfg = TrainConfig.preset(
+        args.preset,
+        steps=steps,
+        minutes=args.minutes,
+        batch_size=args.batch_size,
+        **extra,
+        weight_decay=args.weight_decay,
+        seed=args.seed,
+        checkpoint_every=args.checkpoint_every,
+        precision=args.precision,
+        instance_head=not args.no_instance,
+    )
+    grid = HashGridConfig()
+    for name in ("levels", "features", "log2_table_size", "base_resolution"):
+        v = getattr(args, f"grid_{name}")
+        if v is not None:
+            setattr(grid, name, v)
+    fc = FieldConfig(grid=grid, backend=args.backend)
+    if args.hidden is not None:
+        fc.hidden = args.hidden
+    res = train(args.dataset, args.output, cfg, fc, resume=args.resume)
+    acc = "" if res.train_accuracy is None else f", train accuracy {res.train_accuracy:.3f}"
+    if res.heldout_accuracy is not None:
+        acc += f", held-out accuracy {res.heldout_accuracy:.3f}"
+    print(
+        f"trained steps {res.start_step}->{res.step} in {res.seconds:.1f} s "
+        f"({res.points_per_s:,.0f} points/s; heads {res.precision}, grid {res.backend}, "
+        f"table optimizer {res.table_optimizer})\n"
+        f"final loss {res.final_loss:.4f} (last-10 mean {res.smoothed_loss:.4f}: "
+        + ", ".join(f"{k} {v:.4f}" for k, v in res.losses.items() if k != "total")
+        + f"){acc}\n"
+        f"run: {res.run_dir}"
+        + ("" if res.stopped_by == "steps" else " (stopped by the time budget)")
+    )
+    return 0

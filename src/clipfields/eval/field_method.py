@@ -1,0 +1,177 @@
+"""The CLIP-Field as an evaluation method: fitted on the harness's per-pixel labels.
+
+The field sees exactly what the baselines see: the labelled views' pixels with depth become a
+:class:`~clipfields.dataset.PointDataset` (world xyz, label, confidence = the label's weight,
+instance id = object label - 1, background has no instance), the vocabulary is the scene's label
+set as text (``"background"``, ``"creativity chenille stems"``...) embedded by Sentence-BERT
+(:class:`clipfields.encoders.TextEncoder`), and the field is trained by
+:func:`clipfields.train.train` into a run folder and read back by
+:func:`clipfields.train.load_field`, so the evaluation exercises the real run format.
+
+Segmentation of a test view: every pixel with depth is unprojected and queried; class scores are
+``softmax(logit_scale * cos(semantic(x), label_embedding))`` over the label set (the trained
+temperature), the label is their argmax; the instance head gives ``argmax`` instance ids
+(0 = none) and their softmax probability as the instance score. The CLIP visual head is off
+(no view embeddings): the evaluation measures the label-supervised semantic and instance heads.
+
+The scene bounds come from all views' depth (geometry only, no labels), as the dataset builder
+derives them from the whole capture's cloud.
+"""
+
+from __future__ import annotations
+
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from clipfields.geometry import transform_points, unproject
+
+_TEXT: dict = {}
+
+#: The field's shape for the APC bin (a ~0.6 m scene): 8 levels from 16 to 2048 cells per
+#: axis (~0.3 mm finest at this extent), 8 features each, at most 2**18 rows per level, heads
+#: of 256 (the paper's 18 levels x 2**20 rows are sized for rooms, not a shelf bin).
+EVAL_GRID = {"levels": 8, "features": 8, "log2_table_size": 18, "base_resolution": 16}
+EVAL_HIDDEN = 256
+
+
+def text_encoder(spec: str = "mpnet"):
+    """A cached :class:`clipfields.encoders.TextEncoder`."""
+    if spec not in _TEXT:
+        from clipfields.encoders import TextEncoder
+
+        _TEXT[spec] = TextEncoder(spec)
+    return _TEXT[spec]
+
+
+def label_texts(class_names: list[str]) -> list[str]:
+    """Label names as text for the encoder (underscores to spaces)."""
+    return [n.replace("_", " ") for n in class_names]
+
+
+def scene_bounds(scene, padding: float = 0.02) -> np.ndarray:
+    """``[2,3]`` bounds of every view's depth points (metres, padded)."""
+    lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
+    for v in scene.views:
+        xyz, _ = unproject(v.depth, v.K, v.pose)
+        if len(xyz):
+            lo, hi = np.minimum(lo, xyz.min(0)), np.maximum(hi, xyz.max(0))
+    return np.stack([lo - padding, hi + padding])
+
+
+def build_point_dataset(scene, view_labels, text_spec: str = "mpnet"):
+    """The :class:`~clipfields.dataset.PointDataset` of the harness's labels."""
+    from clipfields.dataset import PointDataset
+
+    parts = {k: [] for k in ("xyz", "label", "confidence", "instance", "frame", "distance")}
+    for vl in view_labels:
+        v = vl.view
+        xyz_c, idx = unproject(v.depth, v.K, None, mask=vl.labels >= 0)
+        lab = vl.labels.ravel()[idx].astype(np.int32)
+        parts["xyz"].append(transform_points(v.pose, xyz_c))
+        parts["label"].append(lab)
+        parts["confidence"].append(np.clip(vl.weights.ravel()[idx], 0, 1).astype(np.float32))
+        parts["instance"].append(np.where(lab > 0, lab - 1, -1).astype(np.int32))
+        parts["frame"].append(np.full(len(idx), v.index, np.int32))
+        parts["distance"].append(np.linalg.norm(xyz_c, axis=1).astype(np.float32))
+    pts = {k: np.concatenate(a) for k, a in parts.items()}
+    n = len(pts["xyz"])
+    pts["view"] = np.full(n, -1, np.int32)
+    pts["rgb"] = np.zeros((n, 3), np.uint8)
+    enc = text_encoder(text_spec)
+    emb = enc.encode(label_texts(scene.class_names))
+    return PointDataset(
+        points=pts,
+        vocabulary=list(scene.class_names),
+        text_embeddings=emb,
+        bounds=scene_bounds(scene),
+        meta={"text_encoder": enc.info(), "clip": None, "source": "clipfields.eval"},
+    )
+
+
+class FieldFitted:
+    """A trained field answering :class:`~clipfields.eval.experiments.Prediction` per view."""
+
+    name = "field"
+    has_instances = True
+
+    def __init__(self, spec, model, config, run_dir, train_result):
+        import torch
+
+        self.spec = spec
+        self.model = model
+        self.run_dir = run_dir
+        self.train_result = train_result
+        self.fit_seconds = 0.0
+        self.has_instances = "instance" in model.head_names
+        emb = torch.as_tensor(config["label_embeddings"], dtype=torch.float32)
+        self.bank = torch.nn.functional.normalize(emb, dim=-1)
+
+    def predict(self, view):
+        import torch
+
+        from clipfields.eval.experiments import Prediction
+
+        h, w = view.depth.shape
+        C = self.bank.shape[0]
+        labels = np.zeros(h * w, np.int32)
+        scores = np.full((C, h * w), 1.0 / C, np.float32)
+        inst = np.zeros(h * w, np.int32)
+        isc = np.zeros(h * w, np.float32)
+        xyz, idx = unproject(view.depth, view.K, view.pose)
+        heads = ["semantic"] + (["instance"] if self.has_instances else [])
+        scale = float(self.model.logit_scale("semantic").detach())
+        with torch.no_grad():
+            for s in range(0, len(idx), 65536):
+                out = self.model(torch.from_numpy(xyz[s : s + 65536]), heads=heads)
+                sem = torch.nn.functional.normalize(out["semantic"], dim=-1)
+                p = torch.softmax(scale * sem @ self.bank.T, dim=-1).numpy()
+                j = idx[s : s + 65536]
+                scores[:, j] = p.T
+                labels[j] = p.argmax(1)
+                if self.has_instances:
+                    q = torch.softmax(out["instance"], dim=-1)
+                    pi, ii = q.max(-1)
+                    inst[j] = ii.numpy()
+                    isc[j] = pi.numpy()
+        pred = Prediction(labels.reshape(h, w), scores.reshape(C, h, w))
+        if self.has_instances:
+            pred.instances = inst.reshape(h, w)
+            pred.instance_scores = isc.reshape(h, w)
+        return pred
+
+
+def fit_field(scene, view_labels, spec, opt) -> FieldFitted:
+    """Train a field on the labels and load it back from its run folder."""
+    from clipfields.field.hashgrid import HashGridConfig
+    from clipfields.field.model import FieldConfig
+    from clipfields.train import TrainConfig, load_field, train
+
+    t = time.perf_counter()
+    ds = build_point_dataset(scene, view_labels, opt.extra.get("text_encoder", "mpnet"))
+    grid = HashGridConfig(**{**EVAL_GRID, **opt.extra.get("grid", {})})
+    fc = FieldConfig(grid=grid, hidden=opt.extra.get("hidden", EVAL_HIDDEN), clip_dim=None)
+    tc = TrainConfig(
+        steps=opt.field_steps,
+        batch_size=opt.field_batch,
+        seed=spec.seed,
+        checkpoint_every=0,
+        instance_head=True,
+        lr=opt.field_lr,
+    )
+    keep = bool(opt.work_dir)
+    root = Path(opt.work_dir) if keep else Path(tempfile.mkdtemp(prefix="cf-eval-"))
+    tag = f"{spec.source}-p{spec.noise:.2f}-s{spec.seed}-v{'_'.join(map(str, spec.views))}"
+    run_dir = root / f"run-{tag}-{time.time_ns()}"
+    try:
+        res = train(None, run_dir, tc, fc, dataset=ds, progress=False)
+        model, cfg = load_field(run_dir)
+    finally:
+        if not keep:  # runs are ~100 MB each; keep them only when asked (--work-dir)
+            shutil.rmtree(root, ignore_errors=True)
+    f = FieldFitted(spec, model, cfg, run_dir, res)
+    f.fit_seconds = time.perf_counter() - t
+    return f

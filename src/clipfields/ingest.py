@@ -1,0 +1,248 @@
+"""Capture -> fused, voxel-downsampled coloured point cloud (the ``clipfields ingest`` job).
+
+Pipeline: a small thread pool decodes frames (``cv2`` and numpy release the GIL), unprojects
+their valid depth pixels to world points and pre-reduces them to per-voxel sums
+(:func:`clipfields.fusion.reduce_points`); the calling thread merges the reduced batches into
+one :class:`~clipfields.fusion.VoxelGrid`, in frame order. At most ``2 * workers`` frames are in
+flight at any time, so memory does not grow with the capture's length.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+import time
+from collections import deque
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from clipfields.errors import CaptureError
+from clipfields.frame import Frame
+from clipfields.fusion import VoxelGrid, reduce_columns
+from clipfields.io.base import Capture, SkippedFrame
+
+
+@dataclass
+class IngestResult:
+    """What :func:`ingest` produced.
+
+    Attributes:
+        xyz: ``[M,3] float32`` voxel-mean points, metres, world frame.
+        rgb: ``[M,3] uint8`` voxel-mean colours.
+        frames_read: frames fused.
+        skipped: frames skipped as bad (``--skip-bad-frames``), with reasons.
+        points_in: valid depth points unprojected, before voxelisation.
+        bounds: ``(min [3], max [3])`` of ``xyz`` in metres, or None when empty.
+        seconds: wall-clock time of the whole run.
+        voxel_size: metres.
+        description: the capture's one-line description.
+    """
+
+    xyz: np.ndarray
+    rgb: np.ndarray
+    frames_read: int
+    skipped: list[SkippedFrame] = field(default_factory=list)
+    points_in: int = 0
+    bounds: tuple[np.ndarray, np.ndarray] | None = None
+    seconds: float = 0.0
+    voxel_size: float = 0.01
+    description: str = ""
+
+    @property
+    def points_out(self) -> int:
+        return len(self.xyz)
+
+    @property
+    def frames_per_second(self) -> float:
+        return self.frames_read / self.seconds if self.seconds > 0 else float("nan")
+
+    def summary(self) -> str:
+        """A multi-line human-readable summary."""
+        lines = [
+            self.description,
+            f"frames read: {self.frames_read}, skipped: {len(self.skipped)}",
+        ]
+        for s in self.skipped[:20]:
+            lines.append(f"  skipped frame {s.index}: {s.reason}")
+        if len(self.skipped) > 20:
+            lines.append(f"  ... and {len(self.skipped) - 20} more")
+        lines.append(
+            f"points: {self.points_in} unprojected -> {self.points_out} voxels of "
+            f"{self.voxel_size:g} m"
+        )
+        if self.bounds is not None:
+            lo, hi = self.bounds
+            fmt = ", ".join
+            lines.append(
+                f"bounds (m): min [{fmt(f'{v:.3f}' for v in lo)}], "
+                f"max [{fmt(f'{v:.3f}' for v in hi)}]"
+            )
+        lines.append(f"time: {self.seconds:.1f} s ({self.frames_per_second:.1f} frames/s)")
+        return "\n".join(lines)
+
+
+class _Rays:
+    """Cache of per-pixel camera rays ``(u - cx)/fx - skew term, (v - cy)/fy`` for one K and
+    image size, as two ``[H*W] float32`` arrays (the ray is ``[rx, ry, 1]``)."""
+
+    def __init__(self):
+        self._key = None
+        self._rays = None
+
+    def get(self, K: np.ndarray, h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
+        K = np.asarray(K, np.float64)
+        key = (h, w, K.tobytes())
+        if key != self._key:
+            fx, fy, cx, cy, s = K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1]
+            v, u = np.mgrid[0:h, 0:w].astype(np.float64)
+            ry = (v - cy) / fy
+            rx = ((u - cx) - s * ry) / fx
+            self._rays = (rx.astype(np.float32).ravel(), ry.astype(np.float32).ravel())
+            self._key = key
+        return self._rays
+
+
+def frame_columns(frame: Frame, rays: tuple[np.ndarray, np.ndarray] | None = None):
+    """World coordinates and colours of a frame's valid depth pixels, as columns.
+
+    Args:
+        frame: a validated, filtered :class:`Frame`.
+        rays: optional cached camera rays for ``frame.K`` and its size (see ``_Rays``).
+
+    Returns:
+        ``(x [N], y [N], z [N], rgb [N,3] uint8)``: float32 metres, world frame, for the pixels
+        with depth > 0 in row-major order. Same points as
+        :func:`clipfields.geometry.unproject` with the frame's pose.
+    """
+    h, w = frame.depth.shape
+    if rays is None:
+        rays = _Rays().get(frame.K, h, w)
+    d = frame.depth.reshape(-1)
+    idx = np.flatnonzero(d > 0)
+    zc = d[idx]
+    xc = rays[0][idx]
+    xc *= zc
+    yc = rays[1][idx]
+    yc *= zc
+    T = np.asarray(frame.pose, np.float64)
+    out = []
+    for r in range(3):
+        a = xc * np.float32(T[r, 0])
+        a += yc * np.float32(T[r, 1])
+        a += zc * np.float32(T[r, 2])
+        a += np.float32(T[r, 3])
+        out.append(a)
+    return out[0], out[1], out[2], np.take(frame.rgb.reshape(-1, 3), idx, axis=0)
+
+
+def frame_points(frame: Frame, rays=None) -> tuple[np.ndarray, np.ndarray]:
+    """``(points [N,3] float32 metres world frame, rgb [N,3] uint8)`` of a frame's valid depth
+    pixels (see :func:`frame_columns`)."""
+    x, y, z, rgb = frame_columns(frame, rays)
+    return np.stack([x, y, z], axis=1), rgb
+
+
+def ingest(
+    capture: Capture,
+    voxel_size: float = 0.01,
+    workers: int | None = None,
+    progress: bool = False,
+) -> IngestResult:
+    """Fuse every frame of ``capture`` into one voxel-downsampled coloured cloud.
+
+    Args:
+        capture: an opened capture (range, stride, depth filters and ``skip_bad_frames`` come
+            from its options).
+        voxel_size: voxel edge length, metres.
+        workers: decoding threads; default ``min(4, os.cpu_count())``.
+        progress: show a tqdm progress bar on stderr.
+
+    Returns:
+        An :class:`IngestResult`.
+
+    Raises:
+        CaptureError: on the first bad frame, unless the capture skips bad frames.
+    """
+    t0 = time.perf_counter()
+    if not voxel_size > 0:
+        raise CaptureError(f"voxel size must be > 0 m, got {voxel_size}")
+    workers = workers or max(1, min(4, os.cpu_count() or 1))
+    grid = VoxelGrid(voxel_size)
+    ids = capture.frame_ids
+    skip = capture.options.skip_bad_frames
+    skipped: list[SkippedFrame] = []
+    rays_cache: dict[int, _Rays] = {}
+
+    def work(i: int):
+        rc = rays_cache.setdefault(threading.get_ident(), _Rays())
+        try:
+            frame = capture.read(i)
+        except CaptureError as e:
+            if not skip:
+                raise
+            return i, str(e), None
+        x, y, z, rgb = frame_columns(frame, rc.get(frame.K, *frame.depth.shape))
+        n = len(x)
+        try:
+            red = reduce_columns(x, y, z, rgb, voxel_size)
+        except ValueError as e:  # points too far from the origin for the voxel size
+            err = CaptureError(str(e), frame.source or None, i)
+            if not skip:
+                raise err from None
+            return i, str(err), None
+        return i, None, (red, n)
+
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(ids), unit="frame", desc="ingest", disable=None)
+    frames_read = 0
+    points_in = 0
+    window: deque = deque()
+    it = iter(ids)
+    with ThreadPoolExecutor(max_workers=workers, thread_name_prefix="ingest") as pool:
+        try:
+            for i in it:
+                window.append(pool.submit(work, i))
+                if len(window) >= 2 * workers:
+                    break
+            while window:
+                i, reason, out = window.popleft().result()
+                nxt = next(it, None)
+                if nxt is not None:
+                    window.append(pool.submit(work, nxt))
+                if reason is not None:
+                    skipped.append(SkippedFrame(i, reason))
+                else:
+                    red, n = out
+                    grid.add_reduced(*red)
+                    frames_read += 1
+                    points_in += n
+                if bar is not None:
+                    bar.update(1)
+        except BaseException:
+            for f in window:
+                f.cancel()
+            raise
+        finally:
+            if bar is not None:
+                bar.close()
+    capture.skipped = skipped
+    xyz, rgb = grid.points()
+    bounds = None
+    if len(xyz):
+        bounds = (xyz.min(axis=0).astype(np.float64), xyz.max(axis=0).astype(np.float64))
+    return IngestResult(
+        xyz=xyz,
+        rgb=rgb,
+        frames_read=frames_read,
+        skipped=skipped,
+        points_in=points_in,
+        bounds=bounds,
+        seconds=time.perf_counter() - t0,
+        voxel_size=voxel_size,
+        description=capture.describe(),
+    )

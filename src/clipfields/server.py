@@ -1,0 +1,948 @@
+"""HTTP query server: a trained run as a memory a robot can call over the network.
+
+``clipfields serve RUN_DIR`` loads the run once (:func:`clipfields.load`) and serves it with
+FastAPI + uvicorn. Endpoints (JSON; the OpenAPI schema is at ``/openapi.json``, docs at
+``/docs``):
+
+================  ==========================================================================
+``GET /health``   liveness; never needs the token
+``GET /info``     run metadata: vocabulary, encoders, bounds, point count, what is enabled
+``POST /query``   ``{text, mode, top_k}`` -> best point, its score, the top-k points
+``POST /goto``    ``{text}`` -> the look-at goal of :meth:`Memory.look_at`
+``POST /segment`` JSON: depth ``[H][W]`` in metres, pose ``[4][4]``, intrinsics ``[3][3]``,
+                  optional labels -> label ids ``[H][W]`` (nested list) and their names
+``POST /segment/upload``  the same with the depth as a 16-bit PNG in millimetres (multipart)
+``POST /localize``  an image upload -> the best matching points (needs a run with CLIP)
+``GET /viewer/``  the web viewer (:mod:`clipfields.viewer`), with ``/viewer/points`` and
+                  ``/viewer/scores`` serving it binary float32/uint8 data
+================  ==========================================================================
+
+Safety:
+
+- binds to loopback (127.0.0.1) unless told otherwise;
+- an optional bearer token (``--token`` or ``$CLIPFIELDS_TOKEN``) is required by every
+  endpoint that touches the run (all but ``/health``, the schema/docs and the viewer's static
+  files, which hold no run data); compared in constant time;
+- request bodies over a limit get 413 (checked on ``Content-Length`` and while streaming);
+  images over a pixel limit get 413 before they are decoded;
+- malformed input gets a 4xx with a message (422 for validation, 409 for something the run
+  cannot do, e.g. a visual query without CLIP), never a 5xx; a
+  :class:`~clipfields.errors.ClipFieldsError` from the memory becomes a 422 with its message;
+- no request names a file: the only files served are the packaged viewer's, through
+  Starlette's ``StaticFiles`` (which refuses paths outside its folder); nothing from a request
+  is unpickled (JSON, PNG/JPEG only).
+
+Concurrency: the endpoints are ``async``; every CPU-bound call into the memory (text encoding,
+the score matrix product, segmentation) runs in a worker thread under a capacity limiter of
+``workers`` threads (default: the number of CPU cores, at most 8). Torch releases the GIL in its
+kernels, so workers run in parallel; :func:`configure_torch_threads` gives each worker
+``cores // workers`` intra-op threads (1 on a small machine) so concurrent queries do not
+oversubscribe the cores. The event loop itself only parses and serialises.
+"""
+
+from __future__ import annotations
+
+import functools
+import hmac
+import io
+import logging
+import math
+import os
+import socket
+import sys
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import anyio
+import numpy as np
+from fastapi import Depends, FastAPI, File, Form, HTTPException, Request, UploadFile
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse, RedirectResponse, Response
+from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+from fastapi.staticfiles import StaticFiles
+from pydantic import BaseModel, ConfigDict, Field, FiniteFloat, field_validator, model_validator
+
+from clipfields import __version__
+from clipfields.errors import ClipFieldsError
+from clipfields.viewer import (
+    DEFAULT_MAX_POINTS,
+    STATIC_DIR,
+    encode_points,
+    encode_scores,
+    subsample_indices,
+)
+
+log = logging.getLogger("clipfields.server")
+
+#: Environment variable holding the bearer token when ``--token`` is not given.
+TOKEN_ENV = "CLIPFIELDS_TOKEN"
+#: Default limit on a request body (bytes).
+DEFAULT_MAX_BODY_BYTES = 32 * 1024 * 1024
+#: Default limit on the pixels of an uploaded or posted image / depth map.
+DEFAULT_MAX_PIXELS = 4096 * 4096
+#: Longest query text accepted (characters).
+MAX_TEXT_CHARS = 500
+#: Largest ``top_k`` accepted.
+MAX_TOP_K = 1000
+#: Most labels one segmentation request may name.
+MAX_LABELS = 256
+#: Largest side of a depth map posted as JSON.
+MAX_JSON_SIDE = 4096
+MODES = ("semantic", "visual", "both")
+LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "::1")
+
+
+# --------------------------------------------------------------------------- request models
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+QueryText = Annotated[
+    str,
+    Field(
+        min_length=1,
+        max_length=MAX_TEXT_CHARS,
+        description="What to look for, e.g. 'tissue box'.",
+        examples=["tissue box"],
+    ),
+]
+
+
+def _clean_text(v: str) -> str:
+    v = v.strip()
+    if not v:
+        raise ValueError("text is empty (or only whitespace)")
+    if "\x00" in v:
+        raise ValueError("text contains a NUL character")
+    return v
+
+
+class QueryRequest(_Strict):
+    """A "where is X" query."""
+
+    text: QueryText
+    mode: Literal["semantic", "visual", "both"] = Field(
+        "semantic",
+        description="semantic: the Sentence-BERT head; visual: the CLIP head; both: their sum.",
+    )
+    top_k: int = Field(5, ge=1, le=MAX_TOP_K, description="How many top points to return.")
+
+    _text = field_validator("text")(_clean_text)
+
+
+class ScoresRequest(_Strict):
+    """A query whose per-point scores the viewer draws."""
+
+    text: QueryText
+    mode: Literal["semantic", "visual", "both"] = "semantic"
+
+    _text = field_validator("text")(_clean_text)
+
+
+class GotoRequest(_Strict):
+    """Where should the robot go to look at ``text`` (or at the point ``xyz``)?"""
+
+    text: QueryText | None = None
+    xyz: Annotated[list[FiniteFloat], Field(min_length=3, max_length=3)] | None = Field(
+        None, description="A world point [x, y, z] in metres, instead of a text."
+    )
+    mode: Literal["semantic", "visual", "both"] = Field(
+        "semantic", description="How a text target is queried."
+    )
+    up: Annotated[list[FiniteFloat], Field(min_length=3, max_length=3)] | None = Field(
+        None, description="The world's up vector; default: estimated from the scene."
+    )
+
+    @field_validator("text")
+    @classmethod
+    def _t(cls, v):
+        return None if v is None else _clean_text(v)
+
+    @model_validator(mode="after")
+    def _one(self):
+        if (self.text is None) == (self.xyz is None):
+            raise ValueError("give exactly one of 'text' or 'xyz'")
+        return self
+
+
+Row4 = Annotated[list[FiniteFloat], Field(min_length=4, max_length=4)]
+Row3 = Annotated[list[FiniteFloat], Field(min_length=3, max_length=3)]
+Pose = Annotated[
+    list[Row4],
+    Field(
+        min_length=4,
+        max_length=4,
+        description="Camera-to-world [4][4], OpenCV axes (x right, y down, z forward).",
+    ),
+]
+Intrinsics = Annotated[
+    list[Row3], Field(min_length=3, max_length=3, description="Pinhole [3][3] in pixels.")
+]
+Label = Annotated[str, Field(min_length=1, max_length=MAX_TEXT_CHARS)]
+Labels = Annotated[list[Label], Field(min_length=1, max_length=MAX_LABELS)] | None
+#: Deepest depth accepted in a JSON depth map (metres); 16-bit PNGs top out at 65.535 m.
+MAX_DEPTH_M = 1000.0
+DepthValue = Annotated[float, Field(ge=0.0, le=MAX_DEPTH_M, allow_inf_nan=False)]
+
+
+class SegmentRequest(_Strict):
+    """Segment a depth frame: which label does each pixel's 3D point get?"""
+
+    depth: Annotated[
+        list[Annotated[list[DepthValue], Field(min_length=1, max_length=MAX_JSON_SIDE)]],
+        Field(
+            min_length=1,
+            max_length=MAX_JSON_SIDE,
+            description="Depth [H][W] in metres; 0 marks an invalid pixel.",
+        ),
+    ]
+    pose: Pose
+    intrinsics: Intrinsics
+    labels: Labels = Field(
+        None, description="Labels to choose from (default: the run's vocabulary)."
+    )
+
+    @field_validator("depth")
+    @classmethod
+    def _rect(cls, v):
+        w = len(v[0])
+        for i, row in enumerate(v):
+            if len(row) != w:
+                raise ValueError(
+                    f"depth is not rectangular: row 0 has {w} values, row {i} {len(row)}"
+                )
+        return v
+
+    @field_validator("labels")
+    @classmethod
+    def _labels(cls, v):
+        return None if v is None else [_clean_text(s) for s in v]
+
+
+# --------------------------------------------------------------------------- response models
+
+
+class PointScore(BaseModel):
+    """One scored world point: position (m, world frame), score, row in the scene cloud."""
+
+    xyz: list[float]
+    score: float | None
+    index: int
+
+
+class QueryResponse(BaseModel):
+    """The answer to ``/query``: the best point and the top ``k``."""
+
+    model_config = ConfigDict(extra="allow")
+    query: str
+    mode: str
+    best: list[float] = Field(description="[x, y, z] in metres, world frame.")
+    score: float | None
+    top_k: list[PointScore] = Field(description="Spatially distinct answers, best first.")
+
+
+class InfoResponse(BaseModel):
+    """Run metadata (``/info``)."""
+
+    model_config = ConfigDict(extra="allow")
+    version: str
+    run: str
+    vocabulary: list[str]
+    encoders: dict[str, Any]
+    visual: bool
+    modes: list[str]
+    bounds: list[list[float]] | None
+    point_count: int
+    viewer_point_count: int
+
+
+class SegmentResponse(BaseModel):
+    """Per-pixel label ids (``ids[v][u]`` indexes ``labels``) of a segmented frame."""
+
+    model_config = ConfigDict(extra="allow")
+    labels: list[str] = Field(description="The label names the ids index.")
+    ids: list[list[int]] = Field(description="[H][W] label ids; -1 where a pixel has no depth.")
+    height: int
+    width: int
+    method: str | None = None
+    instance: list[list[int]] | None = Field(
+        None, description="[H][W] instance ids (-1 none) when the run has an instance head."
+    )
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def plain(obj):
+    """``obj`` with numpy arrays/scalars turned into Python lists/numbers, for JSON.
+
+    Non-finite floats become None (JSON has no NaN).
+    """
+    if isinstance(obj, dict):
+        return {str(k): plain(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [plain(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return plain(obj.tolist())
+    if isinstance(obj, np.generic):
+        return plain(obj.item())
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, Path):
+        return obj.name
+    return obj
+
+
+def _to_json(result):
+    if hasattr(result, "to_json"):
+        result = result.to_json()
+    return plain(result)
+
+
+def configure_torch_threads(workers: int) -> int:
+    """Give each of ``workers`` concurrent worker threads ``cores // workers`` torch threads.
+
+    Returns the per-call intra-op thread count set (at least 1).
+    """
+    import torch
+
+    cores = os.cpu_count() or 1
+    n = max(1, cores // max(1, workers))
+    torch.set_num_threads(n)
+    try:
+        torch.set_num_interop_threads(1)
+    except RuntimeError:  # already set, or inter-op work already started: keep it
+        pass
+    return n
+
+
+def default_workers() -> int:
+    """Worker threads for CPU work: the number of cores, between 1 and 8."""
+    return max(1, min(8, os.cpu_count() or 1))
+
+
+class _BodyTooLarge(HTTPException):
+    def __init__(self, limit: int):
+        super().__init__(413, f"request body exceeds the limit of {limit} bytes")
+
+
+class BodySizeLimit:
+    """ASGI middleware: 413 for a request body over ``max_bytes``.
+
+    Refuses up front on ``Content-Length``; a body streamed without one (chunked) is counted as
+    it arrives and refused as soon as it passes the limit.
+    """
+
+    def __init__(self, app, max_bytes: int):
+        self.app = app
+        self.max_bytes = int(max_bytes)
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        for name, value in scope.get("headers", []):
+            if name == b"content-length":
+                try:
+                    length = int(value)
+                except ValueError:
+                    return await _send_json(send, 400, "Content-Length is not a number")
+                if length > self.max_bytes:
+                    return await _send_json(
+                        send, 413, f"request body exceeds the limit of {self.max_bytes} bytes"
+                    )
+        seen = 0
+        started = False
+
+        async def limited_receive():
+            nonlocal seen
+            msg = await receive()
+            if msg["type"] == "http.request":
+                seen += len(msg.get("body", b""))
+                if seen > self.max_bytes:
+                    raise _BodyTooLarge(self.max_bytes)
+            return msg
+
+        async def tracking_send(msg):
+            nonlocal started
+            if msg["type"] == "http.response.start":
+                started = True
+            await send(msg)
+
+        try:
+            await self.app(scope, limited_receive, tracking_send)
+        except _BodyTooLarge as e:
+            if not started:
+                await _send_json(send, 413, e.detail)
+
+
+async def _send_json(send, status: int, detail: str):
+    import json
+
+    body = json.dumps({"detail": detail}).encode()
+    await send(
+        {
+            "type": "http.response.start",
+            "status": status,
+            "headers": [
+                (b"content-type", b"application/json"),
+                (b"content-length", str(len(body)).encode()),
+            ],
+        }
+    )
+    await send({"type": "http.response.body", "body": body})
+
+
+def _decode_image(data: bytes, what: str, max_pixels: int):
+    """Open an uploaded image with Pillow, refusing non-images and oversized ones (4xx)."""
+    from PIL import Image, UnidentifiedImageError
+
+    if not data:
+        raise HTTPException(422, f"{what} is empty")
+    try:
+        img = Image.open(io.BytesIO(data))
+    except (UnidentifiedImageError, OSError, ValueError, SyntaxError) as e:
+        raise HTTPException(422, f"{what} is not a PNG/JPEG image Pillow can read ({e})") from e
+    w, h = img.size
+    if w < 1 or h < 1:
+        raise HTTPException(422, f"{what} has size {w}x{h}")
+    if w * h > max_pixels:
+        raise HTTPException(413, f"{what} is {w}x{h}: more than the limit of {max_pixels} pixels")
+    try:
+        img.load()
+    except Exception as e:  # a truncated or corrupt file fails here, with many exception types
+        raise HTTPException(422, f"{what} is truncated or corrupt ({type(e).__name__}: {e})") from e
+    return img
+
+
+def _depth_from_png(data: bytes, max_pixels: int) -> np.ndarray:
+    img = _decode_image(data, "depth PNG", max_pixels)
+    if img.format != "PNG":
+        raise HTTPException(422, f"depth must be a 16-bit PNG in millimetres, got {img.format}")
+    if img.mode not in ("I;16", "I;16B", "I;16L", "I"):
+        raise HTTPException(
+            422, f"depth PNG must be 16-bit single-channel (millimetres), got mode {img.mode}"
+        )
+    arr = np.asarray(img)
+    if arr.ndim != 2:
+        raise HTTPException(422, f"depth PNG has shape {arr.shape}, expected [H, W]")
+    if arr.dtype != np.uint16 and (arr.min() < 0 or arr.max() > 65535):
+        raise HTTPException(422, "depth PNG values are outside the 16-bit range")
+    return arr.astype(np.float32) / 1000.0
+
+
+def _parse_json_field(raw: str, what: str, model):
+    """Parse a multipart form field holding JSON through a pydantic type adapter (4xx on error)."""
+    import json
+
+    from pydantic import TypeAdapter, ValidationError
+
+    try:
+        value = json.loads(raw)
+    except (ValueError, RecursionError) as e:
+        raise HTTPException(422, f"{what} is not valid JSON ({e})") from e
+    try:
+        return TypeAdapter(model).validate_python(value)
+    except ValidationError as e:
+        msgs = "; ".join(
+            f"{'.'.join(map(str, er['loc'])) or what}: {er['msg']}" for er in e.errors()
+        )
+        raise HTTPException(422, f"{what}: {msgs}") from e
+
+
+# --------------------------------------------------------------------------- memory adapter
+
+
+class _RunView:
+    """What the server needs from a :class:`~clipfields.memory.Memory`, read once at start-up:
+    the viewer's downsampled cloud (already encoded) and the ``/info`` payload."""
+
+    def __init__(self, memory, max_viewer_points: int, run_name: str | None):
+        self.memory = memory
+        xyz = np.asarray(memory.xyz, dtype=np.float32).reshape(-1, 3)
+        rgb = np.asarray(memory.rgb, dtype=np.uint8).reshape(-1, 3)
+        self.point_count = len(xyz)
+        self.viewer_index = subsample_indices(len(xyz), max_viewer_points)
+        self.viewer_payload = encode_points(xyz[self.viewer_index], rgb[self.viewer_index])
+        self.visual = bool(memory.has_visual)
+        self.info = self._info(memory, xyz, run_name)
+
+    def _info(self, memory, xyz, run_name) -> dict:
+        base = dict(memory.info())
+        run_dir = base.pop("run_dir", None)  # a server never reveals its file system layout
+        field = getattr(memory, "field", None)
+        lo, hi = getattr(field, "bounds_min", None), getattr(field, "bounds_max", None)
+        if lo is not None and hi is not None:
+            bounds = [np.asarray(lo, float).reshape(3), np.asarray(hi, float).reshape(3)]
+        else:
+            bounds = [xyz.min(axis=0), xyz.max(axis=0)]
+        try:
+            up = memory.floor().up  # the estimated gravity direction, for the viewer's camera
+        except ClipFieldsError:
+            up = None
+        return plain(
+            {
+                **base,
+                "version": __version__,
+                "run": run_name or (Path(run_dir).name if run_dir else "run"),
+                "vocabulary": list(memory.vocabulary),
+                "encoders": base.get("encoders") or {},
+                "visual": self.visual,
+                "visual_disabled_reason": None if self.visual else memory.clip_reason,
+                "modes": list(MODES) if self.visual else ["semantic"],
+                "bounds": bounds,
+                "up": up,
+                "point_count": self.point_count,
+                "viewer_point_count": len(self.viewer_index),
+            }
+        )
+
+
+class SerialEncoder:
+    """Wraps a text/CLIP encoder (or a zero-argument factory of one) so calls are serialised.
+
+    Hugging Face fast tokenizers are not safe to call from several threads at once ("Already
+    borrowed"), and a lazily built encoder would otherwise be built once per racing thread.
+    Encoding a short query is a small part of a query's cost; the score matrix product after it
+    still runs concurrently.
+    """
+
+    def __init__(self, encoder_or_factory):
+        self._enc = encoder_or_factory
+        self._built = hasattr(encoder_or_factory, "encode") or hasattr(
+            encoder_or_factory, "encode_text"
+        )
+        self._lock = threading.Lock()
+
+    def _get(self):
+        if not self._built:
+            self._enc = self._enc()
+            self._built = True
+        return self._enc
+
+    def encode(self, texts, *args, **kwargs):
+        with self._lock:
+            return self._get().encode(texts, *args, **kwargs)
+
+    def encode_text(self, texts, *args, **kwargs):
+        with self._lock:
+            return self._get().encode_text(texts, *args, **kwargs)
+
+    def encode_images(self, images, *args, **kwargs):
+        with self._lock:
+            return self._get().encode_images(images, *args, **kwargs)
+
+
+def prepare_memory(memory, warm: bool = True):
+    """Make a loaded memory ready to serve: serialise its encoders (:class:`SerialEncoder`) and,
+    with ``warm``, load the text encoder and the KD-tree now rather than on the first request."""
+    for attr in ("_text", "_clip"):
+        enc = getattr(memory, attr, None)
+        if enc is not None and not isinstance(enc, SerialEncoder):
+            setattr(memory, attr, SerialEncoder(enc))
+    if warm:
+        memory.embed_text([memory.vocabulary[0] if memory.vocabulary else "object"], "text")
+        _ = memory.tree
+    return memory
+
+
+_bearer = HTTPBearer(auto_error=False, description="Set with `--token` / $CLIPFIELDS_TOKEN.")
+
+
+def require_token(
+    request: Request,
+    creds: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)] = None,
+) -> None:
+    """FastAPI dependency: 401 unless the request carries the app's bearer token (if any)."""
+    token = request.app.state.token
+    if token is None:
+        return
+    if creds is None:
+        raise HTTPException(
+            401, "this server needs a bearer token", headers={"WWW-Authenticate": "Bearer"}
+        )
+    if not hmac.compare_digest(creds.credentials.encode(), token.encode()):
+        raise HTTPException(401, "wrong token", headers={"WWW-Authenticate": "Bearer"})
+
+
+# --------------------------------------------------------------------------- the app
+
+
+def create_app(
+    memory,
+    *,
+    token: str | None = None,
+    max_body_bytes: int = DEFAULT_MAX_BODY_BYTES,
+    max_pixels: int = DEFAULT_MAX_PIXELS,
+    workers: int | None = None,
+    max_viewer_points: int = DEFAULT_MAX_POINTS,
+    run_name: str | None = None,
+):
+    """The ASGI app serving ``memory`` (a :class:`clipfields.memory.Memory` or look-alike).
+
+    Args:
+        memory: the loaded memory; shared by all requests (read-only).
+        token: bearer token every endpoint but ``/health`` (and the static viewer files,
+            schema and docs) requires; None for none.
+        max_body_bytes: request bodies over this get 413.
+        max_pixels: images/depth maps with more pixels get 413.
+        workers: worker threads for CPU work (default :func:`default_workers`).
+        max_viewer_points: cap on the points sent to the viewer.
+        run_name: the run's name shown in ``/info`` and the viewer.
+
+    Returns:
+        The app, wrapped in the body-size limit (an ASGI callable with ``.fastapi`` holding the
+        FastAPI app and ``.state`` its state).
+    """
+    if token is not None and not token.strip():
+        raise ClipFieldsError("the bearer token is empty: give a non-empty --token or none")
+    workers = workers or default_workers()
+    limiter = anyio.CapacityLimiter(workers)
+    run = _RunView(memory, max_viewer_points, run_name)
+
+    app = FastAPI(
+        title="clipfields",
+        version=__version__,
+        description=(
+            "A CLIP-Fields semantic spatial memory: ask where things are, get 3D points "
+            "(metres, world frame). Errors are JSON `{detail}` with a 4xx status."
+        ),
+    )
+    app.state.memory = memory
+    app.state.run = run
+    app.state.token = token
+
+    auth = [Depends(require_token)]
+
+    async def cpu(fn: Callable, *args, **kwargs):
+        """Run CPU work in a worker thread (bounded by ``workers``), under torch.no_grad."""
+
+        def call():
+            import torch
+
+            with torch.inference_mode():
+                return fn(*args, **kwargs)
+
+        return await anyio.to_thread.run_sync(call, limiter=limiter)
+
+    def need_visual(mode: str):
+        if mode != "semantic" and not run.visual:
+            reason = run.info.get("visual_disabled_reason")
+            raise HTTPException(
+                409,
+                f"mode {mode!r} needs CLIP, but this run has no visual head"
+                + (f" ({reason})" if reason else "")
+                + "; use mode 'semantic'",
+            )
+
+    @app.exception_handler(ClipFieldsError)
+    async def _user_error(request: Request, exc: ClipFieldsError):
+        return JSONResponse({"detail": str(exc)}, status_code=422)
+
+    @app.exception_handler(RequestValidationError)
+    async def _validation_error(request: Request, exc: RequestValidationError):
+        errors = []
+        for er in exc.errors():
+            loc = ".".join(str(p) for p in er.get("loc", ()) if p != "body")
+            errors.append({"loc": loc, "msg": er.get("msg", "")})
+        summary = "; ".join(f"{e['loc']}: {e['msg']}" if e["loc"] else e["msg"] for e in errors)
+        return JSONResponse(
+            {"detail": f"invalid request: {summary}", "errors": errors}, status_code=422
+        )
+
+    @app.get("/health", tags=["meta"])
+    async def health() -> dict:
+        """Liveness probe (no token needed)."""
+        return {"status": "ok"}
+
+    @app.get("/info", tags=["meta"], dependencies=auth, response_model=InfoResponse)
+    async def info():
+        """Run metadata: vocabulary, encoders, bounds, point count, available modes."""
+        return run.info
+
+    @app.post("/query", tags=["memory"], dependencies=auth, response_model=QueryResponse)
+    async def query(req: QueryRequest):
+        """Where is ``text``? The best point (metres, world frame), its score and the top k."""
+        need_visual(req.mode)
+        result = await cpu(memory.query, req.text, mode=req.mode, top_k=req.top_k)
+        return _to_json(result)
+
+    @app.post("/goto", tags=["memory"], dependencies=auth)
+    async def goto(req: GotoRequest) -> dict:
+        """Where to stand to look at ``text`` (or ``xyz``): the memory's look-at goal."""
+        target = req.text if req.text is not None else np.asarray(req.xyz, dtype=np.float64)
+        if req.text is not None:
+            need_visual(req.mode)
+        up = None if req.up is None else np.asarray(req.up, dtype=np.float64)
+        return _to_json(await cpu(memory.look_at, target, up=up, mode=req.mode))
+
+    async def _segment(depth: np.ndarray, pose, K, labels) -> dict:
+        h, w = depth.shape
+        if h * w > max_pixels:
+            raise HTTPException(413, f"depth is {w}x{h}: more than {max_pixels} pixels")
+        pose = np.asarray(pose, dtype=np.float64)
+        K = np.asarray(K, dtype=np.float64)
+        labels = None if labels is None else list(labels)
+        # the memory validates the view (rigid pose, pinhole K that fits the image): 422
+        result = await cpu(memory.segment, depth, pose, K, labels=labels)
+        return _segment_json(result)
+
+    @app.post("/segment", tags=["memory"], dependencies=auth, response_model=SegmentResponse)
+    async def segment(req: SegmentRequest):
+        """Label every pixel of a depth frame (depth in metres as a JSON array)."""
+        depth = np.asarray(req.depth, dtype=np.float32)
+        return await _segment(depth, req.pose, req.intrinsics, req.labels)
+
+    @app.post("/segment/upload", tags=["memory"], dependencies=auth, response_model=SegmentResponse)
+    async def segment_upload(
+        depth: Annotated[UploadFile, File(description="16-bit PNG, millimetres (0 invalid).")],
+        pose: Annotated[str, Form(description="JSON [4][4] camera-to-world.")],
+        intrinsics: Annotated[str, Form(description="JSON [3][3] pinhole, pixels.")],
+        labels: Annotated[str | None, Form(description="JSON list of labels (optional).")] = None,
+    ):
+        """Label every pixel of a depth frame uploaded as a 16-bit PNG (millimetres)."""
+        p = _parse_json_field(pose, "pose", Pose)
+        k = _parse_json_field(intrinsics, "intrinsics", Intrinsics)
+        lab = None
+        if labels is not None and labels.strip():
+            lab = _parse_json_field(labels, "labels", Labels)
+            lab = None if lab is None else [_http_text(s, "labels") for s in lab]
+        data = await depth.read()
+        d = await anyio.to_thread.run_sync(_depth_from_png, data, max_pixels, limiter=limiter)
+        return await _segment(d, p, k, lab)
+
+    @app.post("/localize", tags=["memory"], dependencies=auth)
+    async def localize(
+        image: Annotated[UploadFile, File(description="An RGB image (PNG or JPEG).")],
+        top_k: Annotated[int, Form(ge=1, le=MAX_TOP_K)] = 5,
+    ) -> dict:
+        """Where was this picture taken / what does it show? Best matching points (needs CLIP)."""
+        need_visual("visual")
+        data = await image.read()
+        img = await anyio.to_thread.run_sync(
+            _decode_image, data, "image", max_pixels, limiter=limiter
+        )
+        rgb = np.asarray(img.convert("RGB"))
+        return _to_json(await cpu(memory.localize, rgb, top_k=top_k))
+
+    # ---- the viewer
+    @app.get("/", include_in_schema=False)
+    async def root():
+        return RedirectResponse("/viewer/")
+
+    @app.get("/viewer", include_in_schema=False)
+    async def viewer_slash():
+        return RedirectResponse("/viewer/")
+
+    @app.get("/viewer/", include_in_schema=False)
+    async def viewer_page():
+        return Response((STATIC_DIR / "index.html").read_bytes(), media_type="text/html")
+
+    @app.get(
+        "/viewer/points",
+        tags=["viewer"],
+        dependencies=auth,
+        response_class=Response,
+        responses={200: {"content": {"application/octet-stream": {}}}},
+    )
+    async def viewer_points():
+        """The scene cloud for the viewer (binary; see :func:`clipfields.viewer.encode_points`)."""
+        return Response(run.viewer_payload, media_type="application/octet-stream")
+
+    @app.post(
+        "/viewer/scores",
+        tags=["viewer"],
+        dependencies=auth,
+        response_class=Response,
+        responses={200: {"content": {"application/octet-stream": {}}}},
+    )
+    async def viewer_scores(req: ScoresRequest):
+        """Per-point scores of a query for the viewer's points (binary float32)."""
+        need_visual(req.mode)
+
+        def work():
+            result = memory.query(req.text, mode=req.mode, top_k=1)
+            return encode_scores(np.asarray(result.scores)[run.viewer_index])
+
+        return Response(await cpu(work), media_type="application/octet-stream")
+
+    app.mount("/viewer/static", StaticFiles(directory=STATIC_DIR), name="viewer-static")
+
+    wrapped = BodySizeLimit(app, max_body_bytes)
+    wrapped.fastapi = app
+    wrapped.state = app.state
+    return wrapped
+
+
+def _http_text(s: str, what: str) -> str:
+    try:
+        return _clean_text(s)
+    except ValueError as e:
+        raise HTTPException(422, f"{what}: {e}") from e
+
+
+def _segment_json(result) -> dict:
+    """A :class:`~clipfields.memory.SegmentResult` as :class:`SegmentResponse` data."""
+    ids = np.asarray(result.labels, dtype=np.int64)
+    out = {
+        "labels": list(result.label_names),
+        "ids": ids.tolist(),
+        "height": int(ids.shape[0]),
+        "width": int(ids.shape[1]),
+        "method": getattr(result, "method", None),
+    }
+    inst = getattr(result, "instance", None)
+    out["instance"] = None if inst is None else np.asarray(inst, dtype=np.int64).tolist()
+    return out
+
+
+# --------------------------------------------------------------------------- running it
+
+
+def resolve_token(token: str | None) -> str | None:
+    """``token``, else ``$CLIPFIELDS_TOKEN``, else None (an empty value counts as unset)."""
+    if token is None:
+        token = os.environ.get(TOKEN_ENV) or None
+    return token
+
+
+def bind_socket(host: str = "127.0.0.1", port: int = 8000) -> socket.socket:
+    """A listening TCP socket on ``host:port`` (port 0: a free one, see ``getsockname()``)."""
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    sock = socket.socket(family, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    try:
+        sock.bind((host, port))
+    except OSError as e:
+        sock.close()
+        raise ClipFieldsError(f"cannot listen on {host}:{port}: {e.strerror or e}") from e
+    except (socket.gaierror, UnicodeError) as e:
+        sock.close()
+        raise ClipFieldsError(f"cannot listen on {host}:{port}: {e}") from e
+    sock.listen(2048)
+    sock.set_inheritable(True)
+    return sock
+
+
+def url_of(sock: socket.socket, path: str = "/") -> str:
+    """``http://host:port/path`` for a bound socket."""
+    host, port = sock.getsockname()[:2]
+    if ":" in host:
+        host = f"[{host}]"
+    return f"http://{host}:{port}{path}"
+
+
+class ServerThread:
+    """A uvicorn server on an already-bound socket, in a background thread.
+
+    Used by ``clipfields view``, the tests and the load benchmark::
+
+        with ServerThread(app, bind_socket("127.0.0.1", 0)) as srv:
+            httpx.get(srv.url + "health")
+    """
+
+    def __init__(self, app, sock: socket.socket, log_level: str = "warning"):
+        import uvicorn
+
+        self.sock = sock
+        self.url = url_of(sock)
+        config = uvicorn.Config(app, log_level=log_level, lifespan="off", timeout_keep_alive=30)
+        self.server = uvicorn.Server(config)
+        self.thread = threading.Thread(target=self._run, name="clipfields-server", daemon=True)
+        self.error: BaseException | None = None
+
+    def _run(self):
+        try:
+            self.server.run(sockets=[self.sock])
+        except BaseException as e:  # noqa: BLE001 - reported by start()
+            self.error = e
+
+    def start(self, timeout: float = 30.0) -> ServerThread:
+        """Start serving; returns once the server accepts requests."""
+        self.thread.start()
+        deadline = time.monotonic() + timeout
+        while not self.server.started:
+            if self.error is not None or not self.thread.is_alive():
+                raise RuntimeError(f"server failed to start: {self.error!r}")
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"server did not start within {timeout} s")
+            time.sleep(0.02)
+        return self
+
+    def stop(self, timeout: float = 10.0) -> None:
+        """Ask uvicorn to exit and wait for the thread."""
+        self.server.should_exit = True
+        self.thread.join(timeout)
+        self.sock.close()
+
+    def __enter__(self):
+        return self.start()
+
+    def __exit__(self, *exc):
+        self.stop()
+
+
+def load_memory(run_dir: str | Path):
+    """``clipfields.load(run_dir)``, with a clear error for a path that is not a folder."""
+    import clipfields
+
+    p = Path(run_dir)
+    if not p.is_dir():
+        raise ClipFieldsError(f"{p}: run folder not found")
+    return clipfields.load(p)
+
+
+def serve(
+    run_dir: str | Path,
+    host: str = "127.0.0.1",
+    port: int = 8000,
+    token: str | None = None,
+    *,
+    workers: int | None = None,
+    max_body_bytes: int = DEFAULT_MAX_BODY_BYTES,
+    max_viewer_points: int = DEFAULT_MAX_POINTS,
+    log_level: str = "info",
+    announce: Callable[[str], None] | None = None,
+) -> None:
+    """Load ``run_dir`` once (:func:`prepare_memory`: encoders serialised and warmed) and serve
+    it until interrupted (blocking).
+
+    Binds the socket first (a busy port fails before the slow load); once the run is loaded,
+    announces ``"http://host:port/"`` through ``announce`` (default: print to stdout), so
+    ``--port 0`` gives a free port that callers can read.
+    """
+    token = resolve_token(token)
+    workers = workers or default_workers()
+    configure_torch_threads(workers)
+    sock = bind_socket(host, port)  # fail fast on a busy port, before the slow load
+    try:
+        memory = prepare_memory(load_memory(run_dir))
+        app = create_app(
+            memory,
+            token=token,
+            workers=workers,
+            max_body_bytes=max_body_bytes,
+            max_viewer_points=max_viewer_points,
+            run_name=Path(run_dir).resolve().name,
+        )
+    except BaseException:
+        sock.close()
+        raise
+    if host not in LOOPBACK_HOSTS and token is None:
+        print(
+            f"warning: serving on {host} without a token: anyone who can reach it can query "
+            f"the memory (set --token or ${TOKEN_ENV})",
+            file=sys.stderr,
+        )
+    (announce or functools.partial(print, flush=True))(url_of(sock))
+    import uvicorn
+
+    config = uvicorn.Config(app, log_level=log_level, lifespan="off", timeout_keep_alive=30)
+    try:
+        uvicorn.Server(config).run(sockets=[sock])
+    finally:
+        sock.close()

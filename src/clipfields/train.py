@@ -1,0 +1,827 @@
+"""Training a :class:`~clipfields.field.model.ClipField` on a labelled point dataset, and run
+folders.
+
+A run folder (``docs/design.md``)::
+
+    config.json              clipfields version, run_version, field (FieldConfig), train
+                             (TrainConfig), dataset path, encoders {text, clip}, vocabulary,
+                             precision, step, finished, summary
+    model.safetensors        ClipField state dict (grid.table, heads.*, log_logit_scales.*,
+                             bounds_min, bounds_max) + "label_embeddings" [L,Dt]; metadata:
+                             run_version, step, vocabulary (JSON), encoders (JSON), field (JSON)
+    optimizer.safetensors    every tensor of the optimizers' state dicts
+    state.json               step, the optimizers' state-dict structure (tensors by name),
+                             sampler/RNG state, sha256 of model and optimizer files
+    scene.safetensors        copied from the dataset when it has one
+
+A checkpoint (every ``checkpoint_every`` steps and at the end) writes the three files as temp
+files first, then renames them into place (optimizer, model, state.json last) and rewrites
+``config.json``; each records its step, and resuming checks they agree. Only safetensors and JSON
+are ever read back.
+
+Determinism: the model is initialised from ``torch.manual_seed(seed)``; batch ``k`` is a pure
+function of ``(seed, k)`` (epoch-wise permutations from a generator seeded with ``(seed,
+epoch)``), so a resumed run samples exactly the batches the uninterrupted run would have; and
+``torch.use_deterministic_algorithms(True, warn_only=True)`` is on while training.
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+import math
+import os
+import shutil
+import tempfile
+import time
+from contextlib import contextmanager
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from safetensors import safe_open
+from safetensors.torch import load_file, save_file
+
+from clipfields.dataset import PointDataset, atomic_write_json, load_dataset, sha256_file
+from clipfields.errors import ClipFieldsError, RunError
+from clipfields.field.losses import instance_loss, semantic_loss, visual_loss
+from clipfields.field.model import ClipField, FieldConfig
+
+RUN_VERSION = 1
+MODEL_FILE = "model.safetensors"
+OPTIM_FILE = "optimizer.safetensors"
+STATE_FILE = "state.json"
+CONFIG_FILE = "config.json"
+SCENE_FILE = "scene.safetensors"
+
+
+@dataclass
+class TrainConfig:
+    """Training hyper-parameters; defaults are the paper's (Adam, lr 1e-4, weight decay 3e-3,
+    betas (0.9, 0.999), batch 12,544 points).
+
+    Attributes:
+        steps: optimisation steps to reach (total, counting resumed ones), or None for no limit
+            (then ``minutes`` must be set).
+        minutes: wall-clock budget of this invocation in minutes, or None; training stops at the
+            first of ``steps`` / ``minutes``.
+        batch_size: points per step.
+        lr, weight_decay, betas, eps: Adam's (L2 weight decay, as torch Adam; not applied to the
+            learned temperatures).
+        seed: seeds the initialisation and the batch sampler.
+        checkpoint_every: steps between checkpoints (one is always written at the end).
+        precision: ``"auto"`` (bf16 autocast for the heads when the CPU has AMX-BF16 or
+            AVX512-BF16), ``"bf16"`` or ``"fp32"``. The hash grid and the losses are float32.
+        instance_alpha: weight of the instance cross-entropy (paper: 100).
+        instance_head: train an instance head when the dataset has instance ids.
+    """
+
+    steps: int | None = 3000
+    minutes: float | None = None
+    batch_size: int = 12544
+    lr: float = 1e-4
+    weight_decay: float = 3e-3
+    betas: tuple[float, float] = (0.9, 0.999)
+    eps: float = 1e-8
+    seed: int = 0
+    checkpoint_every: int = 500
+    precision: str = "auto"
+    instance_alpha: float = 100.0
+    instance_head: bool = True
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["betas"] = list(self.betas)
+        return d
+
+    @classmethod
+    def preset(cls, name: str, **overrides) -> TrainConfig:
+        """A :data:`PRESETS` configuration (``"paper"`` or ``"fast"``) with ``overrides``."""
+        if name not in PRESETS:
+            raise ClipFieldsError(f"unknown preset {name!r} ({', '.join(PRESETS)})")
+        return cls(**{**PRESETS[name], **overrides})
+
+    @classmethod
+    def from_dict(cls, d: dict) -> TrainConfig:
+        d = {k: v for k, v in d.items() if k in cls.__dataclass_fields__}
+        if "betas" in d:
+            d["betas"] = tuple(d["betas"])
+        return cls(**d)
+
+
+#: Named configurations. ``paper``: the paper's hyper-parameters (the defaults). ``fast``: the
+#: same with Adam lr 1e-3. Measured on the APC shelf scene (3 ground-truth views trained, 2 held
+#: out, paper field and batch, bf16 heads, seed 0; ``tests/test_train.py::
+#: test_apc_three_views_converges`` runs it): held-out point accuracy after 25/50/75/100 steps
+#: was 0.14/0.47/0.98/0.98 with lr 1e-4 and 0.49/0.99/0.99/0.99 with lr 1e-3, i.e. ``fast``
+#: reaches the paper lr's final accuracy in about 2/3 of the steps and does not end worse. One
+#: scene only: keep ``paper`` for faithful reproductions.
+PRESETS: dict[str, dict] = {"paper": {}, "fast": {"lr": 1e-3}}
+
+
+@dataclass
+class TrainResult:
+    """What a :func:`train` call did.
+
+    Attributes:
+        run_dir: the run folder.
+        start_step, step: first and last step of this invocation (``step`` = total so far).
+        seconds: wall time of the training loop (checkpoints included), s.
+        points_per_s: ``batch_size * steps done / seconds`` of the steps alone (no checkpoints).
+        final_loss: total loss of the last step (mean of the last 10 steps in ``smoothed_loss``).
+        losses: last step's per-objective losses.
+        precision: ``"bf16"`` or ``"fp32"`` (heads).
+        backend: hash grid backend used.
+        table_optimizer: ``"TableAdam"`` or ``"torch.optim.Adam"``.
+        train_accuracy: label accuracy (argmax over the vocabulary) on up to 20,000 training
+            points, or None.
+        heldout_accuracy: same on the held-out points (``meta["heldout_frames"]``), or None.
+        finished: whether the loop ended normally (``steps`` reached or time budget spent).
+        stopped_by: ``"steps"`` or ``"time"``.
+    """
+
+    run_dir: Path
+    start_step: int
+    step: int
+    seconds: float
+    points_per_s: float
+    final_loss: float
+    smoothed_loss: float
+    losses: dict
+    precision: str
+    backend: str
+    table_optimizer: str
+    train_accuracy: float | None = None
+    heldout_accuracy: float | None = None
+    finished: bool = False
+    stopped_by: str = "steps"
+    history: list = field(default_factory=list)
+
+
+# ----------------------------------------------------------------------------- precision
+
+
+def cpu_has_bf16() -> bool:
+    """Whether this CPU has bf16 matrix units (AMX-BF16 tiles or AVX512-BF16).
+
+    Measured on this project's 2-core Xeon (AMX): the paper's heads (semantic 768 + visual 512)
+    fwd+bwd at batch 12,544 take ~440-580 ms in fp32 and ~150-250 ms under bf16 autocast.
+    """
+    for probe in ("_is_amx_tile_supported", "_is_avx512_bf16_supported"):
+        fn = getattr(torch.cpu, probe, None)
+        try:
+            if fn is not None and fn():
+                return True
+        except Exception:  # pragma: no cover - probe missing/failing on exotic builds
+            pass
+    return False
+
+
+def resolve_precision(precision: str) -> str:
+    """``"auto"`` -> ``"bf16"`` where :func:`cpu_has_bf16`, else ``"fp32"``."""
+    if precision not in ("auto", "bf16", "fp32"):
+        raise ClipFieldsError(f"unknown precision {precision!r} (auto, bf16, fp32)")
+    if precision == "auto":
+        return "bf16" if cpu_has_bf16() else "fp32"
+    return precision
+
+
+@contextmanager
+def deterministic_mode():
+    """``torch.use_deterministic_algorithms(True, warn_only=True)`` for the block, without
+    torch's NaN-filling of every uninitialised allocation (which that mode turns on and which
+    costs ~0.5 s per paper-config step here; our code never reads uninitialised memory)."""
+    import torch.utils.deterministic as tud
+
+    prev = (
+        torch.are_deterministic_algorithms_enabled(),
+        torch.is_deterministic_algorithms_warn_only_enabled(),
+        tud.fill_uninitialized_memory,
+    )
+    torch.use_deterministic_algorithms(True, warn_only=True)
+    tud.fill_uninitialized_memory = False
+    try:
+        yield
+    finally:
+        torch.use_deterministic_algorithms(prev[0], warn_only=prev[1])
+        tud.fill_uninitialized_memory = prev[2]
+
+
+# ----------------------------------------------------------------------------- sampling
+
+
+class BatchSampler:
+    """Batches of point indices, a pure function of ``(seed, step)``.
+
+    The index stream is the concatenation of epoch permutations; epoch ``e``'s permutation is
+    ``randperm(n)`` from a generator seeded with ``seed * 1_000_003 + e``. Batch ``k`` is
+    positions ``[k*B, (k+1)*B)`` of the stream (crossing epoch boundaries when needed).
+    """
+
+    def __init__(self, n: int, batch_size: int, seed: int):
+        if n <= 0:
+            raise ClipFieldsError("the dataset has no training points")
+        self.n, self.batch_size, self.seed = n, batch_size, seed
+        self._cache: dict[int, torch.Tensor] = {}
+
+    def _perm(self, epoch: int) -> torch.Tensor:
+        if epoch not in self._cache:
+            if len(self._cache) > 2:
+                self._cache.pop(min(self._cache))
+            g = torch.Generator().manual_seed(self.seed * 1_000_003 + epoch)
+            self._cache[epoch] = torch.randperm(self.n, generator=g)
+        return self._cache[epoch]
+
+    def indices(self, step: int) -> torch.Tensor:
+        """``[batch_size] int64`` point indices of batch ``step``."""
+        start, end = step * self.batch_size, (step + 1) * self.batch_size
+        parts = []
+        while start < end:
+            epoch, off = divmod(start, self.n)
+            take = min(end - start, self.n - off)
+            parts.append(self._perm(epoch)[off : off + take])
+            start += take
+        return parts[0] if len(parts) == 1 else torch.cat(parts)
+
+    def state(self, step: int) -> dict:
+        epoch, pos = divmod(step * self.batch_size, self.n)
+        return {
+            "kind": "epoch-permutation",
+            "seed": self.seed,
+            "n": self.n,
+            "batch_size": self.batch_size,
+            "epoch": epoch,
+            "position": pos,
+        }
+
+
+# ----------------------------------------------------------------------------- optimisers
+
+
+def make_optimizers(model: ClipField, cfg: TrainConfig) -> dict:
+    """``{"table": TableAdam or torch Adam for grid.table, "heads": torch Adam for the rest}``.
+
+    The table uses :class:`clipfields.field.optim.TableAdam` (lazy: only rows touched by the
+    batch) when that module exists, else a fused torch Adam. The learned temperatures get no
+    weight decay.
+    """
+    table = model.grid.table
+    try:
+        from clipfields.field.optim import TableAdam
+
+        table_opt = TableAdam(
+            table, lr=cfg.lr, betas=cfg.betas, eps=cfg.eps, weight_decay=cfg.weight_decay,
+            lazy=True,
+        )  # fmt: skip
+    except ModuleNotFoundError as e:
+        if e.name != "clipfields.field.optim":
+            raise
+        table_opt = torch.optim.Adam(
+            [table], lr=cfg.lr, betas=cfg.betas, eps=cfg.eps, weight_decay=cfg.weight_decay,
+            fused=True,
+        )  # fmt: skip
+    heads_opt = torch.optim.Adam(
+        [
+            {"params": list(model.heads.parameters()), "weight_decay": cfg.weight_decay},
+            {"params": list(model.log_logit_scales.parameters()), "weight_decay": 0.0},
+        ],
+        lr=cfg.lr,
+        betas=cfg.betas,
+        eps=cfg.eps,
+        fused=True,
+    )
+    return {"table": table_opt, "heads": heads_opt}
+
+
+def _opt_kind(opt) -> str:
+    return "torch.optim.Adam" if isinstance(opt, torch.optim.Adam) else type(opt).__name__
+
+
+def _flatten(obj, prefix: str, tensors: dict):
+    """A state dict -> JSON tree with tensors replaced by ``{"__tensor__": name}``."""
+    if torch.is_tensor(obj):
+        tensors[prefix] = obj.detach().cpu().contiguous()
+        return {"__tensor__": prefix}
+    if isinstance(obj, dict):
+        return {"__dict__": [[k, _flatten(v, f"{prefix}.{k}", tensors)] for k, v in obj.items()]}
+    if isinstance(obj, tuple):
+        return {"__tuple__": [_flatten(v, f"{prefix}.{i}", tensors) for i, v in enumerate(obj)]}
+    if isinstance(obj, list):
+        return [_flatten(v, f"{prefix}.{i}", tensors) for i, v in enumerate(obj)]
+    if obj is None or isinstance(obj, bool | int | float | str):
+        return obj
+    raise TypeError(f"cannot store {type(obj).__name__} in a run's optimizer state")
+
+
+def _unflatten(tree, tensors: dict):
+    if isinstance(tree, dict):
+        if "__tensor__" in tree:
+            return tensors[tree["__tensor__"]]
+        if "__tuple__" in tree:
+            return tuple(_unflatten(v, tensors) for v in tree["__tuple__"])
+        return {k: _unflatten(v, tensors) for k, v in tree["__dict__"]}
+    if isinstance(tree, list):
+        return [_unflatten(v, tensors) for v in tree]
+    return tree
+
+
+# ----------------------------------------------------------------------------- the trainer
+
+
+class Trainer:
+    """Holds a field, its optimisers, the dataset as tensors and the batch sampler.
+
+    Args:
+        ds: the labelled points (see :class:`~clipfields.dataset.PointDataset`).
+        cfg: training hyper-parameters.
+        field_config: the field's grid, hidden width and backend; ``text_dim``, ``clip_dim`` and
+            ``num_instances`` are taken from the dataset.
+    """
+
+    def __init__(self, ds: PointDataset, cfg: TrainConfig, field_config: FieldConfig | None = None):
+        self.cfg = cfg
+        fc = FieldConfig(**{**(field_config or FieldConfig()).__dict__})
+        fc.text_dim = int(ds.text_embeddings.shape[1])
+        fc.clip_dim = int(ds.view_embeddings.shape[1]) if ds.has_visual else None
+        inst = ds.points["instance"]
+        fc.num_instances = (
+            int(inst.max()) + 1 if cfg.instance_head and len(inst) and inst.max() >= 0 else None
+        )
+        self.field_config = fc
+        self.precision = resolve_precision(cfg.precision)
+        torch.manual_seed(cfg.seed)
+        self.model = ClipField(fc, bounds=np.asarray(ds.bounds, dtype=np.float32))
+        self.model.bf16 = self.precision == "bf16"
+        self.optimizers = make_optimizers(self.model, cfg)
+
+        heldout = set(ds.meta.get("heldout_frames") or [])
+        frame = ds.points["frame"]
+        is_held = np.isin(frame, list(heldout)) if heldout else np.zeros(len(frame), bool)
+        self.train_idx = np.nonzero(~is_held)[0]
+        self.heldout_idx = np.nonzero(is_held)[0]
+        P = ds.points
+        self.data = {
+            "xyz": torch.from_numpy(np.ascontiguousarray(P["xyz"], dtype=np.float32)),
+            "label": torch.from_numpy(P["label"].astype(np.int64)),
+            "confidence": torch.from_numpy(P["confidence"].astype(np.float32)),
+            "instance": torch.from_numpy(P["instance"].astype(np.int64)),
+            "distance": torch.from_numpy(P["distance"].astype(np.float32)),
+            "view": torch.from_numpy(P["view"].astype(np.int64)),
+        }
+        self.label_embeddings = torch.from_numpy(np.asarray(ds.text_embeddings, np.float32))
+        self.view_embeddings = (
+            torch.from_numpy(np.asarray(ds.view_embeddings, np.float32)) if ds.has_visual else None
+        )
+        self.sampler = BatchSampler(len(self.train_idx), cfg.batch_size, cfg.seed)
+        self._train_idx_t = torch.from_numpy(self.train_idx.astype(np.int64))
+        self.step = 0
+
+    @property
+    def table_optimizer(self) -> str:
+        return _opt_kind(self.optimizers["table"])
+
+    def batch(self, step: int) -> dict:
+        """The tensors of batch ``step`` (``{name: [B, ...]}``)."""
+        idx = self._train_idx_t[self.sampler.indices(step)]
+        return {k: v[idx] for k, v in self.data.items()}
+
+    def losses(self, out: dict, b: dict) -> dict:
+        """Per-objective losses (scalars) of head outputs ``out`` on batch ``b``."""
+        m = self.model
+        ls = {
+            "semantic": semantic_loss(
+                out["semantic"],
+                self.label_embeddings,
+                b["label"],
+                b["confidence"],
+                m.logit_scale("semantic"),
+            )  # fmt: skip
+        }
+        if "visual" in out:
+            ls["visual"] = visual_loss(
+                out["visual"], self.view_embeddings, b["view"], b["distance"],
+                m.logit_scale("visual"),
+            )  # fmt: skip
+        if "instance" in out:
+            ls["instance"] = instance_loss(out["instance"], b["instance"], self.cfg.instance_alpha)
+        return ls
+
+    def train_step(self, b: dict, timings: dict | None = None) -> dict:
+        """One optimisation step on batch ``b``; returns ``{objective: loss float, "total"}``.
+
+        The graph is cut at the grid features so the stages can be timed: grid forward, heads
+        forward, losses, heads+losses backward, grid backward, optimiser steps (seconds added to
+        ``timings[stage]`` when given).
+        """
+        clock = time.perf_counter
+        t = [clock()]
+        for opt in self.optimizers.values():
+            opt.zero_grad()  # torch Adam: set_to_none (the C++ grid then reuses its buffer)
+        feats = self.model.encode(b["xyz"])
+        t.append(clock())
+        f = feats.detach().requires_grad_()
+        out = self.model.decode(f)
+        t.append(clock())
+        ls = self.losses(out, b)
+        total = sum(ls.values())
+        t.append(clock())
+        total.backward()
+        t.append(clock())
+        feats.backward(f.grad)
+        t.append(clock())
+        for opt in self.optimizers.values():
+            opt.step()
+        t.append(clock())
+        if timings is not None:
+            names = ("grid_fwd", "heads_fwd", "losses", "heads_bwd", "grid_bwd", "optimizer")
+            for name, a, z in zip(names, t, t[1:], strict=False):
+                timings[name] = timings.get(name, 0.0) + (z - a)
+        res = {k: float(v.detach()) for k, v in ls.items()}
+        res["total"] = float(total.detach())
+        return res
+
+    @torch.no_grad()
+    def accuracy(self, idx: np.ndarray, limit: int = 20000, chunk: int = 8192) -> float | None:
+        """Label accuracy (argmax of cosine similarity over the vocabulary) on points ``idx``
+        (an evenly spaced subset of at most ``limit``)."""
+        if len(idx) == 0:
+            return None
+        if len(idx) > limit:
+            idx = idx[np.linspace(0, len(idx) - 1, limit).astype(np.int64)]
+        t = torch.from_numpy(idx.astype(np.int64))
+        bank = torch.nn.functional.normalize(self.label_embeddings, dim=-1)
+        correct = 0
+        for s in range(0, len(t), chunk):
+            j = t[s : s + chunk]
+            sem = self.model(self.data["xyz"][j], heads=["semantic"])["semantic"]
+            pred = (torch.nn.functional.normalize(sem, dim=-1) @ bank.T).argmax(1)
+            correct += int((pred == self.data["label"][j]).sum())
+        return correct / len(t)
+
+    # -------------------------------------------------------------------- state for resume
+
+    def optimizer_state(self) -> tuple[dict, dict]:
+        """``(tensors, json_tree)`` of both optimisers' state dicts."""
+        tensors: dict = {}
+        tree = {k: _flatten(o.state_dict(), k, tensors) for k, o in self.optimizers.items()}
+        return tensors, tree
+
+    def load_optimizer_state(self, tensors: dict, tree: dict) -> None:
+        for k, o in self.optimizers.items():
+            o.load_state_dict(_unflatten(tree[k], tensors))
+
+
+# ----------------------------------------------------------------------------- run folder I/O
+
+
+def _tmp_safetensors(path: Path, tensors: dict, metadata: dict) -> tuple[str, str]:
+    """Write a safetensors temp file beside ``path``; returns ``(tmp path, sha256)``."""
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    os.close(fd)
+    try:
+        save_file({k: v.contiguous() for k, v in tensors.items()}, tmp, metadata=metadata)
+        with open(tmp, "rb") as f:
+            os.fsync(f.fileno())
+        return tmp, sha256_file(Path(tmp))
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _model_metadata(run_cfg: dict, step: int) -> dict:
+    return {
+        "format": "clipfields-run",
+        "run_version": str(RUN_VERSION),
+        "step": str(step),
+        "vocabulary": json.dumps(run_cfg["vocabulary"]),
+        "encoders": json.dumps(run_cfg["encoders"]),
+        "field": json.dumps(run_cfg["field"]),
+    }
+
+
+def save_checkpoint(tr: Trainer, run_dir: Path, run_cfg: dict, extra_state: dict) -> None:
+    """Write model, optimizer, state.json (renamed into place in that order) and config.json."""
+    step = tr.step
+    model_t = {k: v.detach() for k, v in tr.model.state_dict().items()}
+    model_t["label_embeddings"] = tr.label_embeddings
+    opt_t, opt_tree = tr.optimizer_state()
+    tmps = []
+    try:
+        m_tmp, m_sha = _tmp_safetensors(
+            run_dir / MODEL_FILE, model_t, _model_metadata(run_cfg, step)
+        )
+        tmps.append(m_tmp)
+        o_tmp, o_sha = _tmp_safetensors(
+            run_dir / OPTIM_FILE, opt_t, {"step": str(step), "run_version": str(RUN_VERSION)}
+        )
+        tmps.append(o_tmp)
+    except BaseException:
+        for t in tmps:
+            Path(t).unlink(missing_ok=True)
+        raise
+    state = {
+        "run_version": RUN_VERSION,
+        "step": step,
+        "optimizers": opt_tree,
+        "optimizer_kinds": {k: _opt_kind(o) for k, o in tr.optimizers.items()},
+        "rng": {
+            "sampler": tr.sampler.state(step),
+            "torch_cpu": base64.b64encode(torch.get_rng_state().numpy().tobytes()).decode(),
+        },
+        "sha256": {MODEL_FILE: m_sha, OPTIM_FILE: o_sha},
+        **extra_state,
+    }
+    os.replace(o_tmp, run_dir / OPTIM_FILE)
+    os.replace(m_tmp, run_dir / MODEL_FILE)
+    atomic_write_json(run_dir / STATE_FILE, state)
+    run_cfg["step"] = step
+    atomic_write_json(run_dir / CONFIG_FILE, run_cfg)
+
+
+def _read_json(path: Path) -> dict:
+    if not path.is_file():
+        raise RunError(f"{path}: missing (not a clipfields run folder, or the run never saved)")
+    try:
+        return json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise RunError(f"{path}: corrupt JSON ({e})") from None
+
+
+def _check_version(cfg: dict, path: Path) -> None:
+    v = cfg.get("run_version")
+    if v != RUN_VERSION:
+        raise RunError(
+            f"{path}: run format version {v!r}, this clipfields reads {RUN_VERSION}; "
+            "retrain with `clipfields train`"
+        )
+
+
+def _load_safetensors(path: Path) -> tuple[dict, dict]:
+    if not path.is_file():
+        raise RunError(f"{path}: missing (the run has no saved weights)")
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            meta = f.metadata() or {}
+        return load_file(str(path)), meta
+    except Exception as e:  # safetensors raises several types on truncated/corrupt files
+        raise RunError(f"{path}: unreadable, truncated or corrupt ({e})") from None
+
+
+def read_run_config(run_dir: str | Path) -> dict:
+    """``config.json`` of a run folder, version-checked (raises :class:`RunError`)."""
+    path = Path(run_dir) / CONFIG_FILE
+    cfg = _read_json(path)
+    _check_version(cfg, path)
+    return cfg
+
+
+def load_field(run_dir: str | Path, backend: str = "auto") -> tuple[ClipField, dict]:
+    """Load a trained field from its run folder alone.
+
+    Args:
+        run_dir: the run folder written by :func:`train`.
+        backend: hash grid backend for inference (``"auto"``, ``"cpp"``, ``"torch"``).
+
+    Returns:
+        ``(field, config)``: the :class:`ClipField` in eval mode (float32, CPU; ``field.bf16``
+        False) and ``config.json`` as a dict with, in addition, ``config["label_embeddings"]``
+        (``[L, Dt] float32`` tensor, row ``i`` = ``config["vocabulary"][i]``).
+
+    Raises:
+        RunError: missing/corrupt ``config.json``, wrong run version, missing or truncated
+            ``model.safetensors``, or weights that do not match the config.
+    """
+    run_dir = Path(run_dir)
+    cfg = read_run_config(run_dir)
+    wpath = run_dir / MODEL_FILE
+    tensors, meta = _load_safetensors(wpath)
+    if meta.get("run_version") != str(RUN_VERSION):
+        raise RunError(
+            f"{wpath}: run format version {meta.get('run_version')!r}, expected {RUN_VERSION}"
+        )
+    try:
+        fc = FieldConfig.from_dict(cfg["field"])
+    except (KeyError, TypeError) as e:
+        raise RunError(f"{run_dir / CONFIG_FILE}: bad field config ({e})") from None
+    fc.backend = backend
+    field_ = ClipField(fc)
+    label_embeddings = tensors.pop("label_embeddings", None)
+    if label_embeddings is None:
+        raise RunError(f"{wpath}: no label_embeddings")
+    try:
+        field_.load_state_dict(tensors, strict=True)
+    except RuntimeError as e:
+        raise RunError(f"{wpath}: weights do not match config.json ({e})") from None
+    field_.eval()
+    out = dict(cfg)
+    out["label_embeddings"] = label_embeddings
+    return field_, out
+
+
+def _copy_scene(dataset_dir: Path | None, run_dir: Path) -> None:
+    if dataset_dir is None:
+        return
+    src = dataset_dir / SCENE_FILE
+    if not src.is_file():
+        return
+    fd, tmp = tempfile.mkstemp(dir=run_dir, prefix=f".{SCENE_FILE}.", suffix=".tmp")
+    os.close(fd)
+    try:
+        shutil.copyfile(src, tmp)
+        os.replace(tmp, run_dir / SCENE_FILE)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+# ----------------------------------------------------------------------------- train()
+
+
+def train(
+    dataset_dir: str | Path | None,
+    run_dir: str | Path,
+    config: TrainConfig | None = None,
+    field_config: FieldConfig | None = None,
+    *,
+    resume: bool = False,
+    progress: bool = True,
+    dataset: PointDataset | None = None,
+) -> TrainResult:
+    """Train a field on a dataset folder and write (or continue) a run folder.
+
+    Args:
+        dataset_dir: the dataset folder (:func:`clipfields.dataset.load_dataset`); on resume
+            None means the one recorded in ``config.json``.
+        run_dir: the run folder to create (must be empty or absent) or, with ``resume``, to
+            continue.
+        config: hyper-parameters. On resume only ``steps``, ``minutes`` and
+            ``checkpoint_every`` are taken from it (the rest is the run's own).
+        field_config: grid/hidden/backend of a new run (default: the paper's).
+        resume: continue from the run's last checkpoint.
+        progress: show a tqdm bar on stderr (hidden off a TTY).
+        dataset: an in-memory dataset to use instead of reading ``dataset_dir``.
+
+    Returns:
+        a :class:`TrainResult`.
+    """
+    from tqdm import tqdm
+
+    from clipfields import __version__
+
+    run_dir = Path(run_dir)
+    state = None
+    if resume:
+        run_cfg = read_run_config(run_dir)
+        state = _read_json(run_dir / STATE_FILE)
+        _check_version(state, run_dir / STATE_FILE)
+        cfg = TrainConfig.from_dict(run_cfg["train"])
+        if config is not None:
+            cfg.steps, cfg.minutes = config.steps, config.minutes
+            cfg.checkpoint_every = config.checkpoint_every
+        fc = FieldConfig.from_dict(run_cfg["field"])
+        if field_config is not None:
+            fc.backend = field_config.backend
+        cfg.precision = run_cfg.get("precision", cfg.precision)
+        if dataset_dir is None:
+            dataset_dir = run_cfg.get("dataset")
+    else:
+        cfg = config or TrainConfig()
+        fc = field_config or FieldConfig()
+        if run_dir.exists() and any(run_dir.iterdir()):
+            if (run_dir / CONFIG_FILE).exists():
+                raise RunError(f"{run_dir}: already holds a run; pass --resume or a new folder")
+            raise RunError(f"{run_dir}: exists and is not empty; choose a new run folder")
+    if cfg.steps is None and cfg.minutes is None:
+        raise ClipFieldsError("give a step count, a time budget in minutes, or both")
+    if cfg.batch_size <= 0 or (cfg.steps is not None and cfg.steps < 0):
+        raise ClipFieldsError("batch size must be positive and steps non-negative")
+    dataset_path = Path(dataset_dir).resolve() if dataset_dir is not None else None
+    if dataset is None:
+        if dataset_path is None:
+            raise ClipFieldsError("no dataset given")
+        dataset = load_dataset(dataset_path)
+
+    with deterministic_mode():
+        tr = Trainer(dataset, cfg, fc)
+        if resume:
+            if tr.field_config.to_dict() | {"backend": ""} != fc.to_dict() | {"backend": ""}:
+                raise RunError(f"{run_dir}: the dataset no longer matches the run's field")
+            if list(dataset.vocabulary) != run_cfg["vocabulary"]:
+                raise RunError(f"{run_dir}: the dataset's vocabulary differs from the run's")
+            _resume_into(tr, run_dir, state)
+            run_cfg["train"] = cfg.to_dict()
+            run_cfg["finished"] = False
+            atomic_write_json(run_dir / CONFIG_FILE, run_cfg)
+        else:
+            run_dir.mkdir(parents=True, exist_ok=True)
+            meta = dataset.meta
+            run_cfg = {
+                "clipfields_version": __version__,
+                "run_version": RUN_VERSION,
+                "field": tr.field_config.to_dict(),
+                "train": cfg.to_dict(),
+                "precision": tr.precision,
+                "dataset": None if dataset_path is None else str(dataset_path),
+                "encoders": {"text": meta.get("text_encoder"), "clip": meta.get("clip")},
+                "vocabulary": list(dataset.vocabulary),
+                "text_prompts": list(meta.get("text_prompts") or dataset.vocabulary),
+                "num_points": len(dataset),
+                "heldout_frames": list(meta.get("heldout_frames") or []),
+                "step": 0,
+                "finished": False,
+            }
+            atomic_write_json(run_dir / CONFIG_FILE, run_cfg)
+            _copy_scene(dataset_path, run_dir)
+        backend = tr.model.grid.backend
+        start_step = tr.step
+        target = cfg.steps if cfg.steps is not None else math.inf
+        deadline = time.monotonic() + cfg.minutes * 60 if cfg.minutes is not None else math.inf
+        t_start = time.monotonic()
+        step_seconds, history, last = 0.0, [], {"total": float("nan")}
+        bar = tqdm(
+            total=None if target == math.inf else int(target),
+            initial=start_step,
+            unit="step",
+            disable=None if progress else True,
+            dynamic_ncols=True,
+        )
+        with bar:
+            while tr.step < target and time.monotonic() < deadline:
+                t0 = time.perf_counter()
+                last = tr.train_step(tr.batch(tr.step))
+                step_seconds += time.perf_counter() - t0
+                tr.step += 1
+                history.append(last["total"])
+                done = tr.step - start_step
+                pps = done * cfg.batch_size / max(step_seconds, 1e-9)
+                post = {"loss": f"{last['total']:.4f}", "pts/s": f"{pps:,.0f}"}
+                if deadline != math.inf:
+                    post["left"] = f"{max(deadline - time.monotonic(), 0):.0f}s"
+                bar.set_postfix(post, refresh=False)
+                bar.update(1)
+                if cfg.checkpoint_every and tr.step % cfg.checkpoint_every == 0:
+                    save_checkpoint(tr, run_dir, run_cfg, {"train_seconds": step_seconds})
+        stopped_by = "steps" if tr.step >= target else "time"
+        train_acc = tr.accuracy(tr.train_idx)
+        held_acc = tr.accuracy(tr.heldout_idx)
+        seconds = time.monotonic() - t_start
+        done = tr.step - start_step
+        result = TrainResult(
+            run_dir=run_dir,
+            start_step=start_step,
+            step=tr.step,
+            seconds=seconds,
+            points_per_s=done * cfg.batch_size / step_seconds if step_seconds else 0.0,
+            final_loss=last["total"],
+            smoothed_loss=float(np.mean(history[-10:])) if history else float("nan"),
+            losses=last,
+            precision=tr.precision,
+            backend=backend,
+            table_optimizer=tr.table_optimizer,
+            train_accuracy=train_acc,
+            heldout_accuracy=held_acc,
+            finished=True,
+            stopped_by=stopped_by,
+            history=history,
+        )
+        run_cfg["finished"] = True
+        run_cfg["summary"] = {
+            k: v for k, v in asdict(result).items() if k not in ("history", "run_dir")
+        }
+        save_checkpoint(tr, run_dir, run_cfg, {"train_seconds": step_seconds})
+        return result
+
+
+def _resume_into(tr: Trainer, run_dir: Path, state: dict) -> None:
+    step = int(state["step"])
+    mpath, opath = run_dir / MODEL_FILE, run_dir / OPTIM_FILE
+    for p in (mpath, opath):
+        want = state.get("sha256", {}).get(p.name)
+        if p.is_file() and want and sha256_file(p) != want:
+            raise RunError(
+                f"{p}: does not match {STATE_FILE} (the run was killed while checkpointing?); "
+                "the checkpoint cannot be resumed"
+            )
+    tensors, meta = _load_safetensors(mpath)
+    tensors.pop("label_embeddings", None)
+    if meta.get("step") != str(step):
+        raise RunError(f"{mpath}: step {meta.get('step')} but {STATE_FILE} says {step}")
+    try:
+        tr.model.load_state_dict(tensors, strict=True)
+    except RuntimeError as e:
+        raise RunError(f"{mpath}: weights do not match the run config ({e})") from None
+    opt_t, ometa = _load_safetensors(opath)
+    if ometa.get("step") != str(step):
+        raise RunError(f"{opath}: step {ometa.get('step')} but {STATE_FILE} says {step}")
+    kinds = {k: _opt_kind(o) for k, o in tr.optimizers.items()}
+    if state.get("optimizer_kinds") != kinds:
+        raise RunError(
+            f"{run_dir}: saved with optimizers {state.get('optimizer_kinds')}, this install "
+            f"uses {kinds}; resuming would not reproduce the run"
+        )
+    tr.load_optimizer_state(opt_t, state["optimizers"])
+    rng = state.get("rng", {}).get("torch_cpu")
+    if rng:
+        torch.set_rng_state(torch.from_numpy(np.frombuffer(base64.b64decode(rng), np.uint8).copy()))
+    tr.step = step

@@ -1,0 +1,212 @@
+"""The harness: held-out rule, label sources, noise, reports, CLI; and the real APC scene."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from clipfields.cli import main
+from clipfields.errors import ClipFieldsError
+from clipfields.eval import experiments as E
+from clipfields.eval import report as R
+from clipfields.geometry import unproject
+
+H, W = 30, 40
+K = np.array([[40.0, 0, 19.5], [0, 40.0, 14.5], [0, 0, 1]])
+
+
+def _pose(tx):
+    T = np.eye(4)
+    T[0, 3] = tx
+    return T
+
+
+def _scene(n=4):
+    """A plane at z=1 seen by n cameras shifted along x; classes: bg (|x|>0.3), a (x<0), b."""
+    views = []
+    for i in range(n):
+        pose = _pose(0.02 * i)
+        depth = np.full((H, W), 1.0, np.float32)
+        depth[0, 0] = 0  # one pixel without depth
+        xyz, idx = unproject(depth, K, pose)
+        gt = np.full(H * W, -1, np.int32)
+        x = xyz[:, 0]
+        gt[idx] = np.where(np.abs(x) > 0.3, 0, np.where(x < 0, 1, 2))
+        views.append(E.View(i, depth, K, pose, gt.reshape(H, W)))
+    return E.Scene("synthetic", ["background", "a", "b"], views)
+
+
+def test_heldout_views_are_refused():
+    sc = _scene()
+    spec = E.LabelSpec((0, 1), "gt")
+    f = E.fit_voxelmap(sc, spec, E.MethodOptions())
+    with pytest.raises(E.HeldOutError):
+        E.evaluate(f, sc, [1, 2])
+    r = E.evaluate(f, sc, [2, 3])
+    assert r["miou"] > 0.9 and r["views"] == [2, 3]
+    # FCN labels use no ground truth: every view may be scored
+    assert E.LabelSpec((0, 1), "fcn").gt_views == frozenset()
+
+
+def test_runner_scores_only_other_views():
+    sc = _scene()
+    cfg = E.Config(seeds=1, ks=(1,), methods=("voxelmap", "reprojection"))
+    rows = E.run_fewshot(E.Runner(sc, cfg, log=lambda m: None))
+    assert len(rows) == 2
+    for r in rows:
+        assert set(r["label_views"]).isdisjoint(r["views"])
+        assert len(r["views"]) == 3
+        assert r["instance_ap"] is not None
+
+
+def test_flip_labels():
+    rng = np.random.default_rng(0)
+    gt = np.array([[0, 1, 1], [2, 2, -1]])
+    same, n = E.flip_labels(gt, 3, 0.0, rng)
+    assert n == 0 and (same == gt).all()
+    for _ in range(20):
+        out, n = E.flip_labels(gt, 3, 1.0, rng)
+        assert n == 2
+        assert (out[gt == 0] == 0).all() and out[1, 2] == -1  # background, ignore untouched
+        assert out[0, 1] != 1 and out[0, 1] == out[0, 2]  # whole object, another label
+        assert out[1, 0] != 2 and out[1, 0] == out[1, 1]
+
+
+def test_noise_rate_is_p():
+    sc = _scene(6)
+    flipped = total = 0
+    for s in range(200):
+        for vl in E.make_labels(sc, E.LabelSpec((0, 1, 2), "gt", 0.3, s)):
+            for c in (1, 2):
+                m = vl.view.gt == c
+                total += 1
+                flipped += int((vl.labels[m] != c).all())
+    assert 0.25 < flipped / total < 0.35
+
+
+def test_fcn_prediction():
+    s = np.array([[[0.9, 0.2, 0.5]], [[0.6, 0.1, 0.55]]], np.float32)  # [2 objects, 1, 3]
+    lab, conf, full = E.fcn_prediction(s, np.array([0.5, 0.5]))
+    assert lab.tolist() == [[1, 0, 2]]  # argmax among those above threshold; none -> bg
+    np.testing.assert_allclose(conf, [[0.9, 0.8, 0.55]], atol=1e-6)
+    np.testing.assert_allclose(full[0], [[0.1, 0.8, 0.45]], atol=1e-6)
+
+
+def test_fcn_labels_and_method():
+    sc = _scene()
+    for v in sc.views:
+        obj = np.stack([(v.gt == 1) * 0.9, (v.gt == 2) * 0.8]).astype(np.float32)
+        v.fcn_label, _, v.fcn_scores = E.fcn_prediction(obj, np.array([0.5, 0.5]))
+    spec = E.LabelSpec(tuple(sc.indices), "fcn")
+    labs = E.make_labels(sc, spec)
+    assert labs[0].labels[0, 0] == -1  # no depth: no label
+    f = E.fit_fcn(sc, spec, E.MethodOptions())
+    r = E.evaluate(f, sc, sc.indices)
+    assert r["miou"] == pytest.approx(1.0)
+    with pytest.raises(ClipFieldsError, match="fcn"):
+        E.fit_fcn(sc, E.LabelSpec((0,), "gt"), E.MethodOptions())
+
+
+def test_subsample_intrinsics_are_exact():
+    depth = np.random.default_rng(0).uniform(0.5, 1.5, (H, W)).astype(np.float32)
+    d2, K2 = E.subsample_view_arrays(depth, K, 2)
+    a, _ = unproject(d2, K2)
+    b, _ = unproject(depth[::2, ::2].copy(), K)  # wrong K: would differ
+    full, idx = unproject(depth, K)
+    keep = ((idx // W) % 2 == 0) & ((idx % W) % 2 == 0)
+    np.testing.assert_allclose(a, full[keep], atol=1e-6)
+    assert not np.allclose(a, b)
+
+
+def test_choose_views():
+    a = E.choose_views(list(range(15)), 3, 0)
+    assert a == E.choose_views(list(range(15)), 3, 0) and len(set(a)) == 3
+    assert a != E.choose_views(list(range(15)), 3, 1)
+    with pytest.raises(ClipFieldsError, match="cannot pick"):
+        E.choose_views(list(range(3)), 3, 0)
+
+
+def test_report_tables_and_plots(tmp_path):
+    sc = _scene()
+    cfg = E.Config(seeds=2, ks=(1, 2), noise_levels=(0.0, 0.5), noise_ks=(1,))
+    cfg.methods = ("voxelmap", "reprojection")
+    runner = E.Runner(sc, cfg, log=lambda m: None)
+    for name in ("fewshot", "instance", "noise"):
+        res = E.run_experiment(name, sc, cfg, runner, log=lambda m: None)
+        paths = R.write_report(res, tmp_path)
+        assert all(p.is_file() and p.stat().st_size > 0 for p in paths)
+        assert any(p.suffix == ".png" for p in paths)
+    data = json.loads((tmp_path / "fewshot.json").read_text())
+    vals = [r["miou"] for r in data["rows"] if r["k"] == 1 and r["method"] == "voxelmap"]
+    s = data["summary"]["miou"]["1 voxelmap"]
+    assert s["mean"] == pytest.approx(np.mean(vals)) and s["n"] == 2
+    assert s["std"] == pytest.approx(np.std(vals, ddof=1))
+    md = (tmp_path / "fewshot.md").read_text()
+    assert "mIoU voxelmap" in md and f"{np.mean(vals):.3f}" in md
+    noise = json.loads((tmp_path / "noise.json").read_text())
+    assert {r["noise"] for r in noise["rows"]} == {0.0, 0.5}
+
+
+def test_eval_command_rejects_unknown_method():
+    import argparse
+
+    from clipfields.commands import eval as cmd
+
+    p = argparse.ArgumentParser()
+    cmd.add_arguments(p)
+    with pytest.raises(ClipFieldsError, match="unknown method"):
+        cmd.run(p.parse_args(["fewshot", "--methods", "nope"]))
+
+
+def test_apc_scene_loads(apc_path):
+    sc = E.load_scene(apc_path, stride=4)
+    assert sc.class_names[0] == "background" and sc.num_classes == 5
+    assert len(sc.views) == 15
+    v = sc.view(0)
+    assert v.depth.shape == (120, 160) and v.gt.shape == (120, 160)
+    assert set(np.unique(v.gt).tolist()) == {-1, 0, 1, 2, 3, 4}
+    assert ((v.gt == -1) == (v.depth == 0)).all()
+    assert v.fcn_scores.shape == (5, 120, 160)
+
+
+def test_apc_baselines_beat_chance_and_fcn_is_imperfect(apc_path):
+    """Real-data sanity: three labelled views carry labels to the others well; the FCN alone
+    is worse than ground-truth-labelled baselines (a known property of this scene)."""
+    sc = E.load_scene(apc_path, stride=4)
+    spec = E.LabelSpec((0, 7, 14), "gt")
+    test = [i for i in sc.indices if i not in spec.views]
+    vm = E.evaluate(E.fit_voxelmap(sc, spec, E.MethodOptions()), sc, test, instances=False)
+    rp = E.evaluate(E.fit_reprojection(sc, spec, E.MethodOptions()), sc, test, instances=False)
+    fcn_spec = E.LabelSpec(tuple(sc.indices), "fcn")
+    fcn = E.evaluate(E.fit_fcn(sc, fcn_spec, E.MethodOptions()), sc, test, instances=False)
+    assert vm["miou"] > 0.8 and rp["miou"] > 0.8
+    assert fcn["miou"] < min(vm["miou"], rp["miou"])
+
+
+@pytest.mark.slow
+def test_cli_quick_baselines_on_apc(apc_path, tmp_path, capsys):
+    out = tmp_path / "rep"
+    rc = main(
+        ["eval", "fewshot", "--quick", "--methods", "voxelmap,reprojection", "-o", str(out)]
+        + ["--scene", str(apc_path)]
+    )
+    assert rc == 0
+    assert (out / "fewshot.json").is_file() and (out / "fewshot-miou.png").is_file()
+    assert "| k |" in capsys.readouterr().out
+
+
+@pytest.mark.slow
+def test_field_method_end_to_end_on_synthetic_scene():
+    """The field is trained through clipfields.train into a run folder, loaded back, and
+    segments held-out views of the synthetic plane."""
+    sc = _scene()
+    opt = E.MethodOptions(field_steps=60, field_batch=512, extra={"text_encoder": "minilm"})
+    spec = E.LabelSpec((0, 1), "gt", 0.0, 0)
+    f = E.fit_field(sc, spec, opt)
+    assert f.has_instances and f.train_result.step == 60
+    r = E.evaluate(f, sc, [2, 3])
+    assert r["miou"] > 0.8 and r["instance_ap50"] is not None
+    with pytest.raises(E.HeldOutError):
+        E.evaluate(f, sc, [0])

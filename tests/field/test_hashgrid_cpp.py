@@ -1,0 +1,237 @@
+"""The C++ hash grid kernel against the PyTorch reference, and its reused gradient buffer."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from clipfields.field import cpp
+from clipfields.field.hashgrid import HashGrid, HashGridConfig, hash_encode_reference
+
+# 2 dense levels (R=1, 2: 8 and 27 rows <= 64) and 2 hashed ones (R=4, 8: 125, 729 > 64)
+SMALL = HashGridConfig(levels=4, features=2, log2_table_size=6, base_resolution=1)
+
+
+@pytest.fixture(scope="module")
+def ext():
+    return cpp.load_extension()
+
+
+def _boundary_points(cfg: HashGridConfig, dtype) -> torch.Tensor:
+    """Points at 0, 1, outside [0,1], and exactly on cell boundaries of every level."""
+    g = torch.Generator().manual_seed(1)
+    pts = [torch.tensor([[0.0, 0.0, 0.0], [1.0, 1.0, 1.0], [1.0, 0.0, 0.5], [-0.2, 1.3, 0.5]])]
+    for r in cfg.resolutions():
+        k = torch.randint(0, r + 1, (6, 3), generator=g).to(torch.float64) / r
+        pts.append(k)
+    pts.append(torch.rand(20, 3, generator=g, dtype=torch.float64))
+    return torch.cat(pts).to(dtype)
+
+
+def test_layout_has_dense_and_hashed_levels():
+    _, _, dense = SMALL.level_layout()
+    assert dense == [True, True, False, False]
+
+
+def test_gradcheck_float64(ext):
+    torch.manual_seed(0)
+    offsets, _, _ = SMALL.level_layout()
+    table = (torch.rand(offsets[-1], SMALL.features, dtype=torch.float64) - 0.5).requires_grad_()
+    x = _boundary_points(SMALL, torch.float64)
+    assert torch.autograd.gradcheck(lambda t: cpp.hash_encode(x, t, SMALL), (table,))
+
+
+def test_float64_matches_reference_on_boundaries(ext):
+    torch.manual_seed(0)
+    offsets, _, _ = SMALL.level_layout()
+    table = torch.randn(offsets[-1], SMALL.features, dtype=torch.float64, requires_grad=True)
+    x = _boundary_points(SMALL, torch.float64)
+    out = cpp.hash_encode(x, table, SMALL)
+    ref = hash_encode_reference(x, table, SMALL)
+    torch.testing.assert_close(out, ref, rtol=1e-12, atol=1e-12)
+    go = torch.randn_like(out)
+    (g_ref,) = torch.autograd.grad(ref, table, go)
+    out.backward(go)
+    torch.testing.assert_close(table.grad, g_ref, rtol=1e-12, atol=1e-12)
+
+
+def _rel(a: torch.Tensor, b: torch.Tensor) -> float:
+    return ((a - b).norm() / b.norm()).item()
+
+
+def _check_float32_against_reference(cfg: HashGridConfig):
+    torch.manual_seed(0)
+    grid = HashGrid(cfg, backend="cpp")
+    x = torch.rand(12544, 3)
+    out = grid(x)
+    ref = hash_encode_reference(x, grid.table, cfg)
+    assert out.shape == (12544, cfg.out_dim) and out.dtype == torch.float32
+    assert _rel(out, ref) < 1e-6
+    assert (out - ref).abs().max().item() <= 1e-6 * ref.abs().max().item()
+    go = torch.randn_like(out)
+    (g_ref,) = torch.autograd.grad(ref, grid.table, go)
+    out.backward(go)
+    assert _rel(grid.table.grad, g_ref) < 1e-6
+    # the touched-row list is exactly the rows with a non-zero gradient, ascending
+    rows = cpp.touched_rows(grid.table)
+    nz = (g_ref != 0).any(dim=1).nonzero().squeeze(1)
+    assert torch.equal(rows, nz)
+
+
+@pytest.mark.slow
+def test_paper_config_float32_matches_reference(ext):
+    """Batch 12,544 on the paper layout (3 dense + 15 hashed levels, 490 MiB table)."""
+    assert HashGridConfig().level_layout()[2] == [True] * 3 + [False] * 15
+    _check_float32_against_reference(HashGridConfig())
+
+
+def test_float32_matches_reference_at_batch_12544(ext):
+    """The paper's batch on a smaller table (2 dense + 6 hashed levels, 2**16 rows each)."""
+    cfg = HashGridConfig(levels=8, log2_table_size=16)
+    assert cfg.level_layout()[2] == [True] * 2 + [False] * 6
+    _check_float32_against_reference(cfg)
+
+
+def test_positions_get_no_gradient(ext):
+    offsets, _, _ = SMALL.level_layout()
+    table = torch.randn(offsets[-1], 2, requires_grad=True)
+    x = torch.rand(5, 3, requires_grad=True)
+    out = cpp.hash_encode(x, table, SMALL)
+    with pytest.raises(RuntimeError, match="no gradient with respect to positions"):
+        out.sum().backward()
+
+
+def _grid_pair():
+    torch.manual_seed(3)
+    g = HashGrid(SMALL, backend="cpp")
+    ref = HashGrid(SMALL, backend="torch")
+    ref.table.data.copy_(g.table.data)
+    return g, ref
+
+
+def _close(a, b):
+    torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-7)
+
+
+def test_buffer_reuse_over_steps_is_exact(ext):
+    """Reset path: table.grad is the kernel's buffer, and stale rows of the previous step are
+    zeroed (batches of different sizes and places)."""
+    g, ref = _grid_pair()
+    st = None
+    for step, n in enumerate([50, 7, 300, 1]):
+        x = torch.rand(n, 3) * (0.3 if step % 2 else 1.0)
+        go = torch.randn(n, SMALL.out_dim)
+        g.table.grad = None
+        ref.table.grad = None
+        g(x).backward(go)
+        ref(x).backward(go)
+        _close(g.table.grad, ref.table.grad)
+        st = cpp.grad_state(g.table)
+        assert st.is_buffer(g.table.grad)  # no copy: autograd kept the buffer view
+    assert st is not None
+
+
+def test_gradient_accumulation_and_two_uses_in_one_graph(ext):
+    g, ref = _grid_pair()
+    x1, x2, x3 = torch.rand(40, 3), torch.rand(30, 3), torch.rand(20, 3)
+    # two forwards in one graph, then a second backward accumulating on top
+    (g(x1).sum() + 2 * g(x2).sum()).backward()
+    (ref(x1).sum() + 2 * ref(x2).sum()).backward()
+    _close(g.table.grad, ref.table.grad)
+    g(x3).pow(2).sum().backward()
+    ref(x3).pow(2).sum().backward()
+    _close(g.table.grad, ref.table.grad)
+    rows = cpp.touched_rows(g.table)
+    nz = (ref.table.grad != 0).any(dim=1).nonzero().squeeze(1)
+    assert torch.equal(rows, nz)
+
+
+def test_in_place_edits_of_grad_are_respected(ext):
+    """zero_grad(set_to_none=False) and an in-place scale: the next backward stays exact."""
+    g, ref = _grid_pair()
+    x = torch.rand(60, 3)
+    g(x).sum().backward()
+    ref(x).sum().backward()
+    g.table.grad.mul_(0.5)  # e.g. gradient clipping
+    ref.table.grad.mul_(0.5)
+    assert cpp.touched_rows(g.table) is None  # version counter moved: rows no longer trusted
+    y = torch.rand(10, 3)
+    g(y).sum().backward()  # accumulates onto the scaled gradient
+    ref(y).sum().backward()
+    _close(g.table.grad, ref.table.grad)
+    g.table.grad.zero_()
+    ref.table.grad.zero_()
+    z = torch.rand(5, 3) * 0.1
+    g(z).sum().backward()
+    ref(z).sum().backward()
+    _close(g.table.grad, ref.table.grad)
+    g.table.grad = None
+    ref.table.grad = None
+    g(y).sum().backward()  # reset after untrusted rows: full re-zero
+    ref(y).sum().backward()
+    _close(g.table.grad, ref.table.grad)
+
+
+def test_autograd_grad_returns_fresh_tensors(ext):
+    g, ref = _grid_pair()
+    x1, x2 = torch.rand(40, 3), torch.rand(40, 3)
+    (a,) = torch.autograd.grad(g(x1).sum(), g.table)
+    (b,) = torch.autograd.grad(g(x2).sum(), g.table)
+    (ra,) = torch.autograd.grad(ref(x1).sum(), ref.table)
+    (rb,) = torch.autograd.grad(ref(x2).sum(), ref.table)
+    _close(a, ra)
+    _close(b, rb)
+
+
+def test_nan_and_out_of_range_positions_stay_in_table(ext):
+    offsets, _, _ = SMALL.level_layout()
+    table = torch.randn(offsets[-1], 2)
+    x = torch.tensor([[float("nan"), 0.5, 2.0], [-5.0, 0.5, 1.0]])
+    out = cpp.hash_encode(x, table, SMALL)
+    ref = hash_encode_reference(torch.tensor([[0.0, 0.5, 1.0], [0.0, 0.5, 1.0]]), table, SMALL)
+    torch.testing.assert_close(out, ref)
+
+
+def test_runtime_feature_count(ext):
+    """F outside the specialised set (1, 2, 4, 8, 16) goes through the generic kernel."""
+    cfg = HashGridConfig(levels=3, features=3, log2_table_size=9, base_resolution=4)
+    offsets, _, _ = cfg.level_layout()
+    table = torch.randn(offsets[-1], 3, dtype=torch.float64, requires_grad=True)
+    x = torch.rand(100, 3, dtype=torch.float64)
+    out = cpp.hash_encode(x, table, cfg)
+    ref = hash_encode_reference(x, table, cfg)
+    torch.testing.assert_close(out, ref)
+    go = torch.randn_like(out)
+    (gr,) = torch.autograd.grad(ref, table, go)
+    out.backward(go)
+    torch.testing.assert_close(table.grad, gr)
+
+
+def test_build_dir_is_keyed_by_source(ext):
+    d = cpp.build_dir()
+    assert d.parent.name == "torch_extensions" and len(d.name) == 16
+    assert (d / "clipfields_hashgrid.so").exists()
+
+
+def test_auto_backend_picks_cpp(ext):
+    assert HashGrid(SMALL, backend="auto").backend == "cpp"
+
+
+def test_missing_compiler_is_a_clear_error(monkeypatch):
+    monkeypatch.setattr(cpp, "_ext", None)
+    monkeypatch.setattr(cpp, "_ext_error", None)
+    monkeypatch.setenv("CXX", "no-such-compiler-for-clipfields")
+    with pytest.raises(cpp.ExtensionBuildError, match=r"no C\+\+ compiler"):
+        cpp.load_extension()
+    with pytest.raises(cpp.ExtensionBuildError):  # remembered, not retried
+        cpp.load_extension()
+
+
+def test_use_hugepages_keeps_values_and_identity(ext):
+    grid = HashGrid(SMALL, backend="cpp")
+    before = grid.table.detach().clone()
+    param = grid.table
+    cpp.use_hugepages_(grid.table)  # True or False depending on the kernel's THP mode
+    assert grid.table is param and torch.equal(grid.table.detach(), before)
+    x = torch.rand(10, 3)
+    torch.testing.assert_close(grid(x), hash_encode_reference(x, grid.table, SMALL))

@@ -1,0 +1,156 @@
+"""The fast (unique-target) contrastive loss equals the paper's batch-by-batch formula."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+import torch.nn.functional as F
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from clipfields.field.losses import (
+    contrastive_loss,
+    contrastive_loss_naive,
+    instance_loss,
+    semantic_loss,
+    visual_loss,
+)
+
+
+def _batch(seed, B, K, D, p_none=0.0):
+    g = torch.Generator().manual_seed(seed)
+    pred = torch.randn(B, D, generator=g, dtype=torch.float64)
+    bank = torch.randn(K, D, generator=g, dtype=torch.float64)
+    target = torch.randint(0, K, (B,), generator=g)
+    if p_none:
+        target[torch.rand(B, generator=g) < p_none] = -1
+    weight = torch.rand(B, generator=g, dtype=torch.float64)
+    return pred, bank, target, weight
+
+
+def _by_hand(pred, bank, target, weight, scale):
+    """Literal per-point loops over the paper's formula (no vectorisation at all)."""
+    f = F.normalize(pred, dim=-1)
+    T = F.normalize(bank, dim=-1)
+    total, n = 0.0, 0
+    for i in range(len(target)):
+        if target[i] < 0:
+            continue
+        n += 1
+        num = math.exp(float(f[i] @ T[target[i]]) * scale)
+        den = sum(
+            math.exp(float(f[i] @ T[target[j]]) * scale)
+            for j in range(len(target))
+            if target[j] >= 0 and target[j] != target[i]
+        )
+        if den > 0:
+            total += -float(weight[i]) * math.log(num / den)
+    return total / max(n, 1)
+
+
+def test_matches_literal_formula():
+    pred, bank, target, weight = _batch(0, 13, 4, 5, p_none=0.2)
+    for scale in (1.0, 14.28, 100.0):
+        fast = contrastive_loss(pred, bank, target, weight, scale)
+        assert float(fast) == pytest.approx(_by_hand(pred, bank, target, weight, scale), rel=1e-9)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    B=st.integers(1, 40),
+    K=st.integers(1, 7),
+    D=st.integers(1, 9),
+    p_none=st.sampled_from([0.0, 0.3]),
+    scale=st.floats(0.5, 100.0),
+)
+def test_fast_equals_naive_values_and_gradients(seed, B, K, D, p_none, scale):
+    pred, bank, target, weight = _batch(seed, B, K, D, p_none)
+    outs, grads = [], []
+    for fn in (contrastive_loss, contrastive_loss_naive):
+        p = pred.clone().requires_grad_()
+        s = torch.tensor(math.log(scale), dtype=torch.float64, requires_grad=True)
+        loss = fn(p, bank, target, weight, s.exp())
+        loss.backward()
+        outs.append(loss.detach())
+        grads.append((p.grad.clone(), s.grad.clone()))
+        per = fn(pred, bank, target, weight, scale, reduction="none")
+        outs.append(per)
+    torch.testing.assert_close(outs[0], outs[2], rtol=1e-10, atol=1e-10)
+    torch.testing.assert_close(outs[1], outs[3], rtol=1e-10, atol=1e-10)
+    torch.testing.assert_close(grads[0][0], grads[1][0], rtol=1e-9, atol=1e-11)
+    torch.testing.assert_close(grads[0][1], grads[1][1], rtol=1e-9, atol=1e-11)
+
+
+def test_confidence_weights_each_point():
+    pred, bank, target, weight = _batch(1, 20, 3, 6)
+    per_w = contrastive_loss(pred, bank, target, weight, 10.0, reduction="none")
+    per_1 = contrastive_loss(pred, bank, target, torch.ones_like(weight), 10.0, reduction="none")
+    torch.testing.assert_close(per_w, per_1 * weight)
+    zero = contrastive_loss(pred, bank, target, torch.zeros_like(weight), 10.0)
+    assert float(zero) == 0.0
+    # the naive oracle weighs the same way
+    torch.testing.assert_close(
+        contrastive_loss_naive(pred, bank, target, weight, 10.0, reduction="none"), per_w
+    )
+
+
+def test_single_label_batch_contributes_zero_with_zero_grad():
+    pred, bank, _, weight = _batch(2, 9, 3, 4)
+    target = torch.full((9,), 2)
+    for fn in (contrastive_loss, contrastive_loss_naive):
+        p = pred.clone().requires_grad_()
+        loss = fn(p, bank, target, weight, 14.0)
+        loss.backward()
+        assert float(loss.detach()) == 0.0
+        assert torch.count_nonzero(p.grad) == 0
+
+
+def test_no_targets_at_all_is_zero():
+    pred, bank, _, weight = _batch(3, 5, 3, 4)
+    target = torch.full((5,), -1)
+    p = pred.clone().requires_grad_()
+    loss = contrastive_loss(p, bank, target, weight, 14.0)
+    loss.backward()
+    assert float(loss.detach()) == 0.0
+
+
+def test_numerator_not_in_denominator():
+    # two points, two labels, each predicting its own label perfectly: with the paper's
+    # formula the loss is -(s_pos - s_neg) * scale = -(1 - (-1)) * scale < 0 (InfoNCE would be > 0)
+    bank = torch.tensor([[1.0, 0.0], [-1.0, 0.0]], dtype=torch.float64)
+    pred = bank.clone()
+    loss = contrastive_loss(pred, bank, torch.tensor([0, 1]), torch.ones(2, dtype=bank.dtype), 3.0)
+    assert float(loss) == pytest.approx(-6.0)
+
+
+def test_multiplicity_counts_points_not_labels():
+    # one point of label 0 against five points of label 1: denominator has 5 equal terms
+    bank = torch.eye(3, dtype=torch.float64)
+    pred = torch.tensor([[1.0, 0.0, 0.0]] + [[0.0, 1.0, 0.0]] * 5, dtype=torch.float64)
+    target = torch.tensor([0, 1, 1, 1, 1, 1])
+    per = contrastive_loss(pred, bank, target, torch.ones(6, dtype=bank.dtype), 2.0, "none")
+    # point 0: s_pos = 1, negatives 5 x s = 0 -> -(2 - log 5)
+    assert float(per[0]) == pytest.approx(-(2.0 - math.log(5.0)))
+    # points 1..5: s_pos = 1, one negative (point 0, label 0) with s = 0 -> -(2 - 0)
+    torch.testing.assert_close(per[1:], torch.full((5,), -2.0, dtype=torch.float64))
+
+
+def test_semantic_and_visual_wrappers():
+    pred, bank, target, weight = _batch(4, 16, 4, 8, p_none=0.25)
+    d = torch.rand(16, dtype=torch.float64) * 3
+    v = visual_loss(pred, bank, target, d, 7.0)
+    torch.testing.assert_close(v, contrastive_loss_naive(pred, bank, target, torch.exp(-d), 7.0))
+    t = target.clamp(min=0)
+    s = semantic_loss(pred, bank, t, weight, 7.0)
+    torch.testing.assert_close(s, contrastive_loss_naive(pred, bank, t, weight, 7.0))
+
+
+def test_instance_loss_is_scaled_cross_entropy_with_none_as_class_zero():
+    logits = torch.randn(10, 4)
+    inst = torch.tensor([-1, 0, 1, 2, -1, 2, 1, 0, 0, -1])
+    want = 100.0 * F.cross_entropy(logits, inst + 1)
+    torch.testing.assert_close(instance_loss(logits, inst), want)
+    torch.testing.assert_close(instance_loss(logits, inst, alpha=2.0), want / 50.0)

@@ -1,0 +1,104 @@
+"""ClipField: bounds normalisation, heads, precision, config round trip."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from torch import nn
+
+from clipfields.field import ClipField, FieldConfig, HashGridConfig
+from clipfields.field.hashgrid import hash_encode_reference
+
+# the paper's 18 x 8 = 144-d encoding with a tiny table so the test allocates little
+PAPER_SHAPED = HashGridConfig(levels=18, features=8, log2_table_size=8)
+SMALL = FieldConfig(grid=HashGridConfig(levels=3, features=2, log2_table_size=8), hidden=16,
+                    text_dim=6, clip_dim=5, num_instances=3, backend="torch")  # fmt: skip
+
+
+def test_heads_are_the_papers_two_layer_mlps():
+    f = ClipField(FieldConfig(grid=PAPER_SHAPED, text_dim=768, clip_dim=512, num_instances=7,
+                              backend="torch"))  # fmt: skip
+    assert f.head_names == ["semantic", "visual", "instance"]
+    for name, d in (("semantic", 768), ("visual", 512), ("instance", 8)):
+        h = f.heads[name]
+        assert [type(m) for m in h] == [nn.Linear, nn.ReLU, nn.Linear]
+        assert (h[0].in_features, h[0].out_features) == (144, 600)
+        assert (h[2].in_features, h[2].out_features) == (600, d)
+    # separate heads: no parameter shared
+    ids = [{id(p) for p in f.heads[n].parameters()} for n in f.head_names]
+    assert not (ids[0] & ids[1]) and not (ids[0] & ids[2])
+
+
+def test_forward_shapes_and_missing_heads():
+    f = ClipField(SMALL)
+    out = f(torch.rand(7, 3))
+    assert {k: tuple(v.shape) for k, v in out.items()} == {
+        "semantic": (7, 6), "visual": (7, 5), "instance": (7, 4)}  # fmt: skip
+    g = ClipField(FieldConfig(grid=SMALL.grid, hidden=16, text_dim=6, clip_dim=None,
+                              backend="torch"))  # fmt: skip
+    assert set(g(torch.rand(2, 3))) == {"semantic"}
+    assert set(f(torch.rand(2, 3), heads=["visual"])) == {"visual"}
+
+
+def test_inputs_normalised_by_bounds():
+    bounds = [[-2.0, 0.0, 1.0], [2.0, 4.0, 3.0]]
+    f = ClipField(SMALL, bounds=bounds)
+    xyz = torch.tensor([[-2.0, 0.0, 1.0], [2.0, 4.0, 3.0], [0.0, 1.0, 2.5], [9.0, -9.0, 2.0]])
+    want = torch.tensor([[0, 0, 0], [1, 1, 1], [0.5, 0.25, 0.75], [1, 0, 0.5]])
+    torch.testing.assert_close(f.normalize(xyz), want)
+    torch.testing.assert_close(f.encode(xyz), hash_encode_reference(want, f.grid.table, SMALL.grid))
+    sd = f.state_dict()
+    torch.testing.assert_close(sd["bounds_min"], torch.tensor(bounds[0]))
+    torch.testing.assert_close(sd["bounds_max"], torch.tensor(bounds[1]))
+
+
+def test_outputs_not_normalised_and_gradients_reach_the_table():
+    f = ClipField(SMALL)
+    out = f(torch.rand(32, 3))
+    norms = out["semantic"].norm(dim=-1)
+    assert not torch.allclose(norms, torch.ones_like(norms))
+    (out["semantic"].sum() + out["visual"].sum()).backward()
+    assert f.grid.table.grad is not None and f.grid.table.grad.abs().sum() > 0
+    assert f.heads["instance"][0].weight.grad is None  # unused head, untouched
+
+
+def test_logit_scale_init_and_clamp():
+    f = ClipField(SMALL)
+    assert float(f.logit_scale("semantic").detach()) == pytest.approx(1 / 0.07, rel=1e-5)
+    with torch.no_grad():
+        f.log_logit_scales["visual"].fill_(math.log(500.0))
+    assert float(f.logit_scale("visual").detach()) == 100.0
+
+
+def test_bf16_heads_close_to_fp32_and_return_float32():
+    torch.manual_seed(0)
+    f = ClipField(SMALL)
+    xyz = torch.rand(64, 3)
+    ref = f(xyz)
+    f.bf16 = True
+    low = f(xyz)
+    for k in ref:
+        assert low[k].dtype == torch.float32
+        torch.testing.assert_close(low[k], ref[k], rtol=0.05, atol=0.02)
+
+
+def test_field_config_round_trip():
+    d = SMALL.to_dict()
+    assert d["grid"]["levels"] == 3
+    assert FieldConfig.from_dict(d) == SMALL
+
+
+def test_predict_chunks_and_normalises():
+    torch.manual_seed(1)
+    f = ClipField(SMALL)
+    xyz = torch.rand(50, 3)
+    with torch.no_grad():
+        ref = f(xyz)
+    out = f.predict(xyz.numpy(), chunk=7)
+    torch.testing.assert_close(
+        out["semantic"], torch.nn.functional.normalize(ref["semantic"], dim=-1)
+    )
+    torch.testing.assert_close(out["instance"], ref["instance"])  # logits left as they are
+    assert f.predict(torch.zeros(0, 3), heads=["visual"])["visual"].shape == (0, 5)

@@ -1,0 +1,154 @@
+"""Voxel fusion: exact against a naive reference, and the kitchen fuses into one consistent
+cloud (overlapping frames agree to under 1 cm)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from clipfields.fusion import VoxelGrid, ply_bytes, read_ply, reduce_points, write_ply
+from clipfields.geometry import unproject
+from clipfields.ingest import frame_points, ingest
+from clipfields.io import open_capture
+
+
+def naive_voxel_means(points, rgb, vs):
+    """Reference: group by floor(p / vs) (float32, like the grid) with np.unique."""
+    ijk = np.floor(points.astype(np.float32) * np.float32(1 / vs)).astype(np.int64)
+    u, inv, cnt = np.unique(ijk, axis=0, return_inverse=True, return_counts=True)
+    s = np.zeros((len(u), 6))
+    np.add.at(s, inv.ravel(), np.c_[points.astype(np.float64), rgb.astype(np.float64)])
+    order = np.lexsort((u[:, 2], u[:, 1], u[:, 0]))
+    return (s / cnt[:, None])[order], cnt[order]
+
+
+@pytest.mark.parametrize("merge_every", [50, 1000, 1 << 21])
+def test_grid_matches_naive_reference(merge_every):
+    rng = np.random.default_rng(0)
+    batches = []
+    for _ in range(25):
+        n = int(rng.integers(0, 3000))
+        p = (rng.normal(size=(n, 3)) * [2, 1, 0.5] - [1, 0, 3]).astype(np.float32)
+        c = rng.integers(0, 256, (n, 3), dtype=np.uint8)
+        batches.append((p, c))
+    g = VoxelGrid(0.1, merge_every=merge_every)
+    for p, c in batches:
+        g.add(p, c)
+    xyz, rgb = g.points()
+    P = np.concatenate([b[0] for b in batches])
+    C = np.concatenate([b[1] for b in batches])
+    ref, cnt = naive_voxel_means(P, C, 0.1)
+    assert len(g) == len(ref) == len(xyz)
+    np.testing.assert_allclose(xyz, ref[:, :3], atol=1e-5)
+    np.testing.assert_array_equal(rgb, np.clip(np.rint(ref[:, 3:]), 0, 255).astype(np.uint8))
+    np.testing.assert_array_equal(g.counts(), cnt)
+    assert g.counts().sum() == len(P)
+
+
+def test_grid_without_colour_and_empty():
+    g = VoxelGrid(0.5)
+    g.add(np.zeros((0, 3), np.float32))
+    assert len(g) == 0
+    xyz, rgb = g.points()
+    assert xyz.shape == (0, 3) and rgb.shape == (0, 3)
+    g.add(np.array([[0.1, 0.1, 0.1], [0.2, 0.2, 0.2], [1.1, 0, 0]], np.float32))
+    xyz, rgb = g.points()
+    assert len(g) == 2 and (rgb == 0).all()
+    np.testing.assert_allclose(xyz[0], [0.15, 0.15, 0.15], atol=1e-6)
+
+
+def test_reduce_points_wide_extent_fallback():
+    # a batch spanning more voxels per axis than the packed local sort allows
+    p = np.array([[-9000.0, 0, 0], [9000.0, 0, 0], [9000.004, 0, 0], [0, 5, -7000]], np.float32)
+    keys, acc = reduce_points(p, None, 0.01)
+    assert len(keys) == 3 and np.all(np.diff(keys) > 0)
+    assert acc[6].sum() == 4
+
+
+def test_out_of_range_points_raise():
+    with pytest.raises(ValueError, match="too far from the origin"):
+        VoxelGrid(0.001).add(np.array([[5000.0, 0, 0]], np.float32))
+    with pytest.raises(ValueError):
+        VoxelGrid(0)
+
+
+def test_ply_round_trip(tmp_path):
+    rng = np.random.default_rng(1)
+    xyz = rng.normal(size=(100, 3)).astype(np.float32)
+    rgb = rng.integers(0, 256, (100, 3), dtype=np.uint8)
+    write_ply(tmp_path / "a.ply", xyz, rgb, {"score": rng.random(100)})
+    d = read_ply(tmp_path / "a.ply")
+    np.testing.assert_array_equal(np.stack([d["x"], d["y"], d["z"]], 1), xyz)
+    np.testing.assert_array_equal(np.stack([d["red"], d["green"], d["blue"]], 1), rgb)
+    assert d["score"].shape == (100,)
+    assert ply_bytes(xyz).startswith(b"ply\nformat binary_little_endian 1.0\nelement vertex 100")
+
+
+def test_frame_points_equals_unproject(kitchen_path):
+    f = open_capture(kitchen_path).read(7)
+    a, _ = unproject(f.depth, f.K, f.pose)
+    b, rgb = frame_points(f)
+    np.testing.assert_allclose(a, b, atol=1e-5)
+    assert rgb.shape == b.shape and rgb.dtype == np.uint8
+
+
+def median_nn(a: np.ndarray, b: np.ndarray, gate: float = 0.05) -> tuple[float, float]:
+    """Median distance from points of ``a`` to the nearest point of ``b`` (within ``gate``),
+    and the fraction of ``a`` within the gate."""
+    d, _ = cKDTree(b).query(a, distance_upper_bound=gate)
+    ok = np.isfinite(d)
+    return float(np.median(d[ok])), float(ok.mean())
+
+
+def _pair(cap, i, j):
+    a, _ = unproject(*(lambda f: (f.depth, f.K, f.pose))(cap.read(i)))
+    b, _ = unproject(*(lambda f: (f.depth, f.K, f.pose))(cap.read(j)))
+    return median_nn(b[::2], a)
+
+
+@pytest.mark.parametrize("i", [0, 330, 660, 960])
+def test_kitchen_overlapping_frames_agree(kitchen_path, i):
+    cap = open_capture(kitchen_path)
+    med, frac = _pair(cap, i, i + 20)
+    assert frac > 0.3, f"frames {i} and {i + 20} barely overlap ({frac:.0%})"
+    assert med < 0.01, f"frames {i}, {i + 20}: median distance {med * 1000:.1f} mm"
+
+
+def test_kitchen_fused_cloud_is_consistent_quick(kitchen_path):
+    """Frames 0, 4, ..., 96 fused at 1 cm: frames in between (never fused) lie on the cloud."""
+    cap = open_capture(kitchen_path, stop=100, stride=4)
+    res = ingest(cap, voxel_size=0.01)
+    assert res.frames_read == 25 and not res.skipped
+    assert res.points_out > 100_000
+    for i in (2, 50, 94):
+        f = cap.read(i)
+        p, _ = unproject(f.depth, f.K, f.pose)
+        med, frac = median_nn(p[::4], res.xyz)
+        assert med < 0.01 and frac > 0.95, (i, med, frac)
+
+
+@pytest.mark.slow
+def test_kitchen_full_sequence_consistency(kitchen_path):
+    """The whole sequence. Measured on this copy (median over pairs / worst pair): frames
+    (i, i+10) for i = 0, 20, ..., 980: 4.5 / 9.6 mm, all 50 under 1 cm; (i, i+20): 5.6 /
+    11.1 mm, 48 of 49 under 1 cm, the exception (440, 460) overlapping only 62%. Then every
+    50th frame must lie on the cloud fused from all 1000 frames."""
+    cap = open_capture(kitchen_path)
+    for gap in (10, 20):
+        meds = []
+        for i in range(0, 1000 - gap, 20):
+            med, frac = _pair(cap, i, i + gap)
+            assert frac > 0.3, (i, gap, frac)
+            meds.append(med)
+        meds = np.array(meds)
+        assert np.median(meds) < 0.007, (gap, np.median(meds))
+        assert meds.max() < (0.01 if gap == 10 else 0.0125), (gap, meds.max())
+        assert (meds < 0.01).mean() >= (1.0 if gap == 10 else 0.95), (gap, meds)
+    res = ingest(cap, voxel_size=0.01)
+    assert res.frames_read == 1000
+    for i in range(0, 1000, 50):
+        f = cap.read(i)
+        p, _ = unproject(f.depth, f.K, f.pose)
+        med, frac = median_nn(p[::4], res.xyz)
+        assert med < 0.01 and frac > 0.9, (i, med, frac)

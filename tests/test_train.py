@@ -1,0 +1,278 @@
+"""Training loop, run folders, resume determinism and the train CLI, on small synthetic data."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from clipfields.dataset import PointDataset, save_dataset
+from clipfields.errors import ClipFieldsError, RunError
+from clipfields.field import FieldConfig, HashGridConfig
+from clipfields.train import BatchSampler, TrainConfig, load_field, train
+
+SMALL_GRID = HashGridConfig(levels=4, features=2, log2_table_size=10, base_resolution=4)
+SMALL_FIELD = FieldConfig(grid=SMALL_GRID, hidden=32, backend="torch")
+
+
+def synthetic_dataset(n=3000, labels=4, views=6, text_dim=16, clip_dim=8, seed=0, instances=True):
+    """Points in a 2 m box whose label is the octant-ish region they fall in."""
+    rng = np.random.default_rng(seed)
+    xyz = rng.uniform(-1, 1, (n, 3)).astype(np.float32)
+    label = ((xyz[:, 0] > 0).astype(np.int32) + 2 * (xyz[:, 1] > 0)) % labels
+    view = rng.integers(-1, views, n).astype(np.int32)
+    text = rng.normal(size=(labels, text_dim)).astype(np.float32)
+    clip = rng.normal(size=(views, clip_dim)).astype(np.float32)
+    points = {
+        "xyz": xyz,
+        "label": label.astype(np.int32),
+        "confidence": rng.uniform(0.5, 1, n).astype(np.float32),
+        "instance": (label - 1).astype(np.int32) if instances else np.full(n, -1, np.int32),
+        "frame": rng.integers(0, 3, n).astype(np.int32),
+        "distance": rng.uniform(0.5, 3, n).astype(np.float32),
+        "view": view,
+        "rgb": rng.integers(0, 255, (n, 3)).astype(np.uint8),
+    }
+    return PointDataset(
+        points=points,
+        vocabulary=[f"label {i}" for i in range(labels)],
+        text_embeddings=text / np.linalg.norm(text, axis=1, keepdims=True),
+        bounds=np.array([[-1, -1, -1], [1, 1, 1]], np.float64),
+        view_embeddings=clip / np.linalg.norm(clip, axis=1, keepdims=True),
+        view_frame=np.arange(views, dtype=np.int32) % 3,
+        scene_xyz=xyz[:100].copy(),
+        scene_rgb=points["rgb"][:100].copy(),
+        meta={"text_encoder": {"name": "fake-text", "dim": text_dim},
+              "clip": {"name": "fake-clip", "dim": clip_dim}},
+    )  # fmt: skip
+
+
+@pytest.fixture(autouse=True)
+def one_thread(request):
+    """These tiny models run fastest on one thread, and far faster when other processes load the
+    machine (OpenMP barriers); results are the same with 2. Slow (paper-size) tests keep all."""
+    n = torch.get_num_threads()
+    if request.node.get_closest_marker("slow") is None:
+        torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.fixture()
+def dataset_dir(tmp_path):
+    d = tmp_path / "ds"
+    save_dataset(synthetic_dataset(), d)
+    return d
+
+
+def _cfg(**kw):
+    base = dict(steps=20, batch_size=256, lr=1e-2, seed=3, checkpoint_every=5, precision="fp32")
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def test_presets():
+    assert TrainConfig.preset("paper") == TrainConfig()
+    assert TrainConfig.preset("fast").lr == 1e-3
+    assert TrainConfig.preset("fast", lr=5e-4, steps=7).steps == 7
+    with pytest.raises(ClipFieldsError, match="unknown preset"):
+        TrainConfig.preset("turbo")
+
+
+def test_sampler_is_a_function_of_seed_and_step():
+    a, b = BatchSampler(10, 4, seed=1), BatchSampler(10, 4, seed=1)
+    stream = torch.cat([a.indices(k) for k in range(5)])  # 20 positions = 2 epochs
+    assert sorted(stream[:10].tolist()) == list(range(10))
+    assert sorted(stream[10:].tolist()) == list(range(10))
+    assert torch.equal(b.indices(3), a.indices(3))
+    assert not torch.equal(BatchSampler(10, 4, seed=2).indices(0), a.indices(0))
+
+
+def test_run_folder_layout_and_load_field(dataset_dir, tmp_path):
+    run = tmp_path / "run"
+    res = train(dataset_dir, run, _cfg(), SMALL_FIELD, progress=False)
+    assert res.step == 20 and res.finished
+    names = {p.name for p in run.iterdir()}
+    assert {"config.json", "model.safetensors", "optimizer.safetensors", "state.json",
+            "scene.safetensors"} <= names  # fmt: skip
+    assert not [n for n in names if n.endswith(".tmp")]
+    cfg = json.loads((run / "config.json").read_text())
+    assert cfg["run_version"] == 1 and cfg["step"] == 20 and cfg["finished"]
+    assert cfg["vocabulary"] == [f"label {i}" for i in range(4)]
+    assert cfg["encoders"]["text"]["name"] == "fake-text"
+    assert cfg["field"]["clip_dim"] == 8 and cfg["field"]["num_instances"] == 3
+    state = json.loads((run / "state.json").read_text())
+    assert state["step"] == 20 and state["rng"]["sampler"]["seed"] == 3
+
+    field, conf = load_field(run, backend="torch")
+    assert conf["label_embeddings"].shape == (4, 16)
+    torch.testing.assert_close(field.bounds_min, torch.full((3,), -1.0))
+    xyz = torch.tensor([[0.5, 0.5, 0.0], [-0.5, -0.5, 0.2]])
+    with torch.no_grad():
+        out = field(xyz)
+    assert out["semantic"].shape == (2, 16) and out["visual"].shape == (2, 8)
+    assert out["instance"].shape == (2, 4)
+    # the saved weights are exactly what load_field returns
+    w = load_file(str(run / "model.safetensors"))
+    torch.testing.assert_close(field.grid.table, w["grid.table"], rtol=0, atol=0)
+
+
+def test_training_reduces_loss_and_learns_labels(dataset_dir, tmp_path):
+    res = train(dataset_dir, tmp_path / "run", _cfg(steps=80, checkpoint_every=0), SMALL_FIELD,
+                progress=False)  # fmt: skip
+    first, last = np.mean(res.history[:5]), np.mean(res.history[-5:])
+    assert last < first - 1.0, (first, last)
+    assert res.train_accuracy > 0.8  # 4 labels: chance is 0.25
+
+
+def test_resume_gives_the_same_weights(dataset_dir, tmp_path):
+    train(dataset_dir, tmp_path / "straight", _cfg(steps=20), SMALL_FIELD, progress=False)
+    train(dataset_dir, tmp_path / "split", _cfg(steps=10), SMALL_FIELD, progress=False)
+    res = train(dataset_dir, tmp_path / "split", _cfg(steps=20), resume=True, progress=False)
+    assert res.start_step == 10 and res.step == 20
+    a = load_file(str(tmp_path / "straight" / "model.safetensors"))
+    b = load_file(str(tmp_path / "split" / "model.safetensors"))
+    assert a.keys() == b.keys()
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+    oa = load_file(str(tmp_path / "straight" / "optimizer.safetensors"))
+    ob = load_file(str(tmp_path / "split" / "optimizer.safetensors"))
+    for k in oa:
+        assert torch.equal(oa[k], ob[k]), k
+
+
+def test_different_seeds_differ(dataset_dir, tmp_path):
+    train(dataset_dir, tmp_path / "a", _cfg(steps=3), SMALL_FIELD, progress=False)
+    train(dataset_dir, tmp_path / "b", _cfg(steps=3, seed=4), SMALL_FIELD, progress=False)
+    a = load_file(str(tmp_path / "a" / "model.safetensors"))
+    b = load_file(str(tmp_path / "b" / "model.safetensors"))
+    assert not torch.equal(a["heads.semantic.0.weight"], b["heads.semantic.0.weight"])
+
+
+def test_load_field_errors(dataset_dir, tmp_path):
+    run = tmp_path / "run"
+    train(dataset_dir, run, _cfg(steps=2), SMALL_FIELD, progress=False)
+    with pytest.raises(RunError, match="config.json: missing"):
+        load_field(tmp_path / "nothing")
+    data = (run / "model.safetensors").read_bytes()
+    (run / "model.safetensors").write_bytes(data[: len(data) // 2])
+    with pytest.raises(RunError, match="truncated"):
+        load_field(run)
+    (run / "model.safetensors").unlink()
+    with pytest.raises(RunError, match="missing"):
+        load_field(run)
+    cfg = json.loads((run / "config.json").read_text())
+    cfg["run_version"] = 99
+    (run / "config.json").write_text(json.dumps(cfg))
+    with pytest.raises(RunError, match="version 99"):
+        load_field(run)
+
+
+def test_refuses_to_overwrite_a_run_and_resume_checks_files(dataset_dir, tmp_path):
+    run = tmp_path / "run"
+    train(dataset_dir, run, _cfg(steps=2), SMALL_FIELD, progress=False)
+    with pytest.raises(RunError, match="already holds a run"):
+        train(dataset_dir, run, _cfg(steps=2), SMALL_FIELD, progress=False)
+    data = bytearray((run / "optimizer.safetensors").read_bytes())
+    data[-1] ^= 0xFF
+    (run / "optimizer.safetensors").write_bytes(bytes(data))
+    with pytest.raises(RunError, match="does not match state.json"):
+        train(dataset_dir, run, _cfg(steps=4), resume=True, progress=False)
+
+
+def test_heldout_frames_are_not_trained_on(tmp_path):
+    ds = synthetic_dataset()
+    ds.meta["heldout_frames"] = [2]
+    save_dataset(ds, tmp_path / "ds")
+    res = train(tmp_path / "ds", tmp_path / "run", _cfg(steps=60, checkpoint_every=0),
+                SMALL_FIELD, progress=False)  # fmt: skip
+    assert res.heldout_accuracy is not None and res.heldout_accuracy > 0.6
+
+
+def test_no_visual_no_instances(tmp_path):
+    ds = synthetic_dataset(instances=False)
+    ds.view_embeddings, ds.view_frame = None, None
+    ds.points["view"][:] = -1
+    save_dataset(ds, tmp_path / "ds")
+    train(tmp_path / "ds", tmp_path / "run", _cfg(steps=3), SMALL_FIELD, progress=False)
+    field, conf = load_field(tmp_path / "run", backend="torch")
+    assert field.head_names == ["semantic"]
+    assert conf["field"]["clip_dim"] is None
+
+
+def test_bf16_heads_train(dataset_dir, tmp_path):
+    res = train(dataset_dir, tmp_path / "run", _cfg(steps=5, precision="bf16"), SMALL_FIELD,
+                progress=False)  # fmt: skip
+    assert res.precision == "bf16" and np.isfinite(res.final_loss)
+
+
+def test_cli_train_and_resume(dataset_dir, tmp_path, capsys):
+    from clipfields.cli import main
+
+    run = tmp_path / "run"
+    args = [str(dataset_dir), "-o", str(run), "--batch-size", "128", "--seed", "1",
+            "--precision", "fp32", "--backend", "torch"]  # fmt: skip
+    assert main(["train", *args, "--steps", "4", *_small_grid_args()]) == 0
+    out = capsys.readouterr().out
+    assert "steps" in out and str(run) in out and "points/s" in out
+    assert main(["train", *args, "--steps", "6", "--resume"]) == 0
+    assert json.loads((run / "config.json").read_text())["step"] == 6
+    assert main(["train", *args, "--steps", "6", *_small_grid_args()]) == 2  # exists
+    assert "error:" in capsys.readouterr().err
+
+
+def _small_grid_args():
+    return ["--grid-levels", "4", "--grid-log2-table-size", "10", "--grid-features", "2",
+            "--grid-base-resolution", "4", "--hidden", "32"]  # fmt: skip
+
+
+def test_time_budget_stops_the_run(dataset_dir, tmp_path):
+    res = train(dataset_dir, tmp_path / "run", _cfg(steps=None, minutes=0.02), SMALL_FIELD,
+                progress=False)  # fmt: skip
+    assert res.stopped_by == "time" and res.finished and res.step >= 1
+    cfg = json.loads((tmp_path / "run" / "config.json").read_text())
+    assert cfg["step"] == res.step and cfg["finished"]
+    load_field(tmp_path / "run", backend="torch")
+
+
+def test_bench_structure_on_a_tiny_field():
+    from clipfields.bench.train import format_result, run
+
+    r = run(quick=True, field_config=SMALL_FIELD, batch=512)
+    assert r["batch"] == 512 and r["backend"] == "torch"
+    assert set(r["breakdown_ms"]) >= {"grid_fwd", "grid_bwd", "heads_fwd", "heads_bwd",
+                                      "losses", "optimizer"}  # fmt: skip
+    parts = sum(r["breakdown_ms"][k] for k in ("grid_fwd", "grid_bwd", "heads_fwd", "heads_bwd",
+                                               "losses", "optimizer"))  # fmt: skip
+    assert parts == pytest.approx(r["step_ms"], rel=0.5)  # the stages are the whole step
+    assert r["peak_rss_gb"] > 0 and np.isfinite(r["final_loss"])
+    assert "points/s" in format_result(r)
+
+
+APC_TRAIN = dict(steps=60, checkpoint_every=0)  # with TrainConfig.preset("fast")
+
+
+@pytest.mark.slow
+def test_apc_three_views_converges(apc_path, tmp_path):
+    """The paper's field and losses on 3 ground-truth-labelled APC views (frames 0, 5, 10);
+    frames 3 and 12 are held out: their points are never trained on, only scored."""
+    from clipfields.dataset import BuildConfig, build_dataset, load_dataset
+    from clipfields.train import read_run_config
+
+    cfg = BuildConfig(labels="gt", label_frames=[0, 5, 10, 3, 12], clip="none")
+    build_dataset(apc_path, tmp_path / "built", cfg, progress=False)
+    ds = load_dataset(tmp_path / "built")
+    ds.meta["heldout_frames"] = [3, 12]
+    save_dataset(ds, tmp_path / "ds")
+    res = train(tmp_path / "ds", tmp_path / "run", TrainConfig.preset("fast", **APC_TRAIN), FieldConfig(),
+                progress=False)  # fmt: skip
+    first, last = np.mean(res.history[:5]), np.mean(res.history[-5:])
+    print(f"APC 3 views, {res.step} steps in {res.seconds:.0f} s ({res.points_per_s:,.0f} pts/s): "
+          f"loss {first:.3f} -> {last:.3f}, train accuracy {res.train_accuracy:.3f}, "
+          f"held-out accuracy {res.heldout_accuracy:.3f} ({len(ds.vocabulary)} labels)")  # fmt: skip
+    assert last < first - 1.0
+    assert res.heldout_accuracy > 0.9  # 4 labels here; the majority label is ~31% of points
+    assert read_run_config(tmp_path / "run")["summary"]["heldout_accuracy"] == res.heldout_accuracy

@@ -1,0 +1,162 @@
+"""The web viewer in a real browser: headless Chromium (Debian's ``chromium`` +
+``chromium-driver``, driven by selenium) opens the page served for a real run, types a query,
+and the test checks (1) the page received one score per point it drew and marks the same best
+point as the Python API, and (2) a screenshot of the page shows the cloud in heatmap colours.
+
+Chromium missing is a failure that says how to install it (``make setup-browser``), never a skip.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from clipfields.bench.server_load import ensure_demo_run
+from clipfields.server import ServerThread, bind_socket, create_app, prepare_memory
+
+CHROMIUM = os.environ.get("CLIPFIELDS_CHROMIUM", "/usr/bin/chromium")
+CHROMEDRIVER = os.environ.get("CLIPFIELDS_CHROMEDRIVER", "/usr/bin/chromedriver")
+INSTALL = "run `make setup-browser` (apt-get install -y chromium chromium-driver)"
+FLAGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--disable-dev-shm-usage",
+    "--enable-unsafe-swiftshader",  # software WebGL (no GPU in CI)
+    "--window-size=1000,750",
+]
+TEST_RUN_STEPS = 30  # same run as tests/test_server.py's
+#: Where the screenshot is also copied for people to look at (pytest's tmp folder otherwise).
+SCREENSHOT_COPY = os.environ.get("CLIPFIELDS_SCREENSHOT_COPY")
+
+
+@pytest.fixture(scope="module")
+def demo_run(tmp_path_factory):
+    return ensure_demo_run(
+        tmp_path_factory.getbasetemp() / "clipfields-demo-run", steps=TEST_RUN_STEPS
+    )
+
+
+@pytest.fixture()
+def browser(tmp_path):
+    for path, what in ((CHROMIUM, "Chromium"), (CHROMEDRIVER, "chromedriver")):
+        if not Path(path).is_file():
+            pytest.fail(f"{what} not found at {path}: {INSTALL}", pytrace=False)
+    try:
+        from selenium import webdriver
+        from selenium.webdriver.chrome.options import Options
+        from selenium.webdriver.chrome.service import Service
+    except ImportError:
+        pytest.fail("selenium is not installed: pip install -e '.[dev]'", pytrace=False)
+    os.environ.setdefault("SE_OFFLINE", "true")  # never let Selenium Manager download anything
+    opts = Options()
+    opts.binary_location = CHROMIUM
+    for flag in FLAGS:
+        opts.add_argument(flag)
+    opts.add_argument(f"--user-data-dir={tmp_path / 'chromium-profile'}")
+    driver = webdriver.Chrome(service=Service(executable_path=CHROMEDRIVER), options=opts)
+    driver.set_page_load_timeout(60)
+    try:
+        yield driver
+    finally:
+        driver.quit()
+
+
+def _wait_status(driver, wanted: str, timeout: float = 90.0):
+    from selenium.webdriver.support.ui import WebDriverWait
+
+    def status(d):
+        s = d.execute_script("return document.body.dataset.status")
+        if s == "error":
+            msg = d.execute_script("return window.clipfieldsViewer.error")
+            pytest.fail(f"the viewer reported an error: {msg}")
+        return s == wanted
+
+    WebDriverWait(driver, timeout, poll_frequency=0.2).until(status)
+
+
+def _heat_pixels(png: Path, stops, mask_box, tol: float = 14.0):
+    """Pixels of ``png`` (outside ``mask_box`` = the control panel) whose colour lies within
+    ``tol`` of the page's colormap: returns ``(count, positions t in [0,1] of those pixels)``."""
+    img = np.asarray(Image.open(png).convert("RGB"), dtype=np.float32)
+    h, w, _ = img.shape
+    keep = np.ones((h, w), bool)
+    x0, y0, x1, y1 = mask_box
+    keep[max(0, y0) : y1, max(0, x0) : x1] = False
+    ts = np.linspace(0, 1, 256)
+    lut = np.stack([np.interp(ts, [s[0] for s in stops], [s[1][k] for s in stops]) for k in range(3)], 1)  # fmt: skip
+    px = img[keep]
+    d2 = ((px[:, None, :] - lut[None, :, :]) ** 2).sum(-1)  # [P,256]
+    near = d2.min(1) <= tol * tol
+    return int(near.sum()), ts[d2[near].argmin(1)]
+
+
+@pytest.mark.slow
+def test_viewer_shows_the_heatmap_of_a_typed_query(demo_run, browser, tmp_path):
+    from selenium.webdriver.common.by import By
+    from selenium.webdriver.common.keys import Keys
+
+    import clipfields
+
+    mem = prepare_memory(clipfields.load(demo_run, progress=False))
+    with ServerThread(create_app(mem, run_name="demo"), bind_socket("127.0.0.1", 0)) as srv:
+        browser.get(srv.url + "viewer/")
+        _wait_status(browser, "ready")
+        n = int(browser.execute_script("return window.clipfieldsViewer.pointCount"))
+        assert n == mem.num_points  # below the cap, every point is drawn
+        before = tmp_path / "viewer-before.png"
+        assert browser.save_screenshot(str(before))
+
+        box = browser.find_element(By.ID, "query")
+        box.send_keys("tissue box", Keys.ENTER)
+        _wait_status(browser, "scored")
+        after = tmp_path / "viewer-heatmap.png"
+        assert browser.save_screenshot(str(after))
+        state = browser.execute_script(
+            "const s = window.clipfieldsViewer;"
+            "return {n: s.scoredCount, q: s.query, best: s.best, range: s.scoreRange,"
+            " goal: s.goal, stops: s.stops, scored: document.body.dataset.scored,"
+            " markers: s.markerNames};"
+        )
+        panel = browser.execute_script(
+            "const r = document.getElementById('panel').getBoundingClientRect();"
+            "return [r.left, r.top, r.right, r.bottom].map(v => Math.ceil(v * devicePixelRatio));"
+        )
+    if SCREENSHOT_COPY:
+        shutil.copy(after, SCREENSHOT_COPY)
+        shutil.copy(before, str(SCREENSHOT_COPY).replace(".png", "-before.png"))
+
+    # the page received one score per drawn point, for this query, and marks the API's answer
+    want = mem.query("tissue box", top_k=5)
+    assert state["n"] == n and state["scored"] == str(n) and state["q"] == "tissue box"
+    np.testing.assert_allclose(state["range"], [want.scores.min(), want.scores.max()], atol=1e-5)
+    np.testing.assert_allclose(state["best"], want.best, atol=1e-6)
+    assert "best" in state["markers"]
+    if state["goal"] is not None:  # the planner found a standing place: it is drawn too
+        assert "goal" in state["markers"]
+
+    # the screenshot: scene colours before, heatmap colours after (panel masked out)
+    assert Image.open(after).format == "PNG"
+    x0, y0, x1, y1 = panel
+    mask = (x0 - 2, y0 - 2, x1 + 2, y1 + 2)
+    count_before, _ = _heat_pixels(before, state["stops"], mask)
+    count_after, ts = _heat_pixels(after, state["stops"], mask)
+    assert count_after >= 2000, (count_before, count_after)
+    assert count_after >= 5 * max(count_before, 1), (count_before, count_after)
+    # a heatmap, not a flat recolouring: both ends of the colormap are on screen
+    assert (ts < 0.35).sum() >= 100 and (ts > 0.65).sum() >= 50, np.histogram(ts, 5)
+    diff = np.abs(
+        np.asarray(Image.open(after).convert("RGB"), np.int16)
+        - np.asarray(Image.open(before).convert("RGB"), np.int16)
+    ).sum(-1)
+    assert (diff > 30).mean() > 0.02  # the picture changed
