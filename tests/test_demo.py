@@ -85,9 +85,12 @@ def test_apc_field_finds_the_tissue_box_and_segments_held_out_views(demo_out, ap
     seen = [s for s in seen if s is not None]
     print("tissue box answer", np.round(res.best, 3).tolist(), "held-out mask labels", seen)
     assert seen and all(s == tissue for s in seen)
-    # 2) And lies within 2 cm of ground-truth tissue-box points (held-out frames only).
-    gxyz, glab = gt_label_cloud(cap, HELDOUT_FRAMES)
+    # 2) And lies within 2 cm of ground-truth tissue-box points, from the 12 frames whose masks
+    #    training never saw (the held-out three alone have a depth hole there).
+    unlabelled = [i for i in cap.frame_ids if i not in LABEL_FRAMES]
+    gxyz, glab = gt_label_cloud(cap, unlabelled, stride=1)
     d = np.linalg.norm(gxyz[glab == tissue] - res.best, axis=1).min()
+    print(f"distance to the nearest gt tissue-box point: {100 * d:.2f} cm")
     assert d < 0.02
     # Held-out segmentation, scored here against the gt masks on object pixels with depth.
     vocab_to_gt = np.array([cap.label_names.index(n) for n in mem.vocabulary])

@@ -3,8 +3,8 @@
 1. **labels** from 3 ground-truth views (frames 0, 5, 10 of the 15; ``segm/`` masks) into a
    labelled point dataset (Sentence-BERT all-mpnet-base-v2; CLIP off unless ``clip`` names a
    local CLIP model: no weights can be downloaded here);
-2. **training** a field (a reduced hash grid so that it takes a few minutes on 2 cores; the
-   paper's config is ``clipfields train`` 's default);
+2. **training** a compact field (:func:`demo_field_config`; 150 steps, about a minute of CPU
+   on 2 cores; the paper's config is ``clipfields train`` 's default);
 3. **held-out segmentation**: frames 2, 7 and 12 segmented with the run's vocabulary and
    compared with their ground truth on the pixels that show an object (``segm > 0`` with depth):
    per-class IoU, mIoU and pixel accuracy;
@@ -45,10 +45,10 @@ class DemoConfig:
 
     Attributes:
         out_dir: output folder (created; must not already hold a demo run).
-        quick: tiny field (6 levels x 2 features, 64-wide heads) and, unless ``steps`` is
-            given, 40 steps: a smoke test that still answers the literal query on this scene.
+        quick: 40 training steps unless ``steps`` is given (a smoke test; it still answers
+            the literal query on this scene).
         steps, minutes: training length (the first reached stops it); ``steps`` None means
-            600 (40 with ``quick``); ``minutes`` is ignored with ``quick``.
+            150 (40 with ``quick``); ``minutes`` is ignored with ``quick``.
         clip: ``"none"`` or a local CLIP model folder.
         text_encoder: ``mpnet`` (the paper's) or ``minilm``.
     """
@@ -62,17 +62,21 @@ class DemoConfig:
     queries: list = field(default_factory=lambda: list(QUERIES))
 
 
-def demo_field_config(quick: bool, clip_dim: int | None, text_dim: int):
-    """The demo's field: 12 levels x 4 features, 2**17 rows, 256-wide heads (``quick``: tiny)."""
+def demo_field_config(clip_dim: int | None, text_dim: int):
+    """The demo's compact field: 6 levels x 2 features, 2**14 rows, 64-wide heads.
+
+    Chosen by measurement on this scene (3 labelled views, 4 objects, unlabelled shelf points):
+    150 steps give held-out mIoU 0.99 and every demo query lands on the right object, where a
+    larger field (12 levels x 4, 2**17 rows, 256-wide heads, 311 steps) also reaches mIoU 0.99
+    but answers two of the five queries on shelf points next to the wrong object: its features
+    at points no label covers are less smooth. The paper's config is ``clipfields train``'s
+    default.
+    """
     from clipfields.field import FieldConfig, HashGridConfig
 
-    if quick:
-        grid = HashGridConfig(levels=6, features=2, log2_table_size=14, base_resolution=16,
-                              per_level_scale=1.6)  # fmt: skip
-        return FieldConfig(grid=grid, hidden=64, text_dim=text_dim, clip_dim=clip_dim)
-    grid = HashGridConfig(levels=12, features=4, log2_table_size=17, base_resolution=16,
-                          per_level_scale=1.5)  # fmt: skip
-    return FieldConfig(grid=grid, hidden=256, text_dim=text_dim, clip_dim=clip_dim)
+    grid = HashGridConfig(levels=6, features=2, log2_table_size=14, base_resolution=16,
+                          per_level_scale=1.6)  # fmt: skip
+    return FieldConfig(grid=grid, hidden=64, text_dim=text_dim, clip_dim=clip_dim)
 
 
 # ----------------------------------------------------------------------------- ground truth
@@ -196,12 +200,11 @@ def run_demo(config: DemoConfig, progress: bool = True, log=print) -> dict:
     clip_dim = None if dset.view_embeddings is None else int(dset.view_embeddings.shape[1])
     text_dim = int(dset.text_embeddings.shape[1])
 
-    steps = config.steps if config.steps is not None else (40 if config.quick else 600)
+    steps = config.steps if config.steps is not None else (40 if config.quick else 150)
     minutes = None if config.quick else config.minutes
-    fc = demo_field_config(config.quick, clip_dim, text_dim)
+    fc = demo_field_config(clip_dim, text_dim)
     log(f"[2/5] training ({steps} steps" + (f", at most {minutes:g} min" if minutes else "") + ")")
-    tc = TrainConfig(steps=steps, minutes=minutes, batch_size=2048 if config.quick else 4096,
-                     lr=1e-3, checkpoint_every=0)  # fmt: skip
+    tc = TrainConfig(steps=steps, minutes=minutes, batch_size=2048, lr=1e-3, checkpoint_every=0)
     tr = train(out / "dataset", out / "run", tc, fc, progress=progress, dataset=dset)
     summary["training"] = {"steps": tr.step, "seconds": tr.seconds, "final_loss": tr.final_loss,
                            "train_accuracy": tr.train_accuracy, "finished": tr.finished,

@@ -263,6 +263,8 @@ class TextEncoder:
 
         self.name, path = resolve_text_model(spec)
         self.path = str(path)
+        # A folder the user named is recorded, so a run can find the same weights again.
+        self._user_path = str(Path(spec).resolve()) if spec and Path(spec).is_dir() else None
         try:
             self.model = SentenceTransformer(self.path, device=device)
         except Exception as e:
@@ -287,7 +289,10 @@ class TextEncoder:
         return _l2(e)
 
     def info(self) -> dict:
-        return {"name": self.name, "dim": self.dim}
+        out = {"name": self.name, "dim": self.dim}
+        if self._user_path:
+            out["path"] = self._user_path
+        return out
 
 
 def _l2(x: np.ndarray) -> np.ndarray:
@@ -314,12 +319,16 @@ class ClipEncoder:
         self.model = from_pretrained_local_first(CLIPModel, spec, "CLIP model").to(device).eval()
         self.processor = from_pretrained_local_first(CLIPProcessor, spec, "CLIP processor")
         self.name = spec if not Path(spec).exists() else Path(spec).name
+        self.path = str(Path(spec).resolve()) if Path(spec).exists() else None
         self.dim = int(self.model.config.projection_dim)
         self.device = device
         self.seconds = 0.0
 
     def info(self) -> dict:
-        return {"name": self.name, "dim": self.dim}
+        out = {"name": self.name, "dim": self.dim}
+        if self.path:
+            out["path"] = self.path  # a local folder: recorded so a run can load it again
+        return out
 
     def _images(self, images: list[np.ndarray], batch_size: int = 32) -> np.ndarray:
         import torch

@@ -27,6 +27,7 @@ Queries (all return plain data, JSON-ready through ``to_json()``):
 from __future__ import annotations
 
 import json
+import threading
 from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
@@ -223,6 +224,8 @@ class Memory:
         self.config = config or {}
         self.clip_reason = clip_reason
         self._text_cache: OrderedDict = OrderedDict()
+        self._cache_lock = threading.Lock()
+        self._encode_lock = threading.Lock()
         self._tree = None
         self._spacing = None
         self._floors: dict = {}
@@ -270,25 +273,27 @@ class Memory:
             why = f" ({self.clip_reason})" if self.clip_reason else ""
             raise ClipFieldsError(
                 f"{what} needs CLIP, but this run was trained without a visual head{why}; use "
-                "mode='semantic', or retrain with CLIP"
+                "the semantic mode, or retrain with CLIP"
             )
 
     def embed_text(self, texts: list[str], kind: str = "text") -> np.ndarray:
         """``[n,D] float32`` normalised embeddings of ``texts`` with the run's text encoder
         (``kind="text"``) or CLIP's text tower (``kind="clip"``); memoised (LRU, 512)."""
-        out = []
-        missing = [t for t in texts if (kind, t) not in self._text_cache]
+        with self._cache_lock:
+            found = {t: self._text_cache.get((kind, t)) for t in texts}
+        missing = [t for t, v in found.items() if v is None]
         if missing:
             enc = self._encoder(kind)
-            e = enc.encode(missing) if kind == "text" else enc.encode_text(missing)
-            for t, v in zip(missing, _l2n(e), strict=True):
-                self._text_cache[(kind, t)] = v
-        for t in texts:
-            self._text_cache.move_to_end((kind, t))
-            out.append(self._text_cache[(kind, t)])
-        while len(self._text_cache) > 512:
-            self._text_cache.popitem(last=False)
-        return np.stack(out)
+            with self._encode_lock:  # tokenizers are not thread-safe
+                e = enc.encode(missing) if kind == "text" else enc.encode_text(missing)
+            found.update(zip(missing, _l2n(e), strict=True))
+        with self._cache_lock:  # concurrent queries (the server) share the cache
+            for t in texts:
+                self._text_cache[(kind, t)] = found[t]
+                self._text_cache.move_to_end((kind, t))
+            while len(self._text_cache) > 512:
+                self._text_cache.popitem(last=False)
+        return np.stack([found[t] for t in texts])
 
     def _scores(self, head: str, emb: np.ndarray) -> np.ndarray:
         F = self._feats[head]
@@ -804,10 +809,20 @@ def load(
         field=field,
         run_dir=run_dir,
         config={k: v for k, v in cfg.items() if k != "label_embeddings"},
-        clip_reason=(cfg.get("visual_disabled_reason") or "the dataset had no CLIP embeddings")
-        if "visual" not in feats
-        else None,
+        clip_reason=None if "visual" in feats else _clip_reason(cfg),
     )
+
+
+def _clip_reason(cfg: dict) -> str:
+    """Why a run has no visual head: the dataset's recorded reason when it can be read."""
+    reason = cfg.get("visual_disabled_reason")
+    ds = cfg.get("dataset")
+    if not reason and ds:
+        try:
+            reason = json.loads((Path(ds) / "meta.json").read_text()).get("visual_disabled_reason")
+        except (OSError, ValueError):
+            reason = None
+    return reason or "the dataset had no CLIP embeddings"
 
 
 __all__ = [

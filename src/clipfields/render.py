@@ -156,7 +156,8 @@ def birds_eye_camera(
     """A camera above the cloud looking down along ``-up``: ``(pose [4,4], K [3,3])``.
 
     The camera stands 20 scene diameters away with a matching long focal length, so the view is
-    nearly orthographic; image x follows the horizontal axis of largest extent.
+    nearly orthographic; image x follows the horizontal axis of largest extent; the frame fits
+    the 0.5th-99.5th percentiles of the cloud (stray points may fall outside).
     """
     from clipfields.navigation import horizontal_basis
 
@@ -170,13 +171,11 @@ def birds_eye_camera(
     w, vec = np.linalg.eigh(np.cov((uv - c).T))
     a1 = vec[0, 1] * e1 + vec[1, 1] * e2
     a2 = np.cross(-up, a1)  # image y (down in the image) for a camera looking along -up
-    p1, p2 = xyz @ a1, xyz @ a2
-    ext1, ext2 = p1.max() - p1.min(), p2.max() - p2.min()
-    centre = (
-        a1 * (p1.max() + p1.min()) / 2
-        + a2 * (p2.max() + p2.min()) / 2
-        + up * float((xyz @ up).mean())
-    )
+    # Robust extents (0.5th-99.5th percentiles): a few stray depth points do not shrink the view.
+    lo1, hi1 = np.percentile(xyz @ a1, [0.5, 99.5])
+    lo2, hi2 = np.percentile(xyz @ a2, [0.5, 99.5])
+    ext1, ext2 = hi1 - lo1, hi2 - lo2
+    centre = a1 * (lo1 + hi1) / 2 + a2 * (lo2 + hi2) / 2 + up * float((xyz @ up).mean())
     diam = float(max(ext1, ext2, 1e-3))
     dist = 20.0 * diam
     top = float((xyz @ up).max() - (xyz @ up).mean())

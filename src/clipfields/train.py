@@ -407,14 +407,13 @@ class Trainer:
             ls["instance"] = instance_loss(out["instance"], b["instance"], self.cfg.instance_alpha)
         return ls
 
-    def train_step(self, b: dict, timings: dict | None = None) -> dict:
+    def train_step(self, b: dict, timings: dict | None = None, clock=time.perf_counter) -> dict:
         """One optimisation step on batch ``b``; returns ``{objective: loss float, "total"}``.
 
         The graph is cut at the grid features so the stages can be timed: grid forward, heads
         forward, losses, heads+losses backward, grid backward, optimiser steps (seconds added to
-        ``timings[stage]`` when given).
+        ``timings[stage]`` when given; ``clock`` e.g. ``time.process_time`` for CPU seconds).
         """
-        clock = time.perf_counter
         t = [clock()]
         for opt in self.optimizers.values():
             opt.zero_grad()  # torch Adam: set_to_none (the C++ grid then reuses its buffer)
@@ -619,6 +618,14 @@ def load_field(run_dir: str | Path, backend: str = "auto") -> tuple[ClipField, d
     return field_, out
 
 
+def _is_unstarted(run_dir: Path) -> bool:
+    """True if ``run_dir`` holds only the config of a run that never saved a checkpoint."""
+    try:
+        return _read_json(run_dir / CONFIG_FILE).get("step", 0) == 0
+    except ClipFieldsError:
+        return False
+
+
 def _copy_scene(dataset_dir: Path | None, run_dir: Path) -> None:
     if dataset_dir is None:
         return
@@ -688,10 +695,14 @@ def train(
     else:
         cfg = config or TrainConfig()
         fc = field_config or FieldConfig()
-        if run_dir.exists() and any(run_dir.iterdir()):
-            if (run_dir / CONFIG_FILE).exists():
+        if run_dir.exists():
+            # Allowed: a `dataset/` folder (`clipfields build`), and the config of a run that was
+            # stopped before its first checkpoint (nothing to resume: start afresh).
+            left = {p.name for p in run_dir.iterdir()} - {"dataset"}
+            if (run_dir / STATE_FILE).exists():
                 raise RunError(f"{run_dir}: already holds a run; pass --resume or a new folder")
-            raise RunError(f"{run_dir}: exists and is not empty; choose a new run folder")
+            if left - {CONFIG_FILE} or (left and not _is_unstarted(run_dir)):
+                raise RunError(f"{run_dir}: exists and is not empty; choose a new run folder")
     if cfg.steps is None and cfg.minutes is None:
         raise ClipFieldsError("give a step count, a time budget in minutes, or both")
     if cfg.batch_size <= 0 or (cfg.steps is not None and cfg.steps < 0):

@@ -158,6 +158,10 @@ def test_eval_command_rejects_unknown_method():
     cmd.add_arguments(p)
     with pytest.raises(ClipFieldsError, match="unknown method"):
         cmd.run(p.parse_args(["fewshot", "--methods", "nope"]))
+    with pytest.raises(ClipFieldsError, match="bad number list"):
+        cmd.run(p.parse_args(["fewshot", "--ks", "1,x"]))
+    with pytest.raises(ClipFieldsError, match="noise levels"):
+        cmd.run(p.parse_args(["noise", "--noise-levels", "0,1.5"]))
 
 
 def test_apc_scene_loads(apc_path):

@@ -199,7 +199,7 @@ def run(quick: bool = False) -> dict:
     res = {
         "torch_threads": torch.get_num_threads(),
         "text_encoder": enc.name,
-        "text_query": bench_text_query(sizes, 5 if quick else 33, enc),
+        "text_query": bench_text_query(sizes, 5 if quick else 20, enc),
         "segment_640x480": bench_segment(20_000 if quick else 200_000, not quick, enc),
         "look_at": bench_look_at(),
     }

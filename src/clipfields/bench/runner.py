@@ -3,16 +3,18 @@
 Each part is a module ``clipfields.bench.<part>`` with ``run(quick: bool) -> dict``. The runner
 measures the machine's limits first (:mod:`clipfields.bench.limits`), runs the parts, writes
 ``bench.json`` and ``bench.md`` to the output folder, and prints the markdown table last.
-A part that fails is reported as failed (with its error) and makes the exit code non-zero.
+Each part runs in its own interpreter (so peak RSS figures are the part's own). A part that
+fails is reported as failed (with its log tail) and makes the exit code non-zero.
 """
 
 from __future__ import annotations
 
 import datetime as _dt
-import importlib
+import json
 import platform
+import subprocess
+import sys
 import time
-import traceback
 from pathlib import Path
 
 from clipfields.bench import limits as _limits
@@ -111,18 +113,9 @@ def run(quick: bool = False, only: list[str] | None = None, out_dir: str | Path 
         if part == "limits":
             continue
         t0 = time.perf_counter()
-        try:
-            mod = importlib.import_module(f"clipfields.bench.{part}")
-            res = (
-                mod.run(quick=quick, limits=result["limits"])
-                if _takes_limits(mod)
-                else (mod.run(quick=quick))
-            )
-        except Exception as e:  # a failing part is reported, the others still run
-            ok = False
-            res = {"error": f"{type(e).__name__}: {e}", "traceback": traceback.format_exc()}
-        res = dict(res)
-        res["wall_s"] = round(time.perf_counter() - t0, 2)
+        res = _run_part(part, quick, result["limits"])
+        ok &= "error" not in res
+        res["part_wall_s"] = round(time.perf_counter() - t0, 2)
         result["parts"][part] = res
     md = to_markdown(result)
     out = Path(out_dir)
@@ -131,7 +124,27 @@ def run(quick: bool = False, only: list[str] | None = None, out_dir: str | Path 
     return result, md, ok
 
 
-def _takes_limits(mod) -> bool:
-    import inspect
+_CHILD = """
+import inspect, json, sys
+from clipfields.bench import {part} as mod
+limits = json.loads(sys.stdin.read())
+kw = {{"limits": limits}} if "limits" in inspect.signature(mod.run).parameters else {{}}
+res = mod.run(quick={quick}, **kw)
+sys.stdout.write("\\n@@RESULT@@" + json.dumps(res, default=float))
+"""
 
-    return "limits" in inspect.signature(mod.run).parameters
+
+def _run_part(part: str, quick: bool, limits: dict) -> dict:
+    """Run one part in a fresh interpreter, so its peak RSS is its own."""
+    code = _CHILD.format(part=part, quick=bool(quick))
+    proc = subprocess.run(
+        [sys.executable, "-c", code],
+        input=json.dumps(limits),
+        capture_output=True,
+        text=True,
+    )
+    out = proc.stdout
+    if proc.returncode != 0 or "@@RESULT@@" not in out:
+        tail = (proc.stderr or out).strip().splitlines()[-15:]
+        return {"error": f"exit code {proc.returncode}", "log_tail": tail}
+    return json.loads(out.rsplit("@@RESULT@@", 1)[1])

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import resource
 import sys
 import time
@@ -91,12 +92,13 @@ def run(quick: bool = False, limits: dict | None = None, field_config=None, batc
         for k in range(warmup):
             tr.train_step(tr.batch(k))
         timings: dict = {}
-        steps = []
+        steps, cpu = [], []
         for k in range(warmup, warmup + timed):
             b = tr.batch(k)
-            t = time.perf_counter()
+            t, c = time.perf_counter(), time.process_time()
             loss = tr.train_step(b, timings)
             steps.append(time.perf_counter() - t)
+            cpu.append(time.process_time() - c)
     step_s = float(np.median(steps))
     res = {
         "config": "paper" if field_config is None else "custom",
@@ -109,6 +111,10 @@ def run(quick: bool = False, limits: dict | None = None, field_config=None, batc
         "setup_s": setup_s,
         "step_ms": step_s * 1e3,
         "step_ms_min": min(steps) * 1e3,
+        # CPU seconds of the process per step / threads: what the step would take if its
+        # threads ran undisturbed and perfectly parallel (a check when others load the machine)
+        "step_cpu_ms_per_thread": float(np.median(cpu)) * 1e3 / torch.get_num_threads(),
+        "load_average_1min": os.getloadavg()[0],
         "breakdown_ms": {k: v / timed * 1e3 for k, v in timings.items()},
         "points_per_s": batch / step_s,
         "peak_rss_gb": peak_rss_gb(),
@@ -175,6 +181,8 @@ def format_result(r: dict) -> str:
         f"{r['targets']['points_per_s']:,}  {ok[r['pass']['points_per_s']]}",
         f"  peak RSS        {r['peak_rss_gb']:9.2f} GB   target <= {r['targets']['peak_rss_gb']} GB"
         f"  {ok[r['pass']['peak_rss']]}",
+        f"  CPU time/thread {r['step_cpu_ms_per_thread']:9.1f} ms per step (load average "
+        f"{r['load_average_1min']:.1f} on {os.cpu_count()} cores)",
         "  breakdown (mean ms):",
     ]
     for k in ("grid_fwd", "grid_bwd", "heads_fwd", "heads_bwd", "losses", "optimizer"):

@@ -9,9 +9,9 @@ def add_arguments(parser) -> None:
     parser.add_argument(
         "-o", "--output", default="clipfields-demo", help="output folder (default clipfields-demo)"
     )
-    parser.add_argument("--quick", action="store_true", help="tiny field, 40 steps (smoke test)")
+    parser.add_argument("--quick", action="store_true", help="40 training steps (smoke test)")
     parser.add_argument(
-        "--steps", type=int, default=None, help="training steps (default 600; 40 with --quick)"
+        "--steps", type=int, default=None, help="training steps (default 150; 40 with --quick)"
     )
     parser.add_argument(
         "--minutes", type=float, default=6.0, help="training time budget (default 6 min)"

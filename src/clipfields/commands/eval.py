@@ -29,11 +29,19 @@ def add_arguments(p):
     p.add_argument(
         "--stride",
         type=int,
-        default=2,
-        help="keep every N-th pixel per direction of every map, for all methods (default 2)",
+        default=None,
+        help="keep every N-th pixel per direction of every map, for all methods "
+        "(default 2; 4 with --quick)",
     )
     p.add_argument(
         "--work-dir", default=None, help="keep the field's run folders here (default: deleted)"
+    )
+    p.add_argument("--ks", default=None, help="comma-separated K values (labelled views)")
+    p.add_argument(
+        "--noise-ks", default=None, help="comma-separated K values of the noise experiment"
+    )
+    p.add_argument(
+        "--noise-levels", default=None, help="comma-separated flip probabilities (noise)"
     )
     p.add_argument("--field-steps", type=int, default=None, help="training steps of the field")
     p.add_argument("-o", "--output", default="eval-out", help="report folder")
@@ -67,8 +75,21 @@ def run(args) -> int:
             cfg.methods = methods
         if args.seeds:
             cfg.seeds = args.seeds
+    try:
+        if args.ks:
+            cfg.ks = tuple(int(x) for x in args.ks.split(","))
+        if args.noise_ks:
+            cfg.noise_ks = tuple(int(x) for x in args.noise_ks.split(","))
+        if args.noise_levels:
+            cfg.noise_levels = tuple(float(x) for x in args.noise_levels.split(","))
+    except ValueError as e:
+        raise ClipFieldsError(f"bad number list ({e})") from None
+    if any(not 0 <= p <= 1 for p in cfg.noise_levels):
+        raise ClipFieldsError("noise levels must lie in [0, 1]")
     if args.field_steps is not None:
         cfg.options.field_steps = args.field_steps
+    if args.stride is None:
+        args.stride = 4 if args.quick else 2
     if args.stride < 1:
         raise ClipFieldsError("--stride must be >= 1")
     cfg.options.work_dir = args.work_dir

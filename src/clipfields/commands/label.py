@@ -76,11 +76,12 @@ def format_summary(s: dict) -> str:
     return "\n".join(lines)
 
 
-def run(args) -> int:
-    from clipfields.dataset import BuildConfig, build_dataset
+def config_from_args(args):
+    """The :class:`~clipfields.dataset.BuildConfig` the parsed options describe."""
+    from clipfields.dataset import BuildConfig
     from clipfields.labels.vocab import load_vocabulary
 
-    cfg = BuildConfig(
+    return BuildConfig(
         labels=args.labels,
         format=args.format,
         stride=args.stride,
@@ -100,6 +101,12 @@ def run(args) -> int:
         voxel_size=args.voxel_size,
         frames_per_shard=args.frames_per_shard,
     )
+
+
+def run(args) -> int:
+    from clipfields.dataset import build_dataset
+
+    cfg = config_from_args(args)
     res = build_dataset(args.capture, args.output, cfg, overwrite=args.overwrite)
     print(format_summary(res.summary))
     print(f"wrote {res.path}")

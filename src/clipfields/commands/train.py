@@ -13,6 +13,13 @@ def add_arguments(p):
     p.add_argument("dataset", metavar="DATASET_DIR", nargs="?", help="dataset folder "
                    "(`clipfields label`); with --resume, default: the run's own")  # fmt: skip
     p.add_argument("-o", "--output", required=True, metavar="RUN_DIR", help="run folder")
+    p.add_argument("--seed", type=int, default=_DEFAULTS.seed)
+    p.add_argument("--resume", action="store_true", help="continue the run in RUN_DIR")
+    add_training_options(p)
+
+
+def add_training_options(p):
+    """Training options shared by ``clipfields train`` and ``clipfields build``."""
     p.add_argument("--steps", type=int, default=None,
                    help=f"total optimisation steps (default {_DEFAULTS.steps}, or unlimited "
                    "when only --minutes is given)")  # fmt: skip
@@ -24,14 +31,12 @@ def add_arguments(p):
     p.add_argument("--lr", type=float, default=None,
                    help=f"Adam learning rate (default {_DEFAULTS.lr}; fast preset 1e-3)")  # fmt: skip
     p.add_argument("--weight-decay", type=float, default=_DEFAULTS.weight_decay)
-    p.add_argument("--seed", type=int, default=_DEFAULTS.seed)
     p.add_argument("--checkpoint-every", type=int, default=_DEFAULTS.checkpoint_every,
                    metavar="N", help="steps between checkpoints (0: only at the end)")  # fmt: skip
     p.add_argument("--precision", choices=["auto", "bf16", "fp32"], default="auto",
                    help="MLP heads precision (auto: bf16 where the CPU has bf16 units)")  # fmt: skip
     p.add_argument("--backend", choices=["auto", "cpp", "torch"], default="auto",
                    help="hash grid implementation")  # fmt: skip
-    p.add_argument("--resume", action="store_true", help="continue the run in RUN_DIR")
     p.add_argument("--no-instance", action="store_true", help="no instance head")
     g = p.add_argument_group("field shape (default: the paper's)")
     g.add_argument("--grid-levels", type=int, default=None)
@@ -41,9 +46,9 @@ def add_arguments(p):
     g.add_argument("--hidden", type=int, default=None, help="head hidden width")
 
 
-def run(args) -> int:
+def configs_from_args(args):
+    """``(TrainConfig, FieldConfig)`` from the parsed training options."""
     from clipfields.field import FieldConfig, HashGridConfig
-    from clipfields.train import train
 
     steps = args.steps
     if steps is None and args.minutes is None:
@@ -69,11 +74,15 @@ def run(args) -> int:
     fc = FieldConfig(grid=grid, backend=args.backend)
     if args.hidden is not None:
         fc.hidden = args.hidden
-    res = train(args.dataset, args.output, cfg, fc, resume=args.resume)
+    return cfg, fc
+
+
+def format_result(res) -> str:
+    """Human-readable summary of a :class:`clipfields.train.TrainResult`."""
     acc = "" if res.train_accuracy is None else f", train accuracy {res.train_accuracy:.3f}"
     if res.heldout_accuracy is not None:
         acc += f", held-out accuracy {res.heldout_accuracy:.3f}"
-    print(
+    return (
         f"trained steps {res.start_step}->{res.step} in {res.seconds:.1f} s "
         f"({res.points_per_s:,.0f} points/s; heads {res.precision}, grid {res.backend}, "
         f"table optimizer {res.table_optimizer})\n"
@@ -83,4 +92,12 @@ def run(args) -> int:
         f"run: {res.run_dir}"
         + ("" if res.stopped_by == "steps" else " (stopped by the time budget)")
     )
+
+
+def run(args) -> int:
+    from clipfields.train import train
+
+    cfg, fc = configs_from_args(args)
+    res = train(args.dataset, args.output, cfg, fc, resume=args.resume)
+    print(format_result(res))
     return 0

@@ -69,16 +69,30 @@ class ExtensionBuildError(ClipFieldsError):
     """The C++ hash grid extension could not be built or loaded (no compiler, build failure)."""
 
 
+def _cpu_signature() -> str:
+    """CPU model name and feature flags from ``/proc/cpuinfo`` (platform string elsewhere)."""
+    import platform
+
+    try:
+        lines = Path("/proc/cpuinfo").read_text().splitlines()
+    except OSError:
+        return platform.processor() or platform.machine()
+    keep = [ln for ln in lines if ln.startswith(("model name", "flags", "Features"))]
+    return "\n".join(dict.fromkeys(keep))
+
+
 def build_dir() -> Path:
     """Build folder of the current sources: ``cache_dir()/torch_extensions/<hash>``.
 
-    The hash covers the source text, the compile flags and the torch version.
+    The hash covers the source text, the compile flags, the torch version and the CPU model and
+    flags (``-march=native`` code must not be shared between different CPUs).
     """
     h = hashlib.sha256()
     for src in _SOURCES:
         h.update(src.read_bytes())
     h.update(" ".join(_CFLAGS + _LDFLAGS).encode())
     h.update(torch.__version__.encode())
+    h.update(_cpu_signature().encode())
     return cache_dir() / "torch_extensions" / h.hexdigest()[:16]
 
 

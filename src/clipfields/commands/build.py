@@ -1,0 +1,39 @@
+"""``clipfields build CAPTURE --labels SOURCE -o RUN_DIR``: label and train in one go.
+
+The dataset goes to ``RUN_DIR/dataset`` (or ``--dataset DIR``); rerunning the same command
+resumes whichever stage was interrupted.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from clipfields.commands import label as _label
+from clipfields.commands import train as _train
+
+HELP = "label a capture and train a field on it (label + train)"
+CONFLICT_HANDLER = "resolve"  # -o is the run folder here, not the dataset folder
+
+
+def add_arguments(p):
+    _label.add_arguments(p)  # CAPTURE, --labels, --seed, ... and -o (replaced below)
+    p.add_argument("-o", "--output", required=True, metavar="RUN_DIR", help="run folder")
+    p.add_argument("--dataset", default=None, metavar="DIR",
+                   help="where the dataset goes (default RUN_DIR/dataset)")  # fmt: skip
+    _train.add_training_options(p)
+
+
+def run(args) -> int:
+    from clipfields.dataset import build_dataset
+    from clipfields.train import STATE_FILE, train
+
+    run_dir = Path(args.output)
+    ds_dir = Path(args.dataset) if args.dataset else run_dir / "dataset"
+    res = build_dataset(args.capture, ds_dir, _label.config_from_args(args), overwrite=False)
+    print(_label.format_summary(res.summary))
+    print(f"dataset: {res.path}")
+    cfg, fc = _train.configs_from_args(args)
+    resume = (run_dir / STATE_FILE).exists()  # a run with a checkpoint: continue it
+    tres = train(res.path, run_dir, cfg, fc, resume=resume)
+    print(_train.format_result(tres))
+    return 0

@@ -1,0 +1,28 @@
+"""`clipfields bench --quick` as a smoke test (no timing assertions)."""
+
+import json
+
+import pytest
+
+from clipfields.bench.runner import PARTS
+from clipfields.cli import main
+
+
+@pytest.mark.slow
+def test_bench_quick_runs_every_part(tmp_path, capsys):
+    rc = main(["bench", "--quick", "-o", str(tmp_path)])
+    out = capsys.readouterr().out
+    result = json.loads((tmp_path / "bench.json").read_text())
+    failed = {k: v for k, v in result["parts"].items() if "error" in v}
+    assert rc == 0 and not failed, failed
+    assert set(result["parts"]) == set(PARTS)
+    assert result["limits"]["gather_rows_per_s"] > 0 and result["limits"]["matmul_fp32_flops"] > 0
+    # The table is printed last and names every part.
+    assert out.rstrip().splitlines()[-1].startswith("wrote ")
+    for part in PARTS:
+        assert f"| {part} |" in out
+
+
+def test_unknown_part_is_a_user_error(tmp_path, capsys):
+    assert main(["bench", "--only", "nope", "-o", str(tmp_path)]) == 2
+    assert "unknown bench part" in capsys.readouterr().err
