@@ -19,6 +19,7 @@
 from __future__ import annotations
 
 import html
+import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -168,7 +169,6 @@ def run_demo(config: DemoConfig, progress: bool = True, log=print) -> dict:
     from clipfields.dataset import BuildConfig, atomic_write_bytes, atomic_write_json, build_dataset
     from clipfields.io import open_capture
     from clipfields.memory import load
-    from clipfields.paths import sample_scene
     from clipfields.render import (
         add_caption,
         heat_colors,
@@ -176,12 +176,15 @@ def run_demo(config: DemoConfig, progress: bool = True, log=print) -> dict:
         save_png,
         segmentation_image,
     )
+    from clipfields.sample_data import get_sample_scene
     from clipfields.train import TrainConfig, train
 
-    scene = sample_scene(SCENE)  # raises, naming where it looked
+    scene = get_sample_scene(SCENE, log=log)  # local copy, else a verified download
     out = Path(config.out_dir)
-    if (out / "run" / "config.json").exists():
-        raise ClipFieldsError(f"{out}: already holds a demo run; choose another --output")
+    rerun = (out / "run" / "config.json").exists()
+    if rerun:  # only a folder an earlier demo wrote (it holds the demo's run)
+        log(f"replacing the previous demo in {out}")
+        shutil.rmtree(out / "run")
     out.mkdir(parents=True, exist_ok=True)
     t_all = time.perf_counter()
     summary: dict = {"scene": str(scene), "label_frames": LABEL_FRAMES,
@@ -191,7 +194,7 @@ def run_demo(config: DemoConfig, progress: bool = True, log=print) -> dict:
     bc = BuildConfig(labels="gt", label_frames=LABEL_FRAMES, clip=config.clip,
                      text_encoder=config.text_encoder)  # fmt: skip
     t0 = time.perf_counter()
-    ds = build_dataset(scene, out / "dataset", bc, progress=progress)
+    ds = build_dataset(scene, out / "dataset", bc, progress=progress, overwrite=rerun)
     summary["dataset"] = {k: ds.summary[k] for k in ("points", "labels", "scene_points")}
     summary["dataset"]["seconds"] = time.perf_counter() - t0
     from clipfields.dataset import load_dataset
