@@ -4,7 +4,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.clipfields-installed
 
-.PHONY: setup setup-browser demo test test-all lint format bench clean
+.PHONY: setup setup-browser demo test test-fast lint format bench clean
 
 setup: $(STAMP)
 
@@ -36,10 +36,12 @@ format: setup
 	$(BIN)/ruff format src tests
 	$(BIN)/ruff check --fix src tests
 
+# The whole suite, slow real-data tests included (what CI runs; ~10 min on 2 cores).
 test: lint setup-browser
-	$(BIN)/python -m pytest -m "not slow" -q
+	$(BIN)/python -m pytest -m "slow or not slow" -q
 
-test-all: lint setup-browser
+# The fast default set (plain `pytest` runs the same): ~1 min.
+test-fast: lint
 	$(BIN)/python -m pytest -q
 
 bench: setup

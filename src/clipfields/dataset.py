@@ -225,30 +225,80 @@ def load_dataset(path: str | Path, verify: bool = True) -> PointDataset:
         except Exception as e:  # safetensors raises several types for corrupt files
             raise DatasetError(f"{p}: unreadable ({e})") from None
 
-    parts = [_load(s["file"], s.get("sha256")) for s in meta["shards"]]
-    points = {
-        name: np.concatenate([p[name] for p in parts]) if parts else np.zeros((0, *tail), dtype)
-        for name, (dtype, tail) in POINT_FIELDS.items()
-    }
+    try:
+        shard_files = [(str(s["file"]), s.get("sha256")) for s in meta["shards"]]
+        vocabulary = list(meta["vocabulary"])
+        bounds = np.asarray(meta["bounds"], dtype=np.float64)
+        files = dict(meta.get("files") or {})
+    except (KeyError, TypeError, ValueError, AttributeError) as e:
+        raise DatasetError(f"{mpath}: malformed ({type(e).__name__}: {e})") from None
+    if not all(isinstance(v, str) for v in vocabulary):
+        raise DatasetError(f"{mpath}: vocabulary must be a list of label names")
+    parts = [_load(f, d) for f, d in shard_files]
+    try:
+        points = {
+            name: np.concatenate([p[name] for p in parts]) if parts else np.zeros((0, *tail), dtype)
+            for name, (dtype, tail) in POINT_FIELDS.items()
+        }
+    except (KeyError, ValueError) as e:
+        raise DatasetError(f"{root / 'points'}: shards disagree or lack a field ({e})") from None
     check_points(points)
-    files = meta.get("files", {})
     emb = _load("embeddings.safetensors", files.get("embeddings.safetensors"))
     scene = (
         _load("scene.safetensors", files.get("scene.safetensors"))
         if "scene.safetensors" in files
         else None
     )
-    return PointDataset(
+    if "text_embeddings" not in emb or (scene is not None and "xyz" not in scene):
+        raise DatasetError(f"{root}: embeddings or scene file lacks its arrays")
+    ds = PointDataset(
         points=points,
-        vocabulary=list(meta["vocabulary"]),
+        vocabulary=vocabulary,
         text_embeddings=emb["text_embeddings"],
         view_embeddings=emb.get("view_embeddings"),
         view_frame=emb.get("view_frame"),
-        bounds=np.asarray(meta["bounds"], dtype=np.float64),
+        bounds=bounds,
         scene_xyz=None if scene is None else scene["xyz"],
-        scene_rgb=None if scene is None else scene["rgb"],
+        scene_rgb=None if scene is None else scene.get("rgb"),
         meta=meta,
     )
+    check_contents(ds, root)
+    return ds
+
+
+def check_contents(ds: PointDataset, where) -> None:
+    """Refuse a dataset whose values cannot be trained on (NaN/inf, ids out of range, an empty
+    vocabulary); raises :class:`DatasetError` naming the folder and the field."""
+
+    def bad(msg):
+        raise DatasetError(f"{where}: {msg}")
+
+    L = len(ds.vocabulary)
+    if L == 0:
+        bad("the vocabulary is empty (no label names)")
+    te = np.asarray(ds.text_embeddings)
+    if te.ndim != 2 or te.shape[0] != L:
+        bad(f"text_embeddings has shape {list(te.shape)}, expected [{L}, D] (one per label)")
+    if not np.isfinite(te).all():
+        bad("text_embeddings has NaN or infinite values")
+    b = np.asarray(ds.bounds)
+    if b.shape != (2, 3) or not np.isfinite(b).all() or (b[0] > b[1]).any():
+        bad("bounds must be finite [[min x,y,z], [max x,y,z]] with min <= max")
+    p = ds.points
+    for name in ("xyz", "confidence", "distance"):
+        if not np.isfinite(p[name]).all():
+            bad(f"point field {name!r} has NaN or infinite values")
+    lab = p["label"]
+    if len(lab) and (lab.min() < 0 or lab.max() >= L):
+        bad(f"point labels must be in [0, {L}) (the vocabulary), found {lab.min()}..{lab.max()}")
+    V = 0 if ds.view_embeddings is None else len(ds.view_embeddings)
+    if ds.view_embeddings is not None and not np.isfinite(ds.view_embeddings).all():
+        bad("view_embeddings has NaN or infinite values")
+    view = p["view"]
+    if len(view) and (view.min() < -1 or view.max() >= V):
+        bad(f"point views must be -1 or in [0, {V}), found {view.min()}..{view.max()}")
+    if len(p["instance"]) and p["instance"].min() < -1:
+        bad("point instance ids must be >= -1")
 
 
 # =============================================================================================
@@ -488,7 +538,16 @@ def build_dataset(
         raise DatasetError(f"{capture}: the capture has no frames (after --stride)")
     label_frames = choose_label_frames(frame_ids, config, getattr(source, "frames", None))
     if not label_frames:
-        raise DatasetError(f"{capture}: no frame to label (the label source annotates none)")
+        annotated = getattr(source, "frames", None)
+        extra = (
+            f"; it annotates frames {sorted(annotated)[:10]}, the capture has frames "
+            f"{frame_ids[0]}..{frame_ids[-1]}"
+            if annotated
+            else ""
+        )
+        raise DatasetError(
+            f"{capture}: no frame to label (the label source annotates none of its frames{extra})"
+        )
     scene_stride = config.scene_pixel_stride
     if scene_stride is None:
         first = cap.read(frame_ids[0])

@@ -677,6 +677,20 @@ def _cache_key(run_dir: Path) -> tuple[str, str, str]:
     return m, s, f"{m[:16]}-{s[:8]}"
 
 
+def _verify_model_checksum(run_dir: Path, m_sha: str) -> None:
+    """Refuse weights whose sha256 differs from the one ``state.json`` recorded when they were
+    saved: a bit flip or a partly replaced file still parses as safetensors."""
+    try:
+        want = json.loads((run_dir / "state.json").read_text())["sha256"]["model.safetensors"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return  # no (readable) record: nothing to verify against
+    if isinstance(want, str) and want != m_sha:
+        raise RunError(
+            f"{run_dir / 'model.safetensors'}: sha256 does not match the one recorded in "
+            "state.json (the file was modified or only partly written); not loading it"
+        )
+
+
 def field_outputs(field, xyz: np.ndarray, chunk: int = 32768, progress: bool = True) -> dict:
     """Run ``field`` on ``xyz [M,3]`` in chunks: ``{"semantic": [M,Dt] f16 normalised,
     "visual": ... , "instance": [M] int32 (-1 none)}``."""
@@ -740,6 +754,7 @@ def load(
     except Exception as e:
         raise RunError(f"{scene_path}: unreadable ({e})") from None
     m_sha, s_sha, key = _cache_key(run_dir)
+    _verify_model_checksum(run_dir, m_sha)
     cpath = run_dir / "cache" / f"points-{key}.safetensors"
     feats = None
     if cpath.is_file():

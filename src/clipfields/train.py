@@ -420,7 +420,7 @@ class Trainer:
         feats = self.model.encode(b["xyz"])
         t.append(clock())
         f = feats.detach().requires_grad_()
-        out = self.model.decode(f)
+        out = self.model.decode_train(f)  # bf16 outputs in bf16 mode
         t.append(clock())
         ls = self.losses(out, b)
         total = sum(ls.values())

@@ -214,3 +214,21 @@ def test_field_method_end_to_end_on_synthetic_scene():
     assert r["miou"] > 0.8 and r["instance_ap50"] is not None
     with pytest.raises(E.HeldOutError):
         E.evaluate(f, sc, [0])
+
+
+@pytest.mark.slow
+def test_cli_all_quick_with_the_field_on_apc(apc_path, tmp_path):
+    """The CI variant of the full suite: every experiment, the field and both baselines."""
+    out = tmp_path / "rep"
+    assert main(["eval", "all", "--quick", "--scene", str(apc_path), "-o", str(out)]) == 0
+    for exp in ("fewshot", "instance", "fcn", "noise"):
+        rep = json.loads((out / f"{exp}.json").read_text())
+        methods = {r["method"] for r in rep["rows"]}
+        assert {"field", "voxelmap", "reprojection"} <= methods, (exp, methods)
+        assert all(0.0 <= r["miou"] <= 1.0 for r in rep["rows"])
+        assert (out / f"{exp}.md").is_file()
+    fcn = json.loads((out / "fcn.json").read_text())
+    assert "fcn" in {r["method"] for r in fcn["rows"]}
+    # Few-shot with ground truth is far above chance (5 classes) for every method.
+    few = json.loads((out / "fewshot.json").read_text())
+    assert min(r["miou"] for r in few["rows"]) > 0.5

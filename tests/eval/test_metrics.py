@@ -47,7 +47,7 @@ def test_average_precision_hand_case():
 
 
 def test_average_precision_matches_sklearn_on_random():
-    sk = pytest.importorskip("sklearn.metrics")
+    import sklearn.metrics as sk  # a dev dependency: the cross-check must run, not skip
     rng = np.random.default_rng(0)
     for _ in range(20):
         n = int(rng.integers(5, 300))
@@ -138,7 +138,6 @@ def _random_case(rng, n_img=4, h=24, w=24, n_cat=3):
 
 
 def _pycoco_ap(dets, gts, n_img, h, w):
-    pytest.importorskip("pycocotools")
     import contextlib
     import io
 
@@ -191,7 +190,6 @@ def _pycoco_ap(dets, gts, n_img, h, w):
 
 
 def test_coco_ap_matches_pycocotools_on_random_cases():
-    pytest.importorskip("pycocotools")
     rng = np.random.default_rng(1)
     checked = 0
     for _ in range(25):

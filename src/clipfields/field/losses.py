@@ -85,6 +85,13 @@ def contrastive_loss(
         return _zero(pred, logit_scale, per_point=reduction == "none")
     p = pred if all_valid else pred[idx]
     w = weight if all_valid else weight[idx]
+    if p.dtype == torch.bfloat16:
+        T = F.normalize(bank[uniq].float(), dim=-1)
+        scale = logit_scale if torch.is_tensor(logit_scale) else torch.tensor(float(logit_scale))
+        per = _UniqueTargetLossBF16.apply(p, T, inv, counts.float().log(), w.float(), scale)
+        if reduction == "none":
+            return per if all_valid else torch.zeros(B, dtype=per.dtype).index_put((idx,), per)
+        return per.sum() / n
     # f(P).F(u) = (p . F(u)) / |p|: normalise the [n, U] logits, not the [n, D] outputs
     # (same value as F.normalize(p) @ T.T, a fraction of the memory traffic fwd and bwd)
     T = F.normalize(bank[uniq].to(p.dtype), dim=-1)
@@ -99,6 +106,55 @@ def contrastive_loss(
             return per
         return torch.zeros(B, dtype=per.dtype).index_put((idx,), per)
     return per.sum() / n
+
+
+class _UniqueTargetLossBF16(torch.autograd.Function):
+    """Per-point losses from **bf16** head outputs, with a hand-written backward.
+
+    The float32 path of :func:`contrastive_loss` would first convert ``[B, D]`` to float32 and
+    let autograd run ~10 elementwise passes over ``[B, D]`` backward. Here the two ``[B, D]``
+    passes left are bf16 GEMMs against the ``U`` unique targets: ``r = p @ T.T`` (``[B, U]``,
+    fp32 accumulation, rounded to bf16, then upcast) forward, and backward
+    ``dp = (G * s/|p|) @ T - (sum_u G * logits / |p|^2) * p`` (one GEMM + one bf16 fused
+    multiply-add). ``|p|`` is accumulated in fp32 (rounded to bf16) and everything of size
+    ``[B, U]`` (softmax, logsumexp, log-multiplicities) is float32.
+
+    Precision: ``r`` rounded to bf16 is a relative error <= 2**-9 per logit; on the paper
+    config the loss is within ~1e-3 relative of the float32 loss of the same bf16 outputs
+    (tested to 1e-2 in ``tests/field/test_losses.py``).
+
+    ``forward(p [n,D] bf16, T [U,D] fp32 normalised, inv [n] int64, log_counts [U] fp32,
+    w [n] fp32, scale 0-d fp32)`` -> ``[n]`` fp32 per-point losses.
+    """
+
+    @staticmethod
+    def forward(ctx, p, T, inv, log_counts, w, scale):
+        Tb = T.to(p.dtype)
+        r = (p @ Tb.T).float()  # [n, U]
+        # bf16 in, fp32 accumulation, bf16 out (a dtype=float32 norm would copy p to fp32 first)
+        norm = torch.linalg.vector_norm(p, dim=1).float().clamp_min(1e-12)
+        a = scale / norm  # [n]
+        logits = r.mul_(a[:, None])
+        col = inv[:, None]
+        pos = logits.gather(1, col).squeeze(1)
+        neg = (logits + log_counts).scatter_(1, col, float("-inf"))
+        lse = torch.logsumexp(neg, dim=1)
+        ctx.save_for_backward(p, Tb, col, w, logits, neg, lse, a, norm, scale)
+        return -w * (pos - lse)
+
+    @staticmethod
+    def backward(ctx, g):
+        p, Tb, col, w, logits, neg, lse, a, norm, scale = ctx.saved_tensors
+        # dL/dlogits = g * w * (softmax(neg) - onehot(own))
+        G = neg.sub_(lse[:, None]).exp_()
+        G.scatter_add_(1, col, torch.full_like(lse[:, None], -1.0))
+        G.mul_((g * w)[:, None])
+        Gl = G * logits
+        g_scale = Gl.sum() / scale if ctx.needs_input_grad[5] else None
+        c = Gl.sum(1).div_(norm.square())  # [n]: the radial part, |p| depends on p
+        gp = (G.mul_(a[:, None])).to(p.dtype) @ Tb
+        gp.addcmul_(p, c.to(p.dtype)[:, None], value=-1.0)  # (an fp32 c would copy p to fp32)
+        return gp, None, None, None, None, g_scale
 
 
 def contrastive_loss_naive(

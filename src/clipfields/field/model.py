@@ -67,6 +67,86 @@ class FieldConfig:
         return cls(**d)
 
 
+def _linear_bf16(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor, relu: bool) -> torch.Tensor:
+    """``x @ w.T + b`` (then ReLU), bf16, contiguous result.
+
+    Uses oneDNN's linear with the bias (and ReLU) fused into the GEMM's epilogue
+    (``torch.ops.mkldnn._linear_pointwise``, what ``torch.compile`` emits on CPU) where this
+    torch has it: measured here at batch 12,544 it is ~2.5x less CPU time than ``addmm`` (which
+    first copies the broadcast bias into the output) + ``relu_``. Same arithmetic either way:
+    fp32 accumulation, one rounding to bf16 (ReLU commutes with that rounding).
+    """
+    if _HAS_ONEDNN_LINEAR:
+        return torch.ops.mkldnn._linear_pointwise(x, w, b, "relu" if relu else "none", [], "")
+    y = torch.addmm(b, x, w.T)
+    return y.relu_() if relu else y
+
+
+_HAS_ONEDNN_LINEAR = torch.backends.mkldnn.is_available() and hasattr(
+    torch.ops.mkldnn, "_linear_pointwise"
+)
+
+
+class _FusedHeadsBF16(torch.autograd.Function):
+    """All heads in bf16 with a hand-written backward (training only; see
+    :meth:`ClipField.decode_train`).
+
+    Same arithmetic as the heads under ``torch.autocast("cpu", torch.bfloat16)`` (bf16 operands,
+    fp32 accumulation inside the GEMMs, bf16 activations and activation gradients, fp32 master
+    weights with their gradients rounded through bf16), minus autocast's overhead: the input
+    and weights are cast to bf16 once per call, bias (+ ReLU) are fused into the forward GEMMs
+    (:func:`_linear_bf16`), the input gradient of all heads is accumulated in one buffer, and
+    nothing of size ``[B, D]`` is converted to fp32 (the outputs stay bf16 for the losses).
+
+    ``forward(x [B,in] fp32, n, W1_0, b1_0, W2_0, b2_0, W1_1, ...)`` returns the n head
+    outputs ``[B, D_i]`` in bf16.
+    """
+
+    @staticmethod
+    def forward(ctx, x, n, *params):
+        bf = torch.bfloat16
+        xb = x.to(bf)
+        w = [p.to(bf) for p in params]
+        hs, outs = [], []
+        for i in range(n):
+            w1, b1, w2, b2 = w[4 * i : 4 * i + 4]
+            h = _linear_bf16(xb, w1, b1, relu=True)  # [B, H]
+            outs.append(_linear_bf16(h, w2, b2, relu=False))  # [B, D_i]
+            hs.append(h)
+        ctx.save_for_backward(
+            xb, *hs, *[w[4 * i] for i in range(n)], *[w[4 * i + 2] for i in range(n)]
+        )
+        ctx.n, ctx.x_dtype = n, x.dtype
+        return tuple(outs)
+
+    @staticmethod
+    def backward(ctx, *gouts):
+        n = ctx.n
+        saved = ctx.saved_tensors
+        xb, hs, w1s, w2s = saved[0], saved[1 : 1 + n], saved[1 + n : 1 + 2 * n], saved[1 + 2 * n :]
+        grads: list = []
+        gx = None
+        for i in range(n):
+            go, h, w1, w2 = gouts[i], hs[i], w1s[i], w2s[i]
+            if go is None:  # head unused by the loss: zero gradients
+                grads += [torch.zeros(w1.shape), torch.zeros(w1.shape[0]),
+                          torch.zeros(w2.shape), torch.zeros(w2.shape[0])]  # fmt: skip
+                continue
+            go = go.to(torch.bfloat16).contiguous()
+            gw2 = (go.T @ h).float()
+            gb2 = go.sum(0).float()  # fp32 accumulation inside
+            gh = torch.ops.aten.threshold_backward(go @ w2, h, 0)  # ReLU: h > 0
+            gw1 = (gh.T @ xb).float()
+            gb1 = gh.sum(0).float()
+            gx = gh @ w1 if gx is None else gx.addmm_(gh, w1)
+            grads += [gw1, gb1, gw2, gb2]
+        if gx is not None and ctx.needs_input_grad[0]:
+            gx = gx.to(ctx.x_dtype)
+        else:
+            gx = None
+        return (gx, None, *grads)
+
+
 def mlp_head(in_dim: int, hidden: int, out_dim: int) -> nn.Sequential:
     """The paper's head: ``Linear(in_dim, hidden), ReLU, Linear(hidden, out_dim)``."""
     return nn.Sequential(nn.Linear(in_dim, hidden), nn.ReLU(), nn.Linear(hidden, out_dim))
@@ -130,6 +210,24 @@ class ClipField(nn.Module):
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.bf16):
             out = {name: self.heads[name](features) for name in names}
         return {k: v.float() for k, v in out.items()}
+
+    def decode_train(self, features: torch.Tensor) -> dict:
+        """Every head on grid features ``[N, L*F]``, for training (autograd on).
+
+        With ``bf16`` False this is :meth:`decode` (float32 outputs). With ``bf16`` True the
+        heads run as :class:`_FusedHeadsBF16` (the same bf16 arithmetic as :meth:`decode`'s
+        autocast, a fraction of its overhead) and the outputs stay **bf16** ``[N, D]``: the
+        losses take them as they are (:func:`clipfields.field.losses.contrastive_loss`).
+        """
+        if not self.bf16:
+            return self.decode(features)
+        names = self.head_names
+        params = []
+        for name in names:
+            h = self.heads[name]
+            params += [h[0].weight, h[0].bias, h[2].weight, h[2].bias]
+        outs = _FusedHeadsBF16.apply(features, len(names), *params)
+        return dict(zip(names, outs, strict=True))
 
     def forward(self, xyz_world: torch.Tensor, heads: list[str] | None = None) -> dict:
         """``xyz_world [N,3]`` metres -> ``{"semantic": [N,Dt], "visual": [N,Dc],

@@ -15,6 +15,7 @@ import numpy as np
 
 from clipfields.errors import CaptureError
 from clipfields.frame import Frame
+from clipfields.geometry import intrinsics_problem, rigid_problem
 from clipfields.io import FormatSpec, register
 from clipfields.io.base import Capture, read_image, read_matrix, read_png16
 
@@ -75,7 +76,15 @@ class SevenScenesCapture(Capture):
                 dpath,
                 i,
             )
-        pose = read_matrix(self.path / f"{stem}.pose.txt", (4, 4), i)
+        ppath = self.path / f"{stem}.pose.txt"
+        pose = read_matrix(ppath, (4, 4), i)
+        # checked here too (validate_frame checks every frame) to name the file at fault
+        problem = rigid_problem(pose)
+        if problem:
+            raise CaptureError(problem, ppath, i)
+        problem = intrinsics_problem(self.K, rgb.shape[1], rgb.shape[0])
+        if problem:
+            raise CaptureError(problem, self.path / "camera-intrinsics.txt", i)
         return Frame(index=i, rgb=rgb, depth=depth, K=self.K.copy(), pose=pose, source=str(dpath))
 
 
