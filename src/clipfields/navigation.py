@@ -387,6 +387,18 @@ def plan_look_at(
         raise ClipFieldsError(f"bad distance band [{min_distance}, {max_distance}]")
     if camera_height <= 0 or robot_height <= 0:
         raise ClipFieldsError("camera_height and robot_height must be > 0")
+    opts = {"min_distance": min_distance, "max_distance": max_distance,
+            "preferred_distance": preferred_distance, "robot_height": robot_height,
+            "robot_radius": robot_radius, "camera_height": camera_height, "cell": cell,
+            "margin": margin, "target_clearance": target_clearance}  # fmt: skip
+    for name, v in opts.items():
+        if not np.isfinite(v):
+            raise ClipFieldsError(f"{name} must be finite, got {v}")
+    for name in ("robot_radius", "margin", "target_clearance"):
+        if opts[name] < 0:
+            raise ClipFieldsError(f"{name} must be >= 0, got {opts[name]}")
+    if cell <= 0:
+        raise ClipFieldsError(f"cell must be > 0, got {cell}")
     if frame is None:
         frame = estimate_floor(xyz, up=up)
     occ = build_occupancy(

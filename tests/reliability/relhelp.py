@@ -43,6 +43,9 @@ def build_base(root: Path) -> dict[str, Path]:
     torch.set_num_threads(1)
     try:
         train(ds, run, _cfg(steps=4, checkpoint_every=2), SMALL_FIELD, progress=False)
+        import clipfields
+
+        clipfields.load(run, progress=False)  # the feature cache: later loads only read it
     finally:
         torch.set_num_threads(n)
     return {"cap": cap, "lm": lm, "ds": ds, "run": run}
