@@ -5,7 +5,6 @@ import json
 
 import numpy as np
 import pytest
-from labels.tiny_models import tiny_clip
 
 import clipfields
 from clipfields.cli import main
@@ -13,6 +12,7 @@ from clipfields.dataset import BuildConfig, build_dataset, load_dataset
 from clipfields.field import FieldConfig, HashGridConfig
 from clipfields.io import open_capture
 from clipfields.train import TrainConfig, train
+from labels.tiny_models import tiny_clip
 
 
 @pytest.fixture(scope="module")
