@@ -13,6 +13,11 @@ import importlib
 import os
 import sys
 
+# Before torch is imported: OpenMP threads that wait passively instead of spinning. On a busy
+# 2-core machine spinning threads made a training step up to 3.7x slower (wall) and burned 2-3x
+# the CPU; on an idle one passive waiting costs ~2%. A user's own setting wins.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
 from clipfields import __version__
 from clipfields.errors import ClipFieldsError
 

@@ -204,8 +204,10 @@ def load_dataset(path: str | Path, verify: bool = True) -> PointDataset:
         raise DatasetError(f"{root}: not a clipfields dataset (no meta.json)")
     try:
         meta = json.loads(mpath.read_text())
-    except json.JSONDecodeError as e:
+    except ValueError as e:  # JSONDecodeError, UnicodeDecodeError
         raise DatasetError(f"{mpath}: corrupt JSON ({e})") from None
+    if not isinstance(meta, dict):
+        raise DatasetError(f"{mpath}: corrupt (top level is not a JSON object)")
     if meta.get("version") != DATASET_VERSION:
         raise DatasetError(
             f"{mpath}: dataset version {meta.get('version')!r}, this clipfields reads "
@@ -588,7 +590,9 @@ def build_dataset(
     if meta_path.is_file():
         try:
             old = json.loads(meta_path.read_text())
-        except json.JSONDecodeError:
+        except ValueError:  # corrupt JSON or not UTF-8
+            old = {}
+        if not isinstance(old, dict):
             old = {}
         if old.get("complete") and old.get("fingerprint") == fp:
             return BuildResult(out, old.get("summary", {}))
@@ -600,7 +604,9 @@ def build_dataset(
     if prog_path.is_file():
         try:
             prog = json.loads(prog_path.read_text())
-        except json.JSONDecodeError:
+        except ValueError:  # corrupt JSON or not UTF-8: start afresh
+            prog = None
+        if not isinstance(prog, dict):
             prog = None
         if prog is not None and prog.get("fingerprint") != fp:
             raise DatasetError(

@@ -72,7 +72,10 @@ class TrainConfig:
         seed: seeds the initialisation and the batch sampler.
         checkpoint_every: steps between checkpoints (one is always written at the end).
         precision: ``"auto"`` (bf16 autocast for the heads when the CPU has AMX-BF16 or
-            AVX512-BF16), ``"bf16"`` or ``"fp32"``. The hash grid and the losses are float32.
+            AVX512-BF16), ``"bf16"`` or ``"fp32"``. The hash grid is float32. In bf16 the
+            heads run fused (:meth:`ClipField.decode_train`) and the losses take their bf16
+            outputs; the ``[B, U]`` logits and all after them are float32. ``"fp32"`` is
+            float32 throughout (the same computation as before the bf16 fast path).
         instance_alpha: weight of the instance cross-entropy (paper: 100).
         instance_head: train an instance head when the dataset has instance ids.
     """

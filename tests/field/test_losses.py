@@ -154,3 +154,61 @@ def test_instance_loss_is_scaled_cross_entropy_with_none_as_class_zero():
     want = 100.0 * F.cross_entropy(logits, inst + 1)
     torch.testing.assert_close(instance_loss(logits, inst), want)
     torch.testing.assert_close(instance_loss(logits, inst, alpha=2.0), want / 50.0)
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    B=st.integers(1, 40),
+    K=st.integers(2, 7),
+    D=st.integers(1, 9),
+    scale=st.floats(0.5, 100.0),
+)
+def test_hand_written_backward_equals_naive_in_float64(seed, B, K, D, scale):
+    """The bf16 path's autograd Function, run in float64: its formulas are the naive loss's."""
+    from clipfields.field.losses import _unique_target_loss
+
+    pred, bank, target, weight = _batch(seed, B, K, D)
+    uniq, inv, counts = torch.unique(target, return_inverse=True, return_counts=True)
+    if uniq.numel() < 2:  # contrastive_loss returns 0 before reaching the Function
+        return
+    res = []
+    for fast in (True, False):
+        p = pred.clone().requires_grad_()
+        s = torch.tensor(math.log(scale), dtype=torch.float64, requires_grad=True)
+        if fast:
+            loss = _unique_target_loss(p, bank[uniq], inv, counts, weight, s.exp()).sum() / B
+        else:
+            loss = contrastive_loss_naive(p, bank, target, weight, s.exp())
+        loss.backward()
+        res.append((loss.detach(), p.grad, s.grad))
+    for a, b in zip(res[0], res[1], strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-11)
+
+
+@pytest.mark.parametrize("B,K,D,p_none", [(12544, 40, 768, 0.0), (2000, 300, 512, 0.2),
+                                          (64, 3, 16, 0.3)])  # fmt: skip
+@pytest.mark.parametrize("scale", [1 / 0.07, 100.0])
+def test_bf16_outputs_loss_close_to_float32(B, K, D, p_none, scale):
+    """bf16 head outputs take the bf16 path: loss within 1e-2 relative (measured ~1e-5) of the
+    float32 loss of the same values, gradients within bf16 rounding."""
+    g = torch.Generator().manual_seed(B + K)
+    pred = (torch.randn(B, D, generator=g) * 3).bfloat16()
+    bank = torch.randn(K, D, generator=g)
+    target = torch.randint(0, K, (B,), generator=g)
+    target[torch.rand(B, generator=g) < p_none] = -1
+    weight = torch.rand(B, generator=g)
+    res = []
+    for p0 in (pred, pred.float()):
+        p = p0.clone().requires_grad_()
+        s = torch.tensor(math.log(scale), requires_grad=True)
+        loss = contrastive_loss(p, bank, target, weight, s.exp())
+        loss.backward()
+        assert loss.dtype == torch.float32 and p.grad.dtype == p0.dtype
+        res.append((float(loss), p.grad.float(), float(s.grad)))
+        per = contrastive_loss(p0, bank, target, weight, scale, reduction="none")
+        assert per.shape == (B,) and bool((per[target < 0] == 0).all())
+    (l16, g16, s16), (l32, g32, s32) = res
+    assert l16 == pytest.approx(l32, rel=1e-2, abs=1e-4)
+    assert float((g16 - g32).norm() / g32.norm()) < 1e-2
+    assert s16 == pytest.approx(s32, rel=2e-2, abs=1e-4)

@@ -102,3 +102,41 @@ def test_predict_chunks_and_normalises():
     )
     torch.testing.assert_close(out["instance"], ref["instance"])  # logits left as they are
     assert f.predict(torch.zeros(0, 3), heads=["visual"])["visual"].shape == (0, 5)
+
+
+def test_decode_train_bf16_matches_autocast_values_and_gradients():
+    """The fused bf16 heads (training path) compute what autocast computes, in bf16."""
+    torch.manual_seed(0)
+    f = ClipField(FieldConfig(grid=SMALL.grid, hidden=64, text_dim=48, clip_dim=32,
+                              num_instances=3, backend="torch"))  # fmt: skip
+    feats = torch.randn(300, f.grid.out_dim) * 0.5
+    f.bf16 = True
+    res = []
+    for fn in (f.decode_train, f.decode):
+        x = feats.clone().requires_grad_()
+        out = fn(x)
+        if fn == f.decode_train:
+            assert all(v.dtype == torch.bfloat16 for v in out.values())
+        w = {k: torch.randn(v.shape, generator=torch.Generator().manual_seed(len(k)))
+             for k, v in out.items()}  # fmt: skip
+        sum((v.float() * w[k]).sum() for k, v in out.items()).backward()
+        grads = {n: p.grad.clone() for n, p in f.heads.named_parameters()}
+        res.append(({k: v.detach().float() for k, v in out.items()}, x.grad, grads))
+        f.zero_grad(set_to_none=True)
+    (o1, gx1, gp1), (o2, gx2, gp2) = res
+    for k in o2:
+        torch.testing.assert_close(o1[k], o2[k], rtol=2e-2, atol=2e-2)
+    torch.testing.assert_close(gx1, gx2, rtol=3e-2, atol=3e-2)
+    for n in gp2:
+        assert gp1[n].dtype == torch.float32
+        rel = float((gp1[n] - gp2[n]).norm() / gp2[n].norm().clamp_min(1e-12))
+        assert rel < 2e-2, n
+
+
+def test_decode_train_fp32_is_decode():
+    torch.manual_seed(0)
+    f = ClipField(SMALL)
+    x = torch.randn(20, f.grid.out_dim)
+    a, b = f.decode_train(x), f.decode(x)
+    for k in b:
+        assert torch.equal(a[k], b[k])

@@ -4,7 +4,9 @@ Paper config: hash grid 18 levels x 8 features, 2**20 rows per hashed level (~49
 heads hidden 600, semantic 768-d (Sentence-BERT) and visual 512-d (CLIP), batch 12,544 points,
 Adam (the table's optimiser is :class:`clipfields.field.optim.TableAdam` when it exists). The
 dataset is synthetic: 40 labels with random unit 768-d text embeddings, 300 views with random
-unit 512-d CLIP embeddings, points uniform in a 4 m box.
+unit 512-d CLIP embeddings, points uniform in a 4 m box. 300 views per batch is pessimistic for
+the visual loss (its cost grows with the unique views in a batch; a real capture has one view
+per frame, the APC scene 15): ``--views 15`` measures that case.
 
 It times the *trainer's own* step (:meth:`clipfields.train.Trainer.train_step`, the code
 ``clipfields train`` runs), with the breakdown that method records: grid forward, heads forward,
@@ -13,7 +15,13 @@ losses, heads+losses backward, grid backward, optimiser. The hash grid backend i
 
 Targets (issue 4): step <= 250 ms (>= 50,000 points/s), peak RSS <= 4 GB.
 
-Usage: ``python -m clipfields.bench.train [--quick] [--json]``.
+Threads: torch's default (one per core). On a machine shared with other busy processes, the
+OpenMP threads of a 2-thread step wait on each other whenever one is descheduled: measured here at
+load ~3 on 2 cores, ``--threads 1`` was ~2.7x faster in wall time than 2 threads (the 2 threads
+burned ~3x the CPU); on a quiet machine 2 threads are ~1.8x faster. The result reports both the
+wall time and the CPU time per thread, with the load average.
+
+Usage: ``python -m clipfields.bench.train [--quick] [--json] [--views V] [--threads T]``.
 """
 
 from __future__ import annotations
@@ -68,7 +76,13 @@ def peak_rss_gb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024 / 1e9
 
 
-def run(quick: bool = False, limits: dict | None = None, field_config=None, batch: int = BATCH):
+def run(
+    quick: bool = False,
+    limits: dict | None = None,
+    field_config=None,
+    batch: int = BATCH,
+    views: int = 300,
+):
     """Time full training steps; returns a dict of milliseconds, points/s, RSS and target checks.
 
     Args:
@@ -78,12 +92,13 @@ def run(quick: bool = False, limits: dict | None = None, field_config=None, batc
             heads' matmul floor beside the measured time.
         field_config: override the field (tests use a tiny grid); default: the paper's.
         batch: points per step (default the paper's 12,544).
+        views: CLIP views of the synthetic dataset (unique visual targets per batch).
     """
     from clipfields.field import FieldConfig
     from clipfields.train import TrainConfig, Trainer, deterministic_mode
 
     warmup, timed = (1, 2) if quick else (2, 5)
-    ds = synthetic_dataset(n=50_000 if quick else 200_000)
+    ds = synthetic_dataset(n=50_000 if quick else 200_000, views=views)
     cfg = TrainConfig(batch_size=batch, seed=0, precision="auto")
     with deterministic_mode():  # as `clipfields train` runs
         t0 = time.perf_counter()
@@ -103,6 +118,7 @@ def run(quick: bool = False, limits: dict | None = None, field_config=None, batc
     res = {
         "config": "paper" if field_config is None else "custom",
         "batch": batch,
+        "views": views,
         "backend": tr.model.grid.backend,
         "table_optimizer": tr.table_optimizer,
         "precision_heads": tr.precision,
@@ -147,18 +163,23 @@ def run(quick: bool = False, limits: dict | None = None, field_config=None, batc
 
 
 def heads_precision_ms(tr, batch: int, repeats: int = 3) -> dict:
-    """Heads-only forward+backward (input gradient included, as in training) in fp32 and under
-    bf16 autocast, best of ``repeats``, ms: the measurement behind ``--precision auto``."""
+    """Heads-only forward+backward (input gradient included, as in training) in fp32, under
+    bf16 autocast (:meth:`ClipField.decode`) and with the trainer's fused bf16 heads
+    (:meth:`ClipField.decode_train`), best of ``repeats``, ms."""
     feats = torch.rand(batch, tr.model.grid.out_dim, requires_grad=True)
     out = {}
     prev = tr.model.bf16
-    for name, bf16 in (("fp32", False), ("bf16", True)):
+    for name, bf16, fn in (
+        ("fp32", False, tr.model.decode),
+        ("bf16", True, tr.model.decode),
+        ("bf16_fused", True, tr.model.decode_train),
+    ):
         tr.model.bf16 = bf16
         best = float("inf")
         for _ in range(repeats + 1):
             t = time.perf_counter()
-            o = tr.model.decode(feats)
-            sum(v.square().mean() for v in o.values()).backward()
+            o = fn(feats)
+            sum(v.float().square().mean() for v in o.values()).backward()
             best = min(best, time.perf_counter() - t)
             feats.grad = None
         out[name] = best * 1e3
@@ -171,7 +192,8 @@ def format_result(r: dict) -> str:
     b = r["breakdown_ms"]
     ok = {True: "PASS", False: "FAIL"}
     lines = [
-        f"training step, {r['config']} config, batch {r['batch']}, grid backend {r['backend']}, "
+        f"training step, {r['config']} config, batch {r['batch']}, {r['views']} views, "
+        f"grid backend {r['backend']}, "
         f"heads {r['precision_heads']}, table optimizer {r['table_optimizer']}, "
         f"{r['threads']} threads",
         f"  step            {r['step_ms']:9.1f} ms (median of {r['timed_steps']}; min "
@@ -189,7 +211,10 @@ def format_result(r: dict) -> str:
         lines.append(f"    {k:<12} {b[k]:9.1f}")
     if "heads_fwd_bwd_ms" in r:
         h = r["heads_fwd_bwd_ms"]
-        lines.append(f"  heads fwd+bwd alone: fp32 {h['fp32']:.1f} ms, bf16 {h['bf16']:.1f} ms")
+        lines.append(
+            f"  heads fwd+bwd alone: fp32 {h['fp32']:.1f} ms, bf16 autocast {h['bf16']:.1f} ms, "
+            f"bf16 fused (training) {h['bf16_fused']:.1f} ms"
+        )
     if "heads_floor_ms" in r:
         lines.append(f"  heads matmul floor {r['heads_floor_ms']:.1f} ms")
     return "\n".join(lines)
@@ -199,8 +224,12 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m clipfields.bench.train", description=__doc__)
     p.add_argument("--quick", action="store_true", help="fewer steps (same config and batch)")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
+    p.add_argument("--views", type=int, default=300, help="CLIP views (default 300; APC: 15)")
+    p.add_argument("--threads", type=int, default=None, help="torch threads (default: cores)")
     args = p.parse_args(argv)
-    r = run(quick=args.quick)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    r = run(quick=args.quick, views=args.views)
     print(json.dumps(r, indent=2) if args.json else format_result(r))
     return 0 if all(r["pass"].values()) else 1
 

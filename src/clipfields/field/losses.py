@@ -32,6 +32,11 @@ which needs a ``[B, U]`` logit matrix (U = unique targets in the batch, ~40) ins
 ``[B, B]`` (12,544 x 12,544). :func:`contrastive_loss_naive` is the ``[B, B]`` oracle the tests
 compare against (values and gradients).
 
+bf16 head outputs (the trainer's bf16 path) take the same formula through a hand-written
+autograd Function, :class:`_UniqueTargetLoss`: no ``[B, D]`` conversion to float32, the ``[B, U]``
+logits and everything after them in float32 (loss within 1e-2 relative of the float32 loss of the
+same outputs, tested; ~1e-5 measured).
+
 Instance loss: ``alpha * cross_entropy(logits, instance + 1)`` (class 0 = no instance),
 ``alpha = 100`` by default.
 """
@@ -86,9 +91,7 @@ def contrastive_loss(
     p = pred if all_valid else pred[idx]
     w = weight if all_valid else weight[idx]
     if p.dtype == torch.bfloat16:
-        T = F.normalize(bank[uniq].float(), dim=-1)
-        scale = logit_scale if torch.is_tensor(logit_scale) else torch.tensor(float(logit_scale))
-        per = _UniqueTargetLossBF16.apply(p, T, inv, counts.float().log(), w.float(), scale)
+        per = _unique_target_loss(p, bank[uniq], inv, counts, w, logit_scale)
         if reduction == "none":
             return per if all_valid else torch.zeros(B, dtype=per.dtype).index_put((idx,), per)
         return per.sum() / n
@@ -108,8 +111,18 @@ def contrastive_loss(
     return per.sum() / n
 
 
-class _UniqueTargetLossBF16(torch.autograd.Function):
-    """Per-point losses from **bf16** head outputs, with a hand-written backward.
+def _unique_target_loss(p, bank_u, inv, counts, w, logit_scale):
+    """:class:`_UniqueTargetLoss` on ``p [n,D]`` against the unique targets ``bank_u [U,D]``."""
+    acc = torch.promote_types(p.dtype, torch.float32)
+    T = F.normalize(bank_u.to(acc), dim=-1)
+    scale = logit_scale if torch.is_tensor(logit_scale) else torch.tensor(float(logit_scale))
+    return _UniqueTargetLoss.apply(p, T, inv, counts.to(acc).log(), w.to(acc), scale.to(acc))
+
+
+class _UniqueTargetLoss(torch.autograd.Function):
+    """Per-point losses from **bf16** head outputs, with a hand-written backward (any float
+    dtype works; :func:`contrastive_loss` uses it for bf16, the tests check its formulas in
+    float64 against the naive loss).
 
     The float32 path of :func:`contrastive_loss` would first convert ``[B, D]`` to float32 and
     let autograd run ~10 elementwise passes over ``[B, D]`` backward. Here the two ``[B, D]``
@@ -123,36 +136,42 @@ class _UniqueTargetLossBF16(torch.autograd.Function):
     config the loss is within ~1e-3 relative of the float32 loss of the same bf16 outputs
     (tested to 1e-2 in ``tests/field/test_losses.py``).
 
-    ``forward(p [n,D] bf16, T [U,D] fp32 normalised, inv [n] int64, log_counts [U] fp32,
-    w [n] fp32, scale 0-d fp32)`` -> ``[n]`` fp32 per-point losses.
+    ``forward(p [n,D] bf16, T [U,D] normalised, inv [n] int64, log_counts [U], w [n],
+    scale 0-d)`` -> ``[n]`` per-point losses; all but ``p`` and ``inv`` in the accumulation
+    dtype (fp32 for bf16 ``p``, else ``p``'s dtype), which is also the result's.
     """
 
     @staticmethod
     def forward(ctx, p, T, inv, log_counts, w, scale):
         Tb = T.to(p.dtype)
-        r = (p @ Tb.T).float()  # [n, U]
+        acc = T.dtype
+        r = (p @ Tb.T).to(acc)  # [n, U]
         # bf16 in, fp32 accumulation, bf16 out (a dtype=float32 norm would copy p to fp32 first)
-        norm = torch.linalg.vector_norm(p, dim=1).float().clamp_min(1e-12)
+        norm = torch.linalg.vector_norm(p, dim=1).to(acc).clamp_min(1e-12)
         a = scale / norm  # [n]
         logits = r.mul_(a[:, None])
         col = inv[:, None]
         pos = logits.gather(1, col).squeeze(1)
         neg = (logits + log_counts).scatter_(1, col, float("-inf"))
-        lse = torch.logsumexp(neg, dim=1)
-        ctx.save_for_backward(p, Tb, col, w, logits, neg, lse, a, norm, scale)
+        # logsumexp by hand, keeping exp(neg - max) for the backward's softmax
+        m = neg.amax(dim=1, keepdim=True)  # finite: every point has >= 1 negative (U >= 2)
+        e = neg.sub_(m).exp_()  # [n, U], own target 0
+        esum = e.sum(dim=1)
+        lse = m.squeeze(1) + esum.log()
+        ctx.save_for_backward(p, Tb, col, w, logits, e, esum, a, norm, scale)
         return -w * (pos - lse)
 
     @staticmethod
     def backward(ctx, g):
-        p, Tb, col, w, logits, neg, lse, a, norm, scale = ctx.saved_tensors
-        # dL/dlogits = g * w * (softmax(neg) - onehot(own))
-        G = neg.sub_(lse[:, None]).exp_()
-        G.scatter_add_(1, col, torch.full_like(lse[:, None], -1.0))
-        G.mul_((g * w)[:, None])
-        Gl = G * logits
-        g_scale = Gl.sum() / scale if ctx.needs_input_grad[5] else None
-        c = Gl.sum(1).div_(norm.square())  # [n]: the radial part, |p| depends on p
-        gp = (G.mul_(a[:, None])).to(p.dtype) @ Tb
+        p, Tb, col, w, logits, e, esum, a, norm, scale = ctx.saved_tensors
+        # dL/dlogits = g * w * (softmax(neg) - onehot(own)); softmax(neg) = e / esum
+        gw = g * w
+        G = e * (gw / esum)[:, None]
+        G.scatter_add_(1, col, -gw[:, None])
+        rows = (G * logits).sum(dim=1)  # [n]
+        g_scale = rows.sum() / scale if ctx.needs_input_grad[5] else None
+        c = rows.div_(norm.square())  # the radial part: |p| depends on p
+        gp = G.mul_(a[:, None]).to(p.dtype) @ Tb
         gp.addcmul_(p, c.to(p.dtype)[:, None], value=-1.0)  # (an fp32 c would copy p to fp32)
         return gp, None, None, None, None, g_scale
 

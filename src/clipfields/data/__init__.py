@@ -1,0 +1,1 @@
+"""Package data: checksums and sources of the sample scenes (no scene data is shipped)."""
