@@ -20,12 +20,15 @@ def test_missing_sample_scene_says_where_it_looked(tmp_path, monkeypatch, capsys
     import clipfields.paths as paths
 
     monkeypatch.setattr(paths, "REPO_ROOT", tmp_path / "repo")
+    # No network in tests: the download goes to a local URL that does not exist.
+    monkeypatch.setenv("CLIPFIELDS_SAMPLE_URL", (tmp_path / "offline").as_uri() + "/{rel}")
     with pytest.raises(ClipFieldsError, match="apc-shelf-scene-0000.*not found"):
         run_demo(DemoConfig(out_dir=tmp_path / "out", quick=True))
     assert main(["demo", "--quick", "-o", str(tmp_path / "out")]) == 2
     err = capsys.readouterr().err
-    assert err.startswith("error: ") and "CLIPFIELDS_DATA" in err
+    assert err.startswith("error: ") and "CLIPFIELDS_DATA" in err and "downloading" in err
     assert str(tmp_path / "shared" / "data") in err
+    assert not (tmp_path / "cache" / "data" / "apc-shelf-scene-0000").exists()
 
 
 @pytest.fixture(scope="module")

@@ -77,7 +77,10 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return int(args._run(args) or 0)
     except ClipFieldsError as e:
-        print(f"error: {e}", file=sys.stderr)
+        # one line, even when the message quotes a multi-line library error (torch's size
+        # mismatch lists, for one)
+        msg = " ".join(part.strip() for part in str(e).splitlines() if part.strip())
+        print(f"error: {msg}", file=sys.stderr)
         return e.exit_code
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)

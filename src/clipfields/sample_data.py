@@ -62,7 +62,7 @@ def get_sample_scene(name: str, download: bool = True, log=print) -> Path:
                 with urllib.request.urlopen(url, timeout=60) as r:
                     data = r.read()
             except OSError as err:
-                raise ClipFieldsError(f"download of {url} failed ({err})") from None
+                raise ClipFieldsError(f"{where}; and downloading {url} failed ({err})") from None
             digest = hashlib.sha256(data).hexdigest()
             if digest != f["sha256"]:
                 raise ClipFieldsError(

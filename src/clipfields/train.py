@@ -503,7 +503,14 @@ def _model_metadata(run_cfg: dict, step: int) -> dict:
 
 
 def save_checkpoint(tr: Trainer, run_dir: Path, run_cfg: dict, extra_state: dict) -> None:
-    """Write model, optimizer, state.json (renamed into place in that order) and config.json."""
+    """Write a checkpoint so that a kill at any moment leaves a resumable run.
+
+    Order: the model and optimizer go to fsynced temp files; the optimizer's safetensors
+    metadata carries the complete new state (step, RNG, the model's sha256 and its temp file's
+    name). Renaming the optimizer into place is the commit point. Then the model is renamed and
+    ``state.json`` / ``config.json`` are written. A kill after the commit point is rolled
+    forward by :func:`recover_checkpoint`; a kill before it leaves the previous checkpoint.
+    """
     step = tr.step
     model_t = {k: v.detach() for k, v in tr.model.state_dict().items()}
     model_t["label_embeddings"] = tr.label_embeddings
@@ -514,31 +521,83 @@ def save_checkpoint(tr: Trainer, run_dir: Path, run_cfg: dict, extra_state: dict
             run_dir / MODEL_FILE, model_t, _model_metadata(run_cfg, step)
         )
         tmps.append(m_tmp)
-        o_tmp, o_sha = _tmp_safetensors(
-            run_dir / OPTIM_FILE, opt_t, {"step": str(step), "run_version": str(RUN_VERSION)}
-        )
+        state = {
+            "run_version": RUN_VERSION,
+            "step": step,
+            "optimizers": opt_tree,
+            "optimizer_kinds": {k: _opt_kind(o) for k, o in tr.optimizers.items()},
+            "rng": {
+                "sampler": tr.sampler.state(step),
+                "torch_cpu": base64.b64encode(torch.get_rng_state().numpy().tobytes()).decode(),
+            },
+            "sha256": {MODEL_FILE: m_sha},
+            "model_tmp": Path(m_tmp).name,
+            **extra_state,
+        }
+        o_meta = {"step": str(step), "run_version": str(RUN_VERSION), "state": json.dumps(state)}
+        o_tmp, o_sha = _tmp_safetensors(run_dir / OPTIM_FILE, opt_t, o_meta)
         tmps.append(o_tmp)
     except BaseException:
         for t in tmps:
             Path(t).unlink(missing_ok=True)
         raise
-    state = {
-        "run_version": RUN_VERSION,
-        "step": step,
-        "optimizers": opt_tree,
-        "optimizer_kinds": {k: _opt_kind(o) for k, o in tr.optimizers.items()},
-        "rng": {
-            "sampler": tr.sampler.state(step),
-            "torch_cpu": base64.b64encode(torch.get_rng_state().numpy().tobytes()).decode(),
-        },
-        "sha256": {MODEL_FILE: m_sha, OPTIM_FILE: o_sha},
-        **extra_state,
-    }
-    os.replace(o_tmp, run_dir / OPTIM_FILE)
+    os.replace(o_tmp, run_dir / OPTIM_FILE)  # commit point
     os.replace(m_tmp, run_dir / MODEL_FILE)
+    state["sha256"][OPTIM_FILE] = o_sha
     atomic_write_json(run_dir / STATE_FILE, state)
     run_cfg["step"] = step
     atomic_write_json(run_dir / CONFIG_FILE, run_cfg)
+
+
+def recover_checkpoint(run_dir: str | Path) -> bool:
+    """Finish a checkpoint whose writing was interrupted after its commit point.
+
+    If ``optimizer.safetensors`` carries a newer state than ``state.json`` (the run was killed
+    between the renames of :func:`save_checkpoint`), the model temp file it names is renamed into
+    place (when the final model is not already the one it records) and ``state.json`` and
+    ``config.json`` are brought up to that step. Orphaned checkpoint temp files are removed.
+    Returns True if anything was rolled forward.
+
+    Raises:
+        RunError: the checkpoint's model can be found neither in place nor as its temp file.
+    """
+    from safetensors import safe_open
+
+    run_dir = Path(run_dir)
+    opath, mpath = run_dir / OPTIM_FILE, run_dir / MODEL_FILE
+    rolled = False
+    if opath.is_file():
+        try:
+            with safe_open(str(opath), framework="pt") as f:
+                emb = json.loads((f.metadata() or {}).get("state", "null"))
+        except Exception:  # unreadable optimizer file: resume reports it properly
+            emb = None
+        try:
+            st = _read_json(run_dir / STATE_FILE) if (run_dir / STATE_FILE).exists() else None
+        except ClipFieldsError:
+            st = None
+        if isinstance(emb, dict) and (st is None or st.get("step") != emb.get("step")):
+            want = emb["sha256"][MODEL_FILE]
+            if not (mpath.is_file() and sha256_file(mpath) == want):
+                mtmp = run_dir / emb.get("model_tmp", "")
+                if not (emb.get("model_tmp") and mtmp.is_file() and sha256_file(mtmp) == want):
+                    raise RunError(
+                        f"{run_dir}: the checkpoint of step {emb.get('step')} lost its model "
+                        "file; it cannot be recovered"
+                    )
+                os.replace(mtmp, mpath)
+            emb["sha256"][OPTIM_FILE] = sha256_file(opath)
+            atomic_write_json(run_dir / STATE_FILE, emb)
+            cfg_path = run_dir / CONFIG_FILE
+            if cfg_path.exists():
+                cfg = _read_json(cfg_path)
+                cfg["step"] = emb["step"]
+                atomic_write_json(cfg_path, cfg)
+            rolled = True
+    for name in (MODEL_FILE, OPTIM_FILE):  # temp files of interrupted writes
+        for t in run_dir.glob(f".{name}.*.tmp"):
+            t.unlink(missing_ok=True)
+    return rolled
 
 
 def _read_json(path: Path) -> dict:
@@ -551,6 +610,8 @@ def _read_json(path: Path) -> dict:
 
 
 def _check_version(cfg: dict, path: Path) -> None:
+    if not isinstance(cfg, dict):
+        raise RunError(f"{path}: corrupt (the top level is not a JSON object)")
     v = cfg.get("run_version")
     if v != RUN_VERSION:
         raise RunError(
@@ -576,6 +637,23 @@ def read_run_config(run_dir: str | Path) -> dict:
     cfg = _read_json(path)
     _check_version(cfg, path)
     return cfg
+
+
+def _check_shapes_before_allocating(fc: FieldConfig, tensors: dict, run_dir: Path) -> None:
+    """Refuse a config whose field does not match the saved weights *before* building it (an
+    absurd size in a damaged config.json must not be allocated)."""
+    table = tensors.get("grid.table")
+    try:
+        rows = fc.grid.level_layout()[0][-1]
+        want = (rows, fc.grid.features)
+    except (TypeError, ValueError, OverflowError) as e:
+        raise RunError(f"{run_dir / CONFIG_FILE}: bad grid config ({e})") from None
+    if table is None or tuple(table.shape) != want:
+        got = None if table is None else tuple(table.shape)
+        raise RunError(
+            f"{run_dir / CONFIG_FILE}: the field config asks for a hash table of shape {want}, "
+            f"but {MODEL_FILE} holds {got}; the config or the weights are damaged"
+        )
 
 
 def load_field(run_dir: str | Path, backend: str = "auto") -> tuple[ClipField, dict]:
@@ -604,9 +682,10 @@ def load_field(run_dir: str | Path, backend: str = "auto") -> tuple[ClipField, d
         )
     try:
         fc = FieldConfig.from_dict(cfg["field"])
-    except (KeyError, TypeError) as e:
+    except (KeyError, TypeError, ValueError, AttributeError) as e:
         raise RunError(f"{run_dir / CONFIG_FILE}: bad field config ({e})") from None
     fc.backend = backend
+    _check_shapes_before_allocating(fc, tensors, run_dir)
     field_ = ClipField(fc)
     label_embeddings = tensors.pop("label_embeddings", None)
     if label_embeddings is None:
@@ -682,6 +761,7 @@ def train(
     run_dir = Path(run_dir)
     state = None
     if resume:
+        recover_checkpoint(run_dir)
         run_cfg = read_run_config(run_dir)
         state = _read_json(run_dir / STATE_FILE)
         _check_version(state, run_dir / STATE_FILE)

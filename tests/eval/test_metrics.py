@@ -48,6 +48,7 @@ def test_average_precision_hand_case():
 
 def test_average_precision_matches_sklearn_on_random():
     import sklearn.metrics as sk  # a dev dependency: the cross-check must run, not skip
+
     rng = np.random.default_rng(0)
     for _ in range(20):
         n = int(rng.integers(5, 300))

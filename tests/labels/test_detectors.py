@@ -2,6 +2,7 @@
 loaded through the same ``from_pretrained`` code as real weights)."""
 
 import warnings
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -93,6 +94,6 @@ def test_build_with_detector_and_clip(tmp_path, models, minilm, kind):
     assert ds.points["view"].min() >= 0 and ds.points["view"].max() < V
     # each point's region row comes from its own frame
     assert np.all(ds.view_frame[ds.points["view"]] == ds.points["frame"])
-    assert (
-        ds.meta["clip"] == {"name": "clip", "dim": 24} and "visual_disabled_reason" not in ds.meta
-    )
+    clip = ds.meta["clip"]
+    assert clip["name"] == "clip" and clip["dim"] == 24 and "visual_disabled_reason" not in ds.meta
+    assert Path(clip["path"]).is_dir()  # a local CLIP folder is recorded so runs can reload it

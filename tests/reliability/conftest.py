@@ -2,7 +2,7 @@
 
 Every bad-input case, every fuzzed input and every kill/resume trial is counted here and the
 totals are printed at the end of the pytest run (``reliability:`` lines in the summary), so
-``pytest tests/reliability -m 'not slow' -q -rN`` reports how much was tried.
+``pytest tests/reliability -q`` (add ``-m ""`` for the slow trials) reports how much was tried.
 """
 
 from __future__ import annotations
@@ -11,8 +11,6 @@ import hashlib
 import sys
 from collections import Counter
 from pathlib import Path
-
-import pytest
 
 TESTS = Path(__file__).resolve().parents[1]
 for p in (TESTS, TESTS / "io"):

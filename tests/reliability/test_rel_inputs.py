@@ -15,10 +15,18 @@ import zipfile
 
 import numpy as np
 import pytest
-from conftest import count, tree_hash
-from relhelp import SMALL_GRID_ARGS, build_base, copy, edit_json, labelme_folder, nan_matrix, truncate
+from relhelp import (
+    SMALL_GRID_ARGS,
+    build_base,
+    copy,
+    edit_json,
+    labelme_folder,
+    nan_matrix,
+    truncate,
+)
 
 from clipfields.cli import main
+from conftest import count, tree_hash
 
 MINI = ["--text-encoder", "minilm", "--clip", "none"]
 
@@ -650,10 +658,12 @@ def _(t, b):
     return ["train", "-o", str(run), "--resume", "--steps", "6"], ["model.safetensors"]
 
 
-@case("resume-corrupt-state")
+@case("resume-corrupt-state-and-optimizer")
 def _(t, b):
+    # state.json alone is recoverable (test below); with the optimizer damaged too it is not.
     run = copy(b["run"], t / "run")
     truncate(run / "state.json", 0.5)
+    truncate(run / "optimizer.safetensors", 0.5)
     return ["train", "-o", str(run), "--resume", "--steps", "6"], ["state.json"]
 
 
@@ -746,8 +756,8 @@ def _(t, b):
 
 @case("run-weights-from-another-version")
 def _(t, b):
-    from safetensors.torch import load_file, save_file
     from safetensors import safe_open
+    from safetensors.torch import load_file, save_file
 
     run = copy(b["run"], t / "run")
     p = run / "model.safetensors"
@@ -767,7 +777,7 @@ def _(t, b):
 
 # train.load_field catches KeyError/TypeError from FieldConfig.from_dict but not the ValueError a
 # non-dict "field" gives (train.py is being reworked by its owner; reported, not edited here).
-KNOWN_BUGS = {"run-config-field-garbage": "load_field: ValueError from FieldConfig.from_dict"}
+KNOWN_BUGS: dict[str, str] = {}  # case name -> reason, for bugs found but not yet fixed
 
 
 @case("run-config-field-garbage")
@@ -812,8 +822,6 @@ def _(t, b):
     return query(b["run"], "--top-k", "-4"), ["top_k"]
 
 
-
-
 @case("goto-nan-xyz")
 def _(t, b):
     return ["goto", str(b["run"]), "--xyz", "nan,0,0", "--up", "0,0,1"], ["finite 3D point"]
@@ -826,9 +834,17 @@ def _(t, b):
 
 @case("goto-distances-inverted")
 def _(t, b):
-    return ["goto", str(b["run"]), "label 1", "--min-distance", "2", "--max-distance", "1", "--up", "0,0,1"], [
-        "distance"
-    ]
+    return [
+        "goto",
+        str(b["run"]),
+        "label 1",
+        "--min-distance",
+        "2",
+        "--max-distance",
+        "1",
+        "--up",
+        "0,0,1",
+    ], ["distance"]
 
 
 @case("goto-negative-radius")
@@ -877,6 +893,7 @@ def check_user_error(argv, fragments, t, capsys, protect=()):
     assert rc != 0, f"exit code 0 for a bad input; stdout: {out[-500:]}"
     assert "Traceback" not in err and "Traceback" not in out
     assert len(lines) == 1, err
+    assert err.rstrip().splitlines()[-1] == lines[0], f"the error is not one line: {err[-1500:]}"
     for f in fragments:
         assert str(f).lower() in lines[0].lower(), (f, lines[0])
     after = {str(p): tree_hash(p) for p in [t, *protect]}
@@ -924,3 +941,57 @@ def test_huge_top_k_and_heatmap_paths_are_handled(base, tmp_path, capsys):
     err = capsys.readouterr().err
     assert (rc == 0 and out.is_file()) or (rc != 0 and "error:" in err and "Traceback" not in err)
     count("bad-input CLI cases", 2)
+
+
+SUBPROCESS_CASES = ["run-model-truncated", "train-lr-nan", "scannet-corrupt-jpeg"]
+
+
+@pytest.mark.parametrize("name", SUBPROCESS_CASES)
+def test_real_process_exit_code_and_no_traceback(name, base, tmp_path):
+    """The same contract from a real ``clipfields`` process: exit status 2, one ``error:``
+    line on stderr, no traceback."""
+    import subprocess
+    import sys
+
+    t = tmp_path / "case"
+    t.mkdir()
+    argv, fragments = CASES[name](t, base)
+    before = tree_hash(t)
+    p = subprocess.run([sys.executable, "-m", "clipfields", *map(str, argv)],
+                       capture_output=True, text=True, timeout=300)  # fmt: skip
+    lines = [ln for ln in p.stderr.splitlines() if ln.startswith("error:")]
+    assert p.returncode == 2, p.stderr[-2000:]
+    assert "Traceback" not in p.stderr and len(lines) == 1, p.stderr[-2000:]
+    assert p.stderr.rstrip().splitlines()[-1] == lines[0], p.stderr[-2000:]
+    assert all(f.lower() in lines[0].lower() for f in fragments), lines[0]
+    after = {k: v for k, v in tree_hash(t).items() if not k.startswith("new")}
+    assert after == {k: v for k, v in before.items() if not k.startswith("new")}
+    count("bad-input cases through a real process")
+
+
+def test_absurd_field_size_in_config_is_refused_not_allocated(base, tmp_path):
+    import subprocess
+    import sys
+
+    run = copy(base["run"], tmp_path / "run")
+    edit_json(
+        run / "config.json", lambda d: d["field"]["grid"].update(levels=16, log2_table_size=34)
+    )
+    code = (
+        "import resource, sys; resource.setrlimit(resource.RLIMIT_AS, (16 << 30, 16 << 30));"
+        "from clipfields.cli import main; sys.exit(main(sys.argv[1:]))"
+    )
+    p = subprocess.run([sys.executable, "-c", code, "query", str(run), "label 1"],
+                       capture_output=True, text=True, timeout=300)  # fmt: skip
+    assert p.returncode == 2 and "Traceback" not in p.stderr, p.stderr[-1500:]
+
+
+def test_a_corrupt_state_json_is_recovered_from_the_committed_checkpoint(base, tmp_path, capsys):
+    """``state.json`` is a copy of the state the optimizer file carries (the checkpoint's
+    commit point), so a damaged one is rebuilt on resume instead of losing the run."""
+    run = copy(base["run"], tmp_path / "run")
+    good = json.loads((run / "state.json").read_text())
+    truncate(run / "state.json", 0.5)
+    assert main(["train", "-o", str(run), "--resume", "--steps", str(good["step"])]) == 0
+    assert json.loads((run / "state.json").read_text())["step"] == good["step"]
+    capsys.readouterr()

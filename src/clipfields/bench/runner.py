@@ -20,7 +20,7 @@ from pathlib import Path
 from clipfields.bench import limits as _limits
 from clipfields.dataset import atomic_write_bytes, atomic_write_json
 
-PARTS = ["hashgrid", "train", "ingest", "dataset", "query", "server_load"]
+PARTS = ["hashgrid", "train", "ingest", "dataset", "query", "server_load", "scaling", "accuracy"]
 
 
 def machine_description() -> dict:

@@ -25,7 +25,7 @@ def add_arguments(p):
 
 def run(args) -> int:
     from clipfields.dataset import build_dataset
-    from clipfields.train import STATE_FILE, train
+    from clipfields.train import OPTIM_FILE, STATE_FILE, train
 
     run_dir = Path(args.output)
     ds_dir = Path(args.dataset) if args.dataset else run_dir / "dataset"
@@ -33,7 +33,8 @@ def run(args) -> int:
     print(_label.format_summary(res.summary))
     print(f"dataset: {res.path}")
     cfg, fc = _train.configs_from_args(args)
-    resume = (run_dir / STATE_FILE).exists()  # a run with a checkpoint: continue it
+    # A run with a checkpoint (or one committed just before a kill): continue it.
+    resume = (run_dir / STATE_FILE).exists() or (run_dir / OPTIM_FILE).exists()
     tres = train(res.path, run_dir, cfg, fc, resume=resume)
     print(_train.format_result(tres))
     return 0
