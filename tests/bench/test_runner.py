@@ -21,6 +21,17 @@ def test_bench_quick_runs_every_part(tmp_path, capsys):
     assert out.rstrip().splitlines()[-1].startswith("wrote ")
     for part in PARTS:
         assert f"| {part} |" in out
+    # Measured / floor ratios from the same run, and the table re-rendered from the JSON alone.
+    r = result["ratios"]
+    assert r["hashgrid_floor_ms"] > 0 and r["hashgrid_fwd_bwd_over_floor"] > 0
+    assert r["heads_fwd_bwd_over_matmul_floor"] > 0
+    assert main(["bench", "--report", str(tmp_path / "bench.json")]) == 0
+    assert "| ratios | hashgrid_fwd_bwd_over_floor |" in capsys.readouterr().out
+
+
+def test_report_of_a_missing_file_is_a_user_error(tmp_path, capsys):
+    assert main(["bench", "--report", str(tmp_path / "nope.json")]) == 2
+    assert "nope.json" in capsys.readouterr().err
 
 
 def test_unknown_part_is_a_user_error(tmp_path, capsys):

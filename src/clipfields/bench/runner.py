@@ -69,6 +69,28 @@ def _fmt(v) -> str:
     return str(v)
 
 
+def ratios(result: dict) -> dict:
+    """Measured time / the floor the machine's limits allow, measured in the same run (1.0 =
+    at the floor; see :mod:`clipfields.bench.limits` for what each floor assumes)."""
+    lim, parts, out = result["limits"], result["parts"], {}
+    h = parts.get("hashgrid", {})
+    if "cpp" in h:
+        batch = h.get("config", {}).get("batch", 12544)
+        floor_ms = 1e3 * _limits.hashgrid_floor_s(lim, batch)
+        out["hashgrid_floor_ms"] = floor_ms
+        out["hashgrid_fwd_bwd_over_floor"] = h["cpp"]["forward_backward"]["median_ms"] / floor_ms
+        lazy = h.get("cpp_with_lazy_adam", {}).get("forward_backward")
+        if lazy:
+            out["hashgrid_fwd_bwd_training_path_over_floor"] = lazy["median_ms"] / floor_ms
+        out["hashgrid_cpp_speedup_over_torch_reference"] = h.get("speedup_forward_backward")
+    t = parts.get("train", {})
+    if "heads_floor_ms" in t and "breakdown_ms" in t:
+        b = t["breakdown_ms"]
+        heads = b.get("heads_fwd", 0) + b.get("heads_bwd", 0)
+        out["heads_fwd_bwd_over_matmul_floor"] = heads / t["heads_floor_ms"]
+    return out
+
+
 def to_markdown(result: dict) -> str:
     lines = [
         f"# clipfields benchmark — {result['date']}",
@@ -85,6 +107,10 @@ def to_markdown(result: dict) -> str:
     _flatten("", result["limits"], rows)
     for k, v in rows:
         lines.append(f"| limits | {k} | {_fmt(v)} |")
+    rows = []
+    _flatten("", result.get("ratios", {}), rows)
+    for k, v in rows:
+        lines.append(f"| ratios | {k} | {_fmt(v)} |")
     for part, res in result["parts"].items():
         rows = []
         _flatten("", res, rows)
@@ -105,7 +131,7 @@ def run(quick: bool = False, only: list[str] | None = None, out_dir: str | Path 
         "date": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
         "quick": quick,
         "machine": machine_description(),
-        "limits": _limits.measure(quick=quick),
+        "limits": _measure_limits(quick),
         "parts": {},
     }
     ok = True
@@ -117,6 +143,7 @@ def run(quick: bool = False, only: list[str] | None = None, out_dir: str | Path 
         ok &= "error" not in res
         res["part_wall_s"] = round(time.perf_counter() - t0, 2)
         result["parts"][part] = res
+    result["ratios"] = ratios(result)
     md = to_markdown(result)
     out = Path(out_dir)
     atomic_write_json(out / "bench.json", result)
@@ -132,6 +159,20 @@ kw = {{"limits": limits}} if "limits" in inspect.signature(mod.run).parameters e
 res = mod.run(quick={quick}, **kw)
 sys.stdout.write("\\n@@RESULT@@" + json.dumps(res, default=float))
 """
+
+
+def _measure_limits(quick: bool) -> dict:
+    """The machine's limits, measured in a child process: the large arrays it allocates would
+    otherwise raise this process's peak RSS, which Linux hands on to every part it starts
+    (``ru_maxrss`` survives fork and exec), inflating their peak RSS figures."""
+    code = (
+        "import json, sys\nfrom clipfields.bench import limits\n"
+        f"sys.stdout.write('\\n@@RESULT@@' + json.dumps(limits.measure(quick={bool(quick)})))\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    if proc.returncode != 0 or "@@RESULT@@" not in proc.stdout:
+        raise RuntimeError(f"measuring the machine's limits failed: {proc.stderr[-2000:]}")
+    return json.loads(proc.stdout.rsplit("@@RESULT@@", 1)[1])
 
 
 def _run_part(part: str, quick: bool, limits: dict) -> dict:

@@ -11,10 +11,30 @@ def add_arguments(p):
         "--only", action="append", metavar="PART", help="run only this part (repeatable)"
     )
     p.add_argument("-o", "--output", default="bench-out", help="output folder")
+    p.add_argument(
+        "--report",
+        metavar="BENCH_JSON",
+        help="re-render the table (ratios included) of an earlier run's bench.json; runs nothing",
+    )
 
 
 def run(args) -> int:
     from clipfields.bench.runner import run as run_bench
+
+    if args.report:
+        import json
+        from pathlib import Path
+
+        from clipfields.bench.runner import ratios, to_markdown
+        from clipfields.errors import ClipFieldsError
+
+        try:
+            result = json.loads(Path(args.report).read_text())
+        except (OSError, ValueError) as e:
+            raise ClipFieldsError(f"{args.report}: cannot read a bench.json ({e})") from None
+        result["ratios"] = ratios(result)
+        print(to_markdown(result))
+        return 0
 
     _, md, ok = run_bench(quick=args.quick, only=args.only, out_dir=args.output)
     print(md)
