@@ -633,15 +633,7 @@ def build_dataset(
             vocab = list(done[-1]["vocabulary"])
     resumed_from = chunks[len(done)][0] if len(done) < len(chunks) else None
     if prog is None or len(done) != len(prog.get("chunks", [])):
-        atomic_write_json(
-            prog_path,
-            {
-                "version": PROGRESS_VERSION,
-                "fingerprint": fp,
-                "settings": settings,
-                "chunks": done,
-            },  # fmt: skip
-        )
+        _write_progress(prog_path, fp, settings, done)
     vindex = {n: i for i, n in enumerate(vocab)}
     label_set = set(label_frames)
     n_views = sum(c["views"] for c in done)
@@ -815,15 +807,7 @@ def build_dataset(
                 "files": files,
             }
         )
-        atomic_write_json(
-            prog_path,
-            {
-                "version": PROGRESS_VERSION,
-                "fingerprint": fp,
-                "settings": settings,
-                "chunks": done,
-            },  # fmt: skip
-        )
+        _write_progress(prog_path, fp, settings, done)
         timer.t["unproject_write"] += time.perf_counter() - t6
     bar.close()
     pool.shutdown(wait=True)
@@ -916,6 +900,15 @@ def build_dataset(
     atomic_write_json(meta_path, meta)
     shutil.rmtree(out / "parts", ignore_errors=True)
     return BuildResult(out, summary)
+
+
+def _write_progress(path: Path, fingerprint: str, settings: dict, chunks: list) -> None:
+    """Record the finished chunks of a build (atomically), for resuming it."""
+    atomic_write_json(
+        path,
+        {"version": PROGRESS_VERSION, "fingerprint": fingerprint, "settings": settings,
+         "chunks": chunks},
+    )  # fmt: skip
 
 
 def _jsonable(d: dict) -> dict:
