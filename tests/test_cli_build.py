@@ -1,6 +1,8 @@
 """`clipfields build` = label + train, on the real APC scene with a small field."""
 
 import json
+import os
+import stat
 
 from clipfields.cli import main
 from clipfields.train import load_field
@@ -17,6 +19,11 @@ def test_build_apc_then_continue(apc_path, tmp_path, capsys):
     assert "kleenex_tissue_box" in out and "trained steps 0->15" in out
     meta = json.loads((run / "dataset" / "meta.json").read_text())
     assert meta["complete"] and set(meta["vocabulary"]) >= {"kleenex_tissue_box"}
+    # Run and dataset files get the mode a plain open() gives (not mkstemp's private 0600).
+    mask = os.umask(0)
+    os.umask(mask)
+    for f in ("model.safetensors", "optimizer.safetensors", "scene.safetensors", "state.json"):
+        assert stat.S_IMODE((run / f).stat().st_mode) == 0o666 & ~mask, f
     field, cfg = load_field(run, backend="torch")
     assert cfg["step"] == 15 and cfg["vocabulary"] == meta["vocabulary"]
     # The same command with more steps reuses the dataset and continues the run.

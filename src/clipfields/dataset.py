@@ -106,18 +106,34 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
         raise
 
 
-def atomic_save_safetensors(path: Path, tensors: dict[str, np.ndarray], metadata=None) -> str:
-    """Save numpy arrays as safetensors atomically; returns the file's sha256 hex digest."""
+def temp_file_beside(path: Path) -> str:
+    """A new empty temp file ``.<name>.XXXX.tmp`` in ``path``'s folder, with the mode a plain
+    ``open()`` would give it (``mkstemp`` alone makes it 0600), to be renamed onto ``path``.
+    Writers that replace the file instead of writing into it (safetensors' ``save_file``) call
+    :func:`fix_mode` after writing."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     os.close(fd)
+    os.chmod(tmp, _umask_mode())
+    return tmp
+
+
+def fix_mode(tmp: str) -> None:
+    """Give a file the mode a plain ``open()`` would have given it."""
+    os.chmod(tmp, _umask_mode())
+
+
+def atomic_save_safetensors(path: Path, tensors: dict[str, np.ndarray], metadata=None) -> str:
+    """Save numpy arrays as safetensors atomically; returns the file's sha256 hex digest."""
+    path = Path(path)
+    tmp = temp_file_beside(path)
     try:
         save_file({k: np.ascontiguousarray(v) for k, v in tensors.items()}, tmp, metadata=metadata)
         digest = sha256_file(Path(tmp))
         with open(tmp, "rb") as f:
             os.fsync(f.fileno())
-        os.chmod(tmp, _umask_mode())
+        fix_mode(tmp)
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)

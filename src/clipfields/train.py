@@ -32,7 +32,6 @@ import json
 import math
 import os
 import shutil
-import tempfile
 import time
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
@@ -43,7 +42,14 @@ import torch
 from safetensors import safe_open
 from safetensors.torch import load_file, save_file
 
-from clipfields.dataset import PointDataset, atomic_write_json, load_dataset, sha256_file
+from clipfields.dataset import (
+    PointDataset,
+    atomic_write_json,
+    fix_mode,
+    load_dataset,
+    sha256_file,
+    temp_file_beside,
+)
 from clipfields.errors import ClipFieldsError, RunError
 from clipfields.field.losses import instance_loss, semantic_loss, visual_loss
 from clipfields.field.model import ClipField, FieldConfig
@@ -479,10 +485,10 @@ class Trainer:
 
 def _tmp_safetensors(path: Path, tensors: dict, metadata: dict) -> tuple[str, str]:
     """Write a safetensors temp file beside ``path``; returns ``(tmp path, sha256)``."""
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
+    tmp = temp_file_beside(path)
     try:
         save_file({k: v.contiguous() for k, v in tensors.items()}, tmp, metadata=metadata)
+        fix_mode(tmp)  # save_file recreates the file: give it a normal mode, not mkstemp's 0600
         with open(tmp, "rb") as f:
             os.fsync(f.fileno())
         return tmp, sha256_file(Path(tmp))
@@ -714,8 +720,7 @@ def _copy_scene(dataset_dir: Path | None, run_dir: Path) -> None:
     src = dataset_dir / SCENE_FILE
     if not src.is_file():
         return
-    fd, tmp = tempfile.mkstemp(dir=run_dir, prefix=f".{SCENE_FILE}.", suffix=".tmp")
-    os.close(fd)
+    tmp = temp_file_beside(run_dir / SCENE_FILE)
     try:
         shutil.copyfile(src, tmp)
         os.replace(tmp, run_dir / SCENE_FILE)

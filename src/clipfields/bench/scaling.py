@@ -45,9 +45,10 @@ def fit_exponent(sizes, times) -> dict:
     y = np.asarray(times, float)
     if len(x) < 2 or (x <= 0).any() or (y <= 0).any() or not np.isfinite(y).all():
         return {"exponent": None, "verdict": None}
-    b = float(np.polyfit(np.log(x), np.log(y), 1)[0])
+    # The verdict is taken from the exponent as reported, so the two never disagree.
+    b = round(float(np.polyfit(np.log(x), np.log(y), 1)[0]), 3)
     verdict = "linear" if 0.85 <= b <= 1.15 else ("sub-linear" if b < 0.85 else "super-linear")
-    return {"exponent": round(b, 3), "verdict": verdict}
+    return {"exponent": b, "verdict": verdict}
 
 
 def _series(unit: str, sizes, seconds, **extra) -> dict:
