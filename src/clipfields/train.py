@@ -600,9 +600,12 @@ def recover_checkpoint(run_dir: str | Path) -> bool:
                 cfg["step"] = emb["step"]
                 atomic_write_json(cfg_path, cfg)
             rolled = True
-    for name in (MODEL_FILE, OPTIM_FILE):  # temp files of interrupted writes
-        for t in run_dir.glob(f".{name}.*.tmp"):
-            t.unlink(missing_ok=True)
+    # Temp files of interrupted writes: ours, and safetensors' own (``save_file`` writes a
+    # ``.tmpXXXXXX`` beside its target and renames it).
+    for pattern in (f".{MODEL_FILE}.*.tmp", f".{OPTIM_FILE}.*.tmp", ".tmp*"):
+        for t in run_dir.glob(pattern):
+            if t.is_file():
+                t.unlink(missing_ok=True)
     return rolled
 
 

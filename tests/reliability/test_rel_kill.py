@@ -74,7 +74,13 @@ def check_no_partial_file_is_final(run: Path) -> bool:
             with safe_open(str(p), framework="pt") as f:
                 metas[name] = f.metadata() or {}
     for p in run.iterdir():
-        assert p.name in COMPLETE_NAMES or p.name == "cache" or p.name.endswith(".tmp"), p
+        # temp files (ours end in .tmp; safetensors' own start with .tmp) may be partial
+        assert (
+            p.name in COMPLETE_NAMES
+            or p.name == "cache"
+            or p.name.endswith(".tmp")
+            or p.name.startswith(".tmp")
+        ), p
     state = run / "state.json"
     if not state.exists():
         return True
