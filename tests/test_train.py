@@ -171,6 +171,40 @@ def test_load_field_errors(dataset_dir, tmp_path):
         load_field(run)
 
 
+@pytest.mark.parametrize(
+    "train_kw, field_kw, grid_kw, names",
+    [
+        ({"batch_size": 0}, {}, {}, "batch_size (--batch-size)"),
+        ({"lr": float("nan")}, {}, {}, "lr (--lr)"),
+        ({"steps": -1}, {}, {}, "steps (--steps)"),
+        ({"minutes": float("inf"), "steps": None}, {}, {}, "minutes (--minutes)"),
+        ({"weight_decay": -1.0}, {}, {}, "weight_decay (--weight-decay)"),
+        ({"betas": (0.9, 1.5)}, {}, {}, "betas"),
+        ({"precision": "fp16"}, {}, {}, "precision (--precision)"),
+        ({"checkpoint_every": -3}, {}, {}, "checkpoint_every (--checkpoint-every)"),
+        ({}, {"hidden": 0}, {}, "hidden (--hidden)"),
+        ({}, {"backend": "cuda"}, {}, "backend (--backend)"),
+        ({}, {}, {"log2_table_size": 60}, "log2_table_size (--grid-log2-table-size)"),
+        ({}, {}, {"levels": 0}, "levels (--grid-levels)"),
+        ({}, {}, {"per_level_scale": float("nan")}, "per_level_scale"),
+    ],
+)
+def test_the_python_api_refuses_bad_options_before_writing(
+    dataset_dir, tmp_path, train_kw, field_kw, grid_kw, names
+):
+    """``train()`` checks its configs as the CLI does: one error naming the option (its field
+    and flag), and no run folder written."""
+    import dataclasses
+
+    grid = dataclasses.replace(SMALL_GRID, **grid_kw)
+    fc = dataclasses.replace(SMALL_FIELD, grid=grid, **field_kw)
+    with pytest.raises(ClipFieldsError) as e:
+        train(dataset_dir, tmp_path / "run", _cfg(**train_kw), fc, progress=False)
+    msg = str(e.value)
+    assert msg.startswith(names + " must be") and "\n" not in msg
+    assert not (tmp_path / "run").exists()
+
+
 def test_refuses_to_overwrite_a_run_and_resume_checks_files(dataset_dir, tmp_path):
     run = tmp_path / "run"
     train(dataset_dir, run, _cfg(steps=2), SMALL_FIELD, progress=False)

@@ -104,6 +104,36 @@ class TrainConfig:
         d["betas"] = list(self.betas)
         return d
 
+    def check(self) -> None:
+        """Refuse absurd values with one :class:`~clipfields.errors.ClipFieldsError` naming the
+        option (its Python field and CLI flag); :func:`train` calls it before writing anything."""
+        from clipfields.field.hashgrid import _bad_option, _check_int
+
+        def real(v) -> bool:
+            return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+
+        if self.steps is None and self.minutes is None:
+            raise ClipFieldsError("give a step count, a time budget in minutes, or both")
+        _check_int("batch_size", "--batch-size", self.batch_size, 1, 1 << 26)
+        if self.steps is not None:
+            _check_int("steps", "--steps", self.steps, 0, 1 << 40)
+        if self.minutes is not None and not (real(self.minutes) and self.minutes > 0):
+            _bad_option("minutes", "--minutes", self.minutes, "a positive number of minutes")
+        if not (real(self.lr) and self.lr > 0):
+            _bad_option("lr", "--lr", self.lr, "a positive finite number")
+        if not (real(self.weight_decay) and self.weight_decay >= 0):
+            _bad_option("weight_decay", "--weight-decay", self.weight_decay, "a finite number >= 0")
+        b = self.betas
+        if not (len(b) == 2 and all(real(x) and 0 <= x < 1 for x in b)):
+            _bad_option("betas", None, b, "two numbers in [0, 1)")
+        if not (real(self.eps) and self.eps > 0):
+            _bad_option("eps", None, self.eps, "a positive finite number")
+        _check_int("checkpoint_every", "--checkpoint-every", self.checkpoint_every, 0, 1 << 40)
+        if self.precision not in ("auto", "bf16", "fp32"):
+            _bad_option("precision", "--precision", self.precision, "one of auto, bf16, fp32")
+        if not (real(self.instance_alpha) and self.instance_alpha >= 0):
+            _bad_option("instance_alpha", None, self.instance_alpha, "a finite number >= 0")
+
     @classmethod
     def preset(cls, name: str, **overrides) -> TrainConfig:
         """A :data:`PRESETS` configuration (``"paper"`` or ``"fast"``) with ``overrides``."""
@@ -794,10 +824,8 @@ def train(
                 raise RunError(f"{run_dir}: already holds a run; pass --resume or a new folder")
             if left - {CONFIG_FILE} or (left and not _is_unstarted(run_dir)):
                 raise RunError(f"{run_dir}: exists and is not empty; choose a new run folder")
-    if cfg.steps is None and cfg.minutes is None:
-        raise ClipFieldsError("give a step count, a time budget in minutes, or both")
-    if cfg.batch_size <= 0 or (cfg.steps is not None and cfg.steps < 0):
-        raise ClipFieldsError("batch size must be positive and steps non-negative")
+    cfg.check()
+    fc.check()
     dataset_path = Path(dataset_dir).resolve() if dataset_dir is not None else None
     if dataset is None:
         if dataset_path is None:

@@ -25,6 +25,13 @@ def test_bench_quick_runs_every_part(tmp_path, capsys):
     r = result["ratios"]
     assert r["hashgrid_floor_ms"] > 0 and r["hashgrid_fwd_bwd_over_floor"] > 0
     assert r["heads_fwd_bwd_over_matmul_floor"] > 0
+    # Pictures: the time-to-accuracy curve and the scaling curves, linked from the table.
+    for png in ("accuracy-curve.png", "scaling.png"):
+        assert (tmp_path / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+        assert f"]({png})" in (tmp_path / "bench.md").read_text()
+    presets = result["parts"]["train"]["faster_presets"]
+    assert set(presets) == {"fast", "compact_field"}
+    assert all(p["points_per_s"] > 0 for p in presets.values())
     assert main(["bench", "--report", str(tmp_path / "bench.json")]) == 0
     assert "| ratios | hashgrid_fwd_bwd_over_floor |" in capsys.readouterr().out
 

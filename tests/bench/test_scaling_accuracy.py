@@ -60,3 +60,19 @@ def test_accuracy_quick(tmp_path):
     png = tmp_path / "accuracy-curve.png"
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert json.loads((tmp_path / "accuracy.json").read_text())["curve"] == curve
+
+
+def test_plot_scaling_writes_a_png(tmp_path):
+    def series(unit, sizes, secs):
+        return {"unit": unit, "sizes": sizes, "seconds": secs, **scaling.fit_exponent(sizes, secs)}
+
+    res = {
+        "ingest": series("frames", [10, 100, 1000], [0.1, 1.0, 10.0]),
+        "dataset": series("frames", [10, 100, 1000], [0.5, 1.0, 4.0]),
+        "query": {**series("points", [1e4, 1e5, 1e6], [0.05, 0.06, 0.2]),
+                  "search": series("points", [1e4, 1e5, 1e6], [0.001, 0.01, 0.1])},
+        "linear_band": [0.85, 1.15],
+    }  # fmt: skip
+    out = scaling.plot_scaling(res, tmp_path / "s" / "scaling.png")
+    data = out.read_bytes()
+    assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 10_000

@@ -235,3 +235,75 @@ def test_use_hugepages_keeps_values_and_identity(ext):
     assert grid.table is param and torch.equal(grid.table.detach(), before)
     x = torch.rand(10, 3)
     torch.testing.assert_close(grid(x), hash_encode_reference(x, grid.table, SMALL))
+
+
+@pytest.mark.parametrize("features", [8, 3])
+def test_gather_rows_is_the_sum_of_the_gathered_rows(ext, features):
+    import numpy as np
+
+    rng = np.random.default_rng(0)
+    table = torch.from_numpy(rng.standard_normal((1000, features), dtype=np.float32))
+    idx = torch.from_numpy(rng.integers(0, 1000, 5000))
+    want = table.numpy().astype(np.float64)[idx.numpy()].sum(axis=0)
+    for d in (0, 64):  # with and without software prefetch
+        got = cpp.gather_rows(table, idx, d)
+        assert got.dtype == torch.float64 and got.shape == (features,)
+        np.testing.assert_allclose(got.numpy(), want, rtol=1e-12, atol=1e-9)
+    assert torch.equal(cpp.gather_rows(table, idx[:0]), torch.zeros(features, dtype=torch.float64))
+
+
+def test_gather_rows_rejects_bad_inputs_clearly(ext):
+    table = torch.rand(10, 8)
+    with pytest.raises(RuntimeError, match="index 10 at position 2 is out of range.*10 rows"):
+        cpp.gather_rows(table, torch.tensor([0, 9, 10, 3]))
+    with pytest.raises(RuntimeError, match="index -1 at position 0 is out of range"):
+        cpp.gather_rows(table, torch.tensor([-1]))
+    with pytest.raises(RuntimeError, match="indices must be int64"):
+        cpp.gather_rows(table, torch.tensor([0, 1], dtype=torch.int32))
+    with pytest.raises(RuntimeError, match="table must be float32"):
+        cpp.gather_rows(table.double(), torch.tensor([0, 1]))
+    with pytest.raises(RuntimeError, match="contiguous"):
+        cpp.gather_rows(torch.rand(8, 10).t(), torch.tensor([0, 1]))
+    with pytest.raises(RuntimeError, match="contiguous 1-D"):
+        cpp.gather_rows(table, torch.zeros(2, 2, dtype=torch.int64))
+
+
+def test_level_offsets_are_line_aligned_and_old_layouts_still_load():
+    """Level offsets start on a 64-byte line (2 rows of 8 float32), so the corners h and h^1 of
+    a hashed level share a line; configs saved before the padding (no ``line_align`` key) keep
+    the unpadded layout, so old runs still load."""
+    from clipfields.field import FieldConfig
+
+    cfg = HashGridConfig()
+    offsets, sizes, dense = cfg.level_layout()
+    assert all(o % 2 == 0 for o in offsets)
+    assert sizes[:3] == [17**3, 33**3, 65**3] and sizes[3:] == [1 << 20] * 15
+    pads = [b - a - n for a, b, n in zip(offsets, offsets[1:], sizes, strict=False)]
+    assert pads == [1, 1, 1] + [0] * 15  # odd dense levels get one padding row each
+    old = FieldConfig.from_dict({"grid": {k: v for k, v in cfg.__dict__.items()
+                                          if k != "line_align"}}).grid  # fmt: skip
+    assert old.line_align is False
+    assert old.level_layout()[0][-1] == sum(sizes) == offsets[-1] - 3
+    assert FieldConfig.from_dict(FieldConfig().to_dict()).grid.level_layout()[0] == offsets
+    # F=2 (8-byte rows): offsets on multiples of 8 rows
+    small = HashGridConfig(levels=6, features=2, log2_table_size=14, base_resolution=16,
+                           per_level_scale=1.6)  # fmt: skip
+    assert all(o % 8 == 0 for o in small.level_layout()[0])
+    # a row size that does not divide 64 bytes: no padding
+    assert HashGridConfig(features=3).align_rows() == 1
+
+
+def test_padding_rows_never_get_a_gradient(ext):
+    cfg = HashGridConfig(levels=4, features=8, log2_table_size=12, base_resolution=3)
+    offsets, sizes, _ = cfg.level_layout()
+    pad = [r for a, b, n in zip(offsets, offsets[1:], sizes, strict=False) for r in range(a + n, b)]
+    assert pad, "this layout must have padding rows"
+    table = torch.randn(offsets[-1], 8, dtype=torch.float64, requires_grad=True)
+    x = torch.rand(4000, 3, dtype=torch.float64)
+    cpp.hash_encode(x, table, cfg).square().sum().backward()
+    assert torch.all(table.grad[pad] == 0)
+    ref = torch.randn(offsets[-1], 8, dtype=torch.float64, requires_grad=True)
+    with torch.no_grad():
+        ref.copy_(table)
+    hash_encode_reference(x, ref, cfg).square().sum().backward()
+    torch.testing.assert_close(table.grad, ref.grad)

@@ -2,42 +2,15 @@
 
 from __future__ import annotations
 
-import json
 import string
 from pathlib import Path
 
-
-def clip_tokenizer(folder: Path):
-    from transformers import CLIPTokenizer
-
-    # id 0 must not be the start token: OWL treats queries starting with id 0 as padding
-    vocab = {"!": 0, "<|startoftext|>": 1, "<|endoftext|>": 2}
-    for c in string.ascii_lowercase + string.digits + ".,'":
-        vocab.setdefault(c, len(vocab))
-        vocab.setdefault(c + "</w>", len(vocab))
-    folder.mkdir(parents=True, exist_ok=True)
-    (folder / "vocab.json").write_text(json.dumps(vocab))
-    (folder / "merges.txt").write_text("#version: 0.2\n")
-    return CLIPTokenizer(str(folder / "vocab.json"), str(folder / "merges.txt"))
+from clipfields.bench.models import clip_tokenizer, random_clip
 
 
 def tiny_clip(folder: Path, image_size: int = 32) -> Path:
-    import torch
-    from transformers import CLIPConfig, CLIPImageProcessor, CLIPModel, CLIPProcessor
-
-    torch.manual_seed(0)
-    tok = clip_tokenizer(folder / "tok")
-    cfg = CLIPConfig(
-        text_config=dict(vocab_size=len(tok), hidden_size=32, intermediate_size=37,
-                         num_hidden_layers=2, num_attention_heads=4, max_position_embeddings=77),
-        vision_config=dict(hidden_size=32, intermediate_size=37, num_hidden_layers=2,
-                           num_attention_heads=4, image_size=image_size, patch_size=8),
-        projection_dim=24,
-    )  # fmt: skip
-    CLIPModel(cfg).save_pretrained(folder)
-    ip = CLIPImageProcessor(size={"shortest_edge": image_size},
-                            crop_size={"height": image_size, "width": image_size})  # fmt: skip
-    CLIPProcessor(image_processor=ip, tokenizer=tok).save_pretrained(folder)
+    """A 2-layer, 32-wide random CLIP (:func:`clipfields.bench.models.random_clip` ``"tiny"``)."""
+    random_clip(folder, "tiny", image_size)
     return folder
 
 

@@ -76,8 +76,10 @@ def ratios(result: dict) -> dict:
     h = parts.get("hashgrid", {})
     if "cpp" in h:
         batch = h.get("config", {}).get("batch", 12544)
-        floor_ms = 1e3 * _limits.hashgrid_floor_s(lim, batch)
+        floor = _limits.hashgrid_floor(lim, batch)
+        floor_ms = floor["floor_ms"]
         out["hashgrid_floor_ms"] = floor_ms
+        out["hashgrid_floor"] = {k: floor[k] for k in ("lines", "latency_ms", "bandwidth_ms")}
         out["hashgrid_fwd_bwd_over_floor"] = h["cpp"]["forward_backward"]["median_ms"] / floor_ms
         lazy = h.get("cpp_with_lazy_adam", {}).get("forward_backward")
         if lazy:
@@ -103,6 +105,10 @@ def to_markdown(result: dict) -> str:
         "| part | metric | value |",
         "| --- | --- | --- |",
     ]
+    plots = [(p, Path(r["plot"]).name) for p, r in result["parts"].items() if r.get("plot")]
+    if plots:
+        lines[-2:-2] = ["Pictures (in the same folder): " + ", ".join(
+            f"[{name}]({name}) ({part})" for part, name in plots) + ".", ""]  # fmt: skip
     rows: list = []
     _flatten("", result["limits"], rows)
     for k, v in rows:
@@ -139,7 +145,7 @@ def run(quick: bool = False, only: list[str] | None = None, out_dir: str | Path 
         if part == "limits":
             continue
         t0 = time.perf_counter()
-        res = _run_part(part, quick, result["limits"])
+        res = _run_part(part, quick, result["limits"], Path(out_dir).resolve())
         ok &= "error" not in res
         res["part_wall_s"] = round(time.perf_counter() - t0, 2)
         result["parts"][part] = res
@@ -155,7 +161,10 @@ _CHILD = """
 import inspect, json, sys
 from clipfields.bench import {part} as mod
 limits = json.loads(sys.stdin.read())
-kw = {{"limits": limits}} if "limits" in inspect.signature(mod.run).parameters else {{}}
+params = inspect.signature(mod.run).parameters
+kw = {{"limits": limits}} if "limits" in params else {{}}
+if "out_dir" in params:
+    kw["out_dir"] = {out_dir!r}
 res = mod.run(quick={quick}, **kw)
 sys.stdout.write("\\n@@RESULT@@" + json.dumps(res, default=float))
 """
@@ -175,9 +184,10 @@ def _measure_limits(quick: bool) -> dict:
     return json.loads(proc.stdout.rsplit("@@RESULT@@", 1)[1])
 
 
-def _run_part(part: str, quick: bool, limits: dict) -> dict:
-    """Run one part in a fresh interpreter, so its peak RSS is its own."""
-    code = _CHILD.format(part=part, quick=bool(quick))
+def _run_part(part: str, quick: bool, limits: dict, out_dir: Path) -> dict:
+    """Run one part in a fresh interpreter, so its peak RSS is its own. Parts whose ``run``
+    takes ``out_dir`` write their pictures (PNG) there."""
+    code = _CHILD.format(part=part, quick=bool(quick), out_dir=str(out_dir))
     proc = subprocess.run(
         [sys.executable, "-c", code],
         input=json.dumps(limits),

@@ -19,7 +19,8 @@ For each series: the sizes, the times, the exponent ``b`` of a least-squares fit
 ``log t = a + b log n`` (:func:`numpy.polyfit`), and a verdict: "linear" for ``b`` in
 [0.85, 1.15], "sub-linear" below, "super-linear" above. A fixed cost (model warm-up, the query's
 text encoding) pulls the exponent below 1 at small sizes; wall times on a shared machine are
-noisy, so the load average is reported too.
+noisy, so the load average is reported too. With an output folder the three series are drawn
+on log-log axes, with their fitted lines, as ``scaling.png``.
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ import os
 import sys
 import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -115,8 +117,46 @@ def scale_query(point_counts, n_queries: int) -> dict:
                    queries=n_queries)  # fmt: skip
 
 
-def run(quick: bool = False, limits: dict | None = None) -> dict:
-    """Run the three series; returns a JSON-able dict (see the module docstring)."""
+def plot_scaling(res: dict, path: str | Path) -> Path:
+    """Draw the ingest, dataset and query series (log-log, with each fit) as one PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    panels = [
+        ("ingest", [("ingest", res["ingest"])]),
+        ("dataset build", [("builder's own", res["dataset"])]),
+        ("text query", [("end to end", res["query"]), ("search only", res["query"]["search"])]),
+    ]
+    fig, axes = plt.subplots(1, 3, figsize=(12, 3.8), dpi=100)
+    for ax, (title, series) in zip(axes, panels, strict=True):
+        for name, s in series:
+            x = np.asarray(s["sizes"], float)
+            y = np.asarray(s["seconds"], float)
+            (line,) = ax.loglog(x, y, "o-", label=f"{name}: exponent {s['exponent']} "
+                                f"({s['verdict']})")  # fmt: skip
+            if s["exponent"] is not None and (y > 0).all():
+                a = np.polyfit(np.log(x), np.log(y), 1)[1]
+                ax.loglog(x, np.exp(a) * x ** s["exponent"], ":", color=line.get_color(), lw=1)
+        ax.set_xlabel(series[0][1]["unit"])
+        ax.set_ylabel("seconds")
+        ax.set_title(title)
+        ax.grid(alpha=0.3, which="both")
+        ax.legend(fontsize=7, loc="upper left")
+    fig.suptitle("Scaling (dotted: least-squares log-log fit; linear = exponent in "
+                 f"[{res['linear_band'][0]}, {res['linear_band'][1]}])", fontsize=9)  # fmt: skip
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def run(quick: bool = False, limits: dict | None = None, out_dir: str | Path | None = None):
+    """Run the three series; returns a JSON-able dict (see the module docstring). With
+    ``out_dir``, also writes ``scaling.png`` there (its path under ``"plot"``)."""
     frames = [25, 50, 100] if quick else [100, 300, 1000]
     points = [20_000, 50_000, 100_000] if quick else [50_000, 200_000, 1_000_000]
     t0 = time.perf_counter()
@@ -126,14 +166,17 @@ def run(quick: bool = False, limits: dict | None = None) -> dict:
     out["query"] = scale_query(points, 12 if quick else 40)
     out["linear_band"] = [0.85, 1.15]
     out["seconds"] = round(time.perf_counter() - t0, 1)
+    if out_dir is not None:
+        out["plot"] = str(plot_scaling(out, Path(out_dir) / "scaling.png"))
     return out
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m clipfields.bench.scaling", description=__doc__)
     ap.add_argument("--quick", action="store_true", help="small sizes")
+    ap.add_argument("-o", "--out", default=None, help="folder for scaling.png")
     a = ap.parse_args(argv)
-    r = run(quick=a.quick)
+    r = run(quick=a.quick, out_dir=a.out)
     print(json.dumps(r, indent=2))
     for name in ("ingest", "dataset", "query"):
         s = r[name]

@@ -13,6 +13,9 @@ It times the *trainer's own* step (:meth:`clipfields.train.Trainer.train_step`, 
 losses, heads+losses backward, grid backward, optimiser. The hash grid backend is whatever
 ``HashGrid(backend="auto")`` picks, so the C++ kernel is used as soon as it builds.
 
+The faster settings are timed too, at the same batch (:func:`faster_presets`): ``--preset fast``
+(a learning-rate change only) and the demo's compact field.
+
 Targets (issue 4): step <= 250 ms (>= 50,000 points/s), peak RSS <= 4 GB.
 
 Threads: torch's default (one per core). On a machine shared with other busy processes, the
@@ -95,25 +98,12 @@ def run(
         views: CLIP views of the synthetic dataset (unique visual targets per batch).
     """
     from clipfields.field import FieldConfig
-    from clipfields.train import TrainConfig, Trainer, deterministic_mode
 
     warmup, timed = (1, 2) if quick else (2, 5)
     ds = synthetic_dataset(n=50_000 if quick else 200_000, views=views)
-    cfg = TrainConfig(batch_size=batch, seed=0, precision="auto")
-    with deterministic_mode():  # as `clipfields train` runs
-        t0 = time.perf_counter()
-        tr = Trainer(ds, cfg, field_config or FieldConfig())
-        setup_s = time.perf_counter() - t0
-        for k in range(warmup):
-            tr.train_step(tr.batch(k))
-        timings: dict = {}
-        steps, cpu = [], []
-        for k in range(warmup, warmup + timed):
-            b = tr.batch(k)
-            t, c = time.perf_counter(), time.process_time()
-            loss = tr.train_step(b, timings)
-            steps.append(time.perf_counter() - t)
-            cpu.append(time.process_time() - c)
+    tr, setup_s, steps, cpu, timings, loss = _time_trainer(
+        ds, field_config or FieldConfig(), batch, warmup, timed
+    )
     step_s = float(np.median(steps))
     res = {
         "config": "paper" if field_config is None else "custom",
@@ -154,12 +144,70 @@ def run(
         )  # fmt: skip
     if not quick:
         res["heads_fwd_bwd_ms"] = heads_precision_ms(tr, batch)
+    if field_config is None:  # the presets are the paper field's variants
+        del tr
+        res["faster_presets"] = faster_presets(ds, batch, quick)
     res["pass"] = {
         "step": res["step_ms"] <= STEP_TARGET_S * 1e3,
         "points_per_s": res["points_per_s"] >= POINTS_PER_S_TARGET,
         "peak_rss": res["peak_rss_gb"] <= RSS_TARGET_GB,
     }
     return res
+
+
+def _time_trainer(ds, field_config, batch: int, warmup: int, timed: int, **train_overrides):
+    """Build a :class:`~clipfields.train.Trainer` and time ``timed`` steps after ``warmup``;
+    returns ``(trainer, setup_s, step_s list, cpu_s list, summed breakdown, last loss)``."""
+    from clipfields.train import TrainConfig, Trainer, deterministic_mode
+
+    cfg = TrainConfig(batch_size=batch, seed=0, precision="auto", **train_overrides)
+    with deterministic_mode():  # as `clipfields train` runs
+        t0 = time.perf_counter()
+        tr = Trainer(ds, cfg, field_config)
+        setup_s = time.perf_counter() - t0
+        for k in range(warmup):
+            tr.train_step(tr.batch(k))
+        timings: dict = {}
+        steps, cpu = [], []
+        for k in range(warmup, warmup + timed):
+            b = tr.batch(k)
+            t, c = time.perf_counter(), time.process_time()
+            loss = tr.train_step(b, timings)
+            steps.append(time.perf_counter() - t)
+            cpu.append(time.process_time() - c)
+    return tr, setup_s, steps, cpu, timings, loss
+
+
+def faster_presets(ds, batch: int, quick: bool) -> dict:
+    """Step time of the faster settings at the same batch and dataset.
+
+    - ``fast`` (``clipfields train --preset fast``): the paper's field with lr 1e-3. It changes
+      no shape, so its step is timed to show it costs what the paper config does;
+    - ``compact_field``: the demo's field (:func:`clipfields.demo.demo_field_config`: 6 levels
+      x 2 features, 2**14 rows, 64-wide heads), the one the time-to-accuracy part trains.
+    """
+    from clipfields.demo import demo_field_config
+    from clipfields.field import FieldConfig
+
+    warmup, timed = (1, 2) if quick else (2, 5)
+    clip_dim = int(ds.view_embeddings.shape[1])
+    cases = {
+        "fast": (FieldConfig(), {"lr": 1e-3}),
+        "compact_field": (demo_field_config(clip_dim, int(ds.text_embeddings.shape[1])), {}),
+    }
+    out = {}
+    for name, (fc, over) in cases.items():
+        tr, _, steps, _, timings, _ = _time_trainer(ds, fc, batch, warmup, timed, **over)
+        step_s = float(np.median(steps))
+        out[name] = {
+            "step_ms": step_s * 1e3,
+            "points_per_s": batch / step_s,
+            "breakdown_ms": {k: v / timed * 1e3 for k, v in timings.items()},
+            "table_mib": tr.model.grid.table.numel() * 4 / 2**20,
+            "hidden": fc.hidden,
+        }
+        del tr
+    return out
 
 
 def heads_precision_ms(tr, batch: int, repeats: int = 3) -> dict:
@@ -217,6 +265,9 @@ def format_result(r: dict) -> str:
         )
     if "heads_floor_ms" in r:
         lines.append(f"  heads matmul floor {r['heads_floor_ms']:.1f} ms")
+    for name, p in r.get("faster_presets", {}).items():
+        lines.append(f"  preset {name:<14} {p['step_ms']:9.1f} ms   {p['points_per_s']:9,.0f} "
+                     f"points/s (table {p['table_mib']:.1f} MiB, heads {p['hidden']} wide)")  # fmt: skip
     return "\n".join(lines)
 
 

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import math
-
 from clipfields.train import PRESETS, TrainConfig
 
 HELP = "train a CLIP-Field on a labelled point dataset and write a run folder"
@@ -48,46 +46,10 @@ def add_training_options(p):
     g.add_argument("--hidden", type=int, default=None, help="head hidden width")
 
 
-#: ``--grid-log2-table-size`` above this would allocate tens of GB per level (paper: 20).
-MAX_LOG2_TABLE = 26
-
-
-def check_training_options(args) -> None:
-    """Refuse absurd training options with one clear message (before anything is written)."""
-    from clipfields.errors import ClipFieldsError
-
-    def bad(opt, value, want):
-        raise ClipFieldsError(f"{opt} must be {want}, got {value}")
-
-    if args.batch_size <= 0:
-        bad("--batch-size", args.batch_size, "a positive integer")
-    if args.steps is not None and args.steps < 0:
-        bad("--steps", args.steps, ">= 0")
-    if args.minutes is not None and not (math.isfinite(args.minutes) and args.minutes > 0):
-        bad("--minutes", args.minutes, "a positive number of minutes")
-    if args.lr is not None and not (math.isfinite(args.lr) and args.lr > 0):
-        bad("--lr", args.lr, "a positive finite number")
-    if not (math.isfinite(args.weight_decay) and args.weight_decay >= 0):
-        bad("--weight-decay", args.weight_decay, "a finite number >= 0")
-    if args.checkpoint_every < 0:
-        bad("--checkpoint-every", args.checkpoint_every, ">= 0 (0: only at the end)")
-    for opt, name, lo, hi in (
-        ("--grid-levels", "grid_levels", 1, 64),
-        ("--grid-features", "grid_features", 1, 64),
-        ("--grid-log2-table-size", "grid_log2_table_size", 1, MAX_LOG2_TABLE),
-        ("--grid-base-resolution", "grid_base_resolution", 1, 1 << 16),
-        ("--hidden", "hidden", 1, 1 << 16),
-    ):
-        v = getattr(args, name)
-        if v is not None and not lo <= v <= hi:
-            bad(opt, v, f"in [{lo}, {hi}]")
-
-
 def configs_from_args(args):
-    """``(TrainConfig, FieldConfig)`` from the parsed training options (checked first)."""
+    """``(TrainConfig, FieldConfig)`` from the parsed training options, checked
+    (:meth:`TrainConfig.check`, :meth:`FieldConfig.check`: one clear error naming the flag)."""
     from clipfields.field import FieldConfig, HashGridConfig
-
-    check_training_options(args)
 
     steps = args.steps
     if steps is None and args.minutes is None:
@@ -113,6 +75,8 @@ def configs_from_args(args):
     fc = FieldConfig(grid=grid, backend=args.backend)
     if args.hidden is not None:
         fc.hidden = args.hidden
+    cfg.check()
+    fc.check()
     return cfg, fc
 
 

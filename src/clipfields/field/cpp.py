@@ -167,6 +167,30 @@ def use_hugepages_(table: torch.Tensor) -> bool:
     return True
 
 
+def gather_rows(
+    table: torch.Tensor, idx: torch.Tensor, prefetch_distance: int = 64
+) -> torch.Tensor:
+    """Sum of the rows ``table[idx]`` as ``[F] float64``, computed by a pure random-gather kernel.
+
+    A benchmark of the hash grid's memory access pattern (used by
+    :func:`clipfields.bench.limits.gather_rate`): OpenMP over ``idx`` with the kernel's threads,
+    each thread prefetching the row ``prefetch_distance`` indices ahead (the kernel runs 8 points
+    x 8 corners = 64 rows ahead) and adding every row into its own accumulators, so that no load
+    can be optimized away.
+
+    Args:
+        table: contiguous ``[R, F] float32`` CPU tensor, ``1 <= F <= 64``.
+        idx: contiguous ``[M] int64`` CPU tensor, every entry in ``[0, R)``.
+        prefetch_distance: indices ahead to prefetch (0: no software prefetch).
+
+    Raises:
+        ExtensionBuildError: the extension cannot be built.
+        RuntimeError: wrong dtype, shape or layout, or an index out of range (the message names
+            the first offending index and its position).
+    """
+    return load_extension().gather_rows(table, idx, int(prefetch_distance))
+
+
 def _layout(config: HashGridConfig) -> tuple[list[int], list[int], list[bool], int]:
     offsets, _, dense = config.level_layout()
     return offsets, config.resolutions(), dense, config.log2_table_size
@@ -235,9 +259,10 @@ def grad_state(table: torch.Tensor, config: HashGridConfig | None = None) -> Gra
 
 
 def bitmap_words(config: HashGridConfig) -> int:
-    """Words of the touched-row bitmap: ``ceil(rows_l / 64)`` summed over levels."""
-    _, sizes, _ = config.level_layout()
-    return sum((n + 63) // 64 for n in sizes)
+    """Words of the touched-row bitmap: ``ceil(rows_l / 64)`` summed over levels, with
+    ``rows_l`` the rows level l owns (padding included, as the kernel counts them)."""
+    offsets, _, _ = config.level_layout()
+    return sum((b - a + 63) // 64 for a, b in zip(offsets, offsets[1:], strict=False))
 
 
 def touched_rows(table: torch.Tensor) -> torch.Tensor | None:

@@ -9,7 +9,12 @@ Layout, shared by the PyTorch reference below and the C++ kernel (:mod:`clipfiel
   *hashed*: index ``(x*1 ^ y*2654435761 ^ z*805459861) mod 2**log2_table_size`` (uint32
   arithmetic) and it owns ``2**log2_table_size`` rows;
 - all levels' rows are stacked in one parameter ``table [sum rows, F]``; ``offsets[l]`` is
-  level l's first row;
+  level l's first row. With ``line_align`` (the default) each offset is rounded up to a whole
+  64-byte cache line of float32 rows (a multiple of ``64 / (4 F)`` rows when ``4 F`` divides 64;
+  a few unused padding rows after odd-sized dense levels), so that the x-neighbour corners
+  ``h`` and ``h ^ 1`` of a hashed level share one line whenever x is even: measured ~8% faster
+  forward+backward for the paper config. Runs saved before it have no padding
+  (:meth:`FieldConfig.from_dict` reads a missing ``line_align`` as False);
 - an input ``p`` in ``[0,1]^3`` is scaled to ``p * R_l``; the 8 corners of its cell are
   interpolated trilinearly; the output is ``[N, L*F]``, level-major
   (columns ``l*F .. l*F+F-1`` belong to level l).
@@ -26,6 +31,23 @@ from torch import nn
 
 PRIMES = (1, 2654435761, 805459861)
 
+#: ``log2_table_size`` above this would allocate tens of GB per level (paper: 20).
+MAX_LOG2_TABLE = 26
+
+
+def _bad_option(name: str, flag: str | None, value, want: str):
+    """The one-line error for a bad configuration value, naming its Python field and, when it
+    has one, its command-line flag."""
+    from clipfields.errors import ClipFieldsError
+
+    where = f"{name} ({flag})" if flag else name
+    raise ClipFieldsError(f"{where} must be {want}, got {value!r}")
+
+
+def _check_int(name: str, flag: str | None, value, lo: int, hi: int) -> None:
+    if isinstance(value, bool) or not isinstance(value, int | np.integer) or not lo <= value <= hi:
+        _bad_option(name, flag, value, f"an integer in [{lo}, {hi}]")
+
 
 @dataclass
 class HashGridConfig:
@@ -37,10 +59,31 @@ class HashGridConfig:
     base_resolution: int = 16
     per_level_scale: float = 2.0
     init_scale: float = 1e-4
+    line_align: bool = True
+
+    def align_rows(self) -> int:
+        """Rows per 64-byte line that level offsets are rounded up to (1: no padding)."""
+        row = 4 * self.features
+        return 64 // row if self.line_align and row <= 64 and 64 % row == 0 else 1
 
     @property
     def out_dim(self) -> int:
         return self.levels * self.features
+
+    def check(self) -> None:
+        """Refuse values that cannot build a grid, or would allocate absurd memory, with one
+        :class:`~clipfields.errors.ClipFieldsError` naming the option."""
+        _check_int("levels", "--grid-levels", self.levels, 1, 64)
+        _check_int("features", "--grid-features", self.features, 1, 64)
+        _check_int("log2_table_size", "--grid-log2-table-size", self.log2_table_size, 1,
+                   MAX_LOG2_TABLE)  # fmt: skip
+        _check_int("base_resolution", "--grid-base-resolution", self.base_resolution, 1, 1 << 16)
+        s = self.per_level_scale
+        if not (isinstance(s, int | float) and np.isfinite(s) and 1.0 <= s <= 16.0):
+            _bad_option("per_level_scale", None, s, "a number in [1, 16]")
+        if not (isinstance(self.init_scale, int | float) and np.isfinite(self.init_scale)
+                and self.init_scale >= 0):  # fmt: skip
+            _bad_option("init_scale", None, self.init_scale, "a finite number >= 0")
 
     def resolutions(self) -> list[int]:
         return [
@@ -49,15 +92,18 @@ class HashGridConfig:
         ]
 
     def level_layout(self) -> tuple[list[int], list[int], list[bool]]:
-        """``(offsets, sizes, dense)`` per level; ``offsets`` has L+1 entries (last = total)."""
+        """``(offsets, sizes, dense)`` per level; ``offsets`` has L+1 entries (last = total
+        rows). ``sizes`` are the rows each level indexes; level l owns rows
+        ``[offsets[l], offsets[l+1])``, which is ``sizes[l]`` plus any alignment padding."""
         T = 1 << self.log2_table_size
+        a = self.align_rows()
         offsets, sizes, dense = [0], [], []
         for r in self.resolutions():
             n = (r + 1) ** 3
             is_dense = n <= T
             sizes.append(n if is_dense else T)
             dense.append(is_dense)
-            offsets.append(offsets[-1] + sizes[-1])
+            offsets.append(-(-(offsets[-1] + sizes[-1]) // a) * a)
         return offsets, sizes, dense
 
 

@@ -1,5 +1,6 @@
-// Instant-NGP multi-resolution hash encoding on the CPU (forward and table gradient), and a fused
-// Adam update for the table. Layout: see clipfields/field/hashgrid.py (the PyTorch reference).
+// Instant-NGP multi-resolution hash encoding on the CPU (forward and table gradient), a fused
+// Adam update for the table, and a random-gather microkernel (gather_rows) that measures the
+// machine's rate of the kernel's memory access pattern for clipfields.bench.limits. Layout: see clipfields/field/hashgrid.py (the PyTorch reference).
 //
 // Forward: levels outer, OpenMP over points within a level; each chunk of points first computes
 // its 8 corner rows and weights and prefetches the rows, then gathers them.
@@ -465,6 +466,87 @@ torch::Tensor nonzero_rows(torch::Tensor grad) {
   return rows;
 }
 
+// ---------------------------------------------------------------------------------------------
+// Random-gather microkernel: the machine's rate of fetching rows of a [R, F] float32 table at
+// random indices, with the same OpenMP threads and the same kind of software prefetch as the hash
+// grid kernel (which runs PD points x 8 corners = 64 rows ahead). Each thread walks its contiguous
+// share of `idx`, prefetches row idx[k + D] and adds row idx[k] into double accumulators, so the
+// loads cannot be optimized away. Indices are checked on the way (an out-of-range index is neither
+// prefetched nor read) and reported after the loop.
+template <int F>
+void gather_rows_impl(const float* table, const int64_t* idx, int64_t M, int64_t R, int nf,
+                      int64_t D, double* out, int64_t* first_bad) {
+  const int nfeat = F > 0 ? F : nf;
+  std::vector<std::vector<double>> partial;
+  int64_t bad_at = -1;
+#pragma omp parallel
+  {
+    const int t = omp_get_thread_num(), nt = omp_get_num_threads();
+#pragma omp single
+    partial.assign(nt, std::vector<double>(nfeat, 0.0));
+    const int64_t b = M * t / nt, e = M * (t + 1) / nt;
+    double acc[64] = {0.0};
+    int64_t bad = -1;
+    for (int64_t k = b; k < e; ++k) {
+      if (k + D < e) {
+        const int64_t p = idx[k + D];
+        if (static_cast<uint64_t>(p) < static_cast<uint64_t>(R))
+          __builtin_prefetch(table + p * nfeat, 0, 1);
+      }
+      const int64_t i = idx[k];
+      if (static_cast<uint64_t>(i) >= static_cast<uint64_t>(R)) {
+        if (bad < 0) bad = k;
+        continue;
+      }
+      const float* r = table + i * nfeat;
+      if constexpr (F > 0) {
+        for (int f = 0; f < F; ++f) acc[f] += static_cast<double>(r[f]);
+      } else {
+        for (int f = 0; f < nfeat; ++f) acc[f] += static_cast<double>(r[f]);
+      }
+    }
+    for (int f = 0; f < nfeat; ++f) partial[t][f] = acc[f];
+    if (bad >= 0) {
+#pragma omp critical
+      if (bad_at < 0 || bad < bad_at) bad_at = bad;
+    }
+  }
+  for (int f = 0; f < nfeat; ++f) out[f] = 0.0;
+  for (const auto& p : partial)
+    for (int f = 0; f < nfeat; ++f) out[f] += p[f];
+  *first_bad = bad_at;
+}
+
+// Sum of the rows table[idx[k]] over k, as float64 [F] (a pure random-gather benchmark; see
+// gather_rows_impl). table: contiguous [R, F] float32 (F <= 64); idx: contiguous [M] int64, every
+// entry in [0, R); prefetch_distance: how many indices ahead rows are prefetched (0: none).
+torch::Tensor gather_rows(torch::Tensor table, torch::Tensor idx, int64_t prefetch_distance) {
+  TORCH_CHECK(table.device().is_cpu() && idx.device().is_cpu(), "gather_rows: CPU tensors only");
+  TORCH_CHECK(table.scalar_type() == torch::kFloat32,
+              "gather_rows: table must be float32, got ", table.scalar_type());
+  TORCH_CHECK(table.dim() == 2 && table.is_contiguous(),
+              "gather_rows: table must be a contiguous [rows, F] tensor, got shape ",
+              table.sizes());
+  TORCH_CHECK(table.size(1) >= 1 && table.size(1) <= 64,
+              "gather_rows: 1 to 64 features per row, got ", table.size(1));
+  TORCH_CHECK(idx.scalar_type() == torch::kInt64,
+              "gather_rows: indices must be int64, got ", idx.scalar_type());
+  TORCH_CHECK(idx.dim() == 1 && idx.is_contiguous(),
+              "gather_rows: indices must be a contiguous 1-D tensor, got shape ", idx.sizes());
+  TORCH_CHECK(prefetch_distance >= 0, "gather_rows: prefetch_distance must be >= 0");
+  const int64_t R = table.size(0), M = idx.numel();
+  const int nf = static_cast<int>(table.size(1));
+  auto out = torch::zeros({table.size(1)}, torch::kFloat64);
+  int64_t bad = -1;
+  const float* tp = table.data_ptr<float>();
+  const int64_t* ip = idx.data_ptr<int64_t>();
+  double* op = out.data_ptr<double>();
+  DISPATCH_F(nf, gather_rows_impl<FF>(tp, ip, M, R, nf, prefetch_distance, op, &bad));
+  TORCH_CHECK(bad < 0, "gather_rows: index ", bad < 0 ? 0 : ip[bad], " at position ", bad,
+              " is out of range for a table of ", R, " rows");
+  return out;
+}
+
 // Ask the kernel to back the 2 MiB-aligned interior of `t`'s memory with transparent huge pages
 // (madvise(MADV_HUGEPAGE)). Random row access over a 490 MiB table otherwise misses the TLB on
 // nearly every access. Takes effect for pages not yet touched (later ones are collapsed by
@@ -491,4 +573,6 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("adam_step", &adam_step, "fused Adam step, dense or on listed rows");
   m.def("advise_hugepages", &advise_hugepages, "madvise(MADV_HUGEPAGE) a tensor's memory");
   m.def("nonzero_rows", &nonzero_rows, "rows with a non-zero entry");
+  m.def("gather_rows", &gather_rows, "random-gather benchmark: sum of table[idx] rows as float64 [F]",
+        py::arg("table"), py::arg("idx"), py::arg("prefetch_distance") = 64);
 }
