@@ -468,9 +468,11 @@ def test_bind_socket_errors():
 
 # --------------------------------------------------------------------------- end to end, real run
 
-#: Steps of the tests' demo run: enough for a field whose answers vary across the room; the
-#: server must reproduce the Python API's answers whatever their quality.
-TEST_RUN_STEPS = 30
+#: Steps of the tests' demo run: enough for a field whose answers vary across the room (at 30
+#: steps half the points scored within 2% of the best for "tissue box", too flat a heatmap for
+#: the viewer test to tell it from a recolouring); the server must reproduce the Python API's
+#: answers whatever their quality.
+TEST_RUN_STEPS = 100
 
 
 @pytest.fixture(scope="module")

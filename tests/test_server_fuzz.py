@@ -20,7 +20,7 @@ from clipfields.bench.server_load import ensure_demo_run
 from clipfields.server import create_app, prepare_memory
 
 FUZZ_EXAMPLES = 25
-TEST_RUN_STEPS = 30  # same run as tests/test_server.py's
+TEST_RUN_STEPS = 100  # same run as tests/test_server.py's
 STATUS = collections.Counter()
 OPERATIONS = collections.Counter()
 

@@ -35,7 +35,7 @@ FLAGS = [
     "--enable-unsafe-swiftshader",  # software WebGL (no GPU in CI)
     "--window-size=1000,750",
 ]
-TEST_RUN_STEPS = 30  # same run as tests/test_server.py's
+TEST_RUN_STEPS = 100  # same run as tests/test_server.py's
 #: Where the screenshot is also copied for people to look at (pytest's tmp folder otherwise).
 SCREENSHOT_COPY = os.environ.get("CLIPFIELDS_SCREENSHOT_COPY")
 
