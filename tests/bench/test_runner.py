@@ -29,6 +29,15 @@ def test_bench_quick_runs_every_part(tmp_path, capsys):
     for png in ("accuracy-curve.png", "scaling.png"):
         assert (tmp_path / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
         assert f"]({png})" in (tmp_path / "bench.md").read_text()
+    # The targets table leads, one row per target whose part ran, each with a verdict.
+    md = (tmp_path / "bench.md").read_text()
+    assert md.index("## Targets") < md.index("| part | metric | value |")
+    from clipfields.bench.runner import targets
+
+    rows = targets(result)
+    assert len(rows) >= 15 and all(met in ("yes", "no", "-") or met.startswith(("yes", "no"))
+                                   for _, _, met in rows)  # fmt: skip
+    assert any("APC" in t for t, _, _ in rows) and any("compact_field" in t for t, _, _ in rows)
     presets = result["parts"]["train"]["faster_presets"]
     assert set(presets) == {"fast", "compact_field"}
     assert all(p["points_per_s"] > 0 for p in presets.values())
@@ -44,3 +53,26 @@ def test_report_of_a_missing_file_is_a_user_error(tmp_path, capsys):
 def test_unknown_part_is_a_user_error(tmp_path, capsys):
     assert main(["bench", "--only", "nope", "-o", str(tmp_path)]) == 2
     assert "unknown bench part" in capsys.readouterr().err
+
+
+def test_targets_give_verdicts_from_the_numbers():
+    from clipfields.bench.runner import targets
+
+    def result(step_ms, q200):
+        return {
+            "parts": {
+                "train": {"step_ms": step_ms, "points_per_s": 12544 / step_ms * 1e3,
+                          "peak_rss_gb": 2.5},
+                "query": {"text_query": {"200k": {"p50_ms": q200, "p99_ms": q200 + 5,
+                                                  "encode_p50_ms": 40.0}}},
+            },
+            "ratios": {},
+        }  # fmt: skip
+
+    fast = dict((t.split(":")[0], met) for t, _, met in targets(result(120.0, 80.0)))
+    slow = dict((t.split(":")[0], met) for t, _, met in targets(result(300.0, 130.0)))
+    step = "training step, paper config, batch 12,544"
+    query = "text query p50 <= 100 ms at 200k points (text encoding included)"
+    assert fast[step] == "yes" and slow[step] == "no (aim: no)"
+    assert fast[query] == "yes" and slow[query] == "no"
+    assert fast["training peak RSS <= 4 GB"] == "yes"

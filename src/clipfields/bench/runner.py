@@ -93,6 +93,109 @@ def ratios(result: dict) -> dict:
     return out
 
 
+def _get(d: dict, path: str):
+    for k in path.split("."):
+        if not isinstance(d, dict) or k not in d:
+            return None
+        d = d[k]
+    return d
+
+
+def targets(result: dict) -> list[tuple[str, str, str]]:
+    """``(target, measured, met)`` rows: the issues' targets beside this run's numbers (only
+    those whose part ran; "met" is "yes", "no" or "-" where there is no threshold)."""
+    p = result["parts"]
+    rows: list[tuple[str, str, str]] = []
+
+    def yes(ok) -> str:
+        return "yes" if ok else "no"
+
+    t = p.get("train", {})
+    if "step_ms" in t:
+        pts = t["points_per_s"]
+        rows.append((
+            "training step, paper config, batch 12,544: <= 250 ms, >= 50,000 points/s (aim "
+            "100,000)", f"{t['step_ms']:.1f} ms, {pts:,.0f} points/s",
+            yes(t["step_ms"] <= 250 and pts >= 50_000) + ("" if pts >= 100_000 else " (aim: no)"),
+        ))  # fmt: skip
+        rows.append(("training peak RSS <= 4 GB", f"{t['peak_rss_gb']:.2f} GB",
+                     yes(t["peak_rss_gb"] <= 4)))  # fmt: skip
+        for name, f in t.get("faster_presets", {}).items():
+            rows.append((f"training step, `{name}` (same batch)",
+                         f"{f['step_ms']:.1f} ms, {f['points_per_s']:,.0f} points/s", "-"))  # fmt: skip
+    h = p.get("hashgrid", {})
+    fb = _get(h, "cpp.forward_backward.median_ms")
+    if fb is not None:
+        lazy = _get(h, "cpp_with_lazy_adam.forward_backward.median_ms")
+        rows.append(("hash grid forward+backward <= 30 ms (standalone; as in training)",
+                     f"{fb:.1f} ms; {lazy:.1f} ms", f"{yes(fb <= 30)}; {yes(lazy <= 30)}"))  # fmt: skip
+        r = result.get("ratios", {})
+        if "hashgrid_floor_ms" in r:
+            rows.append(("hash grid vs the machine's floor (measured / floor; standalone, "
+                         "training)", f"floor {r['hashgrid_floor_ms']:.2f} ms: "
+                         f"x{r['hashgrid_fwd_bwd_over_floor']:.2f}, "
+                         f"x{r.get('hashgrid_fwd_bwd_training_path_over_floor', float('nan')):.2f}",
+                         "-"))  # fmt: skip
+        rows.append(("C++ hash grid vs the PyTorch reference (forward+backward)",
+                     f"x{h['speedup_forward_backward']:.1f}", "-"))  # fmt: skip
+    g = p.get("ingest", {})
+    if "frames_per_s" in g:
+        rows.append((f"ingestion, {g['frames']} kitchen frames: >= 30 frames/s, peak RSS "
+                     "<= 1.5 GB", f"{g['frames_per_s']:.1f} frames/s, {g['peak_rss_mb']:.0f} MB",
+                     yes(g["frames_per_s"] >= 30 and g["peak_rss_mb"] <= 1500)))  # fmt: skip
+    d = p.get("dataset", {})
+    if "builder_frames_per_s" in d:
+        rows.append((f"dataset build, {d['frames']} kitchen frames, apart from model time: "
+                     ">= 50 frames/s, peak RSS <= 2 GB",
+                     f"{d['builder_frames_per_s']:.1f} frames/s, {d['peak_rss_mb']:.0f} MB",
+                     yes(d["builder_frames_per_s"] >= 50 and d["peak_rss_mb"] <= 2048)))  # fmt: skip
+        for a in d.get("apc", {}).values():
+            what = f"APC `{a['config']['labels']}`, {a['config']['text_encoder']}"
+            if "clip" in a:
+                what += f", CLIP {a['clip']['size']} ({a['clip']['weights']} weights)"
+            rows.append((f"dataset build, {a['frames']} frames, {what}",
+                         f"{a['builder_frames_per_s']:.1f} frames/s apart from model time, "
+                         f"model {a['model_ms_per_frame']:.1f} ms/frame, "
+                         f"{a['peak_rss_mb']:.0f} MB", "-"))  # fmt: skip
+    q = p.get("query", {})
+    q200 = _get(q, "text_query.200k.p50_ms")
+    if q200 is not None:
+        rows.append(("text query p50 <= 100 ms at 200k points (text encoding included)",
+                     f"{q200:.1f} ms (p99 {q['text_query']['200k']['p99_ms']:.1f}; encoding "
+                     f"{q['text_query']['200k']['encode_p50_ms']:.1f})", yes(q200 <= 100)))  # fmt: skip
+        for k in ("50k", "1000k"):
+            if k in q["text_query"]:
+                rows.append((f"text query p50 at {k} points", f"{q['text_query'][k]['p50_ms']:.1f} ms",
+                             "-"))  # fmt: skip
+    seg = _get(q, "segment_640x480.auto_s")
+    if seg is not None:
+        rows.append(("segmentation of a 640x480 view <= 1 s", f"{seg:.2f} s", yes(seg <= 1)))
+    la = _get(q, "look_at.first_call_s")
+    if la is not None:
+        rows.append(("look_at (first call; floor cached)",
+                     f"{la:.2f} s; {q['look_at']['cached_floor_median_s'] * 1e3:.0f} ms", "-"))  # fmt: skip
+    s = p.get("server_load", {})
+    if "errors" in s:
+        rows.append((f"server: {s['clients']} clients, {s['queries']} queries, 0 errors",
+                     f"{s['errors']} errors, {s['throughput_qps']:.1f} queries/s, p50 "
+                     f"{s['p50_ms']:.0f} ms, p99 {s['p99_ms']:.0f} ms", yes(s["errors"] == 0)))  # fmt: skip
+    a = p.get("accuracy", {})
+    if "time_to_95pct_s" in a:
+        rows.append(("time to accuracy: APC, 3 labelled views, 95% of the 10x-longer run's "
+                     "held-out mIoU", f"{a['time_to_95pct_s']:.2f} s ({a['steps_to_95pct']} "
+                     f"steps; final mIoU {a['final']['miou']:.3f})", "-"))  # fmt: skip
+    sc = p.get("scaling", {})
+    for name in ("ingest", "dataset", "query"):
+        if name in sc:
+            x = sc[name]
+            extra = ""
+            if name == "query":
+                extra = f"; search alone {x['search']['exponent']} ({x['search']['verdict']})"
+            rows.append((f"scaling of {name} with {x['unit']} {x['sizes']}",
+                         f"exponent {x['exponent']} ({x['verdict']}){extra}", "-"))  # fmt: skip
+    return rows
+
+
 def to_markdown(result: dict) -> str:
     lines = [
         f"# clipfields benchmark — {result['date']}",
@@ -105,6 +208,11 @@ def to_markdown(result: dict) -> str:
         "| part | metric | value |",
         "| --- | --- | --- |",
     ]
+    goals = targets(result)
+    if goals:
+        lines[-2:-2] = ["## Targets", "", "| target | measured | met |", "| --- | --- | --- |"]
+        lines[-2:-2] = [f"| {a} | {b} | {c} |" for a, b, c in goals]
+        lines[-2:-2] = ["", "## Every number", ""]
     plots = [(p, Path(r["plot"]).name) for p, r in result["parts"].items() if r.get("plot")]
     if plots:
         lines[-2:-2] = ["Pictures (in the same folder): " + ", ".join(
