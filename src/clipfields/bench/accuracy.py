@@ -33,6 +33,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from clipfields.bench import save_figure
+
 CONVERGED_DELTA = 0.01
 DOUBLING = [10, 20, 40, 80, 160, 320]
 QUICK = [5, 10, 20, 40]
@@ -53,18 +55,14 @@ def plot_curve(curve: list[dict], path: Path, final: float | None = None) -> Pat
                     textcoords="offset points", xytext=(3, -10))  # fmt: skip
     if final is not None:
         ax.axhline(0.95 * final, color="gray", ls="--", lw=1, label="95% of final")
-    ax.set_xlabel("cumulative training wall time (s)")
+    ax.set_xscale("log")  # the doubling schedule: evenly spaced points
+    ax.set_xlabel("cumulative training wall time (s, log scale)")
     ax.set_ylabel("held-out mIoU (frames 2, 7, 12)")
     ax.set_ylim(0, 1.02)
     ax.set_title("APC shelf, 3 labelled views: time to accuracy")
     ax.grid(alpha=0.3)
     ax.legend(loc="lower right")
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def _build(tmp: Path, enc):

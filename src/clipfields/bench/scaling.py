@@ -36,6 +36,8 @@ from pathlib import Path
 
 import numpy as np
 
+from clipfields.bench import save_figure
+
 KITCHEN = "7scenes-redkitchen"
 KITCHEN_FRAMES = 1000
 
@@ -146,12 +148,7 @@ def plot_scaling(res: dict, path: str | Path) -> Path:
         ax.legend(fontsize=7, loc="upper left")
     fig.suptitle("Scaling (dotted: least-squares log-log fit; linear = exponent in "
                  f"[{res['linear_band'][0]}, {res['linear_band'][1]}])", fontsize=9)  # fmt: skip
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def run(quick: bool = False, limits: dict | None = None, out_dir: str | Path | None = None):
