@@ -153,10 +153,10 @@ def targets(result: dict) -> list[tuple[str, str, str]]:
             what = f"APC `{a['config']['labels']}`, {a['config']['text_encoder']}"
             if "clip" in a:
                 what += f", CLIP {a['clip']['size']} ({a['clip']['weights']} weights)"
-            rows.append((f"dataset build, {a['frames']} frames, {what}",
+            rows.append((f"dataset build, {a['frames']} frames, {what}: peak RSS <= 2 GB",
                          f"{a['builder_frames_per_s']:.1f} frames/s apart from model time, "
                          f"model {a['model_ms_per_frame']:.1f} ms/frame, "
-                         f"{a['peak_rss_mb']:.0f} MB", "-"))  # fmt: skip
+                         f"{a['peak_rss_mb']:.0f} MB", yes(a["peak_rss_mb"] <= 2048)))  # fmt: skip
     q = p.get("query", {})
     q200 = _get(q, "text_query.200k.p50_ms")
     if q200 is not None:
