@@ -222,6 +222,35 @@ def read_matrix(path: Path, shape: tuple[int, int], frame: int | None = None) ->
     return m
 
 
+def data_lines(path: Path, what: str = "file") -> list[tuple[int, list[str]]]:
+    """``[(line number, fields)]`` of a text file of whitespace- or comma-separated fields
+    (TUM lists, trajectories): 1-based line numbers, blank lines and ``#`` comments skipped.
+    A missing file is a :class:`CaptureError` "``what`` is missing"."""
+    if not path.is_file():
+        raise CaptureError(f"{what} is missing", path)
+    out = []
+    for lineno, line in enumerate(path.read_text().splitlines(), 1):
+        s = line.strip()
+        if s and not s.startswith("#"):
+            out.append((lineno, s.replace(",", " ").split()))
+    return out
+
+
+def index_frame_files(folder: Path, frame_id) -> dict[int, Path]:
+    """``{frame id: file}`` for the files of ``folder`` that ``frame_id(path)`` maps to an
+    int (None: not a frame file); two files with one id are a :class:`CaptureError` naming
+    both."""
+    out: dict[int, Path] = {}
+    for p in folder.iterdir():
+        i = frame_id(p)
+        if i is None:
+            continue
+        if i in out:
+            raise CaptureError(f"duplicate frame id {i}: {out[i].name} and {p.name}", folder)
+        out[i] = p
+    return out
+
+
 def resize_depth_nearest(depth: np.ndarray, width: int, height: int) -> np.ndarray:
     """Resample depth to ``width x height`` by nearest neighbour (never blends across edges)."""
     if depth.shape == (height, width):

@@ -58,7 +58,7 @@ from clipfields.errors import CaptureError
 from clipfields.frame import Frame
 from clipfields.geometry import intrinsics_problem, invert_pose, opengl_to_opencv, rigid_problem
 from clipfields.io import FormatSpec, register
-from clipfields.io.base import Capture, read_image, read_png16, resample_nearest
+from clipfields.io.base import Capture, data_lines, read_image, read_png16, resample_nearest
 
 MANIFEST_NAMES = ("clipfields.json", "clipfields.toml")
 KEYS = {
@@ -302,14 +302,8 @@ class ManifestCapture(Capture):
         return K
 
     def _read_trajectory(self, path: Path) -> list:
-        if not path.is_file():
-            raise CaptureError("trajectory file is missing", path)
         out = []
-        for lineno, line in enumerate(path.read_text().splitlines(), 1):
-            s = line.strip()
-            if not s or s.startswith("#"):
-                continue
-            parts = s.replace(",", " ").split()
+        for lineno, parts in data_lines(path, "trajectory file"):
             try:
                 v = [float(x) for x in parts]
             except ValueError:

@@ -24,7 +24,13 @@ from clipfields.errors import CaptureError
 from clipfields.frame import Frame
 from clipfields.geometry import rigid_problem
 from clipfields.io import FormatSpec, register
-from clipfields.io.base import Capture, read_image, read_png16, take_format_options
+from clipfields.io.base import (
+    Capture,
+    index_frame_files,
+    read_image,
+    read_png16,
+    take_format_options,
+)
 
 _FRAME_RE = re.compile(r"^frame(\d+)\.(jpg|png)$")
 _DEPTH_RE = re.compile(r"^depth(\d+)\.png$")
@@ -53,16 +59,14 @@ def read_trajectory16(path: Path) -> np.ndarray:
     return np.array(rows, dtype=np.float64).reshape(-1, 4, 4)
 
 
-def _index(folder: Path, regex, what: str) -> dict[int, Path]:
-    out: dict[int, Path] = {}
-    for p in folder.iterdir():
+def _frame_id(regex):
+    """``path -> frame id`` for the files whose name matches ``regex`` (group 1: the id)."""
+
+    def frame_id(p: Path) -> int | None:
         m = regex.match(p.name)
-        if m:
-            i = int(m.group(1))
-            if i in out:
-                raise CaptureError(f"duplicate frame id {i}: {out[i].name} and {p.name}", folder)
-            out[i] = p
-    return out
+        return int(m.group(1)) if m else None
+
+    return frame_id
 
 
 class ReplicaCapture(Capture):
@@ -107,8 +111,8 @@ class ReplicaCapture(Capture):
         res = root / "results"
         if not res.is_dir():
             raise CaptureError("results/ folder is missing", root)
-        self._rgb = _index(res, _FRAME_RE, "colour")
-        self._depth = _index(res, _DEPTH_RE, "depth")
+        self._rgb = index_frame_files(res, _frame_id(_FRAME_RE))
+        self._depth = index_frame_files(res, _frame_id(_DEPTH_RE))
         self._poses = read_trajectory16(root / "traj.txt")
         if not self._rgb:
             raise CaptureError("no results/frameNNNNNN.jpg frames", res)

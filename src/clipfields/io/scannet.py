@@ -40,7 +40,14 @@ from clipfields.errors import CaptureError
 from clipfields.frame import Frame
 from clipfields.geometry import rigid_problem
 from clipfields.io import FormatSpec, register
-from clipfields.io.base import Capture, read_image, read_matrix, read_png16, take_format_options
+from clipfields.io.base import (
+    Capture,
+    index_frame_files,
+    read_image,
+    read_matrix,
+    read_png16,
+    take_format_options,
+)
 
 _NUM = re.compile(r"^(\d+)$")
 LABEL_MAP_NAME = "scannetv2-labels.combined.tsv"
@@ -98,18 +105,12 @@ def read_label_map(path: Path) -> list[str]:
 
 
 def _stems(folder: Path, suffixes: tuple[str, ...], what: str) -> dict[int, Path]:
-    out: dict[int, Path] = {}
     if not folder.is_dir():
         raise CaptureError(f"{what} folder is missing", folder)
-    for p in folder.iterdir():
-        if p.suffix.lower() in suffixes and _NUM.match(p.stem):
-            i = int(p.stem)
-            if i in out:
-                raise CaptureError(
-                    f"duplicate frame id {i}: {out[i].name} and {p.name}", folder, None
-                )
-            out[i] = p
-    return out
+    return index_frame_files(
+        folder,
+        lambda p: int(p.stem) if p.suffix.lower() in suffixes and _NUM.match(p.stem) else None,
+    )
 
 
 class ScanNetCapture(Capture):

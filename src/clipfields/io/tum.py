@@ -33,7 +33,7 @@ from clipfields.errors import CaptureError
 from clipfields.frame import Frame
 from clipfields.geometry import rigid_problem
 from clipfields.io import FormatSpec, register
-from clipfields.io.base import Capture, read_image, read_png16, take_format_options
+from clipfields.io.base import Capture, data_lines, read_image, read_png16, take_format_options
 
 #: fx, fy, cx, cy of the TUM colour cameras (from the dataset's calibration page).
 TUM_CAMERAS = {
@@ -46,14 +46,8 @@ TUM_CAMERAS = {
 
 def read_list(path: Path) -> list[tuple[float, list[str]]]:
     """Parse a TUM list file into ``[(timestamp, [fields...])]`` (comments skipped)."""
-    if not path.is_file():
-        raise CaptureError("file is missing", path)
     out = []
-    for lineno, line in enumerate(path.read_text().splitlines(), 1):
-        s = line.strip()
-        if not s or s.startswith("#"):
-            continue
-        parts = s.replace(",", " ").split()
+    for lineno, parts in data_lines(path):
         try:
             t = float(parts[0])
         except ValueError:
