@@ -50,7 +50,7 @@ from clipfields.dataset import (
     sha256_file,
     temp_file_beside,
 )
-from clipfields.errors import ClipFieldsError, RunError
+from clipfields.errors import ClipFieldsError, RunError, bad_option, check_int
 from clipfields.field.losses import instance_loss, semantic_loss, visual_loss
 from clipfields.field.model import ClipField, FieldConfig
 
@@ -107,32 +107,31 @@ class TrainConfig:
     def check(self) -> None:
         """Refuse absurd values with one :class:`~clipfields.errors.ClipFieldsError` naming the
         option (its Python field and CLI flag); :func:`train` calls it before writing anything."""
-        from clipfields.field.hashgrid import _bad_option, _check_int
 
         def real(v) -> bool:
             return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
 
         if self.steps is None and self.minutes is None:
             raise ClipFieldsError("give a step count, a time budget in minutes, or both")
-        _check_int("batch_size", "--batch-size", self.batch_size, 1, 1 << 26)
+        check_int("batch_size", "--batch-size", self.batch_size, 1, 1 << 26)
         if self.steps is not None:
-            _check_int("steps", "--steps", self.steps, 0, 1 << 40)
+            check_int("steps", "--steps", self.steps, 0, 1 << 40)
         if self.minutes is not None and not (real(self.minutes) and self.minutes > 0):
-            _bad_option("minutes", "--minutes", self.minutes, "a positive number of minutes")
+            bad_option("minutes", "--minutes", self.minutes, "a positive number of minutes")
         if not (real(self.lr) and self.lr > 0):
-            _bad_option("lr", "--lr", self.lr, "a positive finite number")
+            bad_option("lr", "--lr", self.lr, "a positive finite number")
         if not (real(self.weight_decay) and self.weight_decay >= 0):
-            _bad_option("weight_decay", "--weight-decay", self.weight_decay, "a finite number >= 0")
+            bad_option("weight_decay", "--weight-decay", self.weight_decay, "a finite number >= 0")
         b = self.betas
         if not (len(b) == 2 and all(real(x) and 0 <= x < 1 for x in b)):
-            _bad_option("betas", None, b, "two numbers in [0, 1)")
+            bad_option("betas", None, b, "two numbers in [0, 1)")
         if not (real(self.eps) and self.eps > 0):
-            _bad_option("eps", None, self.eps, "a positive finite number")
-        _check_int("checkpoint_every", "--checkpoint-every", self.checkpoint_every, 0, 1 << 40)
+            bad_option("eps", None, self.eps, "a positive finite number")
+        check_int("checkpoint_every", "--checkpoint-every", self.checkpoint_every, 0, 1 << 40)
         if self.precision not in ("auto", "bf16", "fp32"):
-            _bad_option("precision", "--precision", self.precision, "one of auto, bf16, fp32")
+            bad_option("precision", "--precision", self.precision, "one of auto, bf16, fp32")
         if not (real(self.instance_alpha) and self.instance_alpha >= 0):
-            _bad_option("instance_alpha", None, self.instance_alpha, "a finite number >= 0")
+            bad_option("instance_alpha", None, self.instance_alpha, "a finite number >= 0")
 
     @classmethod
     def preset(cls, name: str, **overrides) -> TrainConfig:

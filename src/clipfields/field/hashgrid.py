@@ -12,8 +12,8 @@ Layout, shared by the PyTorch reference below and the C++ kernel (:mod:`clipfiel
   level l's first row. With ``line_align`` (the default) each offset is rounded up to a whole
   64-byte cache line of float32 rows (a multiple of ``64 / (4 F)`` rows when ``4 F`` divides 64;
   a few unused padding rows after odd-sized dense levels), so that the x-neighbour corners
-  ``h`` and ``h ^ 1`` of a hashed level share one line whenever x is even: measured ~8% faster
-  forward+backward for the paper config. Runs saved before it have no padding
+  ``h`` and ``h ^ 1`` of a hashed level share one line whenever x is even: forward+backward of the paper
+  config ~9% faster (``python -m clipfields.bench.hashgrid --compare-layouts``). Runs saved before it have no padding
   (:meth:`FieldConfig.from_dict` reads a missing ``line_align`` as False);
 - an input ``p`` in ``[0,1]^3`` is scaled to ``p * R_l``; the 8 corners of its cell are
   interpolated trilinearly; the output is ``[N, L*F]``, level-major
@@ -29,24 +29,12 @@ import numpy as np
 import torch
 from torch import nn
 
+from clipfields.errors import bad_option, check_int
+
 PRIMES = (1, 2654435761, 805459861)
 
 #: ``log2_table_size`` above this would allocate tens of GB per level (paper: 20).
 MAX_LOG2_TABLE = 26
-
-
-def _bad_option(name: str, flag: str | None, value, want: str):
-    """The one-line error for a bad configuration value, naming its Python field and, when it
-    has one, its command-line flag."""
-    from clipfields.errors import ClipFieldsError
-
-    where = f"{name} ({flag})" if flag else name
-    raise ClipFieldsError(f"{where} must be {want}, got {value!r}")
-
-
-def _check_int(name: str, flag: str | None, value, lo: int, hi: int) -> None:
-    if isinstance(value, bool) or not isinstance(value, int | np.integer) or not lo <= value <= hi:
-        _bad_option(name, flag, value, f"an integer in [{lo}, {hi}]")
 
 
 @dataclass
@@ -73,17 +61,17 @@ class HashGridConfig:
     def check(self) -> None:
         """Refuse values that cannot build a grid, or would allocate absurd memory, with one
         :class:`~clipfields.errors.ClipFieldsError` naming the option."""
-        _check_int("levels", "--grid-levels", self.levels, 1, 64)
-        _check_int("features", "--grid-features", self.features, 1, 64)
-        _check_int("log2_table_size", "--grid-log2-table-size", self.log2_table_size, 1,
+        check_int("levels", "--grid-levels", self.levels, 1, 64)
+        check_int("features", "--grid-features", self.features, 1, 64)
+        check_int("log2_table_size", "--grid-log2-table-size", self.log2_table_size, 1,
                    MAX_LOG2_TABLE)  # fmt: skip
-        _check_int("base_resolution", "--grid-base-resolution", self.base_resolution, 1, 1 << 16)
+        check_int("base_resolution", "--grid-base-resolution", self.base_resolution, 1, 1 << 16)
         s = self.per_level_scale
         if not (isinstance(s, int | float) and np.isfinite(s) and 1.0 <= s <= 16.0):
-            _bad_option("per_level_scale", None, s, "a number in [1, 16]")
+            bad_option("per_level_scale", None, s, "a number in [1, 16]")
         if not (isinstance(self.init_scale, int | float) and np.isfinite(self.init_scale)
                 and self.init_scale >= 0):  # fmt: skip
-            _bad_option("init_scale", None, self.init_scale, "a finite number >= 0")
+            bad_option("init_scale", None, self.init_scale, "a finite number >= 0")
 
     def resolutions(self) -> list[int]:
         return [

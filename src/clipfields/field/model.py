@@ -26,7 +26,8 @@ from dataclasses import asdict, dataclass, field
 import torch
 from torch import nn
 
-from clipfields.field.hashgrid import HashGrid, HashGridConfig, _bad_option, _check_int
+from clipfields.errors import bad_option, check_int
+from clipfields.field.hashgrid import HashGrid, HashGridConfig
 
 #: Initial contrastive logit scale ``1/tau`` (CLIP's 1/0.07) and its upper clamp.
 LOGIT_SCALE_INIT = 1.0 / 0.07
@@ -64,17 +65,17 @@ class FieldConfig:
         """Refuse a shape that cannot be built (one :class:`~clipfields.errors.ClipFieldsError`
         naming the option); :func:`clipfields.train.train` calls it before allocating."""
         if not isinstance(self.grid, HashGridConfig):
-            _bad_option("grid", None, self.grid, "a HashGridConfig")
+            bad_option("grid", None, self.grid, "a HashGridConfig")
         self.grid.check()
-        _check_int("hidden", "--hidden", self.hidden, 1, 1 << 16)
-        _check_int("text_dim", None, self.text_dim, 1, 1 << 16)
+        check_int("hidden", "--hidden", self.hidden, 1, 1 << 16)
+        check_int("text_dim", None, self.text_dim, 1, 1 << 16)
         if self.clip_dim is not None:
-            _check_int("clip_dim", None, self.clip_dim, 1, 1 << 16)
+            check_int("clip_dim", None, self.clip_dim, 1, 1 << 16)
         if self.num_instances is not None:
-            _check_int("num_instances", None, self.num_instances, 0,
+            check_int("num_instances", None, self.num_instances, 0,
                        1 << 24)  # fmt: skip
         if self.backend not in ("auto", "cpp", "torch"):
-            _bad_option("backend", "--backend", self.backend, "one of auto, cpp, torch")
+            bad_option("backend", "--backend", self.backend, "one of auto, cpp, torch")
 
     @classmethod
     def from_dict(cls, d: dict) -> FieldConfig:
