@@ -61,8 +61,10 @@ def test_targets_give_verdicts_from_the_numbers():
     def result(step_ms, q200):
         return {
             "parts": {
-                "train": {"step_ms": step_ms, "points_per_s": 12544 / step_ms * 1e3,
-                          "peak_rss_gb": 2.5},
+                "train": {"config": "paper", "batch": 12544, "step_ms": step_ms,
+                          "points_per_s": 12544 / step_ms * 1e3, "peak_rss_gb": 2.5,
+                          "targets": {"step_ms": 250.0, "points_per_s": 50_000,
+                                      "points_per_s_aim": 100_000, "peak_rss_gb": 4.0}},
                 "query": {"text_query": {"200k": {"p50_ms": q200, "p99_ms": q200 + 5,
                                                   "encode_p50_ms": 40.0}}},
             },
@@ -76,3 +78,10 @@ def test_targets_give_verdicts_from_the_numbers():
     assert fast[step] == "yes" and slow[step] == "no (aim: no)"
     assert fast[query] == "yes" and slow[query] == "no"
     assert fast["training peak RSS <= 4 GB"] == "yes"
+    # the limits are the ones the parts recorded beside their numbers
+    strict = result(120.0, 80.0)
+    strict["parts"]["query"]["target_text_query_p50_ms"] = 50.0
+    strict["parts"]["train"]["targets"]["step_ms"] = 100.0
+    rows = dict((t.split(":")[0], met) for t, _, met in targets(strict))
+    assert rows["text query p50 <= 50 ms at 200k points (text encoding included)"] == "no"
+    assert rows[step] == "no"

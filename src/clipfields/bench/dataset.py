@@ -70,15 +70,15 @@ def apc_config(labels: str, clip: str = "none") -> dict:
     return dict(labels=labels, stride=1, text_encoder="mpnet", clip=clip)
 
 
-def _child(capture: str, out: str, quick: bool | None = None, config: dict | None = None) -> dict:
+def _child(capture: str, out: str, config: dict) -> dict:
     """Build one dataset in this process and return its numbers (run in a fresh interpreter:
-    ``peak_rss_mb`` is this process's peak). ``config``: BuildConfig fields (default: the
-    kitchen's for ``quick``); ``labels="depth-bands"`` uses :class:`DepthBandSource`."""
+    ``peak_rss_mb`` is this process's peak). ``config``: BuildConfig fields
+    (:func:`kitchen_config`, :func:`apc_config`); ``labels="depth-bands"`` uses
+    :class:`DepthBandSource`."""
     import resource
 
     from clipfields.dataset import BuildConfig, build_dataset
 
-    config = dict(config if config is not None else kitchen_config(bool(quick)))
     cfg = BuildConfig(**config)
     source = DepthBandSource() if cfg.labels == "depth-bands" else None
     ru0 = resource.getrusage(resource.RUSAGE_SELF)

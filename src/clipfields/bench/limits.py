@@ -52,7 +52,7 @@ def memory_bandwidth(mib: int = 512, repeats: int = 3) -> float:
 
 
 PREFETCH_DISTANCES = (32, 64, 128, 256)
-"""Prefetch distances (rows ahead) tried by :func:`gather_rate`; the best rate is kept. The hash
+"""Prefetch distances (rows ahead) tried by :func:`gather_rate_cpp`; the best rate is kept. The hash
 grid kernel prefetches 8 points x 8 corners = 64 rows ahead."""
 
 
@@ -169,18 +169,6 @@ def gather_measure(
         rate = gather_rate_numpy(rows, features, n, repeats)
         return {"gather_rows_per_s": rate, "gather_method": "numpy",
                 "gather_prefetch_distance": None}  # fmt: skip
-
-
-def gather_rate(
-    rows: int,
-    features: int = 8,
-    n: int = 1 << 21,
-    repeats: int = 3,
-    windows: list[tuple[int, int]] | None = None,
-) -> float:
-    """Rows per second fetched at random indices from a ``[rows, features] float32`` table:
-    the memory-latency-bound cost of a hash grid lookup (see :func:`gather_measure`)."""
-    return gather_measure(rows, features, n, repeats, windows)["gather_rows_per_s"]
 
 
 def matmul_flops(m: int, k: int, n: int, dtype=torch.float32, repeats: int = 5) -> float:

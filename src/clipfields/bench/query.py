@@ -30,6 +30,10 @@ import time
 import numpy as np
 import torch
 
+#: Targets (issue 5): text query p50 at 200k points, segmentation of a 640x480 view.
+TARGET_QUERY_P50_MS = 100.0
+TARGET_SEGMENT_S = 1.0
+
 QUERIES = [
     "tissue box", "a book with a bunny on the cover", "something to blow my nose",
     "coffee mug", "the red chair", "where I can sit", "a plant", "kitchen sink",
@@ -204,9 +208,11 @@ def run(quick: bool = False) -> dict:
         "look_at": bench_look_at(),
     }
     q200 = res["text_query"].get("200k")
+    res["target_text_query_p50_ms"] = TARGET_QUERY_P50_MS
+    res["target_segment_s"] = TARGET_SEGMENT_S
     if q200:
-        res["target_text_query_p50_le_100ms"] = q200["p50_ms"] <= 100.0
-    res["target_segment_le_1s"] = res["segment_640x480"]["auto_s"] <= 1.0
+        res["target_text_query_p50_le_100ms"] = q200["p50_ms"] <= TARGET_QUERY_P50_MS
+    res["target_segment_le_1s"] = res["segment_640x480"]["auto_s"] <= TARGET_SEGMENT_S
     return res
 
 

@@ -101,25 +101,43 @@ def _get(d: dict, path: str):
     return d
 
 
+def _met(value, limit, at_most: bool = True) -> str:
+    """ "yes"/"no" for ``value`` against ``limit`` (``<=``, or ``>=`` with ``at_most=False``),
+    "-" when the part did not record its limit (an older bench.json)."""
+    if limit is None:
+        return "-"
+    return "yes" if (value <= limit if at_most else value >= limit) else "no"
+
+
+def _both(*verdicts: str) -> str:
+    return "no" if "no" in verdicts else ("-" if "-" in verdicts else "yes")
+
+
 def targets(result: dict) -> list[tuple[str, str, str]]:
     """``(target, measured, met)`` rows: the issues' targets beside this run's numbers (only
-    those whose part ran; "met" is "yes", "no" or "-" where there is no threshold)."""
+    those whose part ran). The limits are the ones each part recorded beside its numbers;
+    "met" is "yes", "no", or "-" where there is no limit."""
     p = result["parts"]
     rows: list[tuple[str, str, str]] = []
 
-    def yes(ok) -> str:
-        return "yes" if ok else "no"
-
     t = p.get("train", {})
     if "step_ms" in t:
-        pts = t["points_per_s"]
+        from clipfields.bench.train import POINTS_PER_S_AIM
+
+        tg, pts = t.get("targets", {}), t["points_per_s"]
+        step, rate = tg.get("step_ms"), tg.get("points_per_s")
+        aim = tg.get("points_per_s_aim", POINTS_PER_S_AIM)  # older bench.json files lack it
+        met = _both(_met(t["step_ms"], step), _met(pts, rate, at_most=False))
+        if aim is not None and pts < aim:
+            met += " (aim: no)"
         rows.append((
-            "training step, paper config, batch 12,544: <= 250 ms, >= 50,000 points/s (aim "
-            "100,000)", f"{t['step_ms']:.1f} ms, {pts:,.0f} points/s",
-            yes(t["step_ms"] <= 250 and pts >= 50_000) + ("" if pts >= 100_000 else " (aim: no)"),
+            f"training step, {t['config']} config, batch {t['batch']:,}: <= {step:g} ms, "
+            f">= {rate:,} points/s (aim {aim:,})",
+            f"{t['step_ms']:.1f} ms, {pts:,.0f} points/s", met,
         ))  # fmt: skip
-        rows.append(("training peak RSS <= 4 GB", f"{t['peak_rss_gb']:.2f} GB",
-                     yes(t["peak_rss_gb"] <= 4)))  # fmt: skip
+        rss = tg.get("peak_rss_gb")
+        rows.append((f"training peak RSS <= {rss:g} GB", f"{t['peak_rss_gb']:.2f} GB",
+                     _met(t["peak_rss_gb"], rss)))  # fmt: skip
         for name, f in t.get("faster_presets", {}).items():
             rows.append((f"training step, `{name}` (same batch)",
                          f"{f['step_ms']:.1f} ms, {f['points_per_s']:,.0f} points/s", "-"))  # fmt: skip
@@ -127,8 +145,9 @@ def targets(result: dict) -> list[tuple[str, str, str]]:
     fb = _get(h, "cpp.forward_backward.median_ms")
     if fb is not None:
         lazy = _get(h, "cpp_with_lazy_adam.forward_backward.median_ms")
-        rows.append(("hash grid forward+backward <= 30 ms (standalone; as in training)",
-                     f"{fb:.1f} ms; {lazy:.1f} ms", f"{yes(fb <= 30)}; {yes(lazy <= 30)}"))  # fmt: skip
+        lim = h.get("target_forward_backward_ms")
+        rows.append((f"hash grid forward+backward <= {lim:g} ms (standalone; as in training)",
+                     f"{fb:.1f} ms; {lazy:.1f} ms", f"{_met(fb, lim)}; {_met(lazy, lim)}"))  # fmt: skip
         r = result.get("ratios", {})
         if "hashgrid_floor_ms" in r:
             rows.append(("hash grid vs the machine's floor (measured / floor; standalone, "
@@ -140,36 +159,45 @@ def targets(result: dict) -> list[tuple[str, str, str]]:
                      f"x{h['speedup_forward_backward']:.1f}", "-"))  # fmt: skip
     g = p.get("ingest", {})
     if "frames_per_s" in g:
-        rows.append((f"ingestion, {g['frames']} kitchen frames: >= 30 frames/s, peak RSS "
-                     "<= 1.5 GB", f"{g['frames_per_s']:.1f} frames/s, {g['peak_rss_mb']:.0f} MB",
-                     yes(g["frames_per_s"] >= 30 and g["peak_rss_mb"] <= 1500)))  # fmt: skip
+        fps, rss = g.get("target_frames_per_s"), g.get("target_peak_rss_mb")
+        rows.append((f"ingestion, {g['frames']} kitchen frames: >= {fps} frames/s, peak RSS "
+                     f"<= {rss} MB", f"{g['frames_per_s']:.1f} frames/s, {g['peak_rss_mb']:.0f} MB",
+                     _both(_met(g["frames_per_s"], fps, at_most=False),
+                           _met(g["peak_rss_mb"], rss))))  # fmt: skip
     d = p.get("dataset", {})
     if "builder_frames_per_s" in d:
+        fps, rss = d.get("target_frames_per_s"), d.get("target_peak_rss_mb")
         rows.append((f"dataset build, {d['frames']} kitchen frames, apart from model time: "
-                     ">= 50 frames/s, peak RSS <= 2 GB",
+                     f">= {fps} frames/s, peak RSS <= {rss} MB",
                      f"{d['builder_frames_per_s']:.1f} frames/s, {d['peak_rss_mb']:.0f} MB",
-                     yes(d["builder_frames_per_s"] >= 50 and d["peak_rss_mb"] <= 2048)))  # fmt: skip
+                     _both(_met(d["builder_frames_per_s"], fps, at_most=False),
+                           _met(d["peak_rss_mb"], rss))))  # fmt: skip
         for a in d.get("apc", {}).values():
             what = f"APC `{a['config']['labels']}`, {a['config']['text_encoder']}"
             if "clip" in a:
                 what += f", CLIP {a['clip']['size']} ({a['clip']['weights']} weights)"
-            rows.append((f"dataset build, {a['frames']} frames, {what}: peak RSS <= 2 GB",
+            rows.append((f"dataset build, {a['frames']} frames, {what}: peak RSS <= {rss} MB",
                          f"{a['builder_frames_per_s']:.1f} frames/s apart from model time, "
                          f"model {a['model_ms_per_frame']:.1f} ms/frame, "
-                         f"{a['peak_rss_mb']:.0f} MB", yes(a["peak_rss_mb"] <= 2048)))  # fmt: skip
+                         f"{a['peak_rss_mb']:.0f} MB", _met(a["peak_rss_mb"], rss)))  # fmt: skip
+    from clipfields.bench import query as _query
+
     q = p.get("query", {})
-    q200 = _get(q, "text_query.200k.p50_ms")
-    if q200 is not None:
-        rows.append(("text query p50 <= 100 ms at 200k points (text encoding included)",
-                     f"{q200:.1f} ms (p99 {q['text_query']['200k']['p99_ms']:.1f}; encoding "
-                     f"{q['text_query']['200k']['encode_p50_ms']:.1f})", yes(q200 <= 100)))  # fmt: skip
+    q200 = _get(q, "text_query.200k")
+    if q200 is not None:  # older bench.json files lack the limits
+        lim = q.get("target_text_query_p50_ms", _query.TARGET_QUERY_P50_MS)
+        rows.append((f"text query p50 <= {lim:g} ms at 200k points (text encoding included)",
+                     f"{q200['p50_ms']:.1f} ms (p99 {q200['p99_ms']:.1f}; encoding "
+                     f"{q200['encode_p50_ms']:.1f})", _met(q200["p50_ms"], lim)))  # fmt: skip
         for k in ("50k", "1000k"):
             if k in q["text_query"]:
                 rows.append((f"text query p50 at {k} points", f"{q['text_query'][k]['p50_ms']:.1f} ms",
                              "-"))  # fmt: skip
     seg = _get(q, "segment_640x480.auto_s")
     if seg is not None:
-        rows.append(("segmentation of a 640x480 view <= 1 s", f"{seg:.2f} s", yes(seg <= 1)))
+        lim = q.get("target_segment_s", _query.TARGET_SEGMENT_S)
+        rows.append((f"segmentation of a 640x480 view <= {lim:g} s", f"{seg:.2f} s",
+                     _met(seg, lim)))  # fmt: skip
     la = _get(q, "look_at.first_call_s")
     if la is not None:
         rows.append(("look_at (first call; floor cached)",
@@ -178,7 +206,7 @@ def targets(result: dict) -> list[tuple[str, str, str]]:
     if "errors" in s:
         rows.append((f"server: {s['clients']} clients, {s['queries']} queries, 0 errors",
                      f"{s['errors']} errors, {s['throughput_qps']:.1f} queries/s, p50 "
-                     f"{s['p50_ms']:.0f} ms, p99 {s['p99_ms']:.0f} ms", yes(s["errors"] == 0)))  # fmt: skip
+                     f"{s['p50_ms']:.0f} ms, p99 {s['p99_ms']:.0f} ms", _met(s["errors"], 0)))  # fmt: skip
     a = p.get("accuracy", {})
     if "time_to_95pct_s" in a:
         rows.append(("time to accuracy: APC, 3 labelled views, 95% of the 10x-longer run's "

@@ -79,7 +79,7 @@ def scale_ingest(frame_counts, voxel: float = 0.01) -> dict:
 
 
 def scale_dataset(frame_counts) -> dict:
-    from clipfields.bench.dataset import DepthBandSource
+    from clipfields.bench.dataset import DepthBandSource, kitchen_config
     from clipfields.dataset import BuildConfig, build_dataset
     from clipfields.encoders import TextEncoder
     from clipfields.paths import sample_scene
@@ -90,8 +90,7 @@ def scale_dataset(frame_counts) -> dict:
     with tempfile.TemporaryDirectory(prefix="cf-bench-scale-") as tmp:
         for i, n in enumerate(frame_counts):
             stride = max(1, KITCHEN_FRAMES // n)
-            cfg = BuildConfig(labels="depth-bands", stride=stride, text_encoder="minilm",
-                              clip="none", voxel_size=0.01, max_points_per_frame=20_000)  # fmt: skip
+            cfg = BuildConfig(**{**kitchen_config(quick=False), "stride": stride})
             res = build_dataset(capture, f"{tmp}/ds{i}", cfg, source=DepthBandSource(),
                                 text_encoder=enc, overwrite=True, progress=False)  # fmt: skip
             s = res.summary

@@ -41,6 +41,7 @@ import torch
 
 STEP_TARGET_S = 0.250
 POINTS_PER_S_TARGET = 50_000
+POINTS_PER_S_AIM = 100_000
 RSS_TARGET_GB = 4.0
 BATCH = 12544
 
@@ -128,6 +129,7 @@ def run(
         "targets": {
             "step_ms": STEP_TARGET_S * 1e3,
             "points_per_s": POINTS_PER_S_TARGET,
+            "points_per_s_aim": POINTS_PER_S_AIM,
             "peak_rss_gb": RSS_TARGET_GB,
         },
     }
