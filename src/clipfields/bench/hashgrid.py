@@ -147,6 +147,25 @@ def run(quick: bool = False) -> dict:
     return result
 
 
+def compare_layouts(rounds: int = 3, reps: int = 12) -> dict:
+    """Forward+backward of the paper grid with line-aligned level offsets (the default) and
+    without (``line_align=False``, the layout of runs saved before it), interleaved in one
+    process so that both see the same machine; median ms per round, and the mean ratio."""
+    from clipfields.field import cpp
+
+    out: dict = {"aligned": [], "unaligned": []}
+    for _ in range(rounds):
+        for name, align in (("unaligned", False), ("aligned", True)):
+            grid = HashGrid(HashGridConfig(line_align=align), backend="cpp")
+            cpp.use_hugepages_(grid.table)
+            out[name].append(_time_grid(grid, reps, warmup=3)["forward_backward"]["median_ms"])
+            del grid
+    out["aligned_over_unaligned"] = statistics.mean(
+        a / u for a, u in zip(out["aligned"], out["unaligned"], strict=True)
+    )
+    return out
+
+
 def format_table(r: dict) -> str:
     rows = [("what", "median ms", "min ms", "cpu ms", "n")]
 
@@ -189,7 +208,16 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m clipfields.bench.hashgrid", description=__doc__)
     ap.add_argument("--quick", action="store_true", help="fewer repetitions")
     ap.add_argument("--json", help="also write the numbers to this JSON file")
+    ap.add_argument("--compare-layouts", action="store_true",
+                    help="only time line-aligned against unaligned level offsets (A/B)")  # fmt: skip
     args = ap.parse_args(argv)
+    if args.compare_layouts:
+        c = compare_layouts()
+        for name in ("unaligned", "aligned"):
+            print(f"{name:>9} forward+backward median ms per round: "
+                  + ", ".join(f"{v:.1f}" for v in c[name]))  # fmt: skip
+        print(f"aligned / unaligned: {c['aligned_over_unaligned']:.3f}")
+        return 0
     r = run(quick=args.quick)
     print(format_table(r))
     if args.json:

@@ -1,0 +1,13 @@
+"""The hash grid benchmark's layout A/B (structure only, no timing thresholds)."""
+
+import pytest
+
+
+@pytest.mark.slow
+def test_compare_layouts_times_both_layouts():
+    from clipfields.bench.hashgrid import compare_layouts
+
+    c = compare_layouts(rounds=1, reps=2)
+    assert len(c["aligned"]) == len(c["unaligned"]) == 1
+    assert all(v > 0 for v in c["aligned"] + c["unaligned"])
+    assert c["aligned_over_unaligned"] == pytest.approx(c["aligned"][0] / c["unaligned"][0])
