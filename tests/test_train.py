@@ -9,6 +9,7 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
+from clipfields import cpu
 from clipfields.dataset import PointDataset, save_dataset
 from clipfields.errors import ClipFieldsError, RunError
 from clipfields.field import FieldConfig, HashGridConfig
@@ -238,8 +239,15 @@ def test_no_visual_no_instances(tmp_path):
 
 
 def test_bf16_heads_train(dataset_dir, tmp_path):
-    res = train(dataset_dir, tmp_path / "run", _cfg(steps=5, precision="bf16"), SMALL_FIELD,
-                progress=False)  # fmt: skip
+    """bf16 heads train where the CPU has bf16 units; elsewhere the request is refused before
+    anything is written, naming the config field."""
+    run = tmp_path / "run"
+    if not cpu.has_bf16():
+        with pytest.raises(ClipFieldsError, match=r"TrainConfig.precision='bf16' cannot run"):
+            train(dataset_dir, run, _cfg(steps=5, precision="bf16"), SMALL_FIELD, progress=False)
+        assert not (run / "model.safetensors").exists()
+        return
+    res = train(dataset_dir, run, _cfg(steps=5, precision="bf16"), SMALL_FIELD, progress=False)
     assert res.precision == "bf16" and np.isfinite(res.final_loss)
 
 

@@ -50,6 +50,7 @@ from clipfields.dataset import (
     sha256_file,
     temp_file_beside,
 )
+from clipfields import cpu
 from clipfields.errors import ClipFieldsError, RunError, bad_option, check_int
 from clipfields.field.losses import instance_loss, semantic_loss, visual_loss
 from clipfields.field.model import ClipField, FieldConfig
@@ -130,6 +131,8 @@ class TrainConfig:
         check_int("checkpoint_every", "--checkpoint-every", self.checkpoint_every, 0, 1 << 40)
         if self.precision not in ("auto", "bf16", "fp32"):
             bad_option("precision", "--precision", self.precision, "one of auto, bf16, fp32")
+        if self.precision == "bf16":
+            cpu.require_bf16("TrainConfig.precision")
         if not (real(self.instance_alpha) and self.instance_alpha >= 0):
             bad_option("instance_alpha", None, self.instance_alpha, "a finite number >= 0")
 
@@ -200,28 +203,21 @@ class TrainResult:
 # ----------------------------------------------------------------------------- precision
 
 
-def cpu_has_bf16() -> bool:
-    """Whether this CPU has bf16 matrix units (AMX-BF16 tiles or AVX512-BF16).
+def resolve_precision(precision: str) -> str:
+    """``"auto"`` -> ``"bf16"`` where :func:`clipfields.cpu.has_bf16`, else ``"fp32"``;
+    ``"bf16"`` on a CPU that cannot run it raises :class:`ClipFieldsError` naming
+    ``TrainConfig.precision``.
 
     Measured on this project's 2-core Xeon (AMX): the paper's heads (semantic 768 + visual 512)
-    fwd+bwd at batch 12,544 take ~440-580 ms in fp32 and ~150-250 ms under bf16 autocast.
+    fwd+bwd at batch 12,544 take ~440-580 ms in fp32 and ~150-250 ms under bf16 autocast; on
+    a CPU without bf16 units bf16 is emulated (~1.5 GFLOP/s) or refused by oneDNN.
     """
-    for probe in ("_is_amx_tile_supported", "_is_avx512_bf16_supported"):
-        fn = getattr(torch.cpu, probe, None)
-        try:
-            if fn is not None and fn():
-                return True
-        except Exception:  # pragma: no cover - probe missing/failing on exotic builds
-            pass
-    return False
-
-
-def resolve_precision(precision: str) -> str:
-    """``"auto"`` -> ``"bf16"`` where :func:`cpu_has_bf16`, else ``"fp32"``."""
     if precision not in ("auto", "bf16", "fp32"):
         raise ClipFieldsError(f"unknown precision {precision!r} (auto, bf16, fp32)")
     if precision == "auto":
-        return "bf16" if cpu_has_bf16() else "fp32"
+        return "bf16" if cpu.has_bf16() else "fp32"
+    if precision == "bf16":
+        cpu.require_bf16("TrainConfig.precision")
     return precision
 
 

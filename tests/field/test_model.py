@@ -8,6 +8,8 @@ import pytest
 import torch
 from torch import nn
 
+from clipfields import cpu
+from clipfields.errors import ClipFieldsError
 from clipfields.field import ClipField, FieldConfig, HashGridConfig
 from clipfields.field.hashgrid import hash_encode_reference
 
@@ -72,12 +74,25 @@ def test_logit_scale_init_and_clamp():
     assert float(f.logit_scale("visual").detach()) == 100.0
 
 
+def _bf16_or_refusal(f: ClipField) -> bool:
+    """Switch ``f`` to bf16 heads where this CPU runs them (True); elsewhere assert the clear
+    refusal (False), so that a CPU without bf16 units still tests something."""
+    if cpu.has_bf16():
+        f.bf16 = True
+        return True
+    with pytest.raises(ClipFieldsError, match=r"ClipField.bf16='bf16' cannot run on this CPU"):
+        f.bf16 = True
+    assert f.bf16 is False
+    return False
+
+
 def test_bf16_heads_close_to_fp32_and_return_float32():
     torch.manual_seed(0)
     f = ClipField(SMALL)
     xyz = torch.rand(64, 3)
     ref = f(xyz)
-    f.bf16 = True
+    if not _bf16_or_refusal(f):
+        return
     low = f(xyz)
     for k in ref:
         assert low[k].dtype == torch.float32
@@ -110,7 +125,8 @@ def test_decode_train_bf16_matches_autocast_values_and_gradients():
     f = ClipField(FieldConfig(grid=SMALL.grid, hidden=64, text_dim=48, clip_dim=32,
                               num_instances=3, backend="torch"))  # fmt: skip
     feats = torch.randn(300, f.grid.out_dim) * 0.5
-    f.bf16 = True
+    if not _bf16_or_refusal(f):
+        return
     res = []
     for fn in (f.decode_train, f.decode):
         x = feats.clone().requires_grad_()

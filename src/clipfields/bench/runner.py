@@ -24,32 +24,35 @@ PARTS = ["hashgrid", "train", "ingest", "dataset", "query", "server_load", "scal
 
 
 def machine_description() -> dict:
+    """The machine the numbers come from: CPU model and ISA flags as probed
+    (:mod:`clipfields.cpu`), cores, memory, torch, and the kernels/precisions chosen here."""
     import os
 
     import torch
 
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
+    from clipfields import cpu
+
     mem = None
     try:
         pages = os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
         mem = round(pages / 2**30, 1)
     except (ValueError, OSError):
         pass
+    info = cpu.cpu_info()
     return {
-        "cpu": cpu,
+        "cpu": info.model,
+        "isa": info.isa,
         "cores": os.cpu_count(),
         "memory_gib": mem,
         "torch": torch.__version__,
         "torch_threads": torch.get_num_threads(),
-        "cpu_capability": torch.backends.cpu.get_cpu_capability(),
+        "cpu_capability": info.torch_capability,
         "python": platform.python_version(),
+        "chosen": {
+            "heads_precision": "bf16" if info.bf16 else "fp32",
+            "hash_grid": "C++ kernel built with -march=native for this CPU (torch reference "
+            "where it cannot be built)",
+        },
     }
 
 
@@ -232,6 +235,10 @@ def to_markdown(result: dict) -> str:
         f"{result['machine']['memory_gib']} GiB, torch {result['machine']['torch']} "
         f"({result['machine']['torch_threads']} threads, {result['machine']['cpu_capability']}). "
         f"Mode: {'quick' if result['quick'] else 'full'}.",
+        "",
+        f"ISA: {' '.join(result['machine'].get('isa') or ['?'])}. Chosen: heads "
+        f"{result['machine'].get('chosen', {}).get('heads_precision', '?')}, hash grid "
+        f"{result['machine'].get('chosen', {}).get('hash_grid', '?')}.",
         "",
         "| part | metric | value |",
         "| --- | --- | --- |",

@@ -215,7 +215,10 @@ def faster_presets(ds, batch: int, quick: bool) -> dict:
 def heads_precision_ms(tr, batch: int, repeats: int = 3) -> dict:
     """Heads-only forward+backward (input gradient included, as in training) in fp32, under
     bf16 autocast (:meth:`ClipField.decode`) and with the trainer's fused bf16 heads
-    (:meth:`ClipField.decode_train`), best of ``repeats``, ms."""
+    (:meth:`ClipField.decode_train`), best of ``repeats``, ms. On a CPU that cannot run bf16
+    (:func:`clipfields.cpu.has_bf16`) the bf16 variants are reported as ``"refused"``."""
+    from clipfields import cpu
+
     feats = torch.rand(batch, tr.model.grid.out_dim, requires_grad=True)
     out = {}
     prev = tr.model.bf16
@@ -224,6 +227,9 @@ def heads_precision_ms(tr, batch: int, repeats: int = 3) -> dict:
         ("bf16", True, tr.model.decode),
         ("bf16_fused", True, tr.model.decode_train),
     ):
+        if bf16 and not cpu.has_bf16():
+            out[name] = "refused"
+            continue
         tr.model.bf16 = bf16
         best = float("inf")
         for _ in range(repeats + 1):
@@ -260,10 +266,11 @@ def format_result(r: dict) -> str:
     for k in ("grid_fwd", "grid_bwd", "heads_fwd", "heads_bwd", "losses", "optimizer"):
         lines.append(f"    {k:<12} {b[k]:9.1f}")
     if "heads_fwd_bwd_ms" in r:
-        h = r["heads_fwd_bwd_ms"]
+        h = {k: v if isinstance(v, str) else f"{v:.1f} ms"
+             for k, v in r["heads_fwd_bwd_ms"].items()}  # fmt: skip
         lines.append(
-            f"  heads fwd+bwd alone: fp32 {h['fp32']:.1f} ms, bf16 autocast {h['bf16']:.1f} ms, "
-            f"bf16 fused (training) {h['bf16_fused']:.1f} ms"
+            f"  heads fwd+bwd alone: fp32 {h['fp32']}, bf16 autocast {h['bf16']}, "
+            f"bf16 fused (training) {h['bf16_fused']}"
         )
     if "heads_floor_ms" in r:
         lines.append(f"  heads matmul floor {r['heads_floor_ms']:.1f} ms")

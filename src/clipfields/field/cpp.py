@@ -52,6 +52,7 @@ from pathlib import Path
 
 import torch
 
+from clipfields import cpu
 from clipfields.errors import ClipFieldsError
 from clipfields.field.hashgrid import HashGridConfig
 from clipfields.paths import cache_dir
@@ -69,18 +70,6 @@ class ExtensionBuildError(ClipFieldsError):
     """The C++ hash grid extension could not be built or loaded (no compiler, build failure)."""
 
 
-def _cpu_signature() -> str:
-    """CPU model name and feature flags from ``/proc/cpuinfo`` (platform string elsewhere)."""
-    import platform
-
-    try:
-        lines = Path("/proc/cpuinfo").read_text().splitlines()
-    except OSError:
-        return platform.processor() or platform.machine()
-    keep = [ln for ln in lines if ln.startswith(("model name", "flags", "Features"))]
-    return "\n".join(dict.fromkeys(keep))
-
-
 def build_dir() -> Path:
     """Build folder of the current sources: ``cache_dir()/torch_extensions/<hash>``.
 
@@ -92,7 +81,7 @@ def build_dir() -> Path:
         h.update(src.read_bytes())
     h.update(" ".join(_CFLAGS + _LDFLAGS).encode())
     h.update(torch.__version__.encode())
-    h.update(_cpu_signature().encode())
+    h.update(cpu.signature().encode())
     return cache_dir() / "torch_extensions" / h.hexdigest()[:16]
 
 

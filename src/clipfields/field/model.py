@@ -26,6 +26,7 @@ from dataclasses import asdict, dataclass, field
 import torch
 from torch import nn
 
+from clipfields import cpu
 from clipfields.errors import bad_option, check_int
 from clipfields.field.hashgrid import HashGrid, HashGridConfig
 
@@ -182,7 +183,8 @@ class ClipField(nn.Module):
     Attributes:
         bf16: when True (set by the trainer where the CPU has bf16 units), the heads run under
             ``torch.autocast("cpu", torch.bfloat16)``; their outputs are returned as float32.
-            The hash grid always runs in float32.
+            The hash grid always runs in float32. Setting it True on a CPU without bf16
+            units (:func:`clipfields.cpu.has_bf16`) raises :class:`ClipFieldsError`.
     """
 
     def __init__(self, config: FieldConfig, bounds=None):
@@ -204,7 +206,17 @@ class ClipField(nn.Module):
         b = torch.as_tensor(bounds, dtype=torch.float32).reshape(2, 3)
         self.register_buffer("bounds_min", b[0].clone())
         self.register_buffer("bounds_max", b[1].clone())
-        self.bf16 = False
+        self._bf16 = False
+
+    @property
+    def bf16(self) -> bool:
+        return self._bf16
+
+    @bf16.setter
+    def bf16(self, on: bool) -> None:
+        if on:
+            cpu.require_bf16("ClipField.bf16")
+        self._bf16 = bool(on)
 
     @property
     def head_names(self) -> list[str]:
