@@ -10,8 +10,7 @@ import pytest
 
 from clipfields import cpu
 from clipfields.errors import ClipFieldsError
-from clipfields.field import ClipField, FieldConfig, HashGridConfig
-from clipfields.field import cpp
+from clipfields.field import ClipField, FieldConfig, HashGridConfig, cpp
 from clipfields.train import TrainConfig, resolve_precision
 
 SMALL = FieldConfig(

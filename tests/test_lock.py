@@ -55,7 +55,7 @@ def test_lock_covers_pyproject():
 
 def test_check_fails_when_a_dependency_is_added_without_relocking():
     text = (ROOT / "pyproject.toml").read_text()
-    added = text.replace('dependencies = [\n', 'dependencies = [\n    "rich-click>=1.8",\n', 1)
+    added = text.replace("dependencies = [\n", 'dependencies = [\n    "rich-click>=1.8",\n', 1)
     assert added != text
     assert lock_problems(added, LOCK.read_text()) == [
         "rich-click: in pyproject.toml, not in the lock (run `make lock`)"

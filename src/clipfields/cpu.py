@@ -172,8 +172,11 @@ def require_bf16(what: str) -> None:
     info = cpu_info()
     why = (
         "oneDNN cannot build bf16 kernels here"
-        + (f" (ONEDNN_MAX_CPU_ISA={os.environ['ONEDNN_MAX_CPU_ISA']})"
-           if os.environ.get("ONEDNN_MAX_CPU_ISA") else "")  # fmt: skip
+        + (
+            f" (ONEDNN_MAX_CPU_ISA={os.environ['ONEDNN_MAX_CPU_ISA']})"
+            if os.environ.get("ONEDNN_MAX_CPU_ISA")
+            else ""
+        )  # fmt: skip
         if info.bf16_units
         else "it has no bf16 matrix units (AMX-BF16 or AVX512-BF16)"
     )

@@ -42,6 +42,7 @@ import torch
 from safetensors import safe_open
 from safetensors.torch import load_file, save_file
 
+from clipfields import cpu
 from clipfields.dataset import (
     PointDataset,
     atomic_write_json,
@@ -50,7 +51,6 @@ from clipfields.dataset import (
     sha256_file,
     temp_file_beside,
 )
-from clipfields import cpu
 from clipfields.errors import ClipFieldsError, RunError, bad_option, check_int
 from clipfields.field.losses import instance_loss, semantic_loss, visual_loss
 from clipfields.field.model import ClipField, FieldConfig
