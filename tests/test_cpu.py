@@ -13,12 +13,8 @@ from clipfields.errors import ClipFieldsError
 from clipfields.field import ClipField, FieldConfig, HashGridConfig, cpp
 from clipfields.train import TrainConfig, resolve_precision
 
-SMALL = FieldConfig(
-    grid=HashGridConfig(levels=2, features=2, log2_table=8, base_res=4, max_res=8),
-    hidden=8,
-    text_dim=4,
-    backend="torch",
-)
+SMALL = FieldConfig(grid=HashGridConfig(levels=2, features=2, log2_table_size=8), hidden=8,
+                    text_dim=4, backend="torch")  # fmt: skip
 
 
 def test_probe_reads_this_cpu():
