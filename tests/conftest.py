@@ -26,3 +26,13 @@ def kitchen_path():
 def apc_path():
     """The 15-frame APC shelf scene with ground-truth masks and FCN maps."""
     return _scene("apc-shelf-scene-0000")
+
+
+def pytest_report_header(config):
+    """Which branch the CPU-dependent tests take on this machine (bf16 kernels run, or their
+    clear refusal is asserted instead: never skipped)."""
+    from clipfields import cpu
+
+    info = cpu.cpu_info()
+    how = "run" if info.bf16 else "refused clearly (tests assert the refusal)"
+    return f"CPU: {info.model} [{' '.join(info.isa)}]; bf16 kernels: {how}"
