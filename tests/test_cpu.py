@@ -45,7 +45,7 @@ def test_bf16_refused_clearly_without_bf16_units():
         with pytest.raises(ClipFieldsError, match="TrainConfig.precision"):
             TrainConfig(precision="bf16").check()
         f = ClipField(SMALL)
-        with pytest.raises(ClipFieldsError, match="ClipField.bf16"):
+        with pytest.raises(ClipFieldsError, match="ClipField.bf16=True cannot run"):
             f.bf16 = True
         assert not f.bf16
         TrainConfig(precision="auto").check()  # auto stays valid: it picks fp32
@@ -54,7 +54,7 @@ def test_bf16_refused_clearly_without_bf16_units():
 def test_bf16_refusal_names_onednn_when_units_exist():
     with cpu.override(bf16=False, flags=frozenset({"avx2", "amx_bf16"})):
         with pytest.raises(ClipFieldsError, match="oneDNN cannot build bf16 kernels"):
-            cpu.require_bf16("TrainConfig.precision")
+            cpu.require_bf16("TrainConfig.precision='bf16'")
 
 
 def test_override_is_scoped():

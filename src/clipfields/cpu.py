@@ -166,7 +166,8 @@ def has_bf16() -> bool:
 
 
 def require_bf16(what: str) -> None:
-    """Raise :class:`ClipFieldsError` naming ``what`` (a config field) when bf16 cannot run."""
+    """Raise :class:`ClipFieldsError` naming ``what`` (the config setting that asked for bf16,
+    e.g. ``"TrainConfig.precision='bf16'"``) when bf16 cannot run here."""
     if has_bf16():
         return
     info = cpu_info()
@@ -181,7 +182,7 @@ def require_bf16(what: str) -> None:
         else "it has no bf16 matrix units (AMX-BF16 or AVX512-BF16)"
     )
     raise ClipFieldsError(
-        f"{what}='bf16' cannot run on this CPU ({info.model}): {why}; use 'auto' (picks fp32 "
+        f"{what} cannot run on this CPU ({info.model}): {why}; use 'auto' (picks fp32 "
         "here) or 'fp32'"
     )
 

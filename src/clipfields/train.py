@@ -132,7 +132,7 @@ class TrainConfig:
         if self.precision not in ("auto", "bf16", "fp32"):
             bad_option("precision", "--precision", self.precision, "one of auto, bf16, fp32")
         if self.precision == "bf16":
-            cpu.require_bf16("TrainConfig.precision")
+            cpu.require_bf16("TrainConfig.precision='bf16'")
         if not (real(self.instance_alpha) and self.instance_alpha >= 0):
             bad_option("instance_alpha", None, self.instance_alpha, "a finite number >= 0")
 
@@ -217,7 +217,7 @@ def resolve_precision(precision: str) -> str:
     if precision == "auto":
         return "bf16" if cpu.has_bf16() else "fp32"
     if precision == "bf16":
-        cpu.require_bf16("TrainConfig.precision")
+        cpu.require_bf16("TrainConfig.precision='bf16'")
     return precision
 
 

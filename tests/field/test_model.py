@@ -80,7 +80,7 @@ def _bf16_or_refusal(f: ClipField) -> bool:
     if cpu.has_bf16():
         f.bf16 = True
         return True
-    with pytest.raises(ClipFieldsError, match=r"ClipField.bf16='bf16' cannot run on this CPU"):
+    with pytest.raises(ClipFieldsError, match=r"ClipField.bf16=True cannot run on this CPU"):
         f.bf16 = True
     assert f.bf16 is False
     return False

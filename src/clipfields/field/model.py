@@ -215,7 +215,7 @@ class ClipField(nn.Module):
     @bf16.setter
     def bf16(self, on: bool) -> None:
         if on:
-            cpu.require_bf16("ClipField.bf16")
+            cpu.require_bf16("ClipField.bf16=True")
         self._bf16 = bool(on)
 
     @property
