@@ -23,11 +23,13 @@ $(STAMP): pyproject.toml requirements/lock.txt requirements/models.txt
 	touch $(STAMP)
 
 # Re-resolve the lock from pyproject.toml (newest versions the ranges allow; torch held at the
-# release the lock installs). Needs pip-tools: `pip install pip-tools` (or point
-# PIPTOOLS_COMPILE at its pip-compile).
-PIPTOOLS_COMPILE ?= pip-compile
+# release the lock installs), with pip-tools in a venv of its own (.venv-lock).
+PIPTOOLS := pip-tools==7.7.0
 lock:
-	CUSTOM_COMPILE_COMMAND="make lock" $(PIPTOOLS_COMPILE) --quiet --upgrade --generate-hashes --allow-unsafe --strip-extras --extra dev \
+	test -x .venv-lock/bin/pip-compile || ($(PYTHON) -m venv .venv-lock && \
+	  .venv-lock/bin/python -m pip install --quiet $(PIPTOOLS))
+	CUSTOM_COMPILE_COMMAND="make lock" .venv-lock/bin/pip-compile --quiet --upgrade \
+	  --generate-hashes --allow-unsafe --strip-extras --extra dev \
 	  --no-emit-index-url --no-emit-find-links \
 	  -c requirements/torch-constraint.txt -o requirements/lock.txt pyproject.toml
 
@@ -62,4 +64,4 @@ bench: setup
 	$(BIN)/clipfields bench
 
 clean:
-	rm -rf $(VENV) build *.egg-info
+	rm -rf $(VENV) .venv-lock build *.egg-info
