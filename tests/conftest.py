@@ -28,11 +28,11 @@ def apc_path():
     return _scene("apc-shelf-scene-0000")
 
 
-def pytest_report_header(config):
-    """Which branch the CPU-dependent tests take on this machine (bf16 kernels run, or their
-    clear refusal is asserted instead: never skipped)."""
+def pytest_terminal_summary(terminalreporter):
+    """Which branch the CPU-dependent tests took on this machine: bf16 kernels run, or their
+    clear refusal asserted instead (never skipped). Printed even under ``-q``."""
     from clipfields import cpu
 
     info = cpu.cpu_info()
-    how = "run" if info.bf16 else "refused clearly (tests assert the refusal)"
-    return f"CPU: {info.model} [{' '.join(info.isa)}]; bf16 kernels: {how}"
+    how = "run" if info.bf16 else "refused clearly (the tests assert the refusal)"
+    terminalreporter.write_line(f"cpu: {info.model} [{' '.join(info.isa)}]; bf16 kernels: {how}")
