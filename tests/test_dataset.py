@@ -196,3 +196,34 @@ def test_labelme_build_labels_annotated_frames(cap, tmp_path, minilm):
     assert ds.meta["label_frames"] == [2, 4] and ds.vocabulary == ["box"]
     assert set(ds.points["frame"].tolist()) == {2, 4}
     assert ds.points["xyz"][:, 2].max() < 1.5  # the polygon covers the box, not the wall
+
+
+def test_two_objects_of_one_class_are_two_instances(tmp_path, minilm):
+    """Instance ids come from the capture's instance masks, not from the class: two chairs
+    (one ScanNet class, instance images 1 and 2) stay two instance ids, each on its own pixels."""
+    sys.path.insert(0, str(TESTS / "io"))
+    from iosynth import write_scannet
+
+    from clipfields.geometry import invert_pose
+
+    root = tmp_path / "scans" / "scene0000_00"
+    Kc, Kd, poses = write_scannet(root, n=3, instances=True)
+    (tmp_path / "scans" / "scannetv2-labels.combined.tsv").write_text(
+        "id\traw_category\tcategory\tcount\tnyu40id\n5\tchair\tchair\t4474\t5\n"
+    )
+    cfg = BuildConfig(labels="gt", text_encoder="minilm", clip="none", seed=0)
+    ds = load_dataset(build_dataset(root, tmp_path / "ds", cfg, text_encoder=minilm,
+                                    progress=False).path)  # fmt: skip
+    p = ds.points
+    chair = p["label"] == ds.vocabulary.index("chair")
+    assert chair.sum() > 100
+    assert set(np.unique(p["instance"][chair]).tolist()) == {1, 2}
+    # each chair point carries the id of the instance image at its pixel: instance 1 on the top
+    # half of the depth image (rows < 30), 2 below; points back-projected into the depth camera
+    for f in range(3):
+        sel = chair & (p["frame"] == f)
+        assert set(np.unique(p["instance"][sel]).tolist()) == {1, 2}
+        T = invert_pose(poses[f])
+        cam = p["xyz"][sel] @ T[:3, :3].T + T[:3, 3]
+        row = np.rint(Kd[1, 1] * cam[:, 1] / cam[:, 2] + Kd[1, 2])
+        np.testing.assert_array_equal(p["instance"][sel], np.where(row < 30, 1, 2))
