@@ -43,8 +43,6 @@ def test_apc_scene(apc_path):
     assert ids == [8, 19, 22, 24]
     assert [cap.label_names[i] for i in ids] == sorted(cap.score_names)
     assert f.labels["scores"].shape == (4, 480, 640)
-    # one mask per object of the bin: the object's id is the mask's instance id
-    np.testing.assert_array_equal(f.labels["instance"], f.labels["semantic"])
 
 
 def test_manifest_pointing_at_the_kitchen_in_place(tmp_path, kitchen_path):

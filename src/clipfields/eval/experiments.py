@@ -4,8 +4,9 @@ Protocol (every experiment, every method):
 
 - The scene is loaded once (:func:`load_scene`): per view depth, pose, intrinsics, the ground
   truth mapped to the scene's label set (``background`` + the scene's objects, ids ``0..C-1``),
-  the capture's instance masks (``Frame.labels["instance"]``; on APC each object's own mask,
-  one object per class) and the FCN's confidence maps. Pixels without depth are ``IGNORE`` in
+  the capture's instance masks (``Frame.labels["instance"]``; APC captures have none, and
+  their ground truth has one mask per object, each object once, so there an object's id is its
+  instance id) and the FCN's confidence maps. Pixels without depth are ``IGNORE`` in
   the ground truth and are never scored.
 - A :class:`LabelSpec` says which views give labels, from which source (``gt`` ground truth,
   ``gt`` with label noise, or ``fcn`` predictions) and with which seed. Every method is fitted
@@ -51,8 +52,9 @@ class View:
         fcn_scores: ``[C,H,W] float32`` FCN scores (row 0, background, is ``1 - max``), or None.
         fcn_label: ``[H,W] int32`` FCN thresholded prediction (argmax of the classes above
             their threshold; background where none is), or None.
-        instances: ``[H,W] int32`` ground-truth instance ids from the capture's instance masks
-            (0 = none, and 0 where there is no depth), or None when the capture has none.
+        instances: ``[H,W] int32`` ground-truth instance ids (0 = none, and 0 where there is
+            no depth; :func:`load_scene` says where they come from), or None (then
+            :func:`ground_truth_instances` takes one instance per object class present).
     """
 
     index: int
@@ -158,9 +160,11 @@ def load_scene(path: str | Path, stride: int = 1) -> Scene:
         gt = lut[f.labels["semantic"][::stride, ::stride]]
         gt = np.where(depth > 0, gt, M.IGNORE).astype(np.int32)
         v = View(f.index, np.ascontiguousarray(depth), K, f.pose, np.ascontiguousarray(gt))
-        if "instance" in f.labels:
-            inst = f.labels["instance"][::stride, ::stride]
-            v.instances = np.ascontiguousarray(np.where(depth > 0, inst, 0).astype(np.int32))
+        # instance masks: the capture's own where its reader gives them; the APC reader gives
+        # none, and the APC ground truth has one mask per object of the bin (each object listed
+        # once), so there the object's id in that mask is its instance id
+        inst = f.labels.get("instance", f.labels["semantic"])[::stride, ::stride]
+        v.instances = np.ascontiguousarray(np.where(depth > 0, inst, 0).astype(np.int32))
         if "scores" in f.labels:
             sc = np.ascontiguousarray(f.labels["scores"][:, ::stride, ::stride])
             v.fcn_label, _, v.fcn_scores = fcn_prediction(sc, thr)

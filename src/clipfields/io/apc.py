@@ -8,12 +8,8 @@ index into :data:`APC_OBJECTS`), ``masks/frame-NNNNNN.OBJECT.mask.png`` (FCN con
 ``value / 65535``) and ``masks/OBJECT.thresh.txt``.
 
 With ``load_labels``: ``Frame.labels["semantic"]`` holds ids into ``label_names`` (which is
-``["background"] + APC_OBJECTS``), ``Frame.labels["instance"]`` the instance ids of the same
-ground truth and ``Frame.labels["scores"]`` the FCN maps ``[C,H,W]`` over ``score_names`` (the
-scene's objects). The APC ground truth has one mask per object of the bin, each object listed
-once in ``cam.info.txt``, and marks it with the object's index: that index is the mask's
-instance id (0 = background), the same in every frame. (Two copies of one object would share
-it; this format cannot tell them apart.)
+``["background"] + APC_OBJECTS``) and ``Frame.labels["scores"]`` the FCN maps ``[C,H,W]`` over
+``score_names`` (the scene's objects).
 """
 
 from __future__ import annotations
@@ -179,7 +175,6 @@ class APCCapture(Capture):
                 vals = np.unique(segm[bad])[:5].tolist()
                 raise CaptureError(f"segmentation values {vals} are not 6*k, k in 1..39", spath, i)
             out["semantic"] = segm // 6
-            out["instance"] = out["semantic"].copy()  # one object per id (module docstring)
         scores = []
         for o in self.score_names:
             mpath = self.path / "masks" / f"{stem}.{o}.mask.png"
