@@ -355,6 +355,9 @@ class BuildConfig:
         clip: CLIP hub id or folder, or ``"none"`` (visual objective off).
         detector_model, sam, detector_threshold: detector weights, SAM weights (None: the
             depth-aware box mask), score threshold.
+        background: name of the everything-else class (``gt``: id 0; ``scores`` and detectors:
+            the pixels no class claims; ``labelme`` and ``detic`` have none), recorded in
+            ``meta.json`` as ``background``; None: no such class (the old behaviour).
         max_points_per_frame: cap on kept labelled pixels per frame (uniform random subset).
         subsample: keep each labelled pixel with this probability (before the cap).
         depth_min, depth_max: metres; depth outside is invalid (labels and scene cloud).
@@ -380,6 +383,7 @@ class BuildConfig:
     detector_model: str | None = None
     sam: str | None = None
     detector_threshold: float | None = None
+    background: str | None = "background"
     max_points_per_frame: int = 50_000
     subsample: float = 1.0
     depth_min: float = 0.0
@@ -516,6 +520,7 @@ def build_dataset(
     from clipfields.io import open_capture
     from clipfields.labels import check_instance, make_source
     from clipfields.labels.boxes import depth_box_mask
+    from clipfields.text import normalize_text
 
     t_start = time.perf_counter()
     config = config or BuildConfig()
@@ -545,6 +550,7 @@ def build_dataset(
             detector_model=config.detector_model,
             sam=config.sam,
             threshold=config.detector_threshold,
+            background=config.background,
         )
     cap_labels = (
         open_capture(capture, cap.format, load_labels=True, **opts)
@@ -854,7 +860,7 @@ def build_dataset(
             lo, hi = np.minimum(lo, xyz.min(0)), np.maximum(hi, xyz.max(0))
     emb = {}
     t_text = time.perf_counter()
-    prompts = [n.replace("_", " ") for n in vocab]
+    prompts = [normalize_text(n) for n in vocab]
     emb["text_embeddings"] = text_encoder.encode(prompts).astype(np.float32)
     timer.t["text_encoder"] += time.perf_counter() - t_text
     if clip_encoder is not None:
@@ -896,6 +902,7 @@ def build_dataset(
         "fingerprint": fp,
         "vocabulary": list(vocab),
         "text_prompts": prompts,
+        "background": bg if (bg := getattr(source, "background", None)) in vocab else None,
         "bounds": [lo.tolist(), hi.tolist()],
         "num_points": total_points,
         "shards": shards,

@@ -16,8 +16,16 @@ Queries (all return plain data, JSON-ready through ``to_json()``):
   span ~1, so raw weights would mean "semantic only") and adds them with weights, default
   ``1:1`` (neutral: the kind of query is not known). ``weights="literal"`` (10:1) and
   ``"visual"`` (1:10) are the reference demo's choices for literal and appearance queries.
+- objects: the scene is grouped into objects once (:mod:`clipfields.objects`: the instance head
+  where it was trained on real instance ids, else connected components of confidently-labelled
+  points); a query ranks them (``objects``), says whether what it asks for is there at all
+  (``found``, a calibrated rule) and answers ``best`` = the best-scoring point *inside the best
+  object*.
 - top-k answers are spatially distinct: greedy non-maximum suppression keeps a point only if no
   better-scoring kept point lies within ``nms_radius`` (default 0.1 m, about one object).
+- texts: queries and label lists go through :func:`clipfields.text.normalize_text` (the rule the
+  dataset builder applies to label names), so ``kleenex_tissue_box`` and ``Kleenex tissue box``
+  are the text the field was trained on.
 - :meth:`Memory.segment`: per-pixel labels of a posed depth view (open vocabulary).
 - :meth:`Memory.localize`: a CLIP image embedding against the visual head.
 - :meth:`Memory.look_at`: a standing pose for a mobile robot (:mod:`clipfields.navigation`).
@@ -30,6 +38,7 @@ import json
 import threading
 from collections import OrderedDict
 from dataclasses import dataclass
+from dataclasses import field as dataclass_field
 from pathlib import Path
 
 import numpy as np
@@ -38,6 +47,16 @@ import torch
 from clipfields.dataset import atomic_save_safetensors, sha256_file
 from clipfields.errors import ClipFieldsError, RunError
 from clipfields.geometry import intrinsics_problem, rigid_problem, unproject
+from clipfields.objects import (
+    FoundRule,
+    ObjectConfig,
+    SceneObject,
+    group_objects,
+    instances_are_real,
+    object_index,
+    rank_objects,
+)
+from clipfields.text import TEMPLATES, normalize_text
 
 CACHE_VERSION = 1
 MODES = ("semantic", "visual", "both")
@@ -91,13 +110,24 @@ class QueryResult:
     Attributes:
         query: the text (``"<image>"`` for :meth:`Memory.localize`).
         mode: ``"semantic"``, ``"visual"``, ``"both"`` or ``"image"``.
-        best: ``[3]`` float64, the best scene point (metres, world frame).
+        best: ``[3]`` float64, the best-scoring scene point inside the best object (the best
+            point overall when the scene has no objects), metres, world frame.
         score: its score (cosine in [-1, 1]; a weighted sum of z-scores for ``"both"``).
         best_index: its row in the scene cloud.
         top_k: spatially distinct answers, best first: dicts ``{"xyz": [3], "score", "index"}``.
         scores: ``[M] float32`` score of every scene point.
         weights: ``(semantic, visual)`` weights for ``"both"``, else None.
         nms_radius: the suppression radius used for ``top_k`` (m).
+        objects: distinct objects, best first (at most ``top_k``): the
+            :meth:`~clipfields.objects.SceneObject.to_json` dicts plus ``query_score`` (mean
+            query score over the object's points), ``relative_score`` (see
+            :mod:`clipfields.objects`) and ``best_point`` ``{"xyz", "score", "index"}``.
+        found: whether what the query asks for is in the scene (:class:`~clipfields.objects.
+            FoundRule`); None for image queries (no calibrated rule).
+        found_rule: the rule's evidence (``score``: best relative score, ``reference`` and
+            ``reference_score``: the best reference name not near the scene and the query's
+            cosine to it, ``margin``, ``near``); None for image queries.
+        object: the best object's :class:`~clipfields.objects.SceneObject`, or None.
     """
 
     query: str
@@ -109,10 +139,15 @@ class QueryResult:
     scores: np.ndarray
     weights: tuple[float, float] | None = None
     nms_radius: float = 0.1
+    objects: list[dict] = dataclass_field(default_factory=list)
+    found: bool | None = None
+    found_rule: dict | None = None
+    object: SceneObject | None = None
 
     def to_json(self, include_scores: bool = False) -> dict:
-        """``{"query", "mode", "best": [x,y,z], "score", "top_k": [...]}`` (+ ``"weights"``,
-        ``"nms_radius"``; ``"scores"`` when asked: one float per scene point)."""
+        """``{"query", "mode", "best": [x,y,z], "score", "top_k": [...], "nms_radius",
+        "objects": [...], "found", "found_rule": {...}}`` (+ ``"weights"``;
+        ``"scores"`` when asked: one float per scene point)."""
         out = {
             "query": self.query,
             "mode": self.mode,
@@ -120,6 +155,9 @@ class QueryResult:
             "score": float(self.score),
             "top_k": self.top_k,
             "nms_radius": self.nms_radius,
+            "found": self.found,
+            "found_rule": self.found_rule,
+            "objects": self.objects,
         }
         if self.weights is not None:
             out["weights"] = list(self.weights)
@@ -179,8 +217,15 @@ class Memory:
             ``encode_text`` / ``encode_images``, or zero-argument callables building them on
             first use, or None (a query that needs one then raises).
         field: the :class:`~clipfields.field.model.ClipField`, for views far from the cloud.
-        run_dir, config: the run folder and its ``config.json`` (informational).
+        run_dir, config: the run folder and its ``config.json`` (informational; its
+            ``"instance_ids"`` says whether the instance head's ids are real, see
+            :func:`clipfields.objects.instances_are_real`).
         clip_reason: why the run has no visual head (for the error message).
+        background: the vocabulary's everything-else class name(s) (a name, a list, or None:
+            ``"background"`` when the vocabulary has it).
+        object_config: :class:`~clipfields.objects.ObjectConfig` (grouping into objects).
+        found_rule: :class:`~clipfields.objects.FoundRule` (the "not here" decision).
+        prompt_template: a :data:`clipfields.text.TEMPLATES` name wrapping text queries.
     """
 
     def __init__(
@@ -196,6 +241,10 @@ class Memory:
         run_dir=None,
         config: dict | None = None,
         clip_reason: str | None = None,
+        background: str | list[str] | None = None,
+        object_config: ObjectConfig | None = None,
+        found_rule: FoundRule | None = None,
+        prompt_template: str = "plain",
     ):
         self.xyz = np.ascontiguousarray(xyz, dtype=np.float32)
         m = len(self.xyz)
@@ -230,6 +279,23 @@ class Memory:
         self._spacing = None
         self._floors: dict = {}
         self._vocab_scene: tuple[np.ndarray, np.ndarray] | None = None
+        if background is None:
+            background = ["background"] if "background" in self.vocabulary else []
+        elif isinstance(background, str):
+            background = [background]
+        self.background = [b for b in background if b in self.vocabulary]
+        self.object_config = object_config or ObjectConfig()
+        self.object_config.check()
+        self.found_rule = found_rule or FoundRule()
+        if prompt_template not in TEMPLATES:
+            raise ClipFieldsError(
+                f"unknown prompt template {prompt_template!r}; use one of {', '.join(TEMPLATES)}"
+            )
+        self.prompt_template = prompt_template
+        self._objects: list[SceneObject] | None = None
+        self._owner: np.ndarray | None = None
+        self._objects_lock = threading.Lock()
+        self._ref: tuple[np.ndarray, np.ndarray] | None = None
 
     # ----------------------------------------------------------------------------- helpers
     @staticmethod
@@ -278,7 +344,11 @@ class Memory:
 
     def embed_text(self, texts: list[str], kind: str = "text") -> np.ndarray:
         """``[n,D] float32`` normalised embeddings of ``texts`` with the run's text encoder
-        (``kind="text"``) or CLIP's text tower (``kind="clip"``); memoised (LRU, 512)."""
+        (``kind="text"``) or CLIP's text tower (``kind="clip"``); memoised (LRU, 512).
+
+        Each text is first put in the canonical spelling of :func:`clipfields.text.
+        normalize_text` (the one label names get at build time)."""
+        texts = [normalize_text(t) for t in texts]
         with self._cache_lock:
             found = {t: self._text_cache.get((kind, t)) for t in texts}
         missing = [t for t, v in found.items() if v is None]
@@ -294,6 +364,13 @@ class Memory:
             while len(self._text_cache) > 512:
                 self._text_cache.popitem(last=False)
         return np.stack([found[t] for t in texts])
+
+    def query_embedding(self, text: str, kind: str = "text") -> np.ndarray:
+        """``[1,D]`` embedding of a query: the normalised mean of its prompts under
+        ``prompt_template`` (:data:`clipfields.text.TEMPLATES`; ``"plain"`` is the text)."""
+        prompts = [t.replace("{}", normalize_text(text)) for t in TEMPLATES[self.prompt_template]]
+        e = self.embed_text(prompts, kind)
+        return _l2n(e.mean(axis=0, keepdims=True))
 
     def _scores(self, head: str, emb: np.ndarray) -> np.ndarray:
         F = self._feats[head]
@@ -355,18 +432,20 @@ class Memory:
         if mode not in MODES:
             raise ClipFieldsError(f"unknown query mode {mode!r}; use one of {', '.join(MODES)}")
         w = None
-        if mode == "semantic":
-            s = self._scores("semantic", self.embed_text([text], "text"))[:, 0]
-        else:
+        if mode != "semantic":
             self._require_visual(f"a {mode} query")
-            v = self._scores("visual", self.embed_text([text], "clip"))[:, 0]
+        q = self.query_embedding(text, "text")
+        sem = self._scores("semantic", q)[:, 0]
+        if mode == "semantic":
+            s = sem
+        else:
+            v = self._scores("visual", self.query_embedding(text, "clip"))[:, 0]
             if mode == "visual":
                 s = v
             else:
                 w = self._weights(weights)
-                sem = self._scores("semantic", self.embed_text([text], "text"))[:, 0]
                 s = w[0] * _zscore(sem) + w[1] * _zscore(v)
-        return self._result(text, mode, s, top_k, nms_radius, w)
+        return self._result(text, mode, s, top_k, nms_radius, w, semantic=sem, query_embedding=q)
 
     @staticmethod
     def _weights(weights) -> tuple[float, float]:
@@ -381,7 +460,9 @@ class Memory:
             raise ClipFieldsError(f"weights must be two non-negative numbers, got {weights}")
         return w
 
-    def _result(self, text, mode, s, top_k, nms_radius, w=None) -> QueryResult:
+    def _result(
+        self, text, mode, s, top_k, nms_radius, w=None, semantic=None, query_embedding=None
+    ) -> QueryResult:
         if int(top_k) < 1:
             raise ClipFieldsError(f"top_k must be >= 1, got {top_k}")
         if nms_radius < 0:
@@ -392,7 +473,33 @@ class Memory:
             {"xyz": [float(c) for c in self.xyz[i]], "score": float(s[i]), "index": int(i)}
             for i in keep
         ]
-        b = int(keep[0])
+        objs, owner = self.objects()
+        sem = s if semantic is None else np.asarray(semantic, np.float32)
+        ans = rank_objects(
+            objs, owner, s, sem, rank_by="relative" if mode == "semantic" else "mean"
+        )
+        ranked = []
+        for oid in ans.order[: int(top_k)]:
+            o = objs[int(oid)]
+            b = int(o.indices[int(np.argmax(s[o.indices]))])
+            ranked.append(
+                o.to_json()
+                | {
+                    "query_score": float(ans.mean[oid]),
+                    "relative_score": float(ans.relative[oid]),
+                    "best_point": {
+                        "xyz": [float(c) for c in self.xyz[b]],
+                        "score": float(s[b]),
+                        "index": b,
+                    },
+                }
+            )
+        best_obj = objs[int(ans.order[0])] if len(ans.order) else None
+        b = ranked[0]["best_point"]["index"] if ranked else int(keep[0])
+        found, evidence = None, None
+        if query_embedding is not None:
+            q_ref = self._reference()[0] @ query_embedding.reshape(-1)
+            found, evidence = self.found_rule.decide(ans.best_relative, q_ref, self._reference()[1])
         return QueryResult(
             query=text,
             mode=mode,
@@ -403,7 +510,45 @@ class Memory:
             scores=s,
             weights=w,
             nms_radius=float(nms_radius),
+            objects=ranked,
+            found=found,
+            found_rule=evidence,
+            object=best_obj,
         )
+
+    def _reference(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(E [R,Dt], near [R] bool)``: the found rule's reference names embedded with the
+        run's text encoder, and which are near a label of the scene's objects (memoised)."""
+        with self._objects_lock:
+            ref = self._ref
+        if ref is None:
+            objs, _ = self.objects()
+            E = self.embed_text(list(self.found_rule.names()), "text")
+            labels = sorted({o.label_index for o in objs})
+            L = self.label_embeddings[labels] if labels else np.zeros((0, E.shape[1]), np.float32)
+            near = (
+                (E @ L.T).max(axis=1) >= self.found_rule.near
+                if len(labels)
+                else np.zeros(len(E), bool)
+            )
+            ref = (E, near)
+            with self._objects_lock:
+                self._ref = ref
+        return ref
+
+    def objects(self) -> tuple[list[SceneObject], np.ndarray]:
+        """The scene's objects (:func:`clipfields.objects.group_objects`, computed once) and
+        ``[M] int64`` the object of every scene point (-1 none)."""
+        with self._objects_lock:
+            if self._objects is None:
+                ids, best = self.label_scene(None)
+                inst = self.instance if instances_are_real(self.config) else None
+                self._objects = group_objects(
+                    self.xyz, ids, best, self.vocabulary, background=set(self.background),
+                    instance=inst, config=self.object_config, point_spacing=self.point_spacing,
+                )  # fmt: skip
+                self._owner = object_index(self._objects, self.num_points)
+            return self._objects, self._owner
 
     def localize(self, image, top_k: int = 10, nms_radius: float = 0.1) -> QueryResult:
         """Which scene points look like ``image`` (``[H,W,3] uint8`` or a path)?
@@ -535,30 +680,51 @@ class Memory:
             self._floors[key] = estimate_floor(self.xyz, up=up)
         return self._floors[key]
 
-    def look_at(self, target, up=None, mode: str = "semantic", **kwargs) -> dict:
+    def look_at(
+        self, target, up=None, mode: str = "semantic", require_found: bool = True, **kwargs
+    ) -> dict:
         """A goal for a mobile robot to look at ``target``.
 
         Args:
             target: a text query (answered with :meth:`query`, ``mode``) or a ``[3]`` point.
+                For a text query the goal looks at the best object's centroid, with line of
+                sight tested up to its 3D box (:func:`clipfields.navigation.plan_look_at`'s
+                ``box``); the best point stands in when the scene has no objects.
             up: ``[3]`` up vector of the world frame; None estimates it from the cloud.
+            require_found: for a text query the rule of :attr:`QueryResult.found` says is not
+                in the scene, raise instead of planning to the best guess.
             kwargs: :func:`clipfields.navigation.plan_look_at` options (``min_distance`` 0.5,
                 ``max_distance`` 1.5, ``robot_height`` 1.4, ``robot_radius`` 0.2,
                 ``camera_height`` 1.3, ``cell`` 0.05, ...).
 
         Returns:
-            the goal dict of :func:`~clipfields.navigation.plan_look_at`, plus ``query`` and
-            ``score`` when ``target`` is text.
+            the goal dict of :func:`~clipfields.navigation.plan_look_at`, plus ``query``,
+            ``mode``, ``score``, ``found`` and ``object`` (the best object's JSON, or None) when
+            ``target`` is text.
+
+        Raises:
+            ClipFieldsError: ``require_found`` and the query is not found; no reachable goal.
         """
         from clipfields.navigation import plan_look_at
 
         extra = {}
+        box = None
         if isinstance(target, str):
             res = self.query(target, mode=mode, top_k=1)
-            xyz = res.best
-            extra = {"query": res.query, "mode": mode, "score": res.score}
+            if require_found and not res.found:
+                raise ClipFieldsError(
+                    f"{res.query!r} is not in this scene: {not_found_reason(res)}"
+                )
+            obj = res.object
+            if obj is not None:
+                xyz, box = obj.centroid, (obj.box_min, obj.box_max)
+            else:
+                xyz = res.best
+            extra = {"query": res.query, "mode": mode, "score": res.score, "found": res.found,
+                     "object": None if obj is None else obj.to_json()}  # fmt: skip
         else:
             xyz = np.asarray(target, dtype=np.float64).reshape(-1)
-        goal = plan_look_at(self.xyz, xyz, frame=self.floor(up), tree=self.tree, **kwargs)
+        goal = plan_look_at(self.xyz, xyz, frame=self.floor(up), tree=self.tree, box=box, **kwargs)
         return {**extra, **goal}
 
     # ----------------------------------------------------------------------------- export
@@ -615,6 +781,19 @@ class Memory:
             "encoders": self.config.get("encoders"),
             "step": self.config.get("step"),
         }
+
+
+def not_found_reason(res: QueryResult) -> str:
+    """One line saying why :attr:`QueryResult.found` is false."""
+    ev = res.found_rule or {}
+    if ev.get("score") is None:
+        return "the scene has no objects"
+    ref = ev.get("reference")
+    return (
+        f"its best object ({res.object.label if res.object else '?'}) scores "
+        f"{ev['score']:.2f}, not {ev['margin']:+.2f} above the {ev['reference_score']:.2f} "
+        f"of {ref!r}, a thing not in the scene"
+    )
 
 
 def _zscore(s: np.ndarray) -> np.ndarray:
@@ -721,6 +900,7 @@ def load(
     clip_encoder=None,
     backend: str = "auto",
     progress: bool = True,
+    options: dict | None = None,
 ) -> Memory:
     """Load a run folder as a :class:`Memory` (computing or reusing the feature cache).
 
@@ -730,6 +910,8 @@ def load(
             ``config.json`` (built lazily on the first query that needs them).
         backend: hash grid backend for the field.
         progress: tqdm bar while caching.
+        options: further :class:`Memory` arguments (``object_config``, ``found_rule``,
+            ``prompt_template``).
 
     Raises:
         RunError: no such folder, not a run, incompatible version, corrupt weights, no scene.
@@ -825,7 +1007,26 @@ def load(
         run_dir=run_dir,
         config={k: v for k, v in cfg.items() if k != "label_embeddings"},
         clip_reason=None if "visual" in feats else _clip_reason(cfg),
+        background=_background(cfg),
+        **(options or {}),
     )
+
+
+def _background(cfg: dict) -> list[str] | None:
+    """The run's everything-else class: ``config.json``'s ``background``, else the dataset's
+    ``meta.json`` one (runs trained before it was recorded), else None (``"background"`` if the
+    vocabulary has it)."""
+    if "background" in cfg:
+        return [cfg["background"]] if cfg["background"] else []
+    ds = cfg.get("dataset")
+    if ds:
+        try:
+            bg = json.loads((Path(ds) / "meta.json").read_text()).get("background")
+        except (OSError, ValueError, AttributeError):
+            bg = None
+        if isinstance(bg, str):
+            return [bg]
+    return None
 
 
 def _clip_reason(cfg: dict) -> str:

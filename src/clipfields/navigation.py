@@ -18,7 +18,9 @@ need not be gravity-aligned (7-Scenes poses are not), so the first step is the *
 - **line of sight** (:func:`segment_clear`): the segment from the goal camera to the target is
   sampled every ``margin * 2/3`` m and each sample is tested against a KD-tree of the cloud; the
   segment is clear when no cloud point lies within ``margin`` of a sample, except points within
-  ``target_clearance`` of the target itself (the surface the target lies on).
+  ``target_clearance`` of the target itself (the surface the target lies on). When the target
+  is an object (a centroid and an axis-aligned box), each segment ends where it enters the box
+  (:func:`box_entry`): the object's own points never block the view of its centroid.
 
 :func:`plan_look_at` combines them: among free cells whose horizontal distance to the target is
 in ``[min_distance, max_distance]``, it takes the one closest to ``preferred_distance`` (ties:
@@ -290,7 +292,7 @@ def segment_clear(
     Args:
         tree: KD-tree over the cloud ``[M,3]`` (metres).
         starts: ``[N,3]`` segment starts (camera centres).
-        target: ``[3]`` segment end.
+        target: ``[3]`` segment end, or ``[N,3]`` one end per start.
         margin: a point within this distance (m) of a sample of the segment blocks it; samples
             are spaced ``2/3 * margin`` apart, so any point closer than ``0.94 * margin`` to the
             segment is caught.
@@ -300,7 +302,7 @@ def segment_clear(
         ``[N] bool``, True where the segment is clear.
     """
     starts = np.atleast_2d(np.asarray(starts, dtype=np.float64))
-    target = np.asarray(target, dtype=np.float64)
+    target = np.broadcast_to(np.asarray(target, dtype=np.float64), starts.shape)
     step = margin * 2.0 / 3.0
     clear = np.ones(len(starts), bool)
     lengths = np.linalg.norm(target - starts, axis=1)
@@ -310,13 +312,35 @@ def segment_clear(
     for s in range(0, len(starts), per):
         st = starts[s : s + per]
         L = lengths[s : s + per]
-        pts = st[:, None, :] + t[None, :, None] * (target - st)[:, None, :]  # [n, S, 3]
+        pts = st[:, None, :] + t[None, :, None] * (target[s : s + per] - st)[:, None, :]
         keep = (1.0 - t)[None, :] * L[:, None] > target_clearance  # distance to target
         d, _ = tree.query(pts[keep], k=1, distance_upper_bound=margin)
         hit = np.zeros(keep.shape, bool)
         hit[keep] = np.isfinite(d)
         clear[s : s + per] = ~hit.any(axis=1)
     return clear
+
+
+def box_entry(starts: np.ndarray, target: np.ndarray, box_min, box_max) -> np.ndarray:
+    """Where each segment ``starts[i] -> target`` enters the axis-aligned box (slab method).
+
+    Args:
+        starts: ``[N,3]`` segment starts (metres); target: ``[3]``, inside the box;
+        box_min, box_max: ``[3]`` the box's corners (metres, world frame).
+
+    Returns:
+        ``[N,3]`` entry points; a start inside the box gives the start itself.
+    """
+    starts = np.atleast_2d(np.asarray(starts, dtype=np.float64))
+    target = np.asarray(target, dtype=np.float64).reshape(3)
+    lo, hi = np.asarray(box_min, np.float64), np.asarray(box_max, np.float64)
+    d = target - starts  # segment: p(t) = start + t d, t in [0, 1]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t1 = (lo - starts) / d
+        t2 = (hi - starts) / d
+    tmin = np.where(np.abs(d) < 1e-12, -np.inf, np.minimum(t1, t2))
+    t_enter = np.clip(np.max(tmin, axis=1), 0.0, 1.0)
+    return starts + t_enter[:, None] * d
 
 
 def look_at_pose(camera: np.ndarray, target: np.ndarray, up: np.ndarray) -> np.ndarray:
@@ -349,6 +373,7 @@ def plan_look_at(
     margin: float = 0.03,
     target_clearance: float = 0.1,
     tree: cKDTree | None = None,
+    box=None,
 ) -> dict:
     """A standing pose for a mobile robot to look at ``target``.
 
@@ -365,6 +390,10 @@ def plan_look_at(
         cell: occupancy cell size (m).
         margin, target_clearance: line-of-sight test (see :func:`segment_clear`).
         tree: a KD-tree over ``xyz`` to reuse.
+        box: ``(box_min [3], box_max [3])`` of the object whose centroid ``target`` is (line
+            of sight is then tested up to where each view ray enters the box,
+            :func:`box_entry`, and ``target_clearance`` is measured back from that entry
+            point), or None (a plain point target).
 
     Returns:
         Plain JSON-serialisable dict: ``target``, ``position`` (on the floor), ``camera_position``,
@@ -426,7 +455,8 @@ def plan_look_at(
     best = None
     for s in range(0, len(order), 256):
         idx = order[s : s + 256]
-        ok = segment_clear(tree, cams[idx], target, margin, target_clearance)
+        ends = target if box is None else box_entry(cams[idx], target, box[0], box[1])
+        ok = segment_clear(tree, cams[idx], ends, margin, target_clearance)
         if ok.any():
             best = int(idx[int(np.argmax(ok))])
             checked += int(np.argmax(ok)) + 1
@@ -468,4 +498,6 @@ def plan_look_at(
         },
         "candidates": int(len(ij)),
         "checked": int(checked),
-    }
+        "box": None if box is None else {"min": np.asarray(box[0], float).tolist(),
+                                         "max": np.asarray(box[1], float).tolist()},
+    }  # fmt: skip

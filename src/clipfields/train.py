@@ -851,6 +851,7 @@ def train(
                 "encoders": {"text": meta.get("text_encoder"), "clip": meta.get("clip")},
                 "vocabulary": list(dataset.vocabulary),
                 "text_prompts": list(meta.get("text_prompts") or dataset.vocabulary),
+                "background": meta.get("background"),
                 "num_points": len(dataset),
                 "heldout_frames": list(meta.get("heldout_frames") or []),
                 "step": 0,

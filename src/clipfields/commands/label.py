@@ -43,6 +43,11 @@ def add_arguments(p):
     p.add_argument("--detector-threshold", type=float, default=None)
     p.add_argument("--sam", default=None, metavar="ID|PATH",
                    help="SAM turning detector boxes into masks (default: depth-aware box mask)")  # fmt: skip
+    p.add_argument("--background", default=d.background, metavar="NAME",
+                   help="name of the everything-else class (gt id 0, pixels no detection "
+                   f"claims; default {d.background!r}); --no-background: none")  # fmt: skip
+    p.add_argument("--no-background", dest="background", action="store_const", const=None,
+                   help="no everything-else class (ground-truth id 0 stays unlabelled)")  # fmt: skip
     p.add_argument("--max-points-per-frame", type=int, default=d.max_points_per_frame)
     p.add_argument("--subsample", type=float, default=d.subsample,
                    help="keep each labelled pixel with this probability")  # fmt: skip
@@ -79,8 +84,11 @@ def format_summary(s: dict) -> str:
 def config_from_args(args):
     """The :class:`~clipfields.dataset.BuildConfig` the parsed options describe."""
     from clipfields.dataset import BuildConfig
+    from clipfields.errors import ClipFieldsError
     from clipfields.labels.vocab import load_vocabulary
 
+    if args.background is not None and not args.background.strip():
+        raise ClipFieldsError("--background needs a non-empty name (or use --no-background)")
     return BuildConfig(
         labels=args.labels,
         format=args.format,
@@ -94,6 +102,7 @@ def config_from_args(args):
         detector_model=args.detector_model,
         sam=args.sam,
         detector_threshold=args.detector_threshold,
+        background=None if args.background is None else args.background.strip(),
         max_points_per_frame=args.max_points_per_frame,
         subsample=args.subsample,
         depth_min=args.depth_min,
