@@ -56,7 +56,7 @@ from clipfields.objects import (
     object_index,
     rank_objects,
 )
-from clipfields.text import TEMPLATES, normalize_text
+from clipfields.text import DEFAULT_TEMPLATE, TEMPLATES, normalize_text
 
 CACHE_VERSION = 1
 MODES = ("semantic", "visual", "both")
@@ -171,7 +171,8 @@ class SegmentResult:
     """Per-pixel labels of a posed view.
 
     Attributes:
-        labels: ``[H,W] int32`` index into ``label_names``; -1 where the pixel has no depth.
+        labels: ``[H,W] int32`` index into ``label_names``; -1 where the pixel has no depth
+            (with ``unknown``, the last name is ``"unknown"``: see :meth:`Memory.segment`).
         scores: ``[H,W] float32`` cosine of the winning label; NaN where no depth.
         label_names: the labels the ids index.
         instance: ``[H,W] int32`` instance ids (-1 none / no depth), or None when the run has
@@ -225,7 +226,8 @@ class Memory:
             ``"background"`` when the vocabulary has it).
         object_config: :class:`~clipfields.objects.ObjectConfig` (grouping into objects).
         found_rule: :class:`~clipfields.objects.FoundRule` (the "not here" decision).
-        prompt_template: a :data:`clipfields.text.TEMPLATES` name wrapping text queries.
+        prompt_template: a :data:`clipfields.text.TEMPLATES` name wrapping text queries
+            (default :data:`clipfields.text.DEFAULT_TEMPLATE`).
     """
 
     def __init__(
@@ -244,7 +246,7 @@ class Memory:
         background: str | list[str] | None = None,
         object_config: ObjectConfig | None = None,
         found_rule: FoundRule | None = None,
-        prompt_template: str = "plain",
+        prompt_template: str = DEFAULT_TEMPLATE,
     ):
         self.xyz = np.ascontiguousarray(xyz, dtype=np.float32)
         m = len(self.xyz)
@@ -599,6 +601,7 @@ class Memory:
         method: str = "auto",
         radius: float | None = None,
         chunk: int = 65536,
+        unknown: float | None = None,
     ) -> SegmentResult:
         """Per-pixel labels of a posed depth view.
 
@@ -613,10 +616,19 @@ class Memory:
             pose: ``[4,4]`` camera-to-world (OpenCV axes). K: ``[3,3]`` intrinsics of the image.
             labels: any list of strings (encoded with the run's text encoder); None = the run's
                 vocabulary.
+            unknown: answer "unknown" where no label is likely: a pixel whose cosine to its
+                best label is below ``unknown`` (a fraction in (0, 1]) times the median cosine
+                of the scene points that label wins (over the same label list) gets the extra
+                label ``"unknown"``, appended to ``label_names``. The field is then less sure
+                of that pixel than of a typical point of the label; the rule is relative, like
+                the object grouping's (:class:`~clipfields.objects.ObjectConfig`
+                ``min_relative``, 0.9). None (default): every pixel with depth gets a label.
 
         Returns:
             a :class:`SegmentResult`.
         """
+        if unknown is not None and not 0.0 < float(unknown) <= 1.0:
+            raise ClipFieldsError(f"unknown must be a fraction in (0, 1], got {unknown}")
         depth, pose, K = check_view(depth, pose, K)
         if method not in ("auto", "field", "nearest"):
             raise ClipFieldsError(f"unknown segmentation method {method!r}")
@@ -661,10 +673,21 @@ class Memory:
                     if inst is not None:
                         inst[fi[s : s + chunk]] = out["instance"].argmax(dim=1).numpy() - 1
         used = "field" if method == "field" else ("nearest+field" if nf else "nearest")
+        names = list(names)
+        if unknown is not None:
+            ids_s, best_s = self.label_scene(None if labels is None else names)
+            med = np.full(len(names), np.inf, np.float32)
+            for j in np.unique(ids_s):
+                med[j] = np.median(best_s[ids_s == j])
+            has = lab >= 0
+            low = np.zeros_like(has)
+            low[has] = sc[has] < float(unknown) * med[lab[has]]
+            lab[low] = len(names)
+            names.append("unknown")
         return SegmentResult(
             labels=lab.reshape(h, w),
             scores=sc.reshape(h, w),
-            label_names=list(names),
+            label_names=names,
             instance=None if inst is None else inst.reshape(h, w),
             method=used,
             field_pixels=nf,

@@ -7,8 +7,10 @@ FastAPI + uvicorn. Endpoints (JSON; the OpenAPI schema is at ``/openapi.json``, 
 ================  ==========================================================================
 ``GET /health``   liveness; never needs the token
 ``GET /info``     run metadata: vocabulary, encoders, bounds, point count, what is enabled
-``POST /query``   ``{text, mode, top_k}`` -> best point, its score, the top-k points
-``POST /goto``    ``{text}`` -> the look-at goal of :meth:`Memory.look_at`
+``POST /query``   ``{text, mode, top_k}`` -> best point, its score, the top-k points, the
+                  ranked objects and ``found``
+``POST /goto``    ``{text}`` -> the look-at goal of :meth:`Memory.look_at` (the best object;
+                  422 when the query is not found)
 ``POST /segment`` JSON: depth ``[H][W]`` in metres, pose ``[4][4]``, intrinsics ``[3][3]``,
                   optional labels -> label ids ``[H][W]`` (nested list) and their names
 ``POST /segment/upload``  the same with the depth as a 16-bit PNG in millimetres (multipart)
@@ -235,15 +237,49 @@ class PointScore(BaseModel):
     index: int
 
 
+class ObjectBox(BaseModel):
+    """An axis-aligned 3D box (metres, world frame)."""
+
+    min: list[float]
+    max: list[float]
+
+
+class QueryObject(BaseModel):
+    """One scene object ranked for a query (:mod:`clipfields.objects`)."""
+
+    model_config = ConfigDict(extra="allow")
+    id: int
+    label: str
+    score: float | None = Field(description="Mean cosine of its points to its label.")
+    centroid: list[float] = Field(description="[x, y, z] in metres, world frame.")
+    box: ObjectBox
+    point_count: int
+    background: bool = False
+    query_score: float | None = Field(None, description="Mean query score of its points.")
+    relative_score: float | None = Field(
+        None, description="Mean semantic query score / the object's own score."
+    )
+    best_point: PointScore | None = Field(None, description="Its best-scoring point.")
+
+
 class QueryResponse(BaseModel):
     """The answer to ``/query``: the best point and the top ``k``."""
 
     model_config = ConfigDict(extra="allow")
     query: str
     mode: str
-    best: list[float] = Field(description="[x, y, z] in metres, world frame.")
+    best: list[float] = Field(
+        description="[x, y, z] in metres, world frame: the best point inside the best object."
+    )
     score: float | None
     top_k: list[PointScore] = Field(description="Spatially distinct answers, best first.")
+    found: bool | None = Field(
+        None, description="Whether what the query asks for is in the scene (calibrated rule)."
+    )
+    found_rule: dict[str, Any] | None = Field(None, description="The found rule's evidence.")
+    objects: list[QueryObject] = Field(
+        default_factory=list, description="Distinct scene objects, best first."
+    )
 
 
 class InfoResponse(BaseModel):

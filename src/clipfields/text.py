@@ -6,10 +6,10 @@ embedded, at build time (:func:`clipfields.dataset.build_dataset`) and at query 
 (:meth:`clipfields.memory.Memory.embed_text`), so a label typed as the dataset spells it is the
 same text the field was trained on.
 
-Prompt templates (:data:`TEMPLATES`) wrap a normalised text before embedding; ``"plain"`` (no
-wrapping) is the default because the query-table evaluation (``python -m
-clipfields.eval.queries``, calibration queries only) found no template that beats it; see
-docs/results.md.
+Prompt templates (:data:`TEMPLATES`) wrap a normalised *query* before embedding (label names
+are embedded as they are, at build time). :data:`DEFAULT_TEMPLATE` is the one ``python -m
+clipfields.eval.queries --calibrate`` chose on the APC calibration queries (best hit rate, then
+best found-rule recall minus false-positive rate); see docs/results.md.
 """
 
 from __future__ import annotations
@@ -26,6 +26,9 @@ TEMPLATES: dict[str, tuple[str, ...]] = {
     "scene": ("there is a {} in the scene",),
     "ensemble": ("{}", "a {}", "a photo of a {}", "there is a {} in the scene"),
 }
+
+#: The query template :class:`clipfields.memory.Memory` uses by default.
+DEFAULT_TEMPLATE = "plain"
 
 _SPACE = re.compile(r"\s+")
 
@@ -50,4 +53,4 @@ def template_texts(texts: list[str], name: str = "plain") -> list[list[str]]:
     return [[apply_template(t, tpl) for tpl in TEMPLATES[name]] for t in texts]
 
 
-__all__ = ["TEMPLATES", "apply_template", "normalize_text", "template_texts"]
+__all__ = ["DEFAULT_TEMPLATE", "TEMPLATES", "apply_template", "normalize_text", "template_texts"]
