@@ -79,6 +79,7 @@ def memory(visual=True, field=None, instances=False):
         xyz, rgb, feats, vocab, np.stack([word_vec(v) for v in vocab]),
         text_encoder=FakeText(), clip_encoder=FakeClip() if visual else None, field=field,
         clip_reason=None if visual else "disabled by the user (--clip none)",
+        prompt_template="plain",  # the stand-in encoder has no semantics to average
     )  # fmt: skip
 
 
@@ -299,7 +300,7 @@ def test_memory_look_at_text_target():
     on_table = np.abs(xyz[:, 2] - 0.75) < 0.01
     sem[on_table] = word_vec("tissue box")
     mem = Memory(xyz, None, {"semantic": sem}, ["tissue box"], word_vec("tissue box")[None],
-                 text_encoder=FakeText())  # fmt: skip
+                 text_encoder=FakeText(), prompt_template="plain")  # fmt: skip
     goal = mem.look_at("tissue box", up=[0, 0, 1])
     assert goal["query"] == "tissue box" and goal["line_of_sight"]
     assert abs(goal["target"][2] - 0.75) < 0.01
@@ -348,7 +349,7 @@ def test_load_caches_features_keyed_to_the_weights(tmp_path, monkeypatch):
     from clipfields.train import TrainConfig, train
 
     run = make_run(tmp_path)
-    mem = clipfields.load(run, text_encoder=FakeText())
+    mem = clipfields.load(run, text_encoder=FakeText(), options={"prompt_template": "plain"})
     assert mem.num_points == len(scene()[0]) and not mem.has_visual
     caches = list((run / "cache").glob("points-*.safetensors"))
     assert len(caches) == 1

@@ -28,7 +28,7 @@ TEMPLATES: dict[str, tuple[str, ...]] = {
 }
 
 #: The query template :class:`clipfields.memory.Memory` uses by default.
-DEFAULT_TEMPLATE = "plain"
+DEFAULT_TEMPLATE = "ensemble"
 
 _SPACE = re.compile(r"\s+")
 

@@ -578,8 +578,9 @@ def calibrate_found(mem, queries: list[Query], nears=None) -> dict:
 def calibrate(scene: QueryScene, mem, log=print) -> dict:
     """``--calibrate``: for each prompt template, the field's hit rate on the present
     calibration queries and the found rule chosen for it (:func:`calibrate_found`); the template
-    with the best hit rate wins (ties: the better recall - FPR, then the fewer prompts, then
-    the earlier in :data:`clipfields.text.TEMPLATES`). Returns the chosen template and rule."""
+    with the best hit rate wins (ties: the better recall - FPR, then the wider interval of
+    equally good margins, i.e. the decision least sensitive to the margin, then the fewer
+    prompts). Returns the chosen template and rule."""
     from clipfields.io import open_capture
 
     qs = load_queries(scene.queries, "calibration")
@@ -595,16 +596,18 @@ def calibrate(scene: QueryScene, mem, log=print) -> dict:
         mem.prompt_template = name
         hits = [judge.hit(answer_field(mem, q.text).point, q.expect)[0] for q in present]
         cal = calibrate_found(mem, qs)
-        per[name] = {"hit_rate": float(np.mean(hits)), "order": k,
-                     "prompts": len(TEMPLATES[name]), **cal}  # fmt: skip
         best = next(g for g in cal["grid"] if g["near"] == cal["near"])
+        per[name] = {"hit_rate": float(np.mean(hits)), "order": k,
+                     "prompts": len(TEMPLATES[name]),
+                     "width": best["margin_high"] - best["margin_low"], **cal}  # fmt: skip
         log(f"  template {name:9s} hit rate {per[name]['hit_rate']:.2f}  found rule: near "
             f"{cal['near']:.2f}, margin {cal['margin']:+.3f} (best interval "
             f"({best['margin_low']:+.3f}, {best['margin_high']:+.3f}]) -> recall "
             f"{best['recall']:.2f}, FPR {best['fpr']:.2f}, recall-FPR {cal['j']:.3f}")  # fmt: skip
     mem.prompt_template, mem.found_rule.near, mem.found_rule.margin = keep
     name = max(per, key=lambda n: (round(per[n]["hit_rate"], 6), round(per[n]["j"], 6),
-                                   -per[n]["prompts"], -per[n]["order"]))  # fmt: skip
+                                   round(per[n]["width"], 6), -per[n]["prompts"],
+                                   -per[n]["order"]))  # fmt: skip
     c = per[name]
     log(f"chosen: template {name!r}, near {c['near']:.2f}, margin {c['margin']:+.3f}")
     log(f"  found-rule grid for {name!r} (near: best recall-FPR, its margin interval):")
