@@ -97,11 +97,13 @@ def test_demo_queries_land_on_their_objects_and_the_absent_one_is_not_found(demo
     assert tissue["found"] and tissue["object"] == "kleenex_tissue_box" and tissue["hit"]
     for q in ("a book with a bunny on the cover", "a book of jokes"):
         assert by[q]["hit"] and by[q]["object"] == by[q]["expect"], by[q]
-    # each answer names its best object, and the best point is on the ground truth it reports
+    # each answer names its best object; a hit is found and on the ground truth it reports
     for a in s["queries"]:
         assert a["object"] is not None and a["objects"][0] == a["object"]
-        if a["expect"] != "absent" and a["hit"]:
-            assert a["ground_truth_at_best"] == a["expect"] and a["distance_m"] <= 0.02
+        if a["expect"] != "absent":
+            assert a["hit"] == (a["found"] and a["located"])
+            if a["located"]:
+                assert a["ground_truth_at_best"] == a["expect"] and a["distance_m"] <= 0.02
 
 
 def _mask_label(point, frame):
@@ -171,3 +173,30 @@ def test_apc_field_finds_the_tissue_box_and_segments_held_out_views(demo_out, ap
     miou, acc = float(np.mean(ious)), float(np.mean(accs))
     print(f"APC held-out frames {HELDOUT_FRAMES}: mIoU {miou:.3f}, pixel accuracy {acc:.3f}")
     assert miou > 0.5 and acc > 0.8  # all-background would score 0.74 accuracy, mIoU 0.15
+
+
+@pytest.mark.slow
+def test_query_table_evaluation_runs_on_the_demo_run(demo_out, apc_path):
+    """The query-table evaluation (python -m clipfields.eval.queries) on the demo's run: every
+    method answers, literal queries land, the absent one is not found."""
+    import clipfields
+    from clipfields.eval.queries import apc_scene, evaluate, load_queries, summarise
+
+    out, _, _ = demo_out
+    mem = clipfields.load(out / "run", progress=False)
+    scene = apc_scene()
+    want = {"tissue box", "i am a bunny book", "a red bicycle", "a television"}
+    qs = [q for q in load_queries(scene.queries, "test") if q.text in want]
+    rows = evaluate(scene, mem, qs)
+    by = {r["text"]: r for r in rows}
+    for t in ("tissue box", "i am a bunny book"):
+        assert by[t]["field"]["hit"] and by[t]["field"]["found"], by[t]["field"]
+        assert by[t]["voxelmap"]["hit"]
+        views = by[t]["reprojection"]["views"]
+        assert views and all(v["frame"] in scene.test_frames for v in views)
+        assert by[t]["reprojection"]["hits"] >= len(views) - 1
+    assert by["a red bicycle"]["field"]["found"] is False and by["a red bicycle"]["field"]["hit"]
+    assert "reprojection" not in by["a red bicycle"]  # no notion of "absent" in 2D transfer
+    s = summarise(rows)
+    assert s["found"]["field"]["false_positive_rate"] == 0.0
+    assert s["kinds"]["literal"]["field"] == 1.0

@@ -304,7 +304,8 @@ def test_apc_three_views_converges(apc_path, tmp_path):
     from clipfields.dataset import BuildConfig, build_dataset, load_dataset
     from clipfields.train import read_run_config
 
-    cfg = BuildConfig(labels="gt", label_frames=[0, 5, 10, 3, 12], clip="none")
+    # objects only (no background class): the held-out accuracy below is over the 4 objects
+    cfg = BuildConfig(labels="gt", label_frames=[0, 5, 10, 3, 12], clip="none", background=None)
     build_dataset(apc_path, tmp_path / "built", cfg, progress=False)
     ds = load_dataset(tmp_path / "built")
     ds.meta["heldout_frames"] = [3, 12]

@@ -11,7 +11,9 @@
 4. **queries** (:data:`QUERIES`): literal, descriptive, functional and absent ones; every
    answer is printed: ``found``, the best object's label, the best point inside it, and the
    ground-truth object at that point (the nearest ground-truth-labelled 3D point of any frame,
-   background included; :class:`clipfields.eval.queries.Judge`) with that distance, hit or miss;
+   background included; :class:`clipfields.eval.queries.Judge`) with that distance, hit or miss
+   (a hit: an absent query not found; a present one found, with its best point within 2 cm of
+   the expected object);
 5. **report**: heatmap PNGs rendered from a held-out camera, the held-out segmentation PNG, and
    ``index.html`` + ``summary.json`` in the output folder, named at the end.
 
@@ -247,18 +249,19 @@ def run_demo(config: DemoConfig, progress: bool = True, log=print) -> dict:
             res = mem.query(text, mode=mode, top_k=5)
             at, dist = judge.object_at(res.best)
             label = res.object.label if res.object is not None else None
-            if expect is None:
-                hit = not res.found
-            else:
-                hit = judge.hit(res.best, [expect])[0]
+            # right = says "not here" for an absent thing; for a present one, says it is
+            # there and points at it (a located answer the memory calls "not found" is a miss:
+            # a robot would not act on it)
+            located = None if expect is None else bool(judge.hit(res.best, [expect])[0])
+            hit = (not res.found) if expect is None else (located and bool(res.found))
             a = {"kind": kind, "query": text, "mode": mode, "expect": expect or "absent",
                  "found": res.found, "found_rule": res.found_rule, "object": label,
                  "objects": [o["label"] for o in res.objects], "best": res.best.tolist(),
                  "score": res.score, "ground_truth_at_best": at, "distance_m": dist,
-                 "hit": bool(hit)}  # fmt: skip
+                 "located": located, "hit": bool(hit)}  # fmt: skip
             answers.append(a)
             x, y, z = res.best
-            verdict = "HIT" if hit else "MISS"
+            verdict = "HIT" if hit else ("MISS (located, but not found)" if located else "MISS")
             log(f"      [{kind}] {text!r} ({mode}): found={res.found}, object {label}, best "
                 f"({x:.3f}, {y:.3f}, {z:.3f}) m on {at} ({100 * dist:.1f} cm); expected "
                 f"{expect or 'absent'}: {verdict}")  # fmt: skip
@@ -272,7 +275,7 @@ def run_demo(config: DemoConfig, progress: bool = True, log=print) -> dict:
             p = out / f"query-{slug}-{mode}.png"
             save_png(p, img)
             a["image"] = p.name
-            images.append((f"{text!r} ({mode}) -> {shown} ({verdict.lower()})", p.name))
+            images.append((f"{text!r} ({mode}) -> {shown} ({'hit' if hit else 'miss'})", p.name))
     summary["queries"] = answers
     summary["query_hits"] = sum(a["hit"] for a in answers)
     log(f"      {summary['query_hits']} of {len(answers)} answers right")
@@ -322,7 +325,8 @@ td,th{{border:1px solid #ccc;padding:4px 8px}}figure{{display:inline-block;margi
 <h2>Queries ({s["query_hits"]} of {len(s["queries"])} right)</h2>
 <p>"object" is the best object's label; "at best point" the ground-truth label of the nearest
 ground-truth-labelled 3D point (any frame, background included). A present query is a hit when
-that label is the expected one within 2 cm; an absent one when it is not found.</p>
+it is found and that label is the expected one within 2 cm; an absent one when it is not
+found.</p>
 <table><tr><th>kind</th><th>query</th><th>mode</th><th>found</th><th>object</th>
 <th>best point (m)</th><th>score</th><th>at best point</th><th>distance</th><th>expected</th>
 <th>result</th></tr>{rows}</table><h2>Images</h2>{figs}

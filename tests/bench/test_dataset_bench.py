@@ -70,7 +70,7 @@ def test_apc_quick_structure(apc_quick):
     # No model without CLIP: ground-truth masks and FCN maps are read, not inferred.
     for r in (gt, scores):
         assert r["seconds"]["model"] == 0 and r["views"] == 0 and r["config"]["clip"] == "none"
-    assert set(gt["labels"]) == APC_OBJECTS
+    assert set(gt["labels"]) == APC_OBJECTS | {"background"}  # the shelf is kept (issue 14)
     assert scores["config"]["labels"] == "scores" and gt["config"]["labels"] == "gt"
     # CLIP: one view per frame plus one region crop per object seen, all timed as model time.
     assert 15 < clip["views"] <= 15 + 15 * len(APC_OBJECTS)

@@ -83,3 +83,19 @@ def test_background_confidence_of_detections():
     assert conf[7, 7] == pytest.approx(0.1)  # both boxes: the best score counts
     assert conf[15, 15] == pytest.approx(0.6)  # the 0.4 box only
     assert conf[25, 25] == pytest.approx(0.9)  # no box: 1 - threshold
+
+
+def test_cli_background_option_reaches_the_build_config(capsys):
+    from clipfields.cli import build_parser, main
+    from clipfields.commands.label import config_from_args
+
+    for cmd in ("label", "build"):
+        p = build_parser()
+        base = [cmd, "cap", "--labels", "gt", "-o", "out"]
+        assert config_from_args(p.parse_args(base)).background == "background"
+        assert config_from_args(p.parse_args([*base, "--background", "shelf"])).background == (
+            "shelf"
+        )
+        assert config_from_args(p.parse_args([*base, "--no-background"])).background is None
+    assert main(["label", "cap", "--labels", "gt", "-o", "out", "--background", " "]) == 2
+    assert "error: --background needs a non-empty name" in capsys.readouterr().err
