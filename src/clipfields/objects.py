@@ -38,7 +38,8 @@ score and ``c`` the query's best text cosine to a remaining reference name::
 found). ``near`` and ``margin`` (:data:`FOUND_NEAR`, :data:`FOUND_MARGIN`) were chosen with
 ``python -m clipfields.eval.queries --calibrate`` on the APC scene's *calibration* queries only
 (a list kept apart from the queries docs/results.md reports): the pair maximising recall minus
-false-positive rate, the margin at the middle of the best interval. For visual and both modes
+false-positive rate, the margin at the middle of the best interval, together with the query
+template (:data:`clipfields.text.DEFAULT_TEMPLATE`) they go with. For visual and both modes
 the same semantic rule decides ``found`` (the semantic head is the one that knows the scene's
 labels).
 """
