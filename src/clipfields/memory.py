@@ -728,8 +728,9 @@ class Memory:
         Raises:
             ClipFieldsError: ``require_found`` and the query is not found; no reachable goal.
         """
-        from clipfields.navigation import plan_look_at
+        from clipfields.navigation import check_plan_options, plan_look_at
 
+        check_plan_options(**kwargs)  # bad options are reported before the query is answered
         extra = {}
         box = None
         if isinstance(target, str):

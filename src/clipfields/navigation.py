@@ -358,6 +358,40 @@ def look_at_pose(camera: np.ndarray, target: np.ndarray, up: np.ndarray) -> np.n
     return T
 
 
+def check_plan_options(
+    min_distance: float = 0.5,
+    max_distance: float = 1.5,
+    preferred_distance: float = 1.0,
+    robot_height: float = 1.4,
+    robot_radius: float = 0.2,
+    camera_height: float = 1.3,
+    cell: float = 0.05,
+    margin: float = 0.03,
+    target_clearance: float = 0.1,
+    **unknown,
+) -> None:
+    """Raise :class:`ClipFieldsError` for :func:`plan_look_at` options that cannot work (before
+    any work is done, e.g. before a query is answered)."""
+    if unknown:
+        raise ClipFieldsError(f"unknown look-at option(s) {sorted(unknown)}")
+    if not 0 <= min_distance < max_distance:
+        raise ClipFieldsError(f"bad distance band [{min_distance}, {max_distance}]")
+    if camera_height <= 0 or robot_height <= 0:
+        raise ClipFieldsError("camera_height and robot_height must be > 0")
+    opts = {"min_distance": min_distance, "max_distance": max_distance,
+            "preferred_distance": preferred_distance, "robot_height": robot_height,
+            "robot_radius": robot_radius, "camera_height": camera_height, "cell": cell,
+            "margin": margin, "target_clearance": target_clearance}  # fmt: skip
+    for name, v in opts.items():
+        if not np.isfinite(v):
+            raise ClipFieldsError(f"{name} must be finite, got {v}")
+    for name in ("robot_radius", "margin", "target_clearance"):
+        if opts[name] < 0:
+            raise ClipFieldsError(f"{name} must be >= 0, got {opts[name]}")
+    if cell <= 0:
+        raise ClipFieldsError(f"cell must be > 0, got {cell}")
+
+
 def plan_look_at(
     xyz: np.ndarray,
     target,
@@ -412,22 +446,10 @@ def plan_look_at(
     target = np.asarray(target, dtype=np.float64).reshape(-1)
     if target.shape != (3,) or not np.all(np.isfinite(target)):
         raise ClipFieldsError(f"target must be a finite 3D point, got {target.tolist()}")
-    if not 0 <= min_distance < max_distance:
-        raise ClipFieldsError(f"bad distance band [{min_distance}, {max_distance}]")
-    if camera_height <= 0 or robot_height <= 0:
-        raise ClipFieldsError("camera_height and robot_height must be > 0")
-    opts = {"min_distance": min_distance, "max_distance": max_distance,
-            "preferred_distance": preferred_distance, "robot_height": robot_height,
-            "robot_radius": robot_radius, "camera_height": camera_height, "cell": cell,
-            "margin": margin, "target_clearance": target_clearance}  # fmt: skip
-    for name, v in opts.items():
-        if not np.isfinite(v):
-            raise ClipFieldsError(f"{name} must be finite, got {v}")
-    for name in ("robot_radius", "margin", "target_clearance"):
-        if opts[name] < 0:
-            raise ClipFieldsError(f"{name} must be >= 0, got {opts[name]}")
-    if cell <= 0:
-        raise ClipFieldsError(f"cell must be > 0, got {cell}")
+    check_plan_options(min_distance=min_distance, max_distance=max_distance,
+                       preferred_distance=preferred_distance, robot_height=robot_height,
+                       robot_radius=robot_radius, camera_height=camera_height, cell=cell,
+                       margin=margin, target_clearance=target_clearance)  # fmt: skip
     if frame is None:
         frame = estimate_floor(xyz, up=up)
     occ = build_occupancy(
