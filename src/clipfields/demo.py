@@ -51,7 +51,7 @@ QUERIES = [
 ]
 #: The demo's training (chosen by ``python -m clipfields.eval.queries --select`` on the
 #: validation frames and calibration queries; see the module docstring).
-DEMO_TRAIN = {"grid": "compact", "lr": 1e-2, "steps": 150, "batch": 2048}
+DEMO_TRAIN = {"grid": "compact", "lr": 1e-3, "steps": 150, "batch": 2048}
 
 
 @dataclass

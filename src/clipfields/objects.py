@@ -55,7 +55,7 @@ from scipy.sparse.csgraph import connected_components as _cc
 from clipfields.fusion import voxel_coords
 
 #: Calibrated "found" rule settings (see the module docstring and docs/results.md).
-FOUND_MARGIN = -0.068
+FOUND_MARGIN = -0.079
 FOUND_NEAR = 0.35
 
 # The 13 "forward" neighbour offsets of the 26-neighbourhood (each edge is found once).
