@@ -143,7 +143,8 @@ def _png16(depth_mm: np.ndarray) -> bytes:
 
 
 def test_health_info_and_query(mem, client):
-    assert client.get("/health").json() == {"status": "ok"}
+    health = client.get("/health").json()
+    assert health["status"] == "ok" and set(health["pools"]) == {"light", "heavy"}
     info = client.get("/info").json()
     assert info["vocabulary"] == DEMO_VOCABULARY
     assert info["point_count"] == mem.num_points and info["run"] == "room"
@@ -269,9 +270,17 @@ def test_token_is_required_by_all_but_health(mem):
 
 
 def test_body_size_limit_413(mem):
-    c = _client(mem, max_body_bytes=1000)
+    c = _client(mem, max_json_bytes=1000, max_body_bytes=5000)
     r = c.post("/query", json={"text": "x" * 2000})
     assert r.status_code == 413 and "limit of 1000 bytes" in r.json()["detail"]
+    # uploads have their own (larger) limit
+    form = {"pose": json.dumps(POSE), "intrinsics": json.dumps(K)}
+    png = _png16(np.full((24, 32), 2000))
+    r = c.post("/segment/upload", files={"depth": ("d.png", png, "image/png")}, data=form)
+    assert r.status_code == 200, r.text
+    big = png + b"\0" * 6000
+    r = c.post("/segment/upload", files={"depth": ("d.png", big, "image/png")}, data=form)
+    assert r.status_code == 413 and "limit of 5000 bytes" in r.json()["detail"]
 
     def chunks():  # no Content-Length: counted while streaming
         for _ in range(10):

@@ -45,6 +45,10 @@ WEIGHT_PRESETS = {"balanced": (1.0, 1.0), "literal": (10.0, 1.0), "visual": (1.0
 #: Cached features are held in float32 up to this many bytes, in bfloat16 above (the matrix
 #: product reads the whole cache once per query, so memory bandwidth sets the latency).
 FLOAT32_LIMIT_BYTES = 1 << 30
+#: :func:`check_view`'s plausibility limits: the largest ``|pixel offset| / focal length`` and
+#: the largest pose translation / back-projected coordinate (metres).
+MAX_RAY_SLOPE = 1e4
+MAX_COORD_M = 1e6
 
 
 def _l2n(x: np.ndarray) -> np.ndarray:
@@ -75,6 +79,23 @@ def check_view(depth, pose, K) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     if prob:
         raise ClipFieldsError(f"intrinsics do not fit the {w}x{h} depth image: {prob}")
     cx, cy = K[0, 2], K[1, 2]
+    # rays steeper than this (a field of view over ~179.99 degrees) are a broken K, and would
+    # back-project to points far beyond float32 (fx = 1e-300: infinite points)
+    for f, half, name in (
+        (K[0, 0], max(cx, w - 1 - cx), "fx"),
+        (K[1, 1], max(cy, h - 1 - cy), "fy"),
+    ):
+        if half / f > MAX_RAY_SLOPE:
+            raise ClipFieldsError(
+                f"intrinsics do not fit the {w}x{h} depth image: {name}={f:g} pixels is "
+                f"implausibly small (rays up to {half / f:.3g} times wider than deep)"
+            )
+    t = np.asarray(pose, dtype=np.float64)[:3, 3]
+    if np.abs(t).max() > MAX_COORD_M:
+        raise ClipFieldsError(
+            f"pose translation {t.tolist()} is implausibly far (over {MAX_COORD_M:g} m from the "
+            "origin)"
+        )
     if abs(cx - (w - 1) / 2) > 0.25 * w or abs(cy - (h - 1) / 2) > 0.25 * h:
         raise ClipFieldsError(
             f"intrinsics do not fit the {w}x{h} depth image: principal point ({cx:g}, {cy:g}) "
@@ -477,7 +498,14 @@ class Memory:
             raise ClipFieldsError(f"unknown segmentation method {method!r}")
         names, E = self._label_set(labels)
         h, w = depth.shape
-        pts, flat = unproject(depth, K, pose)
+        with np.errstate(over="ignore", invalid="ignore"):  # overflow is refused just below
+            pts, flat = unproject(depth, K, pose)
+            n_bad = int((~(np.abs(pts) <= MAX_COORD_M)).any(axis=1).sum())  # NaN counts too
+        if n_bad:
+            raise ClipFieldsError(
+                f"{n_bad} pixels back-project to points over {MAX_COORD_M:g} m away or not finite "
+                "(absurd depth values for these intrinsics and pose)"
+            )
         lab = np.full(h * w, -1, np.int32)
         sc = np.full(h * w, np.nan, np.float32)
         inst = None if self.instance is None else np.full(h * w, -1, np.int32)
@@ -489,8 +517,10 @@ class Memory:
             use_field[:] = True
         else:
             r = radius if radius is not None else max(2.5 * self.point_spacing, 0.01)
-            d, nn = self.tree.query(pts, k=1, distance_upper_bound=r) if n else ([], [])
-            d, nn = np.asarray(d), np.asarray(nn)
+            if n:
+                d, nn = self.tree.query(pts, k=1, distance_upper_bound=r)
+            else:  # a view that sees nothing: every pixel stays -1
+                d, nn = np.zeros(0), np.zeros(0, np.int64)
             near = np.isfinite(d)
             ids, best = self.label_scene(None) if labels is None else self.label_scene(names)
             lab[flat[near]] = ids[nn[near]]
