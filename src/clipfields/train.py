@@ -51,7 +51,7 @@ from clipfields.dataset import (
     sha256_file,
     temp_file_beside,
 )
-from clipfields.errors import ClipFieldsError, RunError, bad_option, check_int
+from clipfields.errors import ClipFieldsError, DatasetError, RunError, bad_option, check_int
 from clipfields.field.losses import instance_loss, semantic_loss, visual_loss
 from clipfields.field.model import ClipField, FieldConfig
 
@@ -382,6 +382,15 @@ class Trainer:
         fc.num_instances = (
             int(inst.max()) + 1 if cfg.instance_head and len(inst) and inst.max() >= 0 else None
         )
+        try:  # the dataset sets these dims: check them before allocating
+            fc.check()
+        except ClipFieldsError as e:
+            raise DatasetError(
+                f"the dataset asks for a field that cannot be built: {e} (text_dim comes from "
+                "its text_embeddings, clip_dim from its view_embeddings, num_instances from its "
+                "largest instance id)"
+            ) from None
+        fc.check(training=True, batch_size=cfg.batch_size)  # and the memory training takes
         self.field_config = fc
         self.precision = resolve_precision(cfg.precision)
         torch.manual_seed(cfg.seed)
@@ -673,21 +682,34 @@ def read_run_config(run_dir: str | Path) -> dict:
     return cfg
 
 
+def _saved_shapes(path: Path) -> dict[str, tuple[int, ...]]:
+    """``{name: shape}`` of a safetensors file, read from its header alone."""
+    if not path.is_file():
+        raise RunError(f"{path}: missing (the run has no saved weights)")
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            return {k: tuple(f.get_slice(k).get_shape()) for k in f.keys()}
+    except Exception as e:  # safetensors raises several types on truncated/corrupt files
+        raise RunError(f"{path}: unreadable, truncated or corrupt ({e})") from None
+
+
 def _check_shapes_before_allocating(fc: FieldConfig, tensors: dict, run_dir: Path) -> None:
     """Refuse a config whose field does not match the saved weights *before* building it (an
-    absurd size in a damaged config.json must not be allocated)."""
-    table = tensors.get("grid.table")
+    absurd size in a damaged config.json must not be allocated): every parameter's shape
+    (:meth:`FieldConfig.tensor_shapes`) against the tensor (or shape) saved under its name."""
     try:
-        rows = fc.grid.level_layout()[0][-1]
-        want = (rows, fc.grid.features)
+        want = fc.tensor_shapes()
     except (TypeError, ValueError, OverflowError) as e:
-        raise RunError(f"{run_dir / CONFIG_FILE}: bad grid config ({e})") from None
-    if table is None or tuple(table.shape) != want:
-        got = None if table is None else tuple(table.shape)
-        raise RunError(
-            f"{run_dir / CONFIG_FILE}: the field config asks for a hash table of shape {want}, "
-            f"but {MODEL_FILE} holds {got}; the config or the weights are damaged"
-        )
+        raise RunError(f"{run_dir / CONFIG_FILE}: bad field config ({e})") from None
+    for name, shape in want.items():
+        t = tensors.get(name)
+        got = None if t is None else tuple(getattr(t, "shape", t))
+        if got != shape:
+            what = "a hash table" if name == "grid.table" else f"{name}"
+            raise RunError(
+                f"{run_dir / CONFIG_FILE}: the field config asks for {what} of shape {shape}, "
+                f"but {MODEL_FILE} holds {got}; the config or the weights are damaged"
+            )
 
 
 def load_field(run_dir: str | Path, backend: str = "auto") -> tuple[ClipField, dict]:
@@ -719,6 +741,10 @@ def load_field(run_dir: str | Path, backend: str = "auto") -> tuple[ClipField, d
     except (KeyError, TypeError, ValueError, AttributeError) as e:
         raise RunError(f"{run_dir / CONFIG_FILE}: bad field config ({e})") from None
     fc.backend = backend
+    try:  # sane ranges and the memory it would take, before building anything
+        fc.check()
+    except ClipFieldsError as e:
+        raise RunError(f"{run_dir / CONFIG_FILE}: {e}") from None
     _check_shapes_before_allocating(fc, tensors, run_dir)
     field_ = ClipField(fc)
     label_embeddings = tensors.pop("label_embeddings", None)
@@ -802,7 +828,10 @@ def train(
         if config is not None:
             cfg.steps, cfg.minutes = config.steps, config.minutes
             cfg.checkpoint_every = config.checkpoint_every
-        fc = FieldConfig.from_dict(run_cfg["field"])
+        try:
+            fc = FieldConfig.from_dict(run_cfg["field"])
+        except (KeyError, TypeError, ValueError, AttributeError) as e:
+            raise RunError(f"{run_dir / CONFIG_FILE}: bad field config ({e})") from None
         if field_config is not None:
             fc.backend = field_config.backend
         cfg.precision = run_cfg.get("precision", cfg.precision)
@@ -820,7 +849,14 @@ def train(
             if left - {CONFIG_FILE} or (left and not _is_unstarted(run_dir)):
                 raise RunError(f"{run_dir}: exists and is not empty; choose a new run folder")
     cfg.check()
-    fc.check()
+    try:
+        fc.check()
+    except ClipFieldsError as e:
+        if resume:  # the values come from the run's own config.json
+            raise RunError(f"{run_dir / CONFIG_FILE}: {e}") from None
+        raise
+    if resume:  # the run's config against its saved weights, before building anything
+        _check_shapes_before_allocating(fc, _saved_shapes(run_dir / MODEL_FILE), run_dir)
     dataset_path = Path(dataset_dir).resolve() if dataset_dir is not None else None
     if dataset is None:
         if dataset_path is None:

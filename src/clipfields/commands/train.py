@@ -76,7 +76,7 @@ def configs_from_args(args):
     if args.hidden is not None:
         fc.hidden = args.hidden
     cfg.check()
-    fc.check()
+    fc.check(flags=True)
     return cfg, fc
 
 
