@@ -32,6 +32,8 @@ import json
 import math
 import os
 import shutil
+import signal
+import threading
 import time
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
@@ -589,6 +591,154 @@ def save_checkpoint(tr: Trainer, run_dir: Path, run_cfg: dict, extra_state: dict
     atomic_write_json(run_dir / CONFIG_FILE, run_cfg)
 
 
+# ----------------------------------------------------------------------------- stopping
+
+
+class TrainingStopped(KeyboardInterrupt):
+    """Training stopped by SIGINT/SIGTERM (:class:`StopRequest`): the step it reached and the
+    step of the checkpoint the run folder now holds (None: none could be written).
+
+    A :class:`KeyboardInterrupt`, so code that handles Ctrl-C handles it too.
+    """
+
+    def __init__(self, signum: int, run_dir: Path, step: int, saved_step: int | None,
+                 target: int | None):  # fmt: skip
+        super().__init__(signum)
+        self.signum, self.run_dir, self.step = signum, Path(run_dir), step
+        self.saved_step, self.target = saved_step, target
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM raised as an exception (see :class:`StopRequest` and ``clipfields.commands``),
+    so ``finally`` blocks and temp-file cleanup run as for Ctrl-C."""
+
+    def __init__(self, signum: int):
+        super().__init__(signum)
+        self.signum = signum
+
+
+class StopRequest:
+    """While active (main thread only), SIGINT and SIGTERM do not interrupt training mid-step:
+    the first one is recorded in ``signum`` and the training loop stops after the current
+    step, writes a checkpoint and raises :class:`TrainingStopped`; a second one interrupts at
+    once (:class:`KeyboardInterrupt` / :class:`Terminated`; temp files of a checkpoint being
+    written are removed on the way out). Previous handlers are restored on exit."""
+
+    def __init__(self):
+        self.signum: int | None = None
+        self._old: dict = {}
+
+    def _handler(self, signum, frame):
+        if self.signum is not None:  # asked twice: stop now
+            raise KeyboardInterrupt if signum == signal.SIGINT else Terminated(signum)
+        self.signum = signum
+
+    def __enter__(self) -> StopRequest:
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self._old[sig] = signal.signal(sig, self._handler)
+        return self
+
+    def __exit__(self, *exc):
+        for sig, old in self._old.items():
+            signal.signal(sig, old)
+        self._old = {}
+
+
+def is_disk_full(e: BaseException) -> bool:
+    """Whether ``e`` is a full disk (or quota): ``OSError`` ENOSPC/EDQUOT, or safetensors'
+    own error for it (it reports I/O errors as ``SafetensorError`` text)."""
+    import errno
+
+    if isinstance(e, OSError) and e.errno in (errno.ENOSPC, errno.EDQUOT):
+        return True
+    text = str(e)
+    return "No space left on device" in text or "StorageFull" in text or "Disk quota" in text
+
+
+def _warn_unsaved(run_dir: Path, step: int, saved_step: int | None, e: BaseException) -> None:
+    import sys
+
+    kept = f"it still holds step {saved_step}" if saved_step is not None else "no checkpoint yet"
+    print(
+        f"warning: {run_dir}: no space left on device: the checkpoint of step {step} was not "
+        f"written ({kept}); training goes on and retries at the next checkpoint and the end",
+        file=sys.stderr,
+    )
+
+
+#: Seconds :func:`save_final` waits before each retry of a final save that hit a full disk.
+SAVE_RETRY_WAITS = (2.0, 10.0)
+#: Environment variable naming where :func:`save_final` rescues a run it cannot save in place
+#: (default: ``<system temp dir>/clipfields-rescue``).
+RESCUE_ENV = "CLIPFIELDS_RESCUE_DIR"
+
+
+def save_final(tr: Trainer, run_dir: Path, run_cfg: dict, extra_state: dict,
+               saved_step: int | None = None) -> None:  # fmt: skip
+    """The final checkpoint, so a full disk does not throw the training away: retried after
+    :data:`SAVE_RETRY_WAITS` (temp files of each failed try removed); if the disk is still
+    full, the whole run (config, weights, optimizer, state, scene) is written to a rescue
+    folder on another file system (:data:`RESCUE_ENV`, else the system temp dir) and a
+    :class:`RunError` says where, what the run folder still holds and how to go on."""
+    import sys
+
+    last = None
+    for wait in (*SAVE_RETRY_WAITS, None):
+        try:
+            save_checkpoint(tr, run_dir, run_cfg, extra_state)
+            return
+        except Exception as e:
+            if not is_disk_full(e):
+                raise
+            last = e
+        if wait is not None:
+            print(
+                f"warning: {run_dir}: no space left on device writing the final checkpoint "
+                f"(step {tr.step}); retrying in {wait:g} s (free some space)",
+                file=sys.stderr,
+            )
+            time.sleep(wait)
+    kept = (f"still holds the checkpoint of step {saved_step}" if saved_step is not None
+            else "holds no checkpoint")  # fmt: skip
+    try:
+        rescue = _rescue_run(tr, run_dir, run_cfg, extra_state)
+    except Exception as e:
+        raise RunError(
+            f"{run_dir}: no space left on device writing the final checkpoint (step {tr.step}; "
+            f"{last}), nor room to rescue it elsewhere ({e}); the run folder {kept}"
+        ) from None
+    done = "finished" if run_cfg.get("finished") else f"step {tr.step}"
+    raise RunError(
+        f"{run_dir}: no space left on device writing the final checkpoint (step {tr.step}), "
+        f"tried {len(SAVE_RETRY_WAITS) + 1} times; the run folder {kept}. The {done} run was "
+        f"saved whole to {rescue} instead: use it there (e.g. `clipfields query {rescue} ...`), "
+        f"or free space and move it back: `rm -r {run_dir} && mv {rescue} {run_dir}`"
+    )
+
+
+def _rescue_run(tr: Trainer, run_dir: Path, run_cfg: dict, extra_state: dict) -> Path:
+    """Write the run (checkpoint, config, scene) to a new folder beside the system's temp
+    files; returns it."""
+    import tempfile
+
+    root = Path(os.environ.get(RESCUE_ENV) or Path(tempfile.gettempdir()) / "clipfields-rescue")
+    root.mkdir(parents=True, exist_ok=True)
+    dest = Path(tempfile.mkdtemp(prefix=f"{run_dir.name}-step{tr.step}-", dir=root))
+    try:
+        scene = run_dir / SCENE_FILE
+        if not scene.is_file() and run_cfg.get("dataset"):
+            scene = Path(run_cfg["dataset"]) / SCENE_FILE
+        if scene.is_file():
+            shutil.copyfile(scene, dest / SCENE_FILE)
+        cfg = dict(run_cfg, rescued_from=str(run_dir.resolve()))
+        save_checkpoint(tr, dest, cfg, extra_state)
+    except BaseException:
+        shutil.rmtree(dest, ignore_errors=True)
+        raise
+    return dest
+
+
 def recover_checkpoint(run_dir: str | Path) -> bool:
     """Finish a checkpoint whose writing was interrupted after its commit point.
 
@@ -731,6 +881,11 @@ def load_field(run_dir: str | Path, backend: str = "auto") -> tuple[ClipField, d
     run_dir = Path(run_dir)
     cfg = read_run_config(run_dir)
     wpath = run_dir / MODEL_FILE
+    if not wpath.is_file() and _never_checkpointed(run_dir):
+        raise RunError(
+            f"{run_dir}: the run stopped before its first checkpoint, so it has no weights yet; "
+            f"resume it with `clipfields train -o {run_dir} --resume`"
+        )
     tensors, meta = _load_safetensors(wpath)
     if meta.get("run_version") != str(RUN_VERSION):
         raise RunError(
@@ -758,6 +913,22 @@ def load_field(run_dir: str | Path, backend: str = "auto") -> tuple[ClipField, d
     out = dict(cfg)
     out["label_embeddings"] = label_embeddings
     return field_, out
+
+
+def _is_temp_name(name: str) -> bool:
+    """A temp file of an interrupted atomic write: ours (``.NAME.XXXX.tmp``) or safetensors'
+    own (``.tmpXXXXXX``)."""
+    return (name.startswith(".") and name.endswith(".tmp")) or name.startswith(".tmp")
+
+
+def _never_checkpointed(run_dir: Path) -> bool:
+    """True for a run folder whose training started but never wrote a checkpoint."""
+    return (
+        (run_dir / CONFIG_FILE).is_file()
+        and not (run_dir / STATE_FILE).exists()
+        and not (run_dir / OPTIM_FILE).exists()
+        and _is_unstarted(run_dir)
+    )
 
 
 def _is_unstarted(run_dir: Path) -> bool:
@@ -819,6 +990,23 @@ def train(
 
     run_dir = Path(run_dir)
     state = None
+    if resume and _never_checkpointed(run_dir):
+        # stopped before its first checkpoint: nothing to resume, so start it afresh with the
+        # run's own settings (what resuming it would have continued)
+        run_cfg = read_run_config(run_dir)
+        try:
+            config0 = TrainConfig.from_dict(run_cfg["train"])
+            fc0 = FieldConfig.from_dict(run_cfg["field"])
+        except (KeyError, TypeError, ValueError, AttributeError) as e:
+            raise RunError(f"{run_dir / CONFIG_FILE}: bad train/field config ({e})") from None
+        if config is not None:
+            config0.steps, config0.minutes = config.steps, config.minutes
+            config0.checkpoint_every = config.checkpoint_every
+        if field_config is not None:
+            fc0.backend = field_config.backend
+        config, field_config, resume = config0, fc0, False
+        if dataset_dir is None:
+            dataset_dir = run_cfg.get("dataset")
     if resume:
         recover_checkpoint(run_dir)
         run_cfg = read_run_config(run_dir)
@@ -841,13 +1029,18 @@ def train(
         cfg = config or TrainConfig()
         fc = field_config or FieldConfig()
         if run_dir.exists():
-            # Allowed: a `dataset/` folder (`clipfields build`), and the config of a run that was
-            # stopped before its first checkpoint (nothing to resume: start afresh).
-            left = {p.name for p in run_dir.iterdir()} - {"dataset"}
-            if (run_dir / STATE_FILE).exists():
+            # Allowed: a `dataset/` folder (`clipfields build`), and what a run stopped before
+            # its first checkpoint leaves (config.json at step 0, the scene copy, temp files):
+            # nothing to resume, so it starts afresh without hand cleanup.
+            if (run_dir / STATE_FILE).exists() or (run_dir / OPTIM_FILE).exists():
                 raise RunError(f"{run_dir}: already holds a run; pass --resume or a new folder")
-            if left - {CONFIG_FILE} or (left and not _is_unstarted(run_dir)):
+            left = {p.name for p in run_dir.iterdir()} - {"dataset"}
+            temps = {n for n in left if _is_temp_name(n)}
+            kept = left - temps
+            if kept - {CONFIG_FILE, SCENE_FILE, "cache"} or (kept and not _is_unstarted(run_dir)):
                 raise RunError(f"{run_dir}: exists and is not empty; choose a new run folder")
+            for n in temps:
+                (run_dir / n).unlink(missing_ok=True)
     cfg.check()
     try:
         fc.check()
@@ -863,7 +1056,7 @@ def train(
             raise ClipFieldsError("no dataset given")
         dataset = load_dataset(dataset_path)
 
-    with deterministic_mode():
+    with deterministic_mode(), StopRequest() as stop:
         tr = Trainer(dataset, cfg, fc)
         if resume:
             if tr.field_config.to_dict() | {"backend": ""} != fc.to_dict() | {"backend": ""}:
@@ -907,8 +1100,9 @@ def train(
             disable=None if progress else True,
             dynamic_ncols=True,
         )
+        saved_step = state["step"] if state is not None else None
         with bar:
-            while tr.step < target and time.monotonic() < deadline:
+            while tr.step < target and time.monotonic() < deadline and not stop.signum:
                 t0 = time.perf_counter()
                 last = tr.train_step(tr.batch(tr.step))
                 step_seconds += time.perf_counter() - t0
@@ -922,7 +1116,24 @@ def train(
                 bar.set_postfix(post, refresh=False)
                 bar.update(1)
                 if cfg.checkpoint_every and tr.step % cfg.checkpoint_every == 0:
+                    try:
+                        save_checkpoint(tr, run_dir, run_cfg, {"train_seconds": step_seconds})
+                        saved_step = tr.step
+                    except Exception as e:
+                        if not is_disk_full(e):
+                            raise
+                        _warn_unsaved(run_dir, tr.step, saved_step, e)
+        if stop.signum:  # SIGINT/SIGTERM: checkpoint where the loop stopped (between steps)
+            saved = saved_step == tr.step
+            if not saved:
+                try:
                     save_checkpoint(tr, run_dir, run_cfg, {"train_seconds": step_seconds})
+                    saved, saved_step = True, tr.step
+                except Exception as e:
+                    if not is_disk_full(e):
+                        raise
+            raise TrainingStopped(stop.signum, run_dir, tr.step, saved_step, int(target)
+                                  if target != math.inf else None)  # fmt: skip
         stopped_by = "steps" if tr.step >= target else "time"
         train_acc = tr.accuracy(tr.train_idx)
         held_acc = tr.accuracy(tr.heldout_idx)
@@ -950,7 +1161,7 @@ def train(
         run_cfg["summary"] = {
             k: v for k, v in asdict(result).items() if k not in ("history", "run_dir")
         }
-        save_checkpoint(tr, run_dir, run_cfg, {"train_seconds": step_seconds})
+        save_final(tr, run_dir, run_cfg, {"train_seconds": step_seconds}, saved_step)
         return result
 
 

@@ -104,10 +104,24 @@ def config_from_args(args):
 
 
 def run(args) -> int:
+    """Build the dataset; SIGINT/SIGTERM or a full disk end with what was saved and the command
+    that resumes (:mod:`clipfields.commands.stopping`)."""
+    from pathlib import Path
+
+    from clipfields.commands import stopping
     from clipfields.dataset import build_dataset
 
     cfg = config_from_args(args)
-    res = build_dataset(args.capture, args.output, cfg, overwrite=args.overwrite)
-    print(format_summary(res.summary))
-    print(f"wrote {res.path}")
-    return 0
+
+    def body():
+        res = build_dataset(args.capture, args.output, cfg, overwrite=args.overwrite)
+        print(format_summary(res.summary))
+        print(f"wrote {res.path}")
+        return 0
+
+    # the same command resumes (without --overwrite, which would throw the saved part away)
+    return stopping.guarded(
+        body,
+        lambda: stopping.dataset_saved(Path(args.output)),
+        lambda: stopping.command_line(args, drop=("--overwrite",)),
+    )
