@@ -667,8 +667,10 @@ def _warn_unsaved(run_dir: Path, step: int, saved_step: int | None, e: BaseExcep
     )
 
 
-#: Seconds :func:`save_final` waits before each retry of a final save that hit a full disk.
+#: Seconds :func:`save_final` waits before each retry of a final save that hit a full disk
+#: (``$CLIPFIELDS_SAVE_RETRY_WAITS``, comma-separated, overrides it; empty: no retry).
 SAVE_RETRY_WAITS = (2.0, 10.0)
+RETRY_ENV = "CLIPFIELDS_SAVE_RETRY_WAITS"
 #: Environment variable naming where :func:`save_final` rescues a run it cannot save in place
 #: (default: ``<system temp dir>/clipfields-rescue``).
 RESCUE_ENV = "CLIPFIELDS_RESCUE_DIR"
@@ -683,8 +685,16 @@ def save_final(tr: Trainer, run_dir: Path, run_cfg: dict, extra_state: dict,
     :class:`RunError` says where, what the run folder still holds and how to go on."""
     import sys
 
+    waits = SAVE_RETRY_WAITS
+    if os.environ.get(RETRY_ENV) is not None:
+        try:
+            waits = tuple(float(w) for w in os.environ[RETRY_ENV].split(",") if w.strip())
+        except ValueError:
+            raise ClipFieldsError(
+                f"${RETRY_ENV} must be comma-separated seconds, got {os.environ[RETRY_ENV]!r}"
+            ) from None
     last = None
-    for wait in (*SAVE_RETRY_WAITS, None):
+    for wait in (*waits, None):
         try:
             save_checkpoint(tr, run_dir, run_cfg, extra_state)
             return
@@ -711,7 +721,7 @@ def save_final(tr: Trainer, run_dir: Path, run_cfg: dict, extra_state: dict,
     done = "finished" if run_cfg.get("finished") else f"step {tr.step}"
     raise RunError(
         f"{run_dir}: no space left on device writing the final checkpoint (step {tr.step}), "
-        f"tried {len(SAVE_RETRY_WAITS) + 1} times; the run folder {kept}. The {done} run was "
+        f"tried {len(waits) + 1} times; the run folder {kept}. The {done} run was "
         f"saved whole to {rescue} instead: use it there (e.g. `clipfields query {rescue} ...`), "
         f"or free space and move it back: `rm -r {run_dir} && mv {rescue} {run_dir}`"
     )
