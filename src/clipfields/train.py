@@ -19,6 +19,14 @@ files first, then renames them into place (optimizer, model, state.json last) an
 ``config.json``; each records its step, and resuming checks they agree. Only safetensors and JSON
 are ever read back.
 
+Stopping: SIGINT/SIGTERM during training finish the current step, write a checkpoint there and
+raise :class:`TrainingStopped` (:class:`StopRequest`); a second signal stops at once, temp files
+removed. A checkpoint that hits a full disk is skipped with a warning (training goes on); the
+final one is retried and, failing that, the whole run is written to a rescue folder elsewhere
+(:func:`save_final`), so a full disk never throws the training away. A run stopped before its
+first checkpoint (config.json at step 0, the scene copy, temp files) is started afresh by
+``--resume`` or by the same command without it.
+
 Determinism: the model is initialised from ``torch.manual_seed(seed)``; batch ``k`` is a pure
 function of ``(seed, k)`` (epoch-wise permutations from a generator seeded with ``(seed,
 epoch)``), so a resumed run samples exactly the batches the uninterrupted run would have; and

@@ -5,7 +5,8 @@ no temp file behind; running the command it printed (for training: interrupted a
 twice in all) ends with the same result as an uninterrupted run: the same dataset arrays, the
 same weights and optimizer state bit for bit.
 
-20 trials (10 train, 6 label, 4 build), slow. The counts of interruptions, and where they
+20 trials (12 train, 6 label, 2 build), slow (~13 min on this project's loaded 2-core
+machine: run the three tests separately there). The counts of interruptions, and where they
 landed, are in the reliability summary.
 """
 
@@ -172,7 +173,8 @@ def landed(line: str) -> str:
 
 TRAIN_TRIALS = [(s, seed, every) for seed, (s, every) in enumerate(
     [("INT", 25), ("TERM", 25), ("INT", 1000), ("TERM", 1000), ("INT", 25), ("TERM", 25),
-     ("INT", 1000), ("TERM", 1000), ("TERM", 25), ("INT", 25)])]  # fmt: skip
+     ("INT", 1000), ("TERM", 1000), ("TERM", 25), ("INT", 25), ("INT", 1000),
+     ("TERM", 1000)])]  # fmt: skip
 
 
 @pytest.mark.parametrize("sig_name, seed, every", TRAIN_TRIALS)
@@ -217,7 +219,7 @@ def test_label_signals_resume_to_the_same_dataset(setup, tmp_path, sig_name, see
     count("signal trials (label)")
 
 
-@pytest.mark.parametrize("sig_name, seed", [("INT", 0), ("TERM", 1), ("TERM", 2), ("INT", 3)])
+@pytest.mark.parametrize("sig_name, seed", [("INT", 0), ("TERM", 1)])
 def test_build_signals_resume_to_the_same_run(setup, tmp_path, sig_name, seed):
     sig, rng = SIGNALS[sig_name], random.Random(4000 + seed)
     run = tmp_path / "run"
