@@ -873,10 +873,10 @@ def _check_shapes_before_allocating(fc: FieldConfig, tensors: dict, run_dir: Pat
         t = tensors.get(name)
         got = None if t is None else tuple(getattr(t, "shape", t))
         if got != shape:
-            what = "a hash table" if name == "grid.table" else f"{name}"
             raise RunError(
-                f"{run_dir / CONFIG_FILE}: the field config asks for {what} of shape {shape}, "
-                f"but {MODEL_FILE} holds {got}; the config or the weights are damaged"
+                f"{run_dir / CONFIG_FILE}: the field config and {MODEL_FILE} do not match: the "
+                f"config asks for {name} of shape {shape}, the weights hold {got}; the config "
+                "or the weights are damaged"
             )
 
 
