@@ -52,6 +52,7 @@ from clipfields.dataset import (
     temp_file_beside,
 )
 from clipfields.errors import ClipFieldsError, RunError, bad_option, check_int
+from clipfields.field.fused import fused_contrastive_loss
 from clipfields.field.losses import instance_loss, semantic_loss, visual_loss
 from clipfields.field.model import ClipField, FieldConfig
 
@@ -82,7 +83,10 @@ class TrainConfig:
             AVX512-BF16), ``"bf16"`` or ``"fp32"``. The hash grid is float32. In bf16 the
             heads run fused (:meth:`ClipField.decode_train`) and the losses take their bf16
             outputs; the ``[B, U]`` logits and all after them are float32. ``"fp32"`` is
-            float32 throughout (the same computation as before the bf16 fast path).
+            float32 throughout; there the semantic and visual heads are fused with their losses
+            (:mod:`clipfields.field.fused`: an exact rewrite that never forms the ``[B, D]``
+            outputs, ~1.6x less work for the paper's semantic head; the plain autograd path is
+            ``Trainer.fused_heads = False``, equal to float tolerance, tested).
         instance_alpha: weight of the instance cross-entropy (paper: 100).
         instance_head: train an instance head when the dataset has instance ids.
     """
@@ -387,6 +391,10 @@ class Trainer:
         torch.manual_seed(cfg.seed)
         self.model = ClipField(fc, bounds=np.asarray(ds.bounds, dtype=np.float32))
         self.model.bf16 = self.precision == "bf16"
+        #: fp32 only: the contrastive heads and their losses run as one exact autograd Function
+        #: (:mod:`clipfields.field.fused`); False runs the plain path (head outputs, then the
+        #: losses, autograd through both). Same losses and gradients to float tolerance.
+        self.fused_heads = self.precision == "fp32"
         self.optimizers = make_optimizers(self.model, cfg)
 
         heldout = set(ds.meta.get("heldout_frames") or [])
@@ -441,12 +449,40 @@ class Trainer:
             ls["instance"] = instance_loss(out["instance"], b["instance"], self.cfg.instance_alpha)
         return ls
 
+    def fused_losses(self, f: torch.Tensor, b: dict) -> dict:
+        """:meth:`losses` of the heads on grid features ``f [B, L*F]`` (float32), the semantic
+        and visual heads each fused with its loss
+        (:func:`clipfields.field.fused.fused_contrastive_loss`: their ``[B, D]`` outputs are
+        never formed); the instance head, if any, runs plainly."""
+        m = self.model
+        ls = {
+            "semantic": fused_contrastive_loss(
+                f,
+                m.heads["semantic"],
+                self.label_embeddings,
+                b["label"],
+                b["confidence"],
+                m.logit_scale("semantic"),
+            )  # fmt: skip
+        }
+        if "visual" in m.heads:
+            ls["visual"] = fused_contrastive_loss(
+                f, m.heads["visual"], self.view_embeddings, b["view"], torch.exp(-b["distance"]),
+                m.logit_scale("visual"),
+            )  # fmt: skip
+        if "instance" in m.heads:
+            out = m.decode(f, ["instance"])
+            ls["instance"] = instance_loss(out["instance"], b["instance"], self.cfg.instance_alpha)
+        return ls
+
     def train_step(self, b: dict, timings: dict | None = None, clock=time.perf_counter) -> dict:
         """One optimisation step on batch ``b``; returns ``{objective: loss float, "total"}``.
 
         The graph is cut at the grid features so the stages can be timed: grid forward, heads
         forward, losses, heads+losses backward, grid backward, optimiser steps (seconds added to
         ``timings[stage]`` when given; ``clock`` e.g. ``time.process_time`` for CPU seconds).
+        With :attr:`fused_heads` the heads' forward and their losses are one stage, counted as
+        ``heads_fwd`` (``losses`` is then 0).
         """
         t = [clock()]
         for opt in self.optimizers.values():
@@ -454,9 +490,13 @@ class Trainer:
         feats = self.model.encode(b["xyz"])
         t.append(clock())
         f = feats.detach().requires_grad_()
-        out = self.model.decode_train(f)  # bf16 outputs in bf16 mode
-        t.append(clock())
-        ls = self.losses(out, b)
+        if self.fused_heads and not self.model.bf16:
+            ls = self.fused_losses(f, b)
+            t.append(clock())
+        else:
+            out = self.model.decode_train(f)  # bf16 outputs in bf16 mode
+            t.append(clock())
+            ls = self.losses(out, b)
         total = sum(ls.values())
         t.append(clock())
         total.backward()
