@@ -50,30 +50,51 @@ from torch import nn
 #: magnitude of its terms (``|W2 h|^2 + |b2|^2``).
 CANCELLATION_RATIO = 1.0 / 16.0
 
+#: Column blocks of ``h^T diag(gq) h`` (the Gram form's backward): only the blocks on and
+#: above the diagonal are multiplied, 2/3 of the full product for 3 blocks (measured fastest
+#: of 2, 3, 4, 6 at the paper's H = 600, batch 12,544).
+GRAM_BLOCKS = 3
+
 
 def form_flops(n: int, in_dim: int, hidden: int, out_dim: int, targets: int, form: str) -> float:
-    """FLOPs of one forward+backward of a head and its loss over ``n`` points (``targets`` = U
-    unique targets), in ``form`` ``"gram"``, ``"direct"`` or ``"plain"`` (what autograd runs:
-    the head's three GEMMs per layer and the loss's ``[n, D] x [D, U]`` products; only the
-    matrix products are counted, as ``2 m k n``; the direct form runs the same products).
+    """FLOPs (``2 m k n`` per matrix product; nothing else counted) of one forward+backward of
+    a head and its loss over ``n`` points with ``targets`` = U unique targets, in ``form``:
 
-    Gram: forward ``x W1^T``, ``h (T W2)^T``, ``h M`` and ``M = W2^T W2`` (``D H^2``, once per
-    step); backward ``gr (T W2)``, ``gr^T h``, ``h^T diag(gq) h``, ``W2 S``, ``x``'s and
-    ``W1``'s gradients."""
-    layer1 = 3 * 2 * n * in_dim * hidden
+    - ``"plain"``: what autograd runs: 3 GEMMs per layer, and the loss's ``[n, D] x [D, U]``
+      logits forward and their ``[n, U] x [U, D]`` gradient;
+    - ``"direct"``: the same products (:class:`_HeadContrastive` with ``gram=False``);
+    - ``"gram"``: the layer-1 GEMMs; forward ``h1 [M | (T W2)^T | c]`` (``[n, H+U+1]``);
+      backward ``gr (T W2)``, ``[gr | gq]^T h1`` and ``(h gq)^T h`` on the :data:`GRAM_BLOCKS`
+      column blocks on and above the diagonal; per batch ``M = W2^T W2``, ``W2 S``, ``T W2``
+      (twice) and ``T^T Z``.
+    """
+    H, D, U = hidden, out_dim, targets
+    layer1 = 3 * 2 * n * in_dim * H
     if form == "gram":
-        per_batch = 2 * out_dim * hidden * hidden * 2 + 2 * targets * out_dim * hidden * 2
-        return layer1 + 2 * n * hidden * (2 * hidden + 3 * targets) + per_batch
+        nb = GRAM_BLOCKS
+        per_point = 2 * n * H * (H + U) + 2 * n * U * H + 2 * n * (U + 1) * H
+        per_point += 2 * n * H * H * (nb + 1) / (2 * nb)
+        per_batch = 2 * D * H * H * 2 + 2 * U * D * H * 3
+        return layer1 + per_point + per_batch
     if form in ("direct", "plain"):
-        return layer1 + 2 * n * out_dim * (3 * hidden + 2 * targets)
+        return layer1 + 2 * n * D * (3 * H + 2 * U)
     raise ValueError(f"unknown form {form!r}")
 
 
+#: The Gram form is taken when it counts at most this fraction of the direct form's FLOPs:
+#: it makes more passes over ``[n, H]`` buffers and its GEMMs are smaller. Measured here
+#: (one thread, batch 12,544, H = 600, D = 512, CPU time of forward+backward): with U = 15
+#: the Gram form took 0.88x the direct form's time at 0.77x its FLOPs, with U = 300 1.09x at
+#: 0.98x; the two cross near 0.89.
+GRAM_MARGIN = 0.9
+
+
 def choose_form(n: int, in_dim: int, hidden: int, out_dim: int, targets: int) -> str:
-    """``"gram"`` or ``"direct"``, whichever :func:`form_flops` counts fewer FLOPs for."""
+    """``"gram"`` where it counts at most :data:`GRAM_MARGIN` of the direct form's FLOPs
+    (:func:`form_flops`), else ``"direct"``."""
     g = form_flops(n, in_dim, hidden, out_dim, targets, "gram")
     d = form_flops(n, in_dim, hidden, out_dim, targets, "direct")
-    return "gram" if g < d else "direct"
+    return "gram" if g <= GRAM_MARGIN * d else "direct"
 
 
 def fused_contrastive_loss(
@@ -265,12 +286,6 @@ class _HeadContrastive(torch.autograd.Function):
             gW1, gb1 = gW1b[:, :-1].contiguous(), gW1b[:, -1].contiguous()
         gx = gh @ W1 if need[0] else None
         return gx, gW1, gb1, gW2, gb2, None, None, None, None, g_scale, None
-
-
-#: Column blocks of ``h^T diag(gq) h`` (the Gram form's backward): only the blocks on and
-#: above the diagonal are multiplied, 2/3 of the full product for 3 blocks (measured fastest
-#: of 2, 3, 4, 6 at the paper's H = 600, batch 12,544).
-GRAM_BLOCKS = 3
 
 
 def _weighted_gram(L: torch.Tensor, h1: torch.Tensor, extra: int):
