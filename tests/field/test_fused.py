@@ -170,3 +170,11 @@ def test_form_choice_and_counts():
     assert p == heads_flops(B, [768], 600, 144) + 2 * 2 * B * 768 * 40
     with pytest.raises(ValueError):
         form_flops(B, 144, 600, 768, 40, "other")
+
+
+def test_backward_runs_once():
+    head, x, bank, target, weight = _case(5, 30, 6, 5, 7, 3)
+    loss = fused_contrastive_loss(x.requires_grad_(), head, bank, target, weight, 14.0)
+    loss.backward(retain_graph=True)
+    with pytest.raises(RuntimeError, match="runs once"):
+        loss.backward()

@@ -3,20 +3,33 @@
 Paper config: hash grid 18 levels x 8 features, 2**20 rows per hashed level (~490 MiB table),
 heads hidden 600, semantic 768-d (Sentence-BERT) and visual 512-d (CLIP), batch 12,544 points,
 Adam (the table's optimiser is :class:`clipfields.field.optim.TableAdam` when it exists). The
-dataset is synthetic: 40 labels with random unit 768-d text embeddings, 300 views with random
-unit 512-d CLIP embeddings, points uniform in a 4 m box. 300 views per batch is pessimistic for
-the visual loss (its cost grows with the unique views in a batch; a real capture has one view
-per frame, the APC scene 15): ``--views 15`` measures that case.
+dataset is synthetic: 40 labels with random unit 768-d text embeddings, points uniform in a
+4 m box. The main numbers are with the **semantic head only** (the issue-19 target; what
+``clipfields build`` trains without CLIP); ``with_visual`` repeats them with the visual head on
+(300 views with random unit 512-d CLIP embeddings: pessimistic for the visual loss, whose cost
+grows with the unique views in a batch; a real capture has one view per frame, the APC scene
+15: ``--views 15`` measures that case).
 
 It times the *trainer's own* step (:meth:`clipfields.train.Trainer.train_step`, the code
 ``clipfields train`` runs), with the breakdown that method records: grid forward, heads forward,
 losses, heads+losses backward, grid backward, optimiser. The hash grid backend is whatever
-``HashGrid(backend="auto")`` picks, so the C++ kernel is used as soon as it builds.
+``HashGrid(backend="auto")`` picks, so the C++ kernel is used as soon as it builds. The heads'
+precision is ``--precision`` (default ``auto``: bf16 where the CPU has bf16 units, else fp32);
+in fp32 the trainer fuses the contrastive heads with their losses
+(:mod:`clipfields.field.fused`), and the bench alternates its steps with the plain autograd
+path's on the same trainer (``--plain`` swaps the two), so the two are compared under the same
+load.
+
+The step's floor (:func:`clipfields.bench.limits.train_step_floor`, with the machine's limits
+measured in the same process, or the runner's): the FLOPs of the heads as the trainer computes
+them (:func:`heads_flops`) at the measured matmul rate + the hash grid's floor + the optimisers'
+bytes at the memory bandwidth. The floor of the plain heads' FLOPs is reported beside it.
 
 The faster settings are timed too, at the same batch (:func:`faster_presets`): ``--preset fast``
 (a learning-rate change only) and the demo's compact field.
 
-Targets (issue 4): step <= 250 ms (>= 50,000 points/s), peak RSS <= 4 GB.
+Targets: step <= 250 ms (>= 50,000 points/s), peak RSS <= 4 GB (issue 4); step <= 1.3x its
+floor (issue 19).
 
 Threads: torch's default (one per core). On a machine shared with other busy processes, the
 OpenMP threads of a 2-thread step wait on each other whenever one is descheduled: measured here at
@@ -24,7 +37,8 @@ load ~3 on 2 cores, ``--threads 1`` was ~2.7x faster in wall time than 2 threads
 burned ~3x the CPU); on a quiet machine 2 threads are ~1.8x faster. The result reports both the
 wall time and the CPU time per thread, with the load average.
 
-Usage: ``python -m clipfields.bench.train [--quick] [--json] [--views V] [--threads T]``.
+Usage: ``python -m clipfields.bench.train [--quick] [--json] [--views V] [--threads T]
+[--precision P] [--plain] [--no-compare] [--no-visual] [--no-floor]``.
 """
 
 from __future__ import annotations
@@ -195,15 +209,17 @@ def _measure(ds, fc, batch, warmup, timed, precision, plain, compare, limits):
         "final_loss": loss["total"],
     }
     if other is not None:
-        o_steps, o_timings, name = other
+        o_steps, o_cpu, o_timings, name = other
         o_s = float(np.median(o_steps))
         res["alternated"] = {
             "heads_path": name,
             "step_ms": o_s * 1e3,
             "points_per_s": batch / o_s,
+            "step_cpu_ms_per_thread": float(np.median(o_cpu)) * 1e3 / torch.get_num_threads(),
             "breakdown_ms": _stage_ms(o_timings, timed),
-            # each measured step against the other path's step right after it
+            # each measured step against the other path's step right after it (wall, CPU)
             "step_ratio_median": float(np.median(np.array(o_steps) / np.array(steps))),
+            "cpu_ratio_median": float(np.median(np.array(o_cpu) / np.array(cpu))),
         }
     b = tr.batch(0)
     targets = {"semantic": int(torch.unique(b["label"]).numel())}
@@ -230,6 +246,10 @@ def _measure(ds, fc, batch, warmup, timed, precision, plain, compare, limits):
         res["step_floor_ms"] = fl["floor_ms"]
         res["step_floor_parts_ms"] = {k: fl[k] for k in ("heads_ms", "grid_ms", "optimizer_ms")}
         res["step_over_floor"] = res["step_ms"] / fl["floor_ms"]
+        plain_fl = train_step_floor(limits, batch, heads_flops(tr, batch, targets, plain=True),
+                                    head_params, fcfg.grid, bf16=bf16)  # fmt: skip
+        res["step_floor_plain_heads_ms"] = plain_fl["floor_ms"]
+        res["step_over_floor_plain_heads"] = res["step_ms"] / plain_fl["floor_ms"]
         res["step_cpu_per_thread_over_floor"] = res["step_cpu_ms_per_thread"] / fl["floor_ms"]
     return tr, res
 
@@ -244,10 +264,11 @@ def _path_name(tr) -> str:
     return "fp32 fused head+loss" if tr.fused_heads else "fp32 plain autograd"
 
 
-def heads_flops(tr, batch: int, targets: dict) -> float:
+def heads_flops(tr, batch: int, targets: dict, plain: bool = False) -> float:
     """FLOPs of the heads (and the contrastive losses' products) in one step of trainer ``tr``,
     the path it runs (:func:`clipfields.field.fused.form_flops`: the fused form each head
-    takes, or the plain heads), with ``targets`` unique targets per contrastive head."""
+    takes, or the plain heads; ``plain``: the plain heads whatever it runs), with ``targets``
+    unique targets per contrastive head."""
     from clipfields.field.fused import choose_form, form_flops
 
     fc, d_in = tr.field_config, tr.model.grid.out_dim
@@ -255,7 +276,7 @@ def heads_flops(tr, batch: int, targets: dict) -> float:
     for name in tr.model.head_names:
         d = tr.model.heads[name][2].out_features
         u = targets.get(name, 0)
-        if name in targets and tr.precision == "fp32" and tr.fused_heads:
+        if name in targets and tr.precision == "fp32" and tr.fused_heads and not plain:
             form = choose_form(batch, d_in, fc.hidden, d, u)
         else:
             form = "plain"
@@ -269,8 +290,8 @@ def _time_trainer(
     """Build a :class:`~clipfields.train.Trainer` and time ``timed`` steps after ``warmup``;
     returns ``(trainer, setup_s, step_s list, cpu_s list, summed breakdown, last loss, other)``.
     With ``alternate`` (fp32 only) each timed step is followed by one of the other head path
-    (fused <-> plain) on the same trainer; ``other`` is then ``(its step_s list, its summed
-    breakdown, its name)``, else None."""
+    (fused <-> plain) on the same trainer; ``other`` is then ``(its step_s list, its cpu_s
+    list, its summed breakdown, its name)``, else None."""
     from clipfields.train import TrainConfig, Trainer, deterministic_mode
 
     cfg = TrainConfig(batch_size=batch, seed=0, **{"precision": "auto", **over})
@@ -288,7 +309,7 @@ def _time_trainer(
                 k += 1
         timings: dict = {}
         o_timings: dict = {}
-        steps, cpu, o_steps = [], [], []
+        steps, cpu, o_steps, o_cpu = [], [], [], []
         for _ in range(timed):
             tr.fused_heads = main_fused
             b = tr.batch(k)
@@ -300,15 +321,16 @@ def _time_trainer(
             if alternate:
                 tr.fused_heads = not main_fused
                 b = tr.batch(k)
-                t = time.perf_counter()
+                t, c = time.perf_counter(), time.process_time()
                 tr.train_step(b, o_timings)
                 o_steps.append(time.perf_counter() - t)
+                o_cpu.append(time.process_time() - c)
                 k += 1
         tr.fused_heads = main_fused
-    other = (o_steps, o_timings, None) if alternate else None
-    if other is not None:
+    other = None
+    if alternate:
         tr.fused_heads = not main_fused
-        other = (o_steps, o_timings, _path_name(tr))
+        other = (o_steps, o_cpu, o_timings, _path_name(tr))
         tr.fused_heads = main_fused
     return tr, setup_s, steps, cpu, timings, loss, other
 
@@ -418,7 +440,8 @@ def _floor_line(r: dict, indent: str = "  ") -> list[str]:
         f"(target <= x{STEP_OVER_FLOOR_TARGET}), CPU time a thread / floor "
         f"x{r['step_cpu_per_thread_over_floor']:.2f}",
         f"{indent}heads floor     {r['heads_floor_ms']:9.1f} ms for the work done; "
-        f"{r['heads_floor_plain_ms']:.1f} ms for the plain heads' FLOPs",
+        f"{r['heads_floor_plain_ms']:.1f} ms for the plain heads' FLOPs (step / the floor with "
+        f"those x{r['step_over_floor_plain_heads']:.2f})",
     ]
 
 
@@ -428,8 +451,9 @@ def _alternated_line(r: dict, indent: str = "  ") -> list[str]:
         return []
     return [
         f"{indent}alternated with {a['heads_path']}: {a['step_ms']:.1f} ms, "
-        f"{a['points_per_s']:,.0f} points/s; its step / this step, median of pairs: "
-        f"x{a['step_ratio_median']:.2f}"
+        f"{a['points_per_s']:,.0f} points/s (CPU time/thread {a['step_cpu_ms_per_thread']:.1f} "
+        f"ms); its step / this step, median of pairs: wall x{a['step_ratio_median']:.2f}, CPU "
+        f"x{a['cpu_ratio_median']:.2f}"
     ]
 
 

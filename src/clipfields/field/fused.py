@@ -17,27 +17,33 @@ So the ``[n, D]`` output never has to exist. The gradients follow the same way: 
     dL/dW2 = T^T (gr^T h) + 2 W2 (h^T diag(gq) h) + 2 b2 (h^T gq)^T
     dL/db2 = T^T gr.sum(0) + 2 (W2 (h^T gq) + b2 * gq.sum())
 
-Per point that is ``4 H^2 + 6 H U`` multiply-adds x2 for the output layer and its loss instead
-of ``6 H D + 4 D U`` (the paper's semantic head: 1.58 against 2.89 MFLOP a point), and no pass
-over ``[n, D]`` tensors at all (the plain fp32 path makes ~10). This is the **Gram** form.
+The symmetric ``h^T diag(gq) h`` is multiplied only on and above the diagonal (in
+:data:`GRAM_BLOCKS` column blocks). For the paper's semantic head (144 -> 600 -> 768, 40
+labels, batch 12,544) that is 24.6 GFLOP a step, layer 1 included, against 42.7 for plain
+autograd (:func:`form_flops`), and no pass over an ``[n, D]`` tensor at all (the plain fp32
+path makes ~10). This is the **Gram** form.
 
 When ``D`` is small against ``H`` or there are many unique targets (the visual head: 512-d, up
-to one target per view) the Gram form costs more than computing ``p``; the Function then
-computes ``p`` itself (the **direct** form: the same GEMMs as plain autograd, with the loss's
-backward folded into one pass, ``dp = gr T - (rows / |p|^2) p``). :func:`choose_form` counts
-both and takes the cheaper; :func:`form_flops` is that count (the bench reports it).
+to one target per view) the Gram form gains little or costs more than computing ``p``; the
+Function then computes ``p`` itself (the **direct** form: the same GEMMs as plain autograd,
+the loss's backward folded into one pass, ``dp = gr T + 2 gq p``). :func:`choose_form` picks
+from the FLOP counts of :func:`form_flops` (the bench reports them).
 
 Numerics: the Gram form computes ``|p|^2`` as a sum of terms whose magnitude is
 ``|W2 h|^2 + |b2|^2``; where ``p`` is much shorter than that (``W2 h`` nearly ``-b2``) the sum
-cancels. Rows with ``|p|^2 < (|W2 h|^2 + |b2|^2) / 16`` (rare: none were seen in training)
-are recomputed directly (their ``p`` formed, and their share of ``dL/dW2`` taken from it), so
-the relative error of every ``|p|^2`` stays within ~16x float32 rounding of the sums.
+cancels. Rows with ``|p|^2 < (|W2 h|^2 + |b2|^2) / 16`` (:data:`CANCELLATION_RATIO`; a point
+whose output nearly vanishes) are recomputed directly: their ``p`` is formed, and their share
+of ``dL/dW2`` taken from it, so the Gram form is as accurate there as plain float32 autograd
+(tested on such rows; without the recomputation it is ~100x further off).
+
+Layout: biases ride inside the GEMMs (``[x | 1]``, ``[h | 1]``) and the backward reuses the
+forward's buffers in place (so it runs once: no ``retain_graph``).
 
 Both forms are exact rewrites of ``contrastive_loss(head(x), ...)``: the tests
 (``tests/field/test_fused.py``) check loss and the gradients of every parameter, the input
 and the logit scale against plain autograd in float64 (1e-10) and float32, and the trainer's
-step against the plain step (``tests/test_train.py``). Inference never uses this module: the
-queries use the full head output.
+step against the plain step (``tests/test_train.py``). Training only: inference and queries
+use the full head output (:meth:`clipfields.field.model.ClipField.forward`).
 """
 
 from __future__ import annotations
@@ -231,6 +237,9 @@ class _HeadContrastive(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, g):
+        if getattr(ctx, "used", False):  # its buffers were overwritten by the first backward
+            raise RuntimeError("the fused head+loss backward runs once (no retain_graph)")
+        ctx.used = True
         x1, W1, W2, b2, T, h1, keep, col, w, logits, e, esum, a, q, clamped, scale = (
             ctx.saved_tensors
         )
@@ -282,7 +291,7 @@ class _HeadContrastive(torch.autograd.Function):
         gh = torch.ops.aten.threshold_backward.grad_input(gh, h, 0, grad_input=gh)
         gW1 = gb1 = None
         if need[1] or need[2]:
-            gW1b = gh.T @ x1  # [H, in+1]
+            gW1b = (x1.T @ gh).T  # [H, in+1] (measured ~1.3x faster than gh.T @ x1 here)
             gW1, gb1 = gW1b[:, :-1].contiguous(), gW1b[:, -1].contiguous()
         gx = gh @ W1 if need[0] else None
         return gx, gW1, gb1, gW2, gb2, None, None, None, None, g_scale, None

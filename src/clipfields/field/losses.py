@@ -44,7 +44,10 @@ contributes exactly once. Hence::
 
 which needs a ``[B, U]`` logit matrix (U = unique targets in the batch, ~40) instead of
 ``[B, B]`` (12,544 x 12,544). :func:`contrastive_loss_naive` is the ``[B, B]`` oracle the tests
-compare against (values and gradients), and checks the lower bound above.
+compare against (values and gradients), and checks the lower bound above. In float32 training
+the head's output layer and this loss run fused (:mod:`clipfields.field.fused`: the logits and
+``|f(P)|`` from the hidden layer, the ``[B, D]`` output never formed), the same loss to float
+tolerance.
 
 bf16 head outputs (the trainer's bf16 path) take the same formula through a hand-written
 autograd Function, :class:`_UniqueTargetLoss`: no ``[B, D]`` conversion to float32, the ``[B, U]``
