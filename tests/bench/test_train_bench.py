@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import pytest
 
 from clipfields import cpu
@@ -60,6 +62,7 @@ def test_fp32_bench_alternates_the_paths_and_reports_floors():
     assert r["unique_targets_per_batch"] == {"semantic": 40}
     assert r["with_visual"]["unique_targets_per_batch"]["visual"] == 4
     assert "step_over_floor" in r["pass"]
+    json.dumps(r)  # the runner stores it as JSON
     text = format_result(r)
     assert "alternated with fp32 plain autograd" in text and "with the visual head" in text
     r = run(quick=True, field_config=small, batch=512, precision="fp32", plain=True,

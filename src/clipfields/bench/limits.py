@@ -340,7 +340,7 @@ def optimizer_floor(limits: dict, batch: int, config=None, head_params: int = 0)
     rows = 0.0
     for n in sizes:
         k = 8 * batch
-        rows += n * -np.expm1(k * np.log1p(-1.0 / n)) if n > 1 else 1.0
+        rows += float(n * -np.expm1(k * np.log1p(-1.0 / n))) if n > 1 else 1.0
     elements = rows * config.features + head_params
     nbytes = 7 * 4 * elements
     return {

@@ -175,7 +175,7 @@ def run(
     }
     if "step_over_floor" in res:
         res["targets"]["step_over_floor"] = STEP_OVER_FLOOR_TARGET
-        res["pass"]["step_over_floor"] = res["step_over_floor"] <= STEP_OVER_FLOOR_TARGET
+        res["pass"]["step_over_floor"] = bool(res["step_over_floor"] <= STEP_OVER_FLOOR_TARGET)
     return res
 
 
