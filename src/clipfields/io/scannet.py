@@ -8,6 +8,7 @@ Layout of a scene folder::
     intrinsic/intrinsic_color.txt    4x4 (top-left 3x3 is K of the colour camera)
     intrinsic/intrinsic_depth.txt    4x4 (K of the depth camera)
     label-filt/N.png                 optional uint16 ScanNet label ids (0 = unannotated)
+    instance-filt/N.png              optional 8- or 16-bit instance ids (0 = none)
 
 Colour and depth are registered (same optical centre and axes) but have different sizes and
 intrinsics, so resampling one to the other follows the rays: pixel ``u`` of the target image
@@ -24,7 +25,9 @@ or skipped with ``skip_bad_frames``). With ``load_labels``, ``label-filt/N.png``
 ``Frame.labels["semantic"]``; names come from ``scannetv2-labels.combined.tsv`` (the
 ``label_map`` format option, else the first found in the scene folder or its two parents):
 ``label_names[id]`` is the ``category`` of ScanNet id ``id``, ``""`` for ids not in the map.
-Without a map, ``label_names`` is empty and the ids are raw ScanNet ids.
+Without a map, ``label_names`` is empty and the ids are raw ScanNet ids. ``instance-filt/N.png``
+(the 2D instance export beside ``label-filt``), when present, becomes
+``Frame.labels["instance"]``, resampled like the labels.
 """
 
 from __future__ import annotations
@@ -194,8 +197,14 @@ class ScanNetCapture(Capture):
         depth = raw.astype(np.float32) * np.float32(1e-3)
         labels = {}
         lpath = root / "label-filt" / f"{fid}.png"
-        if self.options.load_labels and lpath.is_file():
-            labels["semantic"] = read_png16(lpath, i, "label image").astype(np.int32)
+        ipath = root / "instance-filt" / f"{fid}.png"
+        label_files = {}
+        if self.options.load_labels:
+            for name, p, what in (("semantic", lpath, "label image"),
+                                  ("instance", ipath, "instance image")):  # fmt: skip
+                if p.is_file():
+                    labels[name] = read_png16(p, i, what).astype(np.int32)
+                    label_files[name] = p
         if self.resolution == "color":
             K, size = self.K_color, rgb.shape[:2]
             if depth.shape != size:
@@ -220,7 +229,7 @@ class ScanNetCapture(Capture):
                 raise CaptureError(
                     f"label image is {m.shape[1]}x{m.shape[0]}, neither the colour nor the "
                     "depth size",
-                    lpath,
+                    label_files[name],
                     i,
                 )
             cols, rows = self._map(m.shape, size, src_K, K)
