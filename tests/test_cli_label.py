@@ -44,7 +44,8 @@ def test_cli_apc_gt_three_frames(apc_path, tmp_path, capsys, mpnet):
 
 
 def test_apc_gt_all_frames_and_fcn_scores(apc_path, tmp_path, mpnet):
-    gt = build_dataset(apc_path, tmp_path / "gt", BuildConfig(labels="gt", clip="none"),
+    gt = build_dataset(apc_path, tmp_path / "gt",
+                       BuildConfig(labels="gt", clip="none", voxel_size=0.005),  # a shelf bin
                        text_encoder=mpnet, progress=False)  # fmt: skip
     sc = build_dataset(apc_path, tmp_path / "sc", BuildConfig(labels="scores", clip="none"),
                        text_encoder=mpnet, progress=False)  # fmt: skip

@@ -78,6 +78,25 @@ def test_build_fields_and_geometry(cap, tmp_path, minilm):
     assert ds.scene_xyz.shape[0] > 0 and np.all(ds.bounds[0] <= ds.scene_xyz.min(0) + 1e-6)
 
 
+def test_scene_cloud_is_the_ingest_fusion_of_the_capture(cap, tmp_path, minilm):
+    """One fusion implementation: the dataset's scene cloud (fused chunk by chunk, 2 frames a
+    chunk, merged from the chunks' sums) is what ``ingest`` gives for the same capture,
+    resolution and pixel stride."""
+    from clipfields.ingest import ingest
+    from clipfields.io import open_capture
+
+    for vs, stride in ((0.02, None), (0.01, 2)):
+        res = build_dataset(cap, tmp_path / f"ds{vs}", _cfg(voxel_size=vs, scene_pixel_stride=stride),
+                            source=BoxSource(), text_encoder=minilm, progress=False)  # fmt: skip
+        ds = load_dataset(res.path)
+        used = res.summary["scene_pixel_stride"]
+        assert used == (stride or 1)  # auto: 0.02 m * 60 px / ~2 m < 1 -> every pixel
+        ref = ingest(open_capture(cap), voxel_size=vs, pixel_stride=used)
+        assert len(ds.scene_xyz) == len(ref.xyz) == res.summary["scene_points"]
+        np.testing.assert_allclose(ds.scene_xyz, ref.xyz, rtol=0, atol=1e-6)
+        np.testing.assert_array_equal(ds.scene_rgb, ref.rgb)
+
+
 def test_label_frame_choice(cap, tmp_path, minilm):
     res = build_dataset(cap, tmp_path / "a", _cfg(label_frames=[1, 5]), source=BoxSource(),
                         text_encoder=minilm, progress=False)  # fmt: skip

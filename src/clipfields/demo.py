@@ -191,8 +191,9 @@ def run_demo(config: DemoConfig, progress: bool = True, log=print) -> dict:
                      "heldout_frames": HELDOUT_FRAMES, "quick": config.quick}  # fmt: skip
 
     log(f"[1/5] labels from ground-truth frames {LABEL_FRAMES} of {scene.name}")
+    # a shelf bin: a table-top query resolution (5 mm), not the room-scale default
     bc = BuildConfig(labels="gt", label_frames=LABEL_FRAMES, clip=config.clip,
-                     text_encoder=config.text_encoder)  # fmt: skip
+                     text_encoder=config.text_encoder, voxel_size=0.005)  # fmt: skip
     t0 = time.perf_counter()
     ds = build_dataset(scene, out / "dataset", bc, progress=progress, overwrite=rerun)
     summary["dataset"] = {k: ds.summary[k] for k in ("points", "labels", "scene_points")}
