@@ -356,17 +356,24 @@ def test_load_caches_features_keyed_to_the_weights(tmp_path, monkeypatch):
     with torch.inference_mode():
         ref = mem.field(torch.from_numpy(mem.xyz))["semantic"]
     ref = torch.nn.functional.normalize(ref, dim=-1).numpy()
-    assert np.abs(mem.features("semantic") - ref).max() < 2e-3  # float16 storage
+    # int8 with one scale per row (16 dims: no projection): each value within scale / 2
+    scale = np.abs(ref).max(1, keepdims=True) / 127
+    assert (np.abs(mem.features("semantic") - ref) <= scale / 2 + 1e-6).all()
     res = mem.query("tissue box")
     assert np.allclose(res.scores, ref @ word_vec("tissue box"), atol=3e-3)
-    # A second load reuses it: the field is not run again.
+    # the store is memory-mapped from the cache file, never held as float32
+    codes = mem.store.heads["semantic"].codes
+    assert isinstance(codes, np.memmap) and codes.dtype == np.int8
+    assert mem.store.path == caches[0]
+    # A second load reuses it: the field is not run again (nor even loaded).
     calls = []
-    real = memory_mod.field_outputs
+    real = memory_mod.write_store
     monkeypatch.setattr(
-        memory_mod, "field_outputs", lambda *a, **k: calls.append(1) or real(*a, **k)
+        memory_mod, "write_store", lambda *a, **k: calls.append(1) or real(*a, **k)
     )
-    load(run, text_encoder=FakeText())
-    assert calls == []
+    again = load(run, text_encoder=FakeText())
+    assert calls == [] and not isinstance(again._field, torch.nn.Module)
+    assert again.query("tissue box").best_index == res.best_index
     # New weights (more training) -> a new cache; the stale one is removed.
     train(None, run, TrainConfig(steps=6, checkpoint_every=0), resume=True, progress=False)
     load(run, text_encoder=FakeText())

@@ -1,11 +1,15 @@
 """The semantic memory: a trained run folder, queried by text, image, view and goal.
 
-``mem = clipfields.load(RUN_DIR)`` loads the field (:func:`clipfields.train.load_field`) and the
-run's scene cloud (``scene.safetensors``: the voxel-downsampled capture, ``xyz [M,3]`` metres,
-``rgb [M,3]``). The field's outputs at the scene points are computed once and cached in
-``RUN_DIR/cache/points-<key>.safetensors`` (float16, L2-normalised; ``key`` is made of the
-sha256 of ``model.safetensors`` and of ``scene.safetensors``, so a retrained run never reuses
-stale features; written atomically). A query is then one matrix product over the cache.
+``mem = clipfields.load(PATH)`` opens a run folder or an exported memory
+(:func:`clipfields.export.export_memory`): the scene cloud (``scene.safetensors``: the
+voxel-downsampled capture, ``xyz [M,3]`` metres, ``rgb [M,3]``) and the field's outputs at the
+scene points, kept in a compact feature store (:mod:`clipfields.store`: projected, int8 with a
+scale per point, memory-mapped, searched in chunks). A run computes its store once, in chunks,
+into ``RUN_DIR/cache/points-<key>.safetensors`` (``key``: the sha256 of ``model.safetensors``
+and of ``scene.safetensors`` and the store settings, so a retrained run never reuses stale
+features; written atomically); an exported memory carries its own (``features.safetensors``).
+The field itself is loaded on first use only (views far from the cloud), so a query needs the
+store, the scene and the text encoder, nothing else. A query is then one pass over the store.
 
 Queries (all return plain data, JSON-ready through ``to_json()``):
 
@@ -35,16 +39,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from clipfields.dataset import atomic_save_safetensors, sha256_file
+from clipfields.dataset import sha256_file
 from clipfields.errors import ClipFieldsError, RunError
 from clipfields.geometry import intrinsics_problem, rigid_problem, unproject
+from clipfields.store import FeatureStore, StoreConfig, mmap_safetensors, open_store, write_store
 
-CACHE_VERSION = 1
+CACHE_VERSION = 2  # 2: compact feature stores (clipfields.store); 1: float16 [M, D] arrays
 MODES = ("semantic", "visual", "both")
 WEIGHT_PRESETS = {"balanced": (1.0, 1.0), "literal": (10.0, 1.0), "visual": (1.0, 10.0)}
-#: Cached features are held in float32 up to this many bytes, in bfloat16 above (the matrix
-#: product reads the whole cache once per query, so memory bandwidth sets the latency).
-FLOAT32_LIMIT_BYTES = 1 << 30
 
 
 def _l2n(x: np.ndarray) -> np.ndarray:
@@ -171,14 +173,16 @@ class Memory:
 
     Args:
         xyz: ``[M,3]`` scene points (metres, world frame); ``rgb``: ``[M,3] uint8`` or None.
-        features: field outputs at the scene points: ``"semantic" [M,Dt]`` (required),
-            ``"visual" [M,Dc]`` (optional), ``"instance" [M] int32`` ids (-1 none, optional).
-            Semantic/visual rows are L2-normalised here.
+        features: a :class:`~clipfields.store.FeatureStore` (what :func:`load` gives), or the
+            field outputs at the scene points as arrays: ``"semantic" [M,Dt]`` (required),
+            ``"visual" [M,Dc]`` (optional), ``"instance" [M] int32`` ids (-1 none, optional),
+            held in float32 (L2-normalised here).
         vocabulary: the run's labels; ``label_embeddings``: ``[L,Dt]`` their text embeddings.
         text_encoder, clip_encoder: objects with ``encode(list[str])`` resp.
             ``encode_text`` / ``encode_images``, or zero-argument callables building them on
             first use, or None (a query that needs one then raises).
-        field: the :class:`~clipfields.field.model.ClipField`, for views far from the cloud.
+        field: the :class:`~clipfields.field.model.ClipField` for views far from the cloud, or
+            a zero-argument callable loading it on first use, or None.
         run_dir, config: the run folder and its ``config.json`` (informational).
         clip_reason: why the run has no visual head (for the error message).
     """
@@ -204,22 +208,24 @@ class Memory:
         self.rgb = (
             np.full((m, 3), 160, np.uint8) if rgb is None else np.asarray(rgb, dtype=np.uint8)
         )
-        if "semantic" not in features:
-            raise RunError("features have no semantic head")
-        self._feats: dict[str, torch.Tensor] = {}
-        for name in ("semantic", "visual"):
-            if features.get(name) is not None:
-                f = np.asarray(features[name])
-                if f.shape[0] != m:
-                    raise RunError(f"{name} features have {f.shape[0]} rows for {m} points")
-                self._feats[name] = self._hold(f)
-        inst = features.get("instance")
-        self.instance = None if inst is None else np.asarray(inst, dtype=np.int32)
+        store = (
+            features
+            if isinstance(features, FeatureStore)
+            else FeatureStore.from_arrays({k: v for k, v in features.items() if v is not None})
+        )
+        if store.num_points != m:
+            head = "instance" if store.instance is not None and len(store.instance) != m else None
+            for name, h in store.heads.items():
+                head = name if len(h.codes) != m else head
+            raise RunError(f"{head} features have {store.num_points} rows for {m} points")
+        self.store = store
+        self.instance = store.instance
         self.vocabulary = list(vocabulary)
         self.label_embeddings = _l2n(label_embeddings)
         self._text = text_encoder
         self._clip = clip_encoder
-        self.field = field
+        self._field = field
+        self._field_lock = threading.Lock()
         self.run_dir = None if run_dir is None else Path(run_dir)
         self.config = config or {}
         self.clip_reason = clip_reason
@@ -232,11 +238,25 @@ class Memory:
         self._vocab_scene: tuple[np.ndarray, np.ndarray] | None = None
 
     # ----------------------------------------------------------------------------- helpers
-    @staticmethod
-    def _hold(f: np.ndarray) -> torch.Tensor:
-        f = _l2n(np.asarray(f, dtype=np.float32))
-        t = torch.from_numpy(f)
-        return t if f.nbytes <= FLOAT32_LIMIT_BYTES else t.to(torch.bfloat16)
+    @property
+    def field(self):
+        """The :class:`~clipfields.field.model.ClipField` (loaded on first use), or None."""
+        f = self._field
+        if f is not None and not isinstance(f, torch.nn.Module):
+            with self._field_lock:
+                if not isinstance(self._field, torch.nn.Module):
+                    self._field = self._field()
+                f = self._field
+        return f
+
+    @field.setter
+    def field(self, value) -> None:
+        self._field = value
+
+    @property
+    def has_field(self) -> bool:
+        """Whether a field is available (without loading it)."""
+        return self._field is not None
 
     @property
     def num_points(self) -> int:
@@ -245,17 +265,18 @@ class Memory:
     @property
     def has_visual(self) -> bool:
         """Whether the run has a visual (CLIP) head."""
-        return "visual" in self._feats
+        return "visual" in self.store.heads
 
     @property
     def has_instances(self) -> bool:
         return self.instance is not None
 
     def features(self, head: str) -> np.ndarray:
-        """``[M,D] float32`` normalised cached outputs of ``head`` at the scene points."""
-        if head not in self._feats:
+        """``[M,D] float32`` cached outputs of ``head`` at the scene points, as the store holds
+        them (a full decoded copy, for analysis: queries never build it)."""
+        if head not in self.store.heads:
             raise ClipFieldsError(f"the run has no {head} head")
-        return self._feats[head].float().numpy()
+        return self.store.heads[head].decode()
 
     def _encoder(self, kind: str):
         attr = "_text" if kind == "text" else "_clip"
@@ -295,17 +316,21 @@ class Memory:
                 self._text_cache.popitem(last=False)
         return np.stack([found[t] for t in texts])
 
-    def _scores(self, head: str, emb: np.ndarray) -> np.ndarray:
-        F = self._feats[head]
-        e = torch.from_numpy(np.ascontiguousarray(emb, dtype=np.float32)).to(F.dtype)
-        want = F.shape[1]
-        if e.shape[-1] != want:
+    def _head(self, head: str, emb: np.ndarray):
+        h = self.store.heads[head]
+        got = np.asarray(emb).shape[-1]
+        if got != h.dim:
             raise ClipFieldsError(
-                f"embedding has {e.shape[-1]} dims but the {head} head has {want}: the encoder "
+                f"embedding has {got} dims but the {head} head has {h.dim}: the encoder "
                 "is not the one the run was trained with"
             )
-        with torch.inference_mode():
-            return (F @ e.T).float().numpy()
+        return h
+
+    def _scores(self, head: str, emb: np.ndarray) -> np.ndarray:
+        """``[M,n] float32`` scores of every scene point for ``emb [n,D]`` (one chunked pass
+        over the feature store)."""
+        emb = np.ascontiguousarray(emb, dtype=np.float32)
+        return self._head(head, emb).scores(emb)
 
     @property
     def tree(self):
@@ -427,9 +452,8 @@ class Memory:
         names, E = self._label_set(labels)
         if labels is None and self._vocab_scene is not None:
             return self._vocab_scene
-        S = self._scores("semantic", E)
-        ids = S.argmax(axis=1).astype(np.int32)
-        out = ids, S[np.arange(len(ids)), ids].astype(np.float32)
+        E = np.ascontiguousarray(E, dtype=np.float32)
+        out = self._head("semantic", E).best(E)  # chunk by chunk: never [M, L]
         if labels is None:
             self._vocab_scene = out
         return out
@@ -484,7 +508,7 @@ class Memory:
         n = len(pts)
         use_field = np.zeros(n, bool)
         if method == "field":
-            if self.field is None:
+            if not self.has_field:
                 raise ClipFieldsError("this memory has no field to evaluate")
             use_field[:] = True
         else:
@@ -497,7 +521,7 @@ class Memory:
             sc[flat[near]] = best[nn[near]]
             if inst is not None:
                 inst[flat[near]] = self.instance[nn[near]]
-            if method == "auto" and self.field is not None:
+            if method == "auto" and self.has_field:
                 use_field = ~near
         nf = int(use_field.sum())
         if nf:
@@ -610,7 +634,8 @@ class Memory:
         return {
             "run_dir": None if self.run_dir is None else str(self.run_dir),
             "points": self.num_points,
-            "heads": sorted(self._feats) + (["instance"] if self.has_instances else []),
+            "heads": sorted(self.store.heads) + (["instance"] if self.has_instances else []),
+            "store": self.store.describe(),
             "vocabulary": self.vocabulary,
             "encoders": self.config.get("encoders"),
             "step": self.config.get("step"),
@@ -671,10 +696,10 @@ def load_image(image) -> np.ndarray:
 # --------------------------------------------------------------------------------- loading
 
 
-def _cache_key(run_dir: Path) -> tuple[str, str, str]:
+def _cache_key(run_dir: Path, config: StoreConfig) -> tuple[str, str, str]:
     m = sha256_file(run_dir / "model.safetensors")
     s = sha256_file(run_dir / "scene.safetensors")
-    return m, s, f"{m[:16]}-{s[:8]}"
+    return m, s, f"{m[:16]}-{s[:8]}-{config.key()}"
 
 
 def _verify_model_checksum(run_dir: Path, m_sha: str) -> None:
@@ -691,28 +716,90 @@ def _verify_model_checksum(run_dir: Path, m_sha: str) -> None:
         )
 
 
-def field_outputs(field, xyz: np.ndarray, chunk: int = 32768, progress: bool = True) -> dict:
-    """Run ``field`` on ``xyz [M,3]`` in chunks: ``{"semantic": [M,Dt] f16 normalised,
-    "visual": ... , "instance": [M] int32 (-1 none)}``."""
-    from tqdm import tqdm
+def read_scene(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
+    """``(xyz [M,3] float32, rgb [M,3] uint8 | None)`` of a ``scene.safetensors``,
+    memory-mapped (:func:`clipfields.store.mmap_safetensors`)."""
+    if not path.is_file():
+        raise RunError(
+            f"{path}: missing; the run has no scene cloud to query (was the dataset built "
+            "without one?)"
+        )
+    arrays, _ = mmap_safetensors(path)
+    xyz, rgb = arrays.get("xyz"), arrays.get("rgb")
+    if xyz is None or xyz.ndim != 2 or xyz.shape[1] != 3 or xyz.dtype != np.float32:
+        raise RunError(f"{path}: unreadable (no xyz [M,3] float32 array)")
+    return xyz, rgb
 
-    heads = list(field.head_names)
-    out = {h: [] for h in heads}
-    x = torch.from_numpy(np.ascontiguousarray(xyz, dtype=np.float32))
-    with torch.inference_mode():
-        for s in tqdm(
-            range(0, len(x), chunk),
-            desc="caching field outputs",
-            unit="chunk",
-            disable=None if progress else True,
-        ):
-            o = field(x[s : s + chunk])
-            for h in heads:
-                if h == "instance":
-                    out[h].append((o[h].argmax(dim=1) - 1).to(torch.int32))
-                else:
-                    out[h].append(torch.nn.functional.normalize(o[h].float(), dim=-1).half())
-    return {h: torch.cat(v).numpy() for h, v in out.items()}
+
+def label_embeddings(model_path: Path) -> np.ndarray:
+    """``[L,Dt] float32`` label embeddings from a weights file, without loading the weights."""
+    from safetensors import safe_open
+
+    try:
+        with safe_open(str(model_path), framework="np") as f:
+            return f.get_tensor("label_embeddings").astype(np.float32)
+    except Exception as e:  # missing tensor, truncated or corrupt file
+        raise RunError(f"{model_path}: no readable label_embeddings ({e})") from None
+
+
+def run_store(
+    run_dir, config: StoreConfig | None = None, backend: str = "auto", progress: bool = True
+) -> tuple[FeatureStore, object | None]:
+    """The feature store of a run folder: its valid cache, or computed now (in chunks) and
+    cached in ``cache/points-<key>.safetensors`` (stale caches removed).
+
+    Returns:
+        ``(store, field)``: the store (memory-mapped) and the field when it had to be loaded
+        to compute the store, else None. A read-only run folder gets its store in a temporary
+        file, unlinked once mapped.
+
+    Raises:
+        RunError: not a run, corrupt weights (checked against ``state.json``), no scene.
+    """
+    from clipfields.train import load_field
+
+    run_dir = Path(run_dir)
+    config = config or StoreConfig()
+    config.check()
+    if not (run_dir / "model.safetensors").is_file():
+        raise RunError(f"{run_dir / 'model.safetensors'}: missing (the run has no saved weights)")
+    xyz, _ = read_scene(run_dir / "scene.safetensors")
+    m_sha, s_sha, key = _cache_key(run_dir, config)
+    _verify_model_checksum(run_dir, m_sha)
+    cpath = run_dir / "cache" / f"points-{key}.safetensors"
+    if cpath.is_file():
+        try:
+            store = open_store(cpath, config.chunk)
+            meta = store.meta
+            if (
+                meta.get("model_sha256") == m_sha
+                and meta.get("scene_sha256") == s_sha
+                and meta.get("cache_version") == str(CACHE_VERSION)
+                and store.num_points == len(xyz)
+            ):
+                return store, None
+        except RunError:
+            pass  # unreadable cache: recompute
+    field, _ = load_field(run_dir, backend=backend)
+    meta = {"cache_version": str(CACHE_VERSION), "model_sha256": m_sha, "scene_sha256": s_sha}
+    try:
+        cpath.parent.mkdir(parents=True, exist_ok=True)
+        store = write_store(cpath, field, xyz, config, meta, progress=progress)
+    except OSError:  # a read-only run folder: a temporary store, mapped, then unlinked
+        import os
+        import tempfile
+
+        fd, tmp = tempfile.mkstemp(prefix="clipfields-store-", suffix=".safetensors")
+        os.close(fd)
+        try:
+            store = write_store(tmp, field, xyz, config, meta, progress=progress)
+        finally:
+            Path(tmp).unlink(missing_ok=True)
+        return store, field
+    for old in cpath.parent.glob("points-*.safetensors"):
+        if old != cpath:
+            old.unlink(missing_ok=True)
+    return store, field
 
 
 def load(
@@ -721,80 +808,50 @@ def load(
     clip_encoder=None,
     backend: str = "auto",
     progress: bool = True,
+    store: StoreConfig | None = None,
 ) -> Memory:
-    """Load a run folder as a :class:`Memory` (computing or reusing the feature cache).
+    """Load a run folder, or a memory exported from one (``clipfields export``), as a
+    :class:`Memory`.
 
     Args:
-        run_dir: a run folder written by ``clipfields train``.
+        run_dir: a run folder written by ``clipfields train``, or an exported memory.
         text_encoder / clip_encoder: encoders to use instead of the ones named in the run's
             ``config.json`` (built lazily on the first query that needs them).
-        backend: hash grid backend for the field.
-        progress: tqdm bar while caching.
+        backend: hash grid backend for the field (loaded on first use).
+        progress: tqdm bar while computing a run's feature store.
+        store: a run's :class:`~clipfields.store.StoreConfig` (default int8, 99.9% energy);
+            an exported memory has its own store and ignores it.
 
     Raises:
         RunError: no such folder, not a run, incompatible version, corrupt weights, no scene.
     """
-    from clipfields.train import load_field
+    from clipfields.export import MEMORY_FILE, load_exported_field, open_exported
+    from clipfields.train import check_field_files, load_field, read_run_config
 
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
         raise RunError(f"{run_dir}: no such run folder")
-    field, cfg = load_field(run_dir, backend=backend)
-    scene_path = run_dir / "scene.safetensors"
-    if not scene_path.is_file():
-        raise RunError(
-            f"{scene_path}: missing; the run has no scene cloud to query (was the dataset "
-            "built without one?)"
-        )
-    from safetensors.numpy import load_file
+    exported = (run_dir / MEMORY_FILE).is_file()
+    if exported:
+        cfg, xyz, rgb, fstore = open_exported(run_dir)
+        field = None
+    else:
+        cfg = read_run_config(run_dir)
+        check_field_files(run_dir, cfg)  # a damaged config or weights fail now, not later
+        xyz, rgb = read_scene(run_dir / "scene.safetensors")
+        fstore, field = run_store(run_dir, store, backend=backend, progress=progress)
+    if field is None:
 
-    try:
-        scene = load_file(str(scene_path))
-        xyz, rgb = scene["xyz"], scene.get("rgb")
-    except Exception as e:
-        raise RunError(f"{scene_path}: unreadable ({e})") from None
-    m_sha, s_sha, key = _cache_key(run_dir)
-    _verify_model_checksum(run_dir, m_sha)
-    cpath = run_dir / "cache" / f"points-{key}.safetensors"
-    feats = None
-    if cpath.is_file():
-        try:
-            from safetensors import safe_open
+        def field():
+            if exported:
+                return load_exported_field(run_dir, backend=backend)
+            return load_field(run_dir, backend=backend)[0]
 
-            with safe_open(str(cpath), framework="np") as f:
-                meta = f.metadata() or {}
-            if (
-                meta.get("model_sha256") == m_sha
-                and meta.get("scene_sha256") == s_sha
-                and meta.get("cache_version") == str(CACHE_VERSION)
-            ):
-                feats = load_file(str(cpath))
-        except Exception:
-            feats = None  # unreadable cache: recompute
-    if feats is None:
-        feats = field_outputs(field, xyz, progress=progress)
-        try:
-            atomic_save_safetensors(
-                cpath,
-                feats,
-                metadata={
-                    "cache_version": str(CACHE_VERSION),
-                    "model_sha256": m_sha,
-                    "scene_sha256": s_sha,
-                    "heads": json.dumps(sorted(feats)),
-                },
-            )
-            for old in cpath.parent.glob("points-*.safetensors"):
-                if old != cpath:
-                    old.unlink(missing_ok=True)
-        except OSError:
-            pass  # read-only run folder: keep the features in memory only
     enc = cfg.get("encoders") or {}
     tinfo = enc.get("text") or {}
     cinfo = enc.get("clip") or None
     vocab = list(cfg.get("vocabulary") or [])
-    le = cfg["label_embeddings"]
-    le = le.numpy() if hasattr(le, "numpy") else np.asarray(le)
+    le = label_embeddings(run_dir / "model.safetensors")
     if text_encoder is None:
         spec = tinfo.get("path") if tinfo.get("path") and Path(tinfo["path"]).is_dir() else None
         spec = spec or tinfo.get("name")
@@ -804,7 +861,8 @@ def load(
 
             return TextEncoder(spec)
 
-    if clip_encoder is None and cinfo and "visual" in feats:
+    has_visual = "visual" in fstore.heads
+    if clip_encoder is None and cinfo and has_visual:
         cspec = cinfo.get("path") if cinfo.get("path") and Path(cinfo["path"]).is_dir() else None
         cspec = cspec or cinfo.get("name")
 
@@ -816,15 +874,15 @@ def load(
     return Memory(
         xyz,
         rgb,
-        {k: feats[k] for k in ("semantic", "visual", "instance") if k in feats},
+        fstore,
         vocab,
         le,
         text_encoder=text_encoder,
         clip_encoder=clip_encoder,
         field=field,
         run_dir=run_dir,
-        config={k: v for k, v in cfg.items() if k != "label_embeddings"},
-        clip_reason=None if "visual" in feats else _clip_reason(cfg),
+        config=cfg,
+        clip_reason=None if has_visual else _clip_reason(cfg),
     )
 
 
@@ -846,7 +904,6 @@ __all__ = [
     "QueryResult",
     "SegmentResult",
     "check_view",
-    "field_outputs",
     "load",
     "load_image",
     "top_k_distinct",

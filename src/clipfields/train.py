@@ -690,6 +690,56 @@ def _check_shapes_before_allocating(fc: FieldConfig, tensors: dict, run_dir: Pat
         )
 
 
+def check_field_files(run_dir: str | Path, cfg: dict | None = None) -> FieldConfig:
+    """Check, without loading the weights, that a run's (or an exported memory's) field config
+    and ``model.safetensors`` header agree (what :func:`load_field` would refuse): the version,
+    a parseable field config, the hash table's shape. Returns the :class:`FieldConfig`.
+
+    Raises:
+        RunError: naming ``config.json`` or ``model.safetensors``.
+    """
+    run_dir = Path(run_dir)
+    cfg = read_run_config(run_dir) if cfg is None else cfg
+    wpath = run_dir / MODEL_FILE
+    if not wpath.is_file():
+        raise RunError(f"{wpath}: missing (the run has no saved weights)")
+    try:
+        with safe_open(str(wpath), framework="pt") as f:
+            meta = f.metadata() or {}
+            shapes = {k: tuple(f.get_slice(k).get_shape()) for k in f.keys()}
+    except Exception as e:  # safetensors raises several types on truncated/corrupt files
+        raise RunError(f"{wpath}: unreadable, truncated or corrupt ({e})") from None
+    if meta.get("run_version") != str(RUN_VERSION):
+        raise RunError(
+            f"{wpath}: run format version {meta.get('run_version')!r}, expected {RUN_VERSION}"
+        )
+    try:
+        fc = FieldConfig.from_dict(cfg["field"])
+    except (KeyError, TypeError, ValueError, AttributeError) as e:
+        raise RunError(f"{run_dir / CONFIG_FILE}: bad field config ({e})") from None
+
+    class _Shape:  # what _check_shapes_before_allocating reads of a tensor
+        def __init__(self, shape):
+            self.shape = shape
+
+    _check_shapes_before_allocating(
+        fc, {k: _Shape(v) for k, v in shapes.items() if k == "grid.table"}, run_dir
+    )
+    if "label_embeddings" not in shapes:
+        raise RunError(f"{wpath}: no label_embeddings")
+    meta_fc = FieldConfig.from_dict(fc.to_dict() | {"backend": "torch"})
+    with torch.device("meta"):  # shapes only, nothing allocated
+        want = {k: tuple(v.shape) for k, v in ClipField(meta_fc).state_dict().items()}
+    got = {k: v for k, v in shapes.items() if k != "label_embeddings"}
+    if want != got:
+        bad = sorted(k for k in set(want) | set(got) if want.get(k) != got.get(k))
+        raise RunError(
+            f"{wpath}: weights do not match config.json ({', '.join(bad[:4])}: "
+            f"{[got.get(k) for k in bad[:4]]} stored, {[want.get(k) for k in bad[:4]]} expected)"
+        )
+    return fc
+
+
 def load_field(run_dir: str | Path, backend: str = "auto") -> tuple[ClipField, dict]:
     """Load a trained field from its run folder alone.
 
