@@ -368,9 +368,7 @@ def test_load_caches_features_keyed_to_the_weights(tmp_path, monkeypatch):
     # A second load reuses it: the field is not run again (nor even loaded).
     calls = []
     real = memory_mod.write_store
-    monkeypatch.setattr(
-        memory_mod, "write_store", lambda *a, **k: calls.append(1) or real(*a, **k)
-    )
+    monkeypatch.setattr(memory_mod, "write_store", lambda *a, **k: calls.append(1) or real(*a, **k))
     again = load(run, text_encoder=FakeText())
     assert calls == [] and not isinstance(again._field, torch.nn.Module)
     assert again.query("tissue box").best_index == res.best_index

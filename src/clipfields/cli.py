@@ -30,6 +30,7 @@ COMMANDS = [
     "segment",
     "localize",
     "goto",
+    "export",
     "demo",
     "eval",
     "bench",

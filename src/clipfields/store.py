@@ -16,9 +16,9 @@ float32) they take 3 KB a point: 8 GB for a 2.7 M-point room. The store keeps, p
 The score of point ``i`` for a query embedding ``e`` is ``scale_i * codes_i . (B e)`` with ``B``
 the ``[k,D]`` basis: one pass over the codes, in chunks of ``StoreConfig.chunk`` rows. For int8
 codes the product runs in integers (``torch._int_mm``, exact int32 sums) against the query
-quantised in two int8 parts, ``B e ~ s (q_hi + q_lo / 127)``: the query side costs ~1e-4 of
-the score's range, the codes' rounding (at most ``scale_i / 2`` a coordinate) is the store's
-own error. Where that kernel is missing, chunks are converted to float32 one at a time.
+quantised in two int8 parts, ``B e ~ s (q_hi + q_lo / 254)``: each query coordinate within
+``max|B e| / 64516``, so the query side costs ~1e-5 of the score's range; the codes' rounding
+(at most ``scale_i / 2`` a coordinate) is the store's own error. Where that kernel is missing, chunks are converted to float32 one at a time.
 
 Storage: one safetensors file, written in a single streamed pass (the header is known before
 the data: shapes follow from the scene size and ``k``), read back memory-mapped
@@ -240,13 +240,19 @@ def one_thread():
         torch.set_num_threads(n)
 
 
+#: The low part of a split query counts in steps of ``s / LO_STEPS`` (``s``: the high part's).
+LO_STEPS = 254.0
+
+
 def _split_int8(q: np.ndarray) -> tuple[torch.Tensor, np.ndarray]:
     """``q [k,n] float`` -> ``(Q [k, 2n -> multiple of 8] int8, s [n])`` with
-    ``q[:, j] ~ s[j] * (Q[:, 2j] + Q[:, 2j+1] / 127)`` (error <= s / 254 / 127)."""
+    ``q[:, j] ~ s[j] * (Q[:, 2j] + Q[:, 2j+1] / LO_STEPS)``, ``s[j] = max|q[:, j]| / 127``:
+    each coordinate within ``s[j] / (2 * LO_STEPS)`` (the high part's rounding residual, at
+    most ``s / 2``, is itself rounded to ``s / LO_STEPS``)."""
     k, n = q.shape
     s = np.maximum(np.abs(q).max(axis=0), 1e-30) / 127.0
     hi = np.clip(np.rint(q / s), -127, 127)
-    lo = np.clip(np.rint((q - hi * s) / s * 127.0), -127, 127)
+    lo = np.clip(np.rint((q - hi * s) / s * LO_STEPS), -127, 127)
     cols = -(-2 * n // 8) * 8
     Q = np.zeros((k, cols), np.int8)
     Q[:, 0 : 2 * n : 2] = hi
@@ -304,7 +310,7 @@ class HeadStore:
             Q, s = _split_int8(q.T.astype(np.float64))
             W = np.zeros((Q.shape[1], n), np.float32)  # int32 sums [C, 2n] -> scores [C, n]
             W[0 : 2 * n : 2, :] = np.diag(s)
-            W[1 : 2 * n : 2, :] = np.diag(s / 127.0)
+            W[1 : 2 * n : 2, :] = np.diag(s / LO_STEPS)
             tw = torch.from_numpy(W)
             tout = torch.from_numpy(out)
             with one_thread():
