@@ -224,11 +224,11 @@ _INT_MM: bool | None = None
 @contextmanager
 def one_thread():
     """Run torch ops of the calling thread on one thread (torch's thread count is per calling
-    thread under OpenMP; other threads keep theirs). The store's search is a stream of small
-    chunked products: on the 2-core development machine, busy with other work, one thread
-    searched 564k int8 rows of 48 dims in 2.8 ms where two took 24-67 ms (each chunk's
-    OpenMP fork/join waits for a descheduled thread); one thread is also what a query shares
-    a busy robot's CPU with."""
+    thread under OpenMP; other threads keep theirs). The search is a stream of small chunked
+    products, memory-bound: on the 2-core development machine one thread searched 564k int8
+    rows of 48 dims in 3.1 ms of products where two took 3.3 ms with passive OpenMP waiting
+    (the CLI's setting) and 24-67 ms with OpenMP's default spinning while other processes kept
+    the cores busy; one thread is also what a query shares a busy robot's CPU with."""
     n = torch.get_num_threads()
     if n == 1:
         yield
@@ -443,16 +443,22 @@ def _normalize(x: torch.Tensor) -> np.ndarray:
     return torch.nn.functional.normalize(x.float(), dim=-1).numpy()
 
 
-def fit_basis(f: np.ndarray, dims: int | None, energy: float) -> tuple[np.ndarray | None, float]:
-    """The projection of one head from sample features ``f [n,D]`` (unit rows).
+def fit_basis(
+    f: np.ndarray | None, dims: int | None, energy: float, moment: np.ndarray | None = None
+) -> tuple[np.ndarray | None, float]:
+    """The projection of one head from sample features ``f [n,D]`` (unit rows), or from their
+    second moment ``moment = f^T f / n`` ``[D,D]`` (accumulated in chunks).
 
     Returns:
         ``(basis [k,D] float32 or None for no projection, energy kept)``: the top ``k``
-        eigenvectors of ``f^T f / n``, ``k = dims`` or the fewest multiple of 16 keeping
-        ``energy`` of the trace.
+        eigenvectors of the second moment, ``k = dims`` or the fewest multiple of 16 keeping
+        ``energy`` of its trace.
     """
-    d = f.shape[1]
-    C = f.astype(np.float64).T @ f.astype(np.float64) / max(len(f), 1)
+    if moment is None:
+        f = np.asarray(f, np.float64)
+        moment = f.T @ f / max(len(f), 1)
+    C = np.asarray(moment, np.float64)
+    d = C.shape[0]
     w, v = np.linalg.eigh(C)
     w, v = w[::-1].clip(min=0.0), v[:, ::-1]
     cum = np.cumsum(w) / max(float(w.sum()), 1e-30)
@@ -498,15 +504,16 @@ def write_store(
     n_fit = min(m, config.fit_points)
     sample = np.sort(rng.choice(m, n_fit, replace=False)) if n_fit < m else np.arange(m)
     bases, kept = {}, {}
+    moments = {h: 0.0 for h in heads}  # f^T f summed chunk by chunk (float64)
     with torch.inference_mode():
-        fit = {h: [] for h in heads}
         for s in range(0, n_fit, FIELD_CHUNK):
             out = field(torch.from_numpy(xyz[sample[s : s + FIELD_CHUNK]]), heads=heads)
             for h in heads:
-                fit[h].append(_normalize(out[h]))
+                f = _normalize(out[h])
+                moments[h] = moments[h] + (f.T @ f).astype(np.float64)
     for h in heads:
-        bases[h], kept[h] = fit_basis(np.concatenate(fit[h]), config.dims, config.energy)
-    del fit
+        bases[h], kept[h] = fit_basis(None, config.dims, config.energy, moments[h] / n_fit)
+    del moments
     dims = {h: (field.heads[h][2].out_features if bases[h] is None else len(bases[h]))
             for h in heads}  # fmt: skip
     # 2. the file: wide dtypes first (alignment), codes last
