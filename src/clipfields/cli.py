@@ -31,6 +31,7 @@ COMMANDS = [
     "segment",
     "localize",
     "goto",
+    "export",
     "demo",
     "eval",
     "bench",

@@ -75,6 +75,8 @@ class QueryScene:
             frame that is neither a label nor a test frame).
         background: the name the everything-else class (ground-truth id 0) gets.
         format: capture format (None: detect).
+        voxel_size: m, the scene cloud's query resolution (``BuildConfig.voxel_size``; the
+            shelf bin's 5 mm, what the settings were chosen with).
         hit_radius: m; gt_stride: pixel stride of the ground-truth cloud.
         min_view_pixels: a test frame shows an object when it has this many ground-truth pixels.
     """
@@ -87,6 +89,7 @@ class QueryScene:
     validation_frames: list[int] | None = None
     background: str = "background"
     format: str | None = None
+    voxel_size: float = 0.005
     hit_radius: float = 0.02
     gt_stride: int = 2
     min_view_pixels: int = 200
@@ -251,7 +254,8 @@ def build_dataset_for(scene: QueryScene, out: Path, progress: bool = False) -> P
     from clipfields.dataset import BuildConfig, build_dataset
 
     bc = BuildConfig(labels="gt", label_frames=list(scene.label_frames), clip="none",
-                     background=scene.background, format=scene.format)  # fmt: skip
+                     background=scene.background, format=scene.format,
+                     voxel_size=scene.voxel_size)  # fmt: skip
     return build_dataset(scene.capture, out, bc, progress=progress).path
 
 
