@@ -557,6 +557,11 @@ def test_serve_cli_errors(tmp_path, capsys):
     assert "--port" in capsys.readouterr().err
     assert main(["view", str(tmp_path), "--workers", "0"]) == 2
     assert "--workers" in capsys.readouterr().err
+    for flag, value in [("--max-pixels", "0"), ("--request-timeout", "-1"),
+                        ("--max-json-mb", "nan"), ("--heavy-workers", "0"),
+                        ("--max-queued", "-1")]:  # fmt: skip
+        assert main(["serve", str(tmp_path), "--port", "0", flag, value]) == 2
+        assert flag in capsys.readouterr().err
     assert main(["serve", str(tmp_path), "--port", "0"]) == 2  # an empty folder is no run
     assert str(tmp_path) in capsys.readouterr().err
     busy = bind_socket("127.0.0.1", 0)

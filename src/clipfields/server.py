@@ -377,6 +377,8 @@ PUBLIC_PREFIXES = ("/viewer/static/",)
 #: Endpoints whose bodies are multipart uploads (limit ``max_body_bytes``); every other body is
 #: JSON (limit ``max_json_bytes``).
 UPLOAD_PATHS = frozenset({"/segment/upload", "/localize"})
+#: Endpoints whose work grows with the request (image-sized arrays and responses).
+HEAVY_PATHS = UPLOAD_PATHS | {"/segment"}
 
 
 def _bearer_problem(headers, token: str) -> str | None:
@@ -459,6 +461,9 @@ class Guard:
         except _BodyTooLarge as e:
             if not started:
                 await _send_json(send, 413, e.detail)
+        finally:
+            if path in HEAVY_PATHS:  # its body, arrays and response are freed by now
+                await anyio.to_thread.run_sync(_malloc_trim)
 
 
 #: The old name of :class:`Guard` (body limit only, no token).

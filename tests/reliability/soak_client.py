@@ -70,6 +70,7 @@ def make_plan(n: int, seed: int = 0) -> list[tuple[str, dict, set]]:
     bomb = zlib_bomb(20000, 20000)
     vga = [noisy_floor(640, 480, rng) for _ in range(3)]
     big = noisy_floor(1024, 1024, rng)
+    huge = noisy_floor(1536, 1536, rng)  # the size that took both workers before issue 17
     far512 = png16(np.full((512, 512), 1000))
     small = np.full((48, 64), 2.0).tolist()
 
@@ -93,7 +94,8 @@ def make_plan(n: int, seed: int = 0) -> list[tuple[str, dict, set]]:
         ("segment-zero", 6, lambda r: js("segment", {"depth": np.zeros((48, 64)).tolist(), "pose": POSE, "intrinsics": K(64, 48)}), {200}),
         ("segment-absurd", 8, lambda r: js("segment", {"depth": small, "pose": POSE, "intrinsics": r.choice([[[1e-300, 0, 31.5], [0, 1e-300, 23.5], [0, 0, 1]], [[1, 0, 0], [0, 1, 0], [0, 0, 1]]])}), {422}),
         ("upload-vga", 30, lambda r: up(r.choice(vga), 640, 480), {200}),
-        ("upload-1024", 8, lambda r: up(big, 1024, 1024), {200}),
+        ("upload-1024", 6, lambda r: up(big, 1024, 1024), {200}),
+        ("upload-1536", 3, lambda r: up(huge, 1536, 1536), {200}),
         ("upload-far-512", 3, lambda r: up(far512, 512, 512, f=1536.0), {200}),
         ("bomb-header", 8, lambda r: up(png_header(20000, 20000), 64, 48), {413}),
         ("bomb-zlib", 5, lambda r: up(bomb, 64, 48), {413}),
@@ -109,6 +111,17 @@ def make_plan(n: int, seed: int = 0) -> list[tuple[str, dict, set]]:
     while len(plan) < n:
         plan.append(plan[len(plan) % max(1, len(plan))])
     return plan[:n]
+
+
+def warm_up_plan() -> list[tuple[str, dict, set]]:
+    """One request of each valid kind of :func:`make_plan` (the soak test sends them before
+    measuring the server's starting memory)."""
+    seen, out = set(), []
+    for kind, req, ok in make_plan(200):
+        if kind not in seen and ok & {200}:
+            seen.add(kind)
+            out.append((kind, req, ok))
+    return out
 
 
 async def run(url, token, n, clients, time_limit):

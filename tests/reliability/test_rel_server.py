@@ -331,6 +331,7 @@ def test_heavy_uploads_do_not_starve_queries(server):
 
 
 SOAK_CLIENT = Path(__file__).with_name("soak_client.py")
+import soak_client  # noqa: E402  (beside this file)
 
 
 class Prober:
@@ -374,11 +375,15 @@ def test_soak(demo_run, tmp_path):
     env = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
     with ServerProcess(demo_run, extra_args=["--token", TOKEN], env=env) as srv:
         pid = srv.proc.pid
-        # warm-up: one request of each kind, so lazily built state (the scene's labels over the
-        # vocabulary, torch's thread pools) is part of the start
+        # warm-up: one valid request of each kind, so what is built once on first use (the
+        # scene's labels over the vocabulary, torch's thread pools, oneDNN's buffers for a
+        # full chunk of network evaluation: ~30 MB here) is part of the start, and the end
+        # measures what 200 requests leave behind
         with httpx.Client(base_url=srv.url, headers=AUTH, timeout=120) as c:
-            assert c.post("query", json={"text": "chair"}).status_code == 200
-            assert upload(c, png16(np.full((48, 64), 2000))).status_code == 200
+            for kind, req, ok in soak_client.warm_up_plan():
+                req = dict(req)
+                r = c.request(req.pop("method"), req.pop("url"), **req)
+                assert r.status_code in ok, (kind, r.status_code, r.text[:300])
         start_rss = rss_mb(pid)
         out = tmp_path / "soak.json"
         with Prober(srv.url, pid) as probe:
