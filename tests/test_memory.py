@@ -370,7 +370,7 @@ def test_load_caches_features_keyed_to_the_weights(tmp_path, monkeypatch):
     calls = []
     real = memory_mod.write_store
     monkeypatch.setattr(memory_mod, "write_store", lambda *a, **k: calls.append(1) or real(*a, **k))
-    again = load(run, text_encoder=FakeText())
+    again = load(run, text_encoder=FakeText(), options={"prompt_template": "plain"})
     assert calls == [] and not isinstance(again._field, torch.nn.Module)
     assert again.query("tissue box").best_index == res.best_index
     # New weights (more training) -> a new cache; the stale one is removed.

@@ -947,14 +947,11 @@ def check_field_files(run_dir: str | Path, cfg: dict | None = None) -> FieldConf
         fc = FieldConfig.from_dict(cfg["field"])
     except (KeyError, TypeError, ValueError, AttributeError) as e:
         raise RunError(f"{run_dir / CONFIG_FILE}: bad field config ({e})") from None
-
-    class _Shape:  # what _check_shapes_before_allocating reads of a tensor
-        def __init__(self, shape):
-            self.shape = shape
-
-    _check_shapes_before_allocating(
-        fc, {k: _Shape(v) for k, v in shapes.items() if k == "grid.table"}, run_dir
-    )
+    try:
+        fc.check()  # sane ranges first: the error names the field (FieldConfig.hidden)
+    except ClipFieldsError as e:
+        raise RunError(f"{run_dir / CONFIG_FILE}: {e}") from None
+    _check_shapes_before_allocating(fc, shapes, run_dir)  # before any field is built
     if "label_embeddings" not in shapes:
         raise RunError(f"{wpath}: no label_embeddings")
     meta_fc = FieldConfig.from_dict(fc.to_dict() | {"backend": "torch"})
