@@ -52,6 +52,9 @@ from clipfields.errors import RunError, bad_option
 STORE_VERSION = 1
 HEADS = ("semantic", "visual")
 FIELD_CHUNK = 16384  # points per field pass while writing (bounds the heads' activations)
+#: In-memory full features (:meth:`FeatureStore.from_arrays`) are float32 up to this many bytes a
+#: head, float16 above (a search reads them all: memory traffic sets its time).
+FLOAT32_LIMIT_BYTES = 1 << 30
 DTYPES = {"int8": np.int8, "float16": np.float16, "float32": np.float32}
 _ST_DTYPES = {
     np.dtype(np.float32): "F32", np.dtype(np.float16): "F16", np.dtype(np.int8): "I8",
@@ -317,17 +320,16 @@ class HeadStore:
                 for a, b in self._chunks():
                     r = torch._int_mm(torch.from_numpy(self.codes[a:b]), Q)
                     torch.mm(r.float(), tw, out=tout[a:b])  # exact: |sums| < 2**24
-        else:
+        elif dt == np.int8:  # no integer kernel: convert one chunk at a time
             tq = torch.from_numpy(np.ascontiguousarray(q.T, np.float32))
-            if dt == np.float16:
-                tq = tq.half()
             tout = torch.from_numpy(out)
             with one_thread():
                 for a, b in self._chunks():
-                    c = torch.from_numpy(self.codes[a:b])
-                    if dt == np.int8:
-                        c = c.float()
-                    tout[a:b] = c @ tq
+                    tout[a:b] = torch.from_numpy(self.codes[a:b]).float() @ tq
+        else:  # float codes: one product over the rows as they are (torch's threads)
+            tq = torch.from_numpy(np.ascontiguousarray(q.T, dt))
+            with torch.inference_mode():
+                out[:] = (torch.from_numpy(np.asarray(self.codes)) @ tq).float().numpy()
         if self.scale is not None:
             out *= np.asarray(self.scale)[:, None]
         return out
@@ -381,9 +383,9 @@ class FeatureStore:
 
     @classmethod
     def from_arrays(cls, features: dict, chunk: int = 65536) -> FeatureStore:
-        """An in-memory store of full float32 features (no projection, no quantisation):
-        ``{"semantic": [M,Dt], "visual": [M,Dc] | None, "instance": [M] | None}``; the rows
-        are L2-normalised here."""
+        """An in-memory store of full features (no projection, no quantisation): ``{"semantic":
+        [M,Dt], "visual": [M,Dc] | None, "instance": [M] | None}``; the rows are L2-normalised
+        here and held in float32, or float16 above :data:`FLOAT32_LIMIT_BYTES` a head."""
         heads = {}
         for name in HEADS:
             f = features.get(name)
@@ -391,6 +393,8 @@ class FeatureStore:
                 continue
             f = np.asarray(f, np.float32)
             f = f / np.maximum(np.linalg.norm(f, axis=1, keepdims=True), 1e-12)
+            if f.nbytes > FLOAT32_LIMIT_BYTES:  # a search reads it all: halve the bytes
+                f = f.astype(np.float16)
             heads[name] = HeadStore(np.ascontiguousarray(f), chunk=chunk)
         inst = features.get("instance")
         return cls(heads, None if inst is None else np.asarray(inst, np.int32))
