@@ -7,9 +7,10 @@ float32) they take 3 KB a point: 8 GB for a 2.7 M-point room. The store keeps, p
 - a projection onto the ``k`` directions that carry the features' energy (an uncentred PCA:
   the top eigenvectors of ``E[f f^T]``, fitted on up to ``StoreConfig.fit_points`` scene points
   drawn at random). A field trained on L labels puts nearly all of its outputs' energy into
-  about L directions (measured on the generated apartment, 25 labels: 99.5% in 24 of 384
-  dims, 99.9% in 48): ``k`` is the fewest multiple of 16 that keeps ``StoreConfig.energy``
-  (default 99.9%) of it, or ``StoreConfig.dims``;
+  about L directions (the room benchmark's apartment, 25 labels, the paper's field: 32 of 768
+  dims keep 99.9%; ``python -m clipfields.bench.room --only apartment`` prints it under
+  ``export.store.heads_info``): ``k`` is the fewest multiple of 16 that keeps
+  ``StoreConfig.energy`` (default 99.9%) of it, or ``StoreConfig.dims``;
 - the projected rows in ``int8`` with one float32 scale per row (``y_i ~ scale_i * codes_i``,
   ``scale_i = max|y_i| / 127``), or in float16 / float32 (``StoreConfig.dtype``).
 
@@ -73,9 +74,8 @@ class StoreConfig:
         dims: projected dimensions per head; None (default) picks the fewest multiple of 16
             keeping ``energy``; a value >= the head's dim stores it unprojected.
         energy: the share of the features' mean squared norm the projection keeps (default
-            0.999; chosen on the generated apartment's training labels, where 48 of 384 dims
-            keep it, and checked there: every class query lands where the float32 features
-            put it).
+            0.999, set before measuring; checked on the room benchmark's apartment, where every
+            class query lands on its class with the store as with the float32 features).
         fit_points: scene points (drawn at random with ``seed``) the projection is fitted on.
         chunk: rows per chunk when searching the store (the field runs on chunks of at most
             :data:`FIELD_CHUNK` points).
@@ -227,11 +227,11 @@ _INT_MM: bool | None = None
 @contextmanager
 def one_thread():
     """Run torch ops of the calling thread on one thread (torch's thread count is per calling
-    thread under OpenMP; other threads keep theirs). The search is a stream of small chunked
-    products, memory-bound: on the 2-core development machine one thread searched 564k int8
-    rows of 48 dims in 3.1 ms of products where two took 3.3 ms with passive OpenMP waiting
-    (the CLI's setting) and 24-67 ms with OpenMP's default spinning while other processes kept
-    the cores busy; one thread is also what a query shares a busy robot's CPU with."""
+    thread under OpenMP; other threads keep theirs). The int8 search is a stream of small
+    chunked products, memory-bound and cache-friendly: a second thread hardly speeds it up,
+    and with OpenMP's default spin-waiting on a machine whose cores are busy with other work
+    every chunk's fork/join can stall on a descheduled thread. One thread is also what a
+    query should take of a robot's CPU."""
     n = torch.get_num_threads()
     if n == 1:
         yield

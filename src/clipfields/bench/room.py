@@ -1,6 +1,6 @@
 """Room-scale benchmark: build, export, load and query whole scenes, with the paper's field.
 
-``python -m clipfields.bench.room [--quick] [--only apartment|kitchen]``; :func:`run` returns the
+``python -m clipfields.bench.room [--quick] [--only apartment|kitchen] [--keep DIR]``; :func:`run` returns the
 numbers (``clipfields bench`` part ``room``). Two scenes:
 
 - ``apartment``: the generated four-room apartment (:mod:`clipfields.bench.apartment`, 25
@@ -295,7 +295,7 @@ _CODE = "import json, sys; from clipfields.bench import room; print('@@RESULT@@'
 def _child(call: str) -> dict:
     """Run ``room.<call>`` in a fresh interpreter (its own peak RSS); returns its value."""
     # passive OpenMP waiting, as the CLI sets it (clipfields.cli): with the default spinning,
-    # one mpnet query took 2.2 s instead of 64-116 ms on the busy 2-core machine
+    # an mpnet query ran many times slower on the busy 2-core machine
     env = {**os.environ, "OMP_WAIT_POLICY": os.environ.get("OMP_WAIT_POLICY", "PASSIVE")}
     p = subprocess.run([sys.executable, "-c", _CODE.format(call=call)], capture_output=True,
                        text=True, env=env)  # fmt: skip
@@ -385,14 +385,20 @@ def bench_scene(scene: str, quick: bool, tmp: Path, limits: dict | None = None) 
     return out
 
 
-def run(quick: bool = False, limits: dict | None = None, only: str | None = None) -> dict:
-    """Both scenes (or ``only`` one); returns a JSON-able dict (see the module docstring)."""
+def run(
+    quick: bool = False, limits: dict | None = None, only: str | None = None, keep=None
+) -> dict:
+    """Both scenes (or ``only`` one); returns a JSON-able dict (see the module docstring).
+    ``keep``: a folder to leave the exported memories in (``SCENE-mem``, ``SCENE-mem-dense``)
+    for timing queries again (``room.child_query(path, n)``); default a temporary folder."""
     out: dict = {"load_avg_1min_at_start": round(os.getloadavg()[0], 2)}
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="cf-bench-room-") as tmp:
+        work = Path(keep) if keep else Path(tmp)
+        work.mkdir(parents=True, exist_ok=True)
         for scene in ("apartment", "kitchen"):
             if only in (None, scene):
-                out[scene] = bench_scene(scene, quick, Path(tmp), limits)
+                out[scene] = bench_scene(scene, quick, work, limits)
     out["seconds"] = round(time.perf_counter() - t0, 1)
     out["targets"] = {
         "load_query_peak_rss_gb": TARGET_LOAD_QUERY_RSS_GB,
@@ -412,10 +418,13 @@ def main(argv=None) -> int:
         "--quick", action="store_true", help="small apartment, every 10th kitchen frame"
     )
     ap.add_argument("--only", choices=("apartment", "kitchen"), default=None)
+    ap.add_argument("--keep", metavar="DIR", default=None,
+                    help="leave the exported memories in DIR (default: a temporary folder)")  # fmt: skip
     a = ap.parse_args(argv)
     from clipfields.bench.limits import memory_bandwidth
 
-    r = run(quick=a.quick, limits={"memory_bandwidth_Bps": memory_bandwidth(256, 2)}, only=a.only)
+    lim = {"memory_bandwidth_Bps": memory_bandwidth(256, 2)}
+    r = run(quick=a.quick, limits=lim, only=a.only, keep=a.keep)
     print(json.dumps(r, indent=2))
     for scene in ("apartment", "kitchen"):
         if scene not in r:
