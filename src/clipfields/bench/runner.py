@@ -138,6 +138,15 @@ def targets(result: dict) -> list[tuple[str, str, str]]:
             f">= {rate:,} points/s (aim {aim:,})",
             f"{t['step_ms']:.1f} ms, {pts:,.0f} points/s", met,
         ))  # fmt: skip
+        if "step_floor_ms" in t:  # issue 19: the step near its floor (bench/train.py)
+            lim = tg.get("step_over_floor")
+            rows.append((f"training step / its floor <= x{lim:g} ({t.get('heads_path')})",
+                         f"floor {t['step_floor_ms']:.1f} ms: x{t['step_over_floor']:.2f}",
+                         _met(t["step_over_floor"], lim)))  # fmt: skip
+        v = t.get("with_visual")
+        if v:
+            rows.append(("training step, with the visual head (same batch)",
+                         f"{v['step_ms']:.1f} ms, {v['points_per_s']:,.0f} points/s", "-"))  # fmt: skip
         rss = tg.get("peak_rss_gb")
         rows.append((f"training peak RSS <= {rss:g} GB", f"{t['peak_rss_gb']:.2f} GB",
                      _met(t["peak_rss_gb"], rss)))  # fmt: skip
