@@ -57,8 +57,9 @@ from torch import nn
 CANCELLATION_RATIO = 1.0 / 16.0
 
 #: Column blocks of ``h^T diag(gq) h`` (the Gram form's backward): only the blocks on and
-#: above the diagonal are multiplied, 2/3 of the full product for 3 blocks (measured fastest
-#: of 2, 3, 4, 6 at the paper's H = 600, batch 12,544).
+#: above the diagonal are multiplied, 2/3 of the full product for 3 blocks. Of 2, 3, 4 and 6
+#: blocks at the paper's H = 600 and batch 12,544, 3 was fastest on one thread (0.75x the
+#: full product's time) and within 2% of the best on two.
 GRAM_BLOCKS = 3
 
 
