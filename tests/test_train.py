@@ -356,9 +356,11 @@ APC_TRAIN = dict(steps=60, checkpoint_every=0)  # with TrainConfig.preset("fast"
 
 
 @pytest.mark.slow
-def test_apc_three_views_converges(apc_path, tmp_path):
+@pytest.mark.parametrize("precision", ["auto", "fp32"])
+def test_apc_three_views_converges(apc_path, tmp_path, precision):
     """The paper's field and losses on 3 ground-truth-labelled APC views (frames 0, 5, 10);
-    frames 3 and 12 are held out: their points are never trained on, only scored."""
+    frames 3 and 12 are held out: their points are never trained on, only scored. ``auto``
+    is bf16 where the CPU has bf16 units; ``fp32`` runs the fused heads everywhere."""
     from clipfields.dataset import BuildConfig, build_dataset, load_dataset
     from clipfields.train import read_run_config
 
@@ -367,10 +369,11 @@ def test_apc_three_views_converges(apc_path, tmp_path):
     ds = load_dataset(tmp_path / "built")
     ds.meta["heldout_frames"] = [3, 12]
     save_dataset(ds, tmp_path / "ds")
-    res = train(tmp_path / "ds", tmp_path / "run", TrainConfig.preset("fast", **APC_TRAIN), FieldConfig(),
+    res = train(tmp_path / "ds", tmp_path / "run",
+                TrainConfig.preset("fast", precision=precision, **APC_TRAIN), FieldConfig(),
                 progress=False)  # fmt: skip
     first, last = np.mean(res.history[:5]), np.mean(res.history[-5:])
-    print(f"APC 3 views, {res.step} steps in {res.seconds:.0f} s ({res.points_per_s:,.0f} pts/s): "
+    print(f"APC 3 views, {res.precision}, {res.step} steps in {res.seconds:.0f} s ({res.points_per_s:,.0f} pts/s): "
           f"loss {first:.3f} -> {last:.3f}, train accuracy {res.train_accuracy:.3f}, "
           f"held-out accuracy {res.heldout_accuracy:.3f} ({len(ds.vocabulary)} labels)")  # fmt: skip
     assert last < first - 1.0
