@@ -176,7 +176,8 @@ class Memory:
         features: a :class:`~clipfields.store.FeatureStore` (what :func:`load` gives), or the
             field outputs at the scene points as arrays: ``"semantic" [M,Dt]`` (required),
             ``"visual" [M,Dc]`` (optional), ``"instance" [M] int32`` ids (-1 none, optional),
-            held in float32 (L2-normalised here).
+            L2-normalised here and held as they are
+            (:meth:`~clipfields.store.FeatureStore.from_arrays`).
         vocabulary: the run's labels; ``label_embeddings``: ``[L,Dt]`` their text embeddings.
         text_encoder, clip_encoder: objects with ``encode(list[str])`` resp.
             ``encode_text`` / ``encode_images``, or zero-argument callables building them on

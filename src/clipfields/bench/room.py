@@ -1,7 +1,8 @@
 """Room-scale benchmark: build, export, load and query whole scenes, with the paper's field.
 
-``python -m clipfields.bench.room [--quick] [--only apartment|kitchen] [--keep DIR]``; :func:`run` returns the
-numbers (``clipfields bench`` part ``room``). Two scenes:
+``python -m clipfields.bench.room [--quick] [--only apartment|kitchen] [--keep DIR]``
+(``--requery DIR``: only time the queries again on the memories ``--keep`` left); :func:`run`
+returns the numbers (``clipfields bench`` part ``room``). Two scenes:
 
 - ``apartment``: the generated four-room apartment (:mod:`clipfields.bench.apartment`, 25
   classes with exact labels; 200 frames at 320x240), ground-truth labels on every 4th frame,
@@ -284,8 +285,9 @@ def child_query(path: str, n_queries: int) -> dict:
                                                   else None, h.basis, h.chunk)})  # fmt: skip
         m1 = Memory(mem.xyz[:n], mem.rgb[:n], sub, mem.vocabulary, mem.label_embeddings,
                     text_encoder=enc)  # fmt: skip
-        m1.query("warm-up query 2")
-        out["at_1m"] = _time_queries(m1, [f"{q} (1M)" for q in qs], enc)
+        m1.query("warm-up query")
+        # the same strings: m1 has its own (empty) text cache, so each is encoded again
+        out["at_1m"] = _time_queries(m1, qs, enc)
     return out
 
 
@@ -420,7 +422,17 @@ def main(argv=None) -> int:
     ap.add_argument("--only", choices=("apartment", "kitchen"), default=None)
     ap.add_argument("--keep", metavar="DIR", default=None,
                     help="leave the exported memories in DIR (default: a temporary folder)")  # fmt: skip
+    ap.add_argument("--requery", metavar="DIR", default=None,
+                    help="only time queries again (40, in a child each) on the memories --keep "
+                         "left in DIR")  # fmt: skip
     a = ap.parse_args(argv)
+    if a.requery:
+        res = {"load_avg_1min_at_start": round(os.getloadavg()[0], 2)}
+        for m in sorted(Path(a.requery).glob("*-mem*")):
+            res[m.name] = _child(f"child_query({str(m)!r}, 40)")
+        res["load_avg_1min_at_end"] = round(os.getloadavg()[0], 2)
+        print(json.dumps(res, indent=2))
+        return 0
     from clipfields.bench.limits import memory_bandwidth
 
     lim = {"memory_bandwidth_Bps": memory_bandwidth(256, 2)}
