@@ -248,7 +248,7 @@ LO_STEPS = 254.0
 
 
 def _split_int8(q: np.ndarray) -> tuple[torch.Tensor, np.ndarray]:
-    """``q [k,n] float`` -> ``(Q [k, 2n -> multiple of 8] int8, s [n])`` with
+    """``q [k,n] float`` -> ``(Q [k, 2n] int8, s [n])`` with
     ``q[:, j] ~ s[j] * (Q[:, 2j] + Q[:, 2j+1] / LO_STEPS)``, ``s[j] = max|q[:, j]| / 127``:
     each coordinate within ``s[j] / (2 * LO_STEPS)`` (the high part's rounding residual, at
     most ``s / 2``, is itself rounded to ``s / LO_STEPS``)."""
@@ -256,8 +256,7 @@ def _split_int8(q: np.ndarray) -> tuple[torch.Tensor, np.ndarray]:
     s = np.maximum(np.abs(q).max(axis=0), 1e-30) / 127.0
     hi = np.clip(np.rint(q / s), -127, 127)
     lo = np.clip(np.rint((q - hi * s) / s * LO_STEPS), -127, 127)
-    cols = -(-2 * n // 8) * 8
-    Q = np.zeros((k, cols), np.int8)
+    Q = np.zeros((k, 2 * n), np.int8)
     Q[:, 0 : 2 * n : 2] = hi
     Q[:, 1 : 2 * n : 2] = lo
     return torch.from_numpy(Q), s
