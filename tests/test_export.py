@@ -110,6 +110,10 @@ def test_export_and_query_from_the_command_line(run, tmp_path, capsys, monkeypat
         assert main(["query", str(target), "book", "--json"]) == 0
         answers.append(json.loads(capsys.readouterr().out))
     assert answers[0]["best"] == answers[1]["best"] and answers[0]["top_k"] == answers[1]["top_k"]
+    with pytest.raises(SystemExit) as e:
+        main(["export", "--help"])
+    helptext = " ".join(capsys.readouterr().out.split())  # unwrapped
+    assert e.value.code == 0 and "99.9% of the features' energy" in helptext
     # user errors: one line, exit 2
     assert main(["export", str(run), "-o", str(out)]) == 2
     err = capsys.readouterr().err

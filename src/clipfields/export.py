@@ -30,7 +30,7 @@ import numpy as np
 
 from clipfields.dataset import atomic_write_json, sha256_file
 from clipfields.errors import ClipFieldsError, RunError
-from clipfields.store import StoreConfig, StreamedSafetensors
+from clipfields.store import NP_DTYPES, StoreConfig, StreamedSafetensors
 
 MEMORY_VERSION = 1
 MEMORY_FILE = "memory.json"
@@ -52,10 +52,10 @@ def _half_specs(model_path: Path):
             shape = tuple(sl.get_shape())
             if dt == "F32" and not name.startswith(KEEP_FLOAT32):
                 specs.append((name, np.float16, shape))
+            elif dt in NP_DTYPES:
+                specs.append((name, NP_DTYPES[dt], shape))
             else:
-                specs.append(
-                    (name, {"F32": np.float32, "I64": np.int64, "I32": np.int32}[dt], shape)
-                )
+                raise RunError(f"{model_path}: tensor {name!r} has unsupported dtype {dt}")
     # wide dtypes first (alignment), then float16
     specs.sort(key=lambda s: -np.dtype(s[1]).itemsize)
     return specs, meta

@@ -57,12 +57,13 @@ FIELD_CHUNK = 16384  # points per field pass while writing (bounds the heads' ac
 #: head, float16 above (a search reads them all: memory traffic sets its time).
 FLOAT32_LIMIT_BYTES = 1 << 30
 DTYPES = {"int8": np.int8, "float16": np.float16, "float32": np.float32}
-_ST_DTYPES = {
+#: numpy dtype -> safetensors dtype name, and back.
+ST_DTYPES = {
     np.dtype(np.float32): "F32", np.dtype(np.float16): "F16", np.dtype(np.int8): "I8",
     np.dtype(np.int32): "I32", np.dtype(np.uint8): "U8", np.dtype(np.int64): "I64",
     np.dtype(np.float64): "F64", np.dtype(np.int16): "I16",
 }  # fmt: skip
-_NP_DTYPES = {v: k for k, v in _ST_DTYPES.items()}
+NP_DTYPES = {v: k for k, v in ST_DTYPES.items()}
 
 
 @dataclass
@@ -118,7 +119,7 @@ def _header_bytes(specs: list[tuple[str, np.dtype, tuple]], metadata: dict | Non
     offsets, pos = {}, 0
     for name, dtype, shape in specs:
         n = int(np.prod(shape, dtype=np.int64)) * np.dtype(dtype).itemsize
-        header[name] = {"dtype": _ST_DTYPES[np.dtype(dtype)], "shape": [int(s) for s in shape],
+        header[name] = {"dtype": ST_DTYPES[np.dtype(dtype)], "shape": [int(s) for s in shape],
                         "data_offsets": [pos, pos + n]}  # fmt: skip
         offsets[name] = (pos, pos + n)
         pos += n
@@ -197,7 +198,7 @@ def mmap_safetensors(path) -> tuple[dict[str, np.ndarray], dict]:
     out: dict[str, np.ndarray] = {}
     for name in names:
         h = header[name]
-        dtype = _NP_DTYPES.get(h["dtype"])
+        dtype = NP_DTYPES.get(h["dtype"])
         if dtype is None:
             raise RunError(f"{path}: tensor {name!r} has unsupported dtype {h['dtype']}")
         a, b = h["data_offsets"]

@@ -14,9 +14,10 @@ def add_arguments(p):
                    help="the memory folder to write (must not exist)")  # fmt: skip
     p.add_argument("--dtype", choices=sorted(DTYPES), default=d.dtype,
                    help=f"feature store precision (default {d.dtype}, one scale per point)")  # fmt: skip
+    keep = f"{d.energy:.1%}".replace("%", "%%")  # argparse formats help strings with %
     p.add_argument("--dims", type=int, default=None, metavar="K",
-                   help=f"projected feature dimensions (default: the fewest keeping "
-                        f"{d.energy:.1%} of the features' energy)")  # fmt: skip
+                   help=f"projected feature dimensions (default: the fewest keeping {keep} of "
+                        "the features' energy)")  # fmt: skip
     p.add_argument("--overwrite", action="store_true",
                    help="replace MEMORY_DIR when it holds an exported memory")  # fmt: skip
 
