@@ -57,12 +57,13 @@ FIELD_CHUNK = 16384  # points per field pass while writing (bounds the heads' ac
 #: head, float16 above (a search reads them all: memory traffic sets its time).
 FLOAT32_LIMIT_BYTES = 1 << 30
 DTYPES = {"int8": np.int8, "float16": np.float16, "float32": np.float32}
-_ST_DTYPES = {
+#: numpy dtype -> safetensors dtype name, and back.
+ST_DTYPES = {
     np.dtype(np.float32): "F32", np.dtype(np.float16): "F16", np.dtype(np.int8): "I8",
     np.dtype(np.int32): "I32", np.dtype(np.uint8): "U8", np.dtype(np.int64): "I64",
     np.dtype(np.float64): "F64", np.dtype(np.int16): "I16",
 }  # fmt: skip
-_NP_DTYPES = {v: k for k, v in _ST_DTYPES.items()}
+NP_DTYPES = {v: k for k, v in ST_DTYPES.items()}
 
 
 @dataclass
@@ -118,7 +119,7 @@ def _header_bytes(specs: list[tuple[str, np.dtype, tuple]], metadata: dict | Non
     offsets, pos = {}, 0
     for name, dtype, shape in specs:
         n = int(np.prod(shape, dtype=np.int64)) * np.dtype(dtype).itemsize
-        header[name] = {"dtype": _ST_DTYPES[np.dtype(dtype)], "shape": [int(s) for s in shape],
+        header[name] = {"dtype": ST_DTYPES[np.dtype(dtype)], "shape": [int(s) for s in shape],
                         "data_offsets": [pos, pos + n]}  # fmt: skip
         offsets[name] = (pos, pos + n)
         pos += n
@@ -197,7 +198,7 @@ def mmap_safetensors(path) -> tuple[dict[str, np.ndarray], dict]:
     out: dict[str, np.ndarray] = {}
     for name in names:
         h = header[name]
-        dtype = _NP_DTYPES.get(h["dtype"])
+        dtype = NP_DTYPES.get(h["dtype"])
         if dtype is None:
             raise RunError(f"{path}: tensor {name!r} has unsupported dtype {h['dtype']}")
         a, b = h["data_offsets"]
@@ -248,7 +249,7 @@ LO_STEPS = 254.0
 
 
 def _split_int8(q: np.ndarray) -> tuple[torch.Tensor, np.ndarray]:
-    """``q [k,n] float`` -> ``(Q [k, 2n -> multiple of 8] int8, s [n])`` with
+    """``q [k,n] float`` -> ``(Q [k, 2n] int8, s [n])`` with
     ``q[:, j] ~ s[j] * (Q[:, 2j] + Q[:, 2j+1] / LO_STEPS)``, ``s[j] = max|q[:, j]| / 127``:
     each coordinate within ``s[j] / (2 * LO_STEPS)`` (the high part's rounding residual, at
     most ``s / 2``, is itself rounded to ``s / LO_STEPS``)."""
@@ -256,8 +257,7 @@ def _split_int8(q: np.ndarray) -> tuple[torch.Tensor, np.ndarray]:
     s = np.maximum(np.abs(q).max(axis=0), 1e-30) / 127.0
     hi = np.clip(np.rint(q / s), -127, 127)
     lo = np.clip(np.rint((q - hi * s) / s * LO_STEPS), -127, 127)
-    cols = -(-2 * n // 8) * 8
-    Q = np.zeros((k, cols), np.int8)
+    Q = np.zeros((k, 2 * n), np.int8)
     Q[:, 0 : 2 * n : 2] = hi
     Q[:, 1 : 2 * n : 2] = lo
     return torch.from_numpy(Q), s
