@@ -44,7 +44,8 @@ def test_cli_apc_gt_three_frames(apc_path, tmp_path, capsys, mpnet):
 
 
 def test_apc_gt_all_frames_and_fcn_scores(apc_path, tmp_path, mpnet):
-    gt = build_dataset(apc_path, tmp_path / "gt", BuildConfig(labels="gt", clip="none"),
+    gt = build_dataset(apc_path, tmp_path / "gt",
+                       BuildConfig(labels="gt", clip="none", voxel_size=0.005),  # a shelf bin
                        text_encoder=mpnet, progress=False)  # fmt: skip
     sc = build_dataset(apc_path, tmp_path / "sc", BuildConfig(labels="scores", clip="none"),
                        text_encoder=mpnet, progress=False)  # fmt: skip
@@ -52,13 +53,21 @@ def test_apc_gt_all_frames_and_fcn_scores(apc_path, tmp_path, mpnet):
     print("FCN scores:", json.dumps(sc.summary["labels"]))
     for r in (gt, sc):
         assert r.summary["frames"] == 15 and r.summary["labelled_frames"] == 15
-        assert set(r.summary["labels"]) == OBJECTS
+        assert set(r.summary["labels"]) == OBJECTS | {"background"}  # the shelf: background
         assert all(v > 1000 for v in r.summary["labels"].values())
+        # most pixels with depth are shelf
+        assert r.summary["labels"]["background"] > max(
+            v for k, v in r.summary["labels"].items() if k != "background"
+        )
     g, s = load_dataset(gt.path), load_dataset(sc.path)
+    assert g.meta["background"] == s.meta["background"] == "background"
     np.testing.assert_array_equal(g.points["confidence"], 1.0)
     thr = sc.summary and load_dataset(sc.path).meta["source"]["thresholds"]
     for i, name in enumerate(s.vocabulary):
         c = s.points["confidence"][s.points["label"] == i]
+        if name == "background":  # 1 - the largest map value, which is below its threshold
+            assert c.min() >= 1.0 - max(thr.values()) - 1e-6 and c.max() <= 1.0
+            continue
         assert c.min() > thr[name] and c.max() <= 1.0  # from the map, above the threshold
     # the FCN's object points lie near the ground truth's for the same object (centroids)
     for name in OBJECTS:

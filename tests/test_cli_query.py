@@ -69,7 +69,9 @@ def test_query_json_and_heatmaps(run_dir, tmp_path, capsys):
     out = _json(capsys, ["query", str(run_dir), "tissue box", "--json", "--top-k", "3",
                          "--heatmap", str(tmp_path / "h.ply"), "--png", str(tmp_path / "h.png"),
                          "--up", "0,0,1"])  # fmt: skip
-    assert set(out) >= {"query", "mode", "best", "score", "top_k"}
+    assert set(out) >= {"query", "mode", "best", "score", "top_k", "nms_radius"}
+    assert set(out) >= {"objects", "found", "found_rule"}
+    assert out["found"] is True and out["objects"][0]["label"] == "tissue box"
     assert out["query"] == "tissue box" and out["mode"] == "semantic"
     assert len(out["best"]) == 3 and len(out["top_k"]) == 3
     # 50 steps on 3 labels are enough for the box top to win "tissue box".
@@ -81,16 +83,36 @@ def test_query_json_and_heatmaps(run_dir, tmp_path, capsys):
 def test_query_text_output(run_dir, capsys):
     assert main(["query", str(run_dir), "floor", "--top-k", "2"]) == 0
     out = capsys.readouterr().out
-    assert "'floor' (semantic): best (" in out and out.count("\n") == 3
+    lines = out.splitlines()
+    assert lines[0] == "'floor' (semantic): found: floor"
+    assert lines[1].startswith("  best point (") and lines[2] == "  objects:"
+    assert lines[3].startswith("   1. floor  relative ")
+    assert "  top-k points:" in lines and len(lines) == lines.index("  top-k points:") + 3
+    assert main(["query", str(run_dir), "a red bicycle"]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("'a red bicycle' (semantic): NOT FOUND: ") and "best guess" in out
 
 
 def test_goto_json(run_dir, capsys):
     goal = _json(capsys, ["goto", str(run_dir), "tissue box", "--json", "--up", "0,0,1"])
     assert {"target", "position", "yaw", "pitch", "camera_pose", "query"} <= set(goal)
     assert 0.5 <= goal["distance"] <= 1.5 and goal["line_of_sight"]
+    assert goal["found"] and goal["object"]["label"] == "tissue box"
+    assert goal["target"] == pytest.approx(goal["object"]["centroid"])
+    assert abs(goal["target"][2] - 0.75) < 0.03  # the box top's centroid
     goal = _json(capsys, ["goto", str(run_dir), "--xyz", "1.1,1.0,0.75", "--json",
                           "--up", "0,0,1"])  # fmt: skip
     assert goal["target"] == [1.1, 1.0, 0.75]
+
+
+def test_goto_refuses_what_is_not_there(run_dir, capsys):
+    assert main(["goto", str(run_dir), "a red bicycle", "--up", "0,0,1"]) == 2
+    # (the text model's own "Loading weights" bar may precede it on stderr)
+    last = capsys.readouterr().err.strip().splitlines()[-1]
+    assert last.startswith("error: 'a red bicycle' is not in this scene: ") and "bicycle" in last
+    goal = _json(capsys, ["goto", str(run_dir), "a red bicycle", "--anyway", "--json",
+                          "--up", "0,0,1"])  # fmt: skip
+    assert goal["found"] is False and goal["line_of_sight"]
 
 
 def write_capture(folder, xyz):

@@ -33,8 +33,9 @@ def clip_run(apc_path, tmp_path_factory):
 
 def test_dataset_has_view_and_region_embeddings(clip_run):
     _, ds, _ = clip_run
-    # One whole-view embedding per frame, plus one region crop per labelled object (3 x 4).
-    assert ds.meta["clip"]["dim"] == 24 and ds.view_embeddings.shape == (15 + 12, 24)
+    # One whole-view embedding per frame, plus one region crop per labelled object and one for
+    # the background (3 x 5).
+    assert ds.meta["clip"]["dim"] == 24 and ds.view_embeddings.shape == (15 + 15, 24)
     assert np.allclose(np.linalg.norm(ds.view_embeddings, axis=1), 1, atol=1e-5)
     assert set(np.unique(ds.view_frame)) == set(range(15))
     view = ds.points["view"]

@@ -78,6 +78,25 @@ def test_build_fields_and_geometry(cap, tmp_path, minilm):
     assert ds.scene_xyz.shape[0] > 0 and np.all(ds.bounds[0] <= ds.scene_xyz.min(0) + 1e-6)
 
 
+def test_scene_cloud_is_the_ingest_fusion_of_the_capture(cap, tmp_path, minilm):
+    """One fusion implementation: the dataset's scene cloud (fused chunk by chunk, 2 frames a
+    chunk, merged from the chunks' sums) is what ``ingest`` gives for the same capture,
+    resolution and pixel stride."""
+    from clipfields.ingest import ingest
+    from clipfields.io import open_capture
+
+    for vs, stride in ((0.02, None), (0.01, 2)):
+        res = build_dataset(cap, tmp_path / f"ds{vs}", _cfg(voxel_size=vs, scene_pixel_stride=stride),
+                            source=BoxSource(), text_encoder=minilm, progress=False)  # fmt: skip
+        ds = load_dataset(res.path)
+        used = res.summary["scene_pixel_stride"]
+        assert used == (stride or 1)  # auto: 0.02 m * 60 px / ~2 m < 1 -> every pixel
+        ref = ingest(open_capture(cap), voxel_size=vs, pixel_stride=used)
+        assert len(ds.scene_xyz) == len(ref.xyz) == res.summary["scene_points"]
+        np.testing.assert_allclose(ds.scene_xyz, ref.xyz, rtol=0, atol=1e-6)
+        np.testing.assert_array_equal(ds.scene_rgb, ref.rgb)
+
+
 def test_label_frame_choice(cap, tmp_path, minilm):
     res = build_dataset(cap, tmp_path / "a", _cfg(label_frames=[1, 5]), source=BoxSource(),
                         text_encoder=minilm, progress=False)  # fmt: skip
@@ -196,3 +215,34 @@ def test_labelme_build_labels_annotated_frames(cap, tmp_path, minilm):
     assert ds.meta["label_frames"] == [2, 4] and ds.vocabulary == ["box"]
     assert set(ds.points["frame"].tolist()) == {2, 4}
     assert ds.points["xyz"][:, 2].max() < 1.5  # the polygon covers the box, not the wall
+
+
+def test_two_objects_of_one_class_are_two_instances(tmp_path, minilm):
+    """Instance ids come from the capture's instance masks, not from the class: two chairs
+    (one ScanNet class, instance images 1 and 2) stay two instance ids, each on its own pixels."""
+    sys.path.insert(0, str(TESTS / "io"))
+    from iosynth import write_scannet
+
+    from clipfields.geometry import invert_pose
+
+    root = tmp_path / "scans" / "scene0000_00"
+    Kc, Kd, poses = write_scannet(root, n=3, instances=True)
+    (tmp_path / "scans" / "scannetv2-labels.combined.tsv").write_text(
+        "id\traw_category\tcategory\tcount\tnyu40id\n5\tchair\tchair\t4474\t5\n"
+    )
+    cfg = BuildConfig(labels="gt", text_encoder="minilm", clip="none", seed=0)
+    ds = load_dataset(build_dataset(root, tmp_path / "ds", cfg, text_encoder=minilm,
+                                    progress=False).path)  # fmt: skip
+    p = ds.points
+    chair = p["label"] == ds.vocabulary.index("chair")
+    assert chair.sum() > 100
+    assert set(np.unique(p["instance"][chair]).tolist()) == {1, 2}
+    # each chair point carries the id of the instance image at its pixel: instance 1 on the top
+    # half of the depth image (rows < 30), 2 below; points back-projected into the depth camera
+    for f in range(3):
+        sel = chair & (p["frame"] == f)
+        assert set(np.unique(p["instance"][sel]).tolist()) == {1, 2}
+        T = invert_pose(poses[f])
+        cam = p["xyz"][sel] @ T[:3, :3].T + T[:3, 3]
+        row = np.rint(Kd[1, 1] * cam[:, 1] / cam[:, 2] + Kd[1, 2])
+        np.testing.assert_array_equal(p["instance"][sel], np.where(row < 30, 1, 2))

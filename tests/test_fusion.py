@@ -152,3 +152,49 @@ def test_kitchen_full_sequence_consistency(kitchen_path):
         p, _ = unproject(f.depth, f.K, f.pose)
         med, frac = median_nn(p[::4], res.xyz)
         assert med < 0.01 and frac > 0.9, (i, med, frac)
+
+
+def test_strided_frame_points_are_the_strided_pixels(kitchen_path):
+    f = open_capture(kitchen_path).read(7)
+    a, rgb_a = frame_points(f)
+    b, rgb_b = frame_points(f, stride=3)
+    valid = f.depth.reshape(-1) > 0
+    grid = np.zeros(f.depth.shape, bool)
+    grid[::3, ::3] = True
+    pick = grid.reshape(-1)[valid]  # the strided pixels among the valid ones, in order
+    np.testing.assert_array_equal(b, a[pick])
+    np.testing.assert_array_equal(rgb_b, rgb_a[pick])
+
+
+def test_grid_sums_merge_into_the_one_pass_grid():
+    """A grid saved as sums in parts and merged gives the grid of one pass (resumable builds)."""
+    rng = np.random.default_rng(2)
+    batches = [(rng.normal(size=(2000, 3)).astype(np.float32),
+                rng.integers(0, 256, (2000, 3), dtype=np.uint8)) for _ in range(6)]  # fmt: skip
+    one = VoxelGrid(0.05)
+    parts = [VoxelGrid(0.05), VoxelGrid(0.05)]
+    for k, (p, c) in enumerate(batches):
+        one.add(p, c)
+        parts[k // 3].add(p, c)
+    merged = VoxelGrid(0.05)
+    for g in parts:
+        keys, acc = g.sums()
+        assert acc.shape == (7, len(keys)) and acc.dtype == np.float64
+        merged.add_reduced(keys, acc)
+    np.testing.assert_allclose(merged.points()[0], one.points()[0], rtol=0, atol=1e-6)
+    np.testing.assert_array_equal(merged.points()[1], one.points()[1])
+    np.testing.assert_array_equal(merged.counts(), one.counts())
+
+
+@pytest.mark.slow
+def test_kitchen_at_the_default_query_resolution_is_a_few_hundred_thousand_points(kitchen_path):
+    """All 1000 kitchen frames at the builder's default resolution (2 cm) and pixel stride:
+    measured 229,179 points (7.6 M pixels in)."""
+    from clipfields.dataset import BuildConfig
+    from clipfields.ingest import pixel_stride_for
+
+    cap = open_capture(kitchen_path)
+    vs = BuildConfig().voxel_size
+    res = ingest(cap, voxel_size=vs, pixel_stride=pixel_stride_for(cap.read(0), vs))
+    assert res.frames_read == 1000
+    assert 100_000 < res.points_out < 600_000, res.points_out

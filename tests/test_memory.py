@@ -79,6 +79,7 @@ def memory(visual=True, field=None, instances=False):
         xyz, rgb, feats, vocab, np.stack([word_vec(v) for v in vocab]),
         text_encoder=FakeText(), clip_encoder=FakeClip() if visual else None, field=field,
         clip_reason=None if visual else "disabled by the user (--clip none)",
+        prompt_template="plain",  # the stand-in encoder has no semantics to average
     )  # fmt: skip
 
 
@@ -299,7 +300,7 @@ def test_memory_look_at_text_target():
     on_table = np.abs(xyz[:, 2] - 0.75) < 0.01
     sem[on_table] = word_vec("tissue box")
     mem = Memory(xyz, None, {"semantic": sem}, ["tissue box"], word_vec("tissue box")[None],
-                 text_encoder=FakeText())  # fmt: skip
+                 text_encoder=FakeText(), prompt_template="plain")  # fmt: skip
     goal = mem.look_at("tissue box", up=[0, 0, 1])
     assert goal["query"] == "tissue box" and goal["line_of_sight"]
     assert abs(goal["target"][2] - 0.75) < 0.01
@@ -348,7 +349,7 @@ def test_load_caches_features_keyed_to_the_weights(tmp_path, monkeypatch):
     from clipfields.train import TrainConfig, train
 
     run = make_run(tmp_path)
-    mem = clipfields.load(run, text_encoder=FakeText())
+    mem = clipfields.load(run, text_encoder=FakeText(), options={"prompt_template": "plain"})
     assert mem.num_points == len(scene()[0]) and not mem.has_visual
     caches = list((run / "cache").glob("points-*.safetensors"))
     assert len(caches) == 1
@@ -356,17 +357,22 @@ def test_load_caches_features_keyed_to_the_weights(tmp_path, monkeypatch):
     with torch.inference_mode():
         ref = mem.field(torch.from_numpy(mem.xyz))["semantic"]
     ref = torch.nn.functional.normalize(ref, dim=-1).numpy()
-    assert np.abs(mem.features("semantic") - ref).max() < 2e-3  # float16 storage
+    # int8 with one scale per row (16 dims: no projection): each value within scale / 2
+    scale = np.abs(ref).max(1, keepdims=True) / 127
+    assert (np.abs(mem.features("semantic") - ref) <= scale / 2 + 1e-6).all()
     res = mem.query("tissue box")
     assert np.allclose(res.scores, ref @ word_vec("tissue box"), atol=3e-3)
-    # A second load reuses it: the field is not run again.
+    # the store is memory-mapped from the cache file, never held as float32
+    codes = mem.store.heads["semantic"].codes
+    assert isinstance(codes, np.memmap) and codes.dtype == np.int8
+    assert mem.store.path == caches[0]
+    # A second load reuses it: the field is not run again (nor even loaded).
     calls = []
-    real = memory_mod.field_outputs
-    monkeypatch.setattr(
-        memory_mod, "field_outputs", lambda *a, **k: calls.append(1) or real(*a, **k)
-    )
-    load(run, text_encoder=FakeText())
-    assert calls == []
+    real = memory_mod.write_store
+    monkeypatch.setattr(memory_mod, "write_store", lambda *a, **k: calls.append(1) or real(*a, **k))
+    again = load(run, text_encoder=FakeText(), options={"prompt_template": "plain"})
+    assert calls == [] and not isinstance(again._field, torch.nn.Module)
+    assert again.query("tissue box").best_index == res.best_index
     # New weights (more training) -> a new cache; the stale one is removed.
     train(None, run, TrainConfig(steps=6, checkpoint_every=0), resume=True, progress=False)
     load(run, text_encoder=FakeText())

@@ -16,6 +16,7 @@ import hashlib
 import io
 import json
 import threading
+import time
 
 import httpx
 import numpy as np
@@ -143,7 +144,8 @@ def _png16(depth_mm: np.ndarray) -> bytes:
 
 
 def test_health_info_and_query(mem, client):
-    assert client.get("/health").json() == {"status": "ok"}
+    health = client.get("/health").json()
+    assert health["status"] == "ok" and set(health["pools"]) == {"light", "heavy"}
     info = client.get("/info").json()
     assert info["vocabulary"] == DEMO_VOCABULARY
     assert info["point_count"] == mem.num_points and info["run"] == "room"
@@ -269,9 +271,17 @@ def test_token_is_required_by_all_but_health(mem):
 
 
 def test_body_size_limit_413(mem):
-    c = _client(mem, max_body_bytes=1000)
+    c = _client(mem, max_json_bytes=1000, max_body_bytes=5000)
     r = c.post("/query", json={"text": "x" * 2000})
     assert r.status_code == 413 and "limit of 1000 bytes" in r.json()["detail"]
+    # uploads have their own (larger) limit
+    form = {"pose": json.dumps(POSE), "intrinsics": json.dumps(K)}
+    png = _png16(np.full((24, 32), 2000))
+    r = c.post("/segment/upload", files={"depth": ("d.png", png, "image/png")}, data=form)
+    assert r.status_code == 200, r.text
+    big = png + b"\0" * 6000
+    r = c.post("/segment/upload", files={"depth": ("d.png", big, "image/png")}, data=form)
+    assert r.status_code == 413 and "limit of 5000 bytes" in r.json()["detail"]
 
     def chunks():  # no Content-Length: counted while streaming
         for _ in range(10):
@@ -547,6 +557,11 @@ def test_serve_cli_errors(tmp_path, capsys):
     assert "--port" in capsys.readouterr().err
     assert main(["view", str(tmp_path), "--workers", "0"]) == 2
     assert "--workers" in capsys.readouterr().err
+    for flag, value in [("--max-pixels", "0"), ("--request-timeout", "-1"),
+                        ("--max-json-mb", "nan"), ("--heavy-workers", "0"),
+                        ("--max-queued", "-1")]:  # fmt: skip
+        assert main(["serve", str(tmp_path), "--port", "0", flag, value]) == 2
+        assert flag in capsys.readouterr().err
     assert main(["serve", str(tmp_path), "--port", "0"]) == 2  # an empty folder is no run
     assert str(tmp_path) in capsys.readouterr().err
     busy = bind_socket("127.0.0.1", 0)
@@ -590,3 +605,230 @@ def test_view_prints_the_viewer_url(monkeypatch, capsys, tmp_path):
     monkeypatch.delenv("CLIPFIELDS_TOKEN")
     assert main(["serve", str(tmp_path), "--port", "0"]) == 0
     assert "serving on http://127.0.0.1:4321/" in capsys.readouterr().out
+
+
+# --------------------------------------------------------------------------- hostile inputs, bounded
+# work (issue 17); the same cases against a real `clipfields serve` process are in
+# tests/reliability/test_rel_server.py (slow).
+
+
+def _png_header(w: int, h: int) -> bytes:
+    import struct
+    import zlib
+
+    def chunk(kind, data):
+        return (
+            struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+        )
+
+    ihdr = struct.pack(">IIBBBBB", w, h, 16, 0, 0, 0, 0)
+    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IEND", b"")
+
+
+@pytest.mark.parametrize(
+    "w, h, status, fragment",
+    [
+        (20000, 20000, 413, "could be decompression bomb"),  # Pillow's own bomb limit
+        (10000, 10000, 413, "more than the limit of 4194304 pixels (--max-pixels)"),
+        (2049, 2048, 413, "more than the limit of 4194304 pixels"),
+        (640, 480, 422, "truncated"),  # within the limit: decoding finds no pixel data
+    ],
+)
+def test_image_bombs_are_refused_on_the_header(w, h, status, fragment):
+    m = fast_memory(visual=True)
+    c = _client(m)
+    form = {"pose": json.dumps(POSE), "intrinsics": json.dumps(K)}
+    data = _png_header(w, h)
+    assert len(data) < 120
+    r = c.post("/segment/upload", files={"depth": ("d.png", data, "image/png")}, data=form)
+    assert r.status_code == status and fragment in r.json()["detail"], r.text
+    r = c.post("/localize", files={"image": ("a.png", data, "image/png")})
+    assert r.status_code == status and fragment in r.json()["detail"], r.text
+    assert c.post("/query", json={"text": "chair"}).status_code == 200
+
+
+def test_max_pixels_is_a_limit_for_json_depth_too(mem):
+    c = _client(mem, max_pixels=100)
+    k10 = [[10.0, 0, 4.5], [0, 10.0, 4.5], [0, 0, 1]]
+    r = c.post("/segment", json=_segment_body(h=11, w=10, intrinsics=k10))
+    assert r.status_code == 413 and "limit of 100 pixels" in r.json()["detail"]
+    assert c.post("/segment", json=_segment_body(h=10, w=10, intrinsics=k10)).status_code == 200
+
+
+def test_all_zero_depth_is_all_unknown(mem, client):
+    z = np.zeros((24, 32))
+    r = client.post("/segment", json=_segment_body(depth=z.tolist()))
+    assert r.status_code == 200, r.text
+    assert (np.array(r.json()["ids"]) == -1).all()
+    form = {"pose": json.dumps(POSE), "intrinsics": json.dumps(K)}
+    r2 = client.post("/segment/upload", files={"depth": ("d.png", _png16(z), "image/png")},
+                     data=form)  # fmt: skip
+    assert r2.status_code == 200 and r2.json() == r.json()
+
+
+@pytest.mark.parametrize(
+    "change, fragment",
+    [
+        ({"intrinsics": [[1e-300, 0, 15.5], [0, 1e-300, 11.5], [0, 0, 1]]}, "implausibly small"),
+        ({"pose": [[1, 0, 0, 1e308], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]}, "implausibly far"),
+        ({"depth": [[999.0] * 32] * 24,
+          "intrinsics": [[1e-2, 0, 15.5], [0, 1e-2, 11.5], [0, 0, 1]]}, "back-project to points"),
+        ({"depth": [[1e30] * 32] * 24}, "depth"),
+        ({"depth": [[[1.0]] * 32] * 24}, "depth"),
+        ({"depth": [["x"] * 32] * 24}, "numbers"),
+        ({"depth": 5}, "depth"),
+    ],
+)  # fmt: skip
+def test_absurd_geometry_is_422_not_500(client, change, fragment):
+    r = client.post("/segment", json=_segment_body(**change))
+    assert r.status_code == 422, r.text
+    assert fragment in r.json()["detail"], r.text
+
+
+def test_json_int_matrix_is_json():
+    from clipfields.server import json_int_matrix
+
+    rng = np.random.default_rng(0)
+    for shape, lo, hi in [((1, 1), -1, 0), ((1, 5), -1, 3), ((5, 1), 0, 1000), ((3, 4), -5, 9),
+                          ((7, 9), -1, 7), ((2, 3), 10**6, 10**6 + 1), ((4, 4), 0, 0),
+                          ((3, 3), -(10**9), 10**9)]:  # fmt: skip
+        a = rng.integers(lo, hi + 1, shape)
+        assert json.loads(json_int_matrix(a)) == a.tolist(), shape
+
+
+def test_the_token_is_checked_before_the_body_is_read():
+    """:class:`Guard` answers 401 without calling ``receive`` once: the body is never read."""
+    import asyncio
+
+    from clipfields.server import Guard
+
+    inner_called = []
+
+    async def inner(scope, receive, send):  # the app behind the guard
+        inner_called.append(scope["path"])
+
+    def call(path, headers):
+        sent, received = [], []
+
+        async def receive():
+            received.append(1)
+            return {"type": "http.request", "body": b"{not json", "more_body": False}
+
+        async def send(msg):
+            sent.append(msg)
+
+        scope = {"type": "http", "path": path, "method": "POST", "headers": headers}
+        asyncio.run(Guard(inner, 1000, token="s3cret")(scope, receive, send))
+        return sent, received
+
+    for headers in ([], [(b"authorization", b"Bearer nope")], [(b"authorization", b"s3cret")],
+                    [(b"content-length", b"99999999")]):  # fmt: skip
+        sent, received = call("/query", headers)
+        assert sent[0]["status"] == 401 and not received and not inner_called
+        assert (b"www-authenticate", b"Bearer") in sent[0]["headers"]
+    sent, received = call("/health", [])
+    assert inner_called == ["/health"]
+    sent, received = call("/query", [(b"authorization", b"Bearer s3cret")])
+    assert inner_called == ["/health", "/query"]
+    # with the token, a body over the limit is still refused before it is read
+    sent, received = call("/query", [(b"authorization", b"bearer s3cret"),
+                                     (b"content-length", b"1001")])  # fmt: skip
+    assert sent[0]["status"] == 413 and not received
+
+
+def test_malformed_json_without_the_token_is_401(mem):
+    c = _client(mem, token="s3cret")
+    for path in ("/query", "/segment", "/goto", "/nope"):
+        r = c.post(path, content=b"{not json", headers={"content-type": "application/json"})
+        assert r.status_code == 401, (path, r.status_code)
+
+
+class SlowMemory(InstrumentedMemory):
+    """``segment`` runs ``steps`` x 10 ms of work with a :func:`checkpoint` between steps (as
+    the real one does between chunks of network evaluation) and counts the steps it did."""
+
+    def __init__(self, *a, steps=1000, **kw):
+        super().__init__(*a, **kw)
+        self.steps, self.done_steps = steps, 0
+        self.started = threading.Event()
+
+    def segment(self, depth, pose, K, labels=None):
+        from clipfields.server import checkpoint
+
+        self.started.set()
+        for _ in range(self.steps):
+            time.sleep(0.01)
+            self.done_steps += 1
+            checkpoint()
+        return super().segment(depth, pose, K, labels=labels)
+
+
+def slow_memory(steps=1000) -> SlowMemory:
+    base = fast_memory()
+    return SlowMemory(base.xyz, base.rgb, {"semantic": base.features("semantic")},
+                      base.vocabulary, base.label_embeddings, text_encoder=base._text,
+                      steps=steps)  # fmt: skip
+
+
+def _health(url):
+    return httpx.get(url + "health", timeout=10).json()["pools"]
+
+
+def test_time_limit_is_503_and_the_server_goes_on():
+    m = slow_memory(steps=1000)  # 10 s of work
+    app = create_app(m, request_timeout=0.2, heavy_workers=1)
+    with ServerThread(app, bind_socket("127.0.0.1", 0)) as srv:
+        r = httpx.post(srv.url + "segment", json=_segment_body(), timeout=30)
+        assert r.status_code == 503 and "limit of 0.2 s" in r.json()["detail"], r.text
+        assert m.done_steps < 1000  # stopped at a checkpoint, not run to the end
+        h = _health(srv.url)["heavy"]
+        assert h["timed_out"] == 1 and h["running"] == 0
+        assert httpx.post(srv.url + "query", json={"text": "chair"}).status_code == 200
+
+
+def test_a_disconnected_client_has_its_work_abandoned():
+    m = slow_memory(steps=3000)  # 30 s of work
+    with ServerThread(create_app(m, heavy_workers=1), bind_socket("127.0.0.1", 0)) as srv:
+        with pytest.raises(httpx.ReadTimeout):
+            httpx.post(srv.url + "segment", json=_segment_body(), timeout=0.5)
+        for _ in range(300):  # polls for up to 30 s: the work itself would take 30 s more
+            h = _health(srv.url)["heavy"]
+            if h["running"] == 0:
+                break
+            time.sleep(0.1)
+        assert h["abandoned"] == 1 and h["running"] == 0 and h["done"] == 0, h
+        assert m.done_steps < 3000
+
+
+def test_slow_uploads_do_not_take_the_query_threads_and_the_queue_is_bounded():
+    m = slow_memory(steps=3000)
+    app = create_app(m, workers=1, heavy_workers=1, max_queued=1, request_timeout=None)
+    with ServerThread(app, bind_socket("127.0.0.1", 0)) as srv:
+        codes = []
+
+        def heavy():
+            try:
+                codes.append(httpx.post(srv.url + "segment", json=_segment_body(),
+                                        timeout=2).status_code)  # fmt: skip
+            except httpx.ReadTimeout:
+                codes.append("left")
+
+        threads = [threading.Thread(target=heavy) for _ in range(2)]
+        for t in threads:
+            t.start()
+        assert m.started.wait(10)
+        for _ in range(100):
+            if _health(srv.url)["heavy"]["queued"] == 1:
+                break
+            time.sleep(0.05)
+        # one upload running, one queued: a third is refused at once, queries still answer
+        r = httpx.post(srv.url + "segment", json=_segment_body(), timeout=10)
+        assert r.status_code == 429 and r.headers["retry-after"] == "1", r.text
+        assert "already waiting" in r.json()["detail"]
+        for text in ("chair", "table", "lamp"):
+            assert httpx.post(srv.url + "query", json={"text": text}, timeout=10).status_code == 200
+        h = _health(srv.url)["heavy"]
+        assert h["running"] == 1 and h["queued"] == 1 and h["refused_busy"] == 1
+        for t in threads:
+            t.join()
+        assert codes == ["left", "left"]

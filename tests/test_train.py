@@ -183,8 +183,8 @@ def test_load_field_errors(dataset_dir, tmp_path):
         ({"betas": (0.9, 1.5)}, {}, {}, "betas"),
         ({"precision": "fp16"}, {}, {}, "precision (--precision)"),
         ({"checkpoint_every": -3}, {}, {}, "checkpoint_every (--checkpoint-every)"),
-        ({}, {"hidden": 0}, {}, "hidden (--hidden)"),
-        ({}, {"backend": "cuda"}, {}, "backend (--backend)"),
+        ({}, {"hidden": 0}, {}, "FieldConfig.hidden"),
+        ({}, {"backend": "cuda"}, {}, "FieldConfig.backend"),
         ({}, {}, {"log2_table_size": 60}, "log2_table_size (--grid-log2-table-size)"),
         ({}, {}, {"levels": 0}, "levels (--grid-levels)"),
         ({}, {}, {"per_level_scale": float("nan")}, "per_level_scale"),
@@ -251,6 +251,64 @@ def test_bf16_heads_train(dataset_dir, tmp_path):
     assert res.precision == "bf16" and np.isfinite(res.final_loss)
 
 
+def _step_grads(tr, b) -> tuple[dict, dict, torch.Tensor]:
+    """One step's losses, the gradient of every parameter and of the grid features (no
+    optimiser step), through the trainer's own forward/loss code."""
+    m = tr.model
+    m.zero_grad(set_to_none=True)
+    feats = m.encode(b["xyz"])
+    f = feats.detach().requires_grad_()
+    ls = tr.fused_losses(f, b) if tr.fused_heads else tr.losses(m.decode_train(f), b)
+    sum(ls.values()).backward()
+    feats.backward(f.grad)
+    grads = {n: p.grad.clone() for n, p in m.named_parameters() if p.grad is not None}
+    return {k: float(v.detach()) for k, v in ls.items()}, grads, f.grad.clone()
+
+
+def test_fused_fp32_step_equals_the_plain_step():
+    """fp32 training runs the fused heads (semantic and visual fused with their losses, the
+    instance head plain); its losses and the gradients of every parameter (hash table
+    included) and of the grid features equal plain autograd's, and training steps agree."""
+    from clipfields.train import Trainer, deterministic_mode
+
+    ds = synthetic_dataset()  # semantic + visual (views -1 for some points) + instance heads
+    with deterministic_mode():
+        trs = [Trainer(ds, _cfg(batch_size=512), SMALL_FIELD) for _ in range(2)]
+        assert trs[0].fused_heads and trs[0].precision == "fp32"
+        trs[1].fused_heads = False
+        b = trs[0].batch(0)
+        (l0, g0, f0), (l1, g1, f1) = (_step_grads(tr, b) for tr in trs)
+        assert set(l0) == set(l1) == {"semantic", "visual", "instance"}
+        for k in l0:
+            assert l0[k] == pytest.approx(l1[k], rel=1e-5)
+        assert set(g0) == set(g1) and "grid.table" in g0 and "log_logit_scales.visual" in g0
+        for n in g1:
+            assert float(g1[n].abs().max()) > 0, n
+            torch.testing.assert_close(
+                g0[n], g1[n], rtol=1e-4, atol=1e-5 * float(g1[n].abs().max())
+            )
+        torch.testing.assert_close(f0, f1, rtol=1e-4, atol=1e-5 * float(f1.abs().max()))
+        for step in range(3):  # whole steps: losses and weights stay together
+            r0, r1 = (tr.train_step(tr.batch(step)) for tr in trs)
+            assert r0["total"] == pytest.approx(r1["total"], rel=1e-4)
+        for (n, p0), p1 in zip(
+            trs[0].model.named_parameters(), trs[1].model.parameters(), strict=True
+        ):
+            torch.testing.assert_close(p0, p1, rtol=1e-4, atol=1e-5, msg=n)
+
+
+def test_precision_choice_picks_the_head_path():
+    from clipfields.train import Trainer
+
+    ds = synthetic_dataset(n=600)
+    with cpu.override(bf16=False):
+        tr = Trainer(ds, _cfg(precision="auto"), SMALL_FIELD)
+        assert tr.precision == "fp32" and tr.fused_heads and not tr.model.bf16
+    if cpu.has_bf16():
+        tr = Trainer(ds, _cfg(precision="auto"), SMALL_FIELD)
+        assert tr.precision == "bf16" and tr.model.bf16 and not tr.fused_heads
+
+
 def test_cli_train_and_resume(dataset_dir, tmp_path, capsys):
     from clipfields.cli import main
 
@@ -298,21 +356,25 @@ APC_TRAIN = dict(steps=60, checkpoint_every=0)  # with TrainConfig.preset("fast"
 
 
 @pytest.mark.slow
-def test_apc_three_views_converges(apc_path, tmp_path):
+@pytest.mark.parametrize("precision", ["auto", "fp32"])
+def test_apc_three_views_converges(apc_path, tmp_path, precision):
     """The paper's field and losses on 3 ground-truth-labelled APC views (frames 0, 5, 10);
-    frames 3 and 12 are held out: their points are never trained on, only scored."""
+    frames 3 and 12 are held out: their points are never trained on, only scored. ``auto``
+    is bf16 where the CPU has bf16 units; ``fp32`` runs the fused heads everywhere."""
     from clipfields.dataset import BuildConfig, build_dataset, load_dataset
     from clipfields.train import read_run_config
 
-    cfg = BuildConfig(labels="gt", label_frames=[0, 5, 10, 3, 12], clip="none")
+    # objects only (no background class): the held-out accuracy below is over the 4 objects
+    cfg = BuildConfig(labels="gt", label_frames=[0, 5, 10, 3, 12], clip="none", background=None)
     build_dataset(apc_path, tmp_path / "built", cfg, progress=False)
     ds = load_dataset(tmp_path / "built")
     ds.meta["heldout_frames"] = [3, 12]
     save_dataset(ds, tmp_path / "ds")
-    res = train(tmp_path / "ds", tmp_path / "run", TrainConfig.preset("fast", **APC_TRAIN), FieldConfig(),
+    res = train(tmp_path / "ds", tmp_path / "run",
+                TrainConfig.preset("fast", precision=precision, **APC_TRAIN), FieldConfig(),
                 progress=False)  # fmt: skip
     first, last = np.mean(res.history[:5]), np.mean(res.history[-5:])
-    print(f"APC 3 views, {res.step} steps in {res.seconds:.0f} s ({res.points_per_s:,.0f} pts/s): "
+    print(f"APC 3 views, {res.precision}, {res.step} steps in {res.seconds:.0f} s ({res.points_per_s:,.0f} pts/s): "
           f"loss {first:.3f} -> {last:.3f}, train accuracy {res.train_accuracy:.3f}, "
           f"held-out accuracy {res.heldout_accuracy:.3f} ({len(ds.vocabulary)} labels)")  # fmt: skip
     assert last < first - 1.0

@@ -126,7 +126,8 @@ def test_viewer_shows_the_heatmap_of_a_typed_query(demo_run, browser, tmp_path):
             "const s = window.clipfieldsViewer;"
             "return {n: s.scoredCount, q: s.query, best: s.best, range: s.scoreRange,"
             " goal: s.goal, stops: s.stops, scored: document.body.dataset.scored,"
-            " markers: s.markerNames};"
+            " markers: s.markerNames, found: s.found, object: s.object,"
+            " text: document.getElementById('result').textContent};"
         )
         panel = browser.execute_script(
             "const r = document.getElementById('panel').getBoundingClientRect();"
@@ -142,6 +143,10 @@ def test_viewer_shows_the_heatmap_of_a_typed_query(demo_run, browser, tmp_path):
     np.testing.assert_allclose(state["range"], [want.scores.min(), want.scores.max()], atol=1e-5)
     np.testing.assert_allclose(state["best"], want.best, atol=1e-6)
     assert "best" in state["markers"]
+    # the best object: named in the panel, its 3D box outlined
+    assert state["found"] is want.found is True
+    assert state["object"]["label"] == want.object.label and "object" in state["markers"]
+    assert f"object  {want.object.label}" in state["text"]
     if state["goal"] is not None:  # the planner found a standing place: it is drawn too
         assert "goal" in state["markers"]
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import os
+import signal
 import sys
 
 # Before torch is imported: OpenMP threads that wait passively instead of spinning. On a busy
@@ -30,6 +31,7 @@ COMMANDS = [
     "segment",
     "localize",
     "goto",
+    "export",
     "demo",
     "eval",
     "bench",
@@ -71,6 +73,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    args._argv = list(sys.argv[1:] if argv is None else argv)  # for "resume with:" lines
     if not getattr(args, "_run", None):
         parser.print_help()
         return 1
@@ -82,9 +85,10 @@ def main(argv: list[str] | None = None) -> int:
         msg = " ".join(part.strip() for part in str(e).splitlines() if part.strip())
         print(f"error: {msg}", file=sys.stderr)
         return e.exit_code
-    except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as e:  # the long commands print their own, fuller line
+        signum = getattr(e, "signum", None) or 2
+        print(f"interrupted: {signal.Signals(signum).name}", file=sys.stderr)
+        return 128 + int(signum)
     except BrokenPipeError:
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 1

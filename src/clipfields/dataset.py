@@ -331,7 +331,7 @@ def check_contents(ds: PointDataset, where) -> None:
 # resuming gives the same dataset, bit for bit. ``meta.json`` with ``complete: true`` is
 # written last; ``parts/`` is removed after it.
 
-PROGRESS_VERSION = 1
+PROGRESS_VERSION = 2  # 2: scene parts hold voxel keys and sums (1: voxel means)
 
 
 @dataclass
@@ -355,15 +355,25 @@ class BuildConfig:
         clip: CLIP hub id or folder, or ``"none"`` (visual objective off).
         detector_model, sam, detector_threshold: detector weights, SAM weights (None: the
             depth-aware box mask), score threshold.
+        background: name of the everything-else class (``gt``: id 0; ``scores`` and detectors:
+            the pixels no class claims; ``labelme`` and ``detic`` have none), recorded in
+            ``meta.json`` as ``background``; None: no such class (the old behaviour).
         max_points_per_frame: cap on kept labelled pixels per frame (uniform random subset).
         subsample: keep each labelled pixel with this probability (before the cap).
         depth_min, depth_max: metres; depth outside is invalid (labels and scene cloud).
-        voxel_size: scene cloud voxel, metres (5 mm suits table-top / shelf scenes; use 1-2 cm
-            for rooms).
+        voxel_size: the query resolution: edge of the voxels the scene cloud is fused into,
+            metres (``--voxel-size``). The memory answers over one point per occupied voxel,
+            so this sets its size: the default 2 cm gives a few hundred thousand points for a
+            room or an apartment (0.2-0.5 M for the 1000-frame 7-Scenes kitchen) where 5 mm
+            gave millions; 5 mm suits a table-top or a shelf bin. Fused in one pass over
+            the capture with the code ``clipfields ingest`` uses
+            (:func:`clipfields.ingest.reduce_frame`), in bounded memory: one voxel grid per
+            chunk of frames, whose exact sums merge at the end.
         scene_pixel_stride: the scene cloud uses every n-th pixel in each image direction;
-            None (default) picks ``max(1, floor(voxel_size * fx / z))`` with z the median
-            valid depth of the first frame, i.e. about one sample per voxel on a surface
-            facing the camera (denser samples only average into the same voxels).
+            None (default) picks :func:`clipfields.ingest.pixel_stride_for` on the first
+            frame (``max(1, floor(voxel_size * fx / z))``, z its median valid depth: about one
+            sample per voxel on a surface facing the camera; denser samples only average into
+            the same voxels).
         frames_per_shard: frames per chunk (one points shard per chunk with points); bounds
             the builder's memory to about ``frames_per_shard * max_points_per_frame`` points.
     """
@@ -380,11 +390,12 @@ class BuildConfig:
     detector_model: str | None = None
     sam: str | None = None
     detector_threshold: float | None = None
+    background: str | None = "background"
     max_points_per_frame: int = 50_000
     subsample: float = 1.0
     depth_min: float = 0.0
     depth_max: float = float("inf")
-    voxel_size: float = 0.005
+    voxel_size: float = 0.02
     scene_pixel_stride: int | None = None
     frames_per_shard: int = 64
 
@@ -513,9 +524,11 @@ def build_dataset(
 
     from clipfields.encoders import TextEncoder, load_clip
     from clipfields.fusion import VoxelGrid
+    from clipfields.ingest import RayCache, pixel_stride_for, reduce_frame
     from clipfields.io import open_capture
     from clipfields.labels import check_instance, make_source
     from clipfields.labels.boxes import depth_box_mask
+    from clipfields.text import normalize_text
 
     t_start = time.perf_counter()
     config = config or BuildConfig()
@@ -545,6 +558,7 @@ def build_dataset(
             detector_model=config.detector_model,
             sam=config.sam,
             threshold=config.detector_threshold,
+            background=config.background,
         )
     cap_labels = (
         open_capture(capture, cap.format, load_labels=True, **opts)
@@ -568,10 +582,7 @@ def build_dataset(
         )
     scene_stride = config.scene_pixel_stride
     if scene_stride is None:
-        first = cap.read(frame_ids[0])
-        z = first.depth[first.depth > 0]
-        med = float(np.median(z)) if z.size else 1.0
-        scene_stride = max(1, int(config.voxel_size * float(first.K[0, 0]) / med))
+        scene_stride = pixel_stride_for(cap.read(frame_ids[0]), config.voxel_size)
     if text_encoder is None:
         text_encoder = TextEncoder(config.text_encoder)
     if clip_encoder is None:
@@ -637,6 +648,8 @@ def build_dataset(
     chunks = [frame_ids[s : s + F] for s in range(0, len(frame_ids), F)]
     done: list[dict] = []
     vocab: list[str] = list(config.vocabulary or [])
+    if prog is not None and prog.get("version") != PROGRESS_VERSION:
+        prog = {**prog, "chunks": []}  # parts of another layout: redo them
     if prog is not None:
         for c in prog.get("chunks", []):
             ok = all(
@@ -666,7 +679,12 @@ def build_dataset(
 
     pool = ThreadPoolExecutor(max_workers=2)  # decoding releases the GIL: overlap it
     scene_pool = ThreadPoolExecutor(max_workers=1)
-    rays: dict = {}
+    rays = RayCache()  # used by the one scene thread only
+
+    def fuse(grid, frame):
+        keys, acc, _ = reduce_frame(frame, config.voxel_size, scene_stride, rays)
+        grid.add_reduced(keys, acc)
+
     for ci in range(len(done), len(chunks)):
         grid = VoxelGrid(config.voxel_size)
         buf: dict[str, list] = {k: [] for k in POINT_FIELDS}
@@ -683,7 +701,7 @@ def build_dataset(
             timer.t["decode"] += t1 - t0
             # The scene cloud is fused in its own single thread (FIFO: same order, same
             # result); numpy releases the GIL in the heavy parts, so it overlaps labelling.
-            scene_jobs.append(scene_pool.submit(_fuse, grid, frame, scene_stride, rays))
+            scene_jobs.append(scene_pool.submit(fuse, grid, frame))
             t2 = time.perf_counter()
             timer.t["unproject_write"] += t2 - t1
             frame_view = -1
@@ -800,9 +818,10 @@ def build_dataset(
             counts = {vocab[a]: int(b) for a, b in zip(ids, cnt, strict=True)}
         for job in scene_jobs:
             job.result()  # re-raises a fusion error here
-        sxyz, srgb = grid.points()
+        skeys, sacc = grid.sums()  # exact sums, so the parts merge into the one-pass grid
         rel = f"parts/scene-{ci:05d}.safetensors"
-        files[rel] = atomic_save_safetensors(out / rel, {"xyz": sxyz, "rgb": srgb})
+        files[rel] = atomic_save_safetensors(out / rel, {"keys": skeys, "sums": sacc})
+        del grid, skeys, sacc
         if views_emb:
             rel = f"parts/views-{ci:05d}.safetensors"
             files[rel] = atomic_save_safetensors(
@@ -845,8 +864,10 @@ def build_dataset(
     grid = VoxelGrid(config.voxel_size)
     for c in done:
         s = load_file(str(out / f"parts/scene-{c['chunk']:05d}.safetensors"))
-        grid.add(s["xyz"], s["rgb"])
+        grid.add_reduced(s["keys"], s["sums"])
+        del s
     scene_xyz, scene_rgb = grid.points()
+    del grid
     lo, hi = scene_xyz.min(0).astype(np.float64), scene_xyz.max(0).astype(np.float64)
     for c in done:  # labelled points lie in the scene's voxels; include them to be exact
         if c["points"]:
@@ -854,7 +875,7 @@ def build_dataset(
             lo, hi = np.minimum(lo, xyz.min(0)), np.maximum(hi, xyz.max(0))
     emb = {}
     t_text = time.perf_counter()
-    prompts = [n.replace("_", " ") for n in vocab]
+    prompts = [normalize_text(n) for n in vocab]
     emb["text_embeddings"] = text_encoder.encode(prompts).astype(np.float32)
     timer.t["text_encoder"] += time.perf_counter() - t_text
     if clip_encoder is not None:
@@ -896,6 +917,7 @@ def build_dataset(
         "fingerprint": fp,
         "vocabulary": list(vocab),
         "text_prompts": prompts,
+        "background": bg if (bg := getattr(source, "background", None)) in vocab else None,
         "bounds": [lo.tolist(), hi.tolist()],
         "num_points": total_points,
         "shards": shards,
@@ -948,37 +970,3 @@ def _prefetch(read, ids, pool, ahead: int = 4):
         if nxt is not None:
             q.append(pool.submit(read, nxt))
         yield f.result()
-
-
-def _fuse(grid, frame, stride, rays):
-    pts, rgb = scene_points(frame, stride, rays)
-    grid.add(pts, rgb)
-
-
-def scene_points(frame, stride: int = 1, cache: dict | None = None):
-    """World points ``[n,3] f32`` and colours ``[n,3] u8`` of every ``stride``-th pixel (in
-    each direction) of ``frame`` that has valid depth. ``cache`` keeps the camera rays per
-    (intrinsics, size, stride) between calls."""
-    h, w = frame.depth.shape
-    key = (frame.K.tobytes(), h, w, stride)
-    if cache is None or key not in cache:
-        v, u = np.mgrid[0:h:stride, 0:w:stride].astype(np.float64)
-        K = frame.K
-        ry = (v - K[1, 2]) / K[1, 1]
-        rx = ((u - K[0, 2]) - K[0, 1] * ry) / K[0, 0]
-        rays = (rx.astype(np.float32).ravel(), ry.astype(np.float32).ravel())
-        if cache is not None:
-            cache[key] = rays
-    else:
-        rays = cache[key]
-    z = frame.depth[::stride, ::stride].ravel()
-    ok = np.flatnonzero(z > 0)
-    z = z[ok]
-    x, y = rays[0][ok] * z, rays[1][ok] * z
-    R = frame.pose[:3, :3].astype(np.float32)
-    t = frame.pose[:3, 3].astype(np.float32)
-    pts = np.empty((len(z), 3), np.float32)
-    for r in range(3):
-        pts[:, r] = R[r, 0] * x + R[r, 1] * y + R[r, 2] * z + t[r]
-    rgb = frame.rgb[::stride, ::stride].reshape(-1, 3)[ok]
-    return pts, rgb

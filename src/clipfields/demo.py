@@ -1,19 +1,28 @@
 """``clipfields demo``: the whole pipeline on the APC shelf sample scene, with a report.
 
-1. **labels** from 3 ground-truth views (frames 0, 5, 10 of the 15; ``segm/`` masks) into a
-   labelled point dataset (Sentence-BERT all-mpnet-base-v2; CLIP off unless ``clip`` names a
-   local CLIP model: no weights can be downloaded here);
-2. **training** a compact field (:func:`demo_field_config`; 150 steps, about a minute of CPU
-   on 2 cores; the paper's config is ``clipfields train`` 's default);
+1. **labels** from 3 ground-truth views (frames 0, 5, 10 of the 15; ``segm/`` masks, id 0 kept
+   as the ``background`` class: the shelf) into a labelled point dataset (Sentence-BERT
+   all-mpnet-base-v2; CLIP off unless ``clip`` names a local CLIP model: no weights can be
+   downloaded here);
+2. **training** a compact field (:func:`demo_field_config`, :data:`DEMO_TRAIN`);
 3. **held-out segmentation**: frames 2, 7 and 12 segmented with the run's vocabulary and
-   compared with their ground truth on the pixels that show an object (``segm > 0`` with depth):
+   compared with their ground truth on *every pixel with depth*, background included:
    per-class IoU, mIoU and pixel accuracy;
-4. **queries**: literal ("tissue box"), descriptive ("a book with a bunny on the cover"),
-   functional ("something to blow my nose"), ...: each answer's 3D point and the object it falls
-   on — the label of the nearest ground-truth-labelled 3D point (every frame's ``segm`` mask
-   back-projected with its depth), with that distance;
+4. **queries** (:data:`QUERIES`): literal, descriptive, functional and absent ones; every
+   answer is printed: ``found``, the best object's label, the best point inside it, and the
+   ground-truth object at that point (the nearest ground-truth-labelled 3D point of any frame,
+   background included; :class:`clipfields.eval.queries.Judge`) with that distance, hit or miss
+   (a hit: an absent query not found; a present one found, with its best point within 2 cm of
+   the expected object);
 5. **report**: heatmap PNGs rendered from a held-out camera, the held-out segmentation PNG, and
    ``index.html`` + ``summary.json`` in the output folder, named at the end.
+
+How the settings were chosen (none on the demo's held-out frames 2, 7, 12 or its queries):
+the field size and training (:data:`DEMO_TRAIN`) by ``python -m clipfields.eval.queries
+--select``, which trains each candidate of :data:`clipfields.eval.queries.FIELD_CANDIDATES` on
+the label frames and scores it on the *validation* frames (the 9 frames that are neither label
+nor held-out frames) and on the calibration queries; the "found" rule by ``--calibrate`` on the
+calibration queries (:mod:`clipfields.objects`). See docs/results.md.
 """
 
 from __future__ import annotations
@@ -31,13 +40,18 @@ from clipfields.errors import ClipFieldsError
 SCENE = "apc-shelf-scene-0000"
 LABEL_FRAMES = [0, 5, 10]
 HELDOUT_FRAMES = [2, 7, 12]
+#: (kind, text, expected object or None for absent); all are test queries of the query table.
 QUERIES = [
-    ("literal", "tissue box"),
-    ("descriptive", "a book with a bunny on the cover"),
-    ("functional", "something to blow my nose"),
-    ("descriptive", "a book of jokes"),
-    ("functional", "fuzzy wires for a craft project"),
+    ("literal", "tissue box", "kleenex_tissue_box"),
+    ("descriptive", "a book with a bunny on the cover", "i_am_a_bunny_book"),
+    ("functional", "something to blow my nose", "kleenex_tissue_box"),
+    ("descriptive", "a book of jokes", "laugh_out_loud_joke_book"),
+    ("functional", "fuzzy wires for a craft project", "creativity_chenille_stems"),
+    ("absent", "a red bicycle", None),
 ]
+#: The demo's training (chosen by ``python -m clipfields.eval.queries --select`` on the
+#: validation frames and calibration queries; see the module docstring).
+DEMO_TRAIN = {"grid": "compact", "lr": 1e-3, "steps": 150, "batch": 2048}
 
 
 @dataclass
@@ -46,12 +60,12 @@ class DemoConfig:
 
     Attributes:
         out_dir: output folder (created; must not already hold a demo run).
-        quick: 40 training steps unless ``steps`` is given (a smoke test; it still answers
-            the literal query on this scene).
+        quick: 40 training steps unless ``steps`` is given (a smoke test).
         steps, minutes: training length (the first reached stops it); ``steps`` None means
-            150 (40 with ``quick``); ``minutes`` is ignored with ``quick``.
+            :data:`DEMO_TRAIN`'s (40 with ``quick``); ``minutes`` is ignored with ``quick``.
         clip: ``"none"`` or a local CLIP model folder.
         text_encoder: ``mpnet`` (the paper's) or ``minilm``.
+        queries: ``(kind, text, expected label or None)`` triples.
     """
 
     out_dir: Path
@@ -66,12 +80,9 @@ class DemoConfig:
 def demo_field_config(clip_dim: int | None, text_dim: int):
     """The demo's compact field: 6 levels x 2 features, 2**14 rows, 64-wide heads.
 
-    Chosen by measurement on this scene (3 labelled views, 4 objects, unlabelled shelf points):
-    150 steps give held-out mIoU 0.99 and every demo query lands on the right object, where a
-    larger field (12 levels x 4, 2**17 rows, 256-wide heads, 311 steps) also reaches mIoU 0.99
-    but answers two of the five queries on shelf points next to the wrong object: its features
-    at points no label covers are less smooth. The paper's config is ``clipfields train``'s
-    default.
+    It is the ``"compact"`` candidate of ``python -m clipfields.eval.queries --select``; with
+    :data:`DEMO_TRAIN` it scored best on the validation frames (docs/results.md). The paper's
+    config is ``clipfields train``'s default.
     """
     from clipfields.field import FieldConfig, HashGridConfig
 
@@ -83,51 +94,35 @@ def demo_field_config(clip_dim: int | None, text_dim: int):
 # ----------------------------------------------------------------------------- ground truth
 
 
-def gt_label_cloud(capture, frames=None, stride: int = 2) -> tuple[np.ndarray, np.ndarray]:
-    """Ground-truth labelled 3D points: ``(xyz [N,3] f32, label [N] int32)`` with labels indexing
-    ``capture.label_names`` (0 background excluded), from every ``stride``-th pixel of the
-    ``segm`` masks of ``frames`` (default all) back-projected with their depth."""
-    from clipfields.geometry import unproject
+def heldout_scores(mem, capture, frames, run_vocab=None, background: str | None = None) -> dict:
+    """Segment ``frames`` and compare with ground truth on every pixel with depth.
 
-    xs, ls = [], []
-    for i in frames if frames is not None else capture.frame_ids:
-        f = capture.read(i)
-        sem = f.labels.get("semantic")
-        if sem is None:
-            raise ClipFieldsError(f"frame {i} has no ground-truth segmentation")
-        mask = np.zeros(sem.shape, bool)
-        mask[::stride, ::stride] = True
-        pts, flat = unproject(f.depth, f.K, f.pose, mask=mask & (sem > 0))
-        xs.append(pts)
-        ls.append(sem.ravel()[flat].astype(np.int32))
-    return np.concatenate(xs), np.concatenate(ls)
-
-
-def object_at(point, gt_xyz, gt_label, names, tree=None) -> tuple[str, float]:
-    """Name of the nearest ground-truth-labelled point to ``point [3]`` and its distance (m)."""
-    if tree is None:
-        from scipy.spatial import cKDTree
-
-        tree = cKDTree(gt_xyz)
-    d, j = tree.query(np.asarray(point, np.float64).reshape(3))
-    return names[int(gt_label[j])], float(d)
-
-
-def heldout_scores(mem, capture, frames, run_vocab) -> dict:
-    """Segment held-out frames and compare with ground truth on object pixels with depth.
+    The classes are the run's vocabulary (``run_vocab``, default ``mem.vocabulary``); the
+    ground truth's id 0 counts as the run's background class (``background``, default the
+    memory's), so the shelf is scored too. A pixel with depth that the memory leaves unlabelled
+    counts as wrong; ground-truth objects the vocabulary lacks are counted in ``unscored``.
 
     Returns:
-        ``{"miou", "pixel_accuracy", "per_class_iou": {name: iou}, "frames": [...],
-        "seconds_per_view"}``; classes are the run's vocabulary (names must be capture labels).
+        ``{"miou", "pixel_accuracy", "per_class_iou": {name: iou}, "frames", "pixels",
+        "unscored", "seconds_per_view", "_segs"}``.
     """
+    vocab = list(run_vocab if run_vocab is not None else mem.vocabulary)
+    if background is None:
+        background = mem.background[0] if getattr(mem, "background", None) else None
+    if background is None or background not in vocab:
+        raise ClipFieldsError(
+            "the run has no background class, so pixels that are no object cannot be scored; "
+            "label it with a background (BuildConfig.background)"
+        )
     names = capture.label_names
-    idx = {n: names.index(n) for n in run_vocab if n in names}
-    if len(idx) != len(run_vocab):
-        raise ClipFieldsError("the run's vocabulary is not the capture's label names")
-    to_gt = np.array([idx[n] for n in run_vocab])
-    inter = np.zeros(len(run_vocab))
-    union = np.zeros(len(run_vocab))
-    correct = total = 0
+    lut = np.full(len(names), -1, np.int64)
+    for i, n in enumerate(names):
+        key = background if i == 0 else n
+        if key in vocab:
+            lut[i] = vocab.index(key)
+    C = len(vocab)
+    conf = np.zeros((C, C + 1), np.int64)  # column C: no label
+    unscored = 0
     secs = []
     segs = {}
     for i in frames:
@@ -136,28 +131,28 @@ def heldout_scores(mem, capture, frames, run_vocab) -> dict:
         seg = mem.segment(f.depth, f.pose, f.K)
         secs.append(time.perf_counter() - t0)
         segs[i] = (seg, f)
-        gt = f.labels["semantic"]
-        valid = (gt > 0) & (seg.labels >= 0)
-        pred = np.where(seg.labels >= 0, to_gt[np.maximum(seg.labels, 0)], -1)
-        for c, g in enumerate(to_gt):
-            p, t = (pred == g) & valid, (gt == g) & valid
-            inter[c] += (p & t).sum()
-            union[c] += (p | t).sum()
-        correct += int((pred == gt)[valid].sum())
-        total += int(valid.sum())
+        gt = lut[f.labels["semantic"]]
+        has = f.depth > 0
+        unscored += int((has & (gt < 0)).sum())
+        valid = has & (gt >= 0)
+        pred = np.where(seg.labels >= 0, seg.labels, C)[valid]
+        np.add.at(conf, (gt[valid], pred), 1)
+    tp = np.diag(conf[:, :C]).astype(np.float64)
+    union = conf.sum(1) + conf[:, :C].sum(0) - tp
     present = union > 0
-    iou = np.where(present, inter / np.maximum(union, 1), np.nan)
+    iou = np.where(present, tp / np.maximum(union, 1), np.nan)
+    total = int(conf.sum())
     return {
         "miou": float(np.nanmean(iou)) if present.any() else float("nan"),
-        "pixel_accuracy": correct / max(total, 1),
-        "per_class_iou": {
-            n: (None if np.isnan(v) else float(v)) for n, v in zip(run_vocab, iou, strict=True)
-        },
+        "pixel_accuracy": float(tp.sum() / max(total, 1)),
+        "per_class_iou": {n: (None if np.isnan(v) else float(v)) for n, v in zip(vocab, iou,
+                                                                                  strict=True)},
         "frames": list(frames),
         "pixels": total,
-        "seconds_per_view": float(np.median(secs)),
+        "unscored": unscored,
+        "seconds_per_view": float(np.median(secs)) if secs else float("nan"),
         "_segs": segs,
-    }
+    }  # fmt: skip
 
 
 # ----------------------------------------------------------------------------- the demo
@@ -167,10 +162,12 @@ def run_demo(config: DemoConfig, progress: bool = True, log=print) -> dict:
     """Run the demo (see the module docstring); returns the summary written to
     ``summary.json``."""
     from clipfields.dataset import BuildConfig, atomic_write_bytes, atomic_write_json, build_dataset
+    from clipfields.eval.queries import Judge
     from clipfields.io import open_capture
     from clipfields.memory import load
     from clipfields.render import (
         add_caption,
+        draw_markers,
         heat_colors,
         render_points,
         save_png,
@@ -188,11 +185,18 @@ def run_demo(config: DemoConfig, progress: bool = True, log=print) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     t_all = time.perf_counter()
     summary: dict = {"scene": str(scene), "label_frames": LABEL_FRAMES,
-                     "heldout_frames": HELDOUT_FRAMES, "quick": config.quick}  # fmt: skip
+                     "heldout_frames": HELDOUT_FRAMES, "quick": config.quick,
+                     "settings": "field and training chosen by `python -m clipfields.eval.queries "
+                     "--select` on the validation frames and calibration queries; the found rule "
+                     "by `--calibrate` on the calibration queries; none on the held-out frames "
+                     "or the demo's queries"}  # fmt: skip
 
-    log(f"[1/5] labels from ground-truth frames {LABEL_FRAMES} of {scene.name}")
+    log(f"[1/5] labels from ground-truth frames {LABEL_FRAMES} of {scene.name} (id 0 as "
+        "'background')")  # fmt: skip
+    # a shelf bin: a table-top query resolution (5 mm), not the room-scale default
     bc = BuildConfig(labels="gt", label_frames=LABEL_FRAMES, clip=config.clip,
-                     text_encoder=config.text_encoder)  # fmt: skip
+                     text_encoder=config.text_encoder, background="background",
+                     voxel_size=0.005)  # fmt: skip
     t0 = time.perf_counter()
     ds = build_dataset(scene, out / "dataset", bc, progress=progress, overwrite=rerun)
     summary["dataset"] = {k: ds.summary[k] for k in ("points", "labels", "scene_points")}
@@ -203,24 +207,28 @@ def run_demo(config: DemoConfig, progress: bool = True, log=print) -> dict:
     clip_dim = None if dset.view_embeddings is None else int(dset.view_embeddings.shape[1])
     text_dim = int(dset.text_embeddings.shape[1])
 
-    steps = config.steps if config.steps is not None else (40 if config.quick else 150)
+    default_steps = 40 if config.quick else DEMO_TRAIN["steps"]
+    steps = config.steps if config.steps is not None else default_steps
     minutes = None if config.quick else config.minutes
     fc = demo_field_config(clip_dim, text_dim)
-    log(f"[2/5] training ({steps} steps" + (f", at most {minutes:g} min" if minutes else "") + ")")
-    tc = TrainConfig(steps=steps, minutes=minutes, batch_size=2048, lr=1e-3, checkpoint_every=0)
+    log(f"[2/5] training ({steps} steps, lr {DEMO_TRAIN['lr']:g}"
+        + (f", at most {minutes:g} min" if minutes else "") + ")")  # fmt: skip
+    tc = TrainConfig(steps=steps, minutes=minutes, batch_size=DEMO_TRAIN["batch"],
+                     lr=DEMO_TRAIN["lr"], checkpoint_every=0)  # fmt: skip
     tr = train(out / "dataset", out / "run", tc, fc, progress=progress, dataset=dset)
     summary["training"] = {"steps": tr.step, "seconds": tr.seconds, "final_loss": tr.final_loss,
                            "train_accuracy": tr.train_accuracy, "finished": tr.finished,
-                           "field": fc.to_dict()}  # fmt: skip
+                           "lr": DEMO_TRAIN["lr"], "field": fc.to_dict()}  # fmt: skip
 
     mem = load(out / "run", progress=progress)
     cap = open_capture(scene, load_labels=True)
-    log(f"[3/5] held-out segmentation of frames {HELDOUT_FRAMES}")
-    hs = heldout_scores(mem, cap, HELDOUT_FRAMES, mem.vocabulary)
+    log(f"[3/5] held-out segmentation of frames {HELDOUT_FRAMES} (every pixel with depth, "
+        "background included)")  # fmt: skip
+    hs = heldout_scores(mem, cap, HELDOUT_FRAMES)
     segs = hs.pop("_segs")
     summary["heldout"] = hs
-    log(f"      mIoU {hs['miou']:.3f}, pixel accuracy {hs['pixel_accuracy']:.3f} "
-        f"({hs['seconds_per_view']:.2f} s per view)")  # fmt: skip
+    log(f"      mIoU {hs['miou']:.3f}, pixel accuracy {hs['pixel_accuracy']:.3f} over "
+        f"{hs['pixels']} pixels ({hs['seconds_per_view']:.2f} s per view)")  # fmt: skip
     for name, v in hs["per_class_iou"].items():
         log(f"      {name:32s} IoU {'n/a' if v is None else f'{v:.3f}'}")
     images = []
@@ -228,41 +236,51 @@ def run_demo(config: DemoConfig, progress: bool = True, log=print) -> dict:
     p = out / f"segment-frame{HELDOUT_FRAMES[0]:02d}.png"
     save_png(p, segmentation_image(seg0.labels, seg0.label_names, f0.rgb))
     images.append((f"held-out frame {HELDOUT_FRAMES[0]}: predicted labels", p.name))
-    gt0 = np.where(f0.labels["semantic"] > 0, f0.labels["semantic"], -1)
+    gt_names = ["background", *cap.label_names[1:]]
+    gt0 = np.where(f0.depth > 0, f0.labels["semantic"], -1)
     p = out / f"groundtruth-frame{HELDOUT_FRAMES[0]:02d}.png"
-    save_png(p, segmentation_image(gt0, cap.label_names, f0.rgb))
+    save_png(p, segmentation_image(gt0, gt_names, f0.rgb))
     images.append((f"held-out frame {HELDOUT_FRAMES[0]}: ground truth", p.name))
 
     log("[4/5] natural-language queries")
-    gxyz, glab = gt_label_cloud(cap)
-    from scipy.spatial import cKDTree
-
-    gtree = cKDTree(gxyz)
+    judge = Judge(cap, "background", radius=0.02, stride=2)
     answers = []
-    for kind, text in config.queries:
+    for kind, text, expect in config.queries:
         modes = ["semantic"] + (["visual"] if mem.has_visual else [])
         for mode in modes:
             res = mem.query(text, mode=mode, top_k=5)
-            obj, dist = object_at(res.best, gxyz, glab, cap.label_names, gtree)
-            a = {"kind": kind, "query": text, "mode": mode, "best": res.best.tolist(),
-                 "score": res.score, "object": obj, "object_distance_m": dist}  # fmt: skip
+            at, dist = judge.object_at(res.best)
+            label = res.object.label if res.object is not None else None
+            # right = says "not here" for an absent thing; for a present one, says it is
+            # there and points at it (a located answer the memory calls "not found" is a miss:
+            # a robot would not act on it)
+            located = None if expect is None else bool(judge.hit(res.best, [expect])[0])
+            hit = (not res.found) if expect is None else (located and bool(res.found))
+            a = {"kind": kind, "query": text, "mode": mode, "expect": expect or "absent",
+                 "found": res.found, "found_rule": res.found_rule, "object": label,
+                 "objects": [o["label"] for o in res.objects], "best": res.best.tolist(),
+                 "score": res.score, "ground_truth_at_best": at, "distance_m": dist,
+                 "located": located, "hit": bool(hit)}  # fmt: skip
             answers.append(a)
             x, y, z = res.best
-            log(f"      [{kind}] {text!r} ({mode}): ({x:.3f}, {y:.3f}, {z:.3f}) m -> {obj} "
-                f"({100 * dist:.1f} cm)")  # fmt: skip
+            verdict = "HIT" if hit else ("MISS (located, but not found)" if located else "MISS")
+            log(f"      [{kind}] {text!r} ({mode}): found={res.found}, object {label}, best "
+                f"({x:.3f}, {y:.3f}, {z:.3f}) m on {at} ({100 * dist:.1f} cm); expected "
+                f"{expect or 'absent'}: {verdict}")  # fmt: skip
             colors = heat_colors(res.scores, mem.rgb)
             img, _ = render_points(mem.xyz, colors, f0.pose, f0.K, f0.width, f0.height,
                                    point_size=1.2 * mem.point_spacing)  # fmt: skip
-            from clipfields.render import draw_markers
-
             img = draw_markers(img, np.array([t["xyz"] for t in res.top_k]), f0.pose, f0.K)
-            img = add_caption(img, f"{text} [{mode}] -> {obj}")
+            shown = label if res.found else "not found"
+            img = add_caption(img, f"{text} [{mode}] -> {shown}")
             slug = "".join(c if c.isalnum() else "-" for c in text.lower()).strip("-")[:40]
             p = out / f"query-{slug}-{mode}.png"
             save_png(p, img)
             a["image"] = p.name
-            images.append((f"{text!r} ({mode}) -> {obj}", p.name))
+            images.append((f"{text!r} ({mode}) -> {shown} ({'hit' if hit else 'miss'})", p.name))
     summary["queries"] = answers
+    summary["query_hits"] = sum(a["hit"] for a in answers)
+    log(f"      {summary['query_hits']} of {len(answers)} answers right")
     summary["seconds"] = time.perf_counter() - t_all
 
     log("[5/5] report")
@@ -277,8 +295,10 @@ def _html(s: dict, images) -> str:
     e = html.escape
     rows = "".join(
         f"<tr><td>{e(a['kind'])}</td><td>{e(a['query'])}</td><td>{e(a['mode'])}</td>"
+        f"<td>{'yes' if a['found'] else 'no'}</td><td>{e(str(a['object']))}</td>"
         f"<td>({', '.join(f'{v:.3f}' for v in a['best'])})</td><td>{a['score']:.3f}</td>"
-        f"<td><b>{e(a['object'])}</b></td><td>{100 * a['object_distance_m']:.1f} cm</td></tr>"
+        f"<td>{e(a['ground_truth_at_best'])}</td><td>{100 * a['distance_m']:.1f} cm</td>"
+        f"<td>{e(a['expect'])}</td><td><b>{'hit' if a['hit'] else 'miss'}</b></td></tr>"
         for a in s["queries"]
     )
     ious = "".join(
@@ -295,14 +315,22 @@ def _html(s: dict, images) -> str:
 <style>body{{font-family:sans-serif;margin:2em;max-width:1100px}}table{{border-collapse:collapse}}
 td,th{{border:1px solid #ccc;padding:4px 8px}}figure{{display:inline-block;margin:8px}}</style>
 </head><body><h1>CLIP-Fields demo: APC shelf scene</h1>
-<p>Scene {e(Path(s["scene"]).name)}; labels from ground-truth frames {s["label_frames"]};
-{s["dataset"]["points"]} labelled points, {s["dataset"]["scene_points"]} scene points.
-Training: {t["steps"]} steps in {t["seconds"]:.0f} s (final loss {t["final_loss"]:.3f}).</p>
+<p>Scene {e(Path(s["scene"]).name)}; labels from ground-truth frames {s["label_frames"]}
+(the shelf as "background"); {s["dataset"]["points"]} labelled points,
+{s["dataset"]["scene_points"]} scene points. Training: {t["steps"]} steps in
+{t["seconds"]:.0f} s (final loss {t["final_loss"]:.3f}).</p>
+<p>Settings: {e(s["settings"])}.</p>
 <h2>Held-out segmentation (frames {h["frames"]})</h2>
-<p>mIoU <b>{h["miou"]:.3f}</b>, pixel accuracy {h["pixel_accuracy"]:.3f} over {h["pixels"]}
-object pixels with depth.</p><table><tr><th>object</th><th>IoU</th></tr>{ious}</table>
-<h2>Queries</h2><p>"object" is the label of the nearest ground-truth-labelled 3D point.</p>
-<table><tr><th>kind</th><th>query</th><th>mode</th><th>best point (m)</th><th>score</th>
-<th>object</th><th>distance</th></tr>{rows}</table><h2>Images</h2>{figs}
+<p>mIoU <b>{h["miou"]:.3f}</b>, pixel accuracy {h["pixel_accuracy"]:.3f} over all
+{h["pixels"]} pixels with depth, background included.</p>
+<table><tr><th>class</th><th>IoU</th></tr>{ious}</table>
+<h2>Queries ({s["query_hits"]} of {len(s["queries"])} right)</h2>
+<p>"object" is the best object's label; "at best point" the ground-truth label of the nearest
+ground-truth-labelled 3D point (any frame, background included). A present query is a hit when
+it is found and that label is the expected one within 2 cm; an absent one when it is not
+found.</p>
+<table><tr><th>kind</th><th>query</th><th>mode</th><th>found</th><th>object</th>
+<th>best point (m)</th><th>score</th><th>at best point</th><th>distance</th><th>expected</th>
+<th>result</th></tr>{rows}</table><h2>Images</h2>{figs}
 <p>Total time {s["seconds"]:.0f} s.</p></body></html>
 """

@@ -286,6 +286,13 @@ class VoxelGrid:
         rgb = np.clip(np.rint(self._acc[:, 3:6] * inv), 0, 255).astype(np.uint8)
         return xyz, rgb
 
+    def sums(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(keys [M] int64, acc [7,M] float64)``: the grid's sorted voxel keys and running
+        sums (x, y, z, r, g, b, count), in the layout :meth:`add_reduced` takes, so a grid saved
+        in parts (a resumable build) merges into exactly the grid one pass would give."""
+        self._merge()
+        return self._keys.copy(), np.ascontiguousarray(self._acc.T)
+
     def counts(self) -> np.ndarray:
         """``[M] int64`` number of points that fell into each voxel (order of :meth:`points`)."""
         self._merge()

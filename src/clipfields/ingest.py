@@ -83,20 +83,21 @@ class IngestResult:
         return "\n".join(lines)
 
 
-class _Rays:
-    """Cache of per-pixel camera rays ``(u - cx)/fx - skew term, (v - cy)/fy`` for one K and
-    image size, as two ``[H*W] float32`` arrays (the ray is ``[rx, ry, 1]``)."""
+class RayCache:
+    """Cache of per-pixel camera rays ``(u - cx)/fx - skew term, (v - cy)/fy`` for one K, image
+    size and pixel stride, as two ``[n] float32`` arrays over the pixels ``[::stride,
+    ::stride]`` in row-major order (the ray is ``[rx, ry, 1]``)."""
 
     def __init__(self):
         self._key = None
         self._rays = None
 
-    def get(self, K: np.ndarray, h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
+    def get(self, K: np.ndarray, h: int, w: int, stride: int = 1) -> tuple[np.ndarray, np.ndarray]:
         K = np.asarray(K, np.float64)
-        key = (h, w, K.tobytes())
+        key = (h, w, stride, K.tobytes())
         if key != self._key:
             fx, fy, cx, cy, s = K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1]
-            v, u = np.mgrid[0:h, 0:w].astype(np.float64)
+            v, u = np.mgrid[0:h:stride, 0:w:stride].astype(np.float64)
             ry = (v - cy) / fy
             rx = ((u - cx) - s * ry) / fx
             self._rays = (rx.astype(np.float32).ravel(), ry.astype(np.float32).ravel())
@@ -104,22 +105,24 @@ class _Rays:
         return self._rays
 
 
-def frame_columns(frame: Frame, rays: tuple[np.ndarray, np.ndarray] | None = None):
+def frame_columns(frame: Frame, rays: tuple[np.ndarray, np.ndarray] | None = None, stride: int = 1):
     """World coordinates and colours of a frame's valid depth pixels, as columns.
 
     Args:
         frame: a validated, filtered :class:`Frame`.
-        rays: optional cached camera rays for ``frame.K`` and its size (see ``_Rays``).
+        rays: optional cached camera rays for ``frame.K``, its size and ``stride`` (``RayCache``).
+        stride: use every ``stride``-th pixel in each image direction (1: every pixel).
 
     Returns:
         ``(x [N], y [N], z [N], rgb [N,3] uint8)``: float32 metres, world frame, for the pixels
-        with depth > 0 in row-major order. Same points as
+        ``[::stride, ::stride]`` with depth > 0 in row-major order. Same points as
         :func:`clipfields.geometry.unproject` with the frame's pose.
     """
     h, w = frame.depth.shape
     if rays is None:
-        rays = _Rays().get(frame.K, h, w)
-    d = frame.depth.reshape(-1)
+        rays = RayCache().get(frame.K, h, w, stride)
+    depth = frame.depth if stride == 1 else frame.depth[::stride, ::stride]
+    d = depth.reshape(-1)
     idx = np.flatnonzero(d > 0)
     zc = d[idx]
     xc = rays[0][idx]
@@ -134,14 +137,49 @@ def frame_columns(frame: Frame, rays: tuple[np.ndarray, np.ndarray] | None = Non
         a += zc * np.float32(T[r, 2])
         a += np.float32(T[r, 3])
         out.append(a)
-    return out[0], out[1], out[2], np.take(frame.rgb.reshape(-1, 3), idx, axis=0)
+    rgb = frame.rgb if stride == 1 else frame.rgb[::stride, ::stride]
+    return out[0], out[1], out[2], np.take(rgb.reshape(-1, 3), idx, axis=0)
 
 
-def frame_points(frame: Frame, rays=None) -> tuple[np.ndarray, np.ndarray]:
+def frame_points(frame: Frame, rays=None, stride: int = 1) -> tuple[np.ndarray, np.ndarray]:
     """``(points [N,3] float32 metres world frame, rgb [N,3] uint8)`` of a frame's valid depth
     pixels (see :func:`frame_columns`)."""
-    x, y, z, rgb = frame_columns(frame, rays)
+    x, y, z, rgb = frame_columns(frame, rays, stride)
     return np.stack([x, y, z], axis=1), rgb
+
+
+def pixel_stride_for(frame: Frame, voxel_size: float) -> int:
+    """The pixel stride that gives about one sample per voxel on a surface facing the camera:
+    ``max(1, floor(voxel_size * fx / z))`` with ``z`` the frame's median valid depth (metres;
+    1 m when it has none). Denser samples would only average into the same voxels."""
+    z = frame.depth[frame.depth > 0]
+    med = float(np.median(z)) if z.size else 1.0
+    return max(1, int(voxel_size * float(frame.K[0, 0]) / med))
+
+
+def reduce_frame(
+    frame: Frame, voxel_size: float, stride: int = 1, rays: RayCache | None = None
+) -> tuple[np.ndarray, np.ndarray, int]:
+    """One frame's valid depth pixels (every ``stride``-th) reduced to per-voxel sums: what a
+    :class:`~clipfields.fusion.VoxelGrid` of ``voxel_size`` metres adds with
+    :meth:`~clipfields.fusion.VoxelGrid.add_reduced`.
+
+    Returns:
+        ``(keys [U] int64, acc [7,U] float32, points)`` (see
+        :func:`clipfields.fusion.reduce_points`); ``points`` is how many pixels went in.
+
+    Raises:
+        CaptureError: naming the frame, when its points lie too far from the origin for the
+            voxel size.
+    """
+    h, w = frame.depth.shape
+    r = (rays or RayCache()).get(frame.K, h, w, stride)
+    x, y, z, rgb = frame_columns(frame, r, stride)
+    try:
+        keys, acc = reduce_columns(x, y, z, rgb, voxel_size)
+    except ValueError as e:
+        raise CaptureError(str(e), frame.source or None, frame.index) from None
+    return keys, acc, len(x)
 
 
 def ingest(
@@ -149,6 +187,7 @@ def ingest(
     voxel_size: float = 0.01,
     workers: int | None = None,
     progress: bool = False,
+    pixel_stride: int = 1,
 ) -> IngestResult:
     """Fuse every frame of ``capture`` into one voxel-downsampled coloured cloud.
 
@@ -158,6 +197,8 @@ def ingest(
         voxel_size: voxel edge length, metres.
         workers: decoding threads; default ``min(4, os.cpu_count())``.
         progress: show a tqdm progress bar on stderr.
+        pixel_stride: use every n-th pixel in each image direction (1: all; see
+            :func:`pixel_stride_for` for the stride that gives one sample per voxel).
 
     Returns:
         An :class:`IngestResult`.
@@ -168,31 +209,25 @@ def ingest(
     t0 = time.perf_counter()
     if not voxel_size > 0:
         raise CaptureError(f"voxel size must be > 0 m, got {voxel_size}")
+    if int(pixel_stride) < 1:
+        raise CaptureError(f"pixel stride must be >= 1, got {pixel_stride}")
     workers = workers or max(1, min(4, os.cpu_count() or 1))
     grid = VoxelGrid(voxel_size)
     ids = capture.frame_ids
     skip = capture.options.skip_bad_frames
     skipped: list[SkippedFrame] = []
-    rays_cache: dict[int, _Rays] = {}
+    rays_cache: dict[int, RayCache] = {}
 
     def work(i: int):
-        rc = rays_cache.setdefault(threading.get_ident(), _Rays())
+        rc = rays_cache.setdefault(threading.get_ident(), RayCache())
         try:
             frame = capture.read(i)
+            keys, acc, n = reduce_frame(frame, voxel_size, pixel_stride, rc)
         except CaptureError as e:
             if not skip:
                 raise
             return i, str(e), None
-        x, y, z, rgb = frame_columns(frame, rc.get(frame.K, *frame.depth.shape))
-        n = len(x)
-        try:
-            red = reduce_columns(x, y, z, rgb, voxel_size)
-        except ValueError as e:  # points too far from the origin for the voxel size
-            err = CaptureError(str(e), frame.source or None, i)
-            if not skip:
-                raise err from None
-            return i, str(err), None
-        return i, None, (red, n)
+        return i, None, ((keys, acc), n)
 
     bar = None
     if progress:

@@ -1,11 +1,15 @@
 """The semantic memory: a trained run folder, queried by text, image, view and goal.
 
-``mem = clipfields.load(RUN_DIR)`` loads the field (:func:`clipfields.train.load_field`) and the
-run's scene cloud (``scene.safetensors``: the voxel-downsampled capture, ``xyz [M,3]`` metres,
-``rgb [M,3]``). The field's outputs at the scene points are computed once and cached in
-``RUN_DIR/cache/points-<key>.safetensors`` (float16, L2-normalised; ``key`` is made of the
-sha256 of ``model.safetensors`` and of ``scene.safetensors``, so a retrained run never reuses
-stale features; written atomically). A query is then one matrix product over the cache.
+``mem = clipfields.load(PATH)`` opens a run folder or an exported memory
+(:func:`clipfields.export.export_memory`): the scene cloud (``scene.safetensors``: the
+voxel-downsampled capture, ``xyz [M,3]`` metres, ``rgb [M,3]``) and the field's outputs at the
+scene points, kept in a compact feature store (:mod:`clipfields.store`: projected, int8 with a
+scale per point, memory-mapped, searched in chunks). A run computes its store once, in chunks,
+into ``RUN_DIR/cache/points-<key>.safetensors`` (``key``: the sha256 of ``model.safetensors``
+and of ``scene.safetensors`` and the store settings, so a retrained run never reuses stale
+features; written atomically); an exported memory carries its own (``features.safetensors``).
+The field itself is loaded on first use only (views far from the cloud), so a query needs the
+store, the scene and the text encoder, nothing else. A query is then one pass over the store.
 
 Queries (all return plain data, JSON-ready through ``to_json()``):
 
@@ -16,8 +20,16 @@ Queries (all return plain data, JSON-ready through ``to_json()``):
   span ~1, so raw weights would mean "semantic only") and adds them with weights, default
   ``1:1`` (neutral: the kind of query is not known). ``weights="literal"`` (10:1) and
   ``"visual"`` (1:10) are the reference demo's choices for literal and appearance queries.
+- objects: the scene is grouped into objects once (:mod:`clipfields.objects`: the instance head
+  where it was trained on real instance ids, else connected components of confidently-labelled
+  points); a query ranks them (``objects``), says whether what it asks for is there at all
+  (``found``, a calibrated rule) and answers ``best`` = the best-scoring point *inside the best
+  object*.
 - top-k answers are spatially distinct: greedy non-maximum suppression keeps a point only if no
   better-scoring kept point lies within ``nms_radius`` (default 0.1 m, about one object).
+- texts: queries and label lists go through :func:`clipfields.text.normalize_text` (the rule the
+  dataset builder applies to label names), so ``kleenex_tissue_box`` and ``Kleenex tissue box``
+  are the text the field was trained on.
 - :meth:`Memory.segment`: per-pixel labels of a posed depth view (open vocabulary).
 - :meth:`Memory.localize`: a CLIP image embedding against the visual head.
 - :meth:`Memory.look_at`: a standing pose for a mobile robot (:mod:`clipfields.navigation`).
@@ -30,21 +42,34 @@ import json
 import threading
 from collections import OrderedDict
 from dataclasses import dataclass
+from dataclasses import field as dataclass_field
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from clipfields.dataset import atomic_save_safetensors, sha256_file
+from clipfields.dataset import sha256_file
 from clipfields.errors import ClipFieldsError, RunError
 from clipfields.geometry import intrinsics_problem, rigid_problem, unproject
+from clipfields.objects import (
+    FoundRule,
+    ObjectConfig,
+    SceneObject,
+    group_objects,
+    instances_are_real,
+    object_index,
+    rank_objects,
+)
+from clipfields.store import FeatureStore, StoreConfig, mmap_safetensors, open_store, write_store
+from clipfields.text import DEFAULT_TEMPLATE, TEMPLATES, normalize_text
 
-CACHE_VERSION = 1
+CACHE_VERSION = 2  # 2: compact feature stores (clipfields.store); 1: float16 [M, D] arrays
 MODES = ("semantic", "visual", "both")
 WEIGHT_PRESETS = {"balanced": (1.0, 1.0), "literal": (10.0, 1.0), "visual": (1.0, 10.0)}
-#: Cached features are held in float32 up to this many bytes, in bfloat16 above (the matrix
-#: product reads the whole cache once per query, so memory bandwidth sets the latency).
-FLOAT32_LIMIT_BYTES = 1 << 30
+#: :func:`check_view`'s plausibility limits: the largest ``|pixel offset| / focal length`` and
+#: the largest pose translation / back-projected coordinate (metres).
+MAX_RAY_SLOPE = 1e4
+MAX_COORD_M = 1e6
 
 
 def _l2n(x: np.ndarray) -> np.ndarray:
@@ -75,6 +100,23 @@ def check_view(depth, pose, K) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     if prob:
         raise ClipFieldsError(f"intrinsics do not fit the {w}x{h} depth image: {prob}")
     cx, cy = K[0, 2], K[1, 2]
+    # rays steeper than this (a field of view over ~179.99 degrees) are a broken K, and would
+    # back-project to points far beyond float32 (fx = 1e-300: infinite points)
+    for f, half, name in (
+        (K[0, 0], max(cx, w - 1 - cx), "fx"),
+        (K[1, 1], max(cy, h - 1 - cy), "fy"),
+    ):
+        if half / f > MAX_RAY_SLOPE:
+            raise ClipFieldsError(
+                f"intrinsics do not fit the {w}x{h} depth image: {name}={f:g} pixels is "
+                f"implausibly small (rays up to {half / f:.3g} times wider than deep)"
+            )
+    t = np.asarray(pose, dtype=np.float64)[:3, 3]
+    if np.abs(t).max() > MAX_COORD_M:
+        raise ClipFieldsError(
+            f"pose translation {t.tolist()} is implausibly far (over {MAX_COORD_M:g} m from the "
+            "origin)"
+        )
     if abs(cx - (w - 1) / 2) > 0.25 * w or abs(cy - (h - 1) / 2) > 0.25 * h:
         raise ClipFieldsError(
             f"intrinsics do not fit the {w}x{h} depth image: principal point ({cx:g}, {cy:g}) "
@@ -91,13 +133,24 @@ class QueryResult:
     Attributes:
         query: the text (``"<image>"`` for :meth:`Memory.localize`).
         mode: ``"semantic"``, ``"visual"``, ``"both"`` or ``"image"``.
-        best: ``[3]`` float64, the best scene point (metres, world frame).
+        best: ``[3]`` float64, the best-scoring scene point inside the best object (the best
+            point overall when the scene has no objects), metres, world frame.
         score: its score (cosine in [-1, 1]; a weighted sum of z-scores for ``"both"``).
         best_index: its row in the scene cloud.
         top_k: spatially distinct answers, best first: dicts ``{"xyz": [3], "score", "index"}``.
         scores: ``[M] float32`` score of every scene point.
         weights: ``(semantic, visual)`` weights for ``"both"``, else None.
         nms_radius: the suppression radius used for ``top_k`` (m).
+        objects: distinct objects, best first (at most ``top_k``): the
+            :meth:`~clipfields.objects.SceneObject.to_json` dicts plus ``query_score`` (mean
+            query score over the object's points), ``relative_score`` (see
+            :mod:`clipfields.objects`) and ``best_point`` ``{"xyz", "score", "index"}``.
+        found: whether what the query asks for is in the scene (:class:`~clipfields.objects.
+            FoundRule`); None for image queries (no calibrated rule).
+        found_rule: the rule's evidence (``score``: best relative score, ``reference`` and
+            ``reference_score``: the best reference name not near the scene and the query's
+            cosine to it, ``margin``, ``near``); None for image queries.
+        object: the best object's :class:`~clipfields.objects.SceneObject`, or None.
     """
 
     query: str
@@ -109,10 +162,15 @@ class QueryResult:
     scores: np.ndarray
     weights: tuple[float, float] | None = None
     nms_radius: float = 0.1
+    objects: list[dict] = dataclass_field(default_factory=list)
+    found: bool | None = None
+    found_rule: dict | None = None
+    object: SceneObject | None = None
 
     def to_json(self, include_scores: bool = False) -> dict:
-        """``{"query", "mode", "best": [x,y,z], "score", "top_k": [...]}`` (+ ``"weights"``,
-        ``"nms_radius"``; ``"scores"`` when asked: one float per scene point)."""
+        """``{"query", "mode", "best": [x,y,z], "score", "top_k": [...], "nms_radius",
+        "objects": [...], "found", "found_rule": {...}}`` (+ ``"weights"``;
+        ``"scores"`` when asked: one float per scene point)."""
         out = {
             "query": self.query,
             "mode": self.mode,
@@ -120,6 +178,9 @@ class QueryResult:
             "score": float(self.score),
             "top_k": self.top_k,
             "nms_radius": self.nms_radius,
+            "found": self.found,
+            "found_rule": self.found_rule,
+            "objects": self.objects,
         }
         if self.weights is not None:
             out["weights"] = list(self.weights)
@@ -133,7 +194,8 @@ class SegmentResult:
     """Per-pixel labels of a posed view.
 
     Attributes:
-        labels: ``[H,W] int32`` index into ``label_names``; -1 where the pixel has no depth.
+        labels: ``[H,W] int32`` index into ``label_names``; -1 where the pixel has no depth
+            (with ``unknown``, the last name is ``"unknown"``: see :meth:`Memory.segment`).
         scores: ``[H,W] float32`` cosine of the winning label; NaN where no depth.
         label_names: the labels the ids index.
         instance: ``[H,W] int32`` instance ids (-1 none / no depth), or None when the run has
@@ -171,16 +233,27 @@ class Memory:
 
     Args:
         xyz: ``[M,3]`` scene points (metres, world frame); ``rgb``: ``[M,3] uint8`` or None.
-        features: field outputs at the scene points: ``"semantic" [M,Dt]`` (required),
-            ``"visual" [M,Dc]`` (optional), ``"instance" [M] int32`` ids (-1 none, optional).
-            Semantic/visual rows are L2-normalised here.
+        features: a :class:`~clipfields.store.FeatureStore` (what :func:`load` gives), or the
+            field outputs at the scene points as arrays: ``"semantic" [M,Dt]`` (required),
+            ``"visual" [M,Dc]`` (optional), ``"instance" [M] int32`` ids (-1 none, optional),
+            L2-normalised here and held as they are
+            (:meth:`~clipfields.store.FeatureStore.from_arrays`).
         vocabulary: the run's labels; ``label_embeddings``: ``[L,Dt]`` their text embeddings.
         text_encoder, clip_encoder: objects with ``encode(list[str])`` resp.
             ``encode_text`` / ``encode_images``, or zero-argument callables building them on
             first use, or None (a query that needs one then raises).
-        field: the :class:`~clipfields.field.model.ClipField`, for views far from the cloud.
-        run_dir, config: the run folder and its ``config.json`` (informational).
+        field: the :class:`~clipfields.field.model.ClipField` for views far from the cloud, or
+            a zero-argument callable loading it on first use, or None.
+        run_dir, config: the run folder and its ``config.json`` (informational; its
+            ``"instance_ids"`` says whether the instance head's ids are real, see
+            :func:`clipfields.objects.instances_are_real`).
         clip_reason: why the run has no visual head (for the error message).
+        background: the vocabulary's everything-else class name(s) (a name, a list, or None:
+            ``"background"`` when the vocabulary has it).
+        object_config: :class:`~clipfields.objects.ObjectConfig` (grouping into objects).
+        found_rule: :class:`~clipfields.objects.FoundRule` (the "not here" decision).
+        prompt_template: a :data:`clipfields.text.TEMPLATES` name wrapping text queries
+            (default :data:`clipfields.text.DEFAULT_TEMPLATE`).
     """
 
     def __init__(
@@ -196,6 +269,10 @@ class Memory:
         run_dir=None,
         config: dict | None = None,
         clip_reason: str | None = None,
+        background: str | list[str] | None = None,
+        object_config: ObjectConfig | None = None,
+        found_rule: FoundRule | None = None,
+        prompt_template: str = DEFAULT_TEMPLATE,
     ):
         self.xyz = np.ascontiguousarray(xyz, dtype=np.float32)
         m = len(self.xyz)
@@ -204,22 +281,24 @@ class Memory:
         self.rgb = (
             np.full((m, 3), 160, np.uint8) if rgb is None else np.asarray(rgb, dtype=np.uint8)
         )
-        if "semantic" not in features:
-            raise RunError("features have no semantic head")
-        self._feats: dict[str, torch.Tensor] = {}
-        for name in ("semantic", "visual"):
-            if features.get(name) is not None:
-                f = np.asarray(features[name])
-                if f.shape[0] != m:
-                    raise RunError(f"{name} features have {f.shape[0]} rows for {m} points")
-                self._feats[name] = self._hold(f)
-        inst = features.get("instance")
-        self.instance = None if inst is None else np.asarray(inst, dtype=np.int32)
+        store = (
+            features
+            if isinstance(features, FeatureStore)
+            else FeatureStore.from_arrays({k: v for k, v in features.items() if v is not None})
+        )
+        if store.num_points != m:
+            head = "instance" if store.instance is not None and len(store.instance) != m else None
+            for name, h in store.heads.items():
+                head = name if len(h.codes) != m else head
+            raise RunError(f"{head} features have {store.num_points} rows for {m} points")
+        self.store = store
+        self.instance = store.instance
         self.vocabulary = list(vocabulary)
         self.label_embeddings = _l2n(label_embeddings)
         self._text = text_encoder
         self._clip = clip_encoder
-        self.field = field
+        self._field = field
+        self._field_lock = threading.Lock()
         self.run_dir = None if run_dir is None else Path(run_dir)
         self.config = config or {}
         self.clip_reason = clip_reason
@@ -230,13 +309,44 @@ class Memory:
         self._spacing = None
         self._floors: dict = {}
         self._vocab_scene: tuple[np.ndarray, np.ndarray] | None = None
+        if background is None:
+            background = ["background"] if "background" in self.vocabulary else []
+        elif isinstance(background, str):
+            background = [background]
+        self.background = [b for b in background if b in self.vocabulary]
+        self.object_config = object_config or ObjectConfig()
+        self.object_config.check()
+        self.found_rule = found_rule or FoundRule()
+        if prompt_template not in TEMPLATES:
+            raise ClipFieldsError(
+                f"unknown prompt template {prompt_template!r}; use one of {', '.join(TEMPLATES)}"
+            )
+        self.prompt_template = prompt_template
+        self._objects: list[SceneObject] | None = None
+        self._owner: np.ndarray | None = None
+        self._objects_lock = threading.Lock()
+        self._ref: tuple[np.ndarray, np.ndarray] | None = None
 
     # ----------------------------------------------------------------------------- helpers
-    @staticmethod
-    def _hold(f: np.ndarray) -> torch.Tensor:
-        f = _l2n(np.asarray(f, dtype=np.float32))
-        t = torch.from_numpy(f)
-        return t if f.nbytes <= FLOAT32_LIMIT_BYTES else t.to(torch.bfloat16)
+    @property
+    def field(self):
+        """The :class:`~clipfields.field.model.ClipField` (loaded on first use), or None."""
+        f = self._field
+        if f is not None and not isinstance(f, torch.nn.Module):
+            with self._field_lock:
+                if not isinstance(self._field, torch.nn.Module):
+                    self._field = self._field()
+                f = self._field
+        return f
+
+    @field.setter
+    def field(self, value) -> None:
+        self._field = value
+
+    @property
+    def has_field(self) -> bool:
+        """Whether a field is available (without loading it)."""
+        return self._field is not None
 
     @property
     def num_points(self) -> int:
@@ -245,17 +355,18 @@ class Memory:
     @property
     def has_visual(self) -> bool:
         """Whether the run has a visual (CLIP) head."""
-        return "visual" in self._feats
+        return "visual" in self.store.heads
 
     @property
     def has_instances(self) -> bool:
         return self.instance is not None
 
     def features(self, head: str) -> np.ndarray:
-        """``[M,D] float32`` normalised cached outputs of ``head`` at the scene points."""
-        if head not in self._feats:
+        """``[M,D] float32`` cached outputs of ``head`` at the scene points, as the store holds
+        them (a full decoded copy, for analysis: queries never build it)."""
+        if head not in self.store.heads:
             raise ClipFieldsError(f"the run has no {head} head")
-        return self._feats[head].float().numpy()
+        return self.store.heads[head].decode()
 
     def _encoder(self, kind: str):
         attr = "_text" if kind == "text" else "_clip"
@@ -278,7 +389,11 @@ class Memory:
 
     def embed_text(self, texts: list[str], kind: str = "text") -> np.ndarray:
         """``[n,D] float32`` normalised embeddings of ``texts`` with the run's text encoder
-        (``kind="text"``) or CLIP's text tower (``kind="clip"``); memoised (LRU, 512)."""
+        (``kind="text"``) or CLIP's text tower (``kind="clip"``); memoised (LRU, 512).
+
+        Each text is first put in the canonical spelling of :func:`clipfields.text.
+        normalize_text` (the one label names get at build time)."""
+        texts = [normalize_text(t) for t in texts]
         with self._cache_lock:
             found = {t: self._text_cache.get((kind, t)) for t in texts}
         missing = [t for t, v in found.items() if v is None]
@@ -295,17 +410,28 @@ class Memory:
                 self._text_cache.popitem(last=False)
         return np.stack([found[t] for t in texts])
 
-    def _scores(self, head: str, emb: np.ndarray) -> np.ndarray:
-        F = self._feats[head]
-        e = torch.from_numpy(np.ascontiguousarray(emb, dtype=np.float32)).to(F.dtype)
-        want = F.shape[1]
-        if e.shape[-1] != want:
+    def query_embedding(self, text: str, kind: str = "text") -> np.ndarray:
+        """``[1,D]`` embedding of a query: the normalised mean of its prompts under
+        ``prompt_template`` (:data:`clipfields.text.TEMPLATES`; ``"plain"`` is the text)."""
+        prompts = [t.replace("{}", normalize_text(text)) for t in TEMPLATES[self.prompt_template]]
+        e = self.embed_text(prompts, kind)
+        return _l2n(e.mean(axis=0, keepdims=True))
+
+    def _head(self, head: str, emb: np.ndarray):
+        h = self.store.heads[head]
+        got = np.asarray(emb).shape[-1]
+        if got != h.dim:
             raise ClipFieldsError(
-                f"embedding has {e.shape[-1]} dims but the {head} head has {want}: the encoder "
+                f"embedding has {got} dims but the {head} head has {h.dim}: the encoder "
                 "is not the one the run was trained with"
             )
-        with torch.inference_mode():
-            return (F @ e.T).float().numpy()
+        return h
+
+    def _scores(self, head: str, emb: np.ndarray) -> np.ndarray:
+        """``[M,n] float32`` scores of every scene point for ``emb [n,D]`` (one chunked pass
+        over the feature store)."""
+        emb = np.ascontiguousarray(emb, dtype=np.float32)
+        return self._head(head, emb).scores(emb)
 
     @property
     def tree(self):
@@ -355,18 +481,20 @@ class Memory:
         if mode not in MODES:
             raise ClipFieldsError(f"unknown query mode {mode!r}; use one of {', '.join(MODES)}")
         w = None
-        if mode == "semantic":
-            s = self._scores("semantic", self.embed_text([text], "text"))[:, 0]
-        else:
+        if mode != "semantic":
             self._require_visual(f"a {mode} query")
-            v = self._scores("visual", self.embed_text([text], "clip"))[:, 0]
+        q = self.query_embedding(text, "text")
+        sem = self._scores("semantic", q)[:, 0]
+        if mode == "semantic":
+            s = sem
+        else:
+            v = self._scores("visual", self.query_embedding(text, "clip"))[:, 0]
             if mode == "visual":
                 s = v
             else:
                 w = self._weights(weights)
-                sem = self._scores("semantic", self.embed_text([text], "text"))[:, 0]
                 s = w[0] * _zscore(sem) + w[1] * _zscore(v)
-        return self._result(text, mode, s, top_k, nms_radius, w)
+        return self._result(text, mode, s, top_k, nms_radius, w, semantic=sem, query_embedding=q)
 
     @staticmethod
     def _weights(weights) -> tuple[float, float]:
@@ -381,7 +509,9 @@ class Memory:
             raise ClipFieldsError(f"weights must be two non-negative numbers, got {weights}")
         return w
 
-    def _result(self, text, mode, s, top_k, nms_radius, w=None) -> QueryResult:
+    def _result(
+        self, text, mode, s, top_k, nms_radius, w=None, semantic=None, query_embedding=None
+    ) -> QueryResult:
         if int(top_k) < 1:
             raise ClipFieldsError(f"top_k must be >= 1, got {top_k}")
         if nms_radius < 0:
@@ -392,7 +522,33 @@ class Memory:
             {"xyz": [float(c) for c in self.xyz[i]], "score": float(s[i]), "index": int(i)}
             for i in keep
         ]
-        b = int(keep[0])
+        objs, owner = self.objects()
+        sem = s if semantic is None else np.asarray(semantic, np.float32)
+        ans = rank_objects(
+            objs, owner, s, sem, rank_by="relative" if mode == "semantic" else "mean"
+        )
+        ranked = []
+        for oid in ans.order[: int(top_k)]:
+            o = objs[int(oid)]
+            b = int(o.indices[int(np.argmax(s[o.indices]))])
+            ranked.append(
+                o.to_json()
+                | {
+                    "query_score": float(ans.mean[oid]),
+                    "relative_score": float(ans.relative[oid]),
+                    "best_point": {
+                        "xyz": [float(c) for c in self.xyz[b]],
+                        "score": float(s[b]),
+                        "index": b,
+                    },
+                }
+            )
+        best_obj = objs[int(ans.order[0])] if len(ans.order) else None
+        b = ranked[0]["best_point"]["index"] if ranked else int(keep[0])
+        found, evidence = None, None
+        if query_embedding is not None:
+            q_ref = self._reference()[0] @ query_embedding.reshape(-1)
+            found, evidence = self.found_rule.decide(ans.best_relative, q_ref, self._reference()[1])
         return QueryResult(
             query=text,
             mode=mode,
@@ -403,7 +559,45 @@ class Memory:
             scores=s,
             weights=w,
             nms_radius=float(nms_radius),
+            objects=ranked,
+            found=found,
+            found_rule=evidence,
+            object=best_obj,
         )
+
+    def _reference(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(E [R,Dt], near [R] bool)``: the found rule's reference names embedded with the
+        run's text encoder, and which are near a label of the scene's objects (memoised)."""
+        with self._objects_lock:
+            ref = self._ref
+        if ref is None:
+            objs, _ = self.objects()
+            E = self.embed_text(list(self.found_rule.names()), "text")
+            labels = sorted({o.label_index for o in objs})
+            L = self.label_embeddings[labels] if labels else np.zeros((0, E.shape[1]), np.float32)
+            near = (
+                (E @ L.T).max(axis=1) >= self.found_rule.near
+                if len(labels)
+                else np.zeros(len(E), bool)
+            )
+            ref = (E, near)
+            with self._objects_lock:
+                self._ref = ref
+        return ref
+
+    def objects(self) -> tuple[list[SceneObject], np.ndarray]:
+        """The scene's objects (:func:`clipfields.objects.group_objects`, computed once) and
+        ``[M] int64`` the object of every scene point (-1 none)."""
+        with self._objects_lock:
+            if self._objects is None:
+                ids, best = self.label_scene(None)
+                inst = self.instance if instances_are_real(self.config) else None
+                self._objects = group_objects(
+                    self.xyz, ids, best, self.vocabulary, background=set(self.background),
+                    instance=inst, config=self.object_config, point_spacing=self.point_spacing,
+                )  # fmt: skip
+                self._owner = object_index(self._objects, self.num_points)
+            return self._objects, self._owner
 
     def localize(self, image, top_k: int = 10, nms_radius: float = 0.1) -> QueryResult:
         """Which scene points look like ``image`` (``[H,W,3] uint8`` or a path)?
@@ -427,9 +621,8 @@ class Memory:
         names, E = self._label_set(labels)
         if labels is None and self._vocab_scene is not None:
             return self._vocab_scene
-        S = self._scores("semantic", E)
-        ids = S.argmax(axis=1).astype(np.int32)
-        out = ids, S[np.arange(len(ids)), ids].astype(np.float32)
+        E = np.ascontiguousarray(E, dtype=np.float32)
+        out = self._head("semantic", E).best(E)  # chunk by chunk: never [M, L]
         if labels is None:
             self._vocab_scene = out
         return out
@@ -454,6 +647,7 @@ class Memory:
         method: str = "auto",
         radius: float | None = None,
         chunk: int = 65536,
+        unknown: float | None = None,
     ) -> SegmentResult:
         """Per-pixel labels of a posed depth view.
 
@@ -468,36 +662,54 @@ class Memory:
             pose: ``[4,4]`` camera-to-world (OpenCV axes). K: ``[3,3]`` intrinsics of the image.
             labels: any list of strings (encoded with the run's text encoder); None = the run's
                 vocabulary.
+            unknown: answer "unknown" where no label is likely: a pixel whose cosine to its
+                best label is below ``unknown`` (a fraction in (0, 1]) times the median cosine
+                of the scene points that label wins (over the same label list) gets the extra
+                label ``"unknown"``, appended to ``label_names``. The field is then less sure
+                of that pixel than of a typical point of the label; the rule is relative, like
+                the object grouping's (:class:`~clipfields.objects.ObjectConfig`
+                ``min_relative``, 0.9). None (default): every pixel with depth gets a label.
 
         Returns:
             a :class:`SegmentResult`.
         """
+        if unknown is not None and not 0.0 < float(unknown) <= 1.0:
+            raise ClipFieldsError(f"unknown must be a fraction in (0, 1], got {unknown}")
         depth, pose, K = check_view(depth, pose, K)
         if method not in ("auto", "field", "nearest"):
             raise ClipFieldsError(f"unknown segmentation method {method!r}")
         names, E = self._label_set(labels)
         h, w = depth.shape
-        pts, flat = unproject(depth, K, pose)
+        with np.errstate(over="ignore", invalid="ignore"):  # overflow is refused just below
+            pts, flat = unproject(depth, K, pose)
+            n_bad = int((~(np.abs(pts) <= MAX_COORD_M)).any(axis=1).sum())  # NaN counts too
+        if n_bad:
+            raise ClipFieldsError(
+                f"{n_bad} pixels back-project to points over {MAX_COORD_M:g} m away or not finite "
+                "(absurd depth values for these intrinsics and pose)"
+            )
         lab = np.full(h * w, -1, np.int32)
         sc = np.full(h * w, np.nan, np.float32)
         inst = None if self.instance is None else np.full(h * w, -1, np.int32)
         n = len(pts)
         use_field = np.zeros(n, bool)
         if method == "field":
-            if self.field is None:
+            if not self.has_field:
                 raise ClipFieldsError("this memory has no field to evaluate")
             use_field[:] = True
         else:
             r = radius if radius is not None else max(2.5 * self.point_spacing, 0.01)
-            d, nn = self.tree.query(pts, k=1, distance_upper_bound=r) if n else ([], [])
-            d, nn = np.asarray(d), np.asarray(nn)
+            if n:
+                d, nn = self.tree.query(pts, k=1, distance_upper_bound=r)
+            else:  # a view that sees nothing: every pixel stays -1
+                d, nn = np.zeros(0), np.zeros(0, np.int64)
             near = np.isfinite(d)
             ids, best = self.label_scene(None) if labels is None else self.label_scene(names)
             lab[flat[near]] = ids[nn[near]]
             sc[flat[near]] = best[nn[near]]
             if inst is not None:
                 inst[flat[near]] = self.instance[nn[near]]
-            if method == "auto" and self.field is not None:
+            if method == "auto" and self.has_field:
                 use_field = ~near
         nf = int(use_field.sum())
         if nf:
@@ -516,10 +728,21 @@ class Memory:
                     if inst is not None:
                         inst[fi[s : s + chunk]] = out["instance"].argmax(dim=1).numpy() - 1
         used = "field" if method == "field" else ("nearest+field" if nf else "nearest")
+        names = list(names)
+        if unknown is not None:
+            ids_s, best_s = self.label_scene(None if labels is None else names)
+            med = np.full(len(names), np.inf, np.float32)
+            for j in np.unique(ids_s):
+                med[j] = np.median(best_s[ids_s == j])
+            has = lab >= 0
+            low = np.zeros_like(has)
+            low[has] = sc[has] < float(unknown) * med[lab[has]]
+            lab[low] = len(names)
+            names.append("unknown")
         return SegmentResult(
             labels=lab.reshape(h, w),
             scores=sc.reshape(h, w),
-            label_names=list(names),
+            label_names=names,
             instance=None if inst is None else inst.reshape(h, w),
             method=used,
             field_pixels=nf,
@@ -535,30 +758,52 @@ class Memory:
             self._floors[key] = estimate_floor(self.xyz, up=up)
         return self._floors[key]
 
-    def look_at(self, target, up=None, mode: str = "semantic", **kwargs) -> dict:
+    def look_at(
+        self, target, up=None, mode: str = "semantic", require_found: bool = True, **kwargs
+    ) -> dict:
         """A goal for a mobile robot to look at ``target``.
 
         Args:
             target: a text query (answered with :meth:`query`, ``mode``) or a ``[3]`` point.
+                For a text query the goal looks at the best object's centroid, with line of
+                sight tested up to its 3D box (:func:`clipfields.navigation.plan_look_at`'s
+                ``box``); the best point stands in when the scene has no objects.
             up: ``[3]`` up vector of the world frame; None estimates it from the cloud.
+            require_found: for a text query the rule of :attr:`QueryResult.found` says is not
+                in the scene, raise instead of planning to the best guess.
             kwargs: :func:`clipfields.navigation.plan_look_at` options (``min_distance`` 0.5,
                 ``max_distance`` 1.5, ``robot_height`` 1.4, ``robot_radius`` 0.2,
                 ``camera_height`` 1.3, ``cell`` 0.05, ...).
 
         Returns:
-            the goal dict of :func:`~clipfields.navigation.plan_look_at`, plus ``query`` and
-            ``score`` when ``target`` is text.
-        """
-        from clipfields.navigation import plan_look_at
+            the goal dict of :func:`~clipfields.navigation.plan_look_at`, plus ``query``,
+            ``mode``, ``score``, ``found`` and ``object`` (the best object's JSON, or None) when
+            ``target`` is text.
 
+        Raises:
+            ClipFieldsError: ``require_found`` and the query is not found; no reachable goal.
+        """
+        from clipfields.navigation import check_plan_options, plan_look_at
+
+        check_plan_options(**kwargs)  # bad options are reported before the query is answered
         extra = {}
+        box = None
         if isinstance(target, str):
             res = self.query(target, mode=mode, top_k=1)
-            xyz = res.best
-            extra = {"query": res.query, "mode": mode, "score": res.score}
+            if require_found and not res.found:
+                raise ClipFieldsError(
+                    f"{res.query!r} is not in this scene: {not_found_reason(res)}"
+                )
+            obj = res.object
+            if obj is not None:
+                xyz, box = obj.centroid, (obj.box_min, obj.box_max)
+            else:
+                xyz = res.best
+            extra = {"query": res.query, "mode": mode, "score": res.score, "found": res.found,
+                     "object": None if obj is None else obj.to_json()}  # fmt: skip
         else:
             xyz = np.asarray(target, dtype=np.float64).reshape(-1)
-        goal = plan_look_at(self.xyz, xyz, frame=self.floor(up), tree=self.tree, **kwargs)
+        goal = plan_look_at(self.xyz, xyz, frame=self.floor(up), tree=self.tree, box=box, **kwargs)
         return {**extra, **goal}
 
     # ----------------------------------------------------------------------------- export
@@ -610,11 +855,25 @@ class Memory:
         return {
             "run_dir": None if self.run_dir is None else str(self.run_dir),
             "points": self.num_points,
-            "heads": sorted(self._feats) + (["instance"] if self.has_instances else []),
+            "heads": sorted(self.store.heads) + (["instance"] if self.has_instances else []),
+            "store": self.store.describe(),
             "vocabulary": self.vocabulary,
             "encoders": self.config.get("encoders"),
             "step": self.config.get("step"),
         }
+
+
+def not_found_reason(res: QueryResult) -> str:
+    """One line saying why :attr:`QueryResult.found` is false."""
+    ev = res.found_rule or {}
+    if ev.get("score") is None:
+        return "the scene has no objects"
+    ref = ev.get("reference")
+    return (
+        f"its best object ({res.object.label if res.object else '?'}) scores "
+        f"{ev['score']:.2f}, not {ev['margin']:+.2f} above the {ev['reference_score']:.2f} "
+        f"of {ref!r}, a thing not in the scene"
+    )
 
 
 def _zscore(s: np.ndarray) -> np.ndarray:
@@ -671,10 +930,10 @@ def load_image(image) -> np.ndarray:
 # --------------------------------------------------------------------------------- loading
 
 
-def _cache_key(run_dir: Path) -> tuple[str, str, str]:
+def _cache_key(run_dir: Path, config: StoreConfig) -> tuple[str, str, str]:
     m = sha256_file(run_dir / "model.safetensors")
     s = sha256_file(run_dir / "scene.safetensors")
-    return m, s, f"{m[:16]}-{s[:8]}"
+    return m, s, f"{m[:16]}-{s[:8]}-{config.key()}"
 
 
 def _verify_model_checksum(run_dir: Path, m_sha: str) -> None:
@@ -691,28 +950,90 @@ def _verify_model_checksum(run_dir: Path, m_sha: str) -> None:
         )
 
 
-def field_outputs(field, xyz: np.ndarray, chunk: int = 32768, progress: bool = True) -> dict:
-    """Run ``field`` on ``xyz [M,3]`` in chunks: ``{"semantic": [M,Dt] f16 normalised,
-    "visual": ... , "instance": [M] int32 (-1 none)}``."""
-    from tqdm import tqdm
+def read_scene(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
+    """``(xyz [M,3] float32, rgb [M,3] uint8 | None)`` of a ``scene.safetensors``,
+    memory-mapped (:func:`clipfields.store.mmap_safetensors`)."""
+    if not path.is_file():
+        raise RunError(
+            f"{path}: missing; the run has no scene cloud to query (was the dataset built "
+            "without one?)"
+        )
+    arrays, _ = mmap_safetensors(path)
+    xyz, rgb = arrays.get("xyz"), arrays.get("rgb")
+    if xyz is None or xyz.ndim != 2 or xyz.shape[1] != 3 or xyz.dtype != np.float32:
+        raise RunError(f"{path}: unreadable (no xyz [M,3] float32 array)")
+    return xyz, rgb
 
-    heads = list(field.head_names)
-    out = {h: [] for h in heads}
-    x = torch.from_numpy(np.ascontiguousarray(xyz, dtype=np.float32))
-    with torch.inference_mode():
-        for s in tqdm(
-            range(0, len(x), chunk),
-            desc="caching field outputs",
-            unit="chunk",
-            disable=None if progress else True,
-        ):
-            o = field(x[s : s + chunk])
-            for h in heads:
-                if h == "instance":
-                    out[h].append((o[h].argmax(dim=1) - 1).to(torch.int32))
-                else:
-                    out[h].append(torch.nn.functional.normalize(o[h].float(), dim=-1).half())
-    return {h: torch.cat(v).numpy() for h, v in out.items()}
+
+def label_embeddings(model_path: Path) -> np.ndarray:
+    """``[L,Dt] float32`` label embeddings from a weights file, without loading the weights."""
+    from safetensors import safe_open
+
+    try:
+        with safe_open(str(model_path), framework="np") as f:
+            return f.get_tensor("label_embeddings").astype(np.float32)
+    except Exception as e:  # missing tensor, truncated or corrupt file
+        raise RunError(f"{model_path}: no readable label_embeddings ({e})") from None
+
+
+def run_store(
+    run_dir, config: StoreConfig | None = None, backend: str = "auto", progress: bool = True
+) -> tuple[FeatureStore, object | None]:
+    """The feature store of a run folder: its valid cache, or computed now (in chunks) and
+    cached in ``cache/points-<key>.safetensors`` (stale caches removed).
+
+    Returns:
+        ``(store, field)``: the store (memory-mapped) and the field when it had to be loaded
+        to compute the store, else None. A read-only run folder gets its store in a temporary
+        file, unlinked once mapped.
+
+    Raises:
+        RunError: not a run, corrupt weights (checked against ``state.json``), no scene.
+    """
+    from clipfields.train import load_field
+
+    run_dir = Path(run_dir)
+    config = config or StoreConfig()
+    config.check()
+    if not (run_dir / "model.safetensors").is_file():
+        raise RunError(f"{run_dir / 'model.safetensors'}: missing (the run has no saved weights)")
+    xyz, _ = read_scene(run_dir / "scene.safetensors")
+    m_sha, s_sha, key = _cache_key(run_dir, config)
+    _verify_model_checksum(run_dir, m_sha)
+    cpath = run_dir / "cache" / f"points-{key}.safetensors"
+    if cpath.is_file():
+        try:
+            store = open_store(cpath, config.chunk)
+            meta = store.meta
+            if (
+                meta.get("model_sha256") == m_sha
+                and meta.get("scene_sha256") == s_sha
+                and meta.get("cache_version") == str(CACHE_VERSION)
+                and store.num_points == len(xyz)
+            ):
+                return store, None
+        except RunError:
+            pass  # unreadable cache: recompute
+    field, _ = load_field(run_dir, backend=backend)
+    meta = {"cache_version": str(CACHE_VERSION), "model_sha256": m_sha, "scene_sha256": s_sha}
+    try:
+        cpath.parent.mkdir(parents=True, exist_ok=True)
+        store = write_store(cpath, field, xyz, config, meta, progress=progress)
+    except OSError:  # a read-only run folder: a temporary store, mapped, then unlinked
+        import os
+        import tempfile
+
+        fd, tmp = tempfile.mkstemp(prefix="clipfields-store-", suffix=".safetensors")
+        os.close(fd)
+        try:
+            store = write_store(tmp, field, xyz, config, meta, progress=progress)
+        finally:
+            Path(tmp).unlink(missing_ok=True)
+        return store, field
+    for old in cpath.parent.glob("points-*.safetensors"):
+        if old != cpath:
+            old.unlink(missing_ok=True)
+    return store, field
 
 
 def load(
@@ -721,80 +1042,53 @@ def load(
     clip_encoder=None,
     backend: str = "auto",
     progress: bool = True,
+    options: dict | None = None,
+    store: StoreConfig | None = None,
 ) -> Memory:
-    """Load a run folder as a :class:`Memory` (computing or reusing the feature cache).
+    """Load a run folder, or a memory exported from one (``clipfields export``), as a
+    :class:`Memory`.
 
     Args:
-        run_dir: a run folder written by ``clipfields train``.
+        run_dir: a run folder written by ``clipfields train``, or an exported memory.
         text_encoder / clip_encoder: encoders to use instead of the ones named in the run's
             ``config.json`` (built lazily on the first query that needs them).
-        backend: hash grid backend for the field.
-        progress: tqdm bar while caching.
+        backend: hash grid backend for the field (loaded on first use).
+        progress: tqdm bar while computing a run's feature store.
+        store: a run's :class:`~clipfields.store.StoreConfig` (default int8, 99.9% energy);
+            an exported memory has its own store and ignores it.
+        options: further :class:`Memory` arguments (``object_config``, ``found_rule``,
+            ``prompt_template``).
 
     Raises:
         RunError: no such folder, not a run, incompatible version, corrupt weights, no scene.
     """
-    from clipfields.train import load_field
+    from clipfields.export import MEMORY_FILE, load_exported_field, open_exported
+    from clipfields.train import check_field_files, load_field, read_run_config
 
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
         raise RunError(f"{run_dir}: no such run folder")
-    field, cfg = load_field(run_dir, backend=backend)
-    scene_path = run_dir / "scene.safetensors"
-    if not scene_path.is_file():
-        raise RunError(
-            f"{scene_path}: missing; the run has no scene cloud to query (was the dataset "
-            "built without one?)"
-        )
-    from safetensors.numpy import load_file
+    exported = (run_dir / MEMORY_FILE).is_file()
+    if exported:
+        cfg, xyz, rgb, fstore = open_exported(run_dir)
+        field = None
+    else:
+        cfg = read_run_config(run_dir)
+        check_field_files(run_dir, cfg)  # a damaged config or weights fail now, not later
+        xyz, rgb = read_scene(run_dir / "scene.safetensors")
+        fstore, field = run_store(run_dir, store, backend=backend, progress=progress)
+    if field is None:
 
-    try:
-        scene = load_file(str(scene_path))
-        xyz, rgb = scene["xyz"], scene.get("rgb")
-    except Exception as e:
-        raise RunError(f"{scene_path}: unreadable ({e})") from None
-    m_sha, s_sha, key = _cache_key(run_dir)
-    _verify_model_checksum(run_dir, m_sha)
-    cpath = run_dir / "cache" / f"points-{key}.safetensors"
-    feats = None
-    if cpath.is_file():
-        try:
-            from safetensors import safe_open
+        def field():
+            if exported:
+                return load_exported_field(run_dir, backend=backend)
+            return load_field(run_dir, backend=backend)[0]
 
-            with safe_open(str(cpath), framework="np") as f:
-                meta = f.metadata() or {}
-            if (
-                meta.get("model_sha256") == m_sha
-                and meta.get("scene_sha256") == s_sha
-                and meta.get("cache_version") == str(CACHE_VERSION)
-            ):
-                feats = load_file(str(cpath))
-        except Exception:
-            feats = None  # unreadable cache: recompute
-    if feats is None:
-        feats = field_outputs(field, xyz, progress=progress)
-        try:
-            atomic_save_safetensors(
-                cpath,
-                feats,
-                metadata={
-                    "cache_version": str(CACHE_VERSION),
-                    "model_sha256": m_sha,
-                    "scene_sha256": s_sha,
-                    "heads": json.dumps(sorted(feats)),
-                },
-            )
-            for old in cpath.parent.glob("points-*.safetensors"):
-                if old != cpath:
-                    old.unlink(missing_ok=True)
-        except OSError:
-            pass  # read-only run folder: keep the features in memory only
     enc = cfg.get("encoders") or {}
     tinfo = enc.get("text") or {}
     cinfo = enc.get("clip") or None
     vocab = list(cfg.get("vocabulary") or [])
-    le = cfg["label_embeddings"]
-    le = le.numpy() if hasattr(le, "numpy") else np.asarray(le)
+    le = label_embeddings(run_dir / "model.safetensors")
     if text_encoder is None:
         spec = tinfo.get("path") if tinfo.get("path") and Path(tinfo["path"]).is_dir() else None
         spec = spec or tinfo.get("name")
@@ -804,7 +1098,8 @@ def load(
 
             return TextEncoder(spec)
 
-    if clip_encoder is None and cinfo and "visual" in feats:
+    has_visual = "visual" in fstore.heads
+    if clip_encoder is None and cinfo and has_visual:
         cspec = cinfo.get("path") if cinfo.get("path") and Path(cinfo["path"]).is_dir() else None
         cspec = cspec or cinfo.get("name")
 
@@ -816,7 +1111,7 @@ def load(
     return Memory(
         xyz,
         rgb,
-        {k: feats[k] for k in ("semantic", "visual", "instance") if k in feats},
+        fstore,
         vocab,
         le,
         text_encoder=text_encoder,
@@ -824,8 +1119,27 @@ def load(
         field=field,
         run_dir=run_dir,
         config={k: v for k, v in cfg.items() if k != "label_embeddings"},
-        clip_reason=None if "visual" in feats else _clip_reason(cfg),
+        clip_reason=None if has_visual else _clip_reason(cfg),
+        background=_background(cfg),
+        **(options or {}),
     )
+
+
+def _background(cfg: dict) -> list[str] | None:
+    """The run's everything-else class: ``config.json``'s ``background``, else the dataset's
+    ``meta.json`` one (runs trained before it was recorded), else None (``"background"`` if the
+    vocabulary has it)."""
+    if "background" in cfg:
+        return [cfg["background"]] if cfg["background"] else []
+    ds = cfg.get("dataset")
+    if ds:
+        try:
+            bg = json.loads((Path(ds) / "meta.json").read_text()).get("background")
+        except (OSError, ValueError, AttributeError):
+            bg = None
+        if isinstance(bg, str):
+            return [bg]
+    return None
 
 
 def _clip_reason(cfg: dict) -> str:
@@ -846,7 +1160,6 @@ __all__ = [
     "QueryResult",
     "SegmentResult",
     "check_view",
-    "field_outputs",
     "load",
     "load_image",
     "top_k_distinct",

@@ -18,7 +18,9 @@ need not be gravity-aligned (7-Scenes poses are not), so the first step is the *
 - **line of sight** (:func:`segment_clear`): the segment from the goal camera to the target is
   sampled every ``margin * 2/3`` m and each sample is tested against a KD-tree of the cloud; the
   segment is clear when no cloud point lies within ``margin`` of a sample, except points within
-  ``target_clearance`` of the target itself (the surface the target lies on).
+  ``target_clearance`` of the target itself (the surface the target lies on). When the target
+  is an object (a centroid and an axis-aligned box), each segment ends where it enters the box
+  (:func:`box_entry`): the object's own points never block the view of its centroid.
 
 :func:`plan_look_at` combines them: among free cells whose horizontal distance to the target is
 in ``[min_distance, max_distance]``, it takes the one closest to ``preferred_distance`` (ties:
@@ -290,7 +292,7 @@ def segment_clear(
     Args:
         tree: KD-tree over the cloud ``[M,3]`` (metres).
         starts: ``[N,3]`` segment starts (camera centres).
-        target: ``[3]`` segment end.
+        target: ``[3]`` segment end, or ``[N,3]`` one end per start.
         margin: a point within this distance (m) of a sample of the segment blocks it; samples
             are spaced ``2/3 * margin`` apart, so any point closer than ``0.94 * margin`` to the
             segment is caught.
@@ -300,7 +302,7 @@ def segment_clear(
         ``[N] bool``, True where the segment is clear.
     """
     starts = np.atleast_2d(np.asarray(starts, dtype=np.float64))
-    target = np.asarray(target, dtype=np.float64)
+    target = np.broadcast_to(np.asarray(target, dtype=np.float64), starts.shape)
     step = margin * 2.0 / 3.0
     clear = np.ones(len(starts), bool)
     lengths = np.linalg.norm(target - starts, axis=1)
@@ -310,13 +312,35 @@ def segment_clear(
     for s in range(0, len(starts), per):
         st = starts[s : s + per]
         L = lengths[s : s + per]
-        pts = st[:, None, :] + t[None, :, None] * (target - st)[:, None, :]  # [n, S, 3]
+        pts = st[:, None, :] + t[None, :, None] * (target[s : s + per] - st)[:, None, :]
         keep = (1.0 - t)[None, :] * L[:, None] > target_clearance  # distance to target
         d, _ = tree.query(pts[keep], k=1, distance_upper_bound=margin)
         hit = np.zeros(keep.shape, bool)
         hit[keep] = np.isfinite(d)
         clear[s : s + per] = ~hit.any(axis=1)
     return clear
+
+
+def box_entry(starts: np.ndarray, target: np.ndarray, box_min, box_max) -> np.ndarray:
+    """Where each segment ``starts[i] -> target`` enters the axis-aligned box (slab method).
+
+    Args:
+        starts: ``[N,3]`` segment starts (metres); target: ``[3]``, inside the box;
+        box_min, box_max: ``[3]`` the box's corners (metres, world frame).
+
+    Returns:
+        ``[N,3]`` entry points; a start inside the box gives the start itself.
+    """
+    starts = np.atleast_2d(np.asarray(starts, dtype=np.float64))
+    target = np.asarray(target, dtype=np.float64).reshape(3)
+    lo, hi = np.asarray(box_min, np.float64), np.asarray(box_max, np.float64)
+    d = target - starts  # segment: p(t) = start + t d, t in [0, 1]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t1 = (lo - starts) / d
+        t2 = (hi - starts) / d
+    tmin = np.where(np.abs(d) < 1e-12, -np.inf, np.minimum(t1, t2))
+    t_enter = np.clip(np.max(tmin, axis=1), 0.0, 1.0)
+    return starts + t_enter[:, None] * d
 
 
 def look_at_pose(camera: np.ndarray, target: np.ndarray, up: np.ndarray) -> np.ndarray:
@@ -334,6 +358,40 @@ def look_at_pose(camera: np.ndarray, target: np.ndarray, up: np.ndarray) -> np.n
     return T
 
 
+def check_plan_options(
+    min_distance: float = 0.5,
+    max_distance: float = 1.5,
+    preferred_distance: float = 1.0,
+    robot_height: float = 1.4,
+    robot_radius: float = 0.2,
+    camera_height: float = 1.3,
+    cell: float = 0.05,
+    margin: float = 0.03,
+    target_clearance: float = 0.1,
+    **unknown,
+) -> None:
+    """Raise :class:`ClipFieldsError` for :func:`plan_look_at` options that cannot work (before
+    any work is done, e.g. before a query is answered)."""
+    if unknown:
+        raise ClipFieldsError(f"unknown look-at option(s) {sorted(unknown)}")
+    if not 0 <= min_distance < max_distance:
+        raise ClipFieldsError(f"bad distance band [{min_distance}, {max_distance}]")
+    if camera_height <= 0 or robot_height <= 0:
+        raise ClipFieldsError("camera_height and robot_height must be > 0")
+    opts = {"min_distance": min_distance, "max_distance": max_distance,
+            "preferred_distance": preferred_distance, "robot_height": robot_height,
+            "robot_radius": robot_radius, "camera_height": camera_height, "cell": cell,
+            "margin": margin, "target_clearance": target_clearance}  # fmt: skip
+    for name, v in opts.items():
+        if not np.isfinite(v):
+            raise ClipFieldsError(f"{name} must be finite, got {v}")
+    for name in ("robot_radius", "margin", "target_clearance"):
+        if opts[name] < 0:
+            raise ClipFieldsError(f"{name} must be >= 0, got {opts[name]}")
+    if cell <= 0:
+        raise ClipFieldsError(f"cell must be > 0, got {cell}")
+
+
 def plan_look_at(
     xyz: np.ndarray,
     target,
@@ -349,6 +407,7 @@ def plan_look_at(
     margin: float = 0.03,
     target_clearance: float = 0.1,
     tree: cKDTree | None = None,
+    box=None,
 ) -> dict:
     """A standing pose for a mobile robot to look at ``target``.
 
@@ -365,6 +424,10 @@ def plan_look_at(
         cell: occupancy cell size (m).
         margin, target_clearance: line-of-sight test (see :func:`segment_clear`).
         tree: a KD-tree over ``xyz`` to reuse.
+        box: ``(box_min [3], box_max [3])`` of the object whose centroid ``target`` is (line
+            of sight is then tested up to where each view ray enters the box,
+            :func:`box_entry`, and ``target_clearance`` is measured back from that entry
+            point), or None (a plain point target).
 
     Returns:
         Plain JSON-serialisable dict: ``target``, ``position`` (on the floor), ``camera_position``,
@@ -383,22 +446,10 @@ def plan_look_at(
     target = np.asarray(target, dtype=np.float64).reshape(-1)
     if target.shape != (3,) or not np.all(np.isfinite(target)):
         raise ClipFieldsError(f"target must be a finite 3D point, got {target.tolist()}")
-    if not 0 <= min_distance < max_distance:
-        raise ClipFieldsError(f"bad distance band [{min_distance}, {max_distance}]")
-    if camera_height <= 0 or robot_height <= 0:
-        raise ClipFieldsError("camera_height and robot_height must be > 0")
-    opts = {"min_distance": min_distance, "max_distance": max_distance,
-            "preferred_distance": preferred_distance, "robot_height": robot_height,
-            "robot_radius": robot_radius, "camera_height": camera_height, "cell": cell,
-            "margin": margin, "target_clearance": target_clearance}  # fmt: skip
-    for name, v in opts.items():
-        if not np.isfinite(v):
-            raise ClipFieldsError(f"{name} must be finite, got {v}")
-    for name in ("robot_radius", "margin", "target_clearance"):
-        if opts[name] < 0:
-            raise ClipFieldsError(f"{name} must be >= 0, got {opts[name]}")
-    if cell <= 0:
-        raise ClipFieldsError(f"cell must be > 0, got {cell}")
+    check_plan_options(min_distance=min_distance, max_distance=max_distance,
+                       preferred_distance=preferred_distance, robot_height=robot_height,
+                       robot_radius=robot_radius, camera_height=camera_height, cell=cell,
+                       margin=margin, target_clearance=target_clearance)  # fmt: skip
     if frame is None:
         frame = estimate_floor(xyz, up=up)
     occ = build_occupancy(
@@ -426,7 +477,8 @@ def plan_look_at(
     best = None
     for s in range(0, len(order), 256):
         idx = order[s : s + 256]
-        ok = segment_clear(tree, cams[idx], target, margin, target_clearance)
+        ends = target if box is None else box_entry(cams[idx], target, box[0], box[1])
+        ok = segment_clear(tree, cams[idx], ends, margin, target_clearance)
         if ok.any():
             best = int(idx[int(np.argmax(ok))])
             checked += int(np.argmax(ok)) + 1
@@ -468,4 +520,6 @@ def plan_look_at(
         },
         "candidates": int(len(ij)),
         "checked": int(checked),
-    }
+        "box": None if box is None else {"min": np.asarray(box[0], float).tolist(),
+                                         "max": np.asarray(box[1], float).tolist()},
+    }  # fmt: skip

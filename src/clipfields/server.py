@@ -7,8 +7,10 @@ FastAPI + uvicorn. Endpoints (JSON; the OpenAPI schema is at ``/openapi.json``, 
 ================  ==========================================================================
 ``GET /health``   liveness; never needs the token
 ``GET /info``     run metadata: vocabulary, encoders, bounds, point count, what is enabled
-``POST /query``   ``{text, mode, top_k}`` -> best point, its score, the top-k points
-``POST /goto``    ``{text}`` -> the look-at goal of :meth:`Memory.look_at`
+``POST /query``   ``{text, mode, top_k}`` -> best point, its score, the top-k points, the
+                  ranked objects and ``found``
+``POST /goto``    ``{text}`` -> the look-at goal of :meth:`Memory.look_at` (the best object;
+                  422 when the query is not found)
 ``POST /segment`` JSON: depth ``[H][W]`` in metres, pose ``[4][4]``, intrinsics ``[3][3]``,
                   optional labels -> label ids ``[H][W]`` (nested list) and their names
 ``POST /segment/upload``  the same with the depth as a 16-bit PNG in millimetres (multipart)
@@ -22,22 +24,48 @@ Safety:
 - binds to loopback (127.0.0.1) unless told otherwise;
 - an optional bearer token (``--token`` or ``$CLIPFIELDS_TOKEN``) is required by every
   endpoint that touches the run (all but ``/health``, the schema/docs and the viewer's static
-  files, which hold no run data); compared in constant time;
-- request bodies over a limit get 413 (checked on ``Content-Length`` and while streaming);
-  images over a pixel limit get 413 before they are decoded;
+  files, which hold no run data); compared in constant time, by :class:`Guard` *before the
+  body is read*: an unauthenticated request gets 401 and its body is discarded unparsed;
 - malformed input gets a 4xx with a message (422 for validation, 409 for something the run
-  cannot do, e.g. a visual query without CLIP), never a 5xx; a
-  :class:`~clipfields.errors.ClipFieldsError` from the memory becomes a 422 with its message;
+  cannot do, e.g. a visual query without CLIP), never a 500; a
+  :class:`~clipfields.errors.ClipFieldsError` from the memory becomes a 422 with its message
+  (non-finite or absurd geometry included: see :func:`clipfields.memory.check_view`); a view
+  with no valid depth is a valid request whose every pixel is -1;
 - no request names a file: the only files served are the packaged viewer's, through
   Starlette's ``StaticFiles`` (which refuses paths outside its folder); nothing from a request
   is unpickled (JSON, PNG/JPEG only).
 
-Concurrency: the endpoints are ``async``; every CPU-bound call into the memory (text encoding,
-the score matrix product, segmentation) runs in a worker thread under a capacity limiter of
-``workers`` threads (default: the number of CPU cores, at most 8). Torch releases the GIL in its
-kernels, so workers run in parallel; :func:`configure_torch_threads` gives each worker
-``cores // workers`` intra-op threads (1 on a small machine) so concurrent queries do not
-oversubscribe the cores. The event loop itself only parses and serialises.
+Limits (``clipfields serve`` flags; :func:`create_app` arguments), each refused with a message
+that names it:
+
+============================  =============================================================
+``--max-body-mb`` (32)        upload bodies (``/segment/upload``, ``/localize``): 413
+``--max-json-mb`` (4)         JSON bodies: 413 (JSON parsing holds the interpreter lock, so
+                              this bounds how long one request can stall the others)
+``--max-pixels`` (2048x2048)  pixels of an image or depth map: 413, read from the image
+                              header before any pixel is decoded (a decompression bomb, e.g.
+                              a 118-byte PNG header claiming 20000x20000, costs nothing)
+``--request-timeout`` (60)    seconds of work once a worker starts a request, checked
+                              between stages and before every chunk of network evaluation:
+                              503
+``--max-queued`` (32)         requests waiting for a worker of each pool: 429, with
+                              ``Retry-After``
+============================  =============================================================
+
+A request whose client disconnects is abandoned: while queued it leaves the queue; while
+running it stops at its next check (:func:`checkpoint`).
+
+Concurrency: the endpoints are ``async``; CPU work runs in worker threads of two separate
+pools (:class:`WorkPool`): ``light`` (``workers`` threads, default the number of CPU cores, at
+most 8: text queries, goals, viewer scores) and ``heavy`` (``heavy_workers``, default half of
+``workers``: parsing posted depth maps, decoding uploads, segmentation, localize), so uploads
+never take the threads small queries need, and ``/health`` (answered on the event loop,
+reporting both pools' load) needs neither. Torch, Pillow's decoders and scipy's KD-tree release
+the interpreter lock, so workers run in parallel; :func:`configure_torch_threads` gives each
+worker ``cores // workers`` intra-op threads (1 on a small machine) so concurrent queries do not
+oversubscribe the cores. Big responses (per-pixel ids) are encoded with numpy
+(:func:`json_int_matrix`), not value by value, and freed heap memory is returned to the OS
+after each heavy request, so the server's memory goes back down after a burst of uploads.
 """
 
 from __future__ import annotations
@@ -45,6 +73,7 @@ from __future__ import annotations
 import functools
 import hmac
 import io
+import json
 import logging
 import math
 import os
@@ -81,8 +110,17 @@ log = logging.getLogger("clipfields.server")
 TOKEN_ENV = "CLIPFIELDS_TOKEN"
 #: Default limit on a request body (bytes).
 DEFAULT_MAX_BODY_BYTES = 32 * 1024 * 1024
-#: Default limit on the pixels of an uploaded or posted image / depth map.
-DEFAULT_MAX_PIXELS = 4096 * 4096
+#: Default limit on a JSON request body (bytes): parsing JSON holds the interpreter lock
+#: (~25 ms per MB here), so this bounds how long one request can stall the others. A VGA depth
+#: map in millimetre precision is ~2 MB of JSON; larger frames belong in ``/segment/upload``.
+DEFAULT_MAX_JSON_BYTES = 4 * 1024 * 1024
+#: Default limit on the pixels of an uploaded or posted image / depth map (2048 x 2048, above
+#: common depth cameras' resolutions); checked on the image header, before decoding.
+DEFAULT_MAX_PIXELS = 2048 * 2048
+#: Default seconds of work a request may take once a worker starts it.
+DEFAULT_REQUEST_TIMEOUT_S = 60.0
+#: Default number of requests that may wait for a worker of each pool (more get 429).
+DEFAULT_MAX_QUEUED = 32
 #: Longest query text accepted (characters).
 MAX_TEXT_CHARS = 500
 #: Largest ``top_k`` accepted.
@@ -235,15 +273,49 @@ class PointScore(BaseModel):
     index: int
 
 
+class ObjectBox(BaseModel):
+    """An axis-aligned 3D box (metres, world frame)."""
+
+    min: list[float]
+    max: list[float]
+
+
+class QueryObject(BaseModel):
+    """One scene object ranked for a query (:mod:`clipfields.objects`)."""
+
+    model_config = ConfigDict(extra="allow")
+    id: int
+    label: str
+    score: float | None = Field(description="Mean cosine of its points to its label.")
+    centroid: list[float] = Field(description="[x, y, z] in metres, world frame.")
+    box: ObjectBox
+    point_count: int
+    background: bool = False
+    query_score: float | None = Field(None, description="Mean query score of its points.")
+    relative_score: float | None = Field(
+        None, description="Mean semantic query score / the object's own score."
+    )
+    best_point: PointScore | None = Field(None, description="Its best-scoring point.")
+
+
 class QueryResponse(BaseModel):
     """The answer to ``/query``: the best point and the top ``k``."""
 
     model_config = ConfigDict(extra="allow")
     query: str
     mode: str
-    best: list[float] = Field(description="[x, y, z] in metres, world frame.")
+    best: list[float] = Field(
+        description="[x, y, z] in metres, world frame: the best point inside the best object."
+    )
     score: float | None
     top_k: list[PointScore] = Field(description="Spatially distinct answers, best first.")
+    found: bool | None = Field(
+        None, description="Whether what the query asks for is in the scene (calibrated rule)."
+    )
+    found_rule: dict[str, Any] | None = Field(None, description="The found rule's evidence.")
+    objects: list[QueryObject] = Field(
+        default_factory=list, description="Distinct scene objects, best first."
+    )
 
 
 class InfoResponse(BaseModel):
@@ -331,29 +403,76 @@ class _BodyTooLarge(HTTPException):
         super().__init__(413, f"request body exceeds the limit of {limit} bytes")
 
 
-class BodySizeLimit:
-    """ASGI middleware: 413 for a request body over ``max_bytes``.
+#: Paths anyone may fetch without the token: liveness, the schema and docs, and the viewer's
+#: static page and files (which hold no run data).
+PUBLIC_PATHS = frozenset(
+    {"/health", "/openapi.json", "/docs", "/docs/oauth2-redirect", "/redoc", "/", "/viewer",
+     "/viewer/"}
+)  # fmt: skip
+PUBLIC_PREFIXES = ("/viewer/static/",)
+#: Endpoints whose bodies are multipart uploads (limit ``max_body_bytes``); every other body is
+#: JSON (limit ``max_json_bytes``).
+UPLOAD_PATHS = frozenset({"/segment/upload", "/localize"})
+#: Endpoints whose work grows with the request (image-sized arrays and responses).
+HEAVY_PATHS = UPLOAD_PATHS | {"/segment"}
 
-    Refuses up front on ``Content-Length``; a body streamed without one (chunked) is counted as
-    it arrives and refused as soon as it passes the limit.
+
+def _bearer_problem(headers, token: str) -> str | None:
+    """Why ``headers`` do not carry ``Authorization: Bearer <token>`` (None if they do)."""
+    value = None
+    for name, v in headers:
+        if name == b"authorization":
+            value = v.decode("latin-1")
+            break
+    scheme, _, cred = (value or "").partition(" ")
+    if value is None or scheme.lower() != "bearer" or not cred.strip():
+        return "this server needs a bearer token"
+    if not hmac.compare_digest(cred.strip().encode("utf-8", "surrogateescape"), token.encode()):
+        return "wrong token"
+    return None
+
+
+class Guard:
+    """ASGI middleware run before anything reads a request's body.
+
+    - **Token**: with a token set, a request to any non-public path (:data:`PUBLIC_PATHS`)
+      without ``Authorization: Bearer <token>`` gets 401 at once, its body never read (uvicorn
+      discards it unparsed), so an unauthenticated client can make the server neither parse
+      nor hold its upload; malformed JSON without the token is a 401 too, not a 422.
+    - **Body size**: 413 for a body over ``max_bytes`` (uploads, :data:`UPLOAD_PATHS`) or
+      ``max_json_bytes`` (every JSON body: parsing JSON holds the interpreter lock, so its size
+      bounds how long it can stall other requests). Refused up front on ``Content-Length``; a
+      body streamed without one (chunked) is counted as it arrives and refused as soon as it
+      passes the limit.
     """
 
-    def __init__(self, app, max_bytes: int):
+    def __init__(self, app, max_bytes: int, max_json_bytes: int | None = None, token=None):
         self.app = app
         self.max_bytes = int(max_bytes)
+        self.max_json_bytes = int(max_json_bytes if max_json_bytes is not None else max_bytes)
+        self.token = token
 
     async def __call__(self, scope, receive, send):
         if scope["type"] != "http":
             return await self.app(scope, receive, send)
-        for name, value in scope.get("headers", []):
+        path = scope.get("path", "")
+        headers = scope.get("headers", [])
+        if self.token is not None and not (
+            path in PUBLIC_PATHS or path.startswith(PUBLIC_PREFIXES)
+        ):
+            problem = _bearer_problem(headers, self.token)
+            if problem:
+                return await _send_json(send, 401, problem, [(b"www-authenticate", b"Bearer")])
+        limit = self.max_bytes if path in UPLOAD_PATHS else self.max_json_bytes
+        for name, value in headers:
             if name == b"content-length":
                 try:
                     length = int(value)
                 except ValueError:
                     return await _send_json(send, 400, "Content-Length is not a number")
-                if length > self.max_bytes:
+                if length > limit:
                     return await _send_json(
-                        send, 413, f"request body exceeds the limit of {self.max_bytes} bytes"
+                        send, 413, f"request body exceeds the limit of {limit} bytes"
                     )
         seen = 0
         started = False
@@ -363,8 +482,8 @@ class BodySizeLimit:
             msg = await receive()
             if msg["type"] == "http.request":
                 seen += len(msg.get("body", b""))
-                if seen > self.max_bytes:
-                    raise _BodyTooLarge(self.max_bytes)
+                if seen > limit:
+                    raise _BodyTooLarge(limit)
             return msg
 
         async def tracking_send(msg):
@@ -378,11 +497,16 @@ class BodySizeLimit:
         except _BodyTooLarge as e:
             if not started:
                 await _send_json(send, 413, e.detail)
+        finally:
+            if path in HEAVY_PATHS:  # its body, arrays and response are freed by now
+                await anyio.to_thread.run_sync(_malloc_trim)
 
 
-async def _send_json(send, status: int, detail: str):
-    import json
+#: The old name of :class:`Guard` (body limit only, no token).
+BodySizeLimit = Guard
 
+
+async def _send_json(send, status: int, detail: str, headers=()):
     body = json.dumps({"detail": detail}).encode()
     await send(
         {
@@ -391,27 +515,223 @@ async def _send_json(send, status: int, detail: str):
             "headers": [
                 (b"content-type", b"application/json"),
                 (b"content-length", str(len(body)).encode()),
+                *headers,
             ],
         }
     )
     await send({"type": "http.response.body", "body": body})
 
 
-def _decode_image(data: bytes, what: str, max_pixels: int):
-    """Open an uploaded image with Pillow, refusing non-images and oversized ones (4xx)."""
+# --------------------------------------------------------------------------- bounded work
+
+
+class RequestAbandoned(Exception):
+    """Raised inside a worker thread at a :func:`checkpoint` when its request was given up:
+    ``reason`` is ``"disconnected"`` (the client went away) or ``"timeout"``."""
+
+    def __init__(self, reason: str, limit: float | None = None):
+        super().__init__(reason)
+        self.reason, self.limit = reason, limit
+
+
+class _Work:
+    """One request's unit of CPU work: its time limit (counted from when a worker starts it)
+    and whether it was abandoned."""
+
+    def __init__(self, timeout: float | None):
+        self.timeout = timeout
+        self.deadline = math.inf
+        self.started = False
+        self.reason: str | None = None
+
+    def start(self) -> None:
+        self.started = True
+        if self.timeout is not None:
+            self.deadline = time.monotonic() + self.timeout
+
+    def check(self) -> None:
+        if self.reason is None and time.monotonic() > self.deadline:
+            self.reason = "timeout"
+        if self.reason is not None:
+            raise RequestAbandoned(self.reason, self.timeout)
+
+
+_current = threading.local()
+
+
+def checkpoint() -> None:
+    """In a server worker thread: raise :class:`RequestAbandoned` if the request being worked
+    on was abandoned (client gone, time limit passed). A no-op anywhere else."""
+    work = getattr(_current, "work", None)
+    if work is not None:
+        work.check()
+
+
+class CheckedField:
+    """Wraps a memory's field so every forward pass (one chunk of at most ``chunk`` points in
+    :meth:`~clipfields.memory.Memory.segment`) first calls :func:`checkpoint`: a view far from
+    the scene cloud, whose every pixel needs the network, stops within one chunk of being
+    abandoned. Everything else is the field's own."""
+
+    def __init__(self, field):
+        self._field = field
+
+    def __call__(self, *args, **kwargs):
+        checkpoint()
+        return self._field(*args, **kwargs)
+
+    def __getattr__(self, name):
+        return getattr(self._field, name)
+
+
+def _malloc_trim() -> None:
+    """Give freed heap memory back to the OS (glibc ``malloc_trim``; a no-op elsewhere): the
+    big transient arrays of an image request otherwise stay in the process's RSS."""
+    fn = _LIBC_TRIM[0]
+    if fn is None:
+        try:
+            import ctypes
+
+            fn = ctypes.CDLL("libc.so.6").malloc_trim
+        except (OSError, AttributeError):
+            fn = False
+        _LIBC_TRIM[0] = fn
+    if fn:
+        fn(0)
+
+
+_LIBC_TRIM: list = [None]
+
+
+class WorkPool:
+    """``threads`` worker threads for one kind of request, with at most ``max_queued``
+    requests waiting for one (more get 429 at once, with ``Retry-After``).
+
+    The server has two: ``light`` (text queries, goals, viewer scores: work bounded by the
+    scene) and ``heavy`` (image decoding and segmentation: work grows with the upload), so
+    uploads can never take the threads small queries need; ``/health`` runs on the event loop
+    and needs neither.
+    """
+
+    def __init__(self, name: str, threads: int, max_queued: int, trim: bool = False):
+        self.name = name
+        self.threads = int(threads)
+        self.max_queued = int(max_queued)
+        self.limiter = anyio.CapacityLimiter(self.threads)
+        self.trim = trim
+        self.stats = {"done": 0, "abandoned": 0, "timed_out": 0, "refused_busy": 0}
+
+    def snapshot(self) -> dict:
+        st = self.limiter.statistics()
+        return {
+            "threads": self.threads,
+            "running": st.borrowed_tokens,
+            "queued": st.tasks_waiting,
+            "max_queued": self.max_queued,
+            **self.stats,
+        }
+
+    async def run(self, request: Request | None, fn: Callable, timeout: float | None,
+                  poll: float = 0.1):  # fmt: skip
+        """``fn()`` in a worker thread (under ``torch.inference_mode``), abandoned when the
+        client disconnects (polled every ``poll`` s) or after ``timeout`` s of work.
+
+        Raises:
+            HTTPException: 429 when the queue is full; 503 when the time limit passed.
+            RequestAbandoned: the client disconnected (nobody is left to answer).
+        """
+        st = self.limiter.statistics()
+        if st.borrowed_tokens >= st.total_tokens and st.tasks_waiting >= self.max_queued:
+            self.stats["refused_busy"] += 1
+            raise HTTPException(
+                429,
+                f"server busy: {st.tasks_waiting} {self.name} requests are already waiting "
+                f"(the limit); retry later",
+                headers={"Retry-After": "1"},
+            )
+        work = _Work(timeout)
+
+        def call():
+            import torch
+
+            work.start()
+            _current.work = work
+            try:
+                work.check()
+                with torch.inference_mode():
+                    return fn()
+            finally:
+                _current.work = None
+                if self.trim:
+                    _malloc_trim()
+
+        outcome: dict = {}
+
+        async def watch(scope):
+            while request is not None:
+                await anyio.sleep(poll)
+                if await request.is_disconnected():
+                    work.reason = work.reason or "disconnected"
+                    if not work.started:  # still queued: stop waiting now
+                        scope.cancel()
+                    return
+
+        async with anyio.create_task_group() as tg:
+            tg.start_soon(watch, tg.cancel_scope)
+            try:
+                outcome["value"] = await anyio.to_thread.run_sync(call, limiter=self.limiter)
+            except Exception as e:  # noqa: BLE001 - re-raised below, outside the task group
+                outcome["error"] = e
+            tg.cancel_scope.cancel()
+        err = outcome.get("error")
+        if "value" not in outcome and err is None:  # cancelled while queued: client gone
+            err = RequestAbandoned("disconnected")
+        if isinstance(err, RequestAbandoned):
+            if err.reason == "timeout":
+                self.stats["timed_out"] += 1
+                raise HTTPException(
+                    503,
+                    f"the request needed more than the limit of {timeout:g} s of work "
+                    "(--request-timeout); send a smaller image, or one closer to the scene",
+                ) from err
+            self.stats["abandoned"] += 1
+            log.info("%s request abandoned: the client disconnected", self.name)
+            raise err
+        if err is not None:
+            raise err
+        self.stats["done"] += 1
+        return outcome["value"]
+
+
+# --------------------------------------------------------------------------- decoding
+
+
+def _decode_image(data: bytes, what: str, max_pixels: int, formats=("PNG", "JPEG")):
+    """Open an uploaded image with Pillow, refusing non-images and oversized ones (4xx).
+
+    The size is read from the header (``Image.open`` decodes nothing) and checked against
+    ``max_pixels`` before any pixel is decoded; a header claiming more pixels than Pillow's
+    own decompression-bomb limit is a 413 too.
+    """
     from PIL import Image, UnidentifiedImageError
 
     if not data:
         raise HTTPException(422, f"{what} is empty")
     try:
-        img = Image.open(io.BytesIO(data))
+        img = Image.open(io.BytesIO(data), formats=list(formats))
+    except Image.DecompressionBombError as e:
+        raise HTTPException(
+            413, f"{what} claims more pixels than the limit of {max_pixels} ({e})"
+        ) from e
     except (UnidentifiedImageError, OSError, ValueError, SyntaxError) as e:
         raise HTTPException(422, f"{what} is not a PNG/JPEG image Pillow can read ({e})") from e
     w, h = img.size
     if w < 1 or h < 1:
         raise HTTPException(422, f"{what} has size {w}x{h}")
     if w * h > max_pixels:
-        raise HTTPException(413, f"{what} is {w}x{h}: more than the limit of {max_pixels} pixels")
+        raise HTTPException(
+            413, f"{what} is {w}x{h}: more than the limit of {max_pixels} pixels (--max-pixels)"
+        )
     try:
         img.load()
     except Exception as e:  # a truncated or corrupt file fails here, with many exception types
@@ -420,7 +740,7 @@ def _decode_image(data: bytes, what: str, max_pixels: int):
 
 
 def _depth_from_png(data: bytes, max_pixels: int) -> np.ndarray:
-    img = _decode_image(data, "depth PNG", max_pixels)
+    img = _decode_image(data, "depth PNG", max_pixels, formats=("PNG", "JPEG"))
     if img.format != "PNG":
         raise HTTPException(422, f"depth must be a 16-bit PNG in millimetres, got {img.format}")
     if img.mode not in ("I;16", "I;16B", "I;16L", "I"):
@@ -433,6 +753,118 @@ def _depth_from_png(data: bytes, max_pixels: int) -> np.ndarray:
     if arr.dtype != np.uint16 and (arr.min() < 0 or arr.max() > 65535):
         raise HTTPException(422, "depth PNG values are outside the 16-bit range")
     return arr.astype(np.float32) / 1000.0
+
+
+def _depth_from_json(value, max_pixels: int) -> np.ndarray:
+    """``[H,W] float32`` metres from a request's parsed ``depth`` (nested lists), checked with
+    numpy rather than value by value (a 4 MB body holds up to a million numbers)."""
+    if not isinstance(value, list) or not value or not isinstance(value[0], list) or not value[0]:
+        raise HTTPException(
+            422, "invalid request: depth: must be a non-empty [H][W] list of numbers (metres)"
+        )
+    h, w = len(value), len(value[0])
+    if h > MAX_JSON_SIDE or w > MAX_JSON_SIDE:
+        raise HTTPException(
+            422, f"invalid request: depth: {w}x{h} has a side over {MAX_JSON_SIDE} values"
+        )
+    if h * w > max_pixels:
+        raise HTTPException(
+            413, f"depth is {w}x{h}: more than the limit of {max_pixels} pixels (--max-pixels)"
+        )
+    for i, row in enumerate(value):
+        if not isinstance(row, list) or len(row) != w:
+            n = len(row) if isinstance(row, list) else "no list of"
+            raise HTTPException(
+                422,
+                f"invalid request: depth: depth is not rectangular: row 0 has {w} values, "
+                f"row {i} {n}",
+            )
+    try:
+        with np.errstate(over="ignore", invalid="ignore"):
+            arr = np.array(value, dtype=np.float32)
+    except (ValueError, TypeError) as e:
+        raise HTTPException(
+            422, f"invalid request: depth: must hold only numbers (metres) ({e})"
+        ) from e
+    if arr.shape != (h, w):
+        raise HTTPException(422, "invalid request: depth: must be [H][W] numbers, not deeper")
+    if not np.isfinite(arr).all():
+        raise HTTPException(422, "invalid request: depth: has NaN or infinite values")
+    if arr.min() < 0 or arr.max() > MAX_DEPTH_M:
+        raise HTTPException(
+            422, f"invalid request: depth: values must be in [0, {MAX_DEPTH_M:g}] metres"
+        )
+    return arr
+
+
+def _validation_detail(errors) -> tuple[str, list[dict]]:
+    """pydantic errors -> (``"invalid request: loc: msg; ..."``, ``[{loc, msg}]``)."""
+    out = []
+    for er in errors:
+        loc = ".".join(str(p) for p in er.get("loc", ()) if p != "body")
+        out.append({"loc": loc, "msg": er.get("msg", "")})
+    summary = "; ".join(f"{e['loc']}: {e['msg']}" if e["loc"] else e["msg"] for e in out)
+    return f"invalid request: {summary}", out
+
+
+class _SegmentView(_Strict):
+    """:class:`SegmentRequest` without its depth (checked with numpy instead)."""
+
+    pose: Pose
+    intrinsics: Intrinsics
+    labels: Labels = None
+
+    _labels = field_validator("labels")(
+        lambda v: None if v is None else [_clean_text(s) for s in v]
+    )
+
+
+def _parse_segment_body(body: bytes, max_pixels: int):
+    """``(depth [H,W] f32, pose, K, labels)`` from a ``/segment`` JSON body (4xx if invalid)."""
+    from pydantic import ValidationError
+
+    try:
+        value = json.loads(body)
+    except (ValueError, RecursionError) as e:  # JSONDecodeError, UnicodeDecodeError
+        raise HTTPException(422, f"invalid request: the body is not valid JSON ({e})") from e
+    if not isinstance(value, dict):
+        raise HTTPException(
+            422, "invalid request: the body must be a JSON object {depth, pose, intrinsics}"
+        )
+    if "depth" not in value:
+        raise HTTPException(422, "invalid request: depth: Field required")
+    depth = value.pop("depth")
+    try:
+        view = _SegmentView.model_validate(value)
+    except ValidationError as e:
+        raise HTTPException(422, _validation_detail(e.errors())[0]) from e
+    return _depth_from_json(depth, max_pixels), view.pose, view.intrinsics, view.labels
+
+
+def json_int_matrix(a) -> bytes:
+    """JSON of an ``[H,W]`` integer array as nested lists, ``[[r0c0,r0c1,...],[...]]``, built
+    with numpy: each value right-aligned to the widest one's width (JSON allows the spaces),
+    so it is one table lookup per value. Stdlib json takes ~0.4-0.8 s for a 2048 x 2048 frame
+    here, all of it holding the interpreter lock: no other request, ``/health`` included, is
+    answered meanwhile."""
+    a = np.asarray(a)
+    if a.ndim != 2 or a.size == 0 or a.dtype.kind not in "iu":
+        return json.dumps(a.tolist(), separators=(",", ":")).encode()
+    h, w = a.shape
+    lo, hi = int(a.min()), int(a.max())
+    if hi - lo >= 1 << 16:  # a wide range: a lookup table would not pay
+        return json.dumps(a.tolist(), separators=(",", ":")).encode()
+    words = [str(v) for v in range(lo, hi + 1)]
+    width = max(map(len, words))
+    # each value as `width` right-aligned characters and a comma
+    table = np.frombuffer("".join(x.rjust(width) + "," for x in words).encode(), np.uint8)
+    table = table.reshape(len(words), width + 1)
+    rows = np.empty((h, w * (width + 1) + 2), np.uint8)
+    rows[:, 0] = ord("[")
+    rows[:, 1:-1] = table[(a - lo).astype(np.intp)].reshape(h, -1)
+    rows[:, -2] = ord("]")  # the last value's comma
+    rows[:, -1] = ord(",")  # between rows
+    return b"[" + rows.tobytes()[:-1] + b"]"
 
 
 def _parse_json_field(raw: str, what: str, model):
@@ -577,8 +1009,12 @@ def create_app(
     *,
     token: str | None = None,
     max_body_bytes: int = DEFAULT_MAX_BODY_BYTES,
+    max_json_bytes: int = DEFAULT_MAX_JSON_BYTES,
     max_pixels: int = DEFAULT_MAX_PIXELS,
     workers: int | None = None,
+    heavy_workers: int | None = None,
+    max_queued: int = DEFAULT_MAX_QUEUED,
+    request_timeout: float | None = DEFAULT_REQUEST_TIMEOUT_S,
     max_viewer_points: int = DEFAULT_MAX_POINTS,
     run_name: str | None = None,
 ):
@@ -587,47 +1023,64 @@ def create_app(
     Args:
         memory: the loaded memory; shared by all requests (read-only).
         token: bearer token every endpoint but ``/health`` (and the static viewer files,
-            schema and docs) requires; None for none.
-        max_body_bytes: request bodies over this get 413.
-        max_pixels: images/depth maps with more pixels get 413.
-        workers: worker threads for CPU work (default :func:`default_workers`).
+            schema and docs) requires; None for none. Checked before the body is read.
+        max_body_bytes: upload bodies (``/segment/upload``, ``/localize``) over this get 413.
+        max_json_bytes: JSON bodies over this get 413.
+        max_pixels: images/depth maps with more pixels get 413 (checked on the image header,
+            before decoding).
+        workers: worker threads for text queries, goals and viewer scores (default
+            :func:`default_workers`).
+        heavy_workers: worker threads for image requests (decoding, segmentation, localize);
+            default ``max(1, workers // 2)``. A separate pool: uploads never hold the threads
+            small queries need.
+        max_queued: requests that may wait for a worker of each pool; more get 429.
+        request_timeout: seconds of work a request may take once a worker starts it (checked
+            between chunks of work); past it the request is abandoned with 503. None: no limit.
         max_viewer_points: cap on the points sent to the viewer.
         run_name: the run's name shown in ``/info`` and the viewer.
 
     Returns:
-        The app, wrapped in the body-size limit (an ASGI callable with ``.fastapi`` holding the
-        FastAPI app and ``.state`` its state).
+        The app, wrapped in :class:`Guard` (token and body-size checks before the body is read;
+        an ASGI callable with ``.fastapi`` holding the FastAPI app and ``.state`` its state).
     """
     if token is not None and not token.strip():
         raise ClipFieldsError("the bearer token is empty: give a non-empty --token or none")
     workers = workers or default_workers()
-    limiter = anyio.CapacityLimiter(workers)
+    heavy_workers = heavy_workers or max(1, workers // 2)
+    light = WorkPool("light", workers, max_queued)
+    heavy = WorkPool("heavy", heavy_workers, max_queued, trim=True)
     run = _RunView(memory, max_viewer_points, run_name)
+    if getattr(memory, "field", None) is not None and not isinstance(memory.field, CheckedField):
+        memory.field = CheckedField(memory.field)
 
     app = FastAPI(
         title="clipfields",
         version=__version__,
         description=(
             "A CLIP-Fields semantic spatial memory: ask where things are, get 3D points "
-            "(metres, world frame). Errors are JSON `{detail}` with a 4xx status."
+            "(metres, world frame). Errors are JSON `{detail}` with a 4xx status (503 when a "
+            "request passed the server's time limit)."
         ),
     )
     app.state.memory = memory
     app.state.run = run
     app.state.token = token
+    app.state.pools = {"light": light, "heavy": heavy}
+    app.state.limits = {
+        "max_body_bytes": int(max_body_bytes),
+        "max_json_bytes": int(max_json_bytes),
+        "max_pixels": int(max_pixels),
+        "request_timeout_s": request_timeout,
+    }
 
     auth = [Depends(require_token)]
 
-    async def cpu(fn: Callable, *args, **kwargs):
-        """Run CPU work in a worker thread (bounded by ``workers``), under torch.no_grad."""
-
-        def call():
-            import torch
-
-            with torch.inference_mode():
-                return fn(*args, **kwargs)
-
-        return await anyio.to_thread.run_sync(call, limiter=limiter)
+    async def cpu(request: Request, fn: Callable, *args, pool: WorkPool = light, **kwargs):
+        """``fn(*args, **kwargs)`` on a worker of ``pool``; abandoned on disconnect/timeout."""
+        try:
+            return await pool.run(request, functools.partial(fn, *args, **kwargs), request_timeout)
+        except RequestAbandoned:
+            raise _ClientGone() from None
 
     def need_visual(mode: str):
         if mode != "semantic" and not run.visual:
@@ -643,62 +1096,84 @@ def create_app(
     async def _user_error(request: Request, exc: ClipFieldsError):
         return JSONResponse({"detail": str(exc)}, status_code=422)
 
+    @app.exception_handler(_ClientGone)
+    async def _gone(request: Request, exc: _ClientGone):
+        return Response(status_code=499)  # nobody reads it: the client left
+
     @app.exception_handler(RequestValidationError)
     async def _validation_error(request: Request, exc: RequestValidationError):
-        errors = []
-        for er in exc.errors():
-            loc = ".".join(str(p) for p in er.get("loc", ()) if p != "body")
-            errors.append({"loc": loc, "msg": er.get("msg", "")})
-        summary = "; ".join(f"{e['loc']}: {e['msg']}" if e["loc"] else e["msg"] for e in errors)
-        return JSONResponse(
-            {"detail": f"invalid request: {summary}", "errors": errors}, status_code=422
-        )
+        detail, errors = _validation_detail(exc.errors())
+        return JSONResponse({"detail": detail, "errors": errors}, status_code=422)
 
     @app.get("/health", tags=["meta"])
     async def health() -> dict:
-        """Liveness probe (no token needed)."""
-        return {"status": "ok"}
+        """Liveness probe (no token needed): ``status``, and per worker pool its threads,
+        running and queued requests, and counts of finished / abandoned (client gone) /
+        timed-out / refused (queue full) requests."""
+        return {"status": "ok", "pools": {k: p.snapshot() for k, p in app.state.pools.items()}}
 
     @app.get("/info", tags=["meta"], dependencies=auth, response_model=InfoResponse)
     async def info():
         """Run metadata: vocabulary, encoders, bounds, point count, available modes."""
-        return run.info
+        return {**run.info, "limits": app.state.limits}
 
     @app.post("/query", tags=["memory"], dependencies=auth, response_model=QueryResponse)
-    async def query(req: QueryRequest):
+    async def query(req: QueryRequest, request: Request):
         """Where is ``text``? The best point (metres, world frame), its score and the top k."""
         need_visual(req.mode)
-        result = await cpu(memory.query, req.text, mode=req.mode, top_k=req.top_k)
+        result = await cpu(request, memory.query, req.text, mode=req.mode, top_k=req.top_k)
         return _to_json(result)
 
     @app.post("/goto", tags=["memory"], dependencies=auth)
-    async def goto(req: GotoRequest) -> dict:
+    async def goto(req: GotoRequest, request: Request) -> dict:
         """Where to stand to look at ``text`` (or ``xyz``): the memory's look-at goal."""
         target = req.text if req.text is not None else np.asarray(req.xyz, dtype=np.float64)
         if req.text is not None:
             need_visual(req.mode)
         up = None if req.up is None else np.asarray(req.up, dtype=np.float64)
-        return _to_json(await cpu(memory.look_at, target, up=up, mode=req.mode))
+        return _to_json(await cpu(request, memory.look_at, target, up=up, mode=req.mode))
 
-    async def _segment(depth: np.ndarray, pose, K, labels) -> dict:
-        h, w = depth.shape
-        if h * w > max_pixels:
-            raise HTTPException(413, f"depth is {w}x{h}: more than {max_pixels} pixels")
-        pose = np.asarray(pose, dtype=np.float64)
-        K = np.asarray(K, dtype=np.float64)
-        labels = None if labels is None else list(labels)
-        # the memory validates the view (rigid pose, pinhole K that fits the image): 422
-        result = await cpu(memory.segment, depth, pose, K, labels=labels)
-        return _segment_json(result)
+    def _segment_work(depth_fn, pose, K, labels) -> bytes:
+        """Decode, segment and encode in one worker call; checkpoints between the stages."""
+        depth = depth_fn()
+        checkpoint()
+        result = memory.segment(
+            depth,
+            np.asarray(pose, dtype=np.float64),
+            np.asarray(K, dtype=np.float64),
+            labels=None if labels is None else list(labels),
+        )  # the memory validates the view (rigid pose, pinhole K that fits the image): 422
+        checkpoint()
+        return _segment_bytes(result)
 
-    @app.post("/segment", tags=["memory"], dependencies=auth, response_model=SegmentResponse)
-    async def segment(req: SegmentRequest):
-        """Label every pixel of a depth frame (depth in metres as a JSON array)."""
-        depth = np.asarray(req.depth, dtype=np.float32)
-        return await _segment(depth, req.pose, req.intrinsics, req.labels)
+    segment_schema = {
+        "requestBody": {
+            "required": True,
+            "content": {"application/json": {"schema": SegmentRequest.model_json_schema()}},
+        }
+    }
+
+    @app.post(
+        "/segment",
+        tags=["memory"],
+        dependencies=auth,
+        response_model=SegmentResponse,
+        openapi_extra=segment_schema,
+    )
+    async def segment(request: Request):
+        """Label every pixel of a depth frame (body: :class:`SegmentRequest`, depth in metres
+        as a JSON array). Parsed and checked in a worker thread, not on the event loop."""
+        body = await request.body()
+
+        def work():
+            d, p, k, lab = _parse_segment_body(body, max_pixels)
+            return _segment_work(lambda: d, p, k, lab)
+
+        return Response(await cpu(request, work, pool=heavy), media_type="application/json")
 
     @app.post("/segment/upload", tags=["memory"], dependencies=auth, response_model=SegmentResponse)
     async def segment_upload(
+        request: Request,
         depth: Annotated[UploadFile, File(description="16-bit PNG, millimetres (0 invalid).")],
         pose: Annotated[str, Form(description="JSON [4][4] camera-to-world.")],
         intrinsics: Annotated[str, Form(description="JSON [3][3] pinhole, pixels.")],
@@ -712,22 +1187,33 @@ def create_app(
             lab = _parse_json_field(labels, "labels", Labels)
             lab = None if lab is None else [_http_text(s, "labels") for s in lab]
         data = await depth.read()
-        d = await anyio.to_thread.run_sync(_depth_from_png, data, max_pixels, limiter=limiter)
-        return await _segment(d, p, k, lab)
+        body = await cpu(
+            request,
+            _segment_work,
+            lambda: _depth_from_png(data, max_pixels),
+            p,
+            k,
+            lab,
+            pool=heavy,
+        )
+        return Response(body, media_type="application/json")
 
     @app.post("/localize", tags=["memory"], dependencies=auth)
     async def localize(
+        request: Request,
         image: Annotated[UploadFile, File(description="An RGB image (PNG or JPEG).")],
         top_k: Annotated[int, Form(ge=1, le=MAX_TOP_K)] = 5,
     ) -> dict:
         """Where was this picture taken / what does it show? Best matching points (needs CLIP)."""
         need_visual("visual")
         data = await image.read()
-        img = await anyio.to_thread.run_sync(
-            _decode_image, data, "image", max_pixels, limiter=limiter
-        )
-        rgb = np.asarray(img.convert("RGB"))
-        return _to_json(await cpu(memory.localize, rgb, top_k=top_k))
+
+        def work():
+            rgb = np.asarray(_decode_image(data, "image", max_pixels).convert("RGB"))
+            checkpoint()
+            return _to_json(memory.localize(rgb, top_k=top_k))
+
+        return await cpu(request, work, pool=heavy)
 
     # ---- the viewer
     @app.get("/", include_in_schema=False)
@@ -760,7 +1246,7 @@ def create_app(
         response_class=Response,
         responses={200: {"content": {"application/octet-stream": {}}}},
     )
-    async def viewer_scores(req: ScoresRequest):
+    async def viewer_scores(req: ScoresRequest, request: Request):
         """Per-point scores of a query for the viewer's points (binary float32)."""
         need_visual(req.mode)
 
@@ -768,14 +1254,18 @@ def create_app(
             result = memory.query(req.text, mode=req.mode, top_k=1)
             return encode_scores(np.asarray(result.scores)[run.viewer_index])
 
-        return Response(await cpu(work), media_type="application/octet-stream")
+        return Response(await cpu(request, work), media_type="application/octet-stream")
 
     app.mount("/viewer/static", StaticFiles(directory=STATIC_DIR), name="viewer-static")
 
-    wrapped = BodySizeLimit(app, max_body_bytes)
+    wrapped = Guard(app, max_body_bytes, max_json_bytes, token=token)
     wrapped.fastapi = app
     wrapped.state = app.state
     return wrapped
+
+
+class _ClientGone(Exception):
+    """The client of a request disconnected while its work waited or ran."""
 
 
 def _http_text(s: str, what: str) -> str:
@@ -785,19 +1275,22 @@ def _http_text(s: str, what: str) -> str:
         raise HTTPException(422, f"{what}: {e}") from e
 
 
-def _segment_json(result) -> dict:
-    """A :class:`~clipfields.memory.SegmentResult` as :class:`SegmentResponse` data."""
+def _segment_bytes(result) -> bytes:
+    """A :class:`~clipfields.memory.SegmentResult` as :class:`SegmentResponse` JSON bytes
+    (the id matrices through :func:`json_int_matrix`)."""
     ids = np.asarray(result.labels, dtype=np.int64)
-    out = {
-        "labels": list(result.label_names),
-        "ids": ids.tolist(),
-        "height": int(ids.shape[0]),
-        "width": int(ids.shape[1]),
-        "method": getattr(result, "method", None),
-    }
     inst = getattr(result, "instance", None)
-    out["instance"] = None if inst is None else np.asarray(inst, dtype=np.int64).tolist()
-    return out
+    head = json.dumps(
+        {
+            "labels": list(result.label_names),
+            "height": int(ids.shape[0]),
+            "width": int(ids.shape[1]),
+            "method": getattr(result, "method", None),
+        }
+    ).encode()
+    parts = [head[:-1], b', "ids": ', json_int_matrix(ids), b', "instance": ']
+    parts.append(b"null" if inst is None else json_int_matrix(np.asarray(inst, dtype=np.int64)))
+    return b"".join(parts) + b"}"
 
 
 # --------------------------------------------------------------------------- running it
@@ -907,13 +1400,16 @@ def serve(
     max_viewer_points: int = DEFAULT_MAX_POINTS,
     log_level: str = "info",
     announce: Callable[[str], None] | None = None,
+    **limits,
 ) -> None:
     """Load ``run_dir`` once (:func:`prepare_memory`: encoders serialised and warmed) and serve
     it until interrupted (blocking).
 
     Binds the socket first (a busy port fails before the slow load); once the run is loaded,
     announces ``"http://host:port/"`` through ``announce`` (default: print to stdout), so
-    ``--port 0`` gives a free port that callers can read.
+    ``--port 0`` gives a free port that callers can read. ``limits``: the other keyword
+    arguments of :func:`create_app` (``max_json_bytes``, ``max_pixels``, ``heavy_workers``,
+    ``max_queued``, ``request_timeout``).
     """
     token = resolve_token(token)
     workers = workers or default_workers()
@@ -928,6 +1424,7 @@ def serve(
             max_body_bytes=max_body_bytes,
             max_viewer_points=max_viewer_points,
             run_name=Path(run_dir).resolve().name,
+            **limits,
         )
     except BaseException:
         sock.close()

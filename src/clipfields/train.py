@@ -19,6 +19,14 @@ files first, then renames them into place (optimizer, model, state.json last) an
 ``config.json``; each records its step, and resuming checks they agree. Only safetensors and JSON
 are ever read back.
 
+Stopping: SIGINT/SIGTERM during training finish the current step, write a checkpoint there and
+raise :class:`TrainingStopped` (:class:`StopRequest`); a second signal stops at once, temp files
+removed. A checkpoint that hits a full disk is skipped with a warning (training goes on); the
+final one is retried and, failing that, the whole run is written to a rescue folder elsewhere
+(:func:`save_final`), so a full disk never throws the training away. A run stopped before its
+first checkpoint (config.json at step 0, the scene copy, temp files) is started afresh by
+``--resume`` or by the same command without it.
+
 Determinism: the model is initialised from ``torch.manual_seed(seed)``; batch ``k`` is a pure
 function of ``(seed, k)`` (epoch-wise permutations from a generator seeded with ``(seed,
 epoch)``), so a resumed run samples exactly the batches the uninterrupted run would have; and
@@ -32,6 +40,8 @@ import json
 import math
 import os
 import shutil
+import signal
+import threading
 import time
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
@@ -51,7 +61,8 @@ from clipfields.dataset import (
     sha256_file,
     temp_file_beside,
 )
-from clipfields.errors import ClipFieldsError, RunError, bad_option, check_int
+from clipfields.errors import ClipFieldsError, DatasetError, RunError, bad_option, check_int
+from clipfields.field.fused import fused_contrastive_loss
 from clipfields.field.losses import instance_loss, semantic_loss, visual_loss
 from clipfields.field.model import ClipField, FieldConfig
 
@@ -82,7 +93,10 @@ class TrainConfig:
             AVX512-BF16), ``"bf16"`` or ``"fp32"``. The hash grid is float32. In bf16 the
             heads run fused (:meth:`ClipField.decode_train`) and the losses take their bf16
             outputs; the ``[B, U]`` logits and all after them are float32. ``"fp32"`` is
-            float32 throughout (the same computation as before the bf16 fast path).
+            float32 throughout; there the semantic and visual heads are fused with their losses
+            (:mod:`clipfields.field.fused`: an exact rewrite that never forms the ``[B, D]``
+            outputs, ~1.6x less work for the paper's semantic head; the plain autograd path is
+            ``Trainer.fused_heads = False``, equal to float tolerance, tested).
         instance_alpha: weight of the instance cross-entropy (paper: 100).
         instance_head: train an instance head when the dataset has instance ids.
     """
@@ -382,11 +396,24 @@ class Trainer:
         fc.num_instances = (
             int(inst.max()) + 1 if cfg.instance_head and len(inst) and inst.max() >= 0 else None
         )
+        try:  # the dataset sets these dims: check them before allocating
+            fc.check()
+        except ClipFieldsError as e:
+            raise DatasetError(
+                f"the dataset asks for a field that cannot be built: {e} (text_dim comes from "
+                "its text_embeddings, clip_dim from its view_embeddings, num_instances from its "
+                "largest instance id)"
+            ) from None
+        fc.check(training=True, batch_size=cfg.batch_size)  # and the memory training takes
         self.field_config = fc
         self.precision = resolve_precision(cfg.precision)
         torch.manual_seed(cfg.seed)
         self.model = ClipField(fc, bounds=np.asarray(ds.bounds, dtype=np.float32))
         self.model.bf16 = self.precision == "bf16"
+        #: fp32 only: the contrastive heads and their losses run as one exact autograd Function
+        #: (:mod:`clipfields.field.fused`); False runs the plain path (head outputs, then the
+        #: losses, autograd through both). Same losses and gradients to float tolerance.
+        self.fused_heads = self.precision == "fp32"
         self.optimizers = make_optimizers(self.model, cfg)
 
         heldout = set(ds.meta.get("heldout_frames") or [])
@@ -441,12 +468,40 @@ class Trainer:
             ls["instance"] = instance_loss(out["instance"], b["instance"], self.cfg.instance_alpha)
         return ls
 
+    def fused_losses(self, f: torch.Tensor, b: dict) -> dict:
+        """:meth:`losses` of the heads on grid features ``f [B, L*F]`` (float32), the semantic
+        and visual heads each fused with its loss
+        (:func:`clipfields.field.fused.fused_contrastive_loss`: their ``[B, D]`` outputs are
+        never formed); the instance head, if any, runs plainly."""
+        m = self.model
+        ls = {
+            "semantic": fused_contrastive_loss(
+                f,
+                m.heads["semantic"],
+                self.label_embeddings,
+                b["label"],
+                b["confidence"],
+                m.logit_scale("semantic"),
+            )  # fmt: skip
+        }
+        if "visual" in m.heads:
+            ls["visual"] = fused_contrastive_loss(
+                f, m.heads["visual"], self.view_embeddings, b["view"], torch.exp(-b["distance"]),
+                m.logit_scale("visual"),
+            )  # fmt: skip
+        if "instance" in m.heads:
+            out = m.decode(f, ["instance"])
+            ls["instance"] = instance_loss(out["instance"], b["instance"], self.cfg.instance_alpha)
+        return ls
+
     def train_step(self, b: dict, timings: dict | None = None, clock=time.perf_counter) -> dict:
         """One optimisation step on batch ``b``; returns ``{objective: loss float, "total"}``.
 
         The graph is cut at the grid features so the stages can be timed: grid forward, heads
         forward, losses, heads+losses backward, grid backward, optimiser steps (seconds added to
         ``timings[stage]`` when given; ``clock`` e.g. ``time.process_time`` for CPU seconds).
+        With :attr:`fused_heads` the heads' forward and their losses are one stage, counted as
+        ``heads_fwd`` (``losses`` is then 0).
         """
         t = [clock()]
         for opt in self.optimizers.values():
@@ -454,9 +509,13 @@ class Trainer:
         feats = self.model.encode(b["xyz"])
         t.append(clock())
         f = feats.detach().requires_grad_()
-        out = self.model.decode_train(f)  # bf16 outputs in bf16 mode
-        t.append(clock())
-        ls = self.losses(out, b)
+        if self.fused_heads and not self.model.bf16:
+            ls = self.fused_losses(f, b)
+            t.append(clock())
+        else:
+            out = self.model.decode_train(f)  # bf16 outputs in bf16 mode
+            t.append(clock())
+            ls = self.losses(out, b)
         total = sum(ls.values())
         t.append(clock())
         total.backward()
@@ -580,6 +639,164 @@ def save_checkpoint(tr: Trainer, run_dir: Path, run_cfg: dict, extra_state: dict
     atomic_write_json(run_dir / CONFIG_FILE, run_cfg)
 
 
+# ----------------------------------------------------------------------------- stopping
+
+
+class TrainingStopped(KeyboardInterrupt):
+    """Training stopped by SIGINT/SIGTERM (:class:`StopRequest`): the step it reached and the
+    step of the checkpoint the run folder now holds (None: none could be written).
+
+    A :class:`KeyboardInterrupt`, so code that handles Ctrl-C handles it too.
+    """
+
+    def __init__(self, signum: int, run_dir: Path, step: int, saved_step: int | None,
+                 target: int | None):  # fmt: skip
+        super().__init__(signum)
+        self.signum, self.run_dir, self.step = signum, Path(run_dir), step
+        self.saved_step, self.target = saved_step, target
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM raised as an exception (see :class:`StopRequest` and ``clipfields.commands``),
+    so ``finally`` blocks and temp-file cleanup run as for Ctrl-C."""
+
+    def __init__(self, signum: int):
+        super().__init__(signum)
+        self.signum = signum
+
+
+class StopRequest:
+    """While active (main thread only), SIGINT and SIGTERM do not interrupt training mid-step:
+    the first one is recorded in ``signum`` and the training loop stops after the current
+    step, writes a checkpoint and raises :class:`TrainingStopped`; a second one interrupts at
+    once (:class:`KeyboardInterrupt` / :class:`Terminated`; temp files of a checkpoint being
+    written are removed on the way out). Previous handlers are restored on exit."""
+
+    def __init__(self):
+        self.signum: int | None = None
+        self._old: dict = {}
+
+    def _handler(self, signum, frame):
+        if self.signum is not None:  # asked twice: stop now
+            raise KeyboardInterrupt if signum == signal.SIGINT else Terminated(signum)
+        self.signum = signum
+
+    def __enter__(self) -> StopRequest:
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self._old[sig] = signal.signal(sig, self._handler)
+        return self
+
+    def __exit__(self, *exc):
+        for sig, old in self._old.items():
+            signal.signal(sig, old)
+        self._old = {}
+
+
+def is_disk_full(e: BaseException) -> bool:
+    """Whether ``e`` is a full disk (or quota): ``OSError`` ENOSPC/EDQUOT, or safetensors'
+    own error for it (it reports I/O errors as ``SafetensorError`` text)."""
+    import errno
+
+    if isinstance(e, OSError) and e.errno in (errno.ENOSPC, errno.EDQUOT):
+        return True
+    text = str(e)
+    return "No space left on device" in text or "StorageFull" in text or "Disk quota" in text
+
+
+def _warn_unsaved(run_dir: Path, step: int, saved_step: int | None, e: BaseException) -> None:
+    import sys
+
+    kept = f"it still holds step {saved_step}" if saved_step is not None else "no checkpoint yet"
+    print(
+        f"warning: {run_dir}: no space left on device: the checkpoint of step {step} was not "
+        f"written ({kept}); training goes on and retries at the next checkpoint and the end",
+        file=sys.stderr,
+    )
+
+
+#: Seconds :func:`save_final` waits before each retry of a final save that hit a full disk
+#: (``$CLIPFIELDS_SAVE_RETRY_WAITS``, comma-separated, overrides it; empty: no retry).
+SAVE_RETRY_WAITS = (2.0, 10.0)
+RETRY_ENV = "CLIPFIELDS_SAVE_RETRY_WAITS"
+#: Environment variable naming where :func:`save_final` rescues a run it cannot save in place
+#: (default: ``<system temp dir>/clipfields-rescue``).
+RESCUE_ENV = "CLIPFIELDS_RESCUE_DIR"
+
+
+def save_final(tr: Trainer, run_dir: Path, run_cfg: dict, extra_state: dict,
+               saved_step: int | None = None) -> None:  # fmt: skip
+    """The final checkpoint, so a full disk does not throw the training away: retried after
+    :data:`SAVE_RETRY_WAITS` (temp files of each failed try removed); if the disk is still
+    full, the whole run (config, weights, optimizer, state, scene) is written to a rescue
+    folder on another file system (:data:`RESCUE_ENV`, else the system temp dir) and a
+    :class:`RunError` says where, what the run folder still holds and how to go on."""
+    import sys
+
+    waits = SAVE_RETRY_WAITS
+    if os.environ.get(RETRY_ENV) is not None:
+        try:
+            waits = tuple(float(w) for w in os.environ[RETRY_ENV].split(",") if w.strip())
+        except ValueError:
+            raise ClipFieldsError(
+                f"${RETRY_ENV} must be comma-separated seconds, got {os.environ[RETRY_ENV]!r}"
+            ) from None
+    last = None
+    for wait in (*waits, None):
+        try:
+            save_checkpoint(tr, run_dir, run_cfg, extra_state)
+            return
+        except Exception as e:
+            if not is_disk_full(e):
+                raise
+            last = e
+        if wait is not None:
+            print(
+                f"warning: {run_dir}: no space left on device writing the final checkpoint "
+                f"(step {tr.step}); retrying in {wait:g} s (free some space)",
+                file=sys.stderr,
+            )
+            time.sleep(wait)
+    kept = (f"still holds the checkpoint of step {saved_step}" if saved_step is not None
+            else "holds no checkpoint")  # fmt: skip
+    try:
+        rescue = _rescue_run(tr, run_dir, run_cfg, extra_state)
+    except Exception as e:
+        raise RunError(
+            f"{run_dir}: no space left on device writing the final checkpoint (step {tr.step}; "
+            f"{last}), nor room to rescue it elsewhere ({e}); the run folder {kept}"
+        ) from None
+    done = "finished" if run_cfg.get("finished") else f"step {tr.step}"
+    raise RunError(
+        f"{run_dir}: no space left on device writing the final checkpoint (step {tr.step}), "
+        f"tried {len(waits) + 1} times; the run folder {kept}. The {done} run was "
+        f"saved whole to {rescue} instead: use it there (e.g. `clipfields query {rescue} ...`), "
+        f"or free space and move it back: `rm -r {run_dir} && mv {rescue} {run_dir}`"
+    )
+
+
+def _rescue_run(tr: Trainer, run_dir: Path, run_cfg: dict, extra_state: dict) -> Path:
+    """Write the run (checkpoint, config, scene) to a new folder beside the system's temp
+    files; returns it."""
+    import tempfile
+
+    root = Path(os.environ.get(RESCUE_ENV) or Path(tempfile.gettempdir()) / "clipfields-rescue")
+    root.mkdir(parents=True, exist_ok=True)
+    dest = Path(tempfile.mkdtemp(prefix=f"{run_dir.name}-step{tr.step}-", dir=root))
+    try:
+        scene = run_dir / SCENE_FILE
+        if not scene.is_file() and run_cfg.get("dataset"):
+            scene = Path(run_cfg["dataset"]) / SCENE_FILE
+        if scene.is_file():
+            shutil.copyfile(scene, dest / SCENE_FILE)
+        cfg = dict(run_cfg, rescued_from=str(run_dir.resolve()))
+        save_checkpoint(tr, dest, cfg, extra_state)
+    except BaseException:
+        shutil.rmtree(dest, ignore_errors=True)
+        raise
+    return dest
+
+
 def recover_checkpoint(run_dir: str | Path) -> bool:
     """Finish a checkpoint whose writing was interrupted after its commit point.
 
@@ -673,21 +890,81 @@ def read_run_config(run_dir: str | Path) -> dict:
     return cfg
 
 
+def _saved_shapes(path: Path) -> dict[str, tuple[int, ...]]:
+    """``{name: shape}`` of a safetensors file, read from its header alone."""
+    if not path.is_file():
+        raise RunError(f"{path}: missing (the run has no saved weights)")
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            return {k: tuple(f.get_slice(k).get_shape()) for k in f.keys()}
+    except Exception as e:  # safetensors raises several types on truncated/corrupt files
+        raise RunError(f"{path}: unreadable, truncated or corrupt ({e})") from None
+
+
 def _check_shapes_before_allocating(fc: FieldConfig, tensors: dict, run_dir: Path) -> None:
     """Refuse a config whose field does not match the saved weights *before* building it (an
-    absurd size in a damaged config.json must not be allocated)."""
-    table = tensors.get("grid.table")
+    absurd size in a damaged config.json must not be allocated): every parameter's shape
+    (:meth:`FieldConfig.tensor_shapes`) against the tensor (or shape) saved under its name."""
     try:
-        rows = fc.grid.level_layout()[0][-1]
-        want = (rows, fc.grid.features)
+        want = fc.tensor_shapes()
     except (TypeError, ValueError, OverflowError) as e:
-        raise RunError(f"{run_dir / CONFIG_FILE}: bad grid config ({e})") from None
-    if table is None or tuple(table.shape) != want:
-        got = None if table is None else tuple(table.shape)
+        raise RunError(f"{run_dir / CONFIG_FILE}: bad field config ({e})") from None
+    for name, shape in want.items():
+        t = tensors.get(name)
+        got = None if t is None else tuple(getattr(t, "shape", t))
+        if got != shape:
+            raise RunError(
+                f"{run_dir / CONFIG_FILE}: the field config and {MODEL_FILE} do not match: the "
+                f"config asks for {name} of shape {shape}, the weights hold {got}; the config "
+                "or the weights are damaged"
+            )
+
+
+def check_field_files(run_dir: str | Path, cfg: dict | None = None) -> FieldConfig:
+    """Check, without loading the weights, that a run's (or an exported memory's) field config
+    and ``model.safetensors`` header agree (what :func:`load_field` would refuse): the version,
+    a parseable field config, the hash table's shape. Returns the :class:`FieldConfig`.
+
+    Raises:
+        RunError: naming ``config.json`` or ``model.safetensors``.
+    """
+    run_dir = Path(run_dir)
+    cfg = read_run_config(run_dir) if cfg is None else cfg
+    wpath = run_dir / MODEL_FILE
+    if not wpath.is_file():
+        raise RunError(f"{wpath}: missing (the run has no saved weights)")
+    try:
+        with safe_open(str(wpath), framework="pt") as f:
+            meta = f.metadata() or {}
+            shapes = {k: tuple(f.get_slice(k).get_shape()) for k in f.keys()}
+    except Exception as e:  # safetensors raises several types on truncated/corrupt files
+        raise RunError(f"{wpath}: unreadable, truncated or corrupt ({e})") from None
+    if meta.get("run_version") != str(RUN_VERSION):
         raise RunError(
-            f"{run_dir / CONFIG_FILE}: the field config asks for a hash table of shape {want}, "
-            f"but {MODEL_FILE} holds {got}; the config or the weights are damaged"
+            f"{wpath}: run format version {meta.get('run_version')!r}, expected {RUN_VERSION}"
         )
+    try:
+        fc = FieldConfig.from_dict(cfg["field"])
+    except (KeyError, TypeError, ValueError, AttributeError) as e:
+        raise RunError(f"{run_dir / CONFIG_FILE}: bad field config ({e})") from None
+    try:
+        fc.check()  # sane ranges first: the error names the field (FieldConfig.hidden)
+    except ClipFieldsError as e:
+        raise RunError(f"{run_dir / CONFIG_FILE}: {e}") from None
+    _check_shapes_before_allocating(fc, shapes, run_dir)  # before any field is built
+    if "label_embeddings" not in shapes:
+        raise RunError(f"{wpath}: no label_embeddings")
+    meta_fc = FieldConfig.from_dict(fc.to_dict() | {"backend": "torch"})
+    with torch.device("meta"):  # shapes only, nothing allocated
+        want = {k: tuple(v.shape) for k, v in ClipField(meta_fc).state_dict().items()}
+    got = {k: v for k, v in shapes.items() if k != "label_embeddings"}
+    if want != got:
+        bad = sorted(k for k in set(want) | set(got) if want.get(k) != got.get(k))
+        raise RunError(
+            f"{wpath}: weights do not match config.json ({', '.join(bad[:4])}: "
+            f"{[got.get(k) for k in bad[:4]]} stored, {[want.get(k) for k in bad[:4]]} expected)"
+        )
+    return fc
 
 
 def load_field(run_dir: str | Path, backend: str = "auto") -> tuple[ClipField, dict]:
@@ -709,6 +986,11 @@ def load_field(run_dir: str | Path, backend: str = "auto") -> tuple[ClipField, d
     run_dir = Path(run_dir)
     cfg = read_run_config(run_dir)
     wpath = run_dir / MODEL_FILE
+    if not wpath.is_file() and _never_checkpointed(run_dir):
+        raise RunError(
+            f"{run_dir}: the run stopped before its first checkpoint, so it has no weights yet; "
+            f"resume it with `clipfields train -o {run_dir} --resume`"
+        )
     tensors, meta = _load_safetensors(wpath)
     if meta.get("run_version") != str(RUN_VERSION):
         raise RunError(
@@ -719,6 +1001,10 @@ def load_field(run_dir: str | Path, backend: str = "auto") -> tuple[ClipField, d
     except (KeyError, TypeError, ValueError, AttributeError) as e:
         raise RunError(f"{run_dir / CONFIG_FILE}: bad field config ({e})") from None
     fc.backend = backend
+    try:  # sane ranges and the memory it would take, before building anything
+        fc.check()
+    except ClipFieldsError as e:
+        raise RunError(f"{run_dir / CONFIG_FILE}: {e}") from None
     _check_shapes_before_allocating(fc, tensors, run_dir)
     field_ = ClipField(fc)
     label_embeddings = tensors.pop("label_embeddings", None)
@@ -732,6 +1018,22 @@ def load_field(run_dir: str | Path, backend: str = "auto") -> tuple[ClipField, d
     out = dict(cfg)
     out["label_embeddings"] = label_embeddings
     return field_, out
+
+
+def _is_temp_name(name: str) -> bool:
+    """A temp file of an interrupted atomic write: ours (``.NAME.XXXX.tmp``) or safetensors'
+    own (``.tmpXXXXXX``)."""
+    return (name.startswith(".") and name.endswith(".tmp")) or name.startswith(".tmp")
+
+
+def _never_checkpointed(run_dir: Path) -> bool:
+    """True for a run folder whose training started but never wrote a checkpoint."""
+    return (
+        (run_dir / CONFIG_FILE).is_file()
+        and not (run_dir / STATE_FILE).exists()
+        and not (run_dir / OPTIM_FILE).exists()
+        and _is_unstarted(run_dir)
+    )
 
 
 def _is_unstarted(run_dir: Path) -> bool:
@@ -793,6 +1095,23 @@ def train(
 
     run_dir = Path(run_dir)
     state = None
+    if resume and _never_checkpointed(run_dir):
+        # stopped before its first checkpoint: nothing to resume, so start it afresh with the
+        # run's own settings (what resuming it would have continued)
+        run_cfg = read_run_config(run_dir)
+        try:
+            config0 = TrainConfig.from_dict(run_cfg["train"])
+            fc0 = FieldConfig.from_dict(run_cfg["field"])
+        except (KeyError, TypeError, ValueError, AttributeError) as e:
+            raise RunError(f"{run_dir / CONFIG_FILE}: bad train/field config ({e})") from None
+        if config is not None:
+            config0.steps, config0.minutes = config.steps, config.minutes
+            config0.checkpoint_every = config.checkpoint_every
+        if field_config is not None:
+            fc0.backend = field_config.backend
+        config, field_config, resume = config0, fc0, False
+        if dataset_dir is None:
+            dataset_dir = run_cfg.get("dataset")
     if resume:
         recover_checkpoint(run_dir)
         run_cfg = read_run_config(run_dir)
@@ -802,7 +1121,10 @@ def train(
         if config is not None:
             cfg.steps, cfg.minutes = config.steps, config.minutes
             cfg.checkpoint_every = config.checkpoint_every
-        fc = FieldConfig.from_dict(run_cfg["field"])
+        try:
+            fc = FieldConfig.from_dict(run_cfg["field"])
+        except (KeyError, TypeError, ValueError, AttributeError) as e:
+            raise RunError(f"{run_dir / CONFIG_FILE}: bad field config ({e})") from None
         if field_config is not None:
             fc.backend = field_config.backend
         cfg.precision = run_cfg.get("precision", cfg.precision)
@@ -812,22 +1134,34 @@ def train(
         cfg = config or TrainConfig()
         fc = field_config or FieldConfig()
         if run_dir.exists():
-            # Allowed: a `dataset/` folder (`clipfields build`), and the config of a run that was
-            # stopped before its first checkpoint (nothing to resume: start afresh).
-            left = {p.name for p in run_dir.iterdir()} - {"dataset"}
-            if (run_dir / STATE_FILE).exists():
+            # Allowed: a `dataset/` folder (`clipfields build`), and what a run stopped before
+            # its first checkpoint leaves (config.json at step 0, the scene copy, temp files):
+            # nothing to resume, so it starts afresh without hand cleanup.
+            if (run_dir / STATE_FILE).exists() or (run_dir / OPTIM_FILE).exists():
                 raise RunError(f"{run_dir}: already holds a run; pass --resume or a new folder")
-            if left - {CONFIG_FILE} or (left and not _is_unstarted(run_dir)):
+            left = {p.name for p in run_dir.iterdir()} - {"dataset"}
+            temps = {n for n in left if _is_temp_name(n)}
+            kept = left - temps
+            if kept - {CONFIG_FILE, SCENE_FILE, "cache"} or (kept and not _is_unstarted(run_dir)):
                 raise RunError(f"{run_dir}: exists and is not empty; choose a new run folder")
+            for n in temps:
+                (run_dir / n).unlink(missing_ok=True)
     cfg.check()
-    fc.check()
+    try:
+        fc.check()
+    except ClipFieldsError as e:
+        if resume:  # the values come from the run's own config.json
+            raise RunError(f"{run_dir / CONFIG_FILE}: {e}") from None
+        raise
+    if resume:  # the run's config against its saved weights, before building anything
+        _check_shapes_before_allocating(fc, _saved_shapes(run_dir / MODEL_FILE), run_dir)
     dataset_path = Path(dataset_dir).resolve() if dataset_dir is not None else None
     if dataset is None:
         if dataset_path is None:
             raise ClipFieldsError("no dataset given")
         dataset = load_dataset(dataset_path)
 
-    with deterministic_mode():
+    with deterministic_mode(), StopRequest() as stop:
         tr = Trainer(dataset, cfg, fc)
         if resume:
             if tr.field_config.to_dict() | {"backend": ""} != fc.to_dict() | {"backend": ""}:
@@ -851,6 +1185,7 @@ def train(
                 "encoders": {"text": meta.get("text_encoder"), "clip": meta.get("clip")},
                 "vocabulary": list(dataset.vocabulary),
                 "text_prompts": list(meta.get("text_prompts") or dataset.vocabulary),
+                "background": meta.get("background"),
                 "num_points": len(dataset),
                 "heldout_frames": list(meta.get("heldout_frames") or []),
                 "step": 0,
@@ -871,8 +1206,9 @@ def train(
             disable=None if progress else True,
             dynamic_ncols=True,
         )
+        saved_step = state["step"] if state is not None else None
         with bar:
-            while tr.step < target and time.monotonic() < deadline:
+            while tr.step < target and time.monotonic() < deadline and not stop.signum:
                 t0 = time.perf_counter()
                 last = tr.train_step(tr.batch(tr.step))
                 step_seconds += time.perf_counter() - t0
@@ -886,7 +1222,24 @@ def train(
                 bar.set_postfix(post, refresh=False)
                 bar.update(1)
                 if cfg.checkpoint_every and tr.step % cfg.checkpoint_every == 0:
+                    try:
+                        save_checkpoint(tr, run_dir, run_cfg, {"train_seconds": step_seconds})
+                        saved_step = tr.step
+                    except Exception as e:
+                        if not is_disk_full(e):
+                            raise
+                        _warn_unsaved(run_dir, tr.step, saved_step, e)
+        if stop.signum:  # SIGINT/SIGTERM: checkpoint where the loop stopped (between steps)
+            saved = saved_step == tr.step
+            if not saved:
+                try:
                     save_checkpoint(tr, run_dir, run_cfg, {"train_seconds": step_seconds})
+                    saved, saved_step = True, tr.step
+                except Exception as e:
+                    if not is_disk_full(e):
+                        raise
+            raise TrainingStopped(stop.signum, run_dir, tr.step, saved_step, int(target)
+                                  if target != math.inf else None)  # fmt: skip
         stopped_by = "steps" if tr.step >= target else "time"
         train_acc = tr.accuracy(tr.train_idx)
         held_acc = tr.accuracy(tr.heldout_idx)
@@ -914,7 +1267,7 @@ def train(
         run_cfg["summary"] = {
             k: v for k, v in asdict(result).items() if k not in ("history", "run_dir")
         }
-        save_checkpoint(tr, run_dir, run_cfg, {"train_seconds": step_seconds})
+        save_final(tr, run_dir, run_cfg, {"train_seconds": step_seconds}, saved_step)
         return result
 
 

@@ -40,7 +40,8 @@ def _check_entry(r: dict):
     assert set(t) == {"model_load", "decode", "model", "unproject_write", "text_encoder", "total"}
     assert r["frames"] == 15 and r["scene"] == "apc-shelf-scene-0000"
     assert r["points"] > 0 and r["scene_points"] > 0
-    assert set(r["labels"]) <= APC_OBJECTS and sum(r["labels"].values()) == r["points"]
+    assert set(r["labels"]) <= APC_OBJECTS | {"background"}
+    assert sum(r["labels"].values()) == r["points"]
     assert r["peak_rss_mb"] > 0 and r["load_average_1min"] >= 0
     # The published formulas, from the stage times.
     own = t["total"] - t["model_load"] - t["model"] - t["text_encoder"]
@@ -70,10 +71,11 @@ def test_apc_quick_structure(apc_quick):
     # No model without CLIP: ground-truth masks and FCN maps are read, not inferred.
     for r in (gt, scores):
         assert r["seconds"]["model"] == 0 and r["views"] == 0 and r["config"]["clip"] == "none"
-    assert set(gt["labels"]) == APC_OBJECTS
+    assert set(gt["labels"]) == APC_OBJECTS | {"background"}  # the shelf is kept (issue 14)
     assert scores["config"]["labels"] == "scores" and gt["config"]["labels"] == "gt"
-    # CLIP: one view per frame plus one region crop per object seen, all timed as model time.
-    assert 15 < clip["views"] <= 15 + 15 * len(APC_OBJECTS)
+    # CLIP: one view per frame plus one region crop per object seen (and one for the
+    # background), all timed as model time.
+    assert 15 < clip["views"] <= 15 + 15 * (len(APC_OBJECTS) + 1)  # + the background region
     assert clip["seconds"]["model"] > 0 and clip["model_ms_per_frame"] > 0
     assert clip["model_ms_per_frame"] > 1e3 * clip["seconds"]["text_encoder"] / 15
     # CLIP does not change which points are kept (same seed, same masks).

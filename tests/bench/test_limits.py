@@ -100,3 +100,28 @@ def test_gather_indices_follow_the_kernels_level_by_level_pattern():
         assert blk.min() >= lo and blk.max() < hi
     uni = limits.gather_indices(100, 1000).numpy()
     assert uni.min() >= 0 and uni.max() < 100
+
+
+def test_optimizer_floor_counts_touched_rows_and_head_parameters():
+    # 4 levels of at most 64 rows: a batch of 10,000 points touches every row
+    cfg = HashGridConfig(levels=4, features=2, log2_table_size=6, base_resolution=1)
+    rows = sum(cfg.level_layout()[1])
+    f = limits.optimizer_floor(LIM, 10_000, cfg, head_params=1000)
+    assert f["table_rows"] == pytest.approx(rows, rel=1e-9)
+    assert f["bytes"] == pytest.approx(7 * 4 * (rows * 2 + 1000), rel=1e-9)
+    assert f["floor_ms"] == pytest.approx(1e3 * f["bytes"] / LIM["memory_bandwidth_Bps"])
+    # one point touches at most 8 rows a level
+    assert limits.optimizer_floor(LIM, 1, cfg)["table_rows"] <= 8 * 4
+
+
+def test_train_step_floor_is_the_sum_of_its_parts():
+    lim = {**LIM, "matmul_fp32_flops": 1e11, "matmul_bf16_flops": 4e11}
+    f = limits.train_step_floor(lim, 12544, 2e10, 10_000)
+    assert f["heads_ms"] == pytest.approx(200.0)
+    assert f["grid_ms"] == pytest.approx(limits.hashgrid_floor(lim, 12544)["floor_ms"])
+    assert f["optimizer_ms"] == pytest.approx(limits.optimizer_floor(lim, 12544, None,
+                                                                     10_000)["floor_ms"])  # fmt: skip
+    assert f["floor_ms"] == pytest.approx(f["heads_ms"] + f["grid_ms"] + f["optimizer_ms"])
+    assert limits.train_step_floor(lim, 12544, 2e10, 10_000, bf16=True)["heads_ms"] == 50.0
+    # the plain heads' count: 3x the forward products
+    assert limits.heads_flops(100, [768], 600, 144) == 3 * 2 * 100 * (144 * 600 + 600 * 768)

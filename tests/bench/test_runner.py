@@ -85,3 +85,24 @@ def test_targets_give_verdicts_from_the_numbers():
     rows = dict((t.split(":")[0], met) for t, _, met in targets(strict))
     assert rows["text query p50 <= 50 ms at 200k points (text encoding included)"] == "no"
     assert rows[step] == "no"
+
+
+def test_targets_show_the_training_floor_and_the_visual_head():
+    from clipfields.bench.runner import targets
+
+    train = {"config": "paper", "batch": 12544, "step_ms": 300.0, "points_per_s": 41813.0,
+             "peak_rss_gb": 2.5, "heads_path": "fp32 fused head+loss", "step_floor_ms": 250.0,
+             "step_over_floor": 1.2, "with_visual": {"step_ms": 500.0, "points_per_s": 25088.0},
+             "targets": {"step_ms": 250.0, "points_per_s": 50_000, "points_per_s_aim": 100_000,
+                         "peak_rss_gb": 4.0, "step_over_floor": 1.3}}  # fmt: skip
+    rows = {t: (m, met) for t, m, met in targets({"parts": {"train": train}, "ratios": {}})}
+    assert rows["training step / its floor <= x1.3 (fp32 fused head+loss)"] == (
+        "floor 250.0 ms: x1.20",
+        "yes",
+    )
+    assert rows["training step, with the visual head (same batch)"][0] == (
+        "500.0 ms, 25,088 points/s"
+    )
+    train["step_over_floor"] = 1.5
+    rows = {t: met for t, _, met in targets({"parts": {"train": train}, "ratios": {}})}
+    assert rows["training step / its floor <= x1.3 (fp32 fused head+loss)"] == "no"

@@ -111,3 +111,40 @@ def test_baselines_reject_bad_labels():
         VoxelMap(2).build()
     with pytest.raises(ValueError):
         Reprojection(2).segment(np.ones((2, 2), np.float32), K, _pose())
+
+
+def test_vote_margin_is_top_minus_second_weight():
+    from clipfields.eval.baselines import vote_margin
+
+    v = np.array([[0.0, 3.0, 1.0], [0.0, 0.0, 0.0], [2.0, 2.0, 0.5], [0.0, 0.0, 0.25]])
+    np.testing.assert_allclose(vote_margin(v), [2.0, 0.0, 0.0, 0.25])
+    np.testing.assert_allclose(vote_margin(np.array([[4.0]])), [4.0])
+
+
+def test_voxelmap_margin_counts_the_evidence_behind_the_label():
+    vm = VoxelMap(3, voxel_size=0.1, max_distance=0.2)
+    # voxel A: 3 votes for 1, 1 for 2 (margin 2); voxel B: one vote for 2 (margin 1)
+    pts = np.array([[0.01, 0, 0]] * 4 + [[1.01, 0, 0]])
+    vm.add_points(pts, np.array([1, 1, 1, 2, 2]))
+    lab, sc, mg = vm.predict_points(np.array([[0.0, 0, 0], [1.0, 0, 0], [9, 9, 9]]), True)
+    assert lab.tolist() == [1, 2, 0]
+    np.testing.assert_allclose(mg, [2.0, 1.0, 0.0])  # unknown: 0
+    # the vote fraction would rank B (1.0) above A (0.75); the margin ranks A first
+    assert sc[1, 2] > sc[0, 1] and mg[0] > mg[1]
+    d, _ = _plane_view(0.0)
+    lab2, sc2, mg2 = vm.segment(d, K, _pose(0.0), return_confidence=True)
+    assert mg2.shape == (H, W) and mg2.dtype == np.float32
+    np.testing.assert_array_equal(vm.segment(d, K, _pose(0.0))[0], lab2)
+
+
+def test_reprojection_margin_is_the_number_of_agreeing_views():
+    rp = Reprojection(3, depth_tolerance=0.02, fill_radius=0)
+    d0, lab0 = _plane_view(0.0)
+    for _ in range(3):
+        rp.add_view(d0, K, _pose(0.0), lab0)
+    bad = np.where(lab0 >= 0, 3 - lab0, -1).astype(np.int32)  # one view with the other labels
+    rp.add_view(d0, K, _pose(0.0), bad)
+    pred, scores, mg = rp.segment(d0, K, _pose(0.0), return_confidence=True)
+    assert (pred == lab0).all()
+    np.testing.assert_allclose(mg, 2.0)  # 3 agreeing views minus 1 dissenting
+    np.testing.assert_allclose(scores.max(0), 0.75, atol=1e-6)

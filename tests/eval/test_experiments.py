@@ -24,7 +24,9 @@ def _pose(tx):
 
 
 def _scene(n=4):
-    """A plane at z=1 seen by n cameras shifted along x; classes: bg (|x|>0.3), a (x<0), b."""
+    """A plane at z=1 seen by n cameras shifted along x; classes: bg (|x|>0.3), a (x<0), b.
+    Instance masks: two objects of class a (instance 1 at x < -0.15, instance 2 up to x = 0),
+    one of class b (instance 3); the same ids in every view."""
     views = []
     for i in range(n):
         pose = _pose(0.02 * i)
@@ -32,9 +34,11 @@ def _scene(n=4):
         depth[0, 0] = 0  # one pixel without depth
         xyz, idx = unproject(depth, K, pose)
         gt = np.full(H * W, -1, np.int32)
+        ins = np.zeros(H * W, np.int32)
         x = xyz[:, 0]
         gt[idx] = np.where(np.abs(x) > 0.3, 0, np.where(x < 0, 1, 2))
-        views.append(E.View(i, depth, K, pose, gt.reshape(H, W)))
+        ins[idx] = np.where(np.abs(x) > 0.3, 0, np.where(x < -0.15, 1, np.where(x < 0, 2, 3)))
+        views.append(E.View(i, depth, K, pose, gt.reshape(H, W), instances=ins.reshape(H, W)))
     return E.Scene("synthetic", ["background", "a", "b"], views)
 
 
@@ -59,6 +63,54 @@ def test_runner_scores_only_other_views():
         assert set(r["label_views"]).isdisjoint(r["views"])
         assert len(r["views"]) == 3
         assert r["instance_ap"] is not None
+
+
+def test_ground_truth_instances_come_from_the_instance_masks():
+    v = _scene().view(0)
+    gts = E.ground_truth_instances(v, 0)
+    assert sorted(g.category for g in gts) == [1, 1, 2]  # two objects of class a, one of b
+    a = [g for g in gts if g.category == 1]
+    assert not (a[0].mask & a[1].mask).any() and (a[0].mask | a[1].mask).sum() == (v.gt == 1).sum()
+    # without instance masks: one instance per class present
+    v.instances = None
+    assert sorted(g.category for g in E.ground_truth_instances(v, 0)) == [1, 2]
+
+
+def test_field_dataset_takes_instance_ids_from_the_masks_not_the_class():
+    from clipfields.eval.field_method import build_point_dataset
+
+    sc = _scene()
+    ds = build_point_dataset(sc, E.make_labels(sc, E.LabelSpec((0, 1), "gt")), "minilm")
+    p = ds.points
+    assert set(np.unique(p["instance"][p["label"] == 1]).tolist()) == {1, 2}
+    assert set(np.unique(p["instance"][p["label"] == 2]).tolist()) == {3}
+    assert (p["instance"][p["label"] == 0] == -1).all()
+    # labels without instance masks (e.g. the FCN's maps) give no instance ids at all
+    vls = E.make_labels(sc, E.LabelSpec((0, 1), "gt"))
+    for vl in vls:
+        vl.instances = None
+    assert (build_point_dataset(sc, vls, "minilm").points["instance"] == -1).all()
+
+
+def test_baseline_masks_are_scored_both_ways():
+    sc = _scene()
+    spec = E.LabelSpec((0, 1), "gt")
+    for fit in (E.fit_voxelmap, E.fit_reprojection):
+        f = fit(sc, spec, E.MethodOptions())
+        v = sc.view(2)
+        p = f.predict(v)
+        assert p.confidence is not None and p.confidence.shape == v.gt.shape
+        ranked = E.instance_detections(p, v, 2)
+        top = E.instance_detections(p, v, 2, score="top_score")
+        assert [d.category for d in ranked] == [d.category for d in top]
+        for d, t in zip(ranked, top, strict=True):
+            assert d.score == pytest.approx(float(p.confidence[d.mask].mean()))
+            assert t.score == pytest.approx(float(p.scores.max(0)[t.mask].mean()))
+        r = E.evaluate(f, sc, [2, 3])
+        for k in ("instance_ap", "instance_ap_top_score", "instance_ap50_top_score"):
+            assert r[k] is not None and 0.0 <= r[k] <= 1.0
+    with pytest.raises(ValueError, match="score"):
+        E.instance_detections(p, v, 2, score="nope")
 
 
 def test_flip_labels():
@@ -173,6 +225,10 @@ def test_apc_scene_loads(apc_path):
     assert set(np.unique(v.gt).tolist()) == {-1, 0, 1, 2, 3, 4}
     assert ((v.gt == -1) == (v.depth == 0)).all()
     assert v.fcn_scores.shape == (5, 120, 160)
+    # the APC ground truth's instance masks: each object's own id, one object per class
+    assert v.instances.shape == v.gt.shape and ((v.instances > 0) == (v.gt > 0)).all()
+    for c in range(1, 5):
+        assert len(np.unique(v.instances[v.gt == c])) == 1
 
 
 def test_apc_baselines_beat_chance_and_fcn_is_imperfect(apc_path):
@@ -212,6 +268,12 @@ def test_field_method_end_to_end_on_synthetic_scene():
     assert f.has_instances and f.train_result.step == 60
     r = E.evaluate(f, sc, [2, 3])
     assert r["miou"] > 0.8 and r["instance_ap50"] is not None
+    # the two objects of class a come back as two instances (class k of the head = id k - 1)
+    v = sc.view(2)
+    pred = f.predict(v).instances
+    for obj in (1, 2):
+        ids, n = np.unique(pred[v.instances == obj], return_counts=True)
+        assert ids[n.argmax()] == obj + 1 and n.max() > 0.9 * n.sum(), (obj, ids, n)
     with pytest.raises(E.HeldOutError):
         E.evaluate(f, sc, [0])
 

@@ -1,4 +1,4 @@
-"""The fast (unique-target) contrastive loss equals the paper's batch-by-batch formula."""
+"""The fast (unique-target) InfoNCE loss equals the batch-by-batch formula, and is bounded."""
 
 from __future__ import annotations
 
@@ -40,13 +40,13 @@ def _by_hand(pred, bank, target, weight, scale):
             continue
         n += 1
         num = math.exp(float(f[i] @ T[target[i]]) * scale)
-        den = sum(
+        # the positive once, then every valid point with another target
+        den = num + sum(
             math.exp(float(f[i] @ T[target[j]]) * scale)
             for j in range(len(target))
             if target[j] >= 0 and target[j] != target[i]
         )
-        if den > 0:
-            total += -float(weight[i]) * math.log(num / den)
+        total += -float(weight[i]) * math.log(num / den)
     return total / max(n, 1)
 
 
@@ -117,25 +117,86 @@ def test_no_targets_at_all_is_zero():
     assert float(loss.detach()) == 0.0
 
 
-def test_numerator_not_in_denominator():
-    # two points, two labels, each predicting its own label perfectly: with the paper's
-    # formula the loss is -(s_pos - s_neg) * scale = -(1 - (-1)) * scale < 0 (InfoNCE would be > 0)
+def test_positive_in_denominator_once():
+    # two points, two labels, each predicting its own label perfectly: InfoNCE gives
+    # log(1 + exp(s_neg - s_pos) * scale) = log(1 + exp(-2 * scale)) > 0 per point
     bank = torch.tensor([[1.0, 0.0], [-1.0, 0.0]], dtype=torch.float64)
     pred = bank.clone()
     loss = contrastive_loss(pred, bank, torch.tensor([0, 1]), torch.ones(2, dtype=bank.dtype), 3.0)
-    assert float(loss) == pytest.approx(-6.0)
+    assert float(loss) == pytest.approx(math.log1p(math.exp(-6.0)))
 
 
-def test_multiplicity_counts_points_not_labels():
-    # one point of label 0 against five points of label 1: denominator has 5 equal terms
+def test_multiplicity_counts_points_not_labels_and_same_label_points_are_removed():
+    # one point of label 0 against five points of label 1: denominator has the positive and
+    # 5 equal negative terms; the label-1 points have one negative and their 4 same-label
+    # companions are not in their denominators (neither as negatives nor as positives)
     bank = torch.eye(3, dtype=torch.float64)
     pred = torch.tensor([[1.0, 0.0, 0.0]] + [[0.0, 1.0, 0.0]] * 5, dtype=torch.float64)
     target = torch.tensor([0, 1, 1, 1, 1, 1])
-    per = contrastive_loss(pred, bank, target, torch.ones(6, dtype=bank.dtype), 2.0, "none")
-    # point 0: s_pos = 1, negatives 5 x s = 0 -> -(2 - log 5)
-    assert float(per[0]) == pytest.approx(-(2.0 - math.log(5.0)))
-    # points 1..5: s_pos = 1, one negative (point 0, label 0) with s = 0 -> -(2 - 0)
-    torch.testing.assert_close(per[1:], torch.full((5,), -2.0, dtype=torch.float64))
+    ones = torch.ones(6, dtype=bank.dtype)
+    for fn in (contrastive_loss, contrastive_loss_naive):
+        per = fn(pred, bank, target, ones, 2.0, "none")
+        # point 0: s_pos = 1, negatives 5 x s = 0 -> log(e^2 + 5) - 2
+        assert float(per[0]) == pytest.approx(math.log(math.exp(2.0) + 5.0) - 2.0)
+        # points 1..5: s_pos = 1, one negative (point 0) with s = 0 -> log(e^2 + 1) - 2
+        want = torch.full((5,), math.log(math.exp(2.0) + 1.0) - 2.0, dtype=torch.float64)
+        torch.testing.assert_close(per[1:], want)
+
+
+def _lower_bound(target, weight, scale):
+    """Per point ``w * log(1 + N * exp(-2 scale))``, N = valid points with another target."""
+    valid = target >= 0
+    n_neg = ((target[:, None] != target[None, :]) & valid[None, :]).sum(1).to(weight.dtype)
+    return torch.where(valid, weight * torch.log1p(n_neg * math.exp(-2.0 * scale)), 0.0)
+
+
+@settings(max_examples=80, deadline=None)
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    B=st.integers(1, 40),
+    K=st.integers(1, 7),
+    D=st.integers(1, 9),
+    p_none=st.sampled_from([0.0, 0.3]),
+    scale=st.floats(0.01, 100.0),
+    aligned=st.booleans(),
+)
+def test_loss_is_bounded_below(seed, B, K, D, p_none, scale, aligned):
+    """InfoNCE with the positive counted once: every per-point loss is
+    ``>= w * log(1 + N * exp(-2 scale)) >= 0`` (N = the point's negatives), in the fast path,
+    the bf16 Function's formulas (float64 here) and the oracle alike, which also agree."""
+    from clipfields.field.losses import _unique_target_loss
+
+    pred, bank, target, weight = _batch(seed, B, K, D, p_none)
+    if aligned:  # every point predicts its own target exactly: the loss is near its minimum
+        pred = bank[target.clamp(min=0)].clone() * 3.0
+    bound = _lower_bound(target, weight, scale)
+    naive = contrastive_loss_naive(pred, bank, target, weight, scale, reduction="none")
+    fast = contrastive_loss(pred, bank, target, weight, scale, reduction="none")
+    torch.testing.assert_close(fast, naive, rtol=1e-10, atol=1e-12)
+    tol = 1e-12 * (1.0 + scale)
+    assert bool((naive >= bound - tol).all()), (naive - bound).min()
+    assert bool((bound >= 0).all())
+    valid = target >= 0
+    if int(torch.unique(target[valid]).numel()) >= 2:
+        uniq, inv, counts = torch.unique(target[valid], return_inverse=True, return_counts=True)
+        per = _unique_target_loss(pred[valid], bank[uniq], inv, counts, weight[valid],
+                                  torch.tensor(float(scale), dtype=torch.float64))  # fmt: skip
+        torch.testing.assert_close(per, naive[valid], rtol=1e-10, atol=1e-12)
+    # the mean is bounded likewise
+    n = max(int(valid.sum()), 1)
+    mean = contrastive_loss(pred, bank, target, weight, scale)
+    assert float(mean) >= float(bound.sum()) / n - tol
+
+
+def test_bound_is_reached_by_antipodal_targets():
+    # pred = its target, every other target antipodal: s_pos = 1, s_neg = -1, so the loss is
+    # exactly the bound log(1 + N exp(-2 scale))
+    bank = torch.tensor([[1.0, 0.0], [-1.0, 0.0]], dtype=torch.float64)
+    target = torch.tensor([0, 0, 1, 1, 1])
+    pred = bank[target].clone()
+    w = torch.ones(5, dtype=torch.float64)
+    per = contrastive_loss_naive(pred, bank, target, w, 4.0, reduction="none")
+    torch.testing.assert_close(per, _lower_bound(target, w, 4.0))
 
 
 def test_semantic_and_visual_wrappers():

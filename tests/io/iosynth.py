@@ -142,8 +142,13 @@ def write_r3d(
     return K, poses
 
 
-def write_scannet(root: Path, n: int = 3, color=(162, 121), depth=(80, 60), labels=True):
+def write_scannet(root: Path, n: int = 3, color=(162, 121), depth=(80, 60), labels=True,
+                  instances=False):  # fmt: skip
     """A ScanNet export with colour and depth of different sizes and intrinsics (same rays).
+
+    ``labels``: ``label-filt`` images (depth size) with ScanNet id 5 on the right half.
+    ``instances``: also ``instance-filt`` images: two objects of that one class, instance 1 on
+    the top rows (``v < depth[1] // 2``) of the right half, instance 2 on the bottom rows.
 
     Returns ``(K_color, K_depth, poses)``."""
     wc, hc = color
@@ -167,6 +172,11 @@ def write_scannet(root: Path, n: int = 3, color=(162, 121), depth=(80, 60), labe
             lab = np.zeros((hd, wd), np.uint16)
             lab[:, wd // 2 :] = 5  # ScanNet id 5 on the right half
             write_png(root / "label-filt" / f"{i}.png", lab)
+            if instances:
+                ins = np.zeros((hd, wd), np.uint8)  # ScanNet's instance images are 8-bit
+                ins[: hd // 2, wd // 2 :] = 1
+                ins[hd // 2 :, wd // 2 :] = 2
+                write_png(root / "instance-filt" / f"{i}.png", ins)
     return Kc, Kd, poses
 
 

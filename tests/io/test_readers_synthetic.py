@@ -116,6 +116,24 @@ def test_scannet_colour_resolution(tmp_path):
         assert (sem[60] == expect).all()
 
 
+def test_scannet_instance_images_become_instance_labels(tmp_path):
+    root = tmp_path / "scene0000_00"
+    Kc, Kd, poses = write_scannet(root, n=2, instances=True)
+    for opts, K in (({}, Kc), ({"resolution": "depth"}, Kd)):
+        cap = open_capture(root, load_labels=True, format_options=opts)
+        for f in cap:
+            sem, ins = f.labels["semantic"], f.labels["instance"]
+            assert ins.shape == sem.shape == f.depth.shape and ins.dtype == np.int32
+            # the two objects share class 5 and keep their own ids, on the same rays
+            assert set(np.unique(ins[sem == 5]).tolist()) == {1, 2}
+            assert ((ins > 0) == (sem == 5)).all()
+            v = np.arange(ins.shape[0])
+            row_d = np.rint(Kd[1, 1] / K[1, 1] * (v - K[1, 2]) + Kd[1, 2])  # depth-image row
+            right = sem[:, -10:] == 5
+            want = np.where(row_d < 30, 1, 2)[:, None] * np.ones((1, 10), int)
+            assert (ins[:, -10:][right] == want[right]).all()
+
+
 def test_scannet_depth_resolution_option(tmp_path):
     root = tmp_path / "scene0000_00"
     Kc, Kd, poses = write_scannet(root)

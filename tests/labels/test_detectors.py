@@ -39,7 +39,16 @@ def test_detector_gives_instances(models, kind):
                       threshold=0.0)  # fmt: skip
     f = make_frame(0)
     out = src(f)
+    bg = [i for i in out if i.label == "background"]
+    out = [i for i in out if i.label != "background"]
     assert 0 < len(out) <= src.max_detections
+    # the pixels no detection's mask claims are background, 1 - score where a box covers them
+    claimed = np.logical_or.reduce([i.mask for i in out])
+    assert not claimed.all() and len(bg) == 1  # the detections do not cover the whole frame
+    assert bg[0].confidence.shape == (f.height, f.width)
+    np.testing.assert_array_equal(bg[0].mask, ~claimed & (bg[0].confidence > 0))
+    outside = ~claimed & (bg[0].confidence > 0)
+    assert bg[0].confidence[outside].max() <= 1.0 - src.threshold + 1e-6
     for inst in out:
         assert inst.label in ("cup", "plate")
         assert inst.mask.shape == (f.height, f.width) and inst.mask.any()

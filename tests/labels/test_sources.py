@@ -31,7 +31,8 @@ def test_gt_source_splits_semantic_and_instance():
     src = make_source("gt", _cap(label_names=["background", "cup", "plate"]))
     out = src(f)
     got = sorted((i.label, i.instance_id, int(i.mask.sum())) for i in out)
-    assert got == [("cup", 7, 50), ("cup", 8, 50), ("plate", None, 100)]
+    assert got == [("background", None, H * W - 200), ("cup", 7, 50), ("cup", 8, 50),
+                   ("plate", None, 100)]  # fmt: skip
 
 
 def test_gt_unknown_ids_and_vocab_are_errors():
@@ -66,7 +67,7 @@ def test_scores_source_thresholds_and_confidence_map():
         out = src(f)
     msgs = " | ".join(str(r.message) for r in rec)
     assert "no threshold for class 'b'" in msgs and "1 NaN/inf confidence pixels" in msgs
-    assert [i.label for i in out] == ["a"]
+    assert [i.label for i in out] == ["a", "background"]
     assert out[0].mask.sum() == 25
     assert out[0].confidence[5, 5] == pytest.approx(0.9)
 

@@ -71,7 +71,8 @@ def _build(tmp: Path, enc):
     from clipfields.paths import sample_scene
 
     scene = sample_scene(SCENE)
-    bc = BuildConfig(labels="gt", label_frames=LABEL_FRAMES, clip="none", text_encoder="mpnet")
+    bc = BuildConfig(labels="gt", label_frames=LABEL_FRAMES, clip="none", text_encoder="mpnet",
+                     voxel_size=0.005)  # the demo's shelf-bin resolution  # fmt: skip
     t0 = time.perf_counter()
     build_dataset(scene, tmp / "dataset", bc, text_encoder=enc, progress=False)
     build_s = time.perf_counter() - t0

@@ -65,9 +65,9 @@ def kitchen_config(quick: bool) -> dict:
 
 
 def apc_config(labels: str, clip: str = "none") -> dict:
-    """An APC build's config fields: all 15 frames, mpnet, the ``clipfields label`` defaults
-    otherwise (5 mm scene voxels, up to 50k labelled points per frame)."""
-    return dict(labels=labels, stride=1, text_encoder="mpnet", clip=clip)
+    """An APC build's config fields: all 15 frames, mpnet, 5 mm scene voxels (a shelf bin),
+    the ``clipfields label`` defaults otherwise (up to 50k labelled points per frame)."""
+    return dict(labels=labels, stride=1, text_encoder="mpnet", clip=clip, voxel_size=0.005)
 
 
 def _child(capture: str, out: str, config: dict) -> dict:

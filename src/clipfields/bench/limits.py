@@ -14,6 +14,10 @@ Every timed number in ``clipfields bench`` is reported next to a floor derived f
   (``measure()["gather_method"]`` says which) -> the hash grid's forward+backward floor,
   :func:`hashgrid_floor`: a lower bound counting the 64-byte lines each lookup must touch;
 - matrix-multiply throughput (fp32 and bf16) at the heads' shapes -> the heads' floor.
+
+A training step's floor (:func:`train_step_floor`) adds the three: the heads' FLOPs at the
+matmul rate, the hash grid's floor and the optimisers' bytes at the memory bandwidth
+(:func:`optimizer_floor`).
 """
 
 from __future__ import annotations
@@ -297,9 +301,79 @@ def hashgrid_floor_s(limits: dict, batch: int, config=None) -> float:
     return hashgrid_floor(limits, batch, config)["floor_ms"] / 1e3
 
 
-def heads_floor_s(limits: dict, batch: int, dims: list[int], hidden=600, in_dim=144, bf16=False):
-    """Lower bound for the heads' forward+backward (3x the forward FLOPs) at measured matmul
-    throughput."""
-    flops = sum(2 * batch * (in_dim * hidden + hidden * d) for d in dims) * 3
+def heads_flops(batch: int, dims: list[int], hidden=600, in_dim=144) -> float:
+    """FLOPs of the plain heads' forward+backward: 3x the forward's ``2 m k n`` products (the
+    backward's two GEMMs per layer); the losses' products are not counted."""
+    return sum(2 * batch * (in_dim * hidden + hidden * d) for d in dims) * 3
+
+
+def heads_floor_s(
+    limits: dict, batch: int, dims: list[int], hidden=600, in_dim=144, bf16=False, flops=None
+):
+    """Lower bound for the heads' forward+backward at measured matmul throughput: ``flops``
+    (default :func:`heads_flops`, the plain heads) / the fp32 or bf16 matmul rate."""
+    if flops is None:
+        flops = heads_flops(batch, dims, hidden, in_dim)
     key = "matmul_bf16_flops" if bf16 else "matmul_fp32_flops"
     return flops / limits[key]
+
+
+def optimizer_floor(limits: dict, batch: int, config=None, head_params: int = 0) -> dict:
+    """A lower bound on the optimiser steps of a training step (lazy table Adam + the heads'
+    Adam), at the measured memory bandwidth.
+
+    Every parameter the step updates is read with its gradient and both moments and written
+    back with both moments (7 x 4 bytes a float32 element): the heads' ``head_params`` and the
+    table rows the batch touches. Touched rows per level are the expected distinct rows among
+    ``8 * batch`` uniform draws from the level's rows (8 corners a point; the bench's points
+    are uniform in the box), ``n * (1 - (1 - 1/n) ** (8 * batch))``, dense levels included.
+    Bytes are counted, not 64-byte lines (a random 32-byte row is half a line), and the row
+    list and the zeroing of the gradient are not counted: a bound, not an estimate.
+
+    Returns:
+        ``floor_ms``, ``table_rows`` (expected touched), ``bytes``, ``assumption``.
+    """
+    from clipfields.field.hashgrid import HashGridConfig
+
+    config = config or HashGridConfig()
+    _, sizes, _ = config.level_layout()
+    rows = 0.0
+    for n in sizes:
+        k = 8 * batch
+        rows += float(n * -np.expm1(k * np.log1p(-1.0 / n))) if n > 1 else 1.0
+    elements = rows * config.features + head_params
+    nbytes = 7 * 4 * elements
+    return {
+        "floor_ms": 1e3 * nbytes / limits["memory_bandwidth_Bps"],
+        "table_rows": rows,
+        "bytes": nbytes,
+        "assumption": "touched table rows + head parameters: param, grad, 2 moments read, "
+        "param, 2 moments written (7 x 4 B an element) at the copy bandwidth",
+    }
+
+
+def train_step_floor(
+    limits: dict,
+    batch: int,
+    heads_flops: float,
+    head_params: int,
+    grid_config=None,
+    bf16: bool = False,
+) -> dict:
+    """Lower bound on a whole training step: the heads' ``heads_flops`` at the measured matmul
+    rate (fp32, or bf16 with ``bf16``) + the hash grid's forward+backward floor
+    (:func:`hashgrid_floor`) + the optimisers' floor (:func:`optimizer_floor`).
+
+    Returns:
+        ``floor_ms`` and its parts ``heads_ms``, ``grid_ms``, ``optimizer_ms``.
+    """
+    key = "matmul_bf16_flops" if bf16 else "matmul_fp32_flops"
+    heads_ms = 1e3 * heads_flops / limits[key]
+    grid_ms = hashgrid_floor(limits, batch, grid_config)["floor_ms"]
+    opt_ms = optimizer_floor(limits, batch, grid_config, head_params)["floor_ms"]
+    return {
+        "floor_ms": heads_ms + grid_ms + opt_ms,
+        "heads_ms": heads_ms,
+        "grid_ms": grid_ms,
+        "optimizer_ms": opt_ms,
+    }

@@ -99,7 +99,7 @@ def bench_text_query(sizes, n_queries: int, enc) -> dict:
             "search_p50_ms": statistics.median(
                 1e3 * (a - b) for a, b in zip(total, encode, strict=True)
             ),
-            "dtype": str(mem._feats["semantic"].dtype).replace("torch.", ""),
+            "dtype": mem.store.describe()["heads"]["semantic"]["dtype"],
             "n": len(total),
             "load_avg": _load(),
         }

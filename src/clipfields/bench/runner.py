@@ -20,7 +20,9 @@ from pathlib import Path
 from clipfields.bench import limits as _limits
 from clipfields.dataset import atomic_write_bytes, atomic_write_json
 
-PARTS = ["hashgrid", "train", "ingest", "dataset", "query", "server_load", "scaling", "accuracy"]
+PARTS = [
+    "hashgrid", "train", "ingest", "dataset", "query", "server_load", "scaling", "accuracy", "room",
+]  # fmt: skip
 
 
 def machine_description() -> dict:
@@ -88,12 +90,74 @@ def ratios(result: dict) -> dict:
         if lazy:
             out["hashgrid_fwd_bwd_training_path_over_floor"] = lazy["median_ms"] / floor_ms
         out["hashgrid_cpp_speedup_over_torch_reference"] = h.get("speedup_forward_backward")
+    for name, x in _room_scenes(parts.get("room", {})):
+        if "search_over_floor" in x:
+            out[f"room_{name}_search_over_bandwidth_floor"] = x["search_over_floor"]
     t = parts.get("train", {})
     if "heads_floor_ms" in t and "breakdown_ms" in t:
         b = t["breakdown_ms"]
         heads = b.get("heads_fwd", 0) + b.get("heads_bwd", 0)
         out["heads_fwd_bwd_over_matmul_floor"] = heads / t["heads_floor_ms"]
     return out
+
+
+def _room_scenes(room: dict) -> list[tuple[str, dict]]:
+    """``[(name, numbers)]`` of the room part's scenes: apartment, its dense variant, kitchen."""
+    out = []
+    for name in ("apartment", "kitchen"):
+        x = room.get(name)
+        if isinstance(x, dict) and "query" in x:
+            out.append((name, x))
+            if isinstance(x.get("dense"), dict) and "query" in x["dense"]:
+                out.append((f"{name}_dense", x["dense"]))
+    return out
+
+
+def _room_rows(room: dict) -> list[tuple[str, str, str]]:
+    """The room part's target rows (limits as the part recorded them)."""
+    tg = room.get("targets", {})
+    rss_lim, rss_pts = tg.get("load_query_peak_rss_gb"), tg.get("load_query_points", 0)
+    q_lim, q_pts = tg.get("query_p50_ms"), tg.get("query_points", 0)
+    mb_lim = tg.get("export_mb")
+    rows = []
+    for name, x in _room_scenes(room):
+        pts = x["scene_points"]
+        rss = x["peak_rss_mb"]["load_and_query"] / 1e3
+        what = f"{name.replace('_', ' ')} ({pts:,} points)"
+        if pts >= 0.9 * rss_pts:
+            rows.append((f"peak RSS of load + query <= {rss_lim:g} GB at {rss_pts / 1e6:g}M points"
+                         f": {what}", f"{rss:.2f} GB", _met(rss, rss_lim)))  # fmt: skip
+        else:
+            rows.append((f"peak RSS of load + query, {what}", f"{rss:.2f} GB", "-"))
+        q = x["query"]
+        at = q.get("at_1m")
+        if at is not None:
+            rows.append((f"text query p50 <= {q_lim:g} ms at {q_pts / 1e6:g}M points (text "
+                         f"encoding included): first 1M points of {what}",
+                         f"{at['p50_ms']:.1f} ms (p99 {at['p99_ms']:.1f}; encoding "
+                         f"{at['encode_p50_ms']:.1f}, search {at['search_p50_ms']:.1f})",
+                         _met(at["p50_ms"], q_lim)))  # fmt: skip
+        rows.append((f"text query, {what}", f"p50 {q['p50_ms']:.1f} ms, p99 {q['p99_ms']:.1f} ms "
+                     f"(search {q['search_p50_ms']:.1f})", "-"))  # fmt: skip
+        mb = x["memory_size"]["bytes"] / 1e6
+        size = f"{mb:.0f} MB (run folder {x['run_size']['bytes'] / 1e6:.0f} MB)"
+        if name.endswith("_dense"):  # the target is for the default resolution's scene
+            rows.append((f"exported memory, {what}", size, "-"))
+        else:
+            rows.append((f"exported memory <= {mb_lim:g} MB at the paper's grid size (default "
+                         f"2 cm scene): {what}", size, _met(mb, mb_lim)))  # fmt: skip
+        if "build" in x:
+            rows.append((f"peak RSS of build (dataset; training), load, store: {what}",
+                         f"{x['peak_rss_mb']['dataset'] / 1e3:.2f}; "
+                         f"{x['peak_rss_mb']['train'] / 1e3:.2f}; "
+                         f"{x['peak_rss_mb']['load'] / 1e3:.2f}; "
+                         f"{x['peak_rss_mb']['store'] / 1e3:.2f} GB", "-"))  # fmt: skip
+        qual = x.get("export", {}).get("quality")
+        if qual and "classes_found_store" in qual:
+            rows.append((f"class queries landing on their class ({what}): float32 features; "
+                         "the store", f"{qual['classes_found_float32']}/{qual['class_queries']}; "
+                         f"{qual['classes_found_store']}/{qual['class_queries']}", "-"))  # fmt: skip
+    return rows
 
 
 def _get(d: dict, path: str):
@@ -138,6 +202,15 @@ def targets(result: dict) -> list[tuple[str, str, str]]:
             f">= {rate:,} points/s (aim {aim:,})",
             f"{t['step_ms']:.1f} ms, {pts:,.0f} points/s", met,
         ))  # fmt: skip
+        if "step_floor_ms" in t:  # issue 19: the step near its floor (bench/train.py)
+            lim = tg.get("step_over_floor")
+            rows.append((f"training step / its floor <= x{lim:g} ({t.get('heads_path')})",
+                         f"floor {t['step_floor_ms']:.1f} ms: x{t['step_over_floor']:.2f}",
+                         _met(t["step_over_floor"], lim)))  # fmt: skip
+        v = t.get("with_visual")
+        if v:
+            rows.append(("training step, with the visual head (same batch)",
+                         f"{v['step_ms']:.1f} ms, {v['points_per_s']:,.0f} points/s", "-"))  # fmt: skip
         rss = tg.get("peak_rss_gb")
         rows.append((f"training peak RSS <= {rss:g} GB", f"{t['peak_rss_gb']:.2f} GB",
                      _met(t["peak_rss_gb"], rss)))  # fmt: skip
@@ -215,6 +288,7 @@ def targets(result: dict) -> list[tuple[str, str, str]]:
         rows.append(("time to accuracy: APC, 3 labelled views, 95% of the 10x-longer run's "
                      "held-out mIoU", f"{a['time_to_95pct_s']:.2f} s ({a['steps_to_95pct']} "
                      f"steps; final mIoU {a['final']['miou']:.3f})", "-"))  # fmt: skip
+    rows += _room_rows(p.get("room", {}))
     sc = p.get("scaling", {})
     for name in ("ingest", "dataset", "query"):
         if name in sc:

@@ -24,17 +24,30 @@ def add_arguments(p):
 
 
 def run(args) -> int:
+    """Label, then train; SIGINT/SIGTERM or a full disk end with what was saved and the same
+    command to resume (:mod:`clipfields.commands.stopping`)."""
+    from clipfields.commands import stopping
     from clipfields.dataset import build_dataset
     from clipfields.train import OPTIM_FILE, STATE_FILE, train
 
     run_dir = Path(args.output)
     ds_dir = Path(args.dataset) if args.dataset else run_dir / "dataset"
-    res = build_dataset(args.capture, ds_dir, _label.config_from_args(args), overwrite=False)
-    print(_label.format_summary(res.summary))
-    print(f"dataset: {res.path}")
     cfg, fc = _train.configs_from_args(args)
-    # A run with a checkpoint (or one committed just before a kill): continue it.
-    resume = (run_dir / STATE_FILE).exists() or (run_dir / OPTIM_FILE).exists()
-    tres = train(res.path, run_dir, cfg, fc, resume=resume)
-    print(_train.format_result(tres))
-    return 0
+    label_cfg = _label.config_from_args(args)
+
+    def body():
+        res = build_dataset(args.capture, ds_dir, label_cfg, overwrite=False)
+        print(_label.format_summary(res.summary))
+        print(f"dataset: {res.path}")
+        # A run with a checkpoint (or one committed just before a kill): continue it.
+        resume = (run_dir / STATE_FILE).exists() or (run_dir / OPTIM_FILE).exists()
+        tres = train(res.path, run_dir, cfg, fc, resume=resume)
+        print(_train.format_result(tres))
+        return 0
+
+    def saved():
+        if not (ds_dir / "meta.json").is_file():
+            return stopping.dataset_saved(ds_dir) + "; training has not started"
+        return stopping.dataset_saved(ds_dir) + "; " + stopping.run_saved(run_dir)
+
+    return stopping.guarded(body, saved, lambda: stopping.command_line(args))

@@ -7,7 +7,10 @@ import json
 from clipfields.commands.query import parse_vector
 from clipfields.errors import ClipFieldsError
 
-HELP = "Plan where a mobile robot should stand and look to see TEXT (or a point --xyz)."
+HELP = (
+    "Plan where a mobile robot should stand and look to see TEXT (its best object's centroid and "
+    "box) or a point --xyz; refuses TEXT the memory says is not in the scene unless --anyway."
+)
 
 
 def add_arguments(parser) -> None:
@@ -21,6 +24,11 @@ def add_arguments(parser) -> None:
     parser.add_argument("--camera-height", type=float, default=1.3, help="m above the floor")
     parser.add_argument("--robot-height", type=float, default=1.4, help="m (occupancy band)")
     parser.add_argument("--robot-radius", type=float, default=0.2, help="m")
+    parser.add_argument(
+        "--anyway",
+        action="store_true",
+        help="plan even when the memory says TEXT is not in the scene (look at the best guess)",
+    )
     parser.add_argument("--json", action="store_true", help="print one JSON object")
 
 
@@ -40,13 +48,17 @@ def run(args) -> int:
         camera_height=args.camera_height,
         robot_height=args.robot_height,
         robot_radius=args.robot_radius,
+        require_found=not args.anyway,
     )
     if args.json:
         print(json.dumps(goal))
         return 0
     t, p = goal["target"], goal["position"]
     if "query" in goal:
-        print(f"{goal['query']!r}: target ({t[0]:.3f}, {t[1]:.3f}, {t[2]:.3f}) m")
+        obj = goal.get("object")
+        what = f"the {obj['label']} object's centroid" if obj else "target"
+        note = "" if goal.get("found") else " (NOT FOUND: the best guess)"
+        print(f"{goal['query']!r}: {what} ({t[0]:.3f}, {t[1]:.3f}, {t[2]:.3f}) m{note}")
     print(f"stand at ({p[0]:.3f}, {p[1]:.3f}, {p[2]:.3f}) m, {goal['distance']:.2f} m away")
     print(f"heading yaw {goal['yaw_deg']:.1f} deg, camera pitch {goal['pitch_deg']:.1f} deg")
     return 0

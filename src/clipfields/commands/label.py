@@ -43,13 +43,19 @@ def add_arguments(p):
     p.add_argument("--detector-threshold", type=float, default=None)
     p.add_argument("--sam", default=None, metavar="ID|PATH",
                    help="SAM turning detector boxes into masks (default: depth-aware box mask)")  # fmt: skip
+    p.add_argument("--background", default=d.background, metavar="NAME",
+                   help="name of the everything-else class (gt id 0, pixels no detection "
+                   f"claims; default {d.background!r}); --no-background: none")  # fmt: skip
+    p.add_argument("--no-background", dest="background", action="store_const", const=None,
+                   help="no everything-else class (ground-truth id 0 stays unlabelled)")  # fmt: skip
     p.add_argument("--max-points-per-frame", type=int, default=d.max_points_per_frame)
     p.add_argument("--subsample", type=float, default=d.subsample,
                    help="keep each labelled pixel with this probability")  # fmt: skip
     p.add_argument("--depth-min", type=float, default=0.0, help="metres")
     p.add_argument("--depth-max", type=float, default=math.inf, help="metres")
-    p.add_argument("--voxel-size", type=float, default=d.voxel_size,
-                   help="scene cloud voxel, metres")  # fmt: skip
+    p.add_argument("--voxel-size", type=float, default=d.voxel_size, metavar="M",
+                   help=f"query resolution: the voxel the scene cloud is fused into, metres "
+                        f"(default {d.voxel_size:g}; 0.005 for a table-top)")  # fmt: skip
     p.add_argument("--frames-per-shard", type=int, default=d.frames_per_shard)
     p.add_argument("--overwrite", action="store_true", help="discard what DATASET_DIR holds")
 
@@ -79,8 +85,11 @@ def format_summary(s: dict) -> str:
 def config_from_args(args):
     """The :class:`~clipfields.dataset.BuildConfig` the parsed options describe."""
     from clipfields.dataset import BuildConfig
+    from clipfields.errors import ClipFieldsError
     from clipfields.labels.vocab import load_vocabulary
 
+    if args.background is not None and not args.background.strip():
+        raise ClipFieldsError("--background needs a non-empty name (or use --no-background)")
     return BuildConfig(
         labels=args.labels,
         format=args.format,
@@ -94,6 +103,7 @@ def config_from_args(args):
         detector_model=args.detector_model,
         sam=args.sam,
         detector_threshold=args.detector_threshold,
+        background=None if args.background is None else args.background.strip(),
         max_points_per_frame=args.max_points_per_frame,
         subsample=args.subsample,
         depth_min=args.depth_min,
@@ -104,10 +114,24 @@ def config_from_args(args):
 
 
 def run(args) -> int:
+    """Build the dataset; SIGINT/SIGTERM or a full disk end with what was saved and the command
+    that resumes (:mod:`clipfields.commands.stopping`)."""
+    from pathlib import Path
+
+    from clipfields.commands import stopping
     from clipfields.dataset import build_dataset
 
     cfg = config_from_args(args)
-    res = build_dataset(args.capture, args.output, cfg, overwrite=args.overwrite)
-    print(format_summary(res.summary))
-    print(f"wrote {res.path}")
-    return 0
+
+    def body():
+        res = build_dataset(args.capture, args.output, cfg, overwrite=args.overwrite)
+        print(format_summary(res.summary))
+        print(f"wrote {res.path}")
+        return 0
+
+    # the same command resumes (without --overwrite, which would throw the saved part away)
+    return stopping.guarded(
+        body,
+        lambda: stopping.dataset_saved(Path(args.output)),
+        lambda: stopping.command_line(args, drop=("--overwrite",)),
+    )

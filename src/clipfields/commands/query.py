@@ -7,7 +7,10 @@ import sys
 
 from clipfields.errors import ClipFieldsError
 
-HELP = "Answer a text query over a trained run: best 3D point, top-k points, heatmaps."
+HELP = (
+    "Answer a text query over a trained run: whether it is there, the ranked objects, the best "
+    "3D point inside the best object, top-k points, heatmaps."
+)
 
 
 def parse_vector(text: str | None, what: str = "--up"):
@@ -92,11 +95,29 @@ def emit(mem, res, args) -> None:
             out["files"] = written
         print(json.dumps(out))
         return
-    x, y, z = res.best
-    print(f"{res.query!r} ({res.mode}): best ({x:.3f}, {y:.3f}, {z:.3f}) m, score {res.score:.4f}")
+    from clipfields.memory import not_found_reason
+
+    def v3(p):
+        return f"({p[0]:.3f}, {p[1]:.3f}, {p[2]:.3f})"
+
+    if res.found is False:
+        print(f"{res.query!r} ({res.mode}): NOT FOUND: {not_found_reason(res)}")
+    elif res.object is not None:
+        print(f"{res.query!r} ({res.mode}): found: {res.object.label}")
+    else:
+        print(f"{res.query!r} ({res.mode}):")
+    guess = "best guess" if res.found is False else "best point"
+    print(f"  {guess} {v3(res.best)} m, score {res.score:.4f}")
+    if res.objects:
+        print("  objects:")
+    for j, o in enumerate(res.objects, 1):
+        b = o["box"]
+        print(f"  {j:2d}. {o['label']}  relative {o['relative_score']:.3f}  centroid "
+              f"{v3(o['centroid'])}  box {v3(b['min'])}..{v3(b['max'])}  "
+              f"{o['point_count']} points")  # fmt: skip
+    print("  top-k points:")
     for j, t in enumerate(res.top_k, 1):
-        p = t["xyz"]
-        print(f"  {j:2d}. ({p[0]:.3f}, {p[1]:.3f}, {p[2]:.3f})  {t['score']:.4f}")
+        print(f"  {j:2d}. {v3(t['xyz'])}  {t['score']:.4f}")
     for w in written:
         print(f"wrote {w}", file=sys.stderr)
 

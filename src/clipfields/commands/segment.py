@@ -23,6 +23,14 @@ def add_arguments(parser) -> None:
         default="auto",
         help="features from the cached cloud (+ field where far from it), or the field",
     )
+    parser.add_argument(
+        "--unknown",
+        type=float,
+        default=None,
+        metavar="FRACTION",
+        help="label pixels 'unknown' whose best cosine is below FRACTION x the median cosine of "
+        "the scene points that label wins (e.g. 0.9; default: off)",
+    )
     parser.add_argument("--json", action="store_true", help="print a JSON summary")
 
 
@@ -45,7 +53,10 @@ def run(args) -> int:
     cap = open_capture(args.capture)
     frame = cap.read(args.frame)
     mem = load(args.run_dir)
-    seg = mem.segment(frame.depth, frame.pose, frame.K, labels=labels, method=args.method)
+    if args.unknown is not None and not 0.0 < args.unknown <= 1.0:
+        raise ClipFieldsError(f"--unknown must be a fraction in (0, 1], got {args.unknown}")
+    seg = mem.segment(frame.depth, frame.pose, frame.K, labels=labels, method=args.method,
+                      unknown=args.unknown)  # fmt: skip
     save_png(out, segmentation_image(seg.labels, seg.label_names, frame.rgb))
     ids_path = out.with_suffix(".labels.npy")
     import io
@@ -58,7 +69,8 @@ def run(args) -> int:
         "capture": str(args.capture),
         "image": str(out),
         "label_ids": str(ids_path),
-        "label_ids_note": "int32 [H,W] indices into label_names, -1 = no depth",
+        "label_ids_note": "int32 [H,W] indices into label_names, -1 = no depth"
+        + ("; the last name, 'unknown', where no label is likely" if args.unknown else ""),
     }
     if seg.instance is not None:
         ipath = out.with_suffix(".instances.npy")

@@ -8,7 +8,14 @@ HELP = "serve a trained run over HTTP (query, goto, segment, localize; web viewe
 
 def add_arguments(p) -> None:
     """Arguments shared by ``serve`` and ``view``."""
-    from clipfields.server import DEFAULT_MAX_BODY_BYTES, TOKEN_ENV
+    from clipfields.server import (
+        DEFAULT_MAX_BODY_BYTES,
+        DEFAULT_MAX_JSON_BYTES,
+        DEFAULT_MAX_PIXELS,
+        DEFAULT_MAX_QUEUED,
+        DEFAULT_REQUEST_TIMEOUT_S,
+        TOKEN_ENV,
+    )
     from clipfields.viewer import DEFAULT_MAX_POINTS
 
     p.add_argument("run_dir", metavar="RUN_DIR", help="a run folder made by `clipfields train`")
@@ -27,13 +34,47 @@ def add_arguments(p) -> None:
         "--workers",
         type=int,
         default=None,
-        help="threads doing CPU work concurrently (default: number of cores, at most 8)",
+        help="threads for text queries, goals and viewer scores (default: number of cores, "
+        "at most 8)",
+    )
+    p.add_argument(
+        "--heavy-workers",
+        type=int,
+        default=None,
+        help="threads for image requests (segment, segment/upload, localize), a separate pool "
+        "so uploads never hold the query threads (default: half of --workers, at least 1)",
+    )
+    p.add_argument(
+        "--max-queued",
+        type=int,
+        default=DEFAULT_MAX_QUEUED,
+        help="requests that may wait for a thread of each pool (default %(default)d); more get 429",
     )
     p.add_argument(
         "--max-body-mb",
         type=float,
         default=DEFAULT_MAX_BODY_BYTES / 2**20,
-        help="largest request body accepted, MiB (default %(default)g); larger get 413",
+        help="largest upload body accepted, MiB (default %(default)g); larger get 413",
+    )
+    p.add_argument(
+        "--max-json-mb",
+        type=float,
+        default=DEFAULT_MAX_JSON_BYTES / 2**20,
+        help="largest JSON body accepted, MiB (default %(default)g); larger get 413",
+    )
+    p.add_argument(
+        "--max-pixels",
+        type=int,
+        default=DEFAULT_MAX_PIXELS,
+        help="most pixels of an uploaded or posted image/depth map (default %(default)d = "
+        "2048x2048), checked on the image header before decoding; larger get 413",
+    )
+    p.add_argument(
+        "--request-timeout",
+        type=float,
+        default=DEFAULT_REQUEST_TIMEOUT_S,
+        help="seconds of work one request may take once a thread starts it (default "
+        "%(default)g; 0: no limit); past it the request is abandoned with 503",
     )
     p.add_argument(
         "--max-viewer-points",
@@ -56,8 +97,19 @@ def _check(args) -> None:
         raise ClipFieldsError(f"--port must be in 0..65535, got {args.port}")
     if args.workers is not None and not 1 <= args.workers <= 256:
         raise ClipFieldsError(f"--workers must be in 1..256, got {args.workers}")
-    if not args.max_body_mb > 0:
-        raise ClipFieldsError(f"--max-body-mb must be positive, got {args.max_body_mb}")
+    if args.heavy_workers is not None and not 1 <= args.heavy_workers <= 256:
+        raise ClipFieldsError(f"--heavy-workers must be in 1..256, got {args.heavy_workers}")
+    if not 0 <= args.max_queued <= 1 << 16:
+        raise ClipFieldsError(f"--max-queued must be in 0..65536, got {args.max_queued}")
+    for flag, v in (("--max-body-mb", args.max_body_mb), ("--max-json-mb", args.max_json_mb)):
+        if not 0 < v <= 1 << 14:  # NaN fails too
+            raise ClipFieldsError(f"{flag} must be in (0, 16384], got {v}")
+    if not 1 <= args.max_pixels <= 1 << 30:
+        raise ClipFieldsError(f"--max-pixels must be in 1..{1 << 30}, got {args.max_pixels}")
+    if not 0 <= args.request_timeout <= 86400:
+        raise ClipFieldsError(
+            f"--request-timeout must be in [0, 86400] seconds, got {args.request_timeout}"
+        )
     if args.max_viewer_points < 1:
         raise ClipFieldsError(f"--max-viewer-points must be >= 1, got {args.max_viewer_points}")
 
@@ -74,6 +126,11 @@ def start(args, announce) -> int:
         token=args.token,
         workers=args.workers,
         max_body_bytes=int(args.max_body_mb * 2**20),
+        max_json_bytes=int(args.max_json_mb * 2**20),
+        max_pixels=args.max_pixels,
+        heavy_workers=args.heavy_workers,
+        max_queued=args.max_queued,
+        request_timeout=args.request_timeout or None,
         max_viewer_points=args.max_viewer_points,
         log_level=args.log_level,
         announce=announce,

@@ -76,7 +76,7 @@ def configs_from_args(args):
     if args.hidden is not None:
         fc.hidden = args.hidden
     cfg.check()
-    fc.check()
+    fc.check(flags=True)
     return cfg, fc
 
 
@@ -98,9 +98,25 @@ def format_result(res) -> str:
 
 
 def run(args) -> int:
+    """Train; SIGINT/SIGTERM checkpoint and stop, a full disk ends with what was kept
+    (:mod:`clipfields.commands.stopping`)."""
+    from pathlib import Path
+
+    from clipfields.commands import stopping
     from clipfields.train import train
 
     cfg, fc = configs_from_args(args)
-    res = train(args.dataset, args.output, cfg, fc, resume=args.resume)
-    print(format_result(res))
-    return 0
+    out = Path(args.output)
+
+    def body():
+        res = train(args.dataset, args.output, cfg, fc, resume=args.resume)
+        print(format_result(res))
+        return 0
+
+    return stopping.guarded(
+        body,
+        lambda: stopping.run_saved(out),
+        # a folder holding a run (or its config, from a start stopped before any checkpoint)
+        # is continued with --resume; otherwise the same command starts it again
+        lambda: stopping.command_line(args, resume=(out / "config.json").is_file()),
+    )

@@ -14,7 +14,15 @@ the label set is closed (background is the catch-all class), and uniform scores 
 between confident hits and confident misses for average precision.
 
 Both return, for a test view, ``labels [H,W] int32`` and ``scores [C,H,W] float32``
-(per-class vote fractions), the same outputs the field's ``segment`` gives.
+(per-class vote fractions), the same outputs the field's ``segment`` gives; with
+``return_confidence=True`` also ``confidence [H,W] float32``: the **vote margin**, the summed
+weight of the winning label's votes minus that of the runner-up (0 where unknown). The vote
+fraction of the winner is near 1 almost everywhere (most pixels see one label only), so as a
+detection score it ranks masks almost at random; the margin counts how much labelled evidence
+(points in the voxel; agreeing views) backs the label, and ranks. The evaluation harness scores
+the baselines' instance masks both ways (:func:`clipfields.eval.experiments.evaluate`). The
+margin was chosen before any scoring, as the simplest support count that also drops where labels
+disagree; no alternative was tried on the scored views.
 """
 
 from __future__ import annotations
@@ -44,17 +52,30 @@ def labelled_points(
     return xyz, lab.ravel()[idx].astype(np.int32), w.astype(np.float32)
 
 
+def vote_margin(votes: np.ndarray) -> np.ndarray:
+    """``[N,C]`` summed vote weights -> ``[N]`` float32: the top weight minus the second (the
+    top weight itself when C is 1; 0 for a row without votes)."""
+    v = np.asarray(votes, np.float64)
+    if v.shape[1] < 2:
+        return v[:, 0].astype(np.float32) if v.shape[1] else np.zeros(len(v), np.float32)
+    top2 = -np.partition(-v, 1, axis=1)[:, :2]
+    return (top2[:, 0] - top2[:, 1]).astype(np.float32)
+
+
 def _finish(votes: np.ndarray, known: np.ndarray, num_classes: int):
-    """Votes ``[N,C]`` + known mask -> labels ``[N]``, normalised scores ``[N,C]``."""
+    """Votes ``[N,C]`` + known mask -> labels ``[N]``, normalised scores ``[N,C]`` and the
+    vote margin ``[N]`` (0 where unknown)."""
     n = votes.shape[0]
     scores = np.full((n, num_classes), 1.0 / num_classes, np.float32)
     labels = np.full(n, BACKGROUND, np.int32)
+    margin = np.zeros(n, np.float32)
     tot = votes[known].sum(1, keepdims=True)
     good = np.zeros(n, bool)
     good[np.flatnonzero(known)[tot[:, 0] > 0]] = True
     scores[good] = votes[good] / votes[good].sum(1, keepdims=True)
     labels[good] = np.argmax(votes[good], axis=1)
-    return labels, scores
+    margin[good] = vote_margin(votes[good])
+    return labels, scores, margin
 
 
 class VoxelMap:
@@ -117,28 +138,34 @@ class VoxelMap:
             self.build()
         return len(self.centres)
 
-    def predict_points(self, xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """``xyz [N,3]`` world -> ``(labels [N] int32, scores [N,C] f32)``."""
+    def predict_points(self, xyz: np.ndarray, return_confidence: bool = False):
+        """``xyz [N,3]`` world -> ``(labels [N] int32, scores [N,C] f32)``, plus the vote
+        margin ``[N] f32`` (weighted points of the voxel) with ``return_confidence``."""
         if self._tree is None:
             self.build()
         d, i = self._tree.query(np.asarray(xyz, np.float64), k=1)
         known = d <= self.max_distance
         votes = np.zeros((len(i), self.num_classes))
         votes[known] = self.votes[i[known]]
-        return _finish(votes, known, self.num_classes)
+        labels, scores, margin = _finish(votes, known, self.num_classes)
+        return (labels, scores, margin) if return_confidence else (labels, scores)
 
-    def segment(self, depth, K, pose) -> tuple[np.ndarray, np.ndarray]:
-        """Per-pixel ``(labels [H,W] int32, scores [C,H,W] f32)`` of a view; pixels without
-        depth get background and uniform scores (the harness never scores them)."""
+    def segment(self, depth, K, pose, return_confidence: bool = False):
+        """Per-pixel ``(labels [H,W] int32, scores [C,H,W] f32)`` of a view, plus the vote
+        margin ``[H,W] f32`` with ``return_confidence``; pixels without depth get background,
+        uniform scores and margin 0 (the harness never scores them)."""
         h, w = depth.shape
         labels = np.full(h * w, BACKGROUND, np.int32)
         scores = np.full((self.num_classes, h * w), 1.0 / self.num_classes, np.float32)
+        margin = np.zeros(h * w, np.float32)
         xyz, idx = unproject(depth, K, pose)
         if len(idx):
-            lab, sc = self.predict_points(xyz)
+            lab, sc, mg = self.predict_points(xyz, return_confidence=True)
             labels[idx] = lab
             scores[:, idx] = sc.T
-        return labels.reshape(h, w), scores.reshape(self.num_classes, h, w)
+            margin[idx] = mg
+        out = labels.reshape(h, w), scores.reshape(self.num_classes, h, w)
+        return (*out, margin.reshape(h, w)) if return_confidence else out
 
 
 class Reprojection:
@@ -184,8 +211,10 @@ class Reprojection:
         votes[pix[agree], lab[agree]] += w[agree]
         return votes
 
-    def segment(self, depth, K, pose) -> tuple[np.ndarray, np.ndarray]:
-        """Per-pixel ``(labels [H,W] int32, scores [C,H,W] f32)`` of a test view."""
+    def segment(self, depth, K, pose, return_confidence: bool = False):
+        """Per-pixel ``(labels [H,W] int32, scores [C,H,W] f32)`` of a test view, plus the
+        vote margin ``[H,W] f32`` (summed weights of agreeing views; a filled hole takes its
+        source pixel's) with ``return_confidence``."""
         if not self._views:
             raise ValueError("reprojection has no labelled views")
         h, wd = depth.shape
@@ -208,5 +237,6 @@ class Reprojection:
             hit = np.isfinite(dist)
             votes[dst[hit]] = votes[src[j[hit]]]
             known[dst[hit]] = True
-        labels, scores = _finish(votes, known, self.num_classes)
-        return labels.reshape(h, wd), scores.T.reshape(self.num_classes, h, wd)
+        labels, scores, margin = _finish(votes, known, self.num_classes)
+        out = labels.reshape(h, wd), scores.T.reshape(self.num_classes, h, wd)
+        return (*out, margin.reshape(h, wd)) if return_confidence else out

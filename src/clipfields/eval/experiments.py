@@ -3,9 +3,11 @@
 Protocol (every experiment, every method):
 
 - The scene is loaded once (:func:`load_scene`): per view depth, pose, intrinsics, the ground
-  truth mapped to the scene's label set (``background`` + the scene's objects, ids ``0..C-1``)
-  and the FCN's confidence maps. Pixels without depth are ``IGNORE`` in the ground truth and are
-  never scored.
+  truth mapped to the scene's label set (``background`` + the scene's objects, ids ``0..C-1``),
+  the capture's instance masks (``Frame.labels["instance"]``; APC captures have none, and
+  their ground truth has one mask per object, each object once, so there an object's id is its
+  instance id) and the FCN's confidence maps. Pixels without depth are ``IGNORE`` in
+  the ground truth and are never scored.
 - A :class:`LabelSpec` says which views give labels, from which source (``gt`` ground truth,
   ``gt`` with label noise, or ``fcn`` predictions) and with which seed. Every method is fitted
   on exactly the same per-pixel labels and weights (:func:`make_labels`).
@@ -50,6 +52,9 @@ class View:
         fcn_scores: ``[C,H,W] float32`` FCN scores (row 0, background, is ``1 - max``), or None.
         fcn_label: ``[H,W] int32`` FCN thresholded prediction (argmax of the classes above
             their threshold; background where none is), or None.
+        instances: ``[H,W] int32`` ground-truth instance ids (0 = none, and 0 where there is
+            no depth; :func:`load_scene` says where they come from), or None (then
+            :func:`ground_truth_instances` takes one instance per object class present).
     """
 
     index: int
@@ -59,6 +64,7 @@ class View:
     gt: np.ndarray
     fcn_scores: np.ndarray | None = None
     fcn_label: np.ndarray | None = None
+    instances: np.ndarray | None = None
 
 
 @dataclass
@@ -154,6 +160,11 @@ def load_scene(path: str | Path, stride: int = 1) -> Scene:
         gt = lut[f.labels["semantic"][::stride, ::stride]]
         gt = np.where(depth > 0, gt, M.IGNORE).astype(np.int32)
         v = View(f.index, np.ascontiguousarray(depth), K, f.pose, np.ascontiguousarray(gt))
+        # instance masks: the capture's own where its reader gives them; the APC reader gives
+        # none, and the APC ground truth has one mask per object of the bin (each object listed
+        # once), so there the object's id in that mask is its instance id
+        inst = f.labels.get("instance", f.labels["semantic"])[::stride, ::stride]
+        v.instances = np.ascontiguousarray(np.where(depth > 0, inst, 0).astype(np.int32))
         if "scores" in f.labels:
             sc = np.ascontiguousarray(f.labels["scores"][:, ::stride, ::stride])
             v.fcn_label, _, v.fcn_scores = fcn_prediction(sc, thr)
@@ -192,11 +203,15 @@ class LabelSpec:
 
 @dataclass
 class ViewLabels:
-    """Labels of one view: ``labels [H,W] int32`` (``IGNORE`` = no label) and ``weights``."""
+    """Labels of one view: ``labels [H,W] int32`` (``IGNORE`` = no label), ``weights``, and
+    ``instances [H,W] int32`` (0 = none) where the label source has instance ids: the capture's
+    instance masks for ``gt`` labels; None for ``fcn`` labels (per-class maps, one per object
+    class and view, with no identity of their own: the class id is not taken for one)."""
 
     view: View
     labels: np.ndarray
     weights: np.ndarray
+    instances: np.ndarray | None = None
 
 
 def flip_labels(gt: np.ndarray, num_classes: int, p: float, rng) -> tuple[np.ndarray, int]:
@@ -236,7 +251,8 @@ def make_labels(scene: Scene, spec: LabelSpec) -> list[ViewLabels]:
             # the background row is 1 - max; the object rows are the FCN confidences
         else:
             raise ClipFieldsError(f"unknown label source {spec.source!r}")
-        out.append(ViewLabels(v, lab.astype(np.int32), w.astype(np.float32)))
+        inst = v.instances if spec.source == "gt" else None
+        out.append(ViewLabels(v, lab.astype(np.int32), w.astype(np.float32), inst))
     return out
 
 
@@ -245,13 +261,16 @@ def make_labels(scene: Scene, spec: LabelSpec) -> list[ViewLabels]:
 
 @dataclass
 class Prediction:
-    """A method's output for one view: ``labels [H,W]``, ``scores [C,H,W]`` and optionally an
-    instance map ``instances [H,W]`` (0 = none) with ``instance_scores [H,W]``."""
+    """A method's output for one view: ``labels [H,W]``, ``scores [C,H,W]``, optionally an
+    instance map ``instances [H,W]`` (0 = none) with ``instance_scores [H,W]``, and optionally
+    ``confidence [H,W]``: a per-pixel confidence that ranks the masks of a label map (the
+    baselines' vote margin); None ranks them by the top class score."""
 
     labels: np.ndarray
     scores: np.ndarray
     instances: np.ndarray | None = None
     instance_scores: np.ndarray | None = None
+    confidence: np.ndarray | None = None
 
 
 class Fitted:
@@ -274,8 +293,10 @@ class _BaselineFitted(Fitted):
         self.model = model
 
     def predict(self, view: View) -> Prediction:
-        labels, scores = self.model.segment(view.depth, view.K, view.pose)
-        return Prediction(labels, scores)
+        labels, scores, margin = self.model.segment(
+            view.depth, view.K, view.pose, return_confidence=True
+        )
+        return Prediction(labels, scores, confidence=margin)
 
 
 @dataclass
@@ -357,11 +378,21 @@ METHODS = {
 # --- scoring ----------------------------------------------------------------------------
 
 
-def instance_detections(pred: Prediction, view: View, image: int) -> list[M.Detection]:
+def instance_detections(
+    pred: Prediction, view: View, image: int, score: str = "ranked"
+) -> list[M.Detection]:
     """Detections of one view: one per predicted instance id (or, for methods without an
     instance map, one per predicted object label). The category of an instance is the most
-    frequent predicted label inside its mask; the score is the mean instance score (mean top
-    class score for label maps). Only pixels with depth count."""
+    frequent predicted label inside its mask. Only pixels with depth count.
+
+    ``score``: ``"ranked"`` (default) scores a mask by the mean of the method's ranking
+    confidence over it: the instance score for instance maps, ``pred.confidence`` (the
+    baselines' vote margin) for label maps that have one, else the top class score;
+    ``"top_score"`` by the mean top class score of a label map (the baselines' mean vote
+    fraction, near 1 everywhere) and the instance score for instance maps.
+    """
+    if score not in ("ranked", "top_score"):
+        raise ValueError(f"score must be 'ranked' or 'top_score', got {score!r}")
     valid = view.gt != M.IGNORE
     if pred.instances is not None:
         inst, isc = pred.instances, pred.instance_scores
@@ -370,13 +401,27 @@ def instance_detections(pred: Prediction, view: View, image: int) -> list[M.Dete
             lab = pred.labels[d.mask]
             d.category = int(np.bincount(lab, minlength=1).argmax()) if lab.size else 0
         return [d for d in dets if d.category != 0]
-    top = pred.scores.max(axis=0)
+    conf = pred.confidence if score == "ranked" else None
+    top = pred.scores.max(axis=0) if conf is None else conf
     return M.masks_from_label_map(pred.labels, top, image, valid=valid)
 
 
 def ground_truth_instances(view: View, image: int) -> list[M.GroundTruth]:
-    """One ground-truth instance per object present in the view (APC: one instance per class)."""
+    """The ground-truth instances of a view: one per id of its instance masks
+    (``view.instances``), with the most frequent ground-truth label inside as the category
+    (ids whose pixels are all background are not instances). A view without instance masks
+    falls back to one instance per object class present."""
     out = []
+    valid = view.gt != M.IGNORE
+    if view.instances is not None:
+        for i in np.unique(view.instances[valid]):
+            if i <= 0:
+                continue
+            m = (view.instances == i) & valid
+            c = int(np.bincount(view.gt[m]).argmax())
+            if c > 0:
+                out.append(M.GroundTruth(image=image, category=c, mask=m))
+        return out
     for c in np.unique(view.gt):
         if c <= 0:
             continue
@@ -389,7 +434,10 @@ def evaluate(fitted: Fitted, scene: Scene, test_views: list[int], instances: boo
 
     Returns a JSON-able dict: ``miou``, ``pixel_accuracy``, ``iou`` (per class), ``map``,
     ``ap`` (per class), ``instance_ap`` (COCO AP@[.5:.95] with categories), ``instance_ap50``,
-    ``instance_ap_agnostic`` (class-agnostic), ``views``, ``seconds``. With
+    ``instance_ap75``, ``instance_ap_agnostic`` (class-agnostic), all with masks ranked by each
+    method's ranking confidence (:func:`instance_detections`, ``score="ranked"``), and
+    ``instance_ap_top_score``, ``instance_ap50_top_score``: the same masks ranked by their mean
+    top class score (the baselines' old score), ``views``, ``seconds``. With
     ``instances=False`` the instance metrics are skipped (None).
     """
     used = fitted.spec.gt_views & set(test_views)
@@ -403,7 +451,7 @@ def evaluate(fitted: Fitted, scene: Scene, test_views: list[int], instances: boo
     C = scene.num_classes
     conf = np.zeros((C, C), np.int64)
     ap = M.PixelAPAccumulator(C)
-    dets, gts = [], []
+    dets, dets_top, gts = [], [], []
     for i in test_views:
         v = scene.view(i)
         p = fitted.predict(v)
@@ -411,11 +459,13 @@ def evaluate(fitted: Fitted, scene: Scene, test_views: list[int], instances: boo
         ap.add(p.scores, v.gt)
         if instances:
             dets += instance_detections(p, v, i)
+            dets_top += instance_detections(p, v, i, score="top_score")
             gts += ground_truth_instances(v, i)
     seg = M.segmentation_scores(conf)
     nan = {"ap": float("nan"), "ap50": float("nan"), "ap75": float("nan")}
     inst = M.coco_mask_ap(dets, gts) if instances else nan
     inst_ag = M.coco_mask_ap(dets, gts, class_agnostic=True) if instances else nan
+    inst_top = M.coco_mask_ap(dets_top, gts) if instances else nan
     per_ap = ap.per_class()
 
     def _f(x):
@@ -431,6 +481,8 @@ def evaluate(fitted: Fitted, scene: Scene, test_views: list[int], instances: boo
         "instance_ap50": _f(inst["ap50"]),
         "instance_ap75": _f(inst["ap75"]),
         "instance_ap_agnostic": _f(inst_ag["ap"]),
+        "instance_ap_top_score": _f(inst_top["ap"]),
+        "instance_ap50_top_score": _f(inst_top["ap50"]),
         "instance_head": bool(fitted.has_instances),
         "views": list(test_views),
         "seconds": time.perf_counter() - t0,

@@ -2,17 +2,22 @@
 
 The field sees exactly what the baselines see: the labelled views' pixels with depth become a
 :class:`~clipfields.dataset.PointDataset` (world xyz, label, confidence = the label's weight,
-instance id = object label - 1, background has no instance), the vocabulary is the scene's label
-set as text (``"background"``, ``"creativity chenille stems"``...) embedded by Sentence-BERT
-(:class:`clipfields.encoders.TextEncoder`), and the field is trained by
+instance id = the id of the capture's instance mask at the pixel, as
+:func:`clipfields.dataset.build_dataset` takes it from the ``gt`` source; -1 = no instance where
+that id is 0 and everywhere for labels without instance masks, e.g. the FCN's; the class id is
+never taken for an instance id, so two objects of one class stay two instances), the vocabulary
+is the scene's label set as text (``"background"``, ``"creativity chenille stems"``...) embedded
+by Sentence-BERT (:class:`clipfields.encoders.TextEncoder`), and the field is trained by
 :func:`clipfields.train.train` into a run folder and read back by
 :func:`clipfields.train.load_field`, so the evaluation exercises the real run format.
 
 Segmentation of a test view: every pixel with depth is unprojected and queried; class scores are
 ``softmax(logit_scale * cos(semantic(x), label_embedding))`` over the label set (the trained
-temperature), the label is their argmax; the instance head gives ``argmax`` instance ids
-(0 = none) and their softmax probability as the instance score. The CLIP visual head is off
-(no view embeddings): the evaluation measures the label-supervised semantic and instance heads.
+temperature), the label is their argmax. The instance head, trained only when the labels carry
+instance ids, gives ``argmax`` classes (0 = none, ``k`` = instance id ``k - 1``) and their
+softmax probability as the instance score; without it the field's instance masks come from its
+label map, as the baselines'. The CLIP visual head is off (no view embeddings): the evaluation
+measures the label-supervised semantic and instance heads.
 
 The scene bounds come from all views' depth (geometry only, no labels), as the dataset builder
 derives them from the whole capture's cloud.
@@ -74,7 +79,11 @@ def build_point_dataset(scene, view_labels, text_spec: str = "mpnet"):
         parts["xyz"].append(transform_points(v.pose, xyz_c))
         parts["label"].append(lab)
         parts["confidence"].append(np.clip(vl.weights.ravel()[idx], 0, 1).astype(np.float32))
-        parts["instance"].append(np.where(lab > 0, lab - 1, -1).astype(np.int32))
+        if vl.instances is None:
+            parts["instance"].append(np.full(len(idx), -1, np.int32))
+        else:
+            ins = vl.instances.ravel()[idx]
+            parts["instance"].append(np.where(ins > 0, ins, -1).astype(np.int32))
         parts["frame"].append(np.full(len(idx), v.index, np.int32))
         parts["distance"].append(np.linalg.norm(xyz_c, axis=1).astype(np.float32))
     pts = {k: np.concatenate(a) for k, a in parts.items()}

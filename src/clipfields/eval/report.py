@@ -165,19 +165,29 @@ def markdown(result: dict) -> str:
         out += [table(rows, ("k",), ("miou", "map", "pixel_accuracy"), lab), ""]
         out += ["Per-class IoU (mean over seeds):", "", per_class_table(rows, classes), ""]
     elif name == "instance":
-        ilab = {"instance_ap": "AP", "instance_ap50": "AP50", "instance_ap_agnostic": "AP-agn"}
+        ilab = {"instance_ap": "AP", "instance_ap50": "AP50", "instance_ap_agnostic": "AP-agn",
+                "instance_ap_top_score": "AP(top)", "instance_ap50_top_score": "AP50(top)"}  # fmt: skip
+        keys = ("instance_ap", "instance_ap_top_score", "instance_ap50", "instance_ap50_top_score",
+                "instance_ap_agnostic")  # fmt: skip
         out += [
-            table(rows, ("k",), ("instance_ap", "instance_ap50", "instance_ap_agnostic"), ilab),
+            table(rows, ("k",), keys, ilab),
             "",
-            "COCO mask AP@[.5:.95] over the held-out views (one image per view); the scene has "
-            "one instance per object class, so this measures how well each object's mask is "
-            "recovered as a whole (COCO's strict IoU thresholds), not telling apart instances "
-            "of one class. AP-agn ignores the class when matching. Methods without an "
-            "instance head turn their label map into one mask per predicted object.",
+            "COCO mask AP@[.5:.95] over the held-out views (one image per view), against the "
+            "capture's instance masks (APC: one object per class, so this measures how well "
+            "each object's mask is recovered as a whole, with COCO's strict IoU thresholds, not "
+            "telling apart instances of one class). AP-agn ignores the class when matching. "
+            "Methods without an instance head turn their label map into one mask per predicted "
+            "object. AP, AP50, AP-agn rank every method's masks by its ranking confidence (the "
+            "field: mean instance probability; the baselines: mean vote margin); AP(top) and "
+            "AP50(top) rank label-map masks by their mean top class score instead (the "
+            "baselines' mean vote fraction, near 1 everywhere); instance maps are ranked the "
+            "same both ways.",
             "",
         ]
     elif name == "fcn":
-        out += [table(rows, ("k",), ("miou", "map", "pixel_accuracy", "instance_ap"), lab), ""]
+        lab = dict(lab, instance_ap="instAP", instance_ap_top_score="instAP(top)")
+        met = ("miou", "map", "pixel_accuracy", "instance_ap", "instance_ap_top_score")
+        out += [table(rows, ("k",), met, lab), ""]
         out += ["Per-class IoU:", "", per_class_table(rows, classes), ""]
     elif name == "noise":
         out += [table(rows, ("k", "noise"), ("miou",), lab), ""]
@@ -190,9 +200,10 @@ def write_report(result: dict, out_dir: str | Path) -> list[Path]:
     out.mkdir(parents=True, exist_ok=True)
     name, rows, classes = result["experiment"], result["rows"], result["scene"]["classes"]
     paths = [out / f"{name}.json", out / f"{name}.md"]
+    metrics = ("miou", "map", "pixel_accuracy", "instance_ap", "instance_ap_top_score")
     summ = {
         m: {" ".join(map(str, k)): v for k, v in summarize(rows, _keys(name), m).items()}
-        for m in ("miou", "map", "pixel_accuracy", "instance_ap", "instance_ap_agnostic")
+        for m in (*metrics, "instance_ap_agnostic")
     }
     atomic_write_json(paths[0], dict(result, summary=summ))
     atomic_write_bytes(paths[1], (markdown(result) + "\n").encode())

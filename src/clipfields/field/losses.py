@@ -1,20 +1,32 @@
-"""The CLIP-Fields training losses, exactly as the paper writes them.
+"""The CLIP-Fields training losses: InfoNCE over the batch, as the paper's reference trains it.
 
-Semantic (label) loss of a point ``P`` in a batch ``B`` (paper, Sec. 3.3)::
+Semantic (label) loss of a point ``P`` in a batch ``B`` (paper, Sec. 3.3, with the positive
+kept in the denominator as the reference code does)::
 
-    L(P) = -c_P * log( exp(s(P, label_P) / tau) / sum_{P- in B, label_P- != label_P} exp(s(P, label_P-) / tau) )
+    L(P) = -c_P * log( exp(s(P, label_P) / tau)
+                       / ( exp(s(P, label_P) / tau)
+                           + sum_{P- in B, label_P- != label_P} exp(s(P, label_P-) / tau) ) )
 
 with ``s(P, l) = f(P) . F(l)``, ``f(P)`` the semantic head output and ``F(l)`` the text
 embedding of label ``l``, both L2-normalised; ``c_P`` the label confidence; ``1/tau`` a learned
 logit scale. Decisions, documented because the paper leaves them implicit:
 
-- **The numerator's term is not in the denominator**: the sum runs over the points ``P-`` whose
-  label differs from ``label_P``, as written (unlike InfoNCE). So ``L(P)`` can be negative; it is
-  minimised by raising ``s(P, label_P)`` and lowering the similarity to every other label.
-- **Negatives are removed**, not multiplied by 0 (the reference code's masked logits still add
-  ``exp(0) = 1`` per masked entry to the denominator).
-- **A point with no negatives** (every point of the batch has its label) **contributes 0**; so a
-  single-label batch has loss 0 (and zero gradient).
+- **The positive is in the denominator, once** (InfoNCE). The reference
+  (``notmahi/clip-fields``, ``GridCLIPModel.compute_loss``) is a cross entropy over the
+  ``[B, B]`` similarity matrix whose target is the diagonal, so its denominator holds the
+  positive. Hence ``L(P) >= 0``; more exactly, with cosines in ``[-1, 1]`` and scale ``s``,
+  ``L(P) >= c_P * log(1 + N_P * exp(-2 s))`` where ``N_P`` is the number of points of the batch
+  whose label differs from ``label_P`` (and ``L(P) <= c_P * log(1 + N_P * exp(2 s))``). An
+  earlier version left the positive out, as the paper's formula reads; that loss has no lower
+  bound (it reached -92 after 1,600 steps on the APC bench while held-out mIoU slipped).
+- **Same-label pairs are removed from the negatives**: the other points of the batch with the
+  positive's label (or, for the visual loss, its view row) have exactly the positive's logit;
+  they are neither negatives nor extra positives. They are removed, not multiplied by 0 (the
+  reference zeroes their *logits*, which still adds ``exp(0) = 1`` per masked entry).
+- **One direction**: point -> the batch's targets. The reference also averages in the transposed
+  cross entropy (target -> points); that term is not computed here.
+- **A point with no negatives** (every point of the batch has its label) has
+  ``L(P) = -c_P * log(1) = 0``; so a single-label batch has loss 0 (and zero gradient).
 - **Reduction**: the sum of per-point losses divided by the number of points that have a target
   (all points for the semantic loss; points with a view for the visual loss).
 
@@ -24,13 +36,18 @@ distance in metres. Points without a view (``view == -1``) neither contribute no
 negatives.
 
 Exact fast form: the denominator sums over *points*, so a negative label ``u`` appearing
-``n_u`` times in the batch contributes ``n_u * exp(s(P,u)/tau)``. Hence::
+``n_u`` times in the batch contributes ``n_u * exp(s(P,u)/tau)``, and the positive's own label
+contributes exactly once. Hence::
 
-    log sum_{P-} exp(s(P, label_P-)/tau) = logsumexp_{u in unique(B), u != label_P} (s(P,u)/tau + log n_u)
+    log(denominator) = logsumexp_{u in unique(B)} (s(P,u)/tau + log m_u),
+        m_u = n_u for u != label_P,  m_{label_P} = 1
 
 which needs a ``[B, U]`` logit matrix (U = unique targets in the batch, ~40) instead of
 ``[B, B]`` (12,544 x 12,544). :func:`contrastive_loss_naive` is the ``[B, B]`` oracle the tests
-compare against (values and gradients).
+compare against (values and gradients), and checks the lower bound above. In float32 training
+the head's output layer and this loss run fused (:mod:`clipfields.field.fused`: the logits and
+``|f(P)|`` from the hidden layer, the ``[B, D]`` output never formed), the same loss to float
+tolerance.
 
 bf16 head outputs (the trainer's bf16 path) take the same formula through a hand-written
 autograd Function, :class:`_UniqueTargetLoss`: no ``[B, D]`` conversion to float32, the ``[B, U]``
@@ -61,7 +78,7 @@ def contrastive_loss(
     logit_scale: torch.Tensor | float,
     reduction: str = "mean",
 ) -> torch.Tensor:
-    """The paper's weighted contrastive loss, computed exactly over the batch's unique targets.
+    """The weighted InfoNCE loss (module docstring), computed exactly over the unique targets.
 
     Args:
         pred: ``[B, D]`` head outputs (any scale; L2-normalised here).
@@ -71,7 +88,7 @@ def contrastive_loss(
         weight: ``[B]`` per-point weight (label confidence, or ``exp(-distance)``).
         logit_scale: ``1/tau`` (scalar tensor or float).
         reduction: ``"mean"`` (sum over points with a target / their count) or ``"none"``
-            (``[B]`` per-point losses, 0 for points without a target or without negatives).
+            (``[B]`` per-point losses, >= 0; 0 for points without a target or negatives).
 
     Returns:
         The loss (scalar, or ``[B]`` for ``reduction="none"``).
@@ -100,10 +117,11 @@ def contrastive_loss(
     T = F.normalize(bank[uniq].to(p.dtype), dim=-1)
     inv_norm = p.norm(dim=1).clamp_min(1e-12).reciprocal()
     logits = (p @ T.T) * (inv_norm * logit_scale)[:, None]  # [n, U]
-    pos = logits.gather(1, inv[:, None]).squeeze(1)
-    own = torch.zeros_like(logits, dtype=torch.bool).scatter_(1, inv[:, None], True)
-    neg = (logits + counts.to(logits.dtype).log()).masked_fill(own, float("-inf"))
-    per = -w.to(logits.dtype) * (pos - torch.logsumexp(neg, dim=1))
+    col = inv[:, None]
+    pos = logits.gather(1, col)
+    # the denominator's terms: each negative label u with multiplicity n_u, the positive once
+    den = (logits + counts.to(logits.dtype).log()).scatter(1, col, pos)
+    per = w.to(logits.dtype) * (torch.logsumexp(den, dim=1) - pos.squeeze(1))
     if reduction == "none":
         if all_valid:
             return per
@@ -151,20 +169,21 @@ class _UniqueTargetLoss(torch.autograd.Function):
         a = scale / norm  # [n]
         logits = r.mul_(a[:, None])
         col = inv[:, None]
-        pos = logits.gather(1, col).squeeze(1)
-        neg = (logits + log_counts).scatter_(1, col, float("-inf"))
-        # logsumexp by hand, keeping exp(neg - max) for the backward's softmax
-        m = neg.amax(dim=1, keepdim=True)  # finite: every point has >= 1 negative (U >= 2)
-        e = neg.sub_(m).exp_()  # [n, U], own target 0
+        pos = logits.gather(1, col)
+        # the denominator's terms: negative labels with their multiplicities, the positive once
+        den = (logits + log_counts).scatter_(1, col, pos)
+        # logsumexp by hand, keeping exp(den - max) for the backward's softmax
+        m = den.amax(dim=1, keepdim=True)
+        e = den.sub_(m).exp_()  # [n, U]
         esum = e.sum(dim=1)
         lse = m.squeeze(1) + esum.log()
         ctx.save_for_backward(p, Tb, col, w, logits, e, esum, a, norm, scale)
-        return -w * (pos - lse)
+        return w * (lse - pos.squeeze(1))
 
     @staticmethod
     def backward(ctx, g):
         p, Tb, col, w, logits, e, esum, a, norm, scale = ctx.saved_tensors
-        # dL/dlogits = g * w * (softmax(neg) - onehot(own)); softmax(neg) = e / esum
+        # dL/dlogits = g * w * (softmax(den) - onehot(own)); softmax(den) = e / esum
         gw = g * w
         G = e * (gw / esum)[:, None]
         G.scatter_add_(1, col, -gw[:, None])
@@ -184,19 +203,23 @@ def contrastive_loss_naive(
     logit_scale: torch.Tensor | float,
     reduction: str = "mean",
 ) -> torch.Tensor:
-    """The same loss written batch-by-batch (``[B, B]`` logits): the test oracle, O(B^2)."""
+    """The same loss written batch-by-batch (``[B, B]`` logits): the test oracle, O(B^2).
+
+    Point ``i``'s denominator holds its positive (the diagonal entry ``j = i``) and every valid
+    point ``j`` whose target differs; the other points with ``i``'s target are left out."""
     target = target.long()
     valid = target >= 0
     n = int(valid.sum())
+    B = target.shape[0]
     f = F.normalize(pred, dim=-1)
     T = F.normalize(bank[target.clamp(min=0)].to(f.dtype), dim=-1)  # [B, D] target per point
     logits = (f @ T.T) * logit_scale  # [B, B]: point i against point j's target
     pos = logits.diagonal()
     negative = (target[:, None] != target[None, :]) & valid[None, :]
-    lse = torch.logsumexp(logits.masked_fill(~negative, float("-inf")), dim=1)
-    has_neg = negative.any(dim=1) & valid
-    per = torch.where(has_neg, -weight.to(logits.dtype) * (pos - lse), torch.zeros_like(pos))
-    per = per + _zero(pred, logit_scale, per_point=True)  # keep the graph if nobody has a negative
+    in_den = negative | torch.eye(B, dtype=torch.bool, device=target.device)
+    lse = torch.logsumexp(logits.masked_fill(~in_den, float("-inf")), dim=1)
+    per = torch.where(valid, weight.to(logits.dtype) * (lse - pos), torch.zeros_like(pos))
+    per = per + _zero(pred, logit_scale, per_point=True)  # keep the graph if no point is valid
     if reduction == "none":
         return per
     return per.sum() / max(n, 1)

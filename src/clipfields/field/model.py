@@ -27,12 +27,51 @@ import torch
 from torch import nn
 
 from clipfields import cpu
-from clipfields.errors import bad_option, check_int
+from clipfields.errors import ClipFieldsError, bad_option, check_int
 from clipfields.field.hashgrid import HashGrid, HashGridConfig
 
 #: Initial contrastive logit scale ``1/tau`` (CLIP's 1/0.07) and its upper clamp.
 LOGIT_SCALE_INIT = 1.0 / 0.07
 LOGIT_SCALE_MAX = 100.0
+
+
+#: ``FieldConfig`` value ranges (inclusive): far above any real scene's (paper: hidden 600,
+#: text 768, CLIP 512, a few hundred instances) and far below what would exhaust memory alone.
+LIMITS = {
+    "hidden": (1, 1 << 14),
+    "text_dim": (1, 1 << 14),
+    "clip_dim": (1, 1 << 14),
+    "num_instances": (0, 1 << 16),
+}
+
+
+def available_memory() -> int | None:
+    """Bytes this process may still allocate: ``MemAvailable`` of ``/proc/meminfo`` (Linux),
+    capped by what the address-space rlimit leaves, when one is set; None when unknown."""
+    have = None
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    have = int(line.split()[1]) * 1024
+                    break
+    except (OSError, ValueError):
+        pass
+    try:
+        import resource
+
+        soft = resource.getrlimit(resource.RLIMIT_AS)[0]
+        if soft not in (resource.RLIM_INFINITY, -1) and soft > 0:
+            used = 0
+            with open("/proc/self/status") as f:  # address space already mapped
+                for line in f:
+                    if line.startswith("VmSize:"):
+                        used = int(line.split()[1]) * 1024
+            left = max(0, soft - used)
+            have = left if have is None else min(have, left)
+    except (ImportError, OSError, ValueError):
+        pass
+    return have
 
 
 @dataclass
@@ -62,21 +101,94 @@ class FieldConfig:
     def to_dict(self) -> dict:
         return asdict(self)
 
-    def check(self) -> None:
-        """Refuse a shape that cannot be built (one :class:`~clipfields.errors.ClipFieldsError`
-        naming the option); :func:`clipfields.train.train` calls it before allocating."""
+    def check(self, training: bool = False, flags: bool = False, memory_bytes=None,
+              batch_size: int = 0) -> None:  # fmt: skip
+        """Refuse a shape that cannot be built, before anything is allocated: one
+        :class:`~clipfields.errors.ClipFieldsError` naming the field (``FieldConfig.hidden``;
+        with ``flags``, also its command-line flag, for the CLI).
+
+        Checks each value's type and range (:data:`LIMITS`), then the memory the field would
+        take (:meth:`memory_bytes`; ``training``: with gradients, Adam's moments and the
+        activations of a ``batch_size`` batch) against
+        ``memory_bytes`` (default :func:`available_memory`: what the OS reports available,
+        capped by the address-space rlimit). :func:`clipfields.train.train` and
+        :func:`clipfields.train.load_field` call it before building the field.
+        """
         if not isinstance(self.grid, HashGridConfig):
-            bad_option("grid", None, self.grid, "a HashGridConfig")
+            bad_option("FieldConfig.grid", None, self.grid, "a HashGridConfig")
         self.grid.check()
-        check_int("hidden", "--hidden", self.hidden, 1, 1 << 16)
-        check_int("text_dim", None, self.text_dim, 1, 1 << 16)
-        if self.clip_dim is not None:
-            check_int("clip_dim", None, self.clip_dim, 1, 1 << 16)
-        if self.num_instances is not None:
-            check_int("num_instances", None, self.num_instances, 0,
-                       1 << 24)  # fmt: skip
+        for name, flag in (("hidden", "--hidden"), ("text_dim", None), ("clip_dim", None),
+                           ("num_instances", None)):  # fmt: skip
+            v = getattr(self, name)
+            if v is None and name in ("clip_dim", "num_instances"):
+                continue
+            lo, hi = LIMITS[name]
+            check_int(f"FieldConfig.{name}", flag if flags else None, v, lo, hi)
         if self.backend not in ("auto", "cpp", "torch"):
-            bad_option("backend", "--backend", self.backend, "one of auto, cpp, torch")
+            bad_option("FieldConfig.backend", "--backend" if flags else None, self.backend,
+                       "one of auto, cpp, torch")  # fmt: skip
+        need = self.memory_bytes(training, batch_size)
+        have = available_memory() if memory_bytes is None else memory_bytes
+        if have is not None and need > have:
+            parts = self.parameter_counts()
+            acts = self.memory_bytes(training, batch_size) - self.memory_bytes(training)
+            if acts > need / 2:
+                raise ClipFieldsError(
+                    f"FieldConfig: training this field with batches of {batch_size} points would "
+                    f"take {need / 2**30:.1f} GiB ({acts / 2**30:.1f} GiB of them activations), "
+                    f"more than the {have / 2**30:.1f} GiB of memory available; use a smaller "
+                    "TrainConfig.batch_size"
+                )
+            big = max(parts, key=parts.get)
+            why = {
+                "grid": f"FieldConfig.grid (levels={self.grid.levels}, log2_table_size="
+                f"{self.grid.log2_table_size}, features={self.grid.features})",
+                "semantic": f"FieldConfig.text_dim={self.text_dim} x hidden={self.hidden}",
+                "visual": f"FieldConfig.clip_dim={self.clip_dim} x hidden={self.hidden}",
+                "instance": f"FieldConfig.num_instances={self.num_instances} x hidden="
+                f"{self.hidden}",
+            }[big]
+            raise ClipFieldsError(
+                f"FieldConfig: this field would take {need / 2**30:.1f} GiB"
+                f"{' to train' if training else ''}, more than the {have / 2**30:.1f} GiB of "
+                f"memory available; most of it ({parts[big] / 1e6:,.0f} M parameters) from {why}"
+            )
+
+    def tensor_shapes(self) -> dict[str, tuple[int, ...]]:
+        """Shapes of the :class:`ClipField` parameters this config builds (its state dict
+        minus the bounds), computed from the config alone: nothing is allocated."""
+        d_in = self.grid.out_dim
+        outs = {"semantic": self.text_dim}
+        if self.clip_dim:
+            outs["visual"] = self.clip_dim
+        if self.num_instances:
+            outs["instance"] = self.num_instances + 1
+        shapes = {"grid.table": (self.grid.level_layout()[0][-1], self.grid.features)}
+        for name, d in outs.items():  # mlp_head: Linear(d_in, hidden), ReLU, Linear(hidden, d)
+            shapes |= {f"heads.{name}.0.weight": (self.hidden, d_in),
+                       f"heads.{name}.0.bias": (self.hidden,),
+                       f"heads.{name}.2.weight": (d, self.hidden),
+                       f"heads.{name}.2.bias": (d,)}  # fmt: skip
+        return shapes
+
+    def parameter_counts(self) -> dict[str, int]:
+        """Parameters of the field this config builds, per part (``"grid"`` and each head),
+        from :meth:`tensor_shapes` (nothing is allocated)."""
+        counts: dict[str, int] = {}
+        for key, shape in self.tensor_shapes().items():
+            part = "grid" if key == "grid.table" else key.split(".")[1]
+            counts[part] = counts.get(part, 0) + math.prod(shape)
+        return counts
+
+    def memory_bytes(self, training: bool = False, batch_size: int = 0) -> int:
+        """Bytes of the field's float32 parameters (x4 when ``training``: the gradients and
+        Adam's two moments), from :meth:`parameter_counts`, plus, for a ``batch_size`` batch,
+        an estimate of its activations (grid features and each head's hidden and output
+        values, kept for the backward pass and their gradients: 3 float32 copies)."""
+        params = 4 * sum(self.parameter_counts().values()) * (4 if training else 1)
+        outs = [self.text_dim, self.clip_dim or 0, (self.num_instances or -1) + 1]
+        per_point = self.grid.out_dim + sum(self.hidden + d for d in outs if d)
+        return params + 3 * 4 * int(batch_size) * per_point
 
     @classmethod
     def from_dict(cls, d: dict) -> FieldConfig:

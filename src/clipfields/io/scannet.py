@@ -8,6 +8,7 @@ Layout of a scene folder::
     intrinsic/intrinsic_color.txt    4x4 (top-left 3x3 is K of the colour camera)
     intrinsic/intrinsic_depth.txt    4x4 (K of the depth camera)
     label-filt/N.png                 optional uint16 ScanNet label ids (0 = unannotated)
+    instance-filt/N.png              optional instance ids (0 = unannotated)
 
 Colour and depth are registered (same optical centre and axes) but have different sizes and
 intrinsics, so resampling one to the other follows the rays: pixel ``u`` of the target image
@@ -24,7 +25,9 @@ or skipped with ``skip_bad_frames``). With ``load_labels``, ``label-filt/N.png``
 ``Frame.labels["semantic"]``; names come from ``scannetv2-labels.combined.tsv`` (the
 ``label_map`` format option, else the first found in the scene folder or its two parents):
 ``label_names[id]`` is the ``category`` of ScanNet id ``id``, ``""`` for ids not in the map.
-Without a map, ``label_names`` is empty and the ids are raw ScanNet ids.
+Without a map, ``label_names`` is empty and the ids are raw ScanNet ids. ``instance-filt/N.png``
+(ScanNet's 2D instance export: the scene's object ids, the same object the same id in every
+frame) becomes ``Frame.labels["instance"]``, so two chairs stay two instances.
 """
 
 from __future__ import annotations
@@ -192,10 +195,13 @@ class ScanNetCapture(Capture):
         if raw.dtype != np.uint16:
             raise CaptureError(f"depth must be 16-bit millimetres, got {raw.dtype}", dpath, i)
         depth = raw.astype(np.float32) * np.float32(1e-3)
-        labels = {}
-        lpath = root / "label-filt" / f"{fid}.png"
-        if self.options.load_labels and lpath.is_file():
-            labels["semantic"] = read_png16(lpath, i, "label image").astype(np.int32)
+        labels, lpaths = {}, {}
+        for name, folder, what in (("semantic", "label-filt", "label image"),
+                                   ("instance", "instance-filt", "instance image")):  # fmt: skip
+            lpath = root / folder / f"{fid}.png"
+            if self.options.load_labels and lpath.is_file():
+                labels[name] = read_png16(lpath, i, what).astype(np.int32)
+                lpaths[name] = (lpath, what)
         if self.resolution == "color":
             K, size = self.K_color, rgb.shape[:2]
             if depth.shape != size:
@@ -218,9 +224,9 @@ class ScanNetCapture(Capture):
             src_K = self.K_depth if m.shape == raw.shape else self.K_color
             if m.shape not in (raw.shape, color_shape):
                 raise CaptureError(
-                    f"label image is {m.shape[1]}x{m.shape[0]}, neither the colour nor the "
+                    f"{lpaths[name][1]} is {m.shape[1]}x{m.shape[0]}, neither the colour nor the "
                     "depth size",
-                    lpath,
+                    lpaths[name][0],
                     i,
                 )
             cols, rows = self._map(m.shape, size, src_K, K)

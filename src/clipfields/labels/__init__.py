@@ -171,6 +171,7 @@ def make_source(
     sam: str | None = None,
     threshold: float | None = None,
     device: str = "cpu",
+    background: str | None = "background",
 ) -> LabelSource:
     """Build a label source from its CLI spelling (see the module docstring).
 
@@ -184,13 +185,15 @@ def make_source(
         sam: hub id or folder of a SAM model turning boxes into masks; None uses the depth-aware
             box mask.
         threshold: detector score threshold (default per detector).
+        background: name of the everything-else class (``gt``: id 0; ``scores`` and detectors:
+            the pixels no class claims), or None for none.
     """
     from clipfields.labels import masks
 
     if spec == "gt":
-        return masks.GroundTruthSource(capture, vocabulary)
+        return masks.GroundTruthSource(capture, vocabulary, background=background)
     if spec == "scores":
-        return masks.ScoreMapSource(capture, vocabulary)
+        return masks.ScoreMapSource(capture, vocabulary, background=background)
     if spec.startswith("labelme:") or spec == "labelme":
         folder = spec.split(":", 1)[1] if ":" in spec else ""
         if not folder:
@@ -202,7 +205,13 @@ def make_source(
         from clipfields.labels import detectors
 
         return detectors.make_detector(
-            spec, vocabulary, model=detector_model, sam=sam, threshold=threshold, device=device
+            spec,
+            vocabulary,
+            model=detector_model,
+            sam=sam,
+            threshold=threshold,
+            device=device,
+            background=background,
         )
     if spec == "detic":
         from clipfields.labels.detic import DeticSource

@@ -5,6 +5,13 @@ CLIP-Fields reference code) and returns boxes; boxes become masks through SAM wh
 is given, else through :func:`~clipfields.labels.boxes.depth_box_mask`. The detection score is
 the instance's confidence. Weights load with ``from_pretrained`` from a local folder, the
 Hugging Face cache, or the hub (when online).
+
+The pixels no kept detection's mask claims are labelled ``background`` (the source's
+``background`` name; None leaves them unlabelled) with the confidence
+:func:`background_confidence` gives: ``1 - s`` where ``s`` is the best score of a kept
+detection whose *box* covers the pixel (the box claimed it but its mask did not), and
+``1 - threshold`` elsewhere (no detection scored above the threshold there, so the detector's
+belief in any object is below it).
 """
 
 from __future__ import annotations
@@ -17,6 +24,7 @@ from clipfields.errors import ClipFieldsError
 from clipfields.frame import Frame
 from clipfields.labels import LabelInstance, LabelSource
 from clipfields.labels.boxes import SamMasker, depth_box_mask
+from clipfields.labels.masks import DEFAULT_BACKGROUND, check_background
 from clipfields.labels.vocab import SCANNET200
 
 DEFAULT_MODELS = {
@@ -25,6 +33,31 @@ DEFAULT_MODELS = {
     "grounding-dino": "IDEA-Research/grounding-dino-tiny",
 }
 DEFAULT_THRESHOLDS = {"owlv2": 0.1, "owlvit": 0.1, "grounding-dino": 0.3}
+
+
+def background_confidence(
+    shape: tuple[int, int], boxes: np.ndarray, scores: np.ndarray, threshold: float
+) -> np.ndarray:
+    """``[H,W] float32`` confidence that a pixel no detection mask claims is background.
+
+    Args:
+        shape: ``(H, W)`` of the frame.
+        boxes: ``[B,4]`` kept detections' boxes ``(x0, y0, x1, y1)``, pixels.
+        scores: ``[B]`` their scores in [0, 1].
+        threshold: the detector's score threshold.
+
+    Returns:
+        ``1 - max(score of the boxes covering the pixel)``, or ``1 - threshold`` where no box
+        covers it, clipped to [0, 1].
+    """
+    h, w = shape
+    best = np.full((h, w), float(threshold), np.float32)
+    for b, s in zip(np.asarray(boxes).reshape(-1, 4), np.asarray(scores).reshape(-1), strict=True):
+        x0, y0 = max(int(np.floor(b[0])), 0), max(int(np.floor(b[1])), 0)
+        x1, y1 = min(int(np.ceil(b[2])), w), min(int(np.ceil(b[3])), h)
+        if x1 > x0 and y1 > y0:
+            np.maximum(best[y0:y1, x0:x1], np.float32(s), out=best[y0:y1, x0:x1])
+    return np.clip(1.0 - best, 0.0, 1.0).astype(np.float32)
 
 
 class DetectorSource(LabelSource):
@@ -36,13 +69,17 @@ class DetectorSource(LabelSource):
         sam: SAM hub id or folder, or None for the depth-aware box mask.
         threshold: keep detections scoring above it.
         max_detections: keep at most this many per frame (highest scores).
+        background: name of the class given to the pixels no detection claims (see the module
+            docstring), or None to leave them unlabelled.
     """
 
     kind = ""
 
     def __init__(self, vocabulary=None, model=None, sam=None, threshold=None, device="cpu",
-                 max_detections: int = 50):  # fmt: skip
+                 max_detections: int = 50,
+                 background: str | None = DEFAULT_BACKGROUND):  # fmt: skip
         super().__init__()
+        self.background = check_background(background)
         self.vocabulary = list(vocabulary) if vocabulary else list(SCANNET200)
         self.model_name = model or DEFAULT_MODELS[self.kind]
         self.threshold = DEFAULT_THRESHOLDS[self.kind] if threshold is None else float(threshold)
@@ -60,6 +97,7 @@ class DetectorSource(LabelSource):
             "sam": None if self.sam is None else self.sam.name,
             "masks": "sam" if self.sam else "depth-aware box",
             "num_prompts": len(self.vocabulary),
+            "background": self.background,
         }
 
     def _load(self):
@@ -83,13 +121,23 @@ class DetectorSource(LabelSource):
         else:
             masks = [depth_box_mask(frame.depth, b) for b in boxes]
         self.model_seconds += time.perf_counter() - t0
-        return [
+        out = [
             LabelInstance(
                 label=self.vocabulary[int(c)], mask=m, box=b, confidence=float(np.clip(s, 0, 1))
             )
             for b, s, c, m in zip(boxes, scores, labels, masks, strict=True)
             if m.any()
         ]
+        if self.background is not None:
+            claimed = np.zeros((h, w), bool)
+            for inst in out:
+                claimed |= inst.mask
+            if not claimed.all():
+                conf = background_confidence((h, w), boxes, np.clip(scores, 0, 1), self.threshold)
+                rest = ~claimed & (conf > 0)
+                if rest.any():
+                    out.append(LabelInstance(label=self.background, mask=rest, confidence=conf))
+        return out
 
 
 class _OwlBase(DetectorSource):
@@ -227,7 +275,9 @@ class GroundingDinoSource(DetectorSource):
         return np.concatenate(all_boxes), np.concatenate(all_scores), np.concatenate(all_labels)
 
 
-def make_detector(kind, vocabulary=None, model=None, sam=None, threshold=None, device="cpu"):
+def make_detector(kind, vocabulary=None, model=None, sam=None, threshold=None, device="cpu",
+                  background: str | None = DEFAULT_BACKGROUND):  # fmt: skip
     """The detector source for ``kind`` (``owlv2``, ``owlvit`` or ``grounding-dino``)."""
     cls = {"owlv2": Owlv2Source, "owlvit": OwlViTSource, "grounding-dino": GroundingDinoSource}
-    return cls[kind](vocabulary, model=model, sam=sam, threshold=threshold, device=device)
+    return cls[kind](vocabulary, model=model, sam=sam, threshold=threshold, device=device,
+                     background=background)  # fmt: skip

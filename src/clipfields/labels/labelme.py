@@ -11,6 +11,7 @@ the user does not choose label frames.
 from __future__ import annotations
 
 import json
+import math
 import re
 from pathlib import Path
 
@@ -91,6 +92,10 @@ class LabelMeSource(LabelSource):
             raise CaptureError(msg, p, frame.index)
 
         ih, iw = data.get("imageHeight"), data.get("imageWidth")
+        for key, v in (("imageHeight", ih), ("imageWidth", iw)):
+            if v is not None and (isinstance(v, bool) or not isinstance(v, int | float)
+                                  or not math.isfinite(v)):  # fmt: skip
+                fail(f"malformed LabelMe JSON: '{key}' must be a number, got {v!r}")
         if ih is not None and iw is not None and (int(ih), int(iw)) != (h, w):
             fail(f"annotation is for a {iw}x{ih} image, the frame is {w}x{h}")
         shapes = data.get("shapes")

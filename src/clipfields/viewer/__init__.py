@@ -9,7 +9,9 @@ server's endpoints:
   :func:`encode_points` (float32 xyz + uint8 rgb);
 - ``POST /viewer/scores`` ``{text, mode}``: one float32 score per served point
   (:func:`encode_scores`), in the same order;
-- ``POST /query`` and ``POST /goto`` for the best point and the look-at goal it marks.
+- ``POST /query`` and ``POST /goto`` for the best point, the best object (its label and 3D
+  box, outlined) and the look-at goal it marks; a query the memory says is not in the scene is
+  shown as "not found" and gets no goal.
 
 With a bearer token, the page reads it from the URL fragment (``#token=...``, never sent to the
 server or written to its logs) and sends it as an ``Authorization`` header. The static files

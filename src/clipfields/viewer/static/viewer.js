@@ -1,9 +1,12 @@
 // clipfields web viewer: the run's coloured point cloud (three.js + OrbitControls); a query
-// colours every point by its score, marks the best point and the look-at goal.
+// colours every point by its score, marks the best point, outlines the best object's 3D box and
+// marks the look-at goal; a query the memory says is not in the scene is shown as "not found"
+// (no goal is planned for it).
 //
 // State for tests and scripts: window.clipfieldsViewer (status, pointCount, scoredCount, query,
-// best, goal, scoreRange, error) and body data attributes data-status / data-points /
-// data-scored. Token: #token=... in the URL fragment (sent as a bearer header, never as a URL).
+// best, found, object, goal, scoreRange, error) and body data attributes data-status /
+// data-points / data-scored / data-found. Token: #token=... in the URL fragment (sent as a
+// bearer header, never as a URL).
 import * as THREE from "./three.bundle.min.js";
 
 const BASE = new URL("..", location.href); // the server's root, wherever the page is mounted
@@ -34,7 +37,8 @@ function colormap(t) {
 
 const state = {
   status: "loading", pointCount: 0, scoredCount: 0, query: null, mode: null,
-  best: null, goal: null, scoreRange: null, error: null, stops: STOPS, colormap,
+  best: null, found: null, object: null, goal: null, scoreRange: null, error: null,
+  stops: STOPS, colormap,
 };
 window.clipfieldsViewer = state;
 
@@ -170,9 +174,24 @@ function vec3(v) {
   return Array.isArray(v) && v.length === 3 && v.every(Number.isFinite) ? v : null;
 }
 
-function drawMarkers(best, goal) {
+// The 12 edges of an axis-aligned box as one polyline (an Euler path, 3 edges drawn twice).
+function boxPath(lo, hi) {
+  const c = [0, 1, 2, 3, 4, 5, 6, 7].map((k) => new THREE.Vector3(
+    k & 1 ? hi[0] : lo[0], k & 2 ? hi[1] : lo[1], k & 4 ? hi[2] : lo[2]));
+  const order = [0, 1, 3, 2, 0, 4, 5, 1, 5, 7, 3, 7, 6, 2, 6, 4];
+  return order.map((k) => c[k]);
+}
+
+function drawMarkers(best, goal, object) {
   markers.clear();
   const r = diag / 60;
+  const box = object && object.box;
+  if (box && vec3(box.min) && vec3(box.max)) {
+    const geom = new THREE.BufferGeometry().setFromPoints(boxPath(box.min, box.max));
+    const line = new THREE.Line(geom, new THREE.LineBasicMaterial({ color: rgb(255, 255, 0) }));
+    line.name = "object";
+    markers.add(line);
+  }
   if (best) {
     const m = new THREE.Mesh(new THREE.SphereGeometry(r, 16, 12),
       new THREE.MeshBasicMaterial({ color: rgb(255, 0, 255) }));
@@ -204,11 +223,14 @@ async function runQuery(text, mode) {
     api("query", { text, mode, top_k: 5 }),
     api("viewer/scores", { text, mode }, true),
   ]);
+  const object = (res.objects && res.objects[0]) || null;
   let goal = null;
-  try {
-    goal = await api("goto", { text });
-  } catch (e) {
-    message(`no look-at goal: ${e.message}`, true);
+  if (res.found !== false) {
+    try {
+      goal = await api("goto", { text, mode });
+    } catch (e) {
+      message(`no look-at goal: ${e.message}`, true);
+    }
   }
   const n = readHeader(buf, "CFSC");
   if (n !== state.pointCount) throw new Error(`got ${n} scores for ${state.pointCount} points`);
@@ -222,16 +244,25 @@ async function runQuery(text, mode) {
   }
   $("showrgb").checked = false;
   setColors(heatColors);
-  drawMarkers(vec3(res.best), goal);
+  drawMarkers(vec3(res.best), goal, res.found === false ? null : object);
   $("legend").style.display = "flex";
   state.markerNames = markers.children.map((c) => c.name).filter(Boolean);
   Object.assign(state, {
-    query: text, mode, best: res.best, score: res.score, goal, scoreRange: [lo, hi],
-    scoredCount: n,
+    query: text, mode, best: res.best, score: res.score, found: res.found, object, goal,
+    scoreRange: [lo, hi], scoredCount: n,
   });
   document.body.dataset.scored = String(n);
+  document.body.dataset.found = String(res.found);
   const fmt = (p) => p.map((v) => v.toFixed(3)).join(", ");
-  const lines = [`best  [${fmt(res.best)}]  score ${res.score.toFixed(4)}`];
+  const lines = [];
+  if (res.found === false) {
+    const ref = res.found_rule && res.found_rule.reference;
+    lines.push(`NOT FOUND in this scene` + (ref ? ` (closer to "${ref}")` : ""));
+    if (object) lines.push(`best guess  ${object.label}`);
+  } else if (object) {
+    lines.push(`object  ${object.label}  (${object.point_count} points)`);
+  }
+  lines.push(`best  [${fmt(res.best)}]  score ${res.score.toFixed(4)}`);
   if (goal && vec3(goal.position)) lines.push(`goal  [${fmt(goal.position)}]`);
   $("result").textContent = lines.join("\n");
   if (!state.error) message(`"${text}" (${mode}): scores ${lo.toFixed(3)} … ${hi.toFixed(3)}`);

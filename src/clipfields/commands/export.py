@@ -1,0 +1,42 @@
+"""``clipfields export RUN_DIR -o MEMORY_DIR``: the small folder a robot needs to answer queries."""
+
+from __future__ import annotations
+
+HELP = "export a run as a small memory to deploy (fp16 weights, scene, feature store; no optimizer)"
+
+
+def add_arguments(p):
+    from clipfields.store import DTYPES, StoreConfig
+
+    d = StoreConfig()
+    p.add_argument("run", metavar="RUN_DIR", help="run folder (`clipfields train`)")
+    p.add_argument("-o", "--output", required=True, metavar="MEMORY_DIR",
+                   help="the memory folder to write (must not exist)")  # fmt: skip
+    p.add_argument("--dtype", choices=sorted(DTYPES), default=d.dtype,
+                   help=f"feature store precision (default {d.dtype}, one scale per point)")  # fmt: skip
+    keep = f"{d.energy:.1%}".replace("%", "%%")  # argparse formats help strings with %
+    p.add_argument("--dims", type=int, default=None, metavar="K",
+                   help=f"projected feature dimensions (default: the fewest keeping {keep} of "
+                        "the features' energy)")  # fmt: skip
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace MEMORY_DIR when it holds an exported memory")  # fmt: skip
+
+
+def _mb(n: int) -> str:
+    return f"{n / 1e6:.1f} MB"
+
+
+def run(args) -> int:
+    from clipfields.export import export_memory
+    from clipfields.store import StoreConfig
+
+    cfg = StoreConfig(dtype=args.dtype, dims=args.dims)
+    res = export_memory(args.run, args.output, cfg, overwrite=args.overwrite)
+    heads = ", ".join(
+        f"{n} {h['dims']}/{h['dim']} dims {h['dtype']}" for n, h in res["store"]["heads"].items()
+    )
+    files = ", ".join(f"{n} {_mb(b)}" for n, b in res["files"].items())
+    print(f"scene points: {res['points']:,}; feature store: {heads}")
+    print(f"files: {files}")
+    print(f"wrote {res['path']} ({_mb(res['bytes'])})")
+    return 0

@@ -1,0 +1,432 @@
+"""Objects, not points: the memory's scene grouped into objects, and queries answered by object.
+
+**Grouping** (:func:`group_objects`, done once per memory). Every scene point gets the run's
+best label and its cosine (:meth:`clipfields.memory.Memory.label_scene`). A point is
+*confidently labelled* when that cosine is at least ``min_relative`` (default 0.9) times the
+median cosine of all the points that label wins: the rule is relative, so it does not depend on
+how far a given loss pushes features towards their labels. Then:
+
+- with an **instance head trained on real instance ids** (the label source gave them; see
+  :func:`instances_are_real`), the confident points of each predicted instance id form one
+  object, keeping the voxel-connected parts that hold at least ``instance_min_fraction`` of the
+  id's points (drops speckle the head assigns far away); its label is the majority label;
+- **otherwise**, and for the points no instance claims, the confident points of each label are
+  split into connected components on a voxel grid (``cell`` m, default 2.5 x the cloud's point
+  spacing; 26-connectivity; :func:`connected_components`): each component is an object.
+
+Parts with fewer than ``min_points`` points are dropped. Each :class:`SceneObject` has an id,
+label, score (mean cosine of its points to its label), centroid, axis-aligned 3D box (world
+frame, metres) and point count; ``background`` marks objects of the run's everything-else class.
+
+**Answering** (:func:`rank_objects`). A query's per-point scores ``s`` (from
+:meth:`~clipfields.memory.Memory.query`) are averaged over each object's points. In the semantic
+space the object's *relative score* is that mean divided by the object's own score (mean cosine
+of its points to its own label): about the cosine between the query text and what the field
+learned the object is, independent of the scale of the field's cosines. Objects are ranked by
+relative score (semantic mode) or by mean score (visual and both modes).
+
+**"Not here"** (:class:`FoundRule`). A query is *found* when the scene explains it better than
+things known not to be in it. The reference things are the ScanNet200 class names
+(:data:`clipfields.labels.vocab.SCANNET200`, 200 indoor object names) minus those *near* a
+label of the scene's objects (text cosine >= ``near`` to any of them, e.g. "tissue box" on the
+APC shelf, whose objects include kleenex_tissue_box). With ``r`` the best object relative
+score and ``c`` the query's best text cosine to a remaining reference name::
+
+    found  =  r - c >= margin
+
+("a red bicycle" is closer to the reference "bicycle" than to anything on the shelf: not
+found). ``near`` and ``margin`` (:data:`FOUND_NEAR`, :data:`FOUND_MARGIN`) were chosen with
+``python -m clipfields.eval.queries --calibrate`` on the APC scene's *calibration* queries only
+(a list kept apart from the queries docs/results.md reports): the pair maximising recall minus
+false-positive rate, the margin at the middle of the best interval, together with the query
+template (:data:`clipfields.text.DEFAULT_TEMPLATE`) they go with. For visual and both modes
+the same semantic rule decides ``found`` (the semantic head is the one that knows the scene's
+labels).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components as _cc
+
+from clipfields.fusion import voxel_coords
+
+#: Calibrated "found" rule settings (see the module docstring and docs/results.md).
+FOUND_MARGIN = -0.079
+FOUND_NEAR = 0.35
+
+# The 13 "forward" neighbour offsets of the 26-neighbourhood (each edge is found once).
+_OFFSETS = np.array(
+    [
+        (i, j, k)
+        for i in (-1, 0, 1)
+        for j in (-1, 0, 1)
+        for k in (-1, 0, 1)
+        if (i, j, k) > (0, 0, 0)
+    ],
+    dtype=np.int64,
+)
+
+
+@dataclass
+class ObjectConfig:
+    """How the scene is grouped into objects (:func:`group_objects`).
+
+    Attributes:
+        min_relative: a point is confidently labelled when its cosine to its best label is at
+            least this fraction of the median cosine of the points that label wins.
+        cell: voxel size (m) of the connected-component grid; None: 2.5 x the point spacing.
+        min_points: objects with fewer points are dropped.
+        instance_min_fraction: with an instance head, the voxel-connected parts of one instance
+            id holding less than this fraction of its points are dropped.
+        use_instances: use the instance head when the run has one trained on real instance ids.
+    """
+
+    min_relative: float = 0.9
+    cell: float | None = None
+    min_points: int = 30
+    instance_min_fraction: float = 0.1
+    use_instances: bool = True
+
+    def check(self) -> None:
+        from clipfields.errors import ClipFieldsError
+
+        if not 0.0 <= self.min_relative <= 1.0:
+            raise ClipFieldsError(
+                f"ObjectConfig.min_relative must be in [0, 1], got {self.min_relative}"
+            )
+        if self.cell is not None and not self.cell > 0:
+            raise ClipFieldsError(f"ObjectConfig.cell must be > 0 metres, got {self.cell}")
+        if self.min_points < 1:
+            raise ClipFieldsError(f"ObjectConfig.min_points must be >= 1, got {self.min_points}")
+        if not 0.0 <= self.instance_min_fraction <= 1.0:
+            raise ClipFieldsError(
+                "ObjectConfig.instance_min_fraction must be in [0, 1], got "
+                f"{self.instance_min_fraction}"
+            )
+
+
+@dataclass
+class FoundRule:
+    """``found = r - c >= margin`` (see the module docstring).
+
+    Attributes:
+        margin: how much better (relative score minus text cosine) the best scene object must
+            match the query than the best reference name not near the scene.
+        near: a reference name whose text cosine to a scene object's label is at least this is
+            taken to be in the scene and is not a reference.
+        reference: the reference names (default ScanNet200).
+    """
+
+    margin: float = FOUND_MARGIN
+    near: float = FOUND_NEAR
+    reference: tuple[str, ...] | None = None
+
+    def names(self) -> tuple[str, ...]:
+        if self.reference is not None:
+            return tuple(self.reference)
+        from clipfields.labels.vocab import SCANNET200
+
+        return SCANNET200
+
+    def decide(
+        self, best_relative: float, query_ref: np.ndarray, ref_near: np.ndarray
+    ) -> tuple[bool, dict]:
+        """The decision and its evidence.
+
+        Args:
+            best_relative: ``r``, the best object relative score (NaN: no objects).
+            query_ref: ``[R]`` the query's text cosine to each reference name.
+            ref_near: ``[R] bool`` reference names near a scene object's label.
+        """
+        names = self.names()
+        far = ~np.asarray(ref_near, bool)
+        if far.any():
+            j = int(np.flatnonzero(far)[np.argmax(np.asarray(query_ref)[far])])
+            c, cname = float(query_ref[j]), names[j]
+        else:
+            c, cname = -1.0, None
+        ok = bool(np.isfinite(best_relative) and best_relative - c >= self.margin)
+        return ok, {
+            "rule": "best object relative score - best reference cosine >= margin",
+            "score": None if not np.isfinite(best_relative) else float(best_relative),
+            "reference": cname,
+            "reference_score": c,
+            "margin": float(self.margin),
+            "near": float(self.near),
+        }
+
+
+@dataclass
+class SceneObject:
+    """One object of the scene.
+
+    Attributes:
+        id: index in the memory's object list.
+        label: its label (a vocabulary name); ``label_index`` its row in the vocabulary.
+        score: mean cosine of its points to its label.
+        centroid: ``[3]`` mean of its points (metres, world frame).
+        box_min, box_max: ``[3]`` axis-aligned bounds of its points (metres, world frame).
+        point_count: number of scene points.
+        indices: ``[n] int64`` its rows in the scene cloud (not in the JSON).
+        background: whether the label is the run's everything-else class.
+        source: ``"instance"`` (instance head) or ``"cluster"`` (spatial clustering).
+    """
+
+    id: int
+    label: str
+    label_index: int
+    score: float
+    centroid: np.ndarray
+    box_min: np.ndarray
+    box_max: np.ndarray
+    point_count: int
+    indices: np.ndarray = field(repr=False)
+    background: bool = False
+    source: str = "cluster"
+
+    @property
+    def extent(self) -> np.ndarray:
+        """``[3]`` box size, metres."""
+        return self.box_max - self.box_min
+
+    def to_json(self) -> dict:
+        return {
+            "id": int(self.id),
+            "label": self.label,
+            "score": float(self.score),
+            "centroid": [float(v) for v in self.centroid],
+            "box": {
+                "min": [float(v) for v in self.box_min],
+                "max": [float(v) for v in self.box_max],
+            },
+            "point_count": int(self.point_count),
+            "background": bool(self.background),
+            "source": self.source,
+        }
+
+
+def connected_components(xyz: np.ndarray, cell: float) -> np.ndarray:
+    """Voxel-connected components of a point set.
+
+    Args:
+        xyz: ``[N,3]`` points, metres.
+        cell: voxel edge, metres; two points are connected when their voxels touch (share a
+            face, edge or corner: 26-connectivity), directly or through other occupied voxels.
+
+    Returns:
+        ``[N] int64`` component id per point, ``0..C-1``, numbered by decreasing size.
+    """
+    n = len(xyz)
+    if n == 0:
+        return np.zeros(0, np.int64)
+    ijk = voxel_coords(xyz, cell)
+    ijk -= ijk.min(axis=0) - 1  # >= 1, so every neighbour offset stays >= 0
+    dims = ijk.max(axis=0) + 2
+    if float(np.prod(dims.astype(np.float64))) >= 2.0**62:
+        raise ValueError(f"the point set is too large for voxels of {cell} m")
+    key = (ijk[:, 0] * dims[1] + ijk[:, 1]) * dims[2] + ijk[:, 2]
+    uniq, inv = np.unique(key, return_inverse=True)
+    inv = inv.ravel()
+    vox = np.stack(np.unravel_index(uniq, tuple(dims)), axis=1)
+    rows, cols = [np.arange(len(uniq))], [np.arange(len(uniq))]
+    for off in _OFFSETS:
+        nb = vox + off
+        nkey = (nb[:, 0] * dims[1] + nb[:, 1]) * dims[2] + nb[:, 2]
+        pos = np.minimum(np.searchsorted(uniq, nkey), len(uniq) - 1)
+        hit = uniq[pos] == nkey
+        rows.append(np.flatnonzero(hit))
+        cols.append(pos[hit])
+    r, c = np.concatenate(rows), np.concatenate(cols)
+    g = coo_matrix((np.ones(len(r), np.int8), (r, c)), shape=(len(uniq), len(uniq)))
+    _, lab = _cc(g, directed=False)
+    comp = lab[inv]
+    sizes = np.bincount(comp)
+    rank = np.empty_like(sizes)
+    rank[np.argsort(-sizes, kind="stable")] = np.arange(len(sizes))
+    return rank[comp].astype(np.int64)
+
+
+def confident_points(ids: np.ndarray, best: np.ndarray, min_relative: float) -> np.ndarray:
+    """``[M] bool``: points whose cosine ``best`` to their label ``ids`` is at least
+    ``min_relative`` x the median cosine of the points that label wins."""
+    ids = np.asarray(ids)
+    best = np.asarray(best, np.float32)
+    ok = np.zeros(len(ids), bool)
+    for j in np.unique(ids):
+        sel = ids == j
+        med = float(np.median(best[sel]))
+        ok[sel] = best[sel] >= min_relative * med if med > 0 else best[sel] > 0
+    return ok
+
+
+def instances_are_real(config: dict) -> bool:
+    """Whether a run's instance head was trained on real instance ids: those the label source
+    gave (ground-truth instance maps, detector instances), not ids derived from the class.
+
+    The dataset builder stores only the ids its label source provides, so a run trained from a
+    dataset has real ids unless its config says otherwise (``"instance_ids": "class"``).
+    """
+    return str(config.get("instance_ids", "source")) != "class"
+
+
+def _make(idx, xyz, label_index, vocab, best, background, source) -> SceneObject:
+    p = xyz[idx].astype(np.float64)
+    return SceneObject(
+        id=-1,
+        label=vocab[label_index],
+        label_index=int(label_index),
+        score=float(np.mean(best[idx])),
+        centroid=p.mean(axis=0),
+        box_min=p.min(axis=0),
+        box_max=p.max(axis=0),
+        point_count=int(len(idx)),
+        indices=np.asarray(idx, np.int64),
+        background=bool(background),
+        source=source,
+    )
+
+
+def group_objects(
+    xyz: np.ndarray,
+    ids: np.ndarray,
+    best: np.ndarray,
+    vocabulary: list[str],
+    background: set[str] | frozenset[str] = frozenset(),
+    instance: np.ndarray | None = None,
+    config: ObjectConfig | None = None,
+    point_spacing: float | None = None,
+) -> list[SceneObject]:
+    """Group a labelled scene cloud into objects (see the module docstring).
+
+    Args:
+        xyz: ``[M,3]`` scene points, metres, world frame.
+        ids: ``[M] int`` best label per point (rows of ``vocabulary``); ``best``: ``[M]`` its
+            cosine.
+        vocabulary: label names; ``background``: the names of everything-else classes.
+        instance: ``[M] int`` instance head ids (-1 none), or None (spatial clustering only).
+        config: :class:`ObjectConfig`.
+        point_spacing: the cloud's typical point spacing (m), for the default ``cell``.
+
+    Returns:
+        objects sorted by label then size (largest first), ``id`` = position in the list.
+    """
+    cfg = config or ObjectConfig()
+    cfg.check()
+    xyz = np.asarray(xyz, np.float32)
+    ids = np.asarray(ids, np.int64)
+    best = np.asarray(best, np.float32)
+    cell = cfg.cell if cfg.cell is not None else 2.5 * float(point_spacing or 0.005)
+    ok = confident_points(ids, best, cfg.min_relative)
+    is_bg = np.array([n in background for n in vocabulary], bool)
+    out: list[SceneObject] = []
+    rest = ok.copy()
+    if instance is not None and cfg.use_instances:
+        inst = np.asarray(instance, np.int64)
+        claim = ok & (inst >= 0) & ~is_bg[ids]
+        for k in np.unique(inst[claim]):
+            idx = np.flatnonzero(claim & (inst == k))
+            comp = connected_components(xyz[idx], cell)
+            sizes = np.bincount(comp)
+            keep = np.flatnonzero(sizes >= cfg.instance_min_fraction * len(idx))
+            idx = idx[np.isin(comp, keep)]
+            if len(idx) < cfg.min_points:
+                continue
+            lab = int(np.bincount(ids[idx]).argmax())
+            out.append(_make(idx, xyz, lab, vocabulary, best, is_bg[lab], "instance"))
+        rest &= ~claim
+    for j in np.unique(ids[rest]):
+        idx = np.flatnonzero(rest & (ids == j))
+        comp = connected_components(xyz[idx], cell)
+        for c in range(int(comp.max()) + 1 if len(comp) else 0):
+            part = idx[comp == c]
+            if len(part) < cfg.min_points:
+                break  # components are numbered by decreasing size
+            out.append(_make(part, xyz, int(j), vocabulary, best, is_bg[j], "cluster"))
+    out.sort(key=lambda o: (o.label_index, -o.point_count))
+    for i, o in enumerate(out):
+        o.id = i
+    return out
+
+
+def object_index(objects: list[SceneObject], num_points: int) -> np.ndarray:
+    """``[M] int64``: the object each scene point belongs to, -1 none."""
+    owner = np.full(num_points, -1, np.int64)
+    for o in objects:
+        owner[o.indices] = o.id
+    return owner
+
+
+def object_means(scores: np.ndarray, owner: np.ndarray, n_objects: int) -> np.ndarray:
+    """``[n_objects]`` mean of per-point ``scores [M]`` over each object's points."""
+    sel = owner >= 0
+    tot = np.bincount(owner[sel], weights=np.asarray(scores, np.float64)[sel], minlength=n_objects)
+    cnt = np.bincount(owner[sel], minlength=n_objects)
+    return tot / np.maximum(cnt, 1)
+
+
+@dataclass
+class ObjectAnswer:
+    """The object-level part of an answer (see :func:`rank_objects`).
+
+    Attributes:
+        order: object ids, best first.
+        mean: ``[n_objects]`` mean query score over each object's points.
+        relative: ``[n_objects]`` semantic relative score (mean semantic cosine / own score).
+        best_relative: the largest relative score (NaN without objects).
+    """
+
+    order: np.ndarray
+    mean: np.ndarray
+    relative: np.ndarray
+    best_relative: float
+
+
+def rank_objects(
+    objects: list[SceneObject],
+    owner: np.ndarray,
+    scores: np.ndarray,
+    semantic_scores: np.ndarray,
+    rank_by: str = "relative",
+) -> ObjectAnswer:
+    """Rank objects for one query.
+
+    Args:
+        objects, owner: from :func:`group_objects` / :func:`object_index`.
+        scores: ``[M]`` the query's scores in its mode; ``semantic_scores``: ``[M]`` the query's
+            semantic cosines (the same array in semantic mode).
+        rank_by: ``"relative"`` (semantic relative score) or ``"mean"`` (mean of ``scores``);
+            ties (two instances of one class) put the larger object first.
+    """
+    n = len(objects)
+    if n == 0:
+        e = np.zeros(0)
+        return ObjectAnswer(np.zeros(0, np.int64), e, e, float("nan"))
+    own = np.array([max(o.score, 1e-6) for o in objects])
+    mean = object_means(scores, owner, n)
+    sem = mean if semantic_scores is scores else object_means(semantic_scores, owner, n)
+    rel = sem / own
+    key = rel if rank_by == "relative" else mean
+    size = np.array([o.point_count for o in objects])
+    order = np.lexsort((-size, -np.round(key, 6)))
+    return ObjectAnswer(order.astype(np.int64), mean, rel, float(rel.max()))
+
+
+__all__ = [
+    "FOUND_MARGIN",
+    "FOUND_NEAR",
+    "FoundRule",
+    "ObjectAnswer",
+    "ObjectConfig",
+    "SceneObject",
+    "confident_points",
+    "connected_components",
+    "group_objects",
+    "instances_are_real",
+    "object_index",
+    "object_means",
+    "rank_objects",
+]

@@ -1,0 +1,65 @@
+"""The room-scale bench part: its settings, and the targets/ratios the runner derives from it
+(no timing assertions; the part itself runs in ``test_runner``'s slow quick run)."""
+
+from __future__ import annotations
+
+from clipfields.bench import room
+from clipfields.bench.runner import PARTS, ratios, targets
+
+
+def scene(points, rss_mb, mb, at_1m=None, dense=None, build=True):
+    x = {
+        "scene_points": points,
+        "peak_rss_mb": {
+            "load_and_query": rss_mb,
+            "load": 250.0,
+            "store": 1500.0,
+            "dataset": 900.0,
+            "train": 3400.0,
+        },  # fmt: skip
+        "query": {"p50_ms": 70.0, "p99_ms": 90.0, "encode_p50_ms": 55.0, "search_p50_ms": 15.0},
+        "memory_size": {"bytes": mb * 1e6},
+        "run_size": {"bytes": 1600e6},
+        "search_over_floor": 40.0,
+    }
+    if not build:
+        x["peak_rss_mb"] = {"load_and_query": rss_mb, "load": 250.0, "store": 1500.0}
+    else:
+        x["build"] = {}
+    if at_1m:
+        x["query"]["at_1m"] = {"p50_ms": at_1m, "p99_ms": at_1m + 9, "encode_p50_ms": 55.0,
+                               "search_p50_ms": at_1m - 55}  # fmt: skip
+    if dense:
+        x["dense"] = dense
+    return x
+
+
+def result(rss_dense, q1m, mb):
+    dense = scene(2_100_000, rss_dense, 420, at_1m=q1m, build=False)
+    r = {"apartment": scene(560_000, 820.0, mb, dense=dense), "kitchen": scene(230_000, 800.0, 265),
+         "targets": {"load_query_peak_rss_gb": 2.0, "load_query_points": 2_000_000,
+                     "query_p50_ms": 100.0, "query_points": 1_000_000, "export_mb": 300.0}}  # fmt: skip
+    return {"parts": {"room": r}, "ratios": {}, "limits": {}}
+
+
+def test_room_is_a_bench_part_with_room_scale_settings():
+    assert "room" in PARTS
+    full = room.config("apartment", quick=False)
+    assert full["dense_voxel"] == 0.01 and full["generate"]["frames"] >= 200
+    assert "voxel_size" not in full["build"]  # the builder's default query resolution
+    assert room.config("kitchen", quick=False)["build"]["stride"] == 1  # all 1000 frames
+
+
+def test_room_targets_give_verdicts_from_the_numbers():
+    good = {t: met for t, _, met in targets(result(900.0, 80.0, 280))}
+    bad = {t: met for t, _, met in targets(result(2500.0, 130.0, 320))}
+    rss = next(t for t in good if t.startswith("peak RSS of load + query <= 2 GB"))
+    q = next(t for t in good if t.startswith("text query p50 <= 100 ms at 1M"))
+    exp = [t for t in good if t.startswith("exported memory <= 300 MB") and "apartment" in t][0]
+    assert good[rss] == good[q] == good[exp] == "yes"
+    assert bad[rss] == bad[q] == bad[exp] == "no"
+    # the dense scene's size is reported, not held to the default-resolution target
+    assert any(t.startswith("exported memory, apartment dense") for t in good)
+    assert all("kitchen" not in t for t in good if t.startswith("peak RSS of load + query <="))
+    r = ratios(result(900.0, 80.0, 280))
+    assert r["room_apartment_dense_search_over_bandwidth_floor"] == 40.0

@@ -1,0 +1,161 @@
+"""Objects, not points: grouping a labelled cloud into objects, ranking them for a query, the
+"found" rule; on synthetic clouds with known objects."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from clipfields.errors import ClipFieldsError
+from clipfields.objects import (
+    FoundRule,
+    ObjectConfig,
+    confident_points,
+    connected_components,
+    group_objects,
+    instances_are_real,
+    object_index,
+    rank_objects,
+)
+
+
+def slab(x0, x1, y0, y1, z=0.0, step=0.005):
+    """A flat rectangle of points at height z, ``step`` m apart."""
+    x, y = np.meshgrid(np.arange(x0, x1, step), np.arange(y0, y1, step))
+    return np.stack([x.ravel(), y.ravel(), np.full(x.size, z)], 1).astype(np.float32)
+
+
+def test_connected_components_splits_at_gaps_wider_than_a_voxel():
+    a = slab(0.0, 0.1, 0.0, 0.1)
+    b = slab(0.2, 0.25, 0.0, 0.1)  # 10 cm gap
+    c = slab(0.1 + 0.005, 0.15, 0.0, 0.1)  # touches a (one step apart)
+    comp = connected_components(np.concatenate([a, b, c]), cell=0.0125)
+    ca, cb, cc = comp[: len(a)], comp[len(a) : len(a) + len(b)], comp[len(a) + len(b) :]
+    assert len(set(ca)) == 1 and len(set(cb)) == 1 and len(set(cc)) == 1
+    assert ca[0] == cc[0] != cb[0]
+    # numbered by decreasing size: a+c is the larger part
+    assert ca[0] == 0 and cb[0] == 1
+    # diagonal neighbours (corner-touching voxels) connect: 26-connectivity
+    d = np.array([[0, 0, 0], [0.011, 0.011, 0.011]], np.float32)
+    assert len(set(connected_components(d, 0.01))) == 1
+    assert len(set(connected_components(d * 2.5, 0.01))) == 2
+    assert connected_components(np.zeros((0, 3)), 0.01).shape == (0,)
+
+
+def test_confident_points_is_relative_to_each_labels_median():
+    ids = np.array([0, 0, 0, 0, 1, 1, 1, 1])
+    best = np.array([0.8, 0.8, 0.8, 0.5, 0.2, 0.2, 0.2, 0.1])  # label 1: a weak field
+    ok = confident_points(ids, best, 0.9)
+    assert ok.tolist() == [True, True, True, False, True, True, True, False]
+
+
+def two_books_and_a_box(gap=0.1):
+    """Two 'book' slabs ``gap`` m apart, a 'box' slab, and a 'background' floor below them."""
+    b1 = slab(0.0, 0.1, 0.0, 0.15, z=0.1)
+    b2 = slab(0.1 + gap, 0.2 + gap, 0.0, 0.15, z=0.1)
+    box = slab(0.0, 0.1, 0.3, 0.4, z=0.1)
+    floor = slab(-0.1, 0.5, -0.1, 0.5, z=0.0, step=0.01)
+    xyz = np.concatenate([b1, b2, box, floor])
+    ids = np.concatenate([np.zeros(len(b1)), np.zeros(len(b2)), np.ones(len(box)),
+                          np.full(len(floor), 2)]).astype(np.int64)  # fmt: skip
+    parts = np.concatenate([np.full(len(b1), 0), np.full(len(b2), 1), np.full(len(box), 2),
+                            np.full(len(floor), -1)])  # fmt: skip
+    return xyz, ids, np.full(len(xyz), 0.8, np.float32), parts
+
+
+VOCAB = ["book", "box", "background"]
+
+
+def test_two_same_class_instances_are_two_objects_by_clustering():
+    xyz, ids, best, parts = two_books_and_a_box(gap=0.1)
+    objs = group_objects(xyz, ids, best, VOCAB, background={"background"}, point_spacing=0.005)
+    books = [o for o in objs if o.label == "book"]
+    assert len(books) == 2
+    for o, k in zip(sorted(books, key=lambda o: o.centroid[0]), (0, 1), strict=True):
+        want = xyz[parts == k]
+        assert o.point_count == len(want) and not o.background and o.source == "cluster"
+        np.testing.assert_allclose(o.centroid, want.mean(0), atol=1e-5)
+        np.testing.assert_allclose(o.box_min, want.min(0), atol=1e-6)
+        np.testing.assert_allclose(o.box_max, want.max(0), atol=1e-6)
+    assert [o.label for o in objs].count("box") == 1
+    bg = [o for o in objs if o.label == "background"]
+    assert len(bg) == 1 and bg[0].background
+    assert [o.id for o in objs] == list(range(len(objs)))
+    j = books[0].to_json()
+    assert set(j) >= {"id", "label", "score", "centroid", "box", "point_count"}
+    assert set(j["box"]) == {"min", "max"}
+
+
+def test_touching_instances_need_the_instance_head():
+    xyz, ids, best, parts = two_books_and_a_box(gap=0.0)  # the two books touch
+    merged = group_objects(xyz, ids, best, VOCAB, background={"background"}, point_spacing=0.005)
+    assert [o.label for o in merged].count("book") == 1
+    inst = np.where(parts >= 0, parts, -1)
+    split = group_objects(xyz, ids, best, VOCAB, background={"background"}, instance=inst,
+                          point_spacing=0.005)  # fmt: skip
+    books = [o for o in split if o.label == "book"]
+    assert len(books) == 2 and all(o.source == "instance" for o in books)
+    assert sorted(o.point_count for o in books) == sorted(
+        [int((parts == 0).sum()), int((parts == 1).sum())]
+    )
+    # speckle far from an instance is dropped, not kept as part of it
+    inst2 = inst.copy()
+    far = np.flatnonzero(ids == 2)[:5]  # five floor points claimed by instance 0...
+    ids2 = ids.copy()
+    ids2[far] = 0  # ... and labelled book
+    objs = group_objects(xyz, ids2, best, VOCAB, background={"background"},
+                         instance=np.where(np.isin(np.arange(len(xyz)), far), 0, inst2),
+                         point_spacing=0.005)  # fmt: skip
+    first = int(np.flatnonzero(parts == 0)[0])
+    b0 = [o for o in objs if o.source == "instance" and first in o.indices]
+    assert len(b0) == 1 and b0[0].point_count == (parts == 0).sum()
+    assert not np.isin(far, b0[0].indices).any()
+
+
+def test_small_parts_are_dropped():
+    xyz, ids, best, _ = two_books_and_a_box()
+    lone = np.array([[2.0, 2.0, 2.0]], np.float32)
+    objs = group_objects(np.concatenate([xyz, lone]), np.concatenate([ids, [1]]),
+                         np.concatenate([best, [0.8]]), VOCAB, point_spacing=0.005)  # fmt: skip
+    assert all(o.point_count >= ObjectConfig().min_points for o in objs)
+    assert [o.label for o in objs].count("box") == 1
+
+
+def test_rank_objects_by_relative_score_and_ties_by_size():
+    xyz, ids, best, parts = two_books_and_a_box(gap=0.1)
+    objs = group_objects(xyz, ids, best, VOCAB, background={"background"}, point_spacing=0.005)
+    owner = object_index(objs, len(xyz))
+    s = np.where(ids == 0, 0.6, np.where(ids == 1, 0.2, 0.0)).astype(np.float32)
+    ans = rank_objects(objs, owner, s, s)
+    top2 = [objs[i].label for i in ans.order[:2]]
+    assert top2 == ["book", "book"]  # both instances before the box
+    assert objs[ans.order[0]].point_count >= objs[ans.order[1]].point_count
+    np.testing.assert_allclose(ans.relative[ans.order[0]], 0.6 / 0.8, rtol=1e-6)
+    assert ans.best_relative == pytest.approx(0.75)
+    empty = rank_objects([], np.full(len(xyz), -1), s, s)
+    assert len(empty.order) == 0 and np.isnan(empty.best_relative)
+
+
+def test_found_rule_compares_with_references_not_near_the_scene():
+    rule = FoundRule(margin=-0.1, near=0.5, reference=("bicycle", "lamp", "tissue box"))
+    near = np.array([False, False, True])  # "tissue box" is near a scene label: not a reference
+    ok, ev = rule.decide(0.8, np.array([0.1, 0.2, 0.9]), near)
+    assert ok and ev["reference"] == "lamp" and ev["reference_score"] == pytest.approx(0.2)
+    ok, ev = rule.decide(0.2, np.array([0.7, 0.1, 0.3]), near)  # closer to "bicycle"
+    assert not ok and ev["reference"] == "bicycle"
+    assert rule.decide(float("nan"), np.zeros(3), near)[0] is False  # no objects: not found
+    assert rule.decide(0.2, np.zeros(3), np.ones(3, bool))[0] is True  # no reference left
+
+
+def test_object_config_errors_name_the_field():
+    with pytest.raises(ClipFieldsError, match="ObjectConfig.min_relative"):
+        ObjectConfig(min_relative=2.0).check()
+    with pytest.raises(ClipFieldsError, match="ObjectConfig.cell"):
+        ObjectConfig(cell=0.0).check()
+    with pytest.raises(ClipFieldsError, match="ObjectConfig.min_points"):
+        ObjectConfig(min_points=0).check()
+
+
+def test_instances_are_real_unless_the_run_says_they_are_classes():
+    assert instances_are_real({}) and instances_are_real({"instance_ids": "source"})
+    assert not instances_are_real({"instance_ids": "class"})
