@@ -112,6 +112,28 @@ def test_touching_instances_need_the_instance_head():
     assert not np.isin(far, b0[0].indices).any()
 
 
+def test_one_instance_id_over_two_labels_is_two_objects():
+    """The instance head may put a box and the book touching it under one id; the semantic
+    head's labels still split them (a room-scale run put a desk under its chair's id)."""
+    xyz, ids, best, parts = two_books_and_a_box(gap=0.1)
+    inst = np.where(parts >= 0, parts, -1)
+    inst[parts == 2] = 0  # the box shares the first book's instance id
+    objs = group_objects(xyz, ids, best, VOCAB, background={"background"}, instance=inst,
+                         point_spacing=0.005)  # fmt: skip
+    by_label = {lab: [o for o in objs if o.label == lab] for lab in ("book", "box")}
+    assert len(by_label["book"]) == 2 and len(by_label["box"]) == 1
+    assert by_label["box"][0].point_count == int((parts == 2).sum())
+    assert by_label["box"][0].source == "instance"
+    # a label with fewer than min_points points under an id goes to the clustering instead
+    inst2 = np.where(parts == 0, 0, -1)
+    inst2[np.flatnonzero(parts == 2)[:5]] = 0  # 5 box points under the first book's id
+    objs = group_objects(xyz, ids, best, VOCAB, background={"background"}, instance=inst2,
+                         point_spacing=0.005)  # fmt: skip
+    box = [o for o in objs if o.label == "box"]
+    assert len(box) == 1 and box[0].source == "cluster"
+    assert box[0].point_count == int((parts == 2).sum())
+
+
 def test_small_parts_are_dropped():
     xyz, ids, best, _ = two_books_and_a_box()
     lone = np.array([[2.0, 2.0, 2.0]], np.float32)

@@ -8,8 +8,11 @@ how far a given loss pushes features towards their labels. Then:
 
 - with an **instance head trained on real instance ids** (the label source gave them; see
   :func:`instances_are_real`), the confident points of each predicted instance id form one
-  object, keeping the voxel-connected parts that hold at least ``instance_min_fraction`` of the
-  id's points (drops speckle the head assigns far away); its label is the majority label;
+  object per label the id's points have (the instance head may put two touching objects of
+  different labels under one id; the semantic head tells them apart), keeping the
+  voxel-connected parts that hold at least ``instance_min_fraction`` of those points (drops
+  speckle the head assigns far away); a label with fewer than ``min_points`` points of an id
+  is left to the spatial clustering;
 - **otherwise**, and for the points no instance claims, the confident points of each label are
   split into connected components on a voxel grid (``cell`` m, default 2.5 x the cloud's point
   spacing; 26-connectivity; :func:`connected_components`): each component is an object.
@@ -328,16 +331,21 @@ def group_objects(
         inst = np.asarray(instance, np.int64)
         claim = ok & (inst >= 0) & ~is_bg[ids]
         for k in np.unique(inst[claim]):
-            idx = np.flatnonzero(claim & (inst == k))
-            comp = connected_components(xyz[idx], cell)
-            sizes = np.bincount(comp)
-            keep = np.flatnonzero(sizes >= cfg.instance_min_fraction * len(idx))
-            idx = idx[np.isin(comp, keep)]
-            if len(idx) < cfg.min_points:
-                continue
-            lab = int(np.bincount(ids[idx]).argmax())
-            out.append(_make(idx, xyz, lab, vocabulary, best, is_bg[lab], "instance"))
-        rest &= ~claim
+            # one object per (instance id, label): where the instance head puts points of two
+            # labels under one id (a desk and the chair pushed under it), the semantic head
+            # still tells them apart; a label with too few points of the id is left to the
+            # spatial clustering below
+            for j in np.unique(ids[claim & (inst == k)]):
+                idx = np.flatnonzero(claim & (inst == k) & (ids == j))
+                if len(idx) < cfg.min_points:
+                    continue
+                comp = connected_components(xyz[idx], cell)
+                sizes = np.bincount(comp)
+                keep = np.flatnonzero(sizes >= cfg.instance_min_fraction * len(idx))
+                part = idx[np.isin(comp, keep)]
+                rest[idx] = False
+                if len(part) >= cfg.min_points:
+                    out.append(_make(part, xyz, int(j), vocabulary, best, is_bg[j], "instance"))
     for j in np.unique(ids[rest]):
         idx = np.flatnonzero(rest & (ids == j))
         comp = connected_components(xyz[idx], cell)
