@@ -32,8 +32,8 @@ def test_cli_apc_gt_three_frames(apc_path, tmp_path, capsys, mpnet):
     assert rc == 0
     assert "frames: 15  labelled frames: 3" in text and "time (s):" in text
     ds = load_dataset(out)
-    assert set(ds.vocabulary) == OBJECTS
-    assert ds.text_embeddings.shape == (4, 768) and ds.meta["text_encoder"]["dim"] == 768
+    assert set(ds.vocabulary) == OBJECTS | {"background"}  # the shelf: background
+    assert ds.text_embeddings.shape == (5, 768) and ds.meta["text_encoder"]["dim"] == 768
     assert len(np.unique(ds.points["frame"])) == 3 and len(ds.meta["label_frames"]) == 3
     for name in OBJECTS:
         assert f"{name}" in text

@@ -253,6 +253,46 @@ def test_segment_field_path_agrees_and_covers_far_points():
     assert a.method == "nearest+field" and a.field_pixels > 0
 
 
+class CountingProxy:
+    """A wrapper that is not a torch Module (as the server's abandonment check is)."""
+
+    def __init__(self, field):
+        self.inner, self.calls = field, 0
+
+    def __call__(self, *args, **kwargs):
+        self.calls += 1
+        return self.inner(*args, **kwargs)
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+
+def test_a_lazily_loaded_field_can_be_wrapped_and_stays_lazy():
+    loads = []
+
+    def loader():
+        loads.append(1)
+        return PlaneField()
+
+    mem = memory(field=loader)
+    assert mem.has_field and not loads
+    mem.wrap_field(CountingProxy)
+    assert not loads  # still not loaded
+    wide = np.array([[30.0, 0, 31.5], [0, 30.0, 23.5], [0, 0, 1]])
+    a = mem.segment(view_depth(), np.eye(4), wide)
+    assert loads == [1] and isinstance(mem.field, CountingProxy) and mem.field.calls >= 1
+    assert a.method == "nearest+field" and (a.labels[20, :3] == 0).all()
+    # the wrapper is the field now, not a loader: asking again neither reloads nor calls it
+    calls = mem.field.calls
+    assert isinstance(mem.field, CountingProxy) and mem.field.calls == calls and loads == [1]
+    # wrapping a loaded field wraps it at once
+    mem2 = memory(field=PlaneField())
+    mem2.wrap_field(CountingProxy)
+    assert isinstance(mem2.field, CountingProxy)
+    mem2.field = None
+    assert not mem2.has_field
+
+
 def test_bad_views_are_user_errors():
     mem = memory()
     bad_pose = np.eye(4)

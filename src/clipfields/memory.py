@@ -297,7 +297,11 @@ class Memory:
         self.label_embeddings = _l2n(label_embeddings)
         self._text = text_encoder
         self._clip = clip_encoder
-        self._field = field
+        # a loader is told apart from a field once, here: what the setter or the loader gives
+        # is the field, whatever its type (the server wraps it in a checking proxy)
+        loader = field is not None and not isinstance(field, torch.nn.Module)
+        self._field_loader = field if loader else None
+        self._field = None if loader else field
         self._field_lock = threading.Lock()
         self.run_dir = None if run_dir is None else Path(run_dir)
         self.config = config or {}
@@ -331,22 +335,32 @@ class Memory:
     @property
     def field(self):
         """The :class:`~clipfields.field.model.ClipField` (loaded on first use), or None."""
-        f = self._field
-        if f is not None and not isinstance(f, torch.nn.Module):
+        if self._field is None and self._field_loader is not None:
             with self._field_lock:
-                if not isinstance(self._field, torch.nn.Module):
-                    self._field = self._field()
-                f = self._field
-        return f
+                if self._field is None and self._field_loader is not None:
+                    self._field = self._field_loader()
+                    self._field_loader = None
+        return self._field
 
     @field.setter
     def field(self, value) -> None:
-        self._field = value
+        with self._field_lock:
+            self._field, self._field_loader = value, None
+
+    def wrap_field(self, wrap) -> None:
+        """Replace the field by ``wrap(field)``: now if it is loaded, else when it is first
+        loaded (the loader stays lazy)."""
+        with self._field_lock:
+            if self._field is not None:
+                self._field = wrap(self._field)
+            elif self._field_loader is not None:
+                load = self._field_loader
+                self._field_loader = lambda: wrap(load())
 
     @property
     def has_field(self) -> bool:
         """Whether a field is available (without loading it)."""
-        return self._field is not None
+        return self._field is not None or self._field_loader is not None
 
     @property
     def num_points(self) -> int:

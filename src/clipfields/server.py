@@ -613,12 +613,20 @@ class WorkPool:
     and needs neither.
     """
 
-    def __init__(self, name: str, threads: int, max_queued: int, trim: bool = False):
+    def __init__(self, name: str, threads: int, max_queued: int, trim: str | None = None):
+        """``trim``: when freed heap goes back to the OS (:func:`_malloc_trim`): ``"each"``
+        after every request (uploads: big transient arrays), ``"idle"`` when the pool's last
+        running request ends (small requests: no cost under load, a steady RSS after it),
+        None never."""
+        if trim not in (None, "each", "idle"):
+            raise ValueError(f"WorkPool trim must be None, 'each' or 'idle', got {trim!r}")
         self.name = name
         self.threads = int(threads)
         self.max_queued = int(max_queued)
         self.limiter = anyio.CapacityLimiter(self.threads)
         self.trim = trim
+        self._active = 0
+        self._active_lock = threading.Lock()
         self.stats = {"done": 0, "abandoned": 0, "timed_out": 0, "refused_busy": 0}
 
     def snapshot(self) -> dict:
@@ -656,13 +664,18 @@ class WorkPool:
 
             work.start()
             _current.work = work
+            with self._active_lock:
+                self._active += 1
             try:
                 work.check()
                 with torch.inference_mode():
                     return fn()
             finally:
                 _current.work = None
-                if self.trim:
+                with self._active_lock:
+                    self._active -= 1
+                    idle = self._active == 0
+                if self.trim == "each" or (self.trim == "idle" and idle):
                     _malloc_trim()
 
         outcome: dict = {}
@@ -1047,11 +1060,11 @@ def create_app(
         raise ClipFieldsError("the bearer token is empty: give a non-empty --token or none")
     workers = workers or default_workers()
     heavy_workers = heavy_workers or max(1, workers // 2)
-    light = WorkPool("light", workers, max_queued)
-    heavy = WorkPool("heavy", heavy_workers, max_queued, trim=True)
+    light = WorkPool("light", workers, max_queued, trim="idle")
+    heavy = WorkPool("heavy", heavy_workers, max_queued, trim="each")
     run = _RunView(memory, max_viewer_points, run_name)
-    if getattr(memory, "field", None) is not None and not isinstance(memory.field, CheckedField):
-        memory.field = CheckedField(memory.field)
+    if hasattr(memory, "wrap_field"):  # every forward pass checks for abandonment (lazily)
+        memory.wrap_field(lambda f: f if isinstance(f, CheckedField) else CheckedField(f))
 
     app = FastAPI(
         title="clipfields",

@@ -185,18 +185,21 @@ def test_train_signals_resume_to_the_same_weights(setup, tmp_path, sig_name, see
     run = tmp_path / "run"
     cmd = _cli("train", setup["root"] / "ds", "-o", run, *TRAIN_ARGS, "--checkpoint-every",
                every)  # fmt: skip
+    finished = False
     for _ in range(2):
         st = run / "state.json"
         left = STEPS - (json.loads(st.read_text())["step"] if st.exists() else 0)
         delay = rng.uniform(0.0, 0.9) * setup["train_s"] * left / STEPS
         p = interrupt(cmd, run / "config.json", delay, sig)
         if finished_first(p, sig, _finished_run(run)):
+            finished = True  # (a loaded machine can make the training outrun the delay)
             break
         cmd = check_interrupted(p, sig, [run])
         assert "--resume" in cmd, cmd
         count(f"signal trials: landed {landed(p.stderr.splitlines()[-1])}")
         count(f"signal trials: SIG{sig_name} during training (interruptions)")
-    _run(cmd)
+    if not finished:
+        _run(cmd)
     same_weights(setup["root"] / "ref-run", run)
     count("signal trials (train)")
 

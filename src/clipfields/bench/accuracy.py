@@ -19,7 +19,7 @@ cumulative wall time (``TrainResult.seconds``; loading and evaluation excluded).
 - **time to 95%**: the cumulative training seconds (and steps) of the first point of the
   curve whose mIoU is >= 0.95 x final.
 
-``--quick``: 5, 10, 20, 40 steps only (no 10x run; final = the last chunk). With an output
+``--quick``: 10, 40, 160 steps only (no 10x run; final = the last chunk). With an output
 folder, the curve is written there as ``accuracy-curve.png`` (and ``accuracy.json``).
 """
 
@@ -37,7 +37,7 @@ from clipfields.bench import save_figure
 
 CONVERGED_DELTA = 0.01
 DOUBLING = [10, 20, 40, 80, 160, 320]
-QUICK = [5, 10, 20, 40]
+QUICK = [10, 40, 160]
 
 
 def plot_curve(curve: list[dict], path: Path, final: float | None = None) -> Path:
