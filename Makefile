@@ -44,9 +44,11 @@ setup-browser:
 demo: setup
 	$(BIN)/clipfields demo
 
+# ruff, then the import layers ([tool.importlinter] in pyproject.toml: no upward import, no cycle).
 lint: setup
 	$(BIN)/ruff check src tests
 	$(BIN)/ruff format --check src tests
+	$(BIN)/lint-imports --no-cache
 
 format: setup
 	$(BIN)/ruff format src tests

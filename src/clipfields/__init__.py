@@ -5,16 +5,17 @@ labelled point dataset (:mod:`clipfields.dataset`) -> field + training (:mod:`cl
 :mod:`clipfields.train`) -> memory and queries (:mod:`clipfields.memory`) -> CLI, server, viewer.
 """
 
+from clipfields._version import __version__
 from clipfields.errors import ClipFieldsError
 from clipfields.frame import Frame
-
-__version__ = "0.1.0"
 
 __all__ = ["ClipFieldsError", "Frame", "__version__", "load"]
 
 
 def load(run_dir, **kwargs):
     """Load a trained run folder as a queryable memory (see :mod:`clipfields.memory`)."""
+    # Lazy: memory pulls in torch and the whole stack; `import clipfields` (and the CLI, which
+    # reads the version) stays light until a memory is loaded.
     from clipfields.memory import load as _load
 
     return _load(run_dir, **kwargs)

@@ -19,7 +19,7 @@ import sys
 # the CPU; on an idle one passive waiting costs ~2%. A user's own setting wins.
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
-from clipfields import __version__
+from clipfields._version import __version__
 from clipfields.errors import ClipFieldsError
 
 COMMANDS = [

@@ -35,11 +35,30 @@ from pathlib import Path
 
 import numpy as np
 
-from clipfields.errors import ClipFieldsError
+from clipfields.dataset import BuildConfig, build_dataset, load_dataset
+from clipfields.eval.apc import (
+    DEMO_TRAIN,
+    HELDOUT_FRAMES,
+    LABEL_FRAMES,
+    SCENE,
+    demo_field_config,
+    heldout_scores,
+)
+from clipfields.eval.queries import Judge
+from clipfields.files import atomic_write_bytes, atomic_write_json
+from clipfields.io import open_capture
+from clipfields.memory import load
+from clipfields.render import (
+    add_caption,
+    draw_markers,
+    heat_colors,
+    render_points,
+    save_png,
+    segmentation_image,
+)
+from clipfields.sample_data import get_sample_scene
+from clipfields.train import TrainConfig, train
 
-SCENE = "apc-shelf-scene-0000"
-LABEL_FRAMES = [0, 5, 10]
-HELDOUT_FRAMES = [2, 7, 12]
 #: (kind, text, expected object or None for absent); all are test queries of the query table.
 QUERIES = [
     ("literal", "tissue box", "kleenex_tissue_box"),
@@ -49,9 +68,6 @@ QUERIES = [
     ("functional", "fuzzy wires for a craft project", "creativity_chenille_stems"),
     ("absent", "a red bicycle", None),
 ]
-#: The demo's training (chosen by ``python -m clipfields.eval.queries --select`` on the
-#: validation frames and calibration queries; see the module docstring).
-DEMO_TRAIN = {"grid": "compact", "lr": 1e-3, "steps": 150, "batch": 2048}
 
 
 @dataclass
@@ -77,104 +93,12 @@ class DemoConfig:
     queries: list = field(default_factory=lambda: list(QUERIES))
 
 
-def demo_field_config(clip_dim: int | None, text_dim: int):
-    """The demo's compact field: 6 levels x 2 features, 2**14 rows, 64-wide heads.
-
-    It is the ``"compact"`` candidate of ``python -m clipfields.eval.queries --select``; with
-    :data:`DEMO_TRAIN` it scored best on the validation frames (docs/results.md). The paper's
-    config is ``clipfields train``'s default.
-    """
-    from clipfields.field import FieldConfig, HashGridConfig
-
-    grid = HashGridConfig(levels=6, features=2, log2_table_size=14, base_resolution=16,
-                          per_level_scale=1.6)  # fmt: skip
-    return FieldConfig(grid=grid, hidden=64, text_dim=text_dim, clip_dim=clip_dim)
-
-
-# ----------------------------------------------------------------------------- ground truth
-
-
-def heldout_scores(mem, capture, frames, run_vocab=None, background: str | None = None) -> dict:
-    """Segment ``frames`` and compare with ground truth on every pixel with depth.
-
-    The classes are the run's vocabulary (``run_vocab``, default ``mem.vocabulary``); the
-    ground truth's id 0 counts as the run's background class (``background``, default the
-    memory's), so the shelf is scored too. A pixel with depth that the memory leaves unlabelled
-    counts as wrong; ground-truth objects the vocabulary lacks are counted in ``unscored``.
-
-    Returns:
-        ``{"miou", "pixel_accuracy", "per_class_iou": {name: iou}, "frames", "pixels",
-        "unscored", "seconds_per_view", "_segs"}``.
-    """
-    vocab = list(run_vocab if run_vocab is not None else mem.vocabulary)
-    if background is None:
-        background = mem.background[0] if getattr(mem, "background", None) else None
-    if background is None or background not in vocab:
-        raise ClipFieldsError(
-            "the run has no background class, so pixels that are no object cannot be scored; "
-            "label it with a background (BuildConfig.background)"
-        )
-    names = capture.label_names
-    lut = np.full(len(names), -1, np.int64)
-    for i, n in enumerate(names):
-        key = background if i == 0 else n
-        if key in vocab:
-            lut[i] = vocab.index(key)
-    C = len(vocab)
-    conf = np.zeros((C, C + 1), np.int64)  # column C: no label
-    unscored = 0
-    secs = []
-    segs = {}
-    for i in frames:
-        f = capture.read(i)
-        t0 = time.perf_counter()
-        seg = mem.segment(f.depth, f.pose, f.K)
-        secs.append(time.perf_counter() - t0)
-        segs[i] = (seg, f)
-        gt = lut[f.labels["semantic"]]
-        has = f.depth > 0
-        unscored += int((has & (gt < 0)).sum())
-        valid = has & (gt >= 0)
-        pred = np.where(seg.labels >= 0, seg.labels, C)[valid]
-        np.add.at(conf, (gt[valid], pred), 1)
-    tp = np.diag(conf[:, :C]).astype(np.float64)
-    union = conf.sum(1) + conf[:, :C].sum(0) - tp
-    present = union > 0
-    iou = np.where(present, tp / np.maximum(union, 1), np.nan)
-    total = int(conf.sum())
-    return {
-        "miou": float(np.nanmean(iou)) if present.any() else float("nan"),
-        "pixel_accuracy": float(tp.sum() / max(total, 1)),
-        "per_class_iou": {n: (None if np.isnan(v) else float(v)) for n, v in zip(vocab, iou,
-                                                                                  strict=True)},
-        "frames": list(frames),
-        "pixels": total,
-        "unscored": unscored,
-        "seconds_per_view": float(np.median(secs)) if secs else float("nan"),
-        "_segs": segs,
-    }  # fmt: skip
-
-
 # ----------------------------------------------------------------------------- the demo
 
 
 def run_demo(config: DemoConfig, progress: bool = True, log=print) -> dict:
     """Run the demo (see the module docstring); returns the summary written to
     ``summary.json``."""
-    from clipfields.dataset import BuildConfig, atomic_write_bytes, atomic_write_json, build_dataset
-    from clipfields.eval.queries import Judge
-    from clipfields.io import open_capture
-    from clipfields.memory import load
-    from clipfields.render import (
-        add_caption,
-        draw_markers,
-        heat_colors,
-        render_points,
-        save_png,
-        segmentation_image,
-    )
-    from clipfields.sample_data import get_sample_scene
-    from clipfields.train import TrainConfig, train
 
     scene = get_sample_scene(SCENE, log=log)  # local copy, else a verified download
     out = Path(config.out_dir)
@@ -201,7 +125,6 @@ def run_demo(config: DemoConfig, progress: bool = True, log=print) -> dict:
     ds = build_dataset(scene, out / "dataset", bc, progress=progress, overwrite=rerun)
     summary["dataset"] = {k: ds.summary[k] for k in ("points", "labels", "scene_points")}
     summary["dataset"]["seconds"] = time.perf_counter() - t0
-    from clipfields.dataset import load_dataset
 
     dset = load_dataset(out / "dataset")
     clip_dim = None if dset.view_embeddings is None else int(dset.view_embeddings.shape[1])

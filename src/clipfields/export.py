@@ -28,9 +28,26 @@ from pathlib import Path
 
 import numpy as np
 
-from clipfields.dataset import atomic_write_json, sha256_file
+from clipfields._version import __version__
 from clipfields.errors import ClipFieldsError, RunError
-from clipfields.store import NP_DTYPES, StoreConfig, StreamedSafetensors
+from clipfields.files import atomic_write_json, sha256_file
+from clipfields.store import (
+    NP_DTYPES,
+    StoreConfig,
+    StreamedSafetensors,
+    open_store,
+    read_scene,
+    run_store,
+    write_store,
+)
+from clipfields.train import (
+    CONFIG_FILE,
+    MODEL_FILE,
+    SCENE_FILE,
+    check_field_files,
+    load_field,
+    read_run_config,
+)
 
 MEMORY_VERSION = 1
 MEMORY_FILE = "memory.json"
@@ -115,10 +132,6 @@ def export_memory(
     Raises:
         RunError: not a run, corrupt weights, no scene; ClipFieldsError: ``out`` exists.
     """
-    from clipfields import __version__
-    from clipfields.memory import read_scene, run_store
-    from clipfields.store import write_store
-    from clipfields.train import CONFIG_FILE, MODEL_FILE, SCENE_FILE, read_run_config
 
     run_dir, out = Path(run_dir), Path(out)
     if not run_dir.is_dir():
@@ -220,9 +233,6 @@ def verify_file(root: Path, manifest: dict, name: str) -> Path:
 def open_exported(path):
     """Open an exported memory: ``(config, xyz, rgb, store)``, every file but the weights
     checked against ``memory.json`` (the weights are checked when the field is loaded)."""
-    from clipfields.memory import read_scene
-    from clipfields.store import open_store
-    from clipfields.train import CONFIG_FILE, SCENE_FILE, check_field_files, read_run_config
 
     root = Path(path)
     manifest = read_manifest(root)
@@ -241,7 +251,6 @@ def open_exported(path):
 
 def load_exported_field(path, backend: str = "auto"):
     """The field of an exported memory (float16 weights, checked, loaded as float32)."""
-    from clipfields.train import MODEL_FILE, load_field
 
     root = Path(path)
     verify_file(root, read_manifest(root), MODEL_FILE)

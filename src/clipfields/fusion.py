@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from clipfields.dataset import atomic_write_bytes
+from clipfields.files import atomic_write_bytes
 
 # Voxel keys pack three signed 21-bit integer coordinates into one int64:
 # key = (i + OFF) << 42 | (j + OFF) << 21 | (k + OFF). Sorting keys sorts voxels by (i, j, k).

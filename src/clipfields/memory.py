@@ -48,9 +48,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from clipfields.dataset import sha256_file
+from clipfields import render
+from clipfields.encoders import ClipEncoder, TextEncoder
 from clipfields.errors import ClipFieldsError, RunError
+from clipfields.export import MEMORY_FILE, load_exported_field, open_exported
 from clipfields.geometry import intrinsics_problem, rigid_problem, unproject
+from clipfields.navigation import check_plan_options, estimate_floor, plan_look_at
 from clipfields.objects import (
     FoundRule,
     ObjectConfig,
@@ -60,10 +63,11 @@ from clipfields.objects import (
     object_index,
     rank_objects,
 )
-from clipfields.store import FeatureStore, StoreConfig, mmap_safetensors, open_store, write_store
+from clipfields.render import heatmap_ply
+from clipfields.store import CACHE_VERSION, FeatureStore, StoreConfig, read_scene, run_store
 from clipfields.text import DEFAULT_TEMPLATE, TEMPLATES, normalize_text
+from clipfields.train import check_field_files, load_field, read_run_config
 
-CACHE_VERSION = 2  # 2: compact feature stores (clipfields.store); 1: float16 [M, D] arrays
 MODES = ("semantic", "visual", "both")
 WEIGHT_PRESETS = {"balanced": (1.0, 1.0), "literal": (10.0, 1.0), "visual": (1.0, 10.0)}
 #: :func:`check_view`'s plausibility limits: the largest ``|pixel offset| / focal length`` and
@@ -751,7 +755,6 @@ class Memory:
     # ----------------------------------------------------------------------------- navigation
     def floor(self, up=None):
         """The :class:`~clipfields.navigation.FloorFrame` of the scene (memoised per ``up``)."""
-        from clipfields.navigation import estimate_floor
 
         key = None if up is None else tuple(np.round(np.asarray(up, float), 6))
         if key not in self._floors:
@@ -783,7 +786,6 @@ class Memory:
         Raises:
             ClipFieldsError: ``require_found`` and the query is not found; no reachable goal.
         """
-        from clipfields.navigation import check_plan_options, plan_look_at
 
         check_plan_options(**kwargs)  # bad options are reported before the query is answered
         extra = {}
@@ -809,7 +811,6 @@ class Memory:
     # ----------------------------------------------------------------------------- export
     def export_ply(self, path, result: QueryResult | np.ndarray, cmap: str = "turbo") -> Path:
         """Write a heatmap PLY: scene points coloured by score, ``score`` as a vertex property."""
-        from clipfields.render import heatmap_ply
 
         scores = result.scores if isinstance(result, QueryResult) else np.asarray(result)
         heatmap_ply(path, self.xyz, scores, cmap=cmap)
@@ -829,7 +830,6 @@ class Memory:
         """Render the heatmap from a camera (``pose`` + ``K``; default a bird's-eye view along
         the scene's up) with z-buffered splats, mark the top answers, save a PNG; returns the
         ``[H,W,3] uint8`` image."""
-        from clipfields import render
 
         scores = result.scores if isinstance(result, QueryResult) else np.asarray(result)
         if pose is None:
@@ -930,41 +930,6 @@ def load_image(image) -> np.ndarray:
 # --------------------------------------------------------------------------------- loading
 
 
-def _cache_key(run_dir: Path, config: StoreConfig) -> tuple[str, str, str]:
-    m = sha256_file(run_dir / "model.safetensors")
-    s = sha256_file(run_dir / "scene.safetensors")
-    return m, s, f"{m[:16]}-{s[:8]}-{config.key()}"
-
-
-def _verify_model_checksum(run_dir: Path, m_sha: str) -> None:
-    """Refuse weights whose sha256 differs from the one ``state.json`` recorded when they were
-    saved: a bit flip or a partly replaced file still parses as safetensors."""
-    try:
-        want = json.loads((run_dir / "state.json").read_text())["sha256"]["model.safetensors"]
-    except (OSError, ValueError, KeyError, TypeError):
-        return  # no (readable) record: nothing to verify against
-    if isinstance(want, str) and want != m_sha:
-        raise RunError(
-            f"{run_dir / 'model.safetensors'}: sha256 does not match the one recorded in "
-            "state.json (the file was modified or only partly written); not loading it"
-        )
-
-
-def read_scene(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
-    """``(xyz [M,3] float32, rgb [M,3] uint8 | None)`` of a ``scene.safetensors``,
-    memory-mapped (:func:`clipfields.store.mmap_safetensors`)."""
-    if not path.is_file():
-        raise RunError(
-            f"{path}: missing; the run has no scene cloud to query (was the dataset built "
-            "without one?)"
-        )
-    arrays, _ = mmap_safetensors(path)
-    xyz, rgb = arrays.get("xyz"), arrays.get("rgb")
-    if xyz is None or xyz.ndim != 2 or xyz.shape[1] != 3 or xyz.dtype != np.float32:
-        raise RunError(f"{path}: unreadable (no xyz [M,3] float32 array)")
-    return xyz, rgb
-
-
 def label_embeddings(model_path: Path) -> np.ndarray:
     """``[L,Dt] float32`` label embeddings from a weights file, without loading the weights."""
     from safetensors import safe_open
@@ -974,66 +939,6 @@ def label_embeddings(model_path: Path) -> np.ndarray:
             return f.get_tensor("label_embeddings").astype(np.float32)
     except Exception as e:  # missing tensor, truncated or corrupt file
         raise RunError(f"{model_path}: no readable label_embeddings ({e})") from None
-
-
-def run_store(
-    run_dir, config: StoreConfig | None = None, backend: str = "auto", progress: bool = True
-) -> tuple[FeatureStore, object | None]:
-    """The feature store of a run folder: its valid cache, or computed now (in chunks) and
-    cached in ``cache/points-<key>.safetensors`` (stale caches removed).
-
-    Returns:
-        ``(store, field)``: the store (memory-mapped) and the field when it had to be loaded
-        to compute the store, else None. A read-only run folder gets its store in a temporary
-        file, unlinked once mapped.
-
-    Raises:
-        RunError: not a run, corrupt weights (checked against ``state.json``), no scene.
-    """
-    from clipfields.train import load_field
-
-    run_dir = Path(run_dir)
-    config = config or StoreConfig()
-    config.check()
-    if not (run_dir / "model.safetensors").is_file():
-        raise RunError(f"{run_dir / 'model.safetensors'}: missing (the run has no saved weights)")
-    xyz, _ = read_scene(run_dir / "scene.safetensors")
-    m_sha, s_sha, key = _cache_key(run_dir, config)
-    _verify_model_checksum(run_dir, m_sha)
-    cpath = run_dir / "cache" / f"points-{key}.safetensors"
-    if cpath.is_file():
-        try:
-            store = open_store(cpath, config.chunk)
-            meta = store.meta
-            if (
-                meta.get("model_sha256") == m_sha
-                and meta.get("scene_sha256") == s_sha
-                and meta.get("cache_version") == str(CACHE_VERSION)
-                and store.num_points == len(xyz)
-            ):
-                return store, None
-        except RunError:
-            pass  # unreadable cache: recompute
-    field, _ = load_field(run_dir, backend=backend)
-    meta = {"cache_version": str(CACHE_VERSION), "model_sha256": m_sha, "scene_sha256": s_sha}
-    try:
-        cpath.parent.mkdir(parents=True, exist_ok=True)
-        store = write_store(cpath, field, xyz, config, meta, progress=progress)
-    except OSError:  # a read-only run folder: a temporary store, mapped, then unlinked
-        import os
-        import tempfile
-
-        fd, tmp = tempfile.mkstemp(prefix="clipfields-store-", suffix=".safetensors")
-        os.close(fd)
-        try:
-            store = write_store(tmp, field, xyz, config, meta, progress=progress)
-        finally:
-            Path(tmp).unlink(missing_ok=True)
-        return store, field
-    for old in cpath.parent.glob("points-*.safetensors"):
-        if old != cpath:
-            old.unlink(missing_ok=True)
-    return store, field
 
 
 def load(
@@ -1062,8 +967,6 @@ def load(
     Raises:
         RunError: no such folder, not a run, incompatible version, corrupt weights, no scene.
     """
-    from clipfields.export import MEMORY_FILE, load_exported_field, open_exported
-    from clipfields.train import check_field_files, load_field, read_run_config
 
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
@@ -1094,7 +997,6 @@ def load(
         spec = spec or tinfo.get("name")
 
         def text_encoder():
-            from clipfields.encoders import TextEncoder
 
             return TextEncoder(spec)
 
@@ -1104,7 +1006,6 @@ def load(
         cspec = cspec or cinfo.get("name")
 
         def clip_encoder():
-            from clipfields.encoders import ClipEncoder
 
             return ClipEncoder(cspec)
 

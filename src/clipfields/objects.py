@@ -52,7 +52,9 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components as _cc
 
+from clipfields.errors import ClipFieldsError
 from clipfields.fusion import voxel_coords
+from clipfields.labels.vocab import SCANNET200
 
 #: Calibrated "found" rule settings (see the module docstring and docs/results.md).
 FOUND_MARGIN = -0.079
@@ -92,7 +94,6 @@ class ObjectConfig:
     use_instances: bool = True
 
     def check(self) -> None:
-        from clipfields.errors import ClipFieldsError
 
         if not 0.0 <= self.min_relative <= 1.0:
             raise ClipFieldsError(
@@ -128,7 +129,6 @@ class FoundRule:
     def names(self) -> tuple[str, ...]:
         if self.reference is not None:
             return tuple(self.reference)
-        from clipfields.labels.vocab import SCANNET200
 
         return SCANNET200
 

@@ -18,9 +18,11 @@ from pathlib import Path
 
 import numpy as np
 
-from clipfields.dataset import atomic_write_bytes
 from clipfields.errors import ClipFieldsError
+from clipfields.files import atomic_write_bytes
+from clipfields.fusion import write_ply
 from clipfields.geometry import project
+from clipfields.navigation import horizontal_basis
 
 
 def colormap(values: np.ndarray, cmap: str = "turbo") -> np.ndarray:
@@ -73,7 +75,6 @@ def heat_colors(
 def heatmap_ply(path, xyz: np.ndarray, scores: np.ndarray, rgb=None, cmap: str = "turbo"):
     """Write ``xyz [M,3]`` coloured by ``scores [M]`` (see :func:`heat_colors`) as a binary PLY
     with a float ``score`` vertex property, atomically."""
-    from clipfields.fusion import write_ply
 
     s = np.asarray(scores, dtype=np.float32)
     if s.shape != (len(xyz),):
@@ -159,7 +160,6 @@ def birds_eye_camera(
     nearly orthographic; image x follows the horizontal axis of largest extent; the frame fits
     the 0.5th-99.5th percentiles of the cloud (stray points may fall outside).
     """
-    from clipfields.navigation import horizontal_basis
 
     xyz = np.asarray(xyz, dtype=np.float64)
     up = np.asarray(up, dtype=np.float64)

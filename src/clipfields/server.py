@@ -94,7 +94,8 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel, ConfigDict, Field, FiniteFloat, field_validator, model_validator
 
-from clipfields import __version__
+import clipfields
+from clipfields._version import __version__
 from clipfields.errors import ClipFieldsError
 from clipfields.viewer import (
     DEFAULT_MAX_POINTS,
@@ -1381,7 +1382,6 @@ class ServerThread:
 
 def load_memory(run_dir: str | Path):
     """``clipfields.load(run_dir)``, with a clear error for a path that is not a folder."""
-    import clipfields
 
     p = Path(run_dir)
     if not p.is_dir():

@@ -47,10 +47,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from clipfields.dataset import temp_file_beside
 from clipfields.errors import RunError, bad_option
+from clipfields.files import sha256_file, temp_file_beside
+from clipfields.train import load_field
 
 STORE_VERSION = 1
+CACHE_VERSION = 2  # 2: compact feature stores (this module); 1: float16 [M, D] arrays
 HEADS = ("semantic", "visual")
 FIELD_CHUNK = 16384  # points per field pass while writing (bounds the heads' activations)
 #: In-memory full features (:meth:`FeatureStore.from_arrays`) are float32 up to this many bytes a
@@ -586,3 +588,100 @@ def quality(reference: FeatureStore, store: FeatureStore, emb: np.ndarray, xyz=N
     err = np.abs(a - b)
     out["score_error"] = {"max": float(err.max()), "mean": float(err.mean())}
     return out
+
+
+# ------------------------------------------------------------- the store of a run folder
+
+
+def _cache_key(run_dir: Path, config: StoreConfig) -> tuple[str, str, str]:
+    m = sha256_file(run_dir / "model.safetensors")
+    s = sha256_file(run_dir / "scene.safetensors")
+    return m, s, f"{m[:16]}-{s[:8]}-{config.key()}"
+
+
+def _verify_model_checksum(run_dir: Path, m_sha: str) -> None:
+    """Refuse weights whose sha256 differs from the one ``state.json`` recorded when they were
+    saved: a bit flip or a partly replaced file still parses as safetensors."""
+    try:
+        want = json.loads((run_dir / "state.json").read_text())["sha256"]["model.safetensors"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return  # no (readable) record: nothing to verify against
+    if isinstance(want, str) and want != m_sha:
+        raise RunError(
+            f"{run_dir / 'model.safetensors'}: sha256 does not match the one recorded in "
+            "state.json (the file was modified or only partly written); not loading it"
+        )
+
+
+def read_scene(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
+    """``(xyz [M,3] float32, rgb [M,3] uint8 | None)`` of a ``scene.safetensors``,
+    memory-mapped (:func:`clipfields.store.mmap_safetensors`)."""
+    if not path.is_file():
+        raise RunError(
+            f"{path}: missing; the run has no scene cloud to query (was the dataset built "
+            "without one?)"
+        )
+    arrays, _ = mmap_safetensors(path)
+    xyz, rgb = arrays.get("xyz"), arrays.get("rgb")
+    if xyz is None or xyz.ndim != 2 or xyz.shape[1] != 3 or xyz.dtype != np.float32:
+        raise RunError(f"{path}: unreadable (no xyz [M,3] float32 array)")
+    return xyz, rgb
+
+
+def run_store(
+    run_dir, config: StoreConfig | None = None, backend: str = "auto", progress: bool = True
+) -> tuple[FeatureStore, object | None]:
+    """The feature store of a run folder: its valid cache, or computed now (in chunks) and
+    cached in ``cache/points-<key>.safetensors`` (stale caches removed).
+
+    Returns:
+        ``(store, field)``: the store (memory-mapped) and the field when it had to be loaded
+        to compute the store, else None. A read-only run folder gets its store in a temporary
+        file, unlinked once mapped.
+
+    Raises:
+        RunError: not a run, corrupt weights (checked against ``state.json``), no scene.
+    """
+
+    run_dir = Path(run_dir)
+    config = config or StoreConfig()
+    config.check()
+    if not (run_dir / "model.safetensors").is_file():
+        raise RunError(f"{run_dir / 'model.safetensors'}: missing (the run has no saved weights)")
+    xyz, _ = read_scene(run_dir / "scene.safetensors")
+    m_sha, s_sha, key = _cache_key(run_dir, config)
+    _verify_model_checksum(run_dir, m_sha)
+    cpath = run_dir / "cache" / f"points-{key}.safetensors"
+    if cpath.is_file():
+        try:
+            store = open_store(cpath, config.chunk)
+            meta = store.meta
+            if (
+                meta.get("model_sha256") == m_sha
+                and meta.get("scene_sha256") == s_sha
+                and meta.get("cache_version") == str(CACHE_VERSION)
+                and store.num_points == len(xyz)
+            ):
+                return store, None
+        except RunError:
+            pass  # unreadable cache: recompute
+    field, _ = load_field(run_dir, backend=backend)
+    meta = {"cache_version": str(CACHE_VERSION), "model_sha256": m_sha, "scene_sha256": s_sha}
+    try:
+        cpath.parent.mkdir(parents=True, exist_ok=True)
+        store = write_store(cpath, field, xyz, config, meta, progress=progress)
+    except OSError:  # a read-only run folder: a temporary store, mapped, then unlinked
+        import os
+        import tempfile
+
+        fd, tmp = tempfile.mkstemp(prefix="clipfields-store-", suffix=".safetensors")
+        os.close(fd)
+        try:
+            store = write_store(tmp, field, xyz, config, meta, progress=progress)
+        finally:
+            Path(tmp).unlink(missing_ok=True)
+        return store, field
+    for old in cpath.parent.glob("points-*.safetensors"):
+        if old != cpath:
+            old.unlink(missing_ok=True)
+    return store, field

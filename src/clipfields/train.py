@@ -53,18 +53,14 @@ from safetensors import safe_open
 from safetensors.torch import load_file, save_file
 
 from clipfields import cpu
-from clipfields.dataset import (
-    PointDataset,
-    atomic_write_json,
-    fix_mode,
-    load_dataset,
-    sha256_file,
-    temp_file_beside,
-)
+from clipfields._version import __version__
+from clipfields.dataset import PointDataset, load_dataset
 from clipfields.errors import ClipFieldsError, DatasetError, RunError, bad_option, check_int
 from clipfields.field.fused import fused_contrastive_loss
 from clipfields.field.losses import instance_loss, semantic_loss, visual_loss
 from clipfields.field.model import ClipField, FieldConfig
+from clipfields.field.optim import TableAdam
+from clipfields.files import atomic_write_json, fix_mode, sha256_file, temp_file_beside
 
 RUN_VERSION = 1
 MODEL_FILE = "model.safetensors"
@@ -316,8 +312,6 @@ def make_optimizers(model: ClipField, cfg: TrainConfig) -> dict:
     """
     table = model.grid.table
     try:
-        from clipfields.field.optim import TableAdam
-
         table_opt = TableAdam(
             table, lr=cfg.lr, betas=cfg.betas, eps=cfg.eps, weight_decay=cfg.weight_decay,
             lazy=True,
@@ -1090,8 +1084,6 @@ def train(
         a :class:`TrainResult`.
     """
     from tqdm import tqdm
-
-    from clipfields import __version__
 
     run_dir = Path(run_dir)
     state = None

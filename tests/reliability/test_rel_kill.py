@@ -22,7 +22,8 @@ import pytest
 from safetensors import safe_open
 from safetensors.torch import load_file
 
-from clipfields.dataset import save_dataset, sha256_file
+from clipfields.dataset import save_dataset
+from clipfields.files import sha256_file
 from conftest import count
 
 STEPS = 120

@@ -5,11 +5,11 @@
 
 The demo's setting (:mod:`clipfields.demo`): a dataset from the 3 ground-truth-labelled views
 (frames 0, 5, 10; mpnet text, CLIP off), the demo's compact field
-(:func:`~clipfields.demo.demo_field_config`) and its training settings (batch 2048, lr 1e-3).
+(:func:`~clipfields.eval.apc.demo_field_config`) and its training settings (batch 2048, lr 1e-3).
 Training runs in chunks (:func:`clipfields.train.train` with ``resume=True``) on a step
 schedule that doubles: 10, 20, 40, 80, ... steps in total. After each chunk the run is loaded
 (:func:`clipfields.load`) and frames 2, 7, 12 are segmented and scored against their ground
-truth (:func:`~clipfields.demo.heldout_scores`). The time axis is the training loop's own
+truth (:func:`~clipfields.eval.apc.heldout_scores`). The time axis is the training loop's own
 cumulative wall time (``TrainResult.seconds``; loading and evaluation excluded).
 
 - **converged**: the first chunk whose mIoU moved by less than 0.01 from the previous one
@@ -34,6 +34,19 @@ import time
 from pathlib import Path
 
 from clipfields.bench import save_figure
+from clipfields.dataset import BuildConfig, build_dataset, load_dataset
+from clipfields.encoders import TextEncoder
+from clipfields.eval.apc import (
+    HELDOUT_FRAMES,
+    LABEL_FRAMES,
+    SCENE,
+    demo_field_config,
+    heldout_scores,
+)
+from clipfields.io import open_capture
+from clipfields.memory import load
+from clipfields.paths import sample_scene
+from clipfields.train import TrainConfig, train
 
 CONVERGED_DELTA = 0.01
 DOUBLING = [10, 20, 40, 80, 160, 320]
@@ -66,9 +79,6 @@ def plot_curve(curve: list[dict], path: Path, final: float | None = None) -> Pat
 
 
 def _build(tmp: Path, enc):
-    from clipfields.dataset import BuildConfig, build_dataset, load_dataset
-    from clipfields.demo import LABEL_FRAMES, SCENE
-    from clipfields.paths import sample_scene
 
     scene = sample_scene(SCENE)
     bc = BuildConfig(labels="gt", label_frames=LABEL_FRAMES, clip="none", text_encoder="mpnet",
@@ -81,11 +91,6 @@ def _build(tmp: Path, enc):
 
 def run(quick: bool = False, limits: dict | None = None, out_dir: str | Path | None = None):
     """Run the benchmark (see the module docstring); returns a JSON-able dict."""
-    from clipfields.demo import HELDOUT_FRAMES, LABEL_FRAMES, demo_field_config, heldout_scores
-    from clipfields.encoders import TextEncoder
-    from clipfields.io import open_capture
-    from clipfields.memory import load
-    from clipfields.train import TrainConfig, train
 
     enc = TextEncoder("mpnet")
     t_all = time.perf_counter()

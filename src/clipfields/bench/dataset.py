@@ -29,7 +29,9 @@ import subprocess
 import sys
 import tempfile
 
+from clipfields.dataset import BuildConfig, build_dataset
 from clipfields.labels import LabelInstance, LabelSource
+from clipfields.paths import sample_scene
 
 BANDS = (("near", 0.0, 1.2), ("middle", 1.2, 2.0), ("far", 2.0, 100.0))
 
@@ -76,8 +78,6 @@ def _child(capture: str, out: str, config: dict) -> dict:
     (:func:`kitchen_config`, :func:`apc_config`); ``labels="depth-bands"`` uses
     :class:`DepthBandSource`."""
     import resource
-
-    from clipfields.dataset import BuildConfig, build_dataset
 
     cfg = BuildConfig(**config)
     source = DepthBandSource() if cfg.labels == "depth-bands" else None
@@ -128,7 +128,6 @@ def build_in_child(capture: str, out: str, config: dict) -> dict:
 
 def run_kitchen(quick: bool, tmp: str, capture: str | None = None) -> dict:
     """The kitchen build (``capture``: default the sample scene); the top-level numbers."""
-    from clipfields.paths import sample_scene
 
     capture = str(capture or sample_scene("7scenes-redkitchen"))
     res = build_in_child(capture, os.path.join(tmp, "kitchen"), kitchen_config(quick))
@@ -143,8 +142,6 @@ def run_apc(quick: bool, tmp: str, capture: str | None = None) -> dict:
     ``scores`` and ``gt_clip`` (random CLIP, see the module docstring); the CLIP folder is made
     in its own child and deleted after."""
     import shutil
-
-    from clipfields.paths import sample_scene
 
     capture = str(capture or sample_scene("apc-shelf-scene-0000"))
     out = {}

@@ -21,7 +21,9 @@ import time
 
 import torch
 
+from clipfields.field import cpp
 from clipfields.field.hashgrid import HashGrid, HashGridConfig
+from clipfields.field.optim import TableAdam
 
 BATCH = 12544
 
@@ -94,8 +96,6 @@ def _time_steps(opt, grid: HashGrid, reps: int, warmup: int) -> dict:
 
 def run(quick: bool = False) -> dict:
     """Run the benchmark; returns nested dicts of numbers (milliseconds, MiB, ratios)."""
-    from clipfields.field import cpp
-    from clipfields.field.optim import TableAdam
 
     reps, ref_reps, opt_reps = (8, 2, 5) if quick else (30, 5, 10)
     cfg = HashGridConfig()
@@ -151,7 +151,6 @@ def compare_layouts(rounds: int = 3, reps: int = 12) -> dict:
     """Forward+backward of the paper grid with line-aligned level offsets (the default) and
     without (``line_align=False``, the layout of runs saved before it), interleaved in one
     process so that both see the same machine; median ms per round, and the mean ratio."""
-    from clipfields.field import cpp
 
     out: dict = {"aligned": [], "unaligned": []}
     for _ in range(rounds):

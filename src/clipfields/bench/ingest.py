@@ -16,6 +16,11 @@ import resource
 import sys
 import time
 
+from clipfields.errors import ClipFieldsError
+from clipfields.ingest import ingest
+from clipfields.io import open_capture
+from clipfields.paths import sample_scene
+
 
 def _peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: KiB
@@ -23,9 +28,6 @@ def _peak_rss_mb() -> float:
 
 def run(quick: bool = False, workers: int | None = None, voxel: float = 0.01) -> dict:
     """Ingest the kitchen and return the measurements as a flat dict."""
-    from clipfields.ingest import ingest
-    from clipfields.io import open_capture
-    from clipfields.paths import sample_scene
 
     path = sample_scene("7scenes-redkitchen")
     cap = open_capture(path, stop=100 if quick else None)
@@ -59,7 +61,6 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--workers", type=int, default=None, help="decoding threads")
     ap.add_argument("--voxel", type=float, default=0.01, help="voxel size, m")
     a = ap.parse_args(argv)
-    from clipfields.errors import ClipFieldsError
 
     try:
         r = run(quick=a.quick, workers=a.workers, voxel=a.voxel)

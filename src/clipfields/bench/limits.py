@@ -28,6 +28,9 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 import torch
 
+from clipfields.field import cpp
+from clipfields.field.hashgrid import HashGridConfig
+
 
 def _best_time(fn, repeats: int) -> float:
     fn()
@@ -64,7 +67,6 @@ def _gather_table(rows: int, features: int) -> torch.Tensor:
     """A ``[rows, features] float32`` table on 2 MiB pages when possible, as the bench's table
     (:func:`clipfields.field.cpp.use_hugepages_`, applied before the pages are first touched,
     which spares its copy)."""
-    from clipfields.field import cpp
 
     table = torch.empty(rows, features, dtype=torch.float32)
     cpp.load_extension().advise_hugepages(table)  # False (nothing changed) without THP
@@ -73,7 +75,6 @@ def _gather_table(rows: int, features: int) -> torch.Tensor:
 
 def level_windows(config=None) -> list[tuple[int, int]]:
     """``[(first row, end row)]`` of each *hashed* level of ``config``'s stacked table."""
-    from clipfields.field.hashgrid import HashGridConfig
 
     offsets, _, dense = (config or HashGridConfig()).level_layout()
     return [(offsets[i], offsets[i + 1]) for i, d in enumerate(dense) if not d]
@@ -114,7 +115,6 @@ def gather_rate_cpp(
     can only lower the floors built on it. Raises
     :class:`clipfields.field.cpp.ExtensionBuildError` without the extension.
     """
-    from clipfields.field import cpp
 
     cpp.load_extension()  # raises ExtensionBuildError before the table is allocated
     table = _gather_table(rows, features)
@@ -163,7 +163,6 @@ def gather_measure(
     """``{"gather_rows_per_s", "gather_method", "gather_prefetch_distance"}``: the C++ microkernel
     (``"cpp-prefetch"``, :func:`gather_rate_cpp`) or, when the extension cannot be built,
     numpy/torch (``"numpy"``, uniform indices, distance None)."""
-    from clipfields.field import cpp
 
     try:
         rate, d = gather_rate_cpp(rows, features, n, repeats, windows=windows)
@@ -186,7 +185,6 @@ def matmul_flops(m: int, k: int, n: int, dtype=torch.float32, repeats: int = 5) 
 def measure(quick: bool = False, table_rows: int | None = None) -> dict:
     """All limits as a dict (bytes/s, rows/s, FLOP/s), plus ``gather_method`` (``"cpp-prefetch"``
     or ``"numpy"``) and ``gather_prefetch_distance`` (rows ahead; None for numpy)."""
-    from clipfields.field.hashgrid import HashGridConfig
 
     cfg = HashGridConfig()
     rows = table_rows or cfg.level_layout()[0][-1]
@@ -261,7 +259,6 @@ def hashgrid_floor(limits: dict, batch: int, config=None) -> dict:
         ``floor_ms``, ``lines`` (forward + backward, expected distinct), ``lines_per_cell``,
         ``hashed_levels``, ``latency_ms``, ``bandwidth_ms`` and ``assumption`` (a short text).
     """
-    from clipfields.field.hashgrid import HashGridConfig
 
     config = config or HashGridConfig()
     _, sizes, dense = config.level_layout()
@@ -333,7 +330,6 @@ def optimizer_floor(limits: dict, batch: int, config=None, head_params: int = 0)
     Returns:
         ``floor_ms``, ``table_rows`` (expected touched), ``bytes``, ``assumption``.
     """
-    from clipfields.field.hashgrid import HashGridConfig
 
     config = config or HashGridConfig()
     _, sizes, _ = config.level_layout()

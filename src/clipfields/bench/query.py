@@ -30,6 +30,10 @@ import time
 import numpy as np
 import torch
 
+from clipfields.encoders import TextEncoder
+from clipfields.field.model import ClipField, FieldConfig
+from clipfields.memory import Memory
+
 #: Targets (issue 5): text query p50 at 200k points, segmentation of a 640x480 view.
 TARGET_QUERY_P50_MS = 100.0
 TARGET_SEGMENT_S = 1.0
@@ -58,7 +62,6 @@ class _Encoder:
     """The real text encoder (all-mpnet-base-v2) with a timer around ``encode``."""
 
     def __init__(self):
-        from clipfields.encoders import TextEncoder
 
         self.enc = TextEncoder("mpnet")
         self.name, self.dim = self.enc.name, self.enc.dim
@@ -72,7 +75,6 @@ class _Encoder:
 
 
 def bench_text_query(sizes, n_queries: int, enc) -> dict:
-    from clipfields.memory import Memory
 
     out = {}
     rng = np.random.default_rng(0)
@@ -108,8 +110,6 @@ def bench_text_query(sizes, n_queries: int, enc) -> dict:
 
 
 def bench_segment(points: int, full_field: bool, enc) -> dict:
-    from clipfields.field.model import ClipField, FieldConfig
-    from clipfields.memory import Memory
 
     torch.manual_seed(0)
     field = ClipField(FieldConfig(clip_dim=None), bounds=[[-2, -2, 0], [2, 2, 3]]).eval()
@@ -171,8 +171,6 @@ def synthetic_room(spacing: float = 0.02) -> np.ndarray:
 
 def bench_look_at() -> dict:
     from scipy.spatial.transform import Rotation
-
-    from clipfields.memory import Memory
 
     xyz = synthetic_room()
     mem = Memory(xyz, None, {"semantic": np.ones((len(xyz), 4), np.float32)}, ["x"],

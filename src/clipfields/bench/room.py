@@ -50,6 +50,23 @@ import tempfile
 import time
 from pathlib import Path
 
+import clipfields
+from clipfields.bench.apartment import APARTMENT_CLASSES, build_apartment, write_apartment
+from clipfields.bench.dataset import DepthBandSource
+from clipfields.bench.limits import memory_bandwidth
+from clipfields.bench.query import QUERIES, _Encoder
+from clipfields.dataset import BuildConfig, build_dataset
+from clipfields.encoders import TextEncoder
+from clipfields.export import export_memory
+from clipfields.field import FieldConfig
+from clipfields.files import atomic_save_safetensors
+from clipfields.ingest import ingest, pixel_stride_for
+from clipfields.io import open_capture
+from clipfields.memory import Memory
+from clipfields.paths import sample_scene
+from clipfields.store import FeatureStore, HeadStore, read_scene, run_store
+from clipfields.train import TrainConfig, load_field, read_run_config, train
+
 TARGET_LOAD_QUERY_RSS_GB = 2.0
 TARGET_RSS_POINTS = 2_000_000
 TARGET_QUERY_P50_MS = 100.0
@@ -111,7 +128,6 @@ def config(scene: str, quick: bool) -> dict:
 
 
 def child_generate(out: str, frames: int, width: int, height: int, seed: int) -> dict:
-    from clipfields.bench.apartment import write_apartment
 
     t0 = time.perf_counter()
     write_apartment(out, frames=frames, width=width, height=height, seed=seed)
@@ -119,8 +135,6 @@ def child_generate(out: str, frames: int, width: int, height: int, seed: int) ->
 
 
 def child_build(capture: str, out: str, build: dict) -> dict:
-    from clipfields.bench.dataset import DepthBandSource
-    from clipfields.dataset import BuildConfig, build_dataset
 
     cfg = BuildConfig(**build)
     source = DepthBandSource() if cfg.labels == "depth-bands" else None
@@ -135,8 +149,6 @@ def child_build(capture: str, out: str, build: dict) -> dict:
 
 
 def child_train(dataset: str, run: str, steps: int) -> dict:
-    from clipfields.field import FieldConfig
-    from clipfields.train import TrainConfig, train
 
     cfg = TrainConfig.preset("fast", steps=steps, checkpoint_every=0)
     t0 = time.perf_counter()
@@ -147,7 +159,6 @@ def child_train(dataset: str, run: str, steps: int) -> dict:
 
 
 def _class_queries(run: str) -> list[str]:
-    from clipfields.train import read_run_config
 
     cfg = read_run_config(run)
     return list(cfg.get("text_prompts") or cfg["vocabulary"])
@@ -159,10 +170,6 @@ def child_export(run: str, out: str, quality: str | None = "generic") -> dict:
     (``"apartment"``: also the classes found at the best points)."""
     import numpy as np
     import torch
-
-    from clipfields.encoders import TextEncoder
-    from clipfields.export import export_memory
-    from clipfields.memory import read_scene, run_store
 
     t0 = time.perf_counter()
     store, field = run_store(run, progress=False)
@@ -183,7 +190,6 @@ def child_export(run: str, out: str, quality: str | None = "generic") -> dict:
     if quality is None:
         return res_out | {"peak_rss_mb": _hwm_mb()}
     xyz, _ = read_scene(Path(run) / "scene.safetensors")
-    from clipfields.bench.query import QUERIES
 
     classes = _class_queries(run)
     queries = classes + [x for x in QUERIES if x not in classes]
@@ -192,8 +198,6 @@ def child_export(run: str, out: str, quality: str | None = "generic") -> dict:
     E /= np.linalg.norm(E, axis=1, keepdims=True)
     approx = store.heads["semantic"].scores(E)
     if field is None:
-        from clipfields.train import load_field
-
         field, _ = load_field(run)
     exact = np.empty_like(approx)
     t2 = time.perf_counter()
@@ -221,8 +225,6 @@ def child_export(run: str, out: str, quality: str | None = "generic") -> dict:
         "score_error_max": round(float(np.abs(exact - approx).max()), 5),
     }
     if quality == "apartment":
-        from clipfields.bench.apartment import APARTMENT_CLASSES, build_apartment
-
         apt = build_apartment()
         n = len(classes)  # the class names come first
         ca = apt.class_at(np.asarray(xyz)[ia[:n]])
@@ -237,7 +239,6 @@ def child_export(run: str, out: str, quality: str | None = "generic") -> dict:
 
 
 def child_load(path: str) -> dict:
-    import clipfields
 
     t0 = time.perf_counter()
     mem = clipfields.load(path, progress=False)
@@ -266,10 +267,6 @@ def _time_queries(mem, queries, enc) -> dict:
 
 def child_query(path: str, n_queries: int) -> dict:
     """Load the exported memory, then time distinct text queries (mpnet encoding included)."""
-    import clipfields
-    from clipfields.bench.query import QUERIES, _Encoder
-    from clipfields.memory import Memory
-    from clipfields.store import FeatureStore, HeadStore
 
     enc = _Encoder()
     mem = clipfields.load(path, text_encoder=enc, progress=False)
@@ -312,9 +309,6 @@ def _child(call: str) -> dict:
 def child_refuse(capture: str, src_run: str, dst_run: str, voxel: float) -> dict:
     """A copy of a run (no cache) whose scene is the capture fused at ``voxel`` metres with the
     builder's fusion code and pixel stride: the same field over a denser scene."""
-    from clipfields.dataset import atomic_save_safetensors
-    from clipfields.ingest import ingest, pixel_stride_for
-    from clipfields.io import open_capture
 
     shutil.copytree(src_run, dst_run, ignore=shutil.ignore_patterns("cache", "optimizer.*"))
     cap = open_capture(capture)
@@ -352,7 +346,6 @@ def _deploy(run: Path, mem: Path, quality: str | None, quick: bool, limits, poin
 
 def bench_scene(scene: str, quick: bool, tmp: Path, limits: dict | None = None) -> dict:
     """One scene's numbers (every stage in its own child; see the module docstring)."""
-    from clipfields.paths import sample_scene
 
     cfg = config(scene, quick)
     out: dict = {"config": cfg}
@@ -433,7 +426,6 @@ def main(argv=None) -> int:
         res["load_avg_1min_at_end"] = round(os.getloadavg()[0], 2)
         print(json.dumps(res, indent=2))
         return 0
-    from clipfields.bench.limits import memory_bandwidth
 
     lim = {"memory_bandwidth_Bps": memory_bandwidth(256, 2)}
     r = run(quick=a.quick, limits=lim, only=a.only, keep=a.keep)

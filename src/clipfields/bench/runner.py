@@ -17,8 +17,12 @@ import sys
 import time
 from pathlib import Path
 
+from clipfields import cpu
 from clipfields.bench import limits as _limits
-from clipfields.dataset import atomic_write_bytes, atomic_write_json
+from clipfields.bench import query as _query
+from clipfields.bench.train import POINTS_PER_S_AIM
+from clipfields.errors import ClipFieldsError
+from clipfields.files import atomic_write_bytes, atomic_write_json
 
 PARTS = [
     "hashgrid", "train", "ingest", "dataset", "query", "server_load", "scaling", "accuracy", "room",
@@ -31,8 +35,6 @@ def machine_description() -> dict:
     import os
 
     import torch
-
-    from clipfields import cpu
 
     mem = None
     try:
@@ -189,8 +191,6 @@ def targets(result: dict) -> list[tuple[str, str, str]]:
 
     t = p.get("train", {})
     if "step_ms" in t:
-        from clipfields.bench.train import POINTS_PER_S_AIM
-
         tg, pts = t.get("targets", {}), t["points_per_s"]
         step, rate = tg.get("step_ms"), tg.get("points_per_s")
         aim = tg.get("points_per_s_aim", POINTS_PER_S_AIM)  # older bench.json files lack it
@@ -256,7 +256,6 @@ def targets(result: dict) -> list[tuple[str, str, str]]:
                          f"{a['builder_frames_per_s']:.1f} frames/s apart from model time, "
                          f"model {a['model_ms_per_frame']:.1f} ms/frame, "
                          f"{a['peak_rss_mb']:.0f} MB", _met(a["peak_rss_mb"], rss)))  # fmt: skip
-    from clipfields.bench import query as _query
 
     q = p.get("query", {})
     q200 = _get(q, "text_query.200k")
@@ -347,8 +346,6 @@ def run(quick: bool = False, only: list[str] | None = None, out_dir: str | Path 
     parts = only or PARTS
     unknown = [p for p in parts if p not in PARTS and p != "limits"]
     if unknown:
-        from clipfields.errors import ClipFieldsError
-
         raise ClipFieldsError(f"unknown bench part(s) {unknown}; known: {', '.join(PARTS)}")
     result = {
         "date": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),

@@ -37,6 +37,13 @@ from pathlib import Path
 import numpy as np
 
 from clipfields.bench import save_figure
+from clipfields.bench.dataset import DepthBandSource, kitchen_config
+from clipfields.bench.query import _Encoder, bench_text_query
+from clipfields.dataset import BuildConfig, build_dataset
+from clipfields.encoders import TextEncoder
+from clipfields.ingest import ingest
+from clipfields.io import open_capture
+from clipfields.paths import sample_scene
 
 KITCHEN = "7scenes-redkitchen"
 KITCHEN_FRAMES = 1000
@@ -63,9 +70,6 @@ def _series(unit: str, sizes, seconds, **extra) -> dict:
 
 
 def scale_ingest(frame_counts, voxel: float = 0.01) -> dict:
-    from clipfields.ingest import ingest
-    from clipfields.io import open_capture
-    from clipfields.paths import sample_scene
 
     path = sample_scene(KITCHEN)
     ingest(open_capture(path, stop=5), voxel_size=voxel)  # warm-up (imports, thread pool)
@@ -79,10 +83,6 @@ def scale_ingest(frame_counts, voxel: float = 0.01) -> dict:
 
 
 def scale_dataset(frame_counts) -> dict:
-    from clipfields.bench.dataset import DepthBandSource, kitchen_config
-    from clipfields.dataset import BuildConfig, build_dataset
-    from clipfields.encoders import TextEncoder
-    from clipfields.paths import sample_scene
 
     capture = sample_scene(KITCHEN)
     enc = TextEncoder("minilm")  # loaded once: model loading is not the builder's cost
@@ -105,7 +105,6 @@ def scale_dataset(frame_counts) -> dict:
 
 
 def scale_query(point_counts, n_queries: int) -> dict:
-    from clipfields.bench.query import _Encoder, bench_text_query
 
     res = bench_text_query(point_counts, n_queries, _Encoder())
     rows = list(res.values())

@@ -33,6 +33,11 @@ from pathlib import Path
 
 import numpy as np
 
+from clipfields.dataset import PointDataset, save_dataset
+from clipfields.encoders import TextEncoder
+from clipfields.field import FieldConfig, HashGridConfig
+from clipfields.train import TrainConfig, train
+
 FULL = {"clients": 50, "queries": 2000}
 QUICK = {"clients": 10, "queries": 200}
 DEMO_VOCABULARY = ["floor", "wall", "table", "chair", "tissue box", "plant", "lamp"]
@@ -103,10 +108,6 @@ def make_demo_run(run_dir: str | Path, steps: int = 100, seed: int = 0, text_enc
 
     Returns the run folder. Takes seconds on a CPU core.
     """
-    from clipfields.dataset import PointDataset, save_dataset
-    from clipfields.encoders import TextEncoder
-    from clipfields.field import FieldConfig, HashGridConfig
-    from clipfields.train import TrainConfig, train
 
     run_dir = Path(run_dir)
     enc = text_encoder or TextEncoder("minilm")

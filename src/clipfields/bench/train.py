@@ -53,6 +53,16 @@ import time
 import numpy as np
 import torch
 
+from clipfields import cpu
+from clipfields.bench import limits as _limits
+from clipfields.bench.limits import heads_floor_s, train_step_floor
+from clipfields.dataset import PointDataset
+from clipfields.eval.apc import demo_field_config
+from clipfields.field import FieldConfig
+from clipfields.field.fused import choose_form, form_flops, fused_contrastive_loss
+from clipfields.field.losses import contrastive_loss
+from clipfields.train import TrainConfig, Trainer, deterministic_mode
+
 STEP_TARGET_S = 0.250
 POINTS_PER_S_TARGET = 50_000
 POINTS_PER_S_AIM = 100_000
@@ -67,7 +77,6 @@ def synthetic_dataset(
 ):
     """A :class:`~clipfields.dataset.PointDataset` with the paper's embedding sizes; without
     ``visual`` it has no CLIP view embeddings (the field then has the semantic head only)."""
-    from clipfields.dataset import PointDataset
 
     rng = np.random.default_rng(seed)
     xyz = rng.uniform(-2, 2, (n, 3)).astype(np.float32)
@@ -132,7 +141,6 @@ def run(
             alternating with the measured path's, and report both and their ratio.
         visual: also measure with the visual head on (``with_visual``).
     """
-    from clipfields.field import FieldConfig
 
     warmup, timed = (1, 2) if quick else (2, 5)
     n = 50_000 if quick else 200_000
@@ -228,8 +236,6 @@ def _measure(ds, fc, batch, warmup, timed, precision, plain, compare, limits):
     res["unique_targets_per_batch"] = targets
     res["heads_gflop"] = heads_flops(tr, batch, targets) / 1e9
     if limits is not None and "matmul_fp32_flops" in limits:
-        from clipfields.bench.limits import heads_floor_s, train_step_floor
-
         fcfg = tr.field_config
         dims = [d for d in (fcfg.text_dim, fcfg.clip_dim, _instance_dim(fcfg)) if d]
         bf16 = tr.precision == "bf16"
@@ -269,7 +275,6 @@ def heads_flops(tr, batch: int, targets: dict, plain: bool = False) -> float:
     the path it runs (:func:`clipfields.field.fused.form_flops`: the fused form each head
     takes, or the plain heads; ``plain``: the plain heads whatever it runs), with ``targets``
     unique targets per contrastive head."""
-    from clipfields.field.fused import choose_form, form_flops
 
     fc, d_in = tr.field_config, tr.model.grid.out_dim
     total = 0.0
@@ -292,7 +297,6 @@ def _time_trainer(
     With ``alternate`` (fp32 only) each timed step is followed by one of the other head path
     (fused <-> plain) on the same trainer; ``other`` is then ``(its step_s list, its cpu_s
     list, its summed breakdown, its name)``, else None."""
-    from clipfields.train import TrainConfig, Trainer, deterministic_mode
 
     cfg = TrainConfig(batch_size=batch, seed=0, **{"precision": "auto", **over})
     with deterministic_mode():  # as `clipfields train` runs
@@ -341,11 +345,9 @@ def faster_presets(ds, batch: int, quick: bool, precision: str = "auto") -> dict
 
     - ``fast`` (``clipfields train --preset fast``): the paper's field with lr 1e-3. It changes
       no shape, so its step is timed to show it costs what the paper config does;
-    - ``compact_field``: the demo's field (:func:`clipfields.demo.demo_field_config`: 6 levels
+    - ``compact_field``: the demo's field (:func:`clipfields.eval.apc.demo_field_config`: 6 levels
       x 2 features, 2**14 rows, 64-wide heads), the one the time-to-accuracy part trains.
     """
-    from clipfields.demo import demo_field_config
-    from clipfields.field import FieldConfig
 
     warmup, timed = (1, 2) if quick else (2, 5)
     clip_dim = int(ds.view_embeddings.shape[1]) if ds.has_visual else None
@@ -378,9 +380,6 @@ def heads_precision_ms(tr, batch: int, repeats: int = 3) -> dict:
     and fused (:func:`clipfields.field.fused.fused_contrastive_loss`), timed alternately. On a
     CPU that cannot run bf16 (:func:`clipfields.cpu.has_bf16`) the bf16 variants are reported
     as ``"refused"``."""
-    from clipfields import cpu
-    from clipfields.field.fused import fused_contrastive_loss
-    from clipfields.field.losses import contrastive_loss
 
     feats = torch.rand(batch, tr.model.grid.out_dim, requires_grad=True)
     out = {}
@@ -526,8 +525,6 @@ def main(argv: list[str] | None = None) -> int:
         torch.set_num_threads(args.threads)
     lim = None
     if not args.no_floor:
-        from clipfields.bench import limits as _limits
-
         lim = _limits.measure(quick=args.quick)
     r = run(quick=args.quick, views=args.views, precision=args.precision, plain=args.plain,
             compare=not args.no_compare, visual=not args.no_visual, limits=lim)  # fmt: skip

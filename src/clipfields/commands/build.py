@@ -9,7 +9,10 @@ from __future__ import annotations
 from pathlib import Path
 
 from clipfields.commands import label as _label
+from clipfields.commands import stopping
 from clipfields.commands import train as _train
+from clipfields.dataset import build_dataset
+from clipfields.train import OPTIM_FILE, STATE_FILE, train
 
 HELP = "label a capture and train a field on it (label + train)"
 CONFLICT_HANDLER = "resolve"  # -o is the run folder here, not the dataset folder
@@ -26,9 +29,6 @@ def add_arguments(p):
 def run(args) -> int:
     """Label, then train; SIGINT/SIGTERM or a full disk end with what was saved and the same
     command to resume (:mod:`clipfields.commands.stopping`)."""
-    from clipfields.commands import stopping
-    from clipfields.dataset import build_dataset
-    from clipfields.train import OPTIM_FILE, STATE_FILE, train
 
     run_dir = Path(args.output)
     ds_dir = Path(args.dataset) if args.dataset else run_dir / "dataset"

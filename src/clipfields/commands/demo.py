@@ -23,6 +23,7 @@ def add_arguments(parser) -> None:
 def run(args) -> int:
     from pathlib import Path
 
+    # lazy: loaded when the command runs, not for `clipfields --help`
     from clipfields.demo import DemoConfig, run_demo
 
     cfg = DemoConfig(

@@ -5,11 +5,23 @@ from __future__ import annotations
 import sys
 import time
 
+from clipfields.errors import ClipFieldsError
+from clipfields.eval.experiments import (
+    EXPERIMENTS,
+    METHODS,
+    Config,
+    Runner,
+    load_scene,
+    quick_config,
+    run_experiment,
+)
+from clipfields.eval.report import markdown, write_report
+from clipfields.paths import sample_scene
+
 HELP = "run an evaluation experiment (fewshot, instance, fcn, noise, all) on the APC scene"
 
 
 def add_arguments(p):
-    from clipfields.eval.experiments import EXPERIMENTS
 
     p.add_argument(
         "experiment",
@@ -48,18 +60,6 @@ def add_arguments(p):
 
 
 def run(args) -> int:
-    from clipfields.errors import ClipFieldsError
-    from clipfields.eval.experiments import (
-        EXPERIMENTS,
-        METHODS,
-        Config,
-        Runner,
-        load_scene,
-        quick_config,
-        run_experiment,
-    )
-    from clipfields.eval.report import markdown, write_report
-    from clipfields.paths import sample_scene
 
     methods = None
     if args.methods:

@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+from clipfields.export import export_memory
+from clipfields.store import DTYPES, StoreConfig
+
 HELP = "export a run as a small memory to deploy (fp16 weights, scene, feature store; no optimizer)"
 
 
 def add_arguments(p):
-    from clipfields.store import DTYPES, StoreConfig
 
     d = StoreConfig()
     p.add_argument("run", metavar="RUN_DIR", help="run folder (`clipfields train`)")
@@ -27,8 +29,6 @@ def _mb(n: int) -> str:
 
 
 def run(args) -> int:
-    from clipfields.export import export_memory
-    from clipfields.store import StoreConfig
 
     cfg = StoreConfig(dtype=args.dtype, dims=args.dims)
     res = export_memory(args.run, args.output, cfg, overwrite=args.overwrite)

@@ -33,6 +33,7 @@ def add_arguments(parser) -> None:
 
 
 def run(args) -> int:
+    # lazy: loaded when the command runs, not for `clipfields --help`
     from clipfields.memory import load
 
     if args.xyz is None and (args.text is None or not args.text.strip()):

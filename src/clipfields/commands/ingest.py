@@ -6,12 +6,14 @@ import math
 from pathlib import Path
 
 from clipfields.errors import ClipFieldsError
+from clipfields.fusion import write_ply
+from clipfields.ingest import ingest
+from clipfields.io import FORMATS, CaptureOptions, open_capture
 
 HELP = "fuse a posed RGB-D capture into a voxel-downsampled coloured point cloud (PLY)"
 
 
 def add_arguments(p) -> None:
-    from clipfields.io import FORMATS
 
     p.add_argument("capture", help="capture folder or file (format auto-detected)")
     p.add_argument("-o", "--output", required=True, help="output binary PLY path")
@@ -54,9 +56,6 @@ def _format_options(items: list[str]) -> dict:
 
 
 def run(args) -> int:
-    from clipfields.fusion import write_ply
-    from clipfields.ingest import ingest
-    from clipfields.io import CaptureOptions, open_capture
 
     if not args.voxel > 0:
         raise ClipFieldsError(f"--voxel must be > 0 m, got {args.voxel}")

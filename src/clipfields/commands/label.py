@@ -4,11 +4,15 @@ from __future__ import annotations
 
 import math
 
+from clipfields.commands import stopping
+from clipfields.dataset import BuildConfig, build_dataset
+from clipfields.errors import ClipFieldsError
+from clipfields.labels.vocab import load_vocabulary
+
 HELP = "label a capture's pixels (ground truth, score maps, LabelMe, detectors) into a dataset"
 
 
 def _frames(s: str) -> list[int]:
-    from clipfields.errors import ClipFieldsError
 
     try:
         return [int(x) for x in s.replace(" ", "").split(",") if x]
@@ -19,7 +23,6 @@ def _frames(s: str) -> list[int]:
 
 
 def add_arguments(p):
-    from clipfields.dataset import BuildConfig
 
     d = BuildConfig()
     p.add_argument("capture", metavar="CAPTURE", help="capture folder or file")
@@ -84,9 +87,6 @@ def format_summary(s: dict) -> str:
 
 def config_from_args(args):
     """The :class:`~clipfields.dataset.BuildConfig` the parsed options describe."""
-    from clipfields.dataset import BuildConfig
-    from clipfields.errors import ClipFieldsError
-    from clipfields.labels.vocab import load_vocabulary
 
     if args.background is not None and not args.background.strip():
         raise ClipFieldsError("--background needs a non-empty name (or use --no-background)")
@@ -117,9 +117,6 @@ def run(args) -> int:
     """Build the dataset; SIGINT/SIGTERM or a full disk end with what was saved and the command
     that resumes (:mod:`clipfields.commands.stopping`)."""
     from pathlib import Path
-
-    from clipfields.commands import stopping
-    from clipfields.dataset import build_dataset
 
     cfg = config_from_args(args)
 

@@ -14,6 +14,7 @@ def add_arguments(parser) -> None:
 
 
 def run(args) -> int:
+    # lazy: loaded when the command runs, not for `clipfields --help`
     from clipfields.memory import load, load_image
 
     img = load_image(args.image)  # a bad path fails before the run is loaded

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import sys
 
+from clipfields.encoders import ClipEncoder
 from clipfields.errors import ClipFieldsError
 
 HELP = (
@@ -56,7 +57,6 @@ def clip_factory(spec):
         return None
 
     def make():
-        from clipfields.encoders import ClipEncoder
 
         return ClipEncoder(spec)
 
@@ -95,6 +95,7 @@ def emit(mem, res, args) -> None:
             out["files"] = written
         print(json.dumps(out))
         return
+    # lazy: loaded when the command runs, not for `clipfields --help`
     from clipfields.memory import not_found_reason
 
     def v3(p):
@@ -123,6 +124,7 @@ def emit(mem, res, args) -> None:
 
 
 def run(args) -> int:
+    # lazy: loaded when the command runs, not for `clipfields --help`
     from clipfields.memory import load
 
     if not args.text.strip():

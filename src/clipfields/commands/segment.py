@@ -7,6 +7,8 @@ import sys
 from pathlib import Path
 
 from clipfields.errors import ClipFieldsError
+from clipfields.files import atomic_write_bytes, atomic_write_json
+from clipfields.io import open_capture
 
 HELP = "Segment one frame of a capture with a trained run (open vocabulary)."
 
@@ -37,8 +39,7 @@ def add_arguments(parser) -> None:
 def run(args) -> int:
     import numpy as np
 
-    from clipfields.dataset import atomic_write_bytes, atomic_write_json
-    from clipfields.io import open_capture
+    # lazy: loaded when the command runs, not for `clipfields --help`
     from clipfields.memory import load
     from clipfields.render import save_png, segmentation_image
 

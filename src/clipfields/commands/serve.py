@@ -3,20 +3,23 @@
 
 from __future__ import annotations
 
+from clipfields.errors import ClipFieldsError
+from clipfields.server import (
+    DEFAULT_MAX_BODY_BYTES,
+    DEFAULT_MAX_JSON_BYTES,
+    DEFAULT_MAX_PIXELS,
+    DEFAULT_MAX_QUEUED,
+    DEFAULT_REQUEST_TIMEOUT_S,
+    TOKEN_ENV,
+    serve,
+)
+from clipfields.viewer import DEFAULT_MAX_POINTS
+
 HELP = "serve a trained run over HTTP (query, goto, segment, localize; web viewer at /viewer/)"
 
 
 def add_arguments(p) -> None:
     """Arguments shared by ``serve`` and ``view``."""
-    from clipfields.server import (
-        DEFAULT_MAX_BODY_BYTES,
-        DEFAULT_MAX_JSON_BYTES,
-        DEFAULT_MAX_PIXELS,
-        DEFAULT_MAX_QUEUED,
-        DEFAULT_REQUEST_TIMEOUT_S,
-        TOKEN_ENV,
-    )
-    from clipfields.viewer import DEFAULT_MAX_POINTS
 
     p.add_argument("run_dir", metavar="RUN_DIR", help="a run folder made by `clipfields train`")
     p.add_argument(
@@ -91,7 +94,6 @@ def add_arguments(p) -> None:
 
 
 def _check(args) -> None:
-    from clipfields.errors import ClipFieldsError
 
     if not 0 <= args.port <= 65535:
         raise ClipFieldsError(f"--port must be in 0..65535, got {args.port}")
@@ -116,7 +118,6 @@ def _check(args) -> None:
 
 def start(args, announce) -> int:
     """Validate the arguments and serve until interrupted; ``announce(url)`` once listening."""
-    from clipfields.server import serve
 
     _check(args)
     serve(

@@ -19,6 +19,9 @@ import threading
 from contextlib import contextmanager
 from pathlib import Path
 
+from clipfields.errors import ClipFieldsError
+from clipfields.train import Terminated, TrainingStopped, is_disk_full
+
 
 def command_line(args, resume: bool = False, drop=()) -> str:
     """The command being run, as a shell line (``--resume`` added with ``resume``; flags in
@@ -33,7 +36,6 @@ def command_line(args, resume: bool = False, drop=()) -> str:
 def sigterm_raises():
     """In the main thread, SIGTERM raises :class:`~clipfields.train.Terminated` while the
     block runs (the previous handler is restored after)."""
-    from clipfields.train import Terminated
 
     if threading.current_thread() is not threading.main_thread():
         yield
@@ -109,8 +111,6 @@ def guarded(body, saved, resume) -> int:
     """Run ``body()`` (a command's work) with SIGTERM raising; a signal or a full disk ends it
     with one line: ``saved()`` says what the output folder holds and ``resume()`` is the command
     that goes on. Other errors propagate (the CLI prints user errors as ``error:`` lines)."""
-    from clipfields.errors import ClipFieldsError
-    from clipfields.train import TrainingStopped, is_disk_full
 
     try:
         with sigterm_raises():

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
-from clipfields.train import PRESETS, TrainConfig
+from clipfields.commands import stopping
+from clipfields.field import FieldConfig, HashGridConfig
+from clipfields.train import PRESETS, TrainConfig, train
 
 HELP = "train a CLIP-Field on a labelled point dataset and write a run folder"
 
@@ -49,7 +51,6 @@ def add_training_options(p):
 def configs_from_args(args):
     """``(TrainConfig, FieldConfig)`` from the parsed training options, checked
     (:meth:`TrainConfig.check`, :meth:`FieldConfig.check`: one clear error naming the flag)."""
-    from clipfields.field import FieldConfig, HashGridConfig
 
     steps = args.steps
     if steps is None and args.minutes is None:
@@ -101,9 +102,6 @@ def run(args) -> int:
     """Train; SIGINT/SIGTERM checkpoint and stop, a full disk ends with what was kept
     (:mod:`clipfields.commands.stopping`)."""
     from pathlib import Path
-
-    from clipfields.commands import stopping
-    from clipfields.train import train
 
     cfg, fc = configs_from_args(args)
     out = Path(args.output)

@@ -4,6 +4,7 @@ served by the query server; prints the page's URL."""
 from __future__ import annotations
 
 from clipfields.commands import serve as _serve
+from clipfields.server import resolve_token
 
 HELP = "open a trained run in the web viewer (starts the server and prints the viewer's URL)"
 
@@ -17,8 +18,6 @@ def add_arguments(p) -> None:
 def run(args) -> int:
     """Serve ``args.run_dir`` and print ``viewer: URL`` (with ``#token=...`` when one is set)."""
     from urllib.parse import quote
-
-    from clipfields.server import resolve_token
 
     token = resolve_token(args.token)
 

@@ -30,6 +30,9 @@ import numpy as np
 from clipfields.errors import ClipFieldsError
 from clipfields.eval import metrics as M
 from clipfields.eval.baselines import Reprojection, VoxelMap
+from clipfields.eval.field_method import fit_field as _fit
+from clipfields.eval.metrics import Prediction
+from clipfields.io import open_capture
 
 EXPERIMENTS = ("fewshot", "instance", "fcn", "noise")
 
@@ -141,7 +144,6 @@ def load_scene(path: str | Path, stride: int = 1) -> Scene:
     objects listed in ``cam.info.txt``); a ground-truth id of any other object becomes background
     (there are none in the sample scene).
     """
-    from clipfields.io import open_capture
 
     cap = open_capture(path, load_labels=True)
     objects = list(cap.score_names)
@@ -259,20 +261,6 @@ def make_labels(scene: Scene, spec: LabelSpec) -> list[ViewLabels]:
 # --- methods ----------------------------------------------------------------------------
 
 
-@dataclass
-class Prediction:
-    """A method's output for one view: ``labels [H,W]``, ``scores [C,H,W]``, optionally an
-    instance map ``instances [H,W]`` (0 = none) with ``instance_scores [H,W]``, and optionally
-    ``confidence [H,W]``: a per-pixel confidence that ranks the masks of a label map (the
-    baselines' vote margin); None ranks them by the top class score."""
-
-    labels: np.ndarray
-    scores: np.ndarray
-    instances: np.ndarray | None = None
-    instance_scores: np.ndarray | None = None
-    confidence: np.ndarray | None = None
-
-
 class Fitted:
     """A method fitted on one :class:`LabelSpec`; ``predict(view) -> Prediction``."""
 
@@ -362,7 +350,6 @@ def fit_fcn(scene: Scene, spec: LabelSpec, opt: MethodOptions) -> Fitted:
 
 def fit_field(scene: Scene, spec: LabelSpec, opt: MethodOptions) -> Fitted:
     """The CLIP-Field trained on the spec's labels (see :mod:`clipfields.eval.field_method`)."""
-    from clipfields.eval.field_method import fit_field as _fit
 
     return _fit(scene, make_labels(scene, spec), spec, opt)
 

@@ -32,7 +32,13 @@ from pathlib import Path
 
 import numpy as np
 
+from clipfields.dataset import PointDataset
+from clipfields.encoders import TextEncoder
+from clipfields.eval.metrics import Prediction
+from clipfields.field.hashgrid import HashGridConfig
+from clipfields.field.model import FieldConfig
 from clipfields.geometry import transform_points, unproject
+from clipfields.train import TrainConfig, load_field, train
 
 _TEXT: dict = {}
 
@@ -46,8 +52,6 @@ EVAL_HIDDEN = 256
 def text_encoder(spec: str = "mpnet"):
     """A cached :class:`clipfields.encoders.TextEncoder`."""
     if spec not in _TEXT:
-        from clipfields.encoders import TextEncoder
-
         _TEXT[spec] = TextEncoder(spec)
     return _TEXT[spec]
 
@@ -69,7 +73,6 @@ def scene_bounds(scene, padding: float = 0.02) -> np.ndarray:
 
 def build_point_dataset(scene, view_labels, text_spec: str = "mpnet"):
     """The :class:`~clipfields.dataset.PointDataset` of the harness's labels."""
-    from clipfields.dataset import PointDataset
 
     parts = {k: [] for k in ("xyz", "label", "confidence", "instance", "frame", "distance")}
     for vl in view_labels:
@@ -102,7 +105,7 @@ def build_point_dataset(scene, view_labels, text_spec: str = "mpnet"):
 
 
 class FieldFitted:
-    """A trained field answering :class:`~clipfields.eval.experiments.Prediction` per view."""
+    """A trained field answering :class:`~clipfields.eval.metrics.Prediction` per view."""
 
     name = "field"
     has_instances = True
@@ -121,8 +124,6 @@ class FieldFitted:
 
     def predict(self, view):
         import torch
-
-        from clipfields.eval.experiments import Prediction
 
         h, w = view.depth.shape
         C = self.bank.shape[0]
@@ -155,9 +156,6 @@ class FieldFitted:
 
 def fit_field(scene, view_labels, spec, opt) -> FieldFitted:
     """Train a field on the labels and load it back from its run folder."""
-    from clipfields.field.hashgrid import HashGridConfig
-    from clipfields.field.model import FieldConfig
-    from clipfields.train import TrainConfig, load_field, train
 
     t = time.perf_counter()
     ds = build_point_dataset(scene, view_labels, opt.extra.get("text_encoder", "mpnet"))

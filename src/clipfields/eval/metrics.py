@@ -27,6 +27,23 @@ COCO_IOU_THRESHOLDS = np.linspace(0.5, 0.95, 10)
 COCO_RECALL_POINTS = np.linspace(0.0, 1.0, 101)
 
 
+# --- a method's output ------------------------------------------------------------------
+
+
+@dataclass
+class Prediction:
+    """A method's output for one view: ``labels [H,W]``, ``scores [C,H,W]``, optionally an
+    instance map ``instances [H,W]`` (0 = none) with ``instance_scores [H,W]``, and optionally
+    ``confidence [H,W]``: a per-pixel confidence that ranks the masks of a label map (the
+    baselines' vote margin); None ranks them by the top class score."""
+
+    labels: np.ndarray
+    scores: np.ndarray
+    instances: np.ndarray | None = None
+    instance_scores: np.ndarray | None = None
+    confidence: np.ndarray | None = None
+
+
 # --- semantic segmentation ---------------------------------------------------------------
 
 

@@ -2,7 +2,7 @@
 
 ``python -m clipfields.eval.queries [--scene apc | --capture DIR --label-frames I,J --test-frames
 K,L --queries FILE]`` trains a field on the scene's label frames (the demo's settings,
-:data:`clipfields.demo.DEMO_TRAIN`, with the ``gt`` label source and its background class), then
+:data:`clipfields.eval.apc.DEMO_TRAIN`, with the ``gt`` label source and its background class), then
 answers every query of a query file (JSON: ``{"queries": [{"text", "kind", "expect",
 "split"}]}``; ``expect`` is the capture label, or a list of labels, a correct answer lies on, or
 ``"absent"``; ``split`` is ``"calibration"`` or ``"test"``) with three methods:
@@ -51,8 +51,26 @@ from pathlib import Path
 
 import numpy as np
 
+from clipfields.dataset import BuildConfig, build_dataset, load_dataset
 from clipfields.errors import ClipFieldsError
+from clipfields.eval.apc import (
+    DEMO_TRAIN,
+    HELDOUT_FRAMES,
+    LABEL_FRAMES,
+    SCENE,
+    demo_field_config,
+    heldout_scores,
+)
+from clipfields.eval.baselines import Reprojection, VoxelMap
+from clipfields.eval.field_method import EVAL_GRID, EVAL_HIDDEN
+from clipfields.field import FieldConfig, HashGridConfig
+from clipfields.geometry import unproject
+from clipfields.io import open_capture
+from clipfields.memory import load
+from clipfields.objects import connected_components
+from clipfields.sample_data import get_sample_scene
 from clipfields.text import TEMPLATES, normalize_text
+from clipfields.train import TrainConfig, train
 
 KINDS = ("literal", "synonym", "descriptive", "functional", "absent")
 SPLITS = ("calibration", "test")
@@ -97,8 +115,6 @@ class QueryScene:
 
 def apc_scene() -> QueryScene:
     """The APC shelf sample scene with the demo's label and held-out frames."""
-    from clipfields.demo import HELDOUT_FRAMES, LABEL_FRAMES, SCENE
-    from clipfields.sample_data import get_sample_scene
 
     return QueryScene(
         name="apc",
@@ -183,7 +199,6 @@ def gt_label_cloud(capture, frames=None, stride: int = 2) -> tuple[np.ndarray, n
     """Ground-truth labelled 3D points, background included: ``(xyz [N,3] f32, label [N]
     int32)``, labels indexing ``capture.label_names`` (0 = background), from every
     ``stride``-th pixel with depth of the ``frames`` (default all) back-projected."""
-    from clipfields.geometry import unproject
 
     xs, ls = [], []
     for i in frames if frames is not None else capture.frame_ids:
@@ -235,11 +250,8 @@ FIELD_CANDIDATES = {
 
 
 def field_config(kind: str, text_dim: int, clip_dim: int | None = None):
-    """``"compact"``: :func:`clipfields.demo.demo_field_config`; ``"eval"``: the evaluation's
+    """``"compact"``: :func:`clipfields.eval.apc.demo_field_config`; ``"eval"``: the evaluation's
     field (:data:`clipfields.eval.field_method.EVAL_GRID`, heads of 256)."""
-    from clipfields.demo import demo_field_config
-    from clipfields.eval.field_method import EVAL_GRID, EVAL_HIDDEN
-    from clipfields.field import FieldConfig, HashGridConfig
 
     if kind == "compact":
         return demo_field_config(clip_dim, text_dim)
@@ -251,7 +263,6 @@ def field_config(kind: str, text_dim: int, clip_dim: int | None = None):
 
 def build_dataset_for(scene: QueryScene, out: Path, progress: bool = False) -> Path:
     """The ``gt`` dataset of the scene's label frames (CLIP off), built once into ``out``."""
-    from clipfields.dataset import BuildConfig, build_dataset
 
     bc = BuildConfig(labels="gt", label_frames=list(scene.label_frames), clip="none",
                      background=scene.background, format=scene.format,
@@ -261,8 +272,6 @@ def build_dataset_for(scene: QueryScene, out: Path, progress: bool = False) -> P
 
 def train_run(dataset: Path, out: Path, settings: dict, progress: bool = False) -> Path:
     """Train a field with ``settings`` (``grid``, ``lr``, ``steps``) into ``out``."""
-    from clipfields.dataset import load_dataset
-    from clipfields.train import TrainConfig, train
 
     ds = load_dataset(dataset)
     fc = field_config(settings["grid"], int(ds.text_embeddings.shape[1]))
@@ -303,8 +312,6 @@ class Baselines:
     queries by the scene label closest in text (see the module docstring)."""
 
     def __init__(self, scene: QueryScene, capture, mem):
-        from clipfields.eval.baselines import Reprojection, VoxelMap
-        from clipfields.objects import connected_components
 
         self.vocab = list(mem.vocabulary)
         self.lut = _vocab_ids(capture, self.vocab, scene.background)
@@ -392,7 +399,6 @@ def answer_field(mem, text: str) -> Answer:
 def evaluate(scene: QueryScene, mem, queries: list[Query], capture=None, judge=None,
              baselines: Baselines | None = None, methods=METHOD_NAMES) -> list[dict]:  # fmt: skip
     """Answer ``queries`` with each method and judge them; one JSON-able row per query."""
-    from clipfields.io import open_capture
 
     cap = capture or open_capture(scene.capture, scene.format, load_labels=True)
     judge = judge or Judge(cap, scene.background, scene.hit_radius, scene.gt_stride)
@@ -585,7 +591,6 @@ def calibrate(scene: QueryScene, mem, log=print) -> dict:
     with the best hit rate wins (ties: the better recall - FPR, then the wider interval of
     equally good margins, i.e. the decision least sensitive to the margin, then the fewer
     prompts). Returns the chosen template and rule."""
-    from clipfields.io import open_capture
 
     qs = load_queries(scene.queries, "calibration")
     cap = open_capture(scene.capture, scene.format, load_labels=True)
@@ -635,9 +640,6 @@ def select_field(scene: QueryScene, work: Path, log=print) -> list[dict]:
     """Train each of :data:`FIELD_CANDIDATES` and score it on the validation frames (mIoU and
     pixel accuracy over all pixels with depth, background included) and on the calibration
     queries (field hit rate on present ones)."""
-    from clipfields.demo import heldout_scores
-    from clipfields.io import open_capture
-    from clipfields.memory import load
 
     cap = open_capture(scene.capture, scene.format, load_labels=True)
     frames = validation_frames(scene, cap)
@@ -721,8 +723,6 @@ def main(argv=None, log=print) -> int:
 
 
 def _main(args, log) -> int:
-    from clipfields.demo import DEMO_TRAIN
-    from clipfields.memory import load
 
     scene = scene_from_args(args)
     tmp = None

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from clipfields.dataset import atomic_write_bytes, atomic_write_json
+from clipfields.files import atomic_write_bytes, atomic_write_json
 
 METHOD_ORDER = ("field", "voxelmap", "reprojection", "fcn")
 

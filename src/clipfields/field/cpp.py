@@ -49,13 +49,16 @@ import threading
 import weakref
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import torch
 
 from clipfields import cpu
 from clipfields.errors import ClipFieldsError
-from clipfields.field.hashgrid import HashGridConfig
 from clipfields.paths import cache_dir
+
+if TYPE_CHECKING:  # annotations only: hashgrid imports this kernel, not the other way round
+    from clipfields.field.hashgrid import HashGridConfig
 
 _SOURCES = [Path(__file__).with_name("csrc") / "hashgrid.cpp"]
 _CFLAGS = ["-O3", "-march=native", "-fopenmp", "-ffp-contract=off"]

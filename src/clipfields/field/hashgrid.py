@@ -30,6 +30,7 @@ import torch
 from torch import nn
 
 from clipfields.errors import bad_option, check_int
+from clipfields.field import cpp
 
 PRIMES = (1, 2654435761, 805459861)
 
@@ -158,8 +159,6 @@ class HashGrid(nn.Module):
         self.table = nn.Parameter(table)
         self.backend = resolve_backend(backend)
         if self.backend == "cpp":
-            from clipfields.field import cpp
-
             cpp.use_hugepages_(self.table)  # ~14% faster lookups; a no-op where THP is off
 
     @property
@@ -168,8 +167,6 @@ class HashGrid(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if self.backend == "cpp" and not x.is_cuda:
-            from clipfields.field import cpp
-
             return cpp.hash_encode(x, self.table, self.config)
         return hash_encode_reference(x, self.table, self.config)
 
@@ -185,8 +182,6 @@ def resolve_backend(backend: str) -> str:
     if backend != "auto":
         return backend
     try:
-        from clipfields.field import cpp
-
         cpp.load_extension()
         return "cpp"
     except Exception as e:  # no compiler, no ninja, build failure

@@ -339,6 +339,8 @@ class ManifestCapture(Capture):
                 )
             lineno, v = self._traj[i]
             if self.pose_format == "tum":
+                # lazy: importing record3d at the top would register it before this reader,
+                # changing the detection order (clipfields.io.READER_MODULES)
                 from clipfields.io.record3d import quaternion_pose
 
                 T = quaternion_pose(v[3:], v[:3], where, i)

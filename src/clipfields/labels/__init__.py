@@ -188,6 +188,8 @@ def make_source(
         background: name of the everything-else class (``gt``: id 0; ``scores`` and detectors:
             the pixels no class claims), or None for none.
     """
+    # lazy (these four): the source modules import this package's base classes, so importing
+    # them at its top would be an import-time cycle
     from clipfields.labels import masks
 
     if spec == "gt":
@@ -198,11 +200,11 @@ def make_source(
         folder = spec.split(":", 1)[1] if ":" in spec else ""
         if not folder:
             raise ClipFieldsError("--labels labelme:DIR needs the folder of LabelMe JSON files")
-        from clipfields.labels.labelme import LabelMeSource
+        from clipfields.labels.labelme import LabelMeSource  # lazy: see above
 
         return LabelMeSource(folder, capture, vocabulary)
     if spec in ("owlv2", "owlvit", "grounding-dino"):
-        from clipfields.labels import detectors
+        from clipfields.labels import detectors  # lazy: see above
 
         return detectors.make_detector(
             spec,
@@ -214,7 +216,7 @@ def make_source(
             background=background,
         )
     if spec == "detic":
-        from clipfields.labels.detic import DeticSource
+        from clipfields.labels.detic import DeticSource  # lazy: see above
 
         return DeticSource(vocabulary)
     raise ClipFieldsError(f"unknown label source {spec!r}; choose one of: {', '.join(SOURCES)}")

@@ -6,6 +6,7 @@ import time
 
 import numpy as np
 
+from clipfields.encoders import from_pretrained_local_first
 from clipfields.errors import ClipFieldsError
 
 
@@ -63,8 +64,6 @@ class SamMasker:
 
     def __init__(self, model: str, device: str = "cpu"):
         from transformers import SamModel, SamProcessor
-
-        from clipfields.encoders import from_pretrained_local_first
 
         self.name = model
         self.model = from_pretrained_local_first(SamModel, model, "SAM").to(device).eval()

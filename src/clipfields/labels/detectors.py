@@ -20,6 +20,7 @@ import time
 
 import numpy as np
 
+from clipfields.encoders import from_pretrained_local_first
 from clipfields.errors import ClipFieldsError
 from clipfields.frame import Frame
 from clipfields.labels import LabelInstance, LabelSource
@@ -148,8 +149,6 @@ class _OwlBase(DetectorSource):
     def _load(self):
         import transformers
 
-        from clipfields.encoders import from_pretrained_local_first
-
         mcls = getattr(transformers, self.model_cls)
         pcls = getattr(transformers, self.processor_cls)
         self.model = from_pretrained_local_first(mcls, self.model_name, self.kind).eval()
@@ -213,8 +212,6 @@ class GroundingDinoSource(DetectorSource):
 
     def _load(self):
         from transformers import AutoProcessor, GroundingDinoForObjectDetection
-
-        from clipfields.encoders import from_pretrained_local_first
 
         self.model = from_pretrained_local_first(
             GroundingDinoForObjectDetection, self.model_name, self.kind

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from clipfields.errors import CaptureError
+from clipfields.errors import CaptureError, ClipFieldsError
 from clipfields.frame import Frame
 from clipfields.labels import LabelInstance, LabelSource, warn_label
 
@@ -15,7 +15,6 @@ DEFAULT_BACKGROUND = "background"
 def check_background(name) -> str | None:
     """A background class name, stripped, or None (no background class); raises
     :class:`ClipFieldsError` for an empty or non-string name."""
-    from clipfields.errors import ClipFieldsError
 
     if name is None:
         return None
