@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+from clipfields import server
 from clipfields.errors import ClipFieldsError
 from clipfields.server import (
     DEFAULT_MAX_BODY_BYTES,
@@ -11,7 +12,6 @@ from clipfields.server import (
     DEFAULT_MAX_QUEUED,
     DEFAULT_REQUEST_TIMEOUT_S,
     TOKEN_ENV,
-    serve,
 )
 from clipfields.viewer import DEFAULT_MAX_POINTS
 
@@ -120,7 +120,7 @@ def start(args, announce) -> int:
     """Validate the arguments and serve until interrupted; ``announce(url)`` once listening."""
 
     _check(args)
-    serve(
+    server.serve(  # looked up at call time (tests replace it)
         args.run_dir,
         host=args.host,
         port=args.port,
