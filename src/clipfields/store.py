@@ -33,6 +33,9 @@ the data: shapes follow from the scene size and ``k``), read back memory-mapped
 with metadata ``store_version``, ``dtype`` and ``heads`` (JSON ``{head: {"dim", "dims",
 "energy"}}``) plus the caller's keys. Peak memory while writing is one chunk of field outputs;
 while searching, one chunk of converted codes and the ``[M]`` scores.
+
+A run folder's store (:func:`run_store`) is cached in ``cache/points-<key>.safetensors``, keyed
+to the sha256 of its weights and scene (:func:`read_scene`) and to the :class:`StoreConfig`.
 """
 
 from __future__ import annotations
