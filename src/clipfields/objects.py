@@ -55,7 +55,9 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components as _cc
 
+from clipfields.errors import ClipFieldsError
 from clipfields.fusion import voxel_coords
+from clipfields.labels.vocab import SCANNET200
 
 #: Calibrated "found" rule settings (see the module docstring and docs/results.md).
 FOUND_MARGIN = -0.079
@@ -95,7 +97,6 @@ class ObjectConfig:
     use_instances: bool = True
 
     def check(self) -> None:
-        from clipfields.errors import ClipFieldsError
 
         if not 0.0 <= self.min_relative <= 1.0:
             raise ClipFieldsError(
@@ -131,7 +132,6 @@ class FoundRule:
     def names(self) -> tuple[str, ...]:
         if self.reference is not None:
             return tuple(self.reference)
-        from clipfields.labels.vocab import SCANNET200
 
         return SCANNET200
 
