@@ -89,7 +89,7 @@ def test_cli_errors(tmp_path, capsys):
     assert_user_error(rc, err, str(tmp_path / "missing"), "not found")
     (tmp_path / "junk").mkdir()
     rc, _, err = run(capsys, tmp_path / "junk", "-o", tmp_path / "x.ply")
-    assert_user_error(rc, err, "unrecognised capture layout")
+    assert_user_error(rc, err, "unrecognised capture layout", "(--format)")
     root = tmp_path / "room0"
     write_replica(root, n=2)
     rc, _, err = run(capsys, root, "-o", tmp_path / "x.ply", "--voxel", "0")

@@ -55,7 +55,9 @@ def test_build_fields_and_geometry(cap, tmp_path, minilm):
     p = ds.points
     assert ds.vocabulary == ["box", "wall"]
     assert ds.text_embeddings.shape == (2, 384)
-    assert ds.meta["clip"] is None and "--clip none" in ds.meta["visual_disabled_reason"]
+    assert (
+        ds.meta["clip"] is None and "BuildConfig.clip='none'" in ds.meta["visual_disabled_reason"]
+    )
     assert ds.view_embeddings is None and (p["view"] == -1).all()
     assert ds.meta["complete"] and not (res.path / "parts").exists()
     # per-frame cap, all frames labelled
@@ -105,7 +107,7 @@ def test_label_frame_choice(cap, tmp_path, minilm):
                        text_encoder=minilm, progress=False)  # fmt: skip
     fr = load_dataset(r1.path).meta["label_frames"]
     assert len(fr) == 3 and r1.summary["labelled_frames"] == 3
-    with pytest.raises(DatasetError, match=r"--label-frames \[40\] are not frames"):
+    with pytest.raises(DatasetError, match=r"BuildConfig\.label_frames \[40\] are not frames"):
         build_dataset(cap, tmp_path / "c", _cfg(label_frames=[40]), source=BoxSource(),
                       text_encoder=minilm, progress=False)  # fmt: skip
     with pytest.raises(DatasetError, match="only 7 frames can be labelled"):

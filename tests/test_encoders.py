@@ -160,7 +160,7 @@ def test_installed_model_packages_verify():
 
 
 def test_clip_off_and_missing(monkeypatch, tmp_path):
-    assert load_clip("none") == (None, "disabled by the user (--clip none)")
+    assert load_clip("none") == (None, "disabled by the user (BuildConfig.clip='none')")
     monkeypatch.setenv("HF_HUB_OFFLINE", "1")
     monkeypatch.setenv("HF_HOME", str(tmp_path / "hf"))
     with warnings.catch_warnings(record=True) as rec:

@@ -118,6 +118,7 @@ def test_export_and_query_from_the_command_line(run, tmp_path, capsys, monkeypat
     assert main(["export", str(run), "-o", str(out)]) == 2
     err = capsys.readouterr().err
     assert err.startswith("error: ") and "already exists" in err and len(err.splitlines()) == 1
+    assert "or pass --overwrite" in err  # the library's overwrite=True, in the CLI's words
     assert main(["export", str(out), "-o", str(tmp_path / "x")]) == 2
     assert "already an exported memory" in capsys.readouterr().err
     assert main(["export", str(tmp_path / "nope"), "-o", str(tmp_path / "y")]) == 2

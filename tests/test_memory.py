@@ -78,7 +78,7 @@ def memory(visual=True, field=None, instances=False):
     return Memory(
         xyz, rgb, feats, vocab, np.stack([word_vec(v) for v in vocab]),
         text_encoder=FakeText(), clip_encoder=FakeClip() if visual else None, field=field,
-        clip_reason=None if visual else "disabled by the user (--clip none)",
+        clip_reason=None if visual else "disabled by the user (BuildConfig.clip='none')",
         prompt_template="plain",  # the stand-in encoder has no semantics to average
     )  # fmt: skip
 
@@ -175,7 +175,7 @@ def test_bad_mode_and_top_k():
 def test_visual_query_without_clip_says_why():
     mem = memory(visual=False)
     for mode in ("visual", "both"):
-        with pytest.raises(ClipFieldsError, match="without a visual head.*--clip none"):
+        with pytest.raises(ClipFieldsError, match="without a visual head.*BuildConfig.clip='none'"):
             mem.query("red", mode=mode)
     with pytest.raises(ClipFieldsError, match="CLIP"):
         mem.localize(np.zeros((8, 8, 3), np.uint8))

@@ -629,7 +629,7 @@ def _png_header(w: int, h: int) -> bytes:
     "w, h, status, fragment",
     [
         (20000, 20000, 413, "could be decompression bomb"),  # Pillow's own bomb limit
-        (10000, 10000, 413, "more than the limit of 4194304 pixels (--max-pixels)"),
+        (10000, 10000, 413, "more than the limit of 4194304 pixels (the server's max_pixels)"),
         (2049, 2048, 413, "more than the limit of 4194304 pixels"),
         (640, 480, 422, "truncated"),  # within the limit: decoding finds no pixel data
     ],

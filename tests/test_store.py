@@ -165,7 +165,7 @@ def test_store_dtypes_and_config_errors(tmp_path):
         h = st.heads["semantic"]
         assert h.codes.dtype == np.dtype(dt) and h.scale is None
         assert (h.basis is None) == (dims == 1000)
-    with pytest.raises(ClipFieldsError, match=r"StoreConfig.dtype|--dtype"):
+    with pytest.raises(ClipFieldsError, match=r"^StoreConfig\.dtype must be one of"):
         StoreConfig(dtype="int4").check()
     with pytest.raises(ClipFieldsError, match=r"dims"):
         StoreConfig(dims=0).check()

@@ -175,26 +175,26 @@ def test_load_field_errors(dataset_dir, tmp_path):
 @pytest.mark.parametrize(
     "train_kw, field_kw, grid_kw, names",
     [
-        ({"batch_size": 0}, {}, {}, "batch_size (--batch-size)"),
-        ({"lr": float("nan")}, {}, {}, "lr (--lr)"),
-        ({"steps": -1}, {}, {}, "steps (--steps)"),
-        ({"minutes": float("inf"), "steps": None}, {}, {}, "minutes (--minutes)"),
-        ({"weight_decay": -1.0}, {}, {}, "weight_decay (--weight-decay)"),
-        ({"betas": (0.9, 1.5)}, {}, {}, "betas"),
-        ({"precision": "fp16"}, {}, {}, "precision (--precision)"),
-        ({"checkpoint_every": -3}, {}, {}, "checkpoint_every (--checkpoint-every)"),
+        ({"batch_size": 0}, {}, {}, "TrainConfig.batch_size"),
+        ({"lr": float("nan")}, {}, {}, "TrainConfig.lr"),
+        ({"steps": -1}, {}, {}, "TrainConfig.steps"),
+        ({"minutes": float("inf"), "steps": None}, {}, {}, "TrainConfig.minutes"),
+        ({"weight_decay": -1.0}, {}, {}, "TrainConfig.weight_decay"),
+        ({"betas": (0.9, 1.5)}, {}, {}, "TrainConfig.betas"),
+        ({"precision": "fp16"}, {}, {}, "TrainConfig.precision"),
+        ({"checkpoint_every": -3}, {}, {}, "TrainConfig.checkpoint_every"),
         ({}, {"hidden": 0}, {}, "FieldConfig.hidden"),
         ({}, {"backend": "cuda"}, {}, "FieldConfig.backend"),
-        ({}, {}, {"log2_table_size": 60}, "log2_table_size (--grid-log2-table-size)"),
-        ({}, {}, {"levels": 0}, "levels (--grid-levels)"),
-        ({}, {}, {"per_level_scale": float("nan")}, "per_level_scale"),
+        ({}, {}, {"log2_table_size": 60}, "HashGridConfig.log2_table_size"),
+        ({}, {}, {"levels": 0}, "HashGridConfig.levels"),
+        ({}, {}, {"per_level_scale": float("nan")}, "HashGridConfig.per_level_scale"),
     ],
 )
 def test_the_python_api_refuses_bad_options_before_writing(
     dataset_dir, tmp_path, train_kw, field_kw, grid_kw, names
 ):
-    """``train()`` checks its configs as the CLI does: one error naming the option (its field
-    and flag), and no run folder written."""
+    """``train()`` checks its configs as the CLI does: one error naming the option (its config
+    field; the CLI rewrites it into the flag), and no run folder written."""
     import dataclasses
 
     grid = dataclasses.replace(SMALL_GRID, **grid_kw)

@@ -1,9 +1,16 @@
 """The ``clipfields`` command line.
 
 Each sub-command lives in ``clipfields.commands.<name>`` and exposes ``HELP`` (one line),
-``add_arguments(parser)`` and ``run(args) -> int``; commands are thin wrappers over the library.
-User errors (:class:`~clipfields.errors.ClipFieldsError`) print one ``error:`` line and exit
-non-zero with no traceback.
+``add_arguments(parser)`` and ``run(args) -> int``, and optionally ``FLAGS``: the table from
+the library's names (config fields such as ``"TrainConfig.steps"``, keyword arguments such as
+``"overwrite=True"``) to the command's flags (``"--steps"``); commands are thin wrappers over
+the library. User errors (:class:`~clipfields.errors.ClipFieldsError`) print one ``error:``
+line, with the library's names rewritten into the flags the user typed (:func:`translate`),
+and exit non-zero with no traceback. The library itself never names a flag
+(``tests/test_cli_flags.py`` checks its sources).
+
+Process-wide threading policy is set in one place, :func:`set_threading_policy`, which
+:func:`main` calls before anything imports torch.
 """
 
 from __future__ import annotations
@@ -11,13 +18,10 @@ from __future__ import annotations
 import argparse
 import importlib
 import os
+import re
 import signal
 import sys
-
-# Before torch is imported: OpenMP threads that wait passively instead of spinning. On a busy
-# 2-core machine spinning threads made a training step up to 3.7x slower (wall) and burned 2-3x
-# the CPU; on an idle one passive waiting costs ~2%. A user's own setting wins.
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+import warnings
 
 from clipfields import __version__
 from clipfields.errors import ClipFieldsError
@@ -40,15 +44,67 @@ COMMANDS = [
 ]
 
 
+#: Library names every command rewrites: messages that point at another command.
+COMMON_FLAGS = {
+    "train(..., resume=True)": "`clipfields train -o RUN_DIR --resume`",
+    "BuildConfig.clip='none'": "--clip none",
+}
+
+
+def set_threading_policy() -> None:
+    """Set the process-wide threading policy; the only place that does, called first by
+    :func:`main` (OpenMP reads it when torch loads, so it has no effect once torch is imported;
+    child processes inherit it).
+
+    ``OMP_WAIT_POLICY=PASSIVE``: OpenMP threads that wait passively instead of spinning. On a
+    busy 2-core machine spinning threads made a training step up to 3.7x slower (wall) and
+    burned 2-3x the CPU; on an idle one passive waiting costs ~2%. A user's own setting wins.
+    """
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+
+def translate(message: str, flags: dict[str, str]) -> str:
+    """``message`` with each library name of ``flags`` (``"TrainConfig.steps"``) replaced by
+    its flag (``"--steps"``); the longest name wins where one contains another."""
+    if not flags:
+        return message
+    names = sorted(flags, key=len, reverse=True)
+    pattern = re.compile(r"(?<![\w.])(?:" + "|".join(map(re.escape, names)) + r")(?!\w)")
+    return pattern.sub(lambda m: flags[m.group(0)], message)
+
+
+_FIELD = re.compile(r"[A-Z]\w*\.\w+")  # a config field, "TrainConfig.steps"
+
+
+def typed_flags(table: dict[str, str], argv: list[str]) -> dict[str, str]:
+    """What :func:`translate` rewrites for a command line ``argv``: :data:`COMMON_FLAGS`; the
+    suggestions of a command's ``table`` (keyword arguments such as ``"overwrite=True"``); and
+    its config fields (``"TrainConfig.steps"``) only where the user typed the flag (or a prefix
+    of it, as argparse accepts): a value that came from elsewhere (a run's ``config.json``)
+    keeps its field's name."""
+    typed = [a.split("=", 1)[0] for a in argv if a.startswith("--") and len(a) > 2]
+    mine = {
+        k: v
+        for k, v in table.items()
+        if not _FIELD.match(k) or any(v.split()[0].startswith(t) for t in typed)
+    }
+    return {**COMMON_FLAGS, **mine}
+
+
 def _load_commands():
+    """``{name: module}`` of :data:`COMMANDS`. A command module that fails to import is an
+    error naming it (a broken install or a bug), never a command silently missing: no command
+    module imports an optional dependency at import time (each does so in ``run``)."""
     mods = {}
     for name in COMMANDS:
         modname = f"clipfields.commands.{name}"
         try:
             mods[name] = importlib.import_module(modname)
-        except ModuleNotFoundError as e:
-            if e.name != modname:  # a real missing dependency: surface it
-                raise
+        except Exception as e:
+            raise ImportError(
+                f"clipfields: the {name!r} command cannot be loaded: importing {modname} failed "
+                f"with {type(e).__name__}: {e}"
+            ) from e
     return mods
 
 
@@ -66,24 +122,36 @@ def build_parser() -> argparse.ArgumentParser:
             conflict_handler=getattr(mod, "CONFLICT_HANDLER", "error"),
         )
         mod.add_arguments(p)
-        p.set_defaults(_run=mod.run)
+        p.set_defaults(_run=mod.run, _flags=getattr(mod, "FLAGS", {}))
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
+    set_threading_policy()
     parser = build_parser()
     args = parser.parse_args(argv)
     args._argv = list(sys.argv[1:] if argv is None else argv)  # for "resume with:" lines
     if not getattr(args, "_run", None):
         parser.print_help()
         return 1
+    flags = typed_flags(args._flags, args._argv)
+    show = warnings.showwarning
+
+    def show_translated(message, category, *rest, **kw):  # library warnings speak flags too
+        try:
+            message = category(translate(str(message), flags))
+        except Exception:  # a warning class with another constructor: as it is
+            pass
+        show(message, category, *rest, **kw)
+
+    warnings.showwarning = show_translated
     try:
         return int(args._run(args) or 0)
     except ClipFieldsError as e:
         # one line, even when the message quotes a multi-line library error (torch's size
         # mismatch lists, for one)
         msg = " ".join(part.strip() for part in str(e).splitlines() if part.strip())
-        print(f"error: {msg}", file=sys.stderr)
+        print(f"error: {translate(msg, flags)}", file=sys.stderr)
         return e.exit_code
     except KeyboardInterrupt as e:  # the long commands print their own, fuller line
         signum = getattr(e, "signum", None) or 2
@@ -92,6 +160,9 @@ def main(argv: list[str] | None = None) -> int:
     except BrokenPipeError:
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 1
+    finally:
+        if warnings.showwarning is show_translated:
+            warnings.showwarning = show
 
 
 if __name__ == "__main__":

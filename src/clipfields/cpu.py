@@ -73,7 +73,7 @@ class CpuInfo:
         return bool({"amx_bf16", "avx512_bf16"} & self.flags)
 
     def describe(self) -> dict:
-        """JSON-ready summary (bench reports, ``clipfields --version``-style output)."""
+        """JSON-ready summary (bench reports, version output)."""
         return {
             "model": self.model,
             "isa": self.isa,

@@ -347,7 +347,7 @@ class BuildConfig:
         num_labelled: label K frames drawn with ``seed`` from the kept frames. With neither,
             every frame is labelled (``labelme``: every annotated frame).
         seed: seeds the frame draw and the per-frame pixel sub-sampling.
-        vocabulary: the user's label names (``--vocab``): detector prompts; for the other
+        vocabulary: the user's label names: detector prompts; for the other
             sources the allowed names. The dataset's vocabulary is this list (in order), then
             every other label the source produced, in order of first appearance; without it,
             only the labels actually used.
@@ -362,7 +362,7 @@ class BuildConfig:
         subsample: keep each labelled pixel with this probability (before the cap).
         depth_min, depth_max: metres; depth outside is invalid (labels and scene cloud).
         voxel_size: the query resolution: edge of the voxels the scene cloud is fused into,
-            metres (``--voxel-size``). The memory answers over one point per occupied voxel,
+            metres. The memory answers over one point per occupied voxel,
             so this sets its size: the default 2 cm gives a few hundred thousand points for a
             room or an apartment (0.2-0.5 M for the 1000-frame 7-Scenes kitchen) where 5 mm
             gave millions; 5 mm suits a table-top or a shelf bin. Fused in one pass over
@@ -401,21 +401,27 @@ class BuildConfig:
 
     def check(self) -> None:
         if not 0.0 < self.subsample <= 1.0:
-            raise DatasetError(f"--subsample must be in (0, 1], got {self.subsample}")
+            raise DatasetError(f"BuildConfig.subsample must be in (0, 1], got {self.subsample}")
         if self.max_points_per_frame < 1:
             raise DatasetError(
-                f"--max-points-per-frame must be >= 1, got {self.max_points_per_frame}"
+                f"BuildConfig.max_points_per_frame must be >= 1, got {self.max_points_per_frame}"
             )
         if self.label_frames is not None and self.num_labelled is not None:
-            raise DatasetError("give either --label-frames or --num-labelled, not both")
+            raise DatasetError(
+                "give either BuildConfig.label_frames or BuildConfig.num_labelled, not both"
+            )
         if self.num_labelled is not None and self.num_labelled < 1:
-            raise DatasetError(f"--num-labelled must be >= 1, got {self.num_labelled}")
-        if (
-            not self.voxel_size > 0
-            or (self.scene_pixel_stride is not None and self.scene_pixel_stride < 1)
-            or self.frames_per_shard < 1
-        ):
-            raise DatasetError("voxel_size, scene_pixel_stride, frames_per_shard must be > 0")
+            raise DatasetError(f"BuildConfig.num_labelled must be >= 1, got {self.num_labelled}")
+        if not self.voxel_size > 0:
+            raise DatasetError(f"BuildConfig.voxel_size must be > 0 m, got {self.voxel_size}")
+        if self.scene_pixel_stride is not None and self.scene_pixel_stride < 1:
+            raise DatasetError(
+                f"BuildConfig.scene_pixel_stride must be >= 1, got {self.scene_pixel_stride}"
+            )
+        if self.frames_per_shard < 1:
+            raise DatasetError(
+                f"BuildConfig.frames_per_shard must be >= 1, got {self.frames_per_shard}"
+            )
 
 
 @dataclass
@@ -438,8 +444,8 @@ def choose_label_frames(frame_ids: list[int], config: BuildConfig, default=None)
         missing = [i for i in chosen if i not in keep]
         if missing:
             raise DatasetError(
-                f"--label-frames {missing[:5]} are not frames of this capture (after --stride "
-                f"{config.stride}; it has {len(frame_ids)} frames: "
+                f"BuildConfig.label_frames {missing[:5]} are not frames of this capture (after "
+                f"BuildConfig.stride {config.stride}; it has {len(frame_ids)} frames: "
                 f"{frame_ids[:3]}...{frame_ids[-1:]})"
             )
         return chosen
@@ -447,7 +453,8 @@ def choose_label_frames(frame_ids: list[int], config: BuildConfig, default=None)
     if config.num_labelled is not None:
         if config.num_labelled > len(pool):
             raise DatasetError(
-                f"--num-labelled {config.num_labelled} but only {len(pool)} frames can be labelled"
+                f"BuildConfig.num_labelled {config.num_labelled} but only {len(pool)} frames can "
+                "be labelled"
             )
         rng = np.random.default_rng(config.seed)
         return sorted(int(i) for i in rng.choice(pool, config.num_labelled, replace=False))
@@ -567,7 +574,7 @@ def build_dataset(
     )
     frame_ids = cap.frame_ids
     if not frame_ids:
-        raise DatasetError(f"{capture}: the capture has no frames (after --stride)")
+        raise DatasetError(f"{capture}: the capture has no frames (after BuildConfig.stride)")
     label_frames = choose_label_frames(frame_ids, config, getattr(source, "frames", None))
     if not label_frames:
         annotated = getattr(source, "frames", None)
@@ -624,8 +631,8 @@ def build_dataset(
         if old.get("complete") and old.get("fingerprint") == fp:
             return BuildResult(out, old.get("summary", {}))
         raise DatasetError(
-            f"{out}: holds a finished dataset built with other settings; choose a new -o "
-            "folder or pass --overwrite"
+            f"{out}: holds a finished dataset built with other settings; choose a new "
+            "output folder or pass overwrite=True"
         )
     prog = None
     if prog_path.is_file():
@@ -638,7 +645,7 @@ def build_dataset(
         if prog is not None and prog.get("fingerprint") != fp:
             raise DatasetError(
                 f"{out}: holds an unfinished build with other settings; rerun it with the same "
-                "options to resume, or pass --overwrite"
+                "options to resume, or pass overwrite=True"
             )
     elif out.is_dir() and any(p.name not in ("points", "parts") for p in out.iterdir()):
         raise DatasetError(f"{out}: folder is not empty and holds no clipfields build")

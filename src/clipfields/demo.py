@@ -21,8 +21,9 @@ How the settings were chosen (none on the demo's held-out frames 2, 7, 12 or its
 the field size and training (:data:`DEMO_TRAIN`) by ``python -m clipfields.eval.queries
 --select``, which trains each candidate of :data:`clipfields.eval.queries.FIELD_CANDIDATES` on
 the label frames and scores it on the *validation* frames (the 9 frames that are neither label
-nor held-out frames) and on the calibration queries; the "found" rule by ``--calibrate`` on the
-calibration queries (:mod:`clipfields.objects`). See docs/results.md.
+nor held-out frames) and on the calibration queries; the "found" rule by ``python -m
+clipfields.eval.queries --calibrate`` on the calibration queries (:mod:`clipfields.objects`).
+See docs/results.md.
 """
 
 from __future__ import annotations
@@ -188,7 +189,8 @@ def run_demo(config: DemoConfig, progress: bool = True, log=print) -> dict:
                      "heldout_frames": HELDOUT_FRAMES, "quick": config.quick,
                      "settings": "field and training chosen by `python -m clipfields.eval.queries "
                      "--select` on the validation frames and calibration queries; the found rule "
-                     "by `--calibrate` on the calibration queries; none on the held-out frames "
+                     "by `python -m clipfields.eval.queries --calibrate` on the calibration "
+                     "queries; none on the held-out frames "
                      "or the demo's queries"}  # fmt: skip
 
     log(f"[1/5] labels from ground-truth frames {LABEL_FRAMES} of {scene.name} (id 0 as "

@@ -47,16 +47,16 @@ class RunError(ClipFieldsError):
     """A problem with a run folder (missing/truncated weights, incompatible version...)."""
 
 
-def bad_option(name: str, flag: str | None, value, want: str):
+def bad_option(name: str, value, want: str):
     """Raise the one-line :class:`ClipFieldsError` for a bad configuration value, naming its
-    Python field and, when it has one, its command-line flag."""
-    where = f"{name} ({flag})" if flag else name
-    raise ClipFieldsError(f"{where} must be {want}, got {value!r}")
+    Python field (``"TrainConfig.steps"``). The library never names command-line flags; the
+    CLI rewrites field names into the flags the user typed (``clipfields.cli.translate``)."""
+    raise ClipFieldsError(f"{name} must be {want}, got {value!r}")
 
 
-def check_int(name: str, flag: str | None, value, lo: int, hi: int) -> None:
+def check_int(name: str, value, lo: int, hi: int) -> None:
     """:func:`bad_option` unless ``value`` is an integer (not a bool) in ``[lo, hi]``."""
     import numbers
 
     if isinstance(value, bool) or not isinstance(value, numbers.Integral) or not lo <= value <= hi:
-        bad_option(name, flag, value, f"an integer in [{lo}, {hi}]")
+        bad_option(name, value, f"an integer in [{lo}, {hi}]")

@@ -131,9 +131,9 @@ def export_memory(
             raise ClipFieldsError(
                 f"{out}: already exists; choose a new folder"
                 + (
-                    " (--overwrite replaces only an exported memory)"
+                    " (overwrite=True replaces only an exported memory)"
                     if overwrite
-                    else " or pass --overwrite to replace an exported memory"
+                    else " or pass overwrite=True to replace an exported memory"
                 )  # fmt: skip
             )
     fstore, field = run_store(run_dir, store, progress=progress)

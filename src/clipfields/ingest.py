@@ -32,7 +32,7 @@ class IngestResult:
         xyz: ``[M,3] float32`` voxel-mean points, metres, world frame.
         rgb: ``[M,3] uint8`` voxel-mean colours.
         frames_read: frames fused.
-        skipped: frames skipped as bad (``--skip-bad-frames``), with reasons.
+        skipped: frames skipped as bad (``CaptureOptions.skip_bad_frames``), with reasons.
         points_in: valid depth points unprojected, before voxelisation.
         bounds: ``(min [3], max [3])`` of ``xyz`` in metres, or None when empty.
         seconds: wall-clock time of the whole run.

@@ -22,7 +22,7 @@ FastAPI + uvicorn. Endpoints (JSON; the OpenAPI schema is at ``/openapi.json``, 
 Safety:
 
 - binds to loopback (127.0.0.1) unless told otherwise;
-- an optional bearer token (``--token`` or ``$CLIPFIELDS_TOKEN``) is required by every
+- an optional bearer token (``token`` or ``$CLIPFIELDS_TOKEN``) is required by every
   endpoint that touches the run (all but ``/health``, the schema/docs and the viewer's static
   files, which hold no run data); compared in constant time, by :class:`Guard` *before the
   body is read*: an unauthenticated request gets 401 and its body is discarded unparsed;
@@ -35,20 +35,20 @@ Safety:
   Starlette's ``StaticFiles`` (which refuses paths outside its folder); nothing from a request
   is unpickled (JSON, PNG/JPEG only).
 
-Limits (``clipfields serve`` flags; :func:`create_app` arguments), each refused with a message
-that names it:
+Limits (:func:`create_app` arguments; ``clipfields serve`` sets them from its options), each
+refused with a message that names it:
 
 ============================  =============================================================
-``--max-body-mb`` (32)        upload bodies (``/segment/upload``, ``/localize``): 413
-``--max-json-mb`` (4)         JSON bodies: 413 (JSON parsing holds the interpreter lock, so
+``max_body_bytes`` (32 MiB)   upload bodies (``/segment/upload``, ``/localize``): 413
+``max_json_bytes`` (4 MiB)    JSON bodies: 413 (JSON parsing holds the interpreter lock, so
                               this bounds how long one request can stall the others)
-``--max-pixels`` (2048x2048)  pixels of an image or depth map: 413, read from the image
+``max_pixels`` (2048x2048)    pixels of an image or depth map: 413, read from the image
                               header before any pixel is decoded (a decompression bomb, e.g.
                               a 118-byte PNG header claiming 20000x20000, costs nothing)
-``--request-timeout`` (60)    seconds of work once a worker starts a request, checked
+``request_timeout`` (60 s)    seconds of work once a worker starts a request, checked
                               between stages and before every chunk of network evaluation:
                               503
-``--max-queued`` (32)         requests waiting for a worker of each pool: 429, with
+``max_queued`` (32)           requests waiting for a worker of each pool: 429, with
                               ``Retry-After``
 ============================  =============================================================
 
@@ -106,7 +106,7 @@ from clipfields.viewer import (
 
 log = logging.getLogger("clipfields.server")
 
-#: Environment variable holding the bearer token when ``--token`` is not given.
+#: Environment variable holding the bearer token when no ``token`` is given.
 TOKEN_ENV = "CLIPFIELDS_TOKEN"
 #: Default limit on a request body (bytes).
 DEFAULT_MAX_BODY_BYTES = 32 * 1024 * 1024
@@ -692,7 +692,8 @@ class WorkPool:
                 raise HTTPException(
                     503,
                     f"the request needed more than the limit of {timeout:g} s of work "
-                    "(--request-timeout); send a smaller image, or one closer to the scene",
+                    "(the server's request_timeout); send a smaller image, or one closer to the "
+                    "scene",
                 ) from err
             self.stats["abandoned"] += 1
             log.info("%s request abandoned: the client disconnected", self.name)
@@ -730,7 +731,9 @@ def _decode_image(data: bytes, what: str, max_pixels: int, formats=("PNG", "JPEG
         raise HTTPException(422, f"{what} has size {w}x{h}")
     if w * h > max_pixels:
         raise HTTPException(
-            413, f"{what} is {w}x{h}: more than the limit of {max_pixels} pixels (--max-pixels)"
+            413,
+            f"{what} is {w}x{h}: more than the limit of {max_pixels} pixels (the server's "
+            "max_pixels)",
         )
     try:
         img.load()
@@ -769,7 +772,9 @@ def _depth_from_json(value, max_pixels: int) -> np.ndarray:
         )
     if h * w > max_pixels:
         raise HTTPException(
-            413, f"depth is {w}x{h}: more than the limit of {max_pixels} pixels (--max-pixels)"
+            413,
+            f"depth is {w}x{h}: more than the limit of {max_pixels} pixels (the server's "
+            "max_pixels)",
         )
     for i, row in enumerate(value):
         if not isinstance(row, list) or len(row) != w:
@@ -982,7 +987,7 @@ def prepare_memory(memory, warm: bool = True):
     return memory
 
 
-_bearer = HTTPBearer(auto_error=False, description="Set with `--token` / $CLIPFIELDS_TOKEN.")
+_bearer = HTTPBearer(auto_error=False, description="The server's token (or $CLIPFIELDS_TOKEN).")
 
 
 def require_token(
@@ -1044,7 +1049,7 @@ def create_app(
         an ASGI callable with ``.fastapi`` holding the FastAPI app and ``.state`` its state).
     """
     if token is not None and not token.strip():
-        raise ClipFieldsError("the bearer token is empty: give a non-empty --token or none")
+        raise ClipFieldsError("the bearer token is empty: give a non-empty token or none")
     workers = workers or default_workers()
     heavy_workers = heavy_workers or max(1, workers // 2)
     light = WorkPool("light", workers, max_queued)
@@ -1407,7 +1412,7 @@ def serve(
 
     Binds the socket first (a busy port fails before the slow load); once the run is loaded,
     announces ``"http://host:port/"`` through ``announce`` (default: print to stdout), so
-    ``--port 0`` gives a free port that callers can read. ``limits``: the other keyword
+    ``port=0`` gives a free port that callers can read. ``limits``: the other keyword
     arguments of :func:`create_app` (``max_json_bytes``, ``max_pixels``, ``heavy_workers``,
     ``max_queued``, ``request_timeout``).
     """
@@ -1432,7 +1437,7 @@ def serve(
     if host not in LOOPBACK_HOSTS and token is None:
         print(
             f"warning: serving on {host} without a token: anyone who can reach it can query "
-            f"the memory (set --token or ${TOKEN_ENV})",
+            f"the memory (give it a token, or set ${TOKEN_ENV})",
             file=sys.stderr,
         )
     (announce or functools.partial(print, flush=True))(url_of(sock))

@@ -92,15 +92,15 @@ class StoreConfig:
 
     def check(self) -> None:
         if self.dtype not in DTYPES:
-            bad_option("dtype", "--dtype", self.dtype, f"one of {', '.join(DTYPES)}")
+            bad_option("StoreConfig.dtype", self.dtype, f"one of {', '.join(DTYPES)}")
         if self.dims is not None and (isinstance(self.dims, bool) or int(self.dims) < 1):
-            bad_option("dims", "--dims", self.dims, "a positive number of dimensions")
+            bad_option("StoreConfig.dims", self.dims, "a positive number of dimensions")
         if not (isinstance(self.energy, int | float) and 0.0 < self.energy <= 1.0):
-            bad_option("energy", None, self.energy, "a number in (0, 1]")
+            bad_option("StoreConfig.energy", self.energy, "a number in (0, 1]")
         for name in ("fit_points", "chunk"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                bad_option(name, None, v, "a positive integer")
+                bad_option(f"StoreConfig.{name}", v, "a positive integer")
 
     def key(self) -> str:
         """Short hash of the settings that change the stored values (not ``chunk``)."""

@@ -25,7 +25,7 @@ removed. A checkpoint that hits a full disk is skipped with a warning (training 
 final one is retried and, failing that, the whole run is written to a rescue folder elsewhere
 (:func:`save_final`), so a full disk never throws the training away. A run stopped before its
 first checkpoint (config.json at step 0, the scene copy, temp files) is started afresh by
-``--resume`` or by the same command without it.
+``resume=True`` or by the same call without it.
 
 Determinism: the model is initialised from ``torch.manual_seed(seed)``; batch ``k`` is a pure
 function of ``(seed, k)`` (epoch-wise permutations from a generator seeded with ``(seed,
@@ -121,34 +121,35 @@ class TrainConfig:
 
     def check(self) -> None:
         """Refuse absurd values with one :class:`~clipfields.errors.ClipFieldsError` naming the
-        option (its Python field and CLI flag); :func:`train` calls it before writing anything."""
+        option (its field, ``TrainConfig.steps``); :func:`train` calls it before writing
+        anything."""
 
         def real(v) -> bool:
             return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
 
         if self.steps is None and self.minutes is None:
             raise ClipFieldsError("give a step count, a time budget in minutes, or both")
-        check_int("batch_size", "--batch-size", self.batch_size, 1, 1 << 26)
+        check_int("TrainConfig.batch_size", self.batch_size, 1, 1 << 26)
         if self.steps is not None:
-            check_int("steps", "--steps", self.steps, 0, 1 << 40)
+            check_int("TrainConfig.steps", self.steps, 0, 1 << 40)
         if self.minutes is not None and not (real(self.minutes) and self.minutes > 0):
-            bad_option("minutes", "--minutes", self.minutes, "a positive number of minutes")
+            bad_option("TrainConfig.minutes", self.minutes, "a positive number of minutes")
         if not (real(self.lr) and self.lr > 0):
-            bad_option("lr", "--lr", self.lr, "a positive finite number")
+            bad_option("TrainConfig.lr", self.lr, "a positive finite number")
         if not (real(self.weight_decay) and self.weight_decay >= 0):
-            bad_option("weight_decay", "--weight-decay", self.weight_decay, "a finite number >= 0")
+            bad_option("TrainConfig.weight_decay", self.weight_decay, "a finite number >= 0")
         b = self.betas
         if not (len(b) == 2 and all(real(x) and 0 <= x < 1 for x in b)):
-            bad_option("betas", None, b, "two numbers in [0, 1)")
+            bad_option("TrainConfig.betas", b, "two numbers in [0, 1)")
         if not (real(self.eps) and self.eps > 0):
-            bad_option("eps", None, self.eps, "a positive finite number")
-        check_int("checkpoint_every", "--checkpoint-every", self.checkpoint_every, 0, 1 << 40)
+            bad_option("TrainConfig.eps", self.eps, "a positive finite number")
+        check_int("TrainConfig.checkpoint_every", self.checkpoint_every, 0, 1 << 40)
         if self.precision not in ("auto", "bf16", "fp32"):
-            bad_option("precision", "--precision", self.precision, "one of auto, bf16, fp32")
+            bad_option("TrainConfig.precision", self.precision, "one of auto, bf16, fp32")
         if self.precision == "bf16":
             cpu.require_bf16("TrainConfig.precision='bf16'")
         if not (real(self.instance_alpha) and self.instance_alpha >= 0):
-            bad_option("instance_alpha", None, self.instance_alpha, "a finite number >= 0")
+            bad_option("TrainConfig.instance_alpha", self.instance_alpha, "a finite number >= 0")
 
     @classmethod
     def preset(cls, name: str, **overrides) -> TrainConfig:
@@ -989,7 +990,7 @@ def load_field(run_dir: str | Path, backend: str = "auto") -> tuple[ClipField, d
     if not wpath.is_file() and _never_checkpointed(run_dir):
         raise RunError(
             f"{run_dir}: the run stopped before its first checkpoint, so it has no weights yet; "
-            f"resume it with `clipfields train -o {run_dir} --resume`"
+            "resume its training (train(..., resume=True))"
         )
     tensors, meta = _load_safetensors(wpath)
     if meta.get("run_version") != str(RUN_VERSION):
@@ -1138,7 +1139,7 @@ def train(
             # its first checkpoint leaves (config.json at step 0, the scene copy, temp files):
             # nothing to resume, so it starts afresh without hand cleanup.
             if (run_dir / STATE_FILE).exists() or (run_dir / OPTIM_FILE).exists():
-                raise RunError(f"{run_dir}: already holds a run; pass --resume or a new folder")
+                raise RunError(f"{run_dir}: already holds a run; pass resume=True or a new folder")
             left = {p.name for p in run_dir.iterdir()} - {"dataset"}
             temps = {n for n in left if _is_temp_name(n)}
             kept = left - temps

@@ -249,7 +249,20 @@ def test_missing_path_and_unrecognised_layout(tmp_path):
     (tmp_path / "junk").mkdir()
     (tmp_path / "junk" / "readme.txt").write_text("hello")
     msg = error_of(lambda: detect_format(tmp_path / "junk"))
-    assert "unrecognised capture layout" in msg and "--format" in msg
+    assert "unrecognised capture layout" in msg and "open_capture(format=...)" in msg
+
+
+def test_a_layout_that_several_formats_match_is_refused_naming_them(tmp_path):
+    root = tmp_path / "both"
+    write_replica(root, n=2)
+    assert detect_format(root) == "replica"
+    for name in ("rgb.txt", "depth.txt", "groundtruth.txt"):  # and TUM's three lists
+        (root / name).write_text("# empty\n")
+    msg = error_of(lambda: detect_format(root))
+    assert msg.startswith(str(root)) and "several formats match (replica, tum)" in msg, msg
+    msg = error_of(lambda: open_capture(root))
+    assert "several formats match" in msg
+    assert len(open_capture(root, format="replica")) == 2  # naming one opens it
 
 
 def test_manifest_errors(tmp_path):

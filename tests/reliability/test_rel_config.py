@@ -90,8 +90,8 @@ def test_absurd_instance_ids_in_a_dataset(base, tmp_path):
 @pytest.mark.parametrize(
     "args, fragment",
     [
-        (["--hidden", "10000000"], "FieldConfig.hidden (--hidden)"),
-        pytest.param(["--batch-size", str(1 << 26)], "TrainConfig.batch_size", marks=SLOW),
+        (["--hidden", "10000000"], "error: --hidden must be an integer"),
+        pytest.param(["--batch-size", str(1 << 26)], "--batch-size", marks=SLOW),
         pytest.param(["--grid-levels", "64", "--grid-log2-table-size", "26", "--grid-features",
                       "64"], "FieldConfig.grid", marks=SLOW),
     ],
@@ -114,8 +114,8 @@ def test_field_config_check_names_fields_and_memory():
     fc.check()  # the paper's field: ~0.5 GiB
     with pytest.raises(ClipFieldsError, match=r"^FieldConfig\.hidden must be an integer"):
         dataclasses.replace(fc, hidden=10_000_000).check()
-    with pytest.raises(ClipFieldsError, match=r"^FieldConfig\.hidden \(--hidden\) must be"):
-        dataclasses.replace(fc, hidden=0).check(flags=True)
+    with pytest.raises(ClipFieldsError, match=r"^FieldConfig\.hidden must be an integer"):
+        dataclasses.replace(fc, hidden=0).check()
     # the memory it would take, against a given budget (deterministic)
     need = fc.memory_bytes()
     assert need == 4 * sum(fc.parameter_counts().values())

@@ -139,7 +139,7 @@ def test_an_interrupted_start_resumes_or_restarts_without_cleanup(ds, reference,
                                                   "dataset": str(ds)})  # fmt: skip
         (run / "scene.safetensors").write_bytes(b"partial")
         (run / ".model.safetensors.abc.tmp").write_bytes(b"\0" * 100)
-        with pytest.raises(RunError, match="stopped before its first checkpoint.*--resume"):
+        with pytest.raises(RunError, match=r"stopped before its first checkpoint.*resume=True"):
             T.load_field(run)
         if resume:
             T.train(None, run, None, None, resume=True, progress=False)

@@ -485,7 +485,7 @@ def _(t, b):
 
 @case("label-frames-per-shard-negative")
 def _(t, b):
-    return label(b["cap"], t, "--frames-per-shard", "-1", lm=b["lm"]), ["frames_per_shard"]
+    return label(b["cap"], t, "--frames-per-shard", "-1", lm=b["lm"]), ["--frames-per-shard"]
 
 
 @case("label-depth-range-inverted")

@@ -136,7 +136,7 @@ def upload(c, data: bytes, pose=POSE, K=None, path="segment/upload", **kw):
         ("header-only 20000x20000 (118 bytes)", lambda: png_header_only(20000, 20000), 413,
          "limit of 4194304"),
         ("zlib bomb 20000x20000", lambda: png_bomb(20000, 20000), 413, "limit of 4194304"),
-        ("header-only 4096x4096", lambda: png_header_only(4096, 4096), 413, "--max-pixels"),
+        ("header-only 4096x4096", lambda: png_header_only(4096, 4096), 413, "the server's max_pixels"),
         ("just over the limit 2049x2048", lambda: png_header_only(2049, 2048), 413,
          "more than the limit of 4194304 pixels"),
         ("header-only within the limit", lambda: png_header_only(640, 480), 422, "truncated"),

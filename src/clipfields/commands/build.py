@@ -13,6 +13,13 @@ from clipfields.commands import train as _train
 
 HELP = "label a capture and train a field on it (label + train)"
 CONFLICT_HANDLER = "resolve"  # -o is the run folder here, not the dataset folder
+#: The library's names for what the options set (:func:`clipfields.cli.translate`); not
+#: ``overwrite=True`` nor ``resume=True``: the build always resumes.
+FLAGS = {
+    k: v
+    for k, v in {**_label.FLAGS, **_train.FLAGS}.items()
+    if k not in ("overwrite=True", "resume=True")
+}
 
 
 def add_arguments(p):

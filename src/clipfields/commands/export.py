@@ -4,6 +4,13 @@ from __future__ import annotations
 
 HELP = "export a run as a small memory to deploy (fp16 weights, scene, feature store; no optimizer)"
 
+#: The library's names for what the options set (:func:`clipfields.cli.translate`).
+FLAGS = {
+    "StoreConfig.dtype": "--dtype",
+    "StoreConfig.dims": "--dims",
+    "overwrite=True": "--overwrite",
+}
+
 
 def add_arguments(p):
     from clipfields.store import DTYPES, StoreConfig

@@ -9,6 +9,13 @@ from clipfields.errors import ClipFieldsError
 
 HELP = "fuse a posed RGB-D capture into a voxel-downsampled coloured point cloud (PLY)"
 
+#: The library's names for what the options set (:func:`clipfields.cli.translate`).
+FLAGS = {
+    "CaptureOptions.stride": "--stride",
+    "CaptureOptions.skip_bad_frames": "--skip-bad-frames",
+    "open_capture(format=...)": "--format",
+}
+
 
 def add_arguments(p) -> None:
     from clipfields.io import FORMATS

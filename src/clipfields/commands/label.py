@@ -6,6 +6,20 @@ import math
 
 HELP = "label a capture's pixels (ground truth, score maps, LabelMe, detectors) into a dataset"
 
+#: The library's names for what the options set (:func:`clipfields.cli.translate`).
+_BUILD = (
+    "labels format stride label_frames num_labelled seed text_encoder clip detector_model sam "
+    "detector_threshold background max_points_per_frame subsample depth_min depth_max "
+    "voxel_size frames_per_shard"
+)
+FLAGS = {
+    **{f"BuildConfig.{k}": "--" + k.replace("_", "-") for k in _BUILD.split()},
+    "BuildConfig.vocabulary": "--vocab",
+    "CaptureOptions.stride": "--stride",
+    "open_capture(format=...)": "--format",
+    "overwrite=True": "--overwrite",
+}
+
 
 def _frames(s: str) -> list[int]:
     from clipfields.errors import ClipFieldsError

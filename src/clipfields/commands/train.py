@@ -8,6 +8,18 @@ HELP = "train a CLIP-Field on a labelled point dataset and write a run folder"
 
 _DEFAULTS = TrainConfig()
 
+#: The library's names for what the training options set (:func:`clipfields.cli.translate`).
+_TRAIN = "steps minutes batch_size lr weight_decay checkpoint_every precision seed"
+_GRID = "levels features log2_table_size base_resolution"
+FLAGS = {
+    **{f"TrainConfig.{k}": "--" + k.replace("_", "-") for k in _TRAIN.split()},
+    "TrainConfig.precision='bf16'": "--precision bf16",
+    "FieldConfig.hidden": "--hidden",
+    "FieldConfig.backend": "--backend",
+    **{f"HashGridConfig.{k}": "--grid-" + k.replace("_", "-") for k in _GRID.split()},
+    "resume=True": "--resume",
+}
+
 
 def add_arguments(p):
     p.add_argument("dataset", metavar="DATASET_DIR", nargs="?", help="dataset folder "
@@ -48,7 +60,8 @@ def add_training_options(p):
 
 def configs_from_args(args):
     """``(TrainConfig, FieldConfig)`` from the parsed training options, checked
-    (:meth:`TrainConfig.check`, :meth:`FieldConfig.check`: one clear error naming the flag)."""
+    (:meth:`TrainConfig.check`, :meth:`FieldConfig.check`: one clear error naming the field,
+    which :data:`FLAGS` turns into the flag)."""
     from clipfields.field import FieldConfig, HashGridConfig
 
     steps = args.steps
@@ -76,7 +89,7 @@ def configs_from_args(args):
     if args.hidden is not None:
         fc.hidden = args.hidden
     cfg.check()
-    fc.check(flags=True)
+    fc.check()
     return cfg, fc
 
 

@@ -179,7 +179,7 @@ def fit_field(scene, view_labels, spec, opt) -> FieldFitted:
         res = train(None, run_dir, tc, fc, dataset=ds, progress=False)
         model, cfg = load_field(run_dir)
     finally:
-        if not keep:  # runs are ~100 MB each; keep them only when asked (--work-dir)
+        if not keep:  # runs are ~100 MB each; keep them only when asked (keep=True)
             shutil.rmtree(root, ignore_errors=True)
     f = FieldFitted(spec, model, cfg, run_dir, res)
     f.fit_seconds = time.perf_counter() - t

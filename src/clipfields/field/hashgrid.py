@@ -61,17 +61,17 @@ class HashGridConfig:
     def check(self) -> None:
         """Refuse values that cannot build a grid, or would allocate absurd memory, with one
         :class:`~clipfields.errors.ClipFieldsError` naming the option."""
-        check_int("levels", "--grid-levels", self.levels, 1, 64)
-        check_int("features", "--grid-features", self.features, 1, 64)
-        check_int("log2_table_size", "--grid-log2-table-size", self.log2_table_size, 1,
+        check_int("HashGridConfig.levels", self.levels, 1, 64)
+        check_int("HashGridConfig.features", self.features, 1, 64)
+        check_int("HashGridConfig.log2_table_size", self.log2_table_size, 1,
                    MAX_LOG2_TABLE)  # fmt: skip
-        check_int("base_resolution", "--grid-base-resolution", self.base_resolution, 1, 1 << 16)
+        check_int("HashGridConfig.base_resolution", self.base_resolution, 1, 1 << 16)
         s = self.per_level_scale
         if not (isinstance(s, int | float) and np.isfinite(s) and 1.0 <= s <= 16.0):
-            bad_option("per_level_scale", None, s, "a number in [1, 16]")
+            bad_option("HashGridConfig.per_level_scale", s, "a number in [1, 16]")
         if not (isinstance(self.init_scale, int | float) and np.isfinite(self.init_scale)
                 and self.init_scale >= 0):  # fmt: skip
-            bad_option("init_scale", None, self.init_scale, "a finite number >= 0")
+            bad_option("HashGridConfig.init_scale", self.init_scale, "a finite number >= 0")
 
     def resolutions(self) -> list[int]:
         return [

@@ -101,11 +101,10 @@ class FieldConfig:
     def to_dict(self) -> dict:
         return asdict(self)
 
-    def check(self, training: bool = False, flags: bool = False, memory_bytes=None,
-              batch_size: int = 0) -> None:  # fmt: skip
+    def check(self, training: bool = False, memory_bytes=None, batch_size: int = 0) -> None:
         """Refuse a shape that cannot be built, before anything is allocated: one
         :class:`~clipfields.errors.ClipFieldsError` naming the field (``FieldConfig.hidden``;
-        with ``flags``, also its command-line flag, for the CLI).
+        the CLI rewrites it into the flag the user typed).
 
         Checks each value's type and range (:data:`LIMITS`), then the memory the field would
         take (:meth:`memory_bytes`; ``training``: with gradients, Adam's moments and the
@@ -115,18 +114,16 @@ class FieldConfig:
         :func:`clipfields.train.load_field` call it before building the field.
         """
         if not isinstance(self.grid, HashGridConfig):
-            bad_option("FieldConfig.grid", None, self.grid, "a HashGridConfig")
+            bad_option("FieldConfig.grid", self.grid, "a HashGridConfig")
         self.grid.check()
-        for name, flag in (("hidden", "--hidden"), ("text_dim", None), ("clip_dim", None),
-                           ("num_instances", None)):  # fmt: skip
+        for name in ("hidden", "text_dim", "clip_dim", "num_instances"):
             v = getattr(self, name)
             if v is None and name in ("clip_dim", "num_instances"):
                 continue
             lo, hi = LIMITS[name]
-            check_int(f"FieldConfig.{name}", flag if flags else None, v, lo, hi)
+            check_int(f"FieldConfig.{name}", v, lo, hi)
         if self.backend not in ("auto", "cpp", "torch"):
-            bad_option("FieldConfig.backend", "--backend" if flags else None, self.backend,
-                       "one of auto, cpp, torch")  # fmt: skip
+            bad_option("FieldConfig.backend", self.backend, "one of auto, cpp, torch")
         need = self.memory_bytes(training, batch_size)
         have = available_memory() if memory_bytes is None else memory_bytes
         if have is not None and need > have:

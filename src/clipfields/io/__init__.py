@@ -25,7 +25,8 @@ def detect_format(path: str | Path) -> str:
     """Name of the registered format that recognises ``path``.
 
     Raises:
-        CaptureError: if the path does not exist, or no format or several formats match.
+        CaptureError: if the path does not exist, or no format or several formats match (the
+            message names the capture and the formats; ``open_capture(format=...)`` picks one).
     """
     path = Path(path)
     if not path.exists():
@@ -33,7 +34,14 @@ def detect_format(path: str | Path) -> str:
     hits = [name for name, spec in FORMATS.items() if spec.detect(path)]
     if not hits:
         raise CaptureError(
-            "unrecognised capture layout; pass --format with one of: " + ", ".join(FORMATS),
+            "unrecognised capture layout; name its format (open_capture(format=...)), one of: "
+            + ", ".join(FORMATS),
+            path,
+        )
+    if len(hits) > 1:
+        raise CaptureError(
+            f"several formats match ({', '.join(hits)}); name the format "
+            "(open_capture(format=...))",
             path,
         )
     return hits[0]

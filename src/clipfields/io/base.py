@@ -44,7 +44,7 @@ class CaptureOptions:
 
     def __post_init__(self):
         if self.stride < 1:
-            raise CaptureError(f"--stride must be >= 1, got {self.stride}")
+            raise CaptureError(f"CaptureOptions.stride must be >= 1, got {self.stride}")
         if self.start < 0 or (self.stop is not None and self.stop < self.start):
             raise CaptureError(f"bad frame range start={self.start} stop={self.stop}")
         if not (self.depth_min >= 0 and self.depth_max > self.depth_min):

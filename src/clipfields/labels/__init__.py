@@ -197,7 +197,10 @@ def make_source(
     if spec.startswith("labelme:") or spec == "labelme":
         folder = spec.split(":", 1)[1] if ":" in spec else ""
         if not folder:
-            raise ClipFieldsError("--labels labelme:DIR needs the folder of LabelMe JSON files")
+            raise ClipFieldsError(
+                "the label source labelme:DIR (BuildConfig.labels) needs the folder of LabelMe "
+                "JSON files"
+            )
         from clipfields.labels.labelme import LabelMeSource
 
         return LabelMeSource(folder, capture, vocabulary)

@@ -12,8 +12,8 @@ from clipfields.labels import LabelSource
 INSTALL = (
     "Detic is not installed: install detectron2 "
     "(https://detectron2.readthedocs.io/en/latest/tutorials/install.html) and clone "
-    "https://github.com/facebookresearch/Detic onto PYTHONPATH; or use --labels owlv2, owlvit "
-    "or grounding-dino, which need only transformers"
+    "https://github.com/facebookresearch/Detic onto PYTHONPATH; or use the label source "
+    "(BuildConfig.labels) owlv2, owlvit or grounding-dino, which need only transformers"
 )
 
 
@@ -31,5 +31,6 @@ class DeticSource(LabelSource):
             raise ClipFieldsError(INSTALL) from None
         raise ClipFieldsError(
             "Detic was found, but this clipfields has no tested Detic configuration; export "
-            "its predictions as LabelMe JSON and use --labels labelme:DIR"
+            "its predictions as LabelMe JSON and use the label source (BuildConfig.labels) "
+            "labelme:DIR"
         )

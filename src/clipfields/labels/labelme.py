@@ -110,8 +110,8 @@ class LabelMeSource(LabelSource):
                 fail(f"shape {k} has an empty label")
             if self.allowed is not None and label not in self.allowed:
                 fail(
-                    f"shape {k}: label {label!r} is not in the vocabulary given with --vocab; "
-                    "add it there or drop --vocab"
+                    f"shape {k}: label {label!r} is not in the vocabulary given "
+                    "(BuildConfig.vocabulary); add it there or drop that vocabulary"
                 )
             try:
                 pts = np.asarray(s["points"], dtype=np.float64).reshape(-1, 2)

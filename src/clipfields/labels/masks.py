@@ -29,8 +29,8 @@ def check_background(name) -> str | None:
 def _check_vocab(label: str, vocabulary, frame: Frame, what: str):
     if vocabulary is not None and label not in vocabulary:
         raise CaptureError(
-            f"{what} label {label!r} is not in the vocabulary given with --vocab "
-            f"({len(vocabulary)} names); add it there or drop --vocab",
+            f"{what} label {label!r} is not in the vocabulary given (BuildConfig.vocabulary, "
+            f"{len(vocabulary)} names); add it there or drop that vocabulary",
             frame.source or None,
             frame.index,
         )
@@ -44,7 +44,7 @@ class GroundTruthSource(LabelSource):
     confidence 1. Without an instance map the instance id is None.
 
     Id 0 (what is not one of the capture's objects: shelf, walls...) is kept as a class named
-    ``background`` (default ``"background"``; ``--background NAME`` renames it, None drops id 0
+    ``background`` (default ``"background"``; ``background="NAME"`` renames it, None drops id 0
     as before), with no instance id. A capture that gives id 0 no name (``label_names[0] ==
     ""``, e.g. ScanNet's "unannotated") has nothing to keep: id 0 stays unlabelled there. The
     capture's own structural classes (ScanNet's wall, floor...) are ordinary non-zero ids and
@@ -61,8 +61,8 @@ class GroundTruthSource(LabelSource):
         if not self.label_names:
             where = getattr(capture, "path", None)
             raise CaptureError(
-                "this capture has no ground-truth label names; --labels gt needs a format with "
-                "semantic label images (e.g. APC segm/)",
+                "this capture has no ground-truth label names; the label source gt "
+                "(BuildConfig.labels) needs a format with semantic label images (e.g. APC segm/)",
                 where,
             )
         self.allowed = vocabulary
@@ -79,7 +79,7 @@ class GroundTruthSource(LabelSource):
         sem = frame.labels.get("semantic")
         if sem is None:
             raise CaptureError(
-                "no ground-truth label image for this frame (--labels gt)",
+                "no ground-truth label image for this frame (BuildConfig.labels gt)",
                 frame.source or None,
                 frame.index,
             )
@@ -142,8 +142,8 @@ class ScoreMapSource(LabelSource):
         self.score_names = list(getattr(capture, "score_names", []) or [])
         if not self.score_names:
             raise CaptureError(
-                "this capture has no per-class confidence maps; --labels scores needs a format "
-                "with score maps (e.g. APC masks/)",
+                "this capture has no per-class confidence maps; the label source scores "
+                "(BuildConfig.labels) needs a format with score maps (e.g. APC masks/)",
                 getattr(capture, "path", None),
             )
         self.thresholds = dict(getattr(capture, "score_thresholds", {}) or {})
@@ -164,7 +164,7 @@ class ScoreMapSource(LabelSource):
         scores = frame.labels.get("scores")
         if scores is None:
             raise CaptureError(
-                "no confidence maps for this frame (--labels scores)",
+                "no confidence maps for this frame (BuildConfig.labels scores)",
                 frame.source or None,
                 frame.index,
             )

@@ -54,7 +54,7 @@ def load_vocabulary(spec: str | list[str] | None) -> list[str] | None:
     """
     if spec is None:
         return None
-    origin = "--vocab"
+    origin = "BuildConfig.vocabulary"
     if isinstance(spec, str):
         p = Path(spec)
         if p.is_file():
