@@ -12,7 +12,7 @@ import torch
 
 from clipfields.dataset import PointDataset, save_dataset
 from clipfields.errors import ClipFieldsError, RunError
-from clipfields.field import FieldConfig, HashGridConfig
+from clipfields.field import ClipField, FieldConfig, HashGridConfig
 from clipfields.memory import Memory, QueryResult, check_view, load, top_k_distinct
 
 D = 16
@@ -230,6 +230,7 @@ class PlaneField(torch.nn.Module):
     """A stand-in field with the real one's call signature: the tissue box for x < 0."""
 
     head_names = ["semantic"]
+    predict = ClipField.predict  # the real chunked inference over this forward
 
     def forward(self, xyz, heads=None):
         left = (xyz[:, :1] < 0).float()

@@ -54,17 +54,6 @@ def voxel_coords(points: np.ndarray, voxel_size: float) -> np.ndarray:
     return np.floor(f, out=f).astype(np.int64)
 
 
-def _segment_sums(sorted_payload: np.ndarray, starts: np.ndarray) -> np.ndarray:
-    """Sums of consecutive row segments ``[starts[j], starts[j+1])`` of ``[N,C] float64``."""
-    cs = np.cumsum(sorted_payload, axis=0)
-    ends = np.empty_like(starts)
-    ends[:-1] = starts[1:] - 1
-    ends[-1] = len(sorted_payload) - 1
-    out = cs[ends]
-    out[1:] -= cs[ends[:-1]]
-    return out
-
-
 def reduce_points(
     points: np.ndarray, rgb: np.ndarray | None, voxel_size: float
 ) -> tuple[np.ndarray, np.ndarray]:

@@ -103,12 +103,6 @@ def scale_intrinsics(K: np.ndarray, sx: float, sy: float) -> np.ndarray:
     return K2
 
 
-def pixel_grid(height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
-    """``(u, v)`` pixel coordinates, each ``[H,W] float32`` (u = column, v = row)."""
-    v, u = np.mgrid[0:height, 0:width].astype(np.float32)
-    return u, v
-
-
 def unproject(
     depth: np.ndarray,
     K: np.ndarray,
@@ -184,12 +178,3 @@ def bounds(points: np.ndarray, padding: float = 0.0) -> tuple[np.ndarray, np.nda
     lo = pts.min(axis=0).astype(np.float64) - padding
     hi = pts.max(axis=0).astype(np.float64) + padding
     return lo, hi
-
-
-def merge_bounds(a, b):
-    """Union of two ``(min, max)`` bounds; either may be None."""
-    if a is None:
-        return b
-    if b is None:
-        return a
-    return np.minimum(a[0], b[0]), np.maximum(a[1], b[1])

@@ -133,16 +133,16 @@ class FieldFitted:
         xyz, idx = unproject(view.depth, view.K, view.pose)
         heads = ["semantic"] + (["instance"] if self.has_instances else [])
         scale = float(self.model.logit_scale("semantic").detach())
+        out = self.model.predict(xyz, heads=heads, chunk=65536)  # semantic L2-normalised
         with torch.no_grad():
             for s in range(0, len(idx), 65536):
-                out = self.model(torch.from_numpy(xyz[s : s + 65536]), heads=heads)
-                sem = torch.nn.functional.normalize(out["semantic"], dim=-1)
+                sem = out["semantic"][s : s + 65536]
                 p = torch.softmax(scale * sem @ self.bank.T, dim=-1).numpy()
                 j = idx[s : s + 65536]
                 scores[:, j] = p.T
                 labels[j] = p.argmax(1)
                 if self.has_instances:
-                    q = torch.softmax(out["instance"], dim=-1)
+                    q = torch.softmax(out["instance"][s : s + 65536], dim=-1)
                     pi, ii = q.max(-1)
                     inst[j] = ii.numpy()
                     isc[j] = pi.numpy()

@@ -7,7 +7,6 @@ the summary), ``EXPERIMENT.md`` (tables: mean +- sample standard deviation over 
 
 from __future__ import annotations
 
-import json
 from collections import defaultdict
 from pathlib import Path
 
@@ -230,8 +229,3 @@ def write_report(result: dict, out_dir: str | Path) -> list[Path]:
 
 def _keys(name: str) -> tuple[str, ...]:
     return ("k", "noise") if name == "noise" else ("k",)
-
-
-def load_result(path: str | Path) -> dict:
-    """Read back an ``EXPERIMENT.json`` report."""
-    return json.loads(Path(path).read_text())

@@ -382,7 +382,9 @@ class ClipField(nn.Module):
         chunk: int = 65536,
         normalize: bool = True,
     ) -> dict:
-        """Inference over many points in chunks (no autograd).
+        """Inference over many points in chunks (no autograd): the one chunked inference
+        (:meth:`clipfields.memory.Memory.segment`'s field path and the evaluation's field
+        method use it).
 
         Args:
             xyz_world: ``[N,3]`` world positions, metres (tensor or array).
@@ -403,8 +405,7 @@ class ClipField(nn.Module):
                 parts[n].append(out[n])
         res = {}
         for n in names:
-            dim = self.heads[n][2].out_features
-            v = torch.cat(parts[n]) if parts[n] else torch.zeros(0, dim)
+            v = torch.cat(parts[n]) if parts[n] else torch.zeros(0, self.heads[n][2].out_features)
             if normalize and n != "instance":
                 v = torch.nn.functional.normalize(v, dim=-1)
             res[n] = v

@@ -251,13 +251,6 @@ def index_frame_files(folder: Path, frame_id) -> dict[int, Path]:
     return out
 
 
-def resize_depth_nearest(depth: np.ndarray, width: int, height: int) -> np.ndarray:
-    """Resample depth to ``width x height`` by nearest neighbour (never blends across edges)."""
-    if depth.shape == (height, width):
-        return depth
-    return cv2.resize(depth, (width, height), interpolation=cv2.INTER_NEAREST)
-
-
 def resample_nearest(img: np.ndarray, width: int, height: int) -> np.ndarray:
     """Resample ``[h,w,...]`` to ``[height,width,...]`` by nearest neighbour, pixel centres
     aligned (output pixel ``u`` takes source column ``floor((u + 0.5) * w / width)``), the
