@@ -149,6 +149,25 @@ def test_train_errors_name_the_flag_typed(tmp_path, capsys, args, flag):
     assert not (tmp_path / "run").exists()
 
 
+def test_library_warnings_and_errors_reach_the_user_in_flags(monkeypatch, capsys):
+    import warnings
+
+    from clipfields.commands import export
+    from clipfields.errors import ClipFieldsError
+
+    def run(args):
+        warnings.warn("StoreConfig.dims 3 keeps little of the energy", UserWarning, stacklevel=1)
+        raise ClipFieldsError("out: exists; choose a new folder or pass overwrite=True")
+
+    monkeypatch.setattr(export, "run", run)
+    with pytest.warns(UserWarning, match=r"^--dims 3 keeps little"):
+        rc = cli.main(["export", "run", "-o", "out", "--dims", "3"])
+    assert rc == 2
+    assert (
+        capsys.readouterr().err == "error: out: exists; choose a new folder or pass --overwrite\n"
+    )
+
+
 def test_a_command_module_that_fails_to_import_is_an_error_naming_it(monkeypatch):
     monkeypatch.setattr(cli, "COMMANDS", [*cli.COMMANDS, "no_such_command"])
     with pytest.raises(ImportError, match=r"'no_such_command'.*clipfields\.commands\.no_such"):
