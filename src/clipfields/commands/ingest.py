@@ -12,6 +12,13 @@ from clipfields.io import FORMATS, CaptureOptions, open_capture
 
 HELP = "fuse a posed RGB-D capture into a voxel-downsampled coloured point cloud (PLY)"
 
+#: The library's names for what the options set (:func:`clipfields.cli.translate`).
+FLAGS = {
+    "CaptureOptions.stride": "--stride",
+    "CaptureOptions.skip_bad_frames": "--skip-bad-frames",
+    "open_capture(format=...)": "--format",
+}
+
 
 def add_arguments(p) -> None:
 

@@ -44,7 +44,7 @@ class CaptureOptions:
 
     def __post_init__(self):
         if self.stride < 1:
-            raise CaptureError(f"--stride must be >= 1, got {self.stride}")
+            raise CaptureError(f"CaptureOptions.stride must be >= 1, got {self.stride}")
         if self.start < 0 or (self.stop is not None and self.stop < self.start):
             raise CaptureError(f"bad frame range start={self.start} stop={self.stop}")
         if not (self.depth_min >= 0 and self.depth_max > self.depth_min):
@@ -249,13 +249,6 @@ def index_frame_files(folder: Path, frame_id) -> dict[int, Path]:
             raise CaptureError(f"duplicate frame id {i}: {out[i].name} and {p.name}", folder)
         out[i] = p
     return out
-
-
-def resize_depth_nearest(depth: np.ndarray, width: int, height: int) -> np.ndarray:
-    """Resample depth to ``width x height`` by nearest neighbour (never blends across edges)."""
-    if depth.shape == (height, width):
-        return depth
-    return cv2.resize(depth, (width, height), interpolation=cv2.INTER_NEAREST)
 
 
 def resample_nearest(img: np.ndarray, width: int, height: int) -> np.ndarray:
