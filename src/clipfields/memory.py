@@ -732,19 +732,22 @@ class Memory:
         nf = int(use_field.sum())
         if nf:
             Et = torch.from_numpy(E)
+            p = torch.from_numpy(pts[use_field])
             fi = flat[use_field]
             heads = ["semantic"] + (["instance"] if inst is not None else [])
-            # the field's chunked inference (semantic L2-normalised), then label chunk by chunk
-            out = self.field.predict(pts[use_field], heads=heads, chunk=chunk)
-            for s in range(0, nf, chunk):
-                S = out["semantic"][s : s + chunk] @ Et.T
-                v, i = S.max(dim=1)
-                lab[fi[s : s + chunk]] = i.numpy().astype(np.int32)
-                sc[fi[s : s + chunk]] = v.numpy()
-                if inst is not None:
-                    inst[fi[s : s + chunk]] = (
-                        out["instance"][s : s + chunk].argmax(dim=1).numpy() - 1
-                    )
+            # streamed, not ClipField.predict: each chunk's [chunk, D] outputs are reduced to
+            # labels before the next is computed (a 2048x2048 view far from the cloud would
+            # otherwise hold 4M x 768 floats), and every chunk is one call of the field, which
+            # the server's abandonment check wraps
+            with torch.inference_mode():
+                for s in range(0, nf, chunk):
+                    out = self.field(p[s : s + chunk], heads=heads)
+                    f = torch.nn.functional.normalize(out["semantic"].float(), dim=-1)
+                    v, i = (f @ Et.T).max(dim=1)
+                    lab[fi[s : s + chunk]] = i.numpy().astype(np.int32)
+                    sc[fi[s : s + chunk]] = v.numpy()
+                    if inst is not None:
+                        inst[fi[s : s + chunk]] = out["instance"].argmax(dim=1).numpy() - 1
         used = "field" if method == "field" else ("nearest+field" if nf else "nearest")
         names = list(names)
         if unknown is not None:

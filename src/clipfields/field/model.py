@@ -382,9 +382,10 @@ class ClipField(nn.Module):
         chunk: int = 65536,
         normalize: bool = True,
     ) -> dict:
-        """Inference over many points in chunks (no autograd): the one chunked inference
-        (:meth:`clipfields.memory.Memory.segment`'s field path and the evaluation's field
-        method use it).
+        """Inference over many points in chunks (no autograd), every output kept (the
+        evaluation's field method uses it; :meth:`clipfields.memory.Memory.segment` and
+        :func:`clipfields.store.write_store` stream instead, reducing each chunk before the
+        next).
 
         Args:
             xyz_world: ``[N,3]`` world positions, metres (tensor or array).
