@@ -70,6 +70,17 @@ def test_reprojection_transfers_labels_exactly_on_a_plane():
     np.testing.assert_allclose(scores[:, 0, -1], [1 / 3] * 3, atol=1e-6)
 
 
+def test_reprojection_of_a_view_that_sees_none_of_a_labelled_view():
+    """In a room most labelled views see nothing of a given test view: no votes, no error."""
+    rp = Reprojection(3, depth_tolerance=0.02, fill_radius=0)
+    d0, lab0 = _plane_view(0.0)
+    rp.add_view(d0, K, _pose(0.0), lab0)  # the plane at z=1 in front of the camera
+    turned = _pose(0.0)
+    turned[:3, :3] = np.diag([-1.0, 1.0, -1.0])  # the test camera looks the other way
+    pred, scores = rp.segment(d0, K, turned)
+    assert (pred == 0).all() and np.allclose(scores, 1 / 3)
+
+
 def test_reprojection_drops_occluded_labels():
     rp = Reprojection(3, depth_tolerance=0.02, fill_radius=0)
     d0, lab0 = _plane_view(0.0, z=2.0)  # labelled wall at z=2

@@ -204,6 +204,8 @@ class Reprojection:
         z, lab, w = z[ok], lab[ok], w[ok]
         order = np.lexsort((z, pix))  # by pixel, nearest first
         pix, z, lab, w = pix[order], z[order], lab[order], w[order]
+        if len(pix) == 0:  # (in a room, most labelled views see nothing of a test view)
+            return votes
         first = np.r_[True, pix[1:] != pix[:-1]]  # z-buffer: nearest point per pixel
         pix, z, lab, w = pix[first], z[first], lab[first], w[first]
         d = depth.ravel()[pix]
