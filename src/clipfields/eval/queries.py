@@ -67,7 +67,7 @@ from clipfields.field import FieldConfig, HashGridConfig
 from clipfields.geometry import unproject
 from clipfields.io import open_capture
 from clipfields.memory import load
-from clipfields.objects import connected_components
+from clipfields.objects import FoundRule, connected_components
 from clipfields.sample_data import get_sample_scene
 from clipfields.text import TEMPLATES, normalize_text
 from clipfields.train import TrainConfig, train
@@ -712,6 +712,11 @@ def main(argv=None, log=print) -> int:
                    help="choose the found rule and compare prompt templates (calibration split)")  # fmt: skip
     p.add_argument("--select", action="store_true",
                    help="compare the candidate field settings (validation frames)")  # fmt: skip
+    p.add_argument("--template", choices=list(TEMPLATES),
+                   help="answer with this query template (default: the memory's)")  # fmt: skip
+    p.add_argument("--near", type=float, help="the found rule's near (default: the calibrated)")
+    p.add_argument("--margin", type=float,
+                   help="the found rule's margin (default: the calibrated)")  # fmt: skip
     p.add_argument("--work-dir", help="keep the dataset and runs here (default: a temp folder)")
     p.add_argument("-o", "--output", help="write the rows and summary as JSON here")
     args = p.parse_args(argv)
@@ -748,6 +753,13 @@ def _main(args, log) -> int:
                 run = train_run(ds, work / "run", DEMO_TRAIN)
                 log(f"trained the field ({DEMO_TRAIN}) in {time.perf_counter() - t0:.0f} s")
             mem = load(run, progress=False)
+            if args.template:  # e.g. what --calibrate chose on this scene's calibration queries
+                mem.prompt_template = args.template
+            if args.near is not None or args.margin is not None:
+                mem.found_rule = FoundRule(
+                    margin=mem.found_rule.margin if args.margin is None else args.margin,
+                    near=mem.found_rule.near if args.near is None else args.near,
+                )
             if args.calibrate:
                 result["calibration"] = calibrate(scene, mem, log)
             else:
@@ -756,9 +768,12 @@ def _main(args, log) -> int:
                 s = summarise(rows)
                 result.update(rows=rows, summary=s, split=args.split,
                               found_rule={"margin": mem.found_rule.margin,
-                                          "near": mem.found_rule.near})  # fmt: skip
+                                          "near": mem.found_rule.near},
+                              template=mem.prompt_template)  # fmt: skip
                 log(f"{len(qs)} {args.split} queries on {scene.name} (label frames "
-                    f"{scene.label_frames}, 2D test frames {scene.test_frames}):\n")  # fmt: skip
+                    f"{scene.label_frames}, 2D test frames {scene.test_frames}; template "
+                    f"{mem.prompt_template!r}, found rule near {mem.found_rule.near:g}, margin "
+                    f"{mem.found_rule.margin:+g}):\n")  # fmt: skip
                 log(table(rows, s))
         if args.output:
             Path(args.output).write_text(json.dumps(result, indent=1, default=float))
