@@ -1,0 +1,462 @@
+"""The :class:`Memory` class: a queryable semantic memory over a scene cloud.
+
+Holds the scene cloud, the feature store and the run's labels and encoders, with what queries
+share and memoise (text embeddings, the KD-tree, the scene's labels and objects, floors); its
+long methods delegate to the package's private modules, each a function of the memory:
+``_query`` (text and image queries), ``_segment`` (per-pixel labels of a view), ``_goal``
+(navigation goals) and ``_render`` (heatmap images). :func:`clipfields.memory.load` builds one
+from a run folder or an exported memory.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections import OrderedDict
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from clipfields.errors import ClipFieldsError, RunError
+from clipfields.memory import _goal, _query, _render, _segment
+from clipfields.memory._result import QueryResult, SegmentResult, l2n
+from clipfields.navigation import estimate_floor
+from clipfields.objects import (
+    FoundRule,
+    ObjectConfig,
+    SceneObject,
+    group_objects,
+    instances_are_real,
+    object_index,
+)
+from clipfields.render import heatmap_ply
+from clipfields.store import FeatureStore
+from clipfields.text import DEFAULT_TEMPLATE, TEMPLATES, normalize_text
+
+
+class Memory:
+    """A queryable semantic memory over a scene cloud.
+
+    Usually made by :func:`~clipfields.memory.load`; can be built from arrays (tests, servers).
+
+    Args:
+        xyz: ``[M,3]`` scene points (metres, world frame); ``rgb``: ``[M,3] uint8`` or None.
+        features: a :class:`~clipfields.store.FeatureStore` (what :func:`~clipfields.memory.load` gives), or the
+            field outputs at the scene points as arrays: ``"semantic" [M,Dt]`` (required),
+            ``"visual" [M,Dc]`` (optional), ``"instance" [M] int32`` ids (-1 none, optional),
+            L2-normalised here and held as they are
+            (:meth:`~clipfields.store.FeatureStore.from_arrays`).
+        vocabulary: the run's labels; ``label_embeddings``: ``[L,Dt]`` their text embeddings.
+        text_encoder, clip_encoder: objects with ``encode(list[str])`` resp.
+            ``encode_text`` / ``encode_images``, or zero-argument callables building them on
+            first use, or None (a query that needs one then raises).
+        field: the :class:`~clipfields.field.model.ClipField` for views far from the cloud, or
+            a zero-argument callable loading it on first use, or None.
+        run_dir, config: the run folder and its ``config.json`` (informational; its
+            ``"instance_ids"`` says whether the instance head's ids are real, see
+            :func:`clipfields.objects.instances_are_real`).
+        clip_reason: why the run has no visual head (for the error message).
+        background: the vocabulary's everything-else class name(s) (a name, a list, or None:
+            ``"background"`` when the vocabulary has it).
+        object_config: :class:`~clipfields.objects.ObjectConfig` (grouping into objects).
+        found_rule: :class:`~clipfields.objects.FoundRule` (the "not here" decision).
+        prompt_template: a :data:`clipfields.text.TEMPLATES` name wrapping text queries
+            (default :data:`clipfields.text.DEFAULT_TEMPLATE`).
+    """
+
+    def __init__(
+        self,
+        xyz,
+        rgb,
+        features: dict,
+        vocabulary,
+        label_embeddings,
+        text_encoder=None,
+        clip_encoder=None,
+        field=None,
+        run_dir=None,
+        config: dict | None = None,
+        clip_reason: str | None = None,
+        background: str | list[str] | None = None,
+        object_config: ObjectConfig | None = None,
+        found_rule: FoundRule | None = None,
+        prompt_template: str = DEFAULT_TEMPLATE,
+    ):
+        self.xyz = np.ascontiguousarray(xyz, dtype=np.float32)
+        m = len(self.xyz)
+        if m == 0:
+            raise RunError("the scene cloud is empty")
+        self.rgb = (
+            np.full((m, 3), 160, np.uint8) if rgb is None else np.asarray(rgb, dtype=np.uint8)
+        )
+        store = (
+            features
+            if isinstance(features, FeatureStore)
+            else FeatureStore.from_arrays({k: v for k, v in features.items() if v is not None})
+        )
+        if store.num_points != m:
+            head = "instance" if store.instance is not None and len(store.instance) != m else None
+            for name, h in store.heads.items():
+                head = name if len(h.codes) != m else head
+            raise RunError(f"{head} features have {store.num_points} rows for {m} points")
+        self.store = store
+        self.instance = store.instance
+        self.vocabulary = list(vocabulary)
+        self.label_embeddings = l2n(label_embeddings)
+        self._text = text_encoder
+        self._clip = clip_encoder
+        # a loader is told apart from a field once, here: what the setter or the loader gives
+        # is the field, whatever its type (the server wraps it in a checking proxy)
+        loader = field is not None and not isinstance(field, torch.nn.Module)
+        self._field_loader = field if loader else None
+        self._field = None if loader else field
+        self._field_lock = threading.Lock()
+        self.run_dir = None if run_dir is None else Path(run_dir)
+        self.config = config or {}
+        self.clip_reason = clip_reason
+        self._text_cache: OrderedDict = OrderedDict()
+        self._cache_lock = threading.Lock()
+        self._encode_lock = threading.Lock()
+        self._tree = None
+        self._spacing = None
+        self._floors: dict = {}
+        self._vocab_scene: tuple[np.ndarray, np.ndarray] | None = None
+        if background is None:
+            background = ["background"] if "background" in self.vocabulary else []
+        elif isinstance(background, str):
+            background = [background]
+        self.background = [b for b in background if b in self.vocabulary]
+        self.object_config = object_config or ObjectConfig()
+        self.object_config.check()
+        self.found_rule = found_rule or FoundRule()
+        if prompt_template not in TEMPLATES:
+            raise ClipFieldsError(
+                f"unknown prompt template {prompt_template!r}; use one of {', '.join(TEMPLATES)}"
+            )
+        self.prompt_template = prompt_template
+        self._objects: list[SceneObject] | None = None
+        self._owner: np.ndarray | None = None
+        self._objects_lock = threading.Lock()
+        self._ref: tuple[np.ndarray, np.ndarray] | None = None
+
+    # ----------------------------------------------------------------------------- helpers
+    @property
+    def field(self):
+        """The :class:`~clipfields.field.model.ClipField` (loaded on first use), or None."""
+        if self._field is None and self._field_loader is not None:
+            with self._field_lock:
+                if self._field is None and self._field_loader is not None:
+                    self._field = self._field_loader()
+                    self._field_loader = None
+        return self._field
+
+    @field.setter
+    def field(self, value) -> None:
+        with self._field_lock:
+            self._field, self._field_loader = value, None
+
+    def wrap_field(self, wrap) -> None:
+        """Replace the field by ``wrap(field)``: now if it is loaded, else when it is first
+        loaded (the loader stays lazy)."""
+        with self._field_lock:
+            if self._field is not None:
+                self._field = wrap(self._field)
+            elif self._field_loader is not None:
+                load = self._field_loader
+                self._field_loader = lambda: wrap(load())
+
+    @property
+    def has_field(self) -> bool:
+        """Whether a field is available (without loading it)."""
+        return self._field is not None or self._field_loader is not None
+
+    @property
+    def num_points(self) -> int:
+        return len(self.xyz)
+
+    @property
+    def has_visual(self) -> bool:
+        """Whether the run has a visual (CLIP) head."""
+        return "visual" in self.store.heads
+
+    @property
+    def has_instances(self) -> bool:
+        return self.instance is not None
+
+    def features(self, head: str) -> np.ndarray:
+        """``[M,D] float32`` cached outputs of ``head`` at the scene points, as the store holds
+        them (a full decoded copy, for analysis: queries never build it)."""
+        if head not in self.store.heads:
+            raise ClipFieldsError(f"the run has no {head} head")
+        return self.store.heads[head].decode()
+
+    def _encoder(self, kind: str):
+        attr = "_text" if kind == "text" else "_clip"
+        enc = getattr(self, attr)
+        method = "encode" if kind == "text" else "encode_text"
+        if enc is not None and not hasattr(enc, method):
+            enc = enc()  # a factory: build the encoder on first use
+            setattr(self, attr, enc)
+        if enc is None:
+            raise ClipFieldsError(f"no {kind} encoder available for this memory")
+        return enc
+
+    def _require_visual(self, what: str) -> None:
+        if not self.has_visual:
+            why = f" ({self.clip_reason})" if self.clip_reason else ""
+            raise ClipFieldsError(
+                f"{what} needs CLIP, but this run was trained without a visual head{why}; use "
+                "the semantic mode, or retrain with CLIP"
+            )
+
+    def embed_text(self, texts: list[str], kind: str = "text") -> np.ndarray:
+        """``[n,D] float32`` normalised embeddings of ``texts`` with the run's text encoder
+        (``kind="text"``) or CLIP's text tower (``kind="clip"``); memoised (LRU, 512).
+
+        Each text is first put in the canonical spelling of :func:`clipfields.text.
+        normalize_text` (the one label names get at build time)."""
+        texts = [normalize_text(t) for t in texts]
+        with self._cache_lock:
+            found = {t: self._text_cache.get((kind, t)) for t in texts}
+        missing = [t for t, v in found.items() if v is None]
+        if missing:
+            enc = self._encoder(kind)
+            with self._encode_lock:  # tokenizers are not thread-safe
+                e = enc.encode(missing) if kind == "text" else enc.encode_text(missing)
+            found.update(zip(missing, l2n(e), strict=True))
+        with self._cache_lock:  # concurrent queries (the server) share the cache
+            for t in texts:
+                self._text_cache[(kind, t)] = found[t]
+                self._text_cache.move_to_end((kind, t))
+            while len(self._text_cache) > 512:
+                self._text_cache.popitem(last=False)
+        return np.stack([found[t] for t in texts])
+
+    def query_embedding(self, text: str, kind: str = "text") -> np.ndarray:
+        """``[1,D]`` embedding of a query: the normalised mean of its prompts under
+        ``prompt_template`` (:data:`clipfields.text.TEMPLATES`; ``"plain"`` is the text)."""
+        prompts = [t.replace("{}", normalize_text(text)) for t in TEMPLATES[self.prompt_template]]
+        e = self.embed_text(prompts, kind)
+        return l2n(e.mean(axis=0, keepdims=True))
+
+    def _head(self, head: str, emb: np.ndarray):
+        h = self.store.heads[head]
+        got = np.asarray(emb).shape[-1]
+        if got != h.dim:
+            raise ClipFieldsError(
+                f"embedding has {got} dims but the {head} head has {h.dim}: the encoder "
+                "is not the one the run was trained with"
+            )
+        return h
+
+    def _scores(self, head: str, emb: np.ndarray) -> np.ndarray:
+        """``[M,n] float32`` scores of every scene point for ``emb [n,D]`` (one chunked pass
+        over the feature store)."""
+        emb = np.ascontiguousarray(emb, dtype=np.float32)
+        return self._head(head, emb).scores(emb)
+
+    @property
+    def tree(self):
+        """KD-tree over the scene cloud (built on first use)."""
+        if self._tree is None:
+            from scipy.spatial import cKDTree
+
+            self._tree = cKDTree(self.xyz)
+        return self._tree
+
+    @property
+    def point_spacing(self) -> float:
+        """Median distance (m) between a scene point and its nearest neighbour."""
+        if self._spacing is None:
+            rng = np.random.default_rng(0)
+            idx = rng.choice(self.num_points, min(2000, self.num_points), replace=False)
+            d, _ = self.tree.query(self.xyz[idx], k=2)
+            self._spacing = float(np.median(d[:, 1])) if self.num_points > 1 else 0.01
+        return self._spacing
+
+    # ----------------------------------------------------------------------------- queries
+    def query(
+        self,
+        text: str,
+        mode: str = "semantic",
+        top_k: int = 10,
+        nms_radius: float = 0.1,
+        weights: str | tuple[float, float] = "balanced",
+    ) -> QueryResult:
+        """Where in the scene is ``text``?
+
+        Args:
+            text: a non-empty natural-language query.
+            mode: ``"semantic"`` (text encoder vs semantic head), ``"visual"`` (CLIP text vs
+                visual head) or ``"both"`` (weighted z-scores; see :mod:`clipfields.memory`).
+            top_k: how many spatially distinct answers to return (>= 1).
+            nms_radius: minimum distance (m) between two top-k answers (0: plain top-k).
+            weights: ``(semantic, visual)`` for ``"both"``, or a preset name ``"balanced"``
+                (1:1), ``"literal"`` (10:1), ``"visual"`` (1:10).
+
+        Returns:
+            a :class:`QueryResult`.
+        """
+        return _query.query(self, text, mode, top_k, nms_radius, weights)
+
+    def _reference(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(E [R,Dt], near [R] bool)``: the found rule's reference names embedded with the
+        run's text encoder, and which are near a label of the scene's objects (memoised)."""
+        return _query.reference(self)
+
+    def objects(self) -> tuple[list[SceneObject], np.ndarray]:
+        """The scene's objects (:func:`clipfields.objects.group_objects`, computed once) and
+        ``[M] int64`` the object of every scene point (-1 none)."""
+        with self._objects_lock:
+            if self._objects is None:
+                ids, best = self.label_scene(None)
+                inst = self.instance if instances_are_real(self.config) else None
+                self._objects = group_objects(
+                    self.xyz, ids, best, self.vocabulary, background=set(self.background),
+                    instance=inst, config=self.object_config, point_spacing=self.point_spacing,
+                )  # fmt: skip
+                self._owner = object_index(self._objects, self.num_points)
+            return self._objects, self._owner
+
+    def localize(self, image, top_k: int = 10, nms_radius: float = 0.1) -> QueryResult:
+        """Which scene points look like ``image`` (``[H,W,3] uint8`` or a path)?
+
+        The CLIP image embedding of the whole image against the visual head; the result's
+        ``best`` / ``top_k`` are where what the image shows is, ``scores`` the heatmap.
+
+        Raises:
+            ClipFieldsError: the run has no visual head, or the image cannot be read.
+        """
+        return _query.localize(self, image, top_k, nms_radius)
+
+    def label_scene(self, labels: list[str] | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Label every scene point: ``(ids [M] int32, cosine [M] float32)`` over ``labels``
+        (default: the run's vocabulary)."""
+        names, E = self._label_set(labels)
+        if labels is None and self._vocab_scene is not None:
+            return self._vocab_scene
+        E = np.ascontiguousarray(E, dtype=np.float32)
+        out = self._head("semantic", E).best(E)  # chunk by chunk: never [M, L]
+        if labels is None:
+            self._vocab_scene = out
+        return out
+
+    def _label_set(self, labels):
+        if labels is None:
+            return self.vocabulary, self.label_embeddings
+        labels = [labels] if isinstance(labels, str) else list(labels)
+        if not labels:
+            raise ClipFieldsError("the label list is empty")
+        bad = [x for x in labels if not isinstance(x, str) or not x.strip()]
+        if bad:
+            raise ClipFieldsError(f"labels must be non-empty strings, got {bad[:3]}")
+        return labels, self.embed_text([x.strip() for x in labels], "text")
+
+    def segment(
+        self,
+        depth,
+        pose,
+        K,
+        labels: list[str] | None = None,
+        method: str = "auto",
+        radius: float | None = None,
+        chunk: int = 65536,
+        unknown: float | None = None,
+    ) -> SegmentResult:
+        """Per-pixel labels of a posed depth view.
+
+        Each pixel with depth is back-projected to a world point. With ``method="auto"`` (the
+        default) it takes the cached field output of the nearest scene point when one lies
+        within ``radius`` (default ``max(2.5 x point spacing, 1 cm)``) and runs the field
+        itself on the rest; ``"field"`` runs the field on every pixel; ``"nearest"`` never
+        does (pixels with no scene point within ``radius`` get -1).
+
+        Args:
+            depth: ``[H,W]`` metres, 0 = no depth (those pixels get label -1).
+            pose: ``[4,4]`` camera-to-world (OpenCV axes). K: ``[3,3]`` intrinsics of the image.
+            labels: any list of strings (encoded with the run's text encoder); None = the run's
+                vocabulary.
+            unknown: answer "unknown" where no label is likely: a pixel whose cosine to its
+                best label is below ``unknown`` (a fraction in (0, 1]) times the median cosine
+                of the scene points that label wins (over the same label list) gets the extra
+                label ``"unknown"``, appended to ``label_names``. The field is then less sure
+                of that pixel than of a typical point of the label; the rule is relative, like
+                the object grouping's (:class:`~clipfields.objects.ObjectConfig`
+                ``min_relative``, 0.9). None (default): every pixel with depth gets a label.
+
+        Returns:
+            a :class:`SegmentResult`.
+        """
+        return _segment.segment(self, depth, pose, K, labels, method, radius, chunk, unknown)
+
+    # ----------------------------------------------------------------------------- navigation
+    def floor(self, up=None):
+        """The :class:`~clipfields.navigation.FloorFrame` of the scene (memoised per ``up``)."""
+
+        key = None if up is None else tuple(np.round(np.asarray(up, float), 6))
+        if key not in self._floors:
+            self._floors[key] = estimate_floor(self.xyz, up=up)
+        return self._floors[key]
+
+    def look_at(
+        self, target, up=None, mode: str = "semantic", require_found: bool = True, **kwargs
+    ) -> dict:
+        """A goal for a mobile robot to look at ``target``.
+
+        Args:
+            target: a text query (answered with :meth:`query`, ``mode``) or a ``[3]`` point.
+                For a text query the goal looks at the best object's centroid, with line of
+                sight tested up to its 3D box (:func:`clipfields.navigation.plan_look_at`'s
+                ``box``); the best point stands in when the scene has no objects.
+            up: ``[3]`` up vector of the world frame; None estimates it from the cloud.
+            require_found: for a text query the rule of :attr:`QueryResult.found` says is not
+                in the scene, raise instead of planning to the best guess.
+            kwargs: :func:`clipfields.navigation.plan_look_at` options (``min_distance`` 0.5,
+                ``max_distance`` 1.5, ``robot_height`` 1.4, ``robot_radius`` 0.2,
+                ``camera_height`` 1.3, ``cell`` 0.05, ...).
+
+        Returns:
+            the goal dict of :func:`~clipfields.navigation.plan_look_at`, plus ``query``,
+            ``mode``, ``score``, ``found`` and ``object`` (the best object's JSON, or None) when
+            ``target`` is text.
+
+        Raises:
+            ClipFieldsError: ``require_found`` and the query is not found; no reachable goal.
+        """
+        return _goal.look_at(self, target, up, mode, require_found, **kwargs)
+
+    # ----------------------------------------------------------------------------- export
+    def export_ply(self, path, result: QueryResult | np.ndarray, cmap: str = "turbo") -> Path:
+        """Write a heatmap PLY: scene points coloured by score, ``score`` as a vertex property."""
+
+        scores = result.scores if isinstance(result, QueryResult) else np.asarray(result)
+        heatmap_ply(path, self.xyz, scores, cmap=cmap)
+        return Path(path)
+
+    def render_png(
+        self,
+        path,
+        result: QueryResult | np.ndarray,
+        pose=None,
+        K=None,
+        width: int = 800,
+        height: int = 600,
+        up=None,
+        cmap: str = "turbo",
+    ) -> np.ndarray:
+        """Render the heatmap from a camera (``pose`` + ``K``; default a bird's-eye view along
+        the scene's up) with z-buffered splats, mark the top answers, save a PNG; returns the
+        ``[H,W,3] uint8`` image."""
+        return _render.render_png(self, path, result, pose, K, width, height, up, cmap)
+
+    def info(self) -> dict:
+        """Plain summary of the memory (points, heads, vocabulary, encoders)."""
+        return {
+            "run_dir": None if self.run_dir is None else str(self.run_dir),
+            "points": self.num_points,
+            "heads": sorted(self.store.heads) + (["instance"] if self.has_instances else []),
+            "store": self.store.describe(),
+            "vocabulary": self.vocabulary,
+            "encoders": self.config.get("encoders"),
+            "step": self.config.get("step"),
+        }

@@ -1,0 +1,148 @@
+"""Loading a memory: a run folder or an exported memory, opened as a :class:`Memory`.
+
+:func:`load` reads a run folder (``config.json``, the scene cloud, its feature store, computed
+once into the run's cache) or an exported memory (:func:`clipfields.export.export_memory`: its
+own store), and builds the :class:`~clipfields.memory.Memory` with lazy loaders for the field
+and the encoders; :func:`label_embeddings` reads the run's label embeddings without loading
+the weights; ``_background`` and ``_clip_reason`` read what the run's config (or its dataset's
+``meta.json``) says about the everything-else class and the missing visual head.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from clipfields.encoders import ClipEncoder, TextEncoder
+from clipfields.errors import RunError
+from clipfields.export import MEMORY_FILE, load_exported_field, open_exported
+from clipfields.memory._core import Memory
+from clipfields.store import StoreConfig, read_scene, run_store
+from clipfields.train import check_field_files, load_field, read_run_config
+
+
+def label_embeddings(model_path: Path) -> np.ndarray:
+    """``[L,Dt] float32`` label embeddings from a weights file, without loading the weights."""
+    from safetensors import safe_open
+
+    try:
+        with safe_open(str(model_path), framework="np") as f:
+            return f.get_tensor("label_embeddings").astype(np.float32)
+    except Exception as e:  # missing tensor, truncated or corrupt file
+        raise RunError(f"{model_path}: no readable label_embeddings ({e})") from None
+
+
+def load(
+    run_dir,
+    text_encoder=None,
+    clip_encoder=None,
+    backend: str = "auto",
+    progress: bool = True,
+    options: dict | None = None,
+    store: StoreConfig | None = None,
+) -> Memory:
+    """Load a run folder, or a memory exported from one (``clipfields export``), as a
+    :class:`Memory`.
+
+    Args:
+        run_dir: a run folder written by ``clipfields train``, or an exported memory.
+        text_encoder / clip_encoder: encoders to use instead of the ones named in the run's
+            ``config.json`` (built lazily on the first query that needs them).
+        backend: hash grid backend for the field (loaded on first use).
+        progress: tqdm bar while computing a run's feature store.
+        store: a run's :class:`~clipfields.store.StoreConfig` (default int8, 99.9% energy);
+            an exported memory has its own store and ignores it.
+        options: further :class:`Memory` arguments (``object_config``, ``found_rule``,
+            ``prompt_template``).
+
+    Raises:
+        RunError: no such folder, not a run, incompatible version, corrupt weights, no scene.
+    """
+
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        raise RunError(f"{run_dir}: no such run folder")
+    exported = (run_dir / MEMORY_FILE).is_file()
+    if exported:
+        cfg, xyz, rgb, fstore = open_exported(run_dir)
+        field = None
+    else:
+        cfg = read_run_config(run_dir)
+        check_field_files(run_dir, cfg)  # a damaged config or weights fail now, not later
+        xyz, rgb = read_scene(run_dir / "scene.safetensors")
+        fstore, field = run_store(run_dir, store, backend=backend, progress=progress)
+    if field is None:
+
+        def field():
+            if exported:
+                return load_exported_field(run_dir, backend=backend)
+            return load_field(run_dir, backend=backend)[0]
+
+    enc = cfg.get("encoders") or {}
+    tinfo = enc.get("text") or {}
+    cinfo = enc.get("clip") or None
+    vocab = list(cfg.get("vocabulary") or [])
+    le = label_embeddings(run_dir / "model.safetensors")
+    if text_encoder is None:
+        spec = tinfo.get("path") if tinfo.get("path") and Path(tinfo["path"]).is_dir() else None
+        spec = spec or tinfo.get("name")
+
+        def text_encoder():
+
+            return TextEncoder(spec)
+
+    has_visual = "visual" in fstore.heads
+    if clip_encoder is None and cinfo and has_visual:
+        cspec = cinfo.get("path") if cinfo.get("path") and Path(cinfo["path"]).is_dir() else None
+        cspec = cspec or cinfo.get("name")
+
+        def clip_encoder():
+
+            return ClipEncoder(cspec)
+
+    return Memory(
+        xyz,
+        rgb,
+        fstore,
+        vocab,
+        le,
+        text_encoder=text_encoder,
+        clip_encoder=clip_encoder,
+        field=field,
+        run_dir=run_dir,
+        config={k: v for k, v in cfg.items() if k != "label_embeddings"},
+        clip_reason=None if has_visual else _clip_reason(cfg),
+        background=_background(cfg),
+        **(options or {}),
+    )
+
+
+def _background(cfg: dict) -> list[str] | None:
+    """The run's everything-else class: ``config.json``'s ``background``, else the dataset's
+    ``meta.json`` one (runs trained before it was recorded), else None (``"background"`` if the
+    vocabulary has it)."""
+    if "background" in cfg:
+        return [cfg["background"]] if cfg["background"] else []
+    ds = cfg.get("dataset")
+    if ds:
+        try:
+            bg = json.loads((Path(ds) / "meta.json").read_text()).get("background")
+        except (OSError, ValueError, AttributeError):
+            bg = None
+        if isinstance(bg, str):
+            return [bg]
+    return None
+
+
+def _clip_reason(cfg: dict) -> str:
+    """Why a run has no visual head: the dataset's recorded reason when it can be read."""
+    reason = cfg.get("visual_disabled_reason")
+    ds = cfg.get("dataset")
+    if not reason and ds:
+        try:
+            reason = json.loads((Path(ds) / "meta.json").read_text()).get("visual_disabled_reason")
+        except (OSError, ValueError):
+            reason = None
+    return reason or "the dataset had no CLIP embeddings"

@@ -1,0 +1,174 @@
+"""Text and image queries: where in the scene is what a text names or an image shows.
+
+The bodies of :meth:`~clipfields.memory.Memory.query` and
+:meth:`~clipfields.memory.Memory.localize`, as functions of the memory they answer over
+(``mem``): scoring the scene points against the query's embedding (one chunked pass over the
+feature store), combining the semantic and visual scores (``"both"``: weighted z-scores), and
+turning the scores into a :class:`~clipfields.memory.QueryResult` (spatially distinct top-k
+points, ranked objects, the "not here" rule's verdict). Also the query modes and weight presets,
+and :func:`load_image` (an image query's input).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from clipfields.errors import ClipFieldsError
+from clipfields.memory._result import QueryResult, l2n, top_k_distinct, zscore
+from clipfields.objects import rank_objects
+
+MODES = ("semantic", "visual", "both")
+WEIGHT_PRESETS = {"balanced": (1.0, 1.0), "literal": (10.0, 1.0), "visual": (1.0, 10.0)}
+
+
+def query(mem, text, mode, top_k, nms_radius, weights) -> QueryResult:
+    """:meth:`~clipfields.memory.Memory.query` over ``mem`` (arguments as there)."""
+    if not isinstance(text, str) or not text.strip():
+        raise ClipFieldsError("the query is empty; ask for something, e.g. 'tissue box'")
+    text = text.strip()
+    if mode not in MODES:
+        raise ClipFieldsError(f"unknown query mode {mode!r}; use one of {', '.join(MODES)}")
+    w = None
+    if mode != "semantic":
+        mem._require_visual(f"a {mode} query")
+    q = mem.query_embedding(text, "text")
+    sem = mem._scores("semantic", q)[:, 0]
+    if mode == "semantic":
+        s = sem
+    else:
+        v = mem._scores("visual", mem.query_embedding(text, "clip"))[:, 0]
+        if mode == "visual":
+            s = v
+        else:
+            w = parse_weights(weights)
+            s = w[0] * zscore(sem) + w[1] * zscore(v)
+    return result(mem, text, mode, s, top_k, nms_radius, w, semantic=sem, query_embedding=q)
+
+
+def parse_weights(weights) -> tuple[float, float]:
+    """``(semantic, visual)`` weights from a :data:`WEIGHT_PRESETS` name or a pair."""
+    if isinstance(weights, str):
+        if weights not in WEIGHT_PRESETS:
+            raise ClipFieldsError(
+                f"unknown weights {weights!r}; use {', '.join(WEIGHT_PRESETS)} or (s, v)"
+            )
+        return WEIGHT_PRESETS[weights]
+    w = tuple(float(x) for x in weights)
+    if len(w) != 2 or min(w) < 0 or sum(w) <= 0:
+        raise ClipFieldsError(f"weights must be two non-negative numbers, got {weights}")
+    return w
+
+
+def result(
+    mem, text, mode, s, top_k, nms_radius, w=None, semantic=None, query_embedding=None
+) -> QueryResult:
+    """The :class:`~clipfields.memory.QueryResult` of scores ``s [M]`` over ``mem``'s scene
+    points: top-k distinct points, ranked objects and (given the text's ``query_embedding``)
+    the found rule's verdict; ``semantic [M]``, the semantic scores objects are judged by
+    (default ``s``)."""
+    if int(top_k) < 1:
+        raise ClipFieldsError(f"top_k must be >= 1, got {top_k}")
+    if nms_radius < 0:
+        raise ClipFieldsError(f"nms_radius must be >= 0, got {nms_radius}")
+    s = np.asarray(s, dtype=np.float32)
+    keep = top_k_distinct(mem.xyz, s, int(top_k), float(nms_radius))
+    top = [
+        {"xyz": [float(c) for c in mem.xyz[i]], "score": float(s[i]), "index": int(i)} for i in keep
+    ]
+    objs, owner = mem.objects()
+    sem = s if semantic is None else np.asarray(semantic, np.float32)
+    ans = rank_objects(objs, owner, s, sem, rank_by="relative" if mode == "semantic" else "mean")
+    ranked = []
+    for oid in ans.order[: int(top_k)]:
+        o = objs[int(oid)]
+        b = int(o.indices[int(np.argmax(s[o.indices]))])
+        ranked.append(
+            o.to_json()
+            | {
+                "query_score": float(ans.mean[oid]),
+                "relative_score": float(ans.relative[oid]),
+                "best_point": {
+                    "xyz": [float(c) for c in mem.xyz[b]],
+                    "score": float(s[b]),
+                    "index": b,
+                },
+            }
+        )
+    best_obj = objs[int(ans.order[0])] if len(ans.order) else None
+    b = ranked[0]["best_point"]["index"] if ranked else int(keep[0])
+    found, evidence = None, None
+    if query_embedding is not None:
+        q_ref = reference(mem)[0] @ query_embedding.reshape(-1)
+        found, evidence = mem.found_rule.decide(ans.best_relative, q_ref, reference(mem)[1])
+    return QueryResult(
+        query=text,
+        mode=mode,
+        best=mem.xyz[b].astype(np.float64),
+        score=float(s[b]),
+        best_index=b,
+        top_k=top,
+        scores=s,
+        weights=w,
+        nms_radius=float(nms_radius),
+        objects=ranked,
+        found=found,
+        found_rule=evidence,
+        object=best_obj,
+    )
+
+
+def reference(mem) -> tuple[np.ndarray, np.ndarray]:
+    """``(E [R,Dt], near [R] bool)``: the found rule's reference names embedded with the
+    run's text encoder, and which are near a label of the scene's objects (memoised)."""
+    with mem._objects_lock:
+        ref = mem._ref
+    if ref is None:
+        objs, _ = mem.objects()
+        E = mem.embed_text(list(mem.found_rule.names()), "text")
+        labels = sorted({o.label_index for o in objs})
+        L = mem.label_embeddings[labels] if labels else np.zeros((0, E.shape[1]), np.float32)
+        near = (
+            (E @ L.T).max(axis=1) >= mem.found_rule.near if len(labels) else np.zeros(len(E), bool)
+        )
+        ref = (E, near)
+        with mem._objects_lock:
+            mem._ref = ref
+    return ref
+
+
+def localize(mem, image, top_k, nms_radius) -> QueryResult:
+    """:meth:`~clipfields.memory.Memory.localize` over ``mem`` (arguments as there)."""
+    mem._require_visual("localizing an image")
+    img = load_image(image)
+    enc = mem._encoder("clip")
+    e = l2n(enc.encode_images([img]))
+    s = mem._scores("visual", e)[:, 0]
+    return result(mem, "<image>", "image", s, top_k, nms_radius)
+
+
+def load_image(image) -> np.ndarray:
+    """``[H,W,3] uint8`` from an array or an image file path."""
+    if isinstance(image, str | Path):
+        p = Path(image)
+        if not p.is_file():
+            raise ClipFieldsError(f"{p}: image not found")
+        try:
+            from PIL import Image
+
+            with Image.open(p) as im:
+                return np.asarray(im.convert("RGB"))
+        except Exception as e:
+            raise ClipFieldsError(f"{p}: cannot read image ({type(e).__name__}: {e})") from None
+    a = np.asarray(image)
+    if a.ndim == 2:
+        a = np.repeat(a[..., None], 3, axis=2)
+    if a.ndim != 3 or a.shape[2] not in (3, 4) or a.size == 0:
+        raise ClipFieldsError(f"image must be [H,W,3], got shape {a.shape}")
+    if a.dtype != np.uint8:
+        a = np.clip(a * (255.0 if a.max() <= 1.0 else 1.0), 0, 255).astype(np.uint8)
+    return np.ascontiguousarray(a[..., :3])
+
+
+# --------------------------------------------------------------------------------- loading
