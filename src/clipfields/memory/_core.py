@@ -297,7 +297,9 @@ class Memory:
         Returns:
             a :class:`QueryResult`.
         """
-        return _query.query(self, text, mode, top_k, nms_radius, weights)
+        return _query.query(
+            self, text, mode=mode, top_k=top_k, nms_radius=nms_radius, weights=weights
+        )
 
     def _reference(self) -> tuple[np.ndarray, np.ndarray]:
         """``(E [R,Dt], near [R] bool)``: the found rule's reference names embedded with the
@@ -327,7 +329,7 @@ class Memory:
         Raises:
             ClipFieldsError: the run has no visual head, or the image cannot be read.
         """
-        return _query.localize(self, image, top_k, nms_radius)
+        return _query.localize(self, image, top_k=top_k, nms_radius=nms_radius)
 
     def label_scene(self, labels: list[str] | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Label every scene point: ``(ids [M] int32, cosine [M] float32)`` over ``labels``
@@ -387,7 +389,17 @@ class Memory:
         Returns:
             a :class:`SegmentResult`.
         """
-        return _segment.segment(self, depth, pose, K, labels, method, radius, chunk, unknown)
+        return _segment.segment(
+            self,
+            depth,
+            pose,
+            K,
+            labels=labels,
+            method=method,
+            radius=radius,
+            chunk=chunk,
+            unknown=unknown,
+        )
 
     # ----------------------------------------------------------------------------- navigation
     def floor(self, up=None):
@@ -423,7 +435,7 @@ class Memory:
         Raises:
             ClipFieldsError: ``require_found`` and the query is not found; no reachable goal.
         """
-        return _goal.look_at(self, target, up, mode, require_found, **kwargs)
+        return _goal.look_at(self, target, up=up, mode=mode, require_found=require_found, **kwargs)
 
     # ----------------------------------------------------------------------------- export
     def export_ply(self, path, result: QueryResult | np.ndarray, cmap: str = "turbo") -> Path:
@@ -447,7 +459,9 @@ class Memory:
         """Render the heatmap from a camera (``pose`` + ``K``; default a bird's-eye view along
         the scene's up) with z-buffered splats, mark the top answers, save a PNG; returns the
         ``[H,W,3] uint8`` image."""
-        return _render.render_png(self, path, result, pose, K, width, height, up, cmap)
+        return _render.render_png(
+            self, path, result, pose=pose, K=K, width=width, height=height, up=up, cmap=cmap
+        )
 
     def info(self) -> dict:
         """Plain summary of the memory (points, heads, vocabulary, encoders)."""

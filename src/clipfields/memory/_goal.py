@@ -14,7 +14,7 @@ from clipfields.memory._result import not_found_reason
 from clipfields.navigation import check_plan_options, plan_look_at
 
 
-def look_at(mem, target, up, mode, require_found, **kwargs) -> dict:
+def look_at(mem, target, *, up, mode, require_found, **kwargs) -> dict:
     """:meth:`~clipfields.memory.Memory.look_at` over ``mem`` (arguments as there)."""
     check_plan_options(**kwargs)  # bad options are reported before the query is answered
     extra = {}

@@ -23,7 +23,7 @@ MODES = ("semantic", "visual", "both")
 WEIGHT_PRESETS = {"balanced": (1.0, 1.0), "literal": (10.0, 1.0), "visual": (1.0, 10.0)}
 
 
-def query(mem, text, mode, top_k, nms_radius, weights) -> QueryResult:
+def query(mem, text, *, mode, top_k, nms_radius, weights) -> QueryResult:
     """:meth:`~clipfields.memory.Memory.query` over ``mem`` (arguments as there)."""
     if not isinstance(text, str) or not text.strip():
         raise ClipFieldsError("the query is empty; ask for something, e.g. 'tissue box'")
@@ -44,7 +44,17 @@ def query(mem, text, mode, top_k, nms_radius, weights) -> QueryResult:
         else:
             w = parse_weights(weights)
             s = w[0] * zscore(sem) + w[1] * zscore(v)
-    return result(mem, text, mode, s, top_k, nms_radius, w, semantic=sem, query_embedding=q)
+    return result(
+        mem,
+        text,
+        mode,
+        s,
+        top_k=top_k,
+        nms_radius=nms_radius,
+        w=w,
+        semantic=sem,
+        query_embedding=q,
+    )
 
 
 def parse_weights(weights) -> tuple[float, float]:
@@ -62,7 +72,7 @@ def parse_weights(weights) -> tuple[float, float]:
 
 
 def result(
-    mem, text, mode, s, top_k, nms_radius, w=None, semantic=None, query_embedding=None
+    mem, text, mode, s, *, top_k, nms_radius, w=None, semantic=None, query_embedding=None
 ) -> QueryResult:
     """The :class:`~clipfields.memory.QueryResult` of scores ``s [M]`` over ``mem``'s scene
     points: top-k distinct points, ranked objects and (given the text's ``query_embedding``)
@@ -138,14 +148,14 @@ def reference(mem) -> tuple[np.ndarray, np.ndarray]:
     return ref
 
 
-def localize(mem, image, top_k, nms_radius) -> QueryResult:
+def localize(mem, image, *, top_k, nms_radius) -> QueryResult:
     """:meth:`~clipfields.memory.Memory.localize` over ``mem`` (arguments as there)."""
     mem._require_visual("localizing an image")
     img = load_image(image)
     enc = mem._encoder("clip")
     e = l2n(enc.encode_images([img]))
     s = mem._scores("visual", e)[:, 0]
-    return result(mem, "<image>", "image", s, top_k, nms_radius)
+    return result(mem, "<image>", "image", s, top_k=top_k, nms_radius=nms_radius)
 
 
 def load_image(image) -> np.ndarray:

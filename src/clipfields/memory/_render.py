@@ -14,7 +14,7 @@ from clipfields.errors import ClipFieldsError
 from clipfields.memory._result import QueryResult
 
 
-def render_png(mem, path, result, pose, K, width, height, up, cmap) -> np.ndarray:
+def render_png(mem, path, result, *, pose, K, width, height, up, cmap) -> np.ndarray:
     """:meth:`~clipfields.memory.Memory.render_png` over ``mem`` (arguments as there)."""
     scores = result.scores if isinstance(result, QueryResult) else np.asarray(result)
     if pose is None:

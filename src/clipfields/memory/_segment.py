@@ -71,7 +71,7 @@ def check_view(depth, pose, K) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return depth, np.asarray(pose, dtype=np.float64), K
 
 
-def segment(mem, depth, pose, K, labels, method, radius, chunk, unknown) -> SegmentResult:
+def segment(mem, depth, pose, K, *, labels, method, radius, chunk, unknown) -> SegmentResult:
     """:meth:`~clipfields.memory.Memory.segment` over ``mem`` (arguments as there)."""
     if unknown is not None and not 0.0 < float(unknown) <= 1.0:
         raise ClipFieldsError(f"unknown must be a fraction in (0, 1], got {unknown}")
