@@ -1,0 +1,364 @@
+"""The FastAPI app (:func:`create_app`): its two worker pools, exception handlers and routes,
+grouped by what they serve (meta, memory queries, image requests, the viewer), wrapped in
+:class:`~clipfields.server._guard.Guard`."""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable
+from typing import Annotated
+
+import numpy as np
+from fastapi import Depends, FastAPI, File, Form, HTTPException, Request, UploadFile
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse, RedirectResponse, Response
+from fastapi.staticfiles import StaticFiles
+
+from clipfields._version import __version__
+from clipfields.errors import ClipFieldsError
+from clipfields.server._adapter import _RunView
+from clipfields.server._decode import (
+    _decode_image,
+    _depth_from_png,
+    _http_text,
+    _parse_json_field,
+    _parse_segment_body,
+    _validation_detail,
+)
+from clipfields.server._encode import _segment_bytes, _to_json
+from clipfields.server._guard import Guard, require_token
+from clipfields.server._limits import (
+    DEFAULT_MAX_BODY_BYTES,
+    DEFAULT_MAX_JSON_BYTES,
+    DEFAULT_MAX_PIXELS,
+    DEFAULT_MAX_QUEUED,
+    DEFAULT_REQUEST_TIMEOUT_S,
+    MAX_TOP_K,
+)
+from clipfields.server._pools import (
+    CheckedField,
+    RequestAbandoned,
+    WorkPool,
+    checkpoint,
+    default_workers,
+)
+from clipfields.server._schemas import (
+    GotoRequest,
+    InfoResponse,
+    Intrinsics,
+    Labels,
+    Pose,
+    QueryRequest,
+    QueryResponse,
+    ScoresRequest,
+    SegmentRequest,
+    SegmentResponse,
+)
+from clipfields.viewer import DEFAULT_MAX_POINTS, STATIC_DIR, encode_scores
+
+
+def create_app(
+    memory,
+    *,
+    token: str | None = None,
+    max_body_bytes: int = DEFAULT_MAX_BODY_BYTES,
+    max_json_bytes: int = DEFAULT_MAX_JSON_BYTES,
+    max_pixels: int = DEFAULT_MAX_PIXELS,
+    workers: int | None = None,
+    heavy_workers: int | None = None,
+    max_queued: int = DEFAULT_MAX_QUEUED,
+    request_timeout: float | None = DEFAULT_REQUEST_TIMEOUT_S,
+    max_viewer_points: int = DEFAULT_MAX_POINTS,
+    run_name: str | None = None,
+):
+    """The ASGI app serving ``memory`` (a :class:`clipfields.memory.Memory` or look-alike).
+
+    Args:
+        memory: the loaded memory; shared by all requests (read-only).
+        token: bearer token every endpoint but ``/health`` (and the static viewer files,
+            schema and docs) requires; None for none. Checked before the body is read.
+        max_body_bytes: upload bodies (``/segment/upload``, ``/localize``) over this get 413.
+        max_json_bytes: JSON bodies over this get 413.
+        max_pixels: images/depth maps with more pixels get 413 (checked on the image header,
+            before decoding).
+        workers: worker threads for text queries, goals and viewer scores (default
+            :func:`default_workers`).
+        heavy_workers: worker threads for image requests (decoding, segmentation, localize);
+            default ``max(1, workers // 2)``. A separate pool: uploads never hold the threads
+            small queries need.
+        max_queued: requests that may wait for a worker of each pool; more get 429.
+        request_timeout: seconds of work a request may take once a worker starts it (checked
+            between chunks of work); past it the request is abandoned with 503. None: no limit.
+        max_viewer_points: cap on the points sent to the viewer.
+        run_name: the run's name shown in ``/info`` and the viewer.
+
+    Returns:
+        The app, wrapped in :class:`Guard` (token and body-size checks before the body is read;
+        an ASGI callable with ``.fastapi`` holding the FastAPI app and ``.state`` its state).
+    """
+    if token is not None and not token.strip():
+        raise ClipFieldsError("the bearer token is empty: give a non-empty token or none")
+    workers = workers or default_workers()
+    heavy_workers = heavy_workers or max(1, workers // 2)
+    light = WorkPool("light", workers, max_queued, trim="idle")
+    heavy = WorkPool("heavy", heavy_workers, max_queued, trim="each")
+    run = _RunView(memory, max_viewer_points, run_name)
+    if hasattr(memory, "wrap_field"):  # every forward pass checks for abandonment (lazily)
+        memory.wrap_field(lambda f: f if isinstance(f, CheckedField) else CheckedField(f))
+
+    app = FastAPI(
+        title="clipfields",
+        version=__version__,
+        description=(
+            "A CLIP-Fields semantic spatial memory: ask where things are, get 3D points "
+            "(metres, world frame). Errors are JSON `{detail}` with a 4xx status (503 when a "
+            "request passed the server's time limit)."
+        ),
+    )
+    app.state.memory = memory
+    app.state.run = run
+    app.state.token = token
+    app.state.pools = {"light": light, "heavy": heavy}
+    app.state.limits = {
+        "max_body_bytes": int(max_body_bytes),
+        "max_json_bytes": int(max_json_bytes),
+        "max_pixels": int(max_pixels),
+        "request_timeout_s": request_timeout,
+    }
+
+    cpu = _runner(light, request_timeout)
+    _error_handlers(app)
+    _meta_routes(app, run)
+    _query_routes(app, memory, run, cpu)
+    _image_routes(app, memory, run, cpu, heavy, max_pixels)
+    _viewer_routes(app, memory, run, cpu)
+
+    wrapped = Guard(app, max_body_bytes, max_json_bytes, token=token)
+    wrapped.fastapi = app
+    wrapped.state = app.state
+    return wrapped
+
+
+class _ClientGone(Exception):
+    """The client of a request disconnected while its work waited or ran."""
+
+
+#: Every endpoint that touches the run depends on the token (documented in the schema; the
+#: check itself happens earlier, in :class:`Guard`).
+_AUTH = [Depends(require_token)]
+
+
+def _runner(light: WorkPool, request_timeout: float | None):
+    """The app's ``cpu(request, fn, *args, pool=light, **kwargs)``."""
+
+    async def cpu(request: Request, fn: Callable, *args, pool: WorkPool = light, **kwargs):
+        """``fn(*args, **kwargs)`` on a worker of ``pool``; abandoned on disconnect/timeout."""
+        try:
+            return await pool.run(request, functools.partial(fn, *args, **kwargs), request_timeout)
+        except RequestAbandoned:
+            raise _ClientGone() from None
+
+    return cpu
+
+
+def _need_visual(run: _RunView, mode: str):
+    """409 when ``mode`` needs CLIP and the run has no visual head."""
+    if mode != "semantic" and not run.visual:
+        reason = run.info.get("visual_disabled_reason")
+        raise HTTPException(
+            409,
+            f"mode {mode!r} needs CLIP, but this run has no visual head"
+            + (f" ({reason})" if reason else "")
+            + "; use mode 'semantic'",
+        )
+
+
+def _error_handlers(app: FastAPI) -> None:
+    """A user error from the memory -> 422; a client gone -> 499; validation -> 422 + errors."""
+
+    @app.exception_handler(ClipFieldsError)
+    async def _user_error(request: Request, exc: ClipFieldsError):
+        return JSONResponse({"detail": str(exc)}, status_code=422)
+
+    @app.exception_handler(_ClientGone)
+    async def _gone(request: Request, exc: _ClientGone):
+        return Response(status_code=499)  # nobody reads it: the client left
+
+    @app.exception_handler(RequestValidationError)
+    async def _validation_error(request: Request, exc: RequestValidationError):
+        detail, errors = _validation_detail(exc.errors())
+        return JSONResponse({"detail": detail, "errors": errors}, status_code=422)
+
+
+def _meta_routes(app: FastAPI, run: _RunView) -> None:
+    """``GET /health`` and ``GET /info``."""
+
+    @app.get("/health", tags=["meta"])
+    async def health() -> dict:
+        """Liveness probe (no token needed): ``status``, and per worker pool its threads,
+        running and queued requests, and counts of finished / abandoned (client gone) /
+        timed-out / refused (queue full) requests."""
+        return {"status": "ok", "pools": {k: p.snapshot() for k, p in app.state.pools.items()}}
+
+    @app.get("/info", tags=["meta"], dependencies=_AUTH, response_model=InfoResponse)
+    async def info():
+        """Run metadata: vocabulary, encoders, bounds, point count, available modes."""
+        return {**run.info, "limits": app.state.limits}
+
+
+def _query_routes(app: FastAPI, memory, run: _RunView, cpu) -> None:
+    """``POST /query`` and ``POST /goto`` (light pool)."""
+
+    @app.post("/query", tags=["memory"], dependencies=_AUTH, response_model=QueryResponse)
+    async def query(req: QueryRequest, request: Request):
+        """Where is ``text``? The best point (metres, world frame), its score and the top k."""
+        _need_visual(run, req.mode)
+        result = await cpu(request, memory.query, req.text, mode=req.mode, top_k=req.top_k)
+        return _to_json(result)
+
+    @app.post("/goto", tags=["memory"], dependencies=_AUTH)
+    async def goto(req: GotoRequest, request: Request) -> dict:
+        """Where to stand to look at ``text`` (or ``xyz``): the memory's look-at goal."""
+        target = req.text if req.text is not None else np.asarray(req.xyz, dtype=np.float64)
+        if req.text is not None:
+            _need_visual(run, req.mode)
+        up = None if req.up is None else np.asarray(req.up, dtype=np.float64)
+        return _to_json(await cpu(request, memory.look_at, target, up=up, mode=req.mode))
+
+
+def _segment_work(memory, depth_fn, pose, K, labels) -> bytes:
+    """Decode, segment and encode in one worker call; checkpoints between the stages."""
+    depth = depth_fn()
+    checkpoint()
+    result = memory.segment(
+        depth,
+        np.asarray(pose, dtype=np.float64),
+        np.asarray(K, dtype=np.float64),
+        labels=None if labels is None else list(labels),
+    )  # the memory validates the view (rigid pose, pinhole K that fits the image): 422
+    checkpoint()
+    return _segment_bytes(result)
+
+
+_SEGMENT_SCHEMA = {
+    "requestBody": {
+        "required": True,
+        "content": {"application/json": {"schema": SegmentRequest.model_json_schema()}},
+    }
+}
+
+
+def _image_routes(app: FastAPI, memory, run: _RunView, cpu, heavy: WorkPool, max_pixels: int):
+    """``POST /segment``, ``POST /segment/upload`` and ``POST /localize`` (heavy pool)."""
+
+    @app.post(
+        "/segment",
+        tags=["memory"],
+        dependencies=_AUTH,
+        response_model=SegmentResponse,
+        openapi_extra=_SEGMENT_SCHEMA,
+    )
+    async def segment(request: Request):
+        """Label every pixel of a depth frame (body: :class:`SegmentRequest`, depth in metres
+        as a JSON array). Parsed and checked in a worker thread, not on the event loop."""
+        body = await request.body()
+
+        def work():
+            d, p, k, lab = _parse_segment_body(body, max_pixels)
+            return _segment_work(memory, lambda: d, p, k, lab)
+
+        return Response(await cpu(request, work, pool=heavy), media_type="application/json")
+
+    @app.post(
+        "/segment/upload", tags=["memory"], dependencies=_AUTH, response_model=SegmentResponse
+    )
+    async def segment_upload(
+        request: Request,
+        depth: Annotated[UploadFile, File(description="16-bit PNG, millimetres (0 invalid).")],
+        pose: Annotated[str, Form(description="JSON [4][4] camera-to-world.")],
+        intrinsics: Annotated[str, Form(description="JSON [3][3] pinhole, pixels.")],
+        labels: Annotated[str | None, Form(description="JSON list of labels (optional).")] = None,
+    ):
+        """Label every pixel of a depth frame uploaded as a 16-bit PNG (millimetres)."""
+        p = _parse_json_field(pose, "pose", Pose)
+        k = _parse_json_field(intrinsics, "intrinsics", Intrinsics)
+        lab = None
+        if labels is not None and labels.strip():
+            lab = _parse_json_field(labels, "labels", Labels)
+            lab = None if lab is None else [_http_text(s, "labels") for s in lab]
+        data = await depth.read()
+        body = await cpu(
+            request,
+            _segment_work,
+            memory,
+            lambda: _depth_from_png(data, max_pixels),
+            p,
+            k,
+            lab,
+            pool=heavy,
+        )
+        return Response(body, media_type="application/json")
+
+    @app.post("/localize", tags=["memory"], dependencies=_AUTH)
+    async def localize(
+        request: Request,
+        image: Annotated[UploadFile, File(description="An RGB image (PNG or JPEG).")],
+        top_k: Annotated[int, Form(ge=1, le=MAX_TOP_K)] = 5,
+    ) -> dict:
+        """Where was this picture taken / what does it show? Best matching points (needs CLIP)."""
+        _need_visual(run, "visual")
+        data = await image.read()
+
+        def work():
+            rgb = np.asarray(_decode_image(data, "image", max_pixels).convert("RGB"))
+            checkpoint()
+            return _to_json(memory.localize(rgb, top_k=top_k))
+
+        return await cpu(request, work, pool=heavy)
+
+
+def _viewer_routes(app: FastAPI, memory, run: _RunView, cpu) -> None:
+    """The viewer's page (``/``, ``/viewer``, ``/viewer/``), its data (``/viewer/points``,
+    ``/viewer/scores``) and static files (``/viewer/static/``)."""
+
+    @app.get("/", include_in_schema=False)
+    async def root():
+        return RedirectResponse("/viewer/")
+
+    @app.get("/viewer", include_in_schema=False)
+    async def viewer_slash():
+        return RedirectResponse("/viewer/")
+
+    @app.get("/viewer/", include_in_schema=False)
+    async def viewer_page():
+        return Response((STATIC_DIR / "index.html").read_bytes(), media_type="text/html")
+
+    @app.get(
+        "/viewer/points",
+        tags=["viewer"],
+        dependencies=_AUTH,
+        response_class=Response,
+        responses={200: {"content": {"application/octet-stream": {}}}},
+    )
+    async def viewer_points():
+        """The scene cloud for the viewer (binary; see :func:`clipfields.viewer.encode_points`)."""
+        return Response(run.viewer_payload, media_type="application/octet-stream")
+
+    @app.post(
+        "/viewer/scores",
+        tags=["viewer"],
+        dependencies=_AUTH,
+        response_class=Response,
+        responses={200: {"content": {"application/octet-stream": {}}}},
+    )
+    async def viewer_scores(req: ScoresRequest, request: Request):
+        """Per-point scores of a query for the viewer's points (binary float32)."""
+        _need_visual(run, req.mode)
+
+        def work():
+            result = memory.query(req.text, mode=req.mode, top_k=1)
+            return encode_scores(np.asarray(result.scores)[run.viewer_index])
+
+        return Response(await cpu(request, work), media_type="application/octet-stream")
+
+    app.mount("/viewer/static", StaticFiles(directory=STATIC_DIR), name="viewer-static")
