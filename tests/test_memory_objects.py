@@ -66,6 +66,19 @@ def test_absent_object_is_not_found_and_present_ones_are(minilm):
     assert json.loads(json.dumps(bike.to_json()))["found"] is False
 
 
+def test_a_new_found_rule_recomputes_its_references(minilm):
+    from clipfields.objects import FoundRule
+
+    mem = make_memory(minilm)
+    assert mem.query("a red bicycle").found is False
+    # near = -1: every reference name counts as near the scene, none is left to compare with
+    mem.found_rule = FoundRule(near=-1.0)
+    r = mem.query("a red bicycle")
+    assert r.found_rule["reference"] is None and r.found is True, r.found_rule
+    mem.found_rule = FoundRule()
+    assert mem.query("a red bicycle").found is False
+
+
 def test_two_same_class_instances_come_back_as_two_objects(minilm):
     mem = make_memory(minilm)
     xyz, lab, part = shelf()

@@ -131,21 +131,22 @@ def result(
 
 def reference(mem) -> tuple[np.ndarray, np.ndarray]:
     """``(E [R,Dt], near [R] bool)``: the found rule's reference names embedded with the
-    run's text encoder, and which are near a label of the scene's objects (memoised)."""
+    run's text encoder, and which are near a label of the scene's objects (memoised for the
+    rule's names and ``near``: a memory given another rule recomputes them)."""
+    rule = mem.found_rule
+    key = (tuple(rule.names()), float(rule.near))
     with mem._objects_lock:
         ref = mem._ref
-    if ref is None:
+    if ref is None or ref[0] != key:
         objs, _ = mem.objects()
-        E = mem.embed_text(list(mem.found_rule.names()), "text")
+        E = mem.embed_text(list(key[0]), "text")
         labels = sorted({o.label_index for o in objs})
         L = mem.label_embeddings[labels] if labels else np.zeros((0, E.shape[1]), np.float32)
-        near = (
-            (E @ L.T).max(axis=1) >= mem.found_rule.near if len(labels) else np.zeros(len(E), bool)
-        )
-        ref = (E, near)
+        near = (E @ L.T).max(axis=1) >= key[1] if len(labels) else np.zeros(len(E), bool)
+        ref = (key, (E, near))
         with mem._objects_lock:
             mem._ref = ref
-    return ref
+    return ref[1]
 
 
 def localize(mem, image, *, top_k, nms_radius) -> QueryResult:
