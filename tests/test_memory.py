@@ -386,7 +386,7 @@ def make_run(tmp_path, steps=3, scene_cloud=True):
 
 def test_load_caches_features_keyed_to_the_weights(tmp_path, monkeypatch):
     import clipfields
-    import clipfields.store as store_mod
+    import clipfields.store._write as store_mod
     from clipfields.train import TrainConfig, train
 
     run = make_run(tmp_path)
@@ -409,7 +409,7 @@ def test_load_caches_features_keyed_to_the_weights(tmp_path, monkeypatch):
     assert mem.store.path == caches[0]
     # A second load reuses it: the field is not run again (nor even loaded).
     calls = []
-    real = store_mod.write_store  # run_store (clipfields.store) writes the cache
+    real = store_mod.write_store  # run_store (clipfields.store._write) writes the cache
     monkeypatch.setattr(store_mod, "write_store", lambda *a, **k: calls.append(1) or real(*a, **k))
     again = load(run, text_encoder=FakeText(), options={"prompt_template": "plain"})
     assert calls == [] and not isinstance(again._field, torch.nn.Module)

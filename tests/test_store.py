@@ -7,7 +7,7 @@ import pytest
 import torch
 from safetensors.numpy import load_file
 
-import clipfields.store as store_mod
+import clipfields.store._search as store_search
 from clipfields.errors import ClipFieldsError, RunError
 from clipfields.store import (
     FeatureStore,
@@ -106,7 +106,7 @@ def test_fit_basis_keeps_the_energy_asked_for():
 def test_int8_scores_match_the_decoded_features(monkeypatch, int_mm):
     """The search computes exactly the dot products of the stored (decoded) features, chunk by
     chunk, on either kernel (integer products with a two-part int8 query, or float chunks)."""
-    monkeypatch.setattr(store_mod, "_INT_MM", None if int_mm else False)
+    monkeypatch.setattr(store_search, "_INT_MM", None if int_mm else False)
     rng = np.random.default_rng(2)
     codes = rng.integers(-127, 128, (1000, 32)).astype(np.int8)
     scale = rng.uniform(0.001, 0.01, 1000).astype(np.float32)

@@ -1,0 +1,249 @@
+"""Searching a feature store: :class:`HeadStore` (one head's projected codes, scored against
+query embeddings chunk by chunk; int8 codes in exact integer products against a two-part int8
+query where ``torch._int_mm`` runs), :class:`FeatureStore` (the heads of a scene) and
+:func:`open_store` (a store file, memory-mapped).
+"""
+
+from __future__ import annotations
+
+import json
+from contextlib import contextmanager
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from clipfields.errors import RunError
+from clipfields.store._format import (
+    FLOAT32_LIMIT_BYTES,
+    HEADS,
+    STORE_VERSION,
+    mmap_safetensors,
+)
+
+
+def _int_mm_ok() -> bool:
+    """Whether ``torch._int_mm`` (int8 x int8 -> exact int32) runs on this CPU build."""
+    try:
+        a = torch.ones(17, 8, dtype=torch.int8)
+        return bool((torch._int_mm(a, torch.ones(8, 8, dtype=torch.int8)) == 8).all())
+    except (AttributeError, RuntimeError, NotImplementedError):
+        return False
+
+
+_INT_MM: bool | None = None
+
+
+@contextmanager
+def one_thread():
+    """Run torch ops of the calling thread on one thread (torch's thread count is per calling
+    thread under OpenMP; other threads keep theirs). The int8 search is a stream of small
+    chunked products, memory-bound and cache-friendly: a second thread hardly speeds it up,
+    and with OpenMP's default spin-waiting on a machine whose cores are busy with other work
+    every chunk's fork/join can stall on a descheduled thread. One thread is also what a
+    query should take of a robot's CPU."""
+    n = torch.get_num_threads()
+    if n == 1:
+        yield
+        return
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(n)
+
+
+#: The low part of a split query counts in steps of ``s / LO_STEPS`` (``s``: the high part's).
+LO_STEPS = 254.0
+
+
+def _split_int8(q: np.ndarray) -> tuple[torch.Tensor, np.ndarray]:
+    """``q [k,n] float`` -> ``(Q [k, 2n] int8, s [n])`` with
+    ``q[:, j] ~ s[j] * (Q[:, 2j] + Q[:, 2j+1] / LO_STEPS)``, ``s[j] = max|q[:, j]| / 127``:
+    each coordinate within ``s[j] / (2 * LO_STEPS)`` (the high part's rounding residual, at
+    most ``s / 2``, is itself rounded to ``s / LO_STEPS``)."""
+    k, n = q.shape
+    s = np.maximum(np.abs(q).max(axis=0), 1e-30) / 127.0
+    hi = np.clip(np.rint(q / s), -127, 127)
+    lo = np.clip(np.rint((q - hi * s) / s * LO_STEPS), -127, 127)
+    Q = np.zeros((k, 2 * n), np.int8)
+    Q[:, 0 : 2 * n : 2] = hi
+    Q[:, 1 : 2 * n : 2] = lo
+    return torch.from_numpy(Q), s
+
+
+class HeadStore:
+    """One head's stored features (arrays may be memory-mapped).
+
+    Args:
+        codes: ``[M,k]`` int8 / float16 / float32.
+        scale: ``[M]`` float32 per-row scale (int8 codes), else None.
+        basis: ``[k,D]`` float32 orthonormal rows (None: no projection, k = D).
+        chunk: rows per chunk when searching.
+    """
+
+    def __init__(self, codes, scale=None, basis=None, chunk: int = 65536):
+        self.codes = codes
+        self.scale = scale
+        self.basis = None if basis is None else np.ascontiguousarray(basis, np.float32)
+        self.chunk = int(chunk)
+        self.dim = int(codes.shape[1] if basis is None else self.basis.shape[1])
+
+    @property
+    def dims(self) -> int:
+        return int(self.codes.shape[1])
+
+    @property
+    def nbytes(self) -> int:
+        n = self.codes.nbytes + (0 if self.scale is None else self.scale.nbytes)
+        return int(n + (0 if self.basis is None else self.basis.nbytes))
+
+    def project(self, emb: np.ndarray) -> np.ndarray:
+        """``[n,D]`` query embeddings -> ``[n,k]`` in the store's coordinates."""
+        e = np.asarray(emb, np.float32)
+        return e if self.basis is None else e @ self.basis.T
+
+    def _chunks(self):
+        m = len(self.codes)
+        for s in range(0, m, self.chunk):
+            yield s, min(s + self.chunk, m)
+
+    def scores(self, emb: np.ndarray) -> np.ndarray:
+        """``[M,n] float32``: the stored features' dot products with ``emb [n,D]``."""
+        global _INT_MM
+        q = self.project(emb)  # [n,k]
+        m, n = len(self.codes), q.shape[0]
+        out = np.empty((m, n), np.float32)
+        dt = self.codes.dtype
+        if dt == np.int8:
+            if _INT_MM is None:
+                _INT_MM = _int_mm_ok()
+        if dt == np.int8 and _INT_MM:
+            Q, s = _split_int8(q.T.astype(np.float64))
+            W = np.zeros((Q.shape[1], n), np.float32)  # int32 sums [C, 2n] -> scores [C, n]
+            W[0 : 2 * n : 2, :] = np.diag(s)
+            W[1 : 2 * n : 2, :] = np.diag(s / LO_STEPS)
+            tw = torch.from_numpy(W)
+            tout = torch.from_numpy(out)
+            with one_thread():
+                for a, b in self._chunks():
+                    r = torch._int_mm(torch.from_numpy(self.codes[a:b]), Q)
+                    torch.mm(r.float(), tw, out=tout[a:b])  # exact: |sums| < 2**24
+        elif dt == np.int8:  # no integer kernel: convert one chunk at a time
+            tq = torch.from_numpy(np.ascontiguousarray(q.T, np.float32))
+            tout = torch.from_numpy(out)
+            with one_thread():
+                for a, b in self._chunks():
+                    tout[a:b] = torch.from_numpy(self.codes[a:b]).float() @ tq
+        else:  # float codes: one product over the rows as they are (torch's threads)
+            tq = torch.from_numpy(np.ascontiguousarray(q.T, dt))
+            with torch.inference_mode():
+                out[:] = (torch.from_numpy(np.asarray(self.codes)) @ tq).float().numpy()
+        if self.scale is not None:
+            out *= np.asarray(self.scale)[:, None]
+        return out
+
+    def best(self, emb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(ids [M] int32, scores [M] float32)``: per point, the best of the ``n`` rows of
+        ``emb`` and its score, chunk by chunk (never an ``[M,n]`` array)."""
+        m = len(self.codes)
+        ids = np.empty(m, np.int32)
+        best = np.empty(m, np.float32)
+        full = self.chunk
+        for a, b in self._chunks():
+            part = HeadStore(self.codes[a:b], None if self.scale is None else self.scale[a:b],
+                             self.basis, full)  # fmt: skip
+            s = part.scores(emb)
+            ids[a:b] = s.argmax(1)
+            best[a:b] = s[np.arange(b - a), ids[a:b]]
+        return ids, best
+
+    def decode(self) -> np.ndarray:
+        """``[M,D] float32`` reconstructed features (for tests and analysis; a full copy)."""
+        f = np.asarray(self.codes, np.float32)
+        if self.scale is not None:
+            f = f * np.asarray(self.scale)[:, None]
+        return f if self.basis is None else f @ self.basis
+
+
+class FeatureStore:
+    """The stored outputs of a field at ``M`` scene points.
+
+    Attributes:
+        heads: ``{"semantic": HeadStore, "visual": HeadStore}`` (visual only with CLIP).
+        instance: ``[M] int32`` instance ids (-1 none), or None.
+        meta: the file's metadata (empty for an in-memory store).
+        path: the file, or None.
+    """
+
+    def __init__(self, heads: dict[str, HeadStore], instance=None, meta=None, path=None):
+        if "semantic" not in heads:
+            raise RunError("features have no semantic head")
+        self.heads = heads
+        self.instance = instance
+        self.meta = dict(meta or {})
+        self.path = None if path is None else Path(path)
+        m = {len(h.codes) for h in heads.values()} | (
+            set() if instance is None else {len(instance)}
+        )
+        if len(m) != 1:
+            raise RunError(f"feature store heads disagree on the number of points: {sorted(m)}")
+        self.num_points = m.pop()
+
+    @classmethod
+    def from_arrays(cls, features: dict, chunk: int = 65536) -> FeatureStore:
+        """An in-memory store of full features (no projection, no quantisation): ``{"semantic":
+        [M,Dt], "visual": [M,Dc] | None, "instance": [M] | None}``; the rows are L2-normalised
+        here and held in float32, or float16 above :data:`FLOAT32_LIMIT_BYTES` a head."""
+        heads = {}
+        for name in HEADS:
+            f = features.get(name)
+            if f is None:
+                continue
+            f = np.asarray(f, np.float32)
+            f = f / np.maximum(np.linalg.norm(f, axis=1, keepdims=True), 1e-12)
+            if f.nbytes > FLOAT32_LIMIT_BYTES:  # a search reads it all: halve the bytes
+                f = f.astype(np.float16)
+            heads[name] = HeadStore(np.ascontiguousarray(f), chunk=chunk)
+        inst = features.get("instance")
+        return cls(heads, None if inst is None else np.asarray(inst, np.int32))
+
+    @property
+    def nbytes(self) -> int:
+        n = sum(h.nbytes for h in self.heads.values())
+        return int(n + (0 if self.instance is None else self.instance.nbytes))
+
+    def describe(self) -> dict:
+        """``{"points", "bytes", "heads": {name: {"dim", "dims", "dtype"}}}``."""
+        return {
+            "points": self.num_points,
+            "bytes": self.nbytes,
+            "heads": {
+                n: {"dim": h.dim, "dims": h.dims, "dtype": str(h.codes.dtype)}
+                for n, h in self.heads.items()
+            },  # fmt: skip
+        }
+
+
+def open_store(path, chunk: int | None = None) -> FeatureStore:
+    """Open a store file written by :func:`write_store`, memory-mapped.
+
+    Raises:
+        RunError: missing, corrupt, another store version, or missing tensors (named file).
+    """
+    arrays, meta = mmap_safetensors(path)
+    if meta.get("store_version") != str(STORE_VERSION):
+        raise RunError(
+            f"{path}: feature store version {meta.get('store_version')!r}, this clipfields "
+            f"reads {STORE_VERSION}"
+        )
+    try:
+        info = json.loads(meta.get("heads", "{}"))
+        chunk = chunk or int(meta.get("chunk", 65536))
+        heads = {}
+        for name in info:
+            heads[name] = HeadStore(arrays[f"{name}.codes"], arrays.get(f"{name}.scale"),
+                                    arrays.get(f"{name}.basis"), chunk)  # fmt: skip
+    except (KeyError, ValueError, TypeError) as e:
+        raise RunError(f"{path}: malformed feature store ({type(e).__name__}: {e})") from None
+    return FeatureStore(heads, arrays.get("instance"), meta, path)
