@@ -23,7 +23,7 @@ SRC = Path(cli.__file__).resolve().parent
 #: with their own argparse ``main`` (``python -m clipfields.bench.NAME``, ``python -m
 #: clipfields.eval.queries``), whose flags are their own (issue 16 moves the benchmarks out of
 #: the package).
-CLI_MODULES = ("cli.py", "__main__.py", "commands/", "bench/", "eval/queries.py")
+CLI_MODULES = ("cli.py", "__main__.py", "commands/", "bench/", "eval/queries/")
 
 FLAG = re.compile(r"(?<![\w-])--[a-z][a-z0-9-]*")
 #: Not a mention: a cited command line of a script (``python -m clipfields.x --flag``, the

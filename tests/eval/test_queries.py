@@ -10,7 +10,8 @@ import pytest
 
 from clipfields.demo import QUERIES
 from clipfields.errors import ClipFieldsError
-from clipfields.eval.queries import KINDS, _best_margin, apc_scene, load_queries, summarise, table
+from clipfields.eval.queries import KINDS, apc_scene, load_queries, summarise, table
+from clipfields.eval.queries._tune import _best_margin
 
 
 def _apc_queries_file():

@@ -1,0 +1,118 @@
+"""The query table: natural-language queries over a scene, for the field and the baselines.
+
+The command line (``python -m clipfields.eval.queries``, :func:`main`): the scene from the
+options, then the selection, the calibration or the evaluation of the chosen split.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from clipfields.errors import ClipFieldsError
+from clipfields.eval.apc import (
+    DEMO_TRAIN,
+)
+from clipfields.eval.queries._methods import build_dataset_for, train_run
+from clipfields.eval.queries._scenes import SCENES, SPLITS, QueryScene, load_queries
+from clipfields.eval.queries._score import evaluate, summarise, table
+from clipfields.eval.queries._tune import calibrate, select_field
+from clipfields.memory import load
+
+
+def _ints(s: str) -> list[int]:
+    try:
+        return [int(x) for x in s.split(",") if x.strip()]
+    except ValueError:
+        raise ClipFieldsError(f"expected comma-separated frame numbers, got {s!r}") from None
+
+
+def scene_from_args(args) -> QueryScene:
+    if args.capture:
+        if not (args.label_frames and args.test_frames and args.queries):
+            raise ClipFieldsError("--capture needs --label-frames, --test-frames and --queries")
+        return QueryScene(name=Path(args.capture).name, capture=Path(args.capture),
+                          label_frames=_ints(args.label_frames),
+                          test_frames=_ints(args.test_frames), queries=Path(args.queries),
+                          background=args.background, format=args.format)  # fmt: skip
+    if args.scene not in SCENES:
+        raise ClipFieldsError(f"unknown scene {args.scene!r}; choose from {', '.join(SCENES)}")
+    scene = SCENES[args.scene]()
+    if args.queries:
+        scene.queries = Path(args.queries)
+    return scene
+
+
+def main(argv=None, log=print) -> int:
+    p = argparse.ArgumentParser(prog="python -m clipfields.eval.queries",
+                                description=__doc__.split("\n\n")[0])  # fmt: skip
+    p.add_argument("--scene", default="apc", help=f"a registered scene ({', '.join(SCENES)})")
+    p.add_argument("--capture", help="any capture with ground truth instead of --scene")
+    p.add_argument("--label-frames", help="with --capture: frames that give labels")
+    p.add_argument("--test-frames", help="with --capture: held-out frames (2D answers)")
+    p.add_argument("--queries", help="query file (default: the scene's)")
+    p.add_argument("--background", default="background", help="with --capture: id 0's name")
+    p.add_argument("--format", default=None, help="with --capture: capture format")
+    p.add_argument("--split", choices=SPLITS, default="test", help="which queries (default test)")
+    p.add_argument("--run", help="a trained run of this scene's label frames (default: train)")
+    p.add_argument("--calibrate", action="store_true",
+                   help="choose the found rule and compare prompt templates (calibration split)")  # fmt: skip
+    p.add_argument("--select", action="store_true",
+                   help="compare the candidate field settings (validation frames)")  # fmt: skip
+    p.add_argument("--work-dir", help="keep the dataset and runs here (default: a temp folder)")
+    p.add_argument("-o", "--output", help="write the rows and summary as JSON here")
+    args = p.parse_args(argv)
+    try:
+        return _main(args, log)
+    except ClipFieldsError as e:
+        print(f"error: {' '.join(str(e).split())}", file=sys.stderr)
+        return e.exit_code
+
+
+def _main(args, log) -> int:
+
+    scene = scene_from_args(args)
+    tmp = None
+    if args.work_dir:
+        work = Path(args.work_dir)
+        work.mkdir(parents=True, exist_ok=True)
+    else:
+        tmp = tempfile.TemporaryDirectory(prefix="cf-queries-")
+        work = Path(tmp.name)
+    result: dict = {"scene": scene.name, "capture": str(scene.capture),
+                    "label_frames": scene.label_frames, "test_frames": scene.test_frames,
+                    "queries": str(scene.queries)}  # fmt: skip
+    try:
+        if args.select:
+            log(f"field settings on validation frames of {scene.name} (calibration queries):")
+            result["select"] = select_field(scene, work, log)
+        else:
+            if args.run:
+                run = Path(args.run)
+            else:
+                t0 = time.perf_counter()
+                ds = build_dataset_for(scene, work / "dataset")
+                run = train_run(ds, work / "run", DEMO_TRAIN)
+                log(f"trained the field ({DEMO_TRAIN}) in {time.perf_counter() - t0:.0f} s")
+            mem = load(run, progress=False)
+            if args.calibrate:
+                result["calibration"] = calibrate(scene, mem, log)
+            else:
+                qs = load_queries(scene.queries, args.split)
+                rows = evaluate(scene, mem, qs)
+                s = summarise(rows)
+                result.update(rows=rows, summary=s, split=args.split,
+                              found_rule={"margin": mem.found_rule.margin,
+                                          "near": mem.found_rule.near})  # fmt: skip
+                log(f"{len(qs)} {args.split} queries on {scene.name} (label frames "
+                    f"{scene.label_frames}, 2D test frames {scene.test_frames}):\n")  # fmt: skip
+                log(table(rows, s))
+        if args.output:
+            Path(args.output).write_text(json.dumps(result, indent=1, default=float))
+    finally:
+        if tmp is not None:
+            tmp.cleanup()

@@ -1,0 +1,183 @@
+"""The query table's scenes and queries: :class:`QueryScene` (a capture with ground truth,
+its label, test and validation frames and query file), the registry :data:`SCENES`, the query
+file (:class:`Query`, :func:`load_queries`), and the ground truth answers are judged against
+(:func:`gt_label_cloud`, :class:`Judge`). The protocol is in the :mod:`clipfields.eval.queries`
+docstring.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from clipfields.errors import ClipFieldsError
+from clipfields.eval.apc import (
+    HELDOUT_FRAMES,
+    LABEL_FRAMES,
+    SCENE,
+)
+from clipfields.geometry import unproject
+from clipfields.sample_data import get_sample_scene
+from clipfields.text import normalize_text
+
+KINDS = ("literal", "synonym", "descriptive", "functional", "absent")
+SPLITS = ("calibration", "test")
+METHOD_NAMES = ("field", "voxelmap", "reprojection")
+
+
+@dataclass
+class QueryScene:
+    """A capture with ground truth and what the query evaluation does with it.
+
+    Attributes:
+        name: short name. capture: the capture folder/file (any format with semantic labels).
+        label_frames: frames whose ground truth labels the field and the baselines.
+        test_frames: held-out frames (reprojection's 2D answers; the demo's held-out views).
+        queries: the query file.
+        validation_frames: frames ``--select`` scores candidate settings on (default: every
+            frame that is neither a label nor a test frame).
+        background: the name the everything-else class (ground-truth id 0) gets.
+        format: capture format (None: detect).
+        voxel_size: m, the scene cloud's query resolution (``BuildConfig.voxel_size``; the
+            shelf bin's 5 mm, what the settings were chosen with).
+        hit_radius: m; gt_stride: pixel stride of the ground-truth cloud.
+        min_view_pixels: a test frame shows an object when it has this many ground-truth pixels.
+    """
+
+    name: str
+    capture: Path
+    label_frames: list[int]
+    test_frames: list[int]
+    queries: Path
+    validation_frames: list[int] | None = None
+    background: str = "background"
+    format: str | None = None
+    voxel_size: float = 0.005
+    hit_radius: float = 0.02
+    gt_stride: int = 2
+    min_view_pixels: int = 200
+
+
+def apc_scene() -> QueryScene:
+    """The APC shelf sample scene with the demo's label and held-out frames."""
+
+    return QueryScene(
+        name="apc",
+        capture=get_sample_scene(SCENE, log=lambda *a: None),
+        label_frames=list(LABEL_FRAMES),
+        test_frames=list(HELDOUT_FRAMES),
+        queries=Path(__file__).resolve().parents[2] / "data" / f"queries-{SCENE}.json",
+    )
+
+
+#: Scene factories by name; a room-scale scene registers itself with :func:`register_scene`.
+SCENES: dict[str, Callable[[], QueryScene]] = {"apc": apc_scene}
+
+
+def register_scene(name: str, factory: Callable[[], QueryScene]) -> None:
+    """Make ``--scene NAME`` evaluate the scene ``factory()`` returns."""
+    SCENES[name] = factory
+
+
+@dataclass
+class Query:
+    """One query: ``text``, ``kind`` (:data:`KINDS`), ``expect`` (label names, empty when
+    absent), ``split``."""
+
+    text: str
+    kind: str
+    expect: tuple[str, ...]
+    split: str
+
+    @property
+    def absent(self) -> bool:
+        return not self.expect
+
+
+def load_queries(path, split: str | None = None) -> list[Query]:
+    """Read a query file (see the module docstring); ``split`` keeps one split.
+
+    Raises:
+        ClipFieldsError: unreadable file, or an entry without text, with an unknown kind or
+            split, or without ``expect``, naming the file and the entry.
+    """
+    p = Path(path)
+    try:
+        doc = json.loads(p.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as e:
+        raise ClipFieldsError(f"{p}: cannot read the query file ({e})") from None
+    items = doc.get("queries") if isinstance(doc, dict) else None
+    if not isinstance(items, list) or not items:
+        raise ClipFieldsError(f"{p}: no 'queries' list")
+    out = []
+    for n, q in enumerate(items):
+        where = f"{p}: query {n}"
+        if not isinstance(q, dict) or not isinstance(q.get("text"), str) or not q["text"].strip():
+            raise ClipFieldsError(f"{where}: needs a non-empty 'text'")
+        if q.get("kind") not in KINDS:
+            raise ClipFieldsError(f"{where}: 'kind' must be one of {', '.join(KINDS)}")
+        if q.get("split") not in SPLITS:
+            raise ClipFieldsError(f"{where}: 'split' must be one of {', '.join(SPLITS)}")
+        e = q.get("expect")
+        if e == "absent":
+            exp: tuple[str, ...] = ()
+        elif isinstance(e, str) and e.strip():
+            exp = (e,)
+        elif isinstance(e, list) and e and all(isinstance(x, str) and x.strip() for x in e):
+            exp = tuple(e)
+        else:
+            raise ClipFieldsError(
+                f"{where}: 'expect' must be a label, a list of labels or 'absent'"
+            )
+        if (q["kind"] == "absent") != (not exp):
+            raise ClipFieldsError(f"{where}: kind 'absent' goes with expect 'absent' and only so")
+        out.append(Query(q["text"].strip(), q["kind"], exp, q["split"]))
+    if split is not None:
+        out = [q for q in out if q.split == split]
+    return out
+
+
+def gt_label_cloud(capture, frames=None, stride: int = 2) -> tuple[np.ndarray, np.ndarray]:
+    """Ground-truth labelled 3D points, background included: ``(xyz [N,3] f32, label [N]
+    int32)``, labels indexing ``capture.label_names`` (0 = background), from every
+    ``stride``-th pixel with depth of the ``frames`` (default all) back-projected."""
+
+    xs, ls = [], []
+    for i in frames if frames is not None else capture.frame_ids:
+        f = capture.read(i)
+        sem = f.labels.get("semantic")
+        if sem is None:
+            raise ClipFieldsError(f"{f.source}: frame {i} has no ground-truth segmentation")
+        mask = np.zeros(sem.shape, bool)
+        mask[::stride, ::stride] = True
+        pts, flat = unproject(f.depth, f.K, f.pose, mask=mask)
+        xs.append(pts)
+        ls.append(sem.ravel()[flat].astype(np.int32))
+    return np.concatenate(xs), np.concatenate(ls)
+
+
+class Judge:
+    """Scores answers against the ground truth cloud (see the module docstring)."""
+
+    def __init__(self, capture, background: str, radius: float, stride: int):
+        from scipy.spatial import cKDTree
+
+        self.names = [background if i == 0 else n for i, n in enumerate(capture.label_names)]
+        self.xyz, self.label = gt_label_cloud(capture, stride=stride)
+        self.tree = cKDTree(self.xyz)
+        self.radius = float(radius)
+
+    def object_at(self, point) -> tuple[str, float]:
+        """Label of the nearest ground-truth point to ``point [3]`` and its distance (m)."""
+        d, j = self.tree.query(np.asarray(point, np.float64).reshape(3))
+        return self.names[int(self.label[j])], float(d)
+
+    def hit(self, point, expect) -> tuple[bool, str, float]:
+        """``(hit, object, distance)`` of a 3D answer for a present query."""
+        obj, d = self.object_at(point)
+        want = {normalize_text(e) for e in expect}
+        return (d <= self.radius and normalize_text(obj) in want), obj, d
