@@ -24,8 +24,10 @@ from relhelp import labelme_folder
 from safetensors.torch import load_file
 
 import clipfields.train as T
+import clipfields.train._checkpoint as checkpoint  # where save_file/SAVE_RETRY_WAITS are looked up
 from clipfields.dataset import save_dataset
 from clipfields.errors import RunError
+from clipfields.files import atomic_write_json
 from conftest import count
 
 ENV = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
@@ -67,12 +69,12 @@ def reference(ds, tmp_path_factory):
 
 
 class FullDisk:
-    """Makes ``clipfields.train.save_file`` raise ENOSPC on chosen calls (after writing part
+    """Makes ``save_file`` (as :mod:`clipfields.train._checkpoint` calls it) raise ENOSPC on chosen calls (after writing part
     of the file, as a real full disk does), counting calls."""
 
     def __init__(self, monkeypatch, fail_calls):
         self.calls, self.fail = 0, set(fail_calls)
-        real = T.save_file
+        real = checkpoint.save_file
 
         def save_file(tensors, path, metadata=None):
             self.calls += 1
@@ -81,11 +83,11 @@ class FullDisk:
                 raise OSError(errno.ENOSPC, "No space left on device", str(path))
             return real(tensors, path, metadata=metadata)
 
-        monkeypatch.setattr(T, "save_file", save_file)
+        monkeypatch.setattr(checkpoint, "save_file", save_file)
 
 
 def test_final_save_on_a_full_disk_is_retried(ds, reference, tmp_path, monkeypatch, capsys):
-    monkeypatch.setattr(T, "SAVE_RETRY_WAITS", (0.0, 0.0))
+    monkeypatch.setattr(checkpoint, "SAVE_RETRY_WAITS", (0.0, 0.0))
     # 12 steps, checkpoints at 5 and 10: calls 1-4; the final save's first try is call 5
     disk = FullDisk(monkeypatch, {5})
     res = T.train(ds, tmp_path / "run", *_cfgs(), progress=False)
@@ -98,7 +100,7 @@ def test_final_save_on_a_full_disk_is_retried(ds, reference, tmp_path, monkeypat
 
 def test_a_full_disk_does_not_throw_the_training_away(ds, reference, tmp_path, monkeypatch,
                                                       capsys):  # fmt: skip
-    monkeypatch.setattr(T, "SAVE_RETRY_WAITS", (0.0,))
+    monkeypatch.setattr(checkpoint, "SAVE_RETRY_WAITS", (0.0,))
     monkeypatch.setenv(T.RESCUE_ENV, str(tmp_path / "rescue"))
     run = tmp_path / "run"
     # the periodic checkpoint of step 10 fails (training goes on), then both tries of the final
@@ -134,7 +136,7 @@ def test_an_interrupted_start_resumes_or_restarts_without_cleanup(ds, reference,
         run = tmp_path / f"run-{resume}"
         run.mkdir()
         cfg, fc = _cfgs()
-        T.atomic_write_json(run / "config.json", {"run_version": 1, "step": 0, "finished": False,
+        atomic_write_json(run / "config.json", {"run_version": 1, "step": 0, "finished": False,
                                                   "train": cfg.to_dict(), "field": fc.to_dict(),
                                                   "dataset": str(ds)})  # fmt: skip
         (run / "scene.safetensors").write_bytes(b"partial")

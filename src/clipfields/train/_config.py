@@ -1,0 +1,196 @@
+"""Training hyper-parameters (:class:`TrainConfig`, the named :data:`PRESETS`), what a
+:func:`~clipfields.train.train` call reports (:class:`TrainResult`), the heads' precision
+(:func:`resolve_precision`) and the deterministic mode training runs under. No file I/O here.
+"""
+
+from __future__ import annotations
+
+import math
+from contextlib import contextmanager
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import torch
+
+from clipfields import cpu
+from clipfields.errors import ClipFieldsError, bad_option, check_int
+
+
+@dataclass
+class TrainConfig:
+    """Training hyper-parameters; defaults are the paper's (Adam, lr 1e-4, weight decay 3e-3,
+    betas (0.9, 0.999), batch 12,544 points).
+
+    Attributes:
+        steps: optimisation steps to reach (total, counting resumed ones), or None for no limit
+            (then ``minutes`` must be set).
+        minutes: wall-clock budget of this invocation in minutes, or None; training stops at the
+            first of ``steps`` / ``minutes``.
+        batch_size: points per step.
+        lr, weight_decay, betas, eps: Adam's (L2 weight decay, as torch Adam; not applied to the
+            learned temperatures).
+        seed: seeds the initialisation and the batch sampler.
+        checkpoint_every: steps between checkpoints (one is always written at the end).
+        precision: ``"auto"`` (bf16 autocast for the heads when the CPU has AMX-BF16 or
+            AVX512-BF16), ``"bf16"`` or ``"fp32"``. The hash grid is float32. In bf16 the
+            heads run fused (:meth:`ClipField.decode_train`) and the losses take their bf16
+            outputs; the ``[B, U]`` logits and all after them are float32. ``"fp32"`` is
+            float32 throughout; there the semantic and visual heads are fused with their losses
+            (:mod:`clipfields.field.fused`: an exact rewrite that never forms the ``[B, D]``
+            outputs, ~1.6x less work for the paper's semantic head; the plain autograd path is
+            ``Trainer.fused_heads = False``, equal to float tolerance, tested).
+        instance_alpha: weight of the instance cross-entropy (paper: 100).
+        instance_head: train an instance head when the dataset has instance ids.
+    """
+
+    steps: int | None = 3000
+    minutes: float | None = None
+    batch_size: int = 12544
+    lr: float = 1e-4
+    weight_decay: float = 3e-3
+    betas: tuple[float, float] = (0.9, 0.999)
+    eps: float = 1e-8
+    seed: int = 0
+    checkpoint_every: int = 500
+    precision: str = "auto"
+    instance_alpha: float = 100.0
+    instance_head: bool = True
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["betas"] = list(self.betas)
+        return d
+
+    def check(self) -> None:
+        """Refuse absurd values with one :class:`~clipfields.errors.ClipFieldsError` naming the
+        option (its field, ``TrainConfig.steps``); :func:`train` calls it before writing
+        anything."""
+
+        def real(v) -> bool:
+            return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+
+        if self.steps is None and self.minutes is None:
+            raise ClipFieldsError("give a step count, a time budget in minutes, or both")
+        check_int("TrainConfig.batch_size", self.batch_size, 1, 1 << 26)
+        if self.steps is not None:
+            check_int("TrainConfig.steps", self.steps, 0, 1 << 40)
+        if self.minutes is not None and not (real(self.minutes) and self.minutes > 0):
+            bad_option("TrainConfig.minutes", self.minutes, "a positive number of minutes")
+        if not (real(self.lr) and self.lr > 0):
+            bad_option("TrainConfig.lr", self.lr, "a positive finite number")
+        if not (real(self.weight_decay) and self.weight_decay >= 0):
+            bad_option("TrainConfig.weight_decay", self.weight_decay, "a finite number >= 0")
+        b = self.betas
+        if not (len(b) == 2 and all(real(x) and 0 <= x < 1 for x in b)):
+            bad_option("TrainConfig.betas", b, "two numbers in [0, 1)")
+        if not (real(self.eps) and self.eps > 0):
+            bad_option("TrainConfig.eps", self.eps, "a positive finite number")
+        check_int("TrainConfig.checkpoint_every", self.checkpoint_every, 0, 1 << 40)
+        if self.precision not in ("auto", "bf16", "fp32"):
+            bad_option("TrainConfig.precision", self.precision, "one of auto, bf16, fp32")
+        if self.precision == "bf16":
+            cpu.require_bf16("TrainConfig.precision='bf16'")
+        if not (real(self.instance_alpha) and self.instance_alpha >= 0):
+            bad_option("TrainConfig.instance_alpha", self.instance_alpha, "a finite number >= 0")
+
+    @classmethod
+    def preset(cls, name: str, **overrides) -> TrainConfig:
+        """A :data:`PRESETS` configuration (``"paper"`` or ``"fast"``) with ``overrides``."""
+        if name not in PRESETS:
+            raise ClipFieldsError(f"unknown preset {name!r} ({', '.join(PRESETS)})")
+        return cls(**{**PRESETS[name], **overrides})
+
+    @classmethod
+    def from_dict(cls, d: dict) -> TrainConfig:
+        d = {k: v for k, v in d.items() if k in cls.__dataclass_fields__}
+        if "betas" in d:
+            d["betas"] = tuple(d["betas"])
+        return cls(**d)
+
+
+#: Named configurations. ``paper``: the paper's hyper-parameters (the defaults). ``fast``: the
+#: same with Adam lr 1e-3. Measured on the APC shelf scene (3 ground-truth views trained, 2 held
+#: out, paper field and batch, bf16 heads, seed 0; ``tests/test_train.py::
+#: test_apc_three_views_converges`` runs it): held-out point accuracy after 25/50/75/100 steps
+#: was 0.14/0.47/0.98/0.98 with lr 1e-4 and 0.49/0.99/0.99/0.99 with lr 1e-3, i.e. ``fast``
+#: reaches the paper lr's final accuracy in about 2/3 of the steps and does not end worse. One
+#: scene only: keep ``paper`` for faithful reproductions.
+PRESETS: dict[str, dict] = {"paper": {}, "fast": {"lr": 1e-3}}
+
+
+@dataclass
+class TrainResult:
+    """What a :func:`train` call did.
+
+    Attributes:
+        run_dir: the run folder.
+        start_step, step: first and last step of this invocation (``step`` = total so far).
+        seconds: wall time of the training loop (checkpoints included), s.
+        points_per_s: ``batch_size * steps done / seconds`` of the steps alone (no checkpoints).
+        final_loss: total loss of the last step (mean of the last 10 steps in ``smoothed_loss``).
+        losses: last step's per-objective losses.
+        precision: ``"bf16"`` or ``"fp32"`` (heads).
+        backend: hash grid backend used.
+        table_optimizer: ``"TableAdam"`` or ``"torch.optim.Adam"``.
+        train_accuracy: label accuracy (argmax over the vocabulary) on up to 20,000 training
+            points, or None.
+        heldout_accuracy: same on the held-out points (``meta["heldout_frames"]``), or None.
+        finished: whether the loop ended normally (``steps`` reached or time budget spent).
+        stopped_by: ``"steps"`` or ``"time"``.
+    """
+
+    run_dir: Path
+    start_step: int
+    step: int
+    seconds: float
+    points_per_s: float
+    final_loss: float
+    smoothed_loss: float
+    losses: dict
+    precision: str
+    backend: str
+    table_optimizer: str
+    train_accuracy: float | None = None
+    heldout_accuracy: float | None = None
+    finished: bool = False
+    stopped_by: str = "steps"
+    history: list = field(default_factory=list)
+
+
+def resolve_precision(precision: str) -> str:
+    """``"auto"`` -> ``"bf16"`` where :func:`clipfields.cpu.has_bf16`, else ``"fp32"``;
+    ``"bf16"`` on a CPU that cannot run it raises :class:`ClipFieldsError` naming
+    ``TrainConfig.precision``.
+
+    Measured on this project's 2-core Xeon (AMX): the paper's heads (semantic 768 + visual 512)
+    fwd+bwd at batch 12,544 take ~440-580 ms in fp32 and ~150-250 ms under bf16 autocast; on
+    a CPU without bf16 units bf16 is emulated (~1.5 GFLOP/s) or refused by oneDNN.
+    """
+    if precision not in ("auto", "bf16", "fp32"):
+        raise ClipFieldsError(f"unknown precision {precision!r} (auto, bf16, fp32)")
+    if precision == "auto":
+        return "bf16" if cpu.has_bf16() else "fp32"
+    if precision == "bf16":
+        cpu.require_bf16("TrainConfig.precision='bf16'")
+    return precision
+
+
+@contextmanager
+def deterministic_mode():
+    """``torch.use_deterministic_algorithms(True, warn_only=True)`` for the block, without
+    torch's NaN-filling of every uninitialised allocation (which that mode turns on and which
+    costs ~0.5 s per paper-config step here; our code never reads uninitialised memory)."""
+    import torch.utils.deterministic as tud
+
+    prev = (
+        torch.are_deterministic_algorithms_enabled(),
+        torch.is_deterministic_algorithms_warn_only_enabled(),
+        tud.fill_uninitialized_memory,
+    )
+    torch.use_deterministic_algorithms(True, warn_only=True)
+    tud.fill_uninitialized_memory = False
+    try:
+        yield
+    finally:
+        torch.use_deterministic_algorithms(prev[0], warn_only=prev[1])
+        tud.fill_uninitialized_memory = prev[2]
