@@ -10,10 +10,19 @@ import torch
 from safetensors.torch import load_file
 
 from clipfields import cpu
-from clipfields.dataset import PointDataset, save_dataset
+from clipfields.dataset import PointDataset, load_dataset, save_dataset
 from clipfields.errors import ClipFieldsError, RunError
 from clipfields.field import FieldConfig, HashGridConfig
-from clipfields.train import BatchSampler, TrainConfig, load_field, train
+from clipfields.train import (
+    BatchSampler,
+    TrainConfig,
+    Trainer,
+    deterministic_mode,
+    fit,
+    fit_loop,
+    load_field,
+    train,
+)
 
 SMALL_GRID = HashGridConfig(levels=4, features=2, log2_table_size=10, base_resolution=4)
 SMALL_FIELD = FieldConfig(grid=SMALL_GRID, hidden=32, backend="torch")
@@ -380,3 +389,39 @@ def test_apc_three_views_converges(apc_path, tmp_path, precision):
     assert last < first - 1.0
     assert res.heldout_accuracy > 0.9  # 4 labels here; the majority label is ~31% of points
     assert read_run_config(tmp_path / "run")["summary"]["heldout_accuracy"] == res.heldout_accuracy
+
+
+def test_fit_in_memory_equals_train_bit_for_bit(dataset_dir, tmp_path):
+    """``fit`` (nothing written) gives the weights ``train`` saves; its callbacks see every step
+    and each checkpoint step."""
+
+    train(dataset_dir, tmp_path / "run", _cfg(steps=12), SMALL_FIELD, progress=False)
+    saved, _ = load_field(tmp_path / "run")
+    steps, ckpts = [], []
+    field = fit(
+        load_dataset(dataset_dir), _cfg(steps=12), SMALL_FIELD,
+        on_step=lambda p: steps.append((p.trainer.step, p.last["total"])),
+        on_checkpoint=lambda p: ckpts.append(p.trainer.step),
+    )  # fmt: skip
+    assert [s for s, _ in steps] == list(range(1, 13)) and ckpts == [5, 10]
+    assert all(np.isfinite(loss) for _, loss in steps)
+    assert not field.training and not field.bf16
+    a, b = saved.state_dict(), field.state_dict()
+    assert a.keys() == b.keys()
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+    assert list(tmp_path.iterdir()) == [tmp_path / "ds", tmp_path / "run"]  # fit wrote nothing
+
+
+def test_fit_stops_between_steps_when_asked(dataset_dir):
+    """``should_stop`` ends the loop between steps: 4 steps then a stop equal a 4-step fit."""
+    ds = load_dataset(dataset_dir)
+    short = fit(ds, _cfg(steps=4), SMALL_FIELD)
+    with deterministic_mode():
+        tr = Trainer(ds, _cfg(steps=20), SMALL_FIELD)
+        p = fit_loop(tr, should_stop=lambda: tr.step >= 4, progress=False)
+    assert (p.stopped_by, tr.step, len(p.history), p.start_step) == ("stop", 4, 4, 0)
+    assert p.points_per_s > 0
+    for k, v in short.state_dict().items():
+        assert torch.equal(v, tr.model.state_dict()[k]), k
+    assert fit_loop(tr, progress=False).stopped_by == "steps" and tr.step == 20

@@ -1,5 +1,6 @@
-"""Training a :class:`~clipfields.field.model.ClipField` on a labelled point dataset, and run
-folders.
+"""Training a :class:`~clipfields.field.model.ClipField` on a labelled point dataset, in memory
+(:func:`fit` returns the field; callbacks report progress and checkpoints) or into a run folder
+(:func:`train`: the same loop, persisted by its checkpoint callback), and run folders.
 
 A run folder (``docs/design.md``)::
 
@@ -56,6 +57,7 @@ from clipfields.train._config import (
     deterministic_mode,
     resolve_precision,
 )
+from clipfields.train._fit import FitProgress, fit, fit_loop
 from clipfields.train._run import (
     CONFIG_FILE,
     MODEL_FILE,
@@ -83,6 +85,7 @@ __all__ = [
     "SCENE_FILE",
     "STATE_FILE",
     "BatchSampler",
+    "FitProgress",
     "StopRequest",
     "Terminated",
     "TrainConfig",
@@ -91,6 +94,8 @@ __all__ = [
     "TrainingStopped",
     "check_field_files",
     "deterministic_mode",
+    "fit",
+    "fit_loop",
     "is_disk_full",
     "load_field",
     "make_optimizers",

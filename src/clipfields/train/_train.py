@@ -26,6 +26,7 @@ from clipfields.train._checkpoint import (
     save_final,
 )
 from clipfields.train._config import TrainConfig, TrainResult, deterministic_mode
+from clipfields.train._fit import FitProgress, fit_loop
 from clipfields.train._run import (
     CONFIG_FILE,
     MODEL_FILE,
@@ -56,7 +57,9 @@ def train(
     progress: bool = True,
     dataset: PointDataset | None = None,
 ) -> TrainResult:
-    """Train a field on a dataset folder and write (or continue) a run folder.
+    """Train a field on a dataset folder and write (or continue) a run folder: the loop of
+    :func:`~clipfields.train.fit` (:func:`~clipfields.train.fit_loop`), persisted by its
+    checkpoint callback.
 
     Args:
         dataset_dir: the dataset folder (:func:`clipfields.dataset.load_dataset`); on resume
@@ -73,8 +76,6 @@ def train(
     Returns:
         a :class:`TrainResult`.
     """
-    from tqdm import tqdm
-
     run_dir = Path(run_dir)
     state = None
     if resume and _never_checkpointed(run_dir):
@@ -176,41 +177,24 @@ def train(
             atomic_write_json(run_dir / CONFIG_FILE, run_cfg)
             _copy_scene(dataset_path, run_dir)
         backend = tr.model.grid.backend
-        start_step = tr.step
-        target = cfg.steps if cfg.steps is not None else math.inf
-        deadline = time.monotonic() + cfg.minutes * 60 if cfg.minutes is not None else math.inf
-        t_start = time.monotonic()
-        step_seconds, history, last = 0.0, [], {"total": float("nan")}
-        bar = tqdm(
-            total=None if target == math.inf else int(target),
-            initial=start_step,
-            unit="step",
-            disable=None if progress else True,
-            dynamic_ncols=True,
-        )
         saved_step = state["step"] if state is not None else None
-        with bar:
-            while tr.step < target and time.monotonic() < deadline and not stop.signum:
-                t0 = time.perf_counter()
-                last = tr.train_step(tr.batch(tr.step))
-                step_seconds += time.perf_counter() - t0
-                tr.step += 1
-                history.append(last["total"])
-                done = tr.step - start_step
-                pps = done * cfg.batch_size / max(step_seconds, 1e-9)
-                post = {"loss": f"{last['total']:.4f}", "pts/s": f"{pps:,.0f}"}
-                if deadline != math.inf:
-                    post["left"] = f"{max(deadline - time.monotonic(), 0):.0f}s"
-                bar.set_postfix(post, refresh=False)
-                bar.update(1)
-                if cfg.checkpoint_every and tr.step % cfg.checkpoint_every == 0:
-                    try:
-                        save_checkpoint(tr, run_dir, run_cfg, {"train_seconds": step_seconds})
-                        saved_step = tr.step
-                    except Exception as e:
-                        if not is_disk_full(e):
-                            raise
-                        _warn_unsaved(run_dir, tr.step, saved_step, e)
+
+        def checkpoint(p: FitProgress) -> None:  # every checkpoint_every steps
+            nonlocal saved_step
+            try:
+                save_checkpoint(tr, run_dir, run_cfg, {"train_seconds": p.step_seconds})
+                saved_step = tr.step
+            except Exception as e:
+                if not is_disk_full(e):
+                    raise
+                _warn_unsaved(run_dir, tr.step, saved_step, e)
+
+        fp = fit_loop(
+            tr, on_checkpoint=checkpoint, should_stop=lambda: bool(stop.signum),
+            progress=progress,
+        )  # fmt: skip
+        start_step, target, t_start = fp.start_step, fp.target, fp.started
+        step_seconds, history, last = fp.step_seconds, fp.history, fp.last
         if stop.signum:  # SIGINT/SIGTERM: checkpoint where the loop stopped (between steps)
             saved = saved_step == tr.step
             if not saved:

@@ -1,0 +1,165 @@
+"""Fitting in memory: the training loop (:func:`fit_loop`: steps of a
+:class:`~clipfields.train._trainer.Trainer` until its step target, time budget or a stop
+request, reporting by callback) and :func:`fit`, which trains a field on an in-memory dataset
+and returns it without touching the disk. :func:`~clipfields.train.train` runs the same loop and
+persists by its checkpoint callback.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+from clipfields.dataset import PointDataset
+from clipfields.field.model import ClipField, FieldConfig
+from clipfields.train._config import TrainConfig, deterministic_mode
+from clipfields.train._trainer import Trainer
+
+
+@dataclass
+class FitProgress:
+    """Where a :func:`fit_loop` stands: what its callbacks receive and what it returns.
+
+    Attributes:
+        trainer: the :class:`~clipfields.train._trainer.Trainer`; ``trainer.step`` is the steps
+            done in total (counting a resumed run's).
+        start_step: ``trainer.step`` when the loop started.
+        target: the step target (``TrainConfig.steps``), or ``math.inf`` for none.
+        deadline: ``time.monotonic()`` at which the time budget (``TrainConfig.minutes``) ends,
+            or ``math.inf``.
+        started: ``time.monotonic()`` when the loop started, s.
+        step_seconds: wall time of the steps alone (callbacks and the bar left out), s.
+        history: total loss of each step of this loop.
+        last: the last step's losses (``{objective: float, "total": float}``).
+        stopped_by: None while running; then ``"steps"``, ``"time"`` or ``"stop"`` (the
+            ``should_stop`` callback ended it).
+    """
+
+    trainer: Trainer
+    start_step: int
+    target: float
+    deadline: float
+    started: float
+    step_seconds: float = 0.0
+    history: list = field(default_factory=list)
+    last: dict = field(default_factory=lambda: {"total": float("nan")})
+    stopped_by: str | None = None
+
+    @property
+    def points_per_s(self) -> float:
+        """``batch_size * steps done / step_seconds`` (0 before the first step)."""
+        done = self.trainer.step - self.start_step
+        bs = self.trainer.cfg.batch_size
+        return done * bs / self.step_seconds if self.step_seconds else 0.0
+
+
+def fit_loop(
+    tr: Trainer,
+    *,
+    on_step: Callable[[FitProgress], None] | None = None,
+    on_checkpoint: Callable[[FitProgress], None] | None = None,
+    should_stop: Callable[[], bool] | None = None,
+    progress: bool = True,
+) -> FitProgress:
+    """Run optimisation steps of ``tr`` from ``tr.step`` until ``TrainConfig.steps`` is reached,
+    ``TrainConfig.minutes`` is spent (counted from this call) or ``should_stop()`` is true
+    (checked before each step).
+
+    Args:
+        tr: the trainer (fresh, or with a checkpoint loaded into it).
+        on_step: called after every step.
+        on_checkpoint: called after each step that is a multiple of
+            ``TrainConfig.checkpoint_every`` (never when that is 0), after ``on_step``.
+        should_stop: asked before each step; true ends the loop between steps.
+        progress: show a tqdm bar on stderr (hidden off a TTY).
+
+    Returns:
+        the :class:`FitProgress` at the end (``stopped_by`` set).
+    """
+    from tqdm import tqdm
+
+    cfg = tr.cfg
+    start_step = tr.step
+    target = cfg.steps if cfg.steps is not None else math.inf
+    deadline = time.monotonic() + cfg.minutes * 60 if cfg.minutes is not None else math.inf
+    p = FitProgress(tr, start_step, target, deadline, started=time.monotonic())
+    bar = tqdm(
+        total=None if target == math.inf else int(target),
+        initial=start_step,
+        unit="step",
+        disable=None if progress else True,
+        dynamic_ncols=True,
+    )
+    stopped = False
+    with bar:
+        while tr.step < target and time.monotonic() < deadline:
+            if should_stop is not None and should_stop():
+                stopped = True
+                break
+            t0 = time.perf_counter()
+            p.last = tr.train_step(tr.batch(tr.step))
+            p.step_seconds += time.perf_counter() - t0
+            tr.step += 1
+            p.history.append(p.last["total"])
+            done = tr.step - start_step
+            pps = done * cfg.batch_size / max(p.step_seconds, 1e-9)
+            post = {"loss": f"{p.last['total']:.4f}", "pts/s": f"{pps:,.0f}"}
+            if deadline != math.inf:
+                post["left"] = f"{max(deadline - time.monotonic(), 0):.0f}s"
+            bar.set_postfix(post, refresh=False)
+            bar.update(1)
+            if on_step is not None:
+                on_step(p)
+            if on_checkpoint is not None and cfg.checkpoint_every:
+                if tr.step % cfg.checkpoint_every == 0:
+                    on_checkpoint(p)
+    p.stopped_by = "stop" if stopped else "steps" if tr.step >= target else "time"
+    return p
+
+
+def fit(
+    dataset: PointDataset,
+    config: TrainConfig | None = None,
+    field_config: FieldConfig | None = None,
+    *,
+    on_step: Callable[[FitProgress], None] | None = None,
+    on_checkpoint: Callable[[FitProgress], None] | None = None,
+    should_stop: Callable[[], bool] | None = None,
+    progress: bool = False,
+) -> ClipField:
+    """Train a field on an in-memory dataset and return it; nothing is read or written.
+
+    The same initialisation, batches and steps as :func:`~clipfields.train.train` with the same
+    configs (and the same deterministic mode), so the returned weights equal those that
+    ``train`` saves, bit for bit. Callbacks as :func:`fit_loop` (``on_checkpoint``'s
+    :class:`FitProgress` holds the trainer: its model, optimisers and sampler, what a
+    checkpoint needs).
+
+    Args:
+        dataset: the labelled points (see :class:`~clipfields.dataset.PointDataset`).
+        config: hyper-parameters (default: the paper's); checked first
+            (:meth:`TrainConfig.check`).
+        field_config: grid/hidden/backend (default: the paper's); ``text_dim``, ``clip_dim``
+            and ``num_instances`` come from the dataset.
+        on_step, on_checkpoint, should_stop, progress: see :func:`fit_loop`.
+
+    Returns:
+        the :class:`~clipfields.field.model.ClipField` in eval mode with ``bf16`` False, as
+        :func:`~clipfields.train.load_field` returns a saved one (the label embeddings are the
+        dataset's ``text_embeddings``).
+    """
+    cfg = config or TrainConfig()
+    fc = field_config or FieldConfig()
+    cfg.check()
+    fc.check()
+    with deterministic_mode():
+        tr = Trainer(dataset, cfg, fc)
+        fit_loop(
+            tr, on_step=on_step, on_checkpoint=on_checkpoint, should_stop=should_stop,
+            progress=progress,
+        )  # fmt: skip
+    model = tr.model
+    model.bf16 = False
+    return model.eval()
