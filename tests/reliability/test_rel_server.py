@@ -384,6 +384,18 @@ def test_soak(demo_run, tmp_path):
                 req = dict(req)
                 r = c.request(req.pop("method"), req.pop("url"), **req)
                 assert r.status_code in ok, (kind, r.status_code, r.text[:300])
+            seq_rss = rss_mb(pid)
+            # ... and one short round at the soak's own concurrency (60 requests, 20 clients):
+            # what 20 clients at once build once (the worker threads' heap arenas, the
+            # allocator's high-water pages at that concurrency) is part of the start too; the
+            # 200 requests after it must not add to it
+            w = subprocess.run(
+                [sys.executable, str(SOAK_CLIENT), srv.url, TOKEN, str(tmp_path / "warm.json"),
+                 "--requests", "60", "--clients", "20", "--time-limit", "60"],
+                capture_output=True, text=True, timeout=120, env={**os.environ, **env},
+            )  # fmt: skip
+            assert w.returncode == 0, w.stderr[-3000:]
+            _wait_idle(srv, "heavy")
         start_rss = rss_mb(pid)
         out = tmp_path / "soak.json"
         with Prober(srv.url, pid) as probe:
@@ -402,7 +414,8 @@ def test_soak(demo_run, tmp_path):
     print(
         f"\nsoak: {res['sent']} requests from {res['clients']} clients in {res['seconds']:.1f} s;"
         f" statuses {res['statuses']}; /health: {len(lat)} probes, p50 {p50:.1f} ms, p99 "
-        f"{p99:.1f} ms, max {worst:.1f} ms; server RSS {start_rss:.0f} MB at start, peak "
+        f"{p99:.1f} ms, max {worst:.1f} ms; server RSS {seq_rss:.0f} MB after one request of "
+        f"each kind, {start_rss:.0f} MB after the 60-request round (the start), peak "
         f"{probe.peak_rss:.0f} MB, {end_rss:.0f} MB at the end\nby kind: {res['by_kind']}"
     )
     assert alive
