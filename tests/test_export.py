@@ -96,15 +96,15 @@ def test_exported_memory_answers_like_its_run(run, tmp_path):
 
 
 def test_export_and_query_from_the_command_line(run, tmp_path, capsys, monkeypatch):
-    import clipfields.memory as memory_mod
+    import clipfields.commands.query as query_cmd
 
     out = tmp_path / "mem"
     assert main(["export", str(run), "-o", str(out)]) == 0
     printed = capsys.readouterr().out
     assert "wrote" in printed and "feature store: semantic" in printed
     # the run's text encoder is a stand-in: give both loads the same one
-    real = memory_mod.load
-    monkeypatch.setattr(memory_mod, "load", lambda p, **k: real(p, text_encoder=FakeText()))
+    real = query_cmd.load  # (where the command looks it up)
+    monkeypatch.setattr(query_cmd, "load", lambda p, **k: real(p, text_encoder=FakeText()))
     answers = []
     for target in (run, out):
         assert main(["query", str(target), "book", "--json"]) == 0

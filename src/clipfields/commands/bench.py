@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from clipfields.bench.runner import ratios, to_markdown
+from clipfields.bench.runner import run as run_bench
 from clipfields.errors import ClipFieldsError
 
 HELP = "run the performance suite (writes bench.json and bench.md, prints the table)"
@@ -21,15 +23,9 @@ def add_arguments(p):
 
 
 def run(args) -> int:
-    # lazy: loaded when the command runs, not for `clipfields --help`
-    from clipfields.bench.runner import run as run_bench
-
     if args.report:
         import json
         from pathlib import Path
-
-        # lazy: loaded when the command runs, not for `clipfields --help`
-        from clipfields.bench.runner import ratios, to_markdown
 
         try:
             result = json.loads(Path(args.report).read_text())

@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
+from clipfields.demo import DemoConfig, run_demo
+
 HELP = "Run the whole pipeline on the APC shelf sample scene and write a report."
 
 
@@ -21,11 +25,6 @@ def add_arguments(parser) -> None:
 
 
 def run(args) -> int:
-    from pathlib import Path
-
-    # lazy: loaded when the command runs, not for `clipfields --help`
-    from clipfields.demo import DemoConfig, run_demo
-
     cfg = DemoConfig(
         out_dir=Path(args.output),
         quick=args.quick,

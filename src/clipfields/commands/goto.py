@@ -6,6 +6,7 @@ import json
 
 from clipfields.commands.query import parse_vector
 from clipfields.errors import ClipFieldsError
+from clipfields.memory import load
 
 HELP = (
     "Plan where a mobile robot should stand and look to see TEXT (its best object's centroid and "
@@ -33,9 +34,6 @@ def add_arguments(parser) -> None:
 
 
 def run(args) -> int:
-    # lazy: loaded when the command runs, not for `clipfields --help`
-    from clipfields.memory import load
-
     if args.xyz is None and (args.text is None or not args.text.strip()):
         raise ClipFieldsError("the query is empty; give TEXT or --xyz X,Y,Z")
     target = parse_vector(args.xyz, "--xyz") if args.xyz is not None else args.text

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from clipfields.commands.query import add_output_arguments, clip_factory, emit
+from clipfields.memory import load, load_image
 
 HELP = "Find what an image shows in a trained run (CLIP image vs the visual head)."
 
@@ -14,9 +15,6 @@ def add_arguments(parser) -> None:
 
 
 def run(args) -> int:
-    # lazy: loaded when the command runs, not for `clipfields --help`
-    from clipfields.memory import load, load_image
-
     img = load_image(args.image)  # a bad path fails before the run is loaded
     mem = load(args.run_dir, clip_encoder=clip_factory(args.clip))
     res = mem.localize(img, top_k=args.top_k, nms_radius=args.nms_radius)

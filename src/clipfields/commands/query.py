@@ -7,6 +7,7 @@ import sys
 
 from clipfields.encoders import ClipEncoder
 from clipfields.errors import ClipFieldsError
+from clipfields.memory import load, not_found_reason
 
 HELP = (
     "Answer a text query over a trained run: whether it is there, the ranked objects, the best "
@@ -95,8 +96,6 @@ def emit(mem, res, args) -> None:
             out["files"] = written
         print(json.dumps(out))
         return
-    # lazy: loaded when the command runs, not for `clipfields --help`
-    from clipfields.memory import not_found_reason
 
     def v3(p):
         return f"({p[0]:.3f}, {p[1]:.3f}, {p[2]:.3f})"
@@ -124,9 +123,6 @@ def emit(mem, res, args) -> None:
 
 
 def run(args) -> int:
-    # lazy: loaded when the command runs, not for `clipfields --help`
-    from clipfields.memory import load
-
     if not args.text.strip():
         raise ClipFieldsError("the query is empty; ask for something, e.g. 'tissue box'")
     mem = load(args.run_dir, clip_encoder=clip_factory(args.clip))

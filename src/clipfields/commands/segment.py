@@ -9,6 +9,8 @@ from pathlib import Path
 from clipfields.errors import ClipFieldsError
 from clipfields.files import atomic_write_bytes, atomic_write_json
 from clipfields.io import open_capture
+from clipfields.memory import load
+from clipfields.render import save_png, segmentation_image
 
 HELP = "Segment one frame of a capture with a trained run (open vocabulary)."
 
@@ -38,10 +40,6 @@ def add_arguments(parser) -> None:
 
 def run(args) -> int:
     import numpy as np
-
-    # lazy: loaded when the command runs, not for `clipfields --help`
-    from clipfields.memory import load
-    from clipfields.render import save_png, segmentation_image
 
     out = Path(args.output)
     if out.suffix.lower() != ".png":

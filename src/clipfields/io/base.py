@@ -13,7 +13,7 @@ import numpy as np
 
 from clipfields.errors import CaptureError
 from clipfields.frame import Frame
-from clipfields.geometry import intrinsics_problem, rigid_problem
+from clipfields.geometry import intrinsics_problem, pose_from_quaternion, rigid_problem
 
 
 @dataclass
@@ -303,3 +303,19 @@ class FormatSpec:
     detect: object  # Callable[[Path], bool]
     description: str = ""
     extensions: tuple[str, ...] = field(default_factory=tuple)
+
+
+def quaternion_pose(q_xyzw, t, where, frame) -> np.ndarray:
+    """``[4,4]`` pose from a quaternion and translation, or a CaptureError naming ``where``."""
+    q = np.asarray(q_xyzw, dtype=np.float64)
+    t = np.asarray(t, dtype=np.float64)
+    if not (np.all(np.isfinite(q)) and np.all(np.isfinite(t))):
+        raise CaptureError("pose has NaN or infinite entries", where, frame)
+    norm = float(np.linalg.norm(q))
+    if abs(norm - 1.0) > 1e-2:
+        raise CaptureError(
+            f"pose quaternion {q.tolist()} is not a unit quaternion (norm {norm:.4g})",
+            where,
+            frame,
+        )
+    return pose_from_quaternion(q / norm, t)

@@ -58,7 +58,14 @@ from clipfields.errors import CaptureError
 from clipfields.frame import Frame
 from clipfields.geometry import intrinsics_problem, invert_pose, opengl_to_opencv, rigid_problem
 from clipfields.io import FormatSpec, register
-from clipfields.io.base import Capture, data_lines, read_image, read_png16, resample_nearest
+from clipfields.io.base import (
+    Capture,
+    data_lines,
+    quaternion_pose,
+    read_image,
+    read_png16,
+    resample_nearest,
+)
 
 MANIFEST_NAMES = ("clipfields.json", "clipfields.toml")
 KEYS = {
@@ -339,10 +346,6 @@ class ManifestCapture(Capture):
                 )
             lineno, v = self._traj[i]
             if self.pose_format == "tum":
-                # lazy: importing record3d at the top would register it before this reader,
-                # changing the detection order (clipfields.io.READER_MODULES)
-                from clipfields.io.record3d import quaternion_pose
-
                 T = quaternion_pose(v[3:], v[:3], where, i)
             else:
                 T = v

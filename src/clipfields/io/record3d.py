@@ -34,11 +34,10 @@ from clipfields.frame import Frame
 from clipfields.geometry import (
     intrinsics_problem,
     opengl_to_opencv,
-    pose_from_quaternion,
     rigid_problem,
 )
 from clipfields.io import FormatSpec, register
-from clipfields.io.base import Capture, decode_image, resample_nearest
+from clipfields.io.base import Capture, decode_image, quaternion_pose, resample_nearest
 
 _RGB_RE = re.compile(r"^rgbd/(\d+)\.jpg$")
 
@@ -51,22 +50,6 @@ def _lzfse():
             "reading .r3d files needs the LZFSE decoder: pip install pyliblzfse"
         ) from None
     return liblzfse
-
-
-def quaternion_pose(q_xyzw, t, where, frame) -> np.ndarray:
-    """``[4,4]`` pose from a quaternion and translation, or a CaptureError naming ``where``."""
-    q = np.asarray(q_xyzw, dtype=np.float64)
-    t = np.asarray(t, dtype=np.float64)
-    if not (np.all(np.isfinite(q)) and np.all(np.isfinite(t))):
-        raise CaptureError("pose has NaN or infinite entries", where, frame)
-    norm = float(np.linalg.norm(q))
-    if abs(norm - 1.0) > 1e-2:
-        raise CaptureError(
-            f"pose quaternion {q.tolist()} is not a unit quaternion (norm {norm:.4g})",
-            where,
-            frame,
-        )
-    return pose_from_quaternion(q / norm, t)
 
 
 class Record3DCapture(Capture):

@@ -23,7 +23,7 @@ import numpy as np
 from clipfields.encoders import from_pretrained_local_first
 from clipfields.errors import ClipFieldsError
 from clipfields.frame import Frame
-from clipfields.labels import LabelInstance, LabelSource
+from clipfields.labels.base import LabelInstance, LabelSource
 from clipfields.labels.boxes import SamMasker, depth_box_mask
 from clipfields.labels.masks import DEFAULT_BACKGROUND, check_background
 from clipfields.labels.vocab import SCANNET200

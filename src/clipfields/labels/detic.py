@@ -7,7 +7,7 @@ adapter raises a clear error when they are missing.
 from __future__ import annotations
 
 from clipfields.errors import ClipFieldsError
-from clipfields.labels import LabelSource
+from clipfields.labels.base import LabelSource
 
 INSTALL = (
     "Detic is not installed: install detectron2 "

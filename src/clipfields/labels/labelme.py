@@ -20,7 +20,7 @@ import numpy as np
 
 from clipfields.errors import CaptureError, ClipFieldsError
 from clipfields.frame import Frame
-from clipfields.labels import LabelInstance, LabelSource, warn_label
+from clipfields.labels.base import LabelInstance, LabelSource, warn_label
 
 _NUM = re.compile(r"(\d+)")
 

@@ -6,7 +6,7 @@ import numpy as np
 
 from clipfields.errors import CaptureError, ClipFieldsError
 from clipfields.frame import Frame
-from clipfields.labels import LabelInstance, LabelSource, warn_label
+from clipfields.labels.base import LabelInstance, LabelSource, warn_label
 
 #: Default name of the everything-else class (ground-truth id 0, pixels no detection claims).
 DEFAULT_BACKGROUND = "background"
