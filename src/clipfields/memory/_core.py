@@ -137,7 +137,7 @@ class Memory:
         self._objects: list[SceneObject] | None = None
         self._owner: np.ndarray | None = None
         self._objects_lock = threading.Lock()
-        self._ref: tuple | None = None  # ((names, near), (E, near mask)): _query.reference
+        self._ref: tuple | None = None  # ((reference, near), (E, near mask)): _query.reference
 
     # ----------------------------------------------------------------------------- helpers
     @property

@@ -134,12 +134,12 @@ def reference(mem) -> tuple[np.ndarray, np.ndarray]:
     run's text encoder, and which are near a label of the scene's objects (memoised for the
     rule's names and ``near``: a memory given another rule recomputes them)."""
     rule = mem.found_rule
-    key = (tuple(rule.names()), float(rule.near))
+    key = (rule.reference, float(rule.near))  # cheap per query: names() follows reference
     with mem._objects_lock:
         ref = mem._ref
     if ref is None or ref[0] != key:
         objs, _ = mem.objects()
-        E = mem.embed_text(list(key[0]), "text")
+        E = mem.embed_text(list(rule.names()), "text")
         labels = sorted({o.label_index for o in objs})
         L = mem.label_embeddings[labels] if labels else np.zeros((0, E.shape[1]), np.float32)
         near = (E @ L.T).max(axis=1) >= key[1] if len(labels) else np.zeros(len(E), bool)

@@ -93,6 +93,31 @@ def _check_shapes_before_allocating(fc: FieldConfig, tensors: dict, run_dir: Pat
             )
 
 
+def _field_config(run_dir: Path, cfg: dict, wpath: Path, meta: dict, backend=None) -> FieldConfig:
+    """The run's :class:`FieldConfig` from ``config.json``, checked (sane ranges and the memory
+    it would take, before anything is built; the error names the field, e.g.
+    ``FieldConfig.hidden``), after the weights' run format version ``meta``.
+
+    Raises:
+        RunError: naming ``model.safetensors`` (version) or ``config.json``.
+    """
+    if meta.get("run_version") != str(RUN_VERSION):
+        raise RunError(
+            f"{wpath}: run format version {meta.get('run_version')!r}, expected {RUN_VERSION}"
+        )
+    try:
+        fc = FieldConfig.from_dict(cfg["field"])
+    except (KeyError, TypeError, ValueError, AttributeError) as e:
+        raise RunError(f"{run_dir / CONFIG_FILE}: bad field config ({e})") from None
+    if backend is not None:
+        fc.backend = backend
+    try:
+        fc.check()
+    except ClipFieldsError as e:
+        raise RunError(f"{run_dir / CONFIG_FILE}: {e}") from None
+    return fc
+
+
 def check_field_files(run_dir: str | Path, cfg: dict | None = None) -> FieldConfig:
     """Check, without loading the weights, that a run's (or an exported memory's) field config
     and ``model.safetensors`` header agree (what :func:`load_field` would refuse): the version,
@@ -112,18 +137,7 @@ def check_field_files(run_dir: str | Path, cfg: dict | None = None) -> FieldConf
             shapes = {k: tuple(f.get_slice(k).get_shape()) for k in f.keys()}
     except Exception as e:  # safetensors raises several types on truncated/corrupt files
         raise RunError(f"{wpath}: unreadable, truncated or corrupt ({e})") from None
-    if meta.get("run_version") != str(RUN_VERSION):
-        raise RunError(
-            f"{wpath}: run format version {meta.get('run_version')!r}, expected {RUN_VERSION}"
-        )
-    try:
-        fc = FieldConfig.from_dict(cfg["field"])
-    except (KeyError, TypeError, ValueError, AttributeError) as e:
-        raise RunError(f"{run_dir / CONFIG_FILE}: bad field config ({e})") from None
-    try:
-        fc.check()  # sane ranges first: the error names the field (FieldConfig.hidden)
-    except ClipFieldsError as e:
-        raise RunError(f"{run_dir / CONFIG_FILE}: {e}") from None
+    fc = _field_config(run_dir, cfg, wpath, meta)
     _check_shapes_before_allocating(fc, shapes, run_dir)  # before any field is built
     if "label_embeddings" not in shapes:
         raise RunError(f"{wpath}: no label_embeddings")
@@ -165,19 +179,7 @@ def load_field(run_dir: str | Path, backend: str = "auto") -> tuple[ClipField, d
             "resume its training (train(..., resume=True))"
         )
     tensors, meta = _load_safetensors(wpath)
-    if meta.get("run_version") != str(RUN_VERSION):
-        raise RunError(
-            f"{wpath}: run format version {meta.get('run_version')!r}, expected {RUN_VERSION}"
-        )
-    try:
-        fc = FieldConfig.from_dict(cfg["field"])
-    except (KeyError, TypeError, ValueError, AttributeError) as e:
-        raise RunError(f"{run_dir / CONFIG_FILE}: bad field config ({e})") from None
-    fc.backend = backend
-    try:  # sane ranges and the memory it would take, before building anything
-        fc.check()
-    except ClipFieldsError as e:
-        raise RunError(f"{run_dir / CONFIG_FILE}: {e}") from None
+    fc = _field_config(run_dir, cfg, wpath, meta, backend=backend)
     _check_shapes_before_allocating(fc, tensors, run_dir)
     field_ = ClipField(fc)
     label_embeddings = tensors.pop("label_embeddings", None)
