@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from clipfields.errors import ClipFieldsError
 from clipfields.objects import (
@@ -14,7 +16,9 @@ from clipfields.objects import (
     connected_components,
     group_objects,
     instances_are_real,
+    mean_operator,
     object_index,
+    object_means,
     rank_objects,
 )
 
@@ -181,3 +185,18 @@ def test_object_config_errors_name_the_field():
 def test_instances_are_real_unless_the_run_says_they_are_classes():
     assert instances_are_real({}) and instances_are_real({"instance_ids": "source"})
     assert not instances_are_real({"instance_ids": "class"})
+
+
+@settings(max_examples=50, deadline=None)
+@given(
+    owner=st.lists(st.integers(-1, 5), min_size=1, max_size=200),
+    seed=st.integers(0, 2**31 - 1),
+)
+def test_object_means_is_the_mean_over_each_objects_points(owner, seed):
+    owner = np.asarray(owner, np.int64)
+    n = 7  # objects 6 and any id absent from owner have no points: mean 0
+    scores = np.random.default_rng(seed).standard_normal(len(owner)).astype(np.float32)
+    want = np.array([scores[owner == o].mean() if (owner == o).any() else 0.0 for o in range(n)])
+    op = mean_operator(owner, n)
+    np.testing.assert_allclose(object_means(scores, owner, n), want, rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(object_means(scores, owner, n, op), want, rtol=1e-6, atol=1e-7)

@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from clipfields import onnx_text
 from clipfields.errors import ClipFieldsError
 from clipfields.paths import cache_dir
 
@@ -349,6 +350,11 @@ def resolve_text_model(spec: str | None = None) -> tuple[str, Path | str]:
     )
 
 
+#: The text encoder backends: ``"auto"`` (ONNX Runtime where it can be used, else torch),
+#: ``"onnx"`` (ONNX Runtime or an error) and ``"torch"`` (sentence-transformers).
+TEXT_BACKENDS = ("auto", "onnx", "torch")
+
+
 class TextEncoder:
     """Sentence-BERT text embeddings.
 
@@ -356,31 +362,54 @@ class TextEncoder:
         spec: ``"mpnet"`` (default, all-mpnet-base-v2, 768-d), ``"minilm"``
             (all-MiniLM-L6-v2, 384-d), or a sentence-transformers model folder.
         device: torch device.
+        backend: one of :data:`TEXT_BACKENDS`; default ``$CLIPFIELDS_TEXT_BACKEND``, else
+            ``"auto"``. ONNX Runtime (:mod:`clipfields.onnx_text`, exported once per model and
+            checked to cosine >= 0.9999 against sentence-transformers) is used on the CPU for
+            the plain Sentence-BERT architecture; otherwise, or when ``onnxruntime`` is not
+            installed, ``"auto"`` falls back to sentence-transformers with one warning.
 
     Attributes:
         name: model name recorded in datasets (e.g. ``"all-mpnet-base-v2"``).
         dim: embedding size D.
         path: where the weights were loaded from.
+        backend: ``"onnx"`` or ``"torch"``, the one in use; backend_reason: why not ONNX.
         seconds: accumulated encoding time.
     """
 
-    def __init__(self, spec: str | None = None, device: str = "cpu"):
-        from sentence_transformers import SentenceTransformer
-
+    def __init__(self, spec: str | None = None, device: str = "cpu", backend: str | None = None):
         self.name, path = resolve_text_model(spec)
         self.path = str(path)
         # A folder the user named is recorded, so a run can find the same weights again.
         self._user_path = str(Path(spec).resolve()) if spec and Path(spec).is_dir() else None
-        try:
-            self.model = SentenceTransformer(self.path, device=device)
-        except Exception as e:
+        backend = backend or os.environ.get("CLIPFIELDS_TEXT_BACKEND") or "auto"
+        if backend not in TEXT_BACKENDS:
             raise ClipFieldsError(
-                f"{self.path}: cannot load text encoder ({type(e).__name__}: {e})"
-            ) from None
-        get_dim = getattr(self.model, "get_embedding_dimension", None) or (
-            self.model.get_sentence_embedding_dimension
-        )
-        self.dim = int(get_dim())
+                f"text encoder backend {backend!r} is not one of {', '.join(TEXT_BACKENDS)} "
+                "(CLIPFIELDS_TEXT_BACKEND)"
+            )
+        self.model = None  # the sentence-transformers model, on the torch backend
+        self._onnx = None
+        self.backend_reason = "backend='torch' asked for" if backend == "torch" else None
+        if backend != "torch":
+            self._onnx, self.backend_reason = _onnx_text(Path(path), self.name, device)
+            if self._onnx is None and backend == "onnx":
+                raise ClipFieldsError(f"{self.name}: no ONNX backend: {self.backend_reason}")
+            if self._onnx is None and not str(device).startswith("cuda"):
+                warnings.warn(
+                    f"text encoder {self.name}: {self.backend_reason}; using "
+                    "sentence-transformers (slower on the CPU)",
+                    UserWarning,
+                    stacklevel=2,
+                )
+        self.backend = "onnx" if self._onnx is not None else "torch"
+        if self._onnx is not None:
+            self.dim = self._onnx.dim
+        else:
+            self.model = _sentence_transformer(self.path, device)
+            get_dim = getattr(self.model, "get_embedding_dimension", None) or (
+                self.model.get_sentence_embedding_dimension
+            )
+            self.dim = int(get_dim())
         self.seconds = 0.0
 
     def encode(self, texts: list[str], batch_size: int = 64) -> np.ndarray:
@@ -388,9 +417,12 @@ class TextEncoder:
         if len(texts) == 0:
             return np.zeros((0, self.dim), np.float32)
         t0 = time.perf_counter()
-        e = self.model.encode(
-            list(texts), batch_size=batch_size, convert_to_numpy=True, show_progress_bar=False
-        ).astype(np.float32)
+        if self._onnx is not None:
+            e = self._onnx.encode(list(texts), batch_size=batch_size)
+        else:
+            e = self.model.encode(
+                list(texts), batch_size=batch_size, convert_to_numpy=True, show_progress_bar=False
+            ).astype(np.float32)
         self.seconds += time.perf_counter() - t0
         return _l2(e)
 
@@ -399,6 +431,29 @@ class TextEncoder:
         if self._user_path:
             out["path"] = self._user_path
         return out
+
+
+def _sentence_transformer(path: str, device: str):
+    from sentence_transformers import SentenceTransformer
+
+    try:
+        return SentenceTransformer(path, device=device)
+    except Exception as e:
+        raise ClipFieldsError(
+            f"{path}: cannot load text encoder ({type(e).__name__}: {e})"
+        ) from None
+
+
+def _onnx_text(folder: Path, name: str, device: str):
+    """``(OnnxText | None, why not)`` for a sentence-transformers folder on ``device``."""
+    if str(device) != "cpu":
+        return None, f"device {device!r} is not the CPU"
+    if not onnx_text.available():
+        return None, "onnxruntime or onnx is not installed"
+    try:
+        return onnx_text.prepare(folder, name), None
+    except ClipFieldsError as e:
+        return None, str(e)
 
 
 def _l2(x: np.ndarray) -> np.ndarray:

@@ -52,6 +52,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy import sparse
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components as _cc
 
@@ -368,12 +369,26 @@ def object_index(objects: list[SceneObject], num_points: int) -> np.ndarray:
     return owner
 
 
-def object_means(scores: np.ndarray, owner: np.ndarray, n_objects: int) -> np.ndarray:
-    """``[n_objects]`` mean of per-point ``scores [M]`` over each object's points."""
-    sel = owner >= 0
-    tot = np.bincount(owner[sel], weights=np.asarray(scores, np.float64)[sel], minlength=n_objects)
-    cnt = np.bincount(owner[sel], minlength=n_objects)
-    return tot / np.maximum(cnt, 1)
+def mean_operator(owner: np.ndarray, n_objects: int) -> sparse.csr_matrix:
+    """``[n_objects, M]`` sparse float64: row ``o`` holds ``1 / |o|`` at each of object ``o``'s
+    points, so ``op @ scores`` is every object's mean score in one pass over the points (built
+    once per scene: a query then pays one sparse product, not a mask, two gathers and two
+    bincounts over the M points)."""
+    owner = np.asarray(owner)
+    pts = np.flatnonzero(owner >= 0)
+    of = owner[pts]
+    cnt = np.bincount(of, minlength=n_objects)
+    vals = 1.0 / np.maximum(cnt, 1)[of]
+    return sparse.csr_matrix((vals, (of, pts)), shape=(n_objects, len(owner)))
+
+
+def object_means(
+    scores: np.ndarray, owner: np.ndarray, n_objects: int, op: sparse.csr_matrix | None = None
+) -> np.ndarray:
+    """``[n_objects]`` mean of per-point ``scores [M]`` over each object's points (0 for an
+    object without points); ``op``: :func:`mean_operator` of ``owner``, when built already."""
+    op = mean_operator(owner, n_objects) if op is None else op
+    return op @ np.asarray(scores, np.float64)
 
 
 @dataclass
@@ -399,6 +414,8 @@ def rank_objects(
     scores: np.ndarray,
     semantic_scores: np.ndarray,
     rank_by: str = "relative",
+    *,
+    op: sparse.csr_matrix | None = None,
 ) -> ObjectAnswer:
     """Rank objects for one query.
 
@@ -408,14 +425,16 @@ def rank_objects(
             semantic cosines (the same array in semantic mode).
         rank_by: ``"relative"`` (semantic relative score) or ``"mean"`` (mean of ``scores``);
             ties (two instances of one class) put the larger object first.
+        op: :func:`mean_operator` of ``owner``, when built already (a memory keeps one).
     """
     n = len(objects)
     if n == 0:
         e = np.zeros(0)
         return ObjectAnswer(np.zeros(0, np.int64), e, e, float("nan"))
     own = np.array([max(o.score, 1e-6) for o in objects])
-    mean = object_means(scores, owner, n)
-    sem = mean if semantic_scores is scores else object_means(semantic_scores, owner, n)
+    op = mean_operator(owner, n) if op is None else op
+    mean = object_means(scores, owner, n, op)
+    sem = mean if semantic_scores is scores else object_means(semantic_scores, owner, n, op)
     rel = sem / own
     key = rel if rank_by == "relative" else mean
     size = np.array([o.point_count for o in objects])
@@ -435,6 +454,7 @@ __all__ = [
     "group_objects",
     "instances_are_real",
     "object_index",
+    "mean_operator",
     "object_means",
     "rank_objects",
 ]

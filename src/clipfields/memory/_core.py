@@ -27,6 +27,7 @@ from clipfields.objects import (
     SceneObject,
     group_objects,
     instances_are_real,
+    mean_operator,
     object_index,
 )
 from clipfields.render import heatmap_ply
@@ -136,6 +137,7 @@ class Memory:
         self.prompt_template = prompt_template
         self._objects: list[SceneObject] | None = None
         self._owner: np.ndarray | None = None
+        self._means = None
         self._objects_lock = threading.Lock()
         self._ref: tuple | None = None  # ((reference, near), (E, near mask)): _query.reference
 
@@ -318,7 +320,13 @@ class Memory:
                     instance=inst, config=self.object_config, point_spacing=self.point_spacing,
                 )  # fmt: skip
                 self._owner = object_index(self._objects, self.num_points)
+                self._means = mean_operator(self._owner, len(self._objects))
             return self._objects, self._owner
+
+    def object_mean_operator(self):
+        """:func:`clipfields.objects.mean_operator` of :meth:`objects` (built once)."""
+        self.objects()
+        return self._means
 
     def localize(self, image, top_k: int = 10, nms_radius: float = 0.1) -> QueryResult:
         """Which scene points look like ``image`` (``[H,W,3] uint8`` or a path)?

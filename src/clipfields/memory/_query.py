@@ -89,7 +89,8 @@ def result(
     ]
     objs, owner = mem.objects()
     sem = s if semantic is None else np.asarray(semantic, np.float32)
-    ans = rank_objects(objs, owner, s, sem, rank_by="relative" if mode == "semantic" else "mean")
+    ans = rank_objects(objs, owner, s, sem, rank_by="relative" if mode == "semantic" else "mean",
+                       op=mem.object_mean_operator())  # fmt: skip
     ranked = []
     for oid in ans.order[: int(top_k)]:
         o = objs[int(oid)]
