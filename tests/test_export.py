@@ -113,7 +113,7 @@ def test_export_and_query_from_the_command_line(run, tmp_path, capsys, monkeypat
     with pytest.raises(SystemExit) as e:
         main(["export", "--help"])
     helptext = " ".join(capsys.readouterr().out.split())  # unwrapped
-    assert e.value.code == 0 and "99.9% of the features' energy" in helptext
+    assert e.value.code == 0 and "99.5% of the features' energy" in helptext
     # user errors: one line, exit 2
     assert main(["export", str(run), "-o", str(out)]) == 2
     err = capsys.readouterr().err

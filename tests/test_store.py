@@ -133,7 +133,7 @@ def test_write_store_projects_quantises_and_answers_like_float32(tmp_path):
     cfg = StoreConfig(fit_points=2000, chunk=700)
     st = write_store(tmp_path / "s.safetensors", field, xyz, cfg, {"k": "v"})
     h = st.heads["semantic"]
-    assert h.dim == 96 and h.dims == 16  # rank 10 + noise: 16 dims keep 99.9%
+    assert h.dim == 96 and h.dims == 16  # rank 10 + noise: 16 dims keep 99.5%
     assert h.codes.dtype == np.int8 and isinstance(h.codes, np.memmap)
     assert st.meta["k"] == "v" and st.num_points == 5000
     assert st.nbytes < 5000 * 96 * 4 / 5

@@ -13,6 +13,7 @@ network: local folders and the Hugging Face cache first, the hub only when onlin
 from __future__ import annotations
 
 import hashlib
+import io
 import json
 import os
 import shutil
@@ -27,6 +28,7 @@ import numpy as np
 
 from clipfields import onnx_text
 from clipfields.errors import ClipFieldsError
+from clipfields.files import atomic_write_bytes
 from clipfields.paths import cache_dir
 
 MPNET = "sentence-transformers/all-mpnet-base-v2"
@@ -402,6 +404,7 @@ class TextEncoder:
                     stacklevel=2,
                 )
         self.backend = "onnx" if self._onnx is not None else "torch"
+        self._identity: str | None = None
         if self._onnx is not None:
             self.dim = self._onnx.dim
         else:
@@ -425,6 +428,39 @@ class TextEncoder:
             ).astype(np.float32)
         self.seconds += time.perf_counter() - t0
         return _l2(e)
+
+    def identity(self) -> str:
+        """Identifies this encoder's outputs: the model (:func:`clipfields.onnx_text.
+        folder_key` of its folder: weights and settings, not their bytes) and the backend."""
+        if self._identity is None:
+            self._identity = f"{self.name}-{onnx_text.folder_key(Path(self.path))}-{self.backend}"
+        return self._identity
+
+    def encode_kept(self, texts: list[str]) -> np.ndarray:
+        """:meth:`encode` of a fixed list of texts (such as the found rule's 200 reference
+        names), kept on disk in ``cache_dir()/embeddings`` under this encoder's
+        :meth:`identity` and the texts: computed once per machine, not once per process.
+        A missing, damaged or mismatched file is computed again; a read-only cache is not an
+        error."""
+        texts = list(texts)
+        tag = json.dumps([self.identity(), texts]).encode()
+        path = (
+            cache_dir() / "embeddings" / f"{self.name}-{hashlib.sha256(tag).hexdigest()[:20]}.npy"
+        )
+        try:
+            e = np.load(path, allow_pickle=False)
+            if e.shape == (len(texts), self.dim) and e.dtype == np.float32:
+                return e
+        except (OSError, ValueError):
+            pass
+        e = self.encode(texts)
+        buf = io.BytesIO()
+        np.save(buf, e, allow_pickle=False)
+        try:
+            atomic_write_bytes(path, buf.getvalue())
+        except OSError:
+            pass
+        return e
 
     def info(self) -> dict:
         out = {"name": self.name, "dim": self.dim}

@@ -110,18 +110,26 @@ def tokenizer_settings(st) -> dict:
     }
 
 
-def _key(folder: Path) -> str:
-    """Identifies the weights and settings of ``folder`` (names, sizes and mtimes of its files,
-    the contents of its small JSON files), the export version and onnx's major version."""
-    import onnx
-
-    h = hashlib.sha256(f"v{EXPORT_VERSION} onnx{onnx.__version__.split('.')[0]}".encode())
+def folder_key(folder: Path) -> str:
+    """Identifies the weights and settings of a model ``folder`` without reading the weights:
+    the names, sizes and mtimes of its files and the contents of its small JSON files."""
+    folder = Path(folder)
+    h = hashlib.sha256()
     for f in sorted(p for p in folder.rglob("*") if p.is_file()):
         st = f.stat()
         h.update(f"{f.relative_to(folder)} {st.st_size} {st.st_mtime_ns}".encode())
         if f.suffix == ".json" and st.st_size < 1 << 16:
             h.update(f.read_bytes())
     return h.hexdigest()[:16]
+
+
+def _key(folder: Path) -> str:
+    """The exported copy's cache key: :func:`folder_key`, the export version and onnx's major
+    version."""
+    import onnx
+
+    tag = f"{folder_key(folder)} v{EXPORT_VERSION} onnx{onnx.__version__.split('.')[0]}"
+    return hashlib.sha256(tag.encode()).hexdigest()[:16]
 
 
 def _threads() -> int:
@@ -296,6 +304,6 @@ def prepare(folder: Path, name: str, *, quiet: bool = False) -> OnnxText:
 
 
 __all__ = [
-    "MIN_COSINE", "PROBES", "OnnxText", "available", "prepare", "tokenizer_settings",
+    "MIN_COSINE", "PROBES", "OnnxText", "available", "folder_key", "prepare", "tokenizer_settings",
     "unsupported",
 ]  # fmt: skip

@@ -234,6 +234,18 @@ class Memory:
                 self._text_cache.popitem(last=False)
         return np.stack([found[t] for t in texts])
 
+    def embed_kept(self, texts: list[str]) -> np.ndarray:
+        """:meth:`embed_text` of a fixed list (the found rule's reference names): through the
+        encoder's on-disk copy (:meth:`clipfields.encoders.TextEncoder.encode_kept`) where it
+        has one, so a new process does not embed them again; not in the query cache."""
+        texts = [normalize_text(t) for t in texts]
+        enc = self._encoder("text")
+        keep = getattr(enc, "encode_kept", None)
+        if keep is None:
+            return self.embed_text(texts, "text")
+        with self._encode_lock:
+            return l2n(keep(texts))
+
     def query_embedding(self, text: str, kind: str = "text") -> np.ndarray:
         """``[1,D]`` embedding of a query: the normalised mean of its prompts under
         ``prompt_template`` (:data:`clipfields.text.TEMPLATES`; ``"plain"`` is the text)."""

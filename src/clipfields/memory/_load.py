@@ -52,7 +52,7 @@ def load(
             ``config.json`` (built lazily on the first query that needs them).
         backend: hash grid backend for the field (loaded on first use).
         progress: tqdm bar while computing a run's feature store.
-        store: a run's :class:`~clipfields.store.StoreConfig` (default int8, 99.9% energy);
+        store: a run's :class:`~clipfields.store.StoreConfig` (default int8, 99.5% energy);
             an exported memory has its own store and ignores it.
         options: further :class:`Memory` arguments (``object_config``, ``found_rule``,
             ``prompt_template``).

@@ -140,7 +140,7 @@ def reference(mem) -> tuple[np.ndarray, np.ndarray]:
         ref = mem._ref
     if ref is None or ref[0] != key:
         objs, _ = mem.objects()
-        E = mem.embed_text(list(rule.names()), "text")
+        E = mem.embed_kept(list(rule.names()))
         labels = sorted({o.label_index for o in objs})
         L = mem.label_embeddings[labels] if labels else np.zeros((0, E.shape[1]), np.float32)
         near = (E @ L.T).max(axis=1) >= key[1] if len(labels) else np.zeros(len(E), bool)

@@ -43,8 +43,11 @@ class StoreConfig:
         dims: projected dimensions per head; None (default) picks the fewest multiple of 16
             keeping ``energy``; a value >= the head's dim stores it unprojected.
         energy: the share of the features' mean squared norm the projection keeps (default
-            0.999, set before measuring; checked on the room benchmark's apartment, where every
-            class query lands on its class with the store as with the float32 features).
+            0.995). Chosen on the room benchmark's apartment (its 25 class names and the query
+            bench's phrases, scored against the field's exact float32 outputs; not the
+            held-out query table): 32 of 768 dims (99.74% kept) lose none of the 25 classes
+            and give up at most 0.006 of a best score, as 48 and 64 do; 16 dims (96.3%) lose
+            five classes. The earlier 0.999 picked 48 or 64 dims by training noise alone.
         fit_points: scene points (drawn at random with ``seed``) the projection is fitted on.
         chunk: rows per chunk when searching the store (the field runs on chunks of at most
             :data:`FIELD_CHUNK` points).
@@ -53,7 +56,7 @@ class StoreConfig:
 
     dtype: str = "int8"
     dims: int | None = None
-    energy: float = 0.999
+    energy: float = 0.995
     fit_points: int = 65536
     chunk: int = 65536
     seed: int = 0

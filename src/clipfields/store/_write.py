@@ -75,7 +75,7 @@ def write_store(
 
     Args:
         field: a :class:`~clipfields.field.model.ClipField` (eval mode).
-        config: :class:`StoreConfig` (default: int8, projection keeping 99.9%).
+        config: :class:`StoreConfig` (default: int8, projection keeping 99.5%).
         metadata: extra string metadata (e.g. the sha256 of the weights and the scene).
     """
     from tqdm import tqdm
