@@ -454,3 +454,33 @@ def test_heatmap_ply_round_trip(tmp_path):
     assert np.allclose(np.stack([ply["x"], ply["y"], ply["z"]], 1), mem.xyz)
     img = mem.render_png(tmp_path / "h.png", res, width=160, height=120)
     assert (tmp_path / "h.png").is_file() and img.shape[1] == 160
+
+
+def test_concurrent_queries_of_one_text_encode_it_once():
+    import threading
+
+    mem = memory()
+    enc = mem._encoder("text")
+    gate = threading.Event()
+    seen = []
+
+    def slow_encode(texts):  # the first caller holds the encode lock while the others queue
+        seen.append(list(texts))
+        gate.wait(2)
+        return np.stack([word_vec(t) for t in texts])
+
+    enc.encode = slow_encode
+    out = [None] * 4
+
+    def ask(i):
+        out[i] = mem.embed_text(["tissue box"])
+
+    threads = [threading.Thread(target=ask, args=(i,)) for i in range(4)]
+    for t in threads:
+        t.start()
+    gate.set()
+    for t in threads:
+        t.join(5)
+    assert seen == [["tissue box"]]  # one encoding for four concurrent askers
+    for o in out:
+        np.testing.assert_array_equal(o, out[0])

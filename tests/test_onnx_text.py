@@ -171,3 +171,26 @@ def test_torch_backend_on_request_and_bad_backend(tiny_st, cache, monkeypatch):
     monkeypatch.setenv("CLIPFIELDS_TEXT_BACKEND", "tpu")
     with pytest.raises(ClipFieldsError, match="CLIPFIELDS_TEXT_BACKEND"):
         TextEncoder(str(tiny_st))
+
+
+def test_kept_embeddings_are_read_back_not_recomputed(tiny_st, cache, monkeypatch):
+    enc = TextEncoder(str(tiny_st))
+    names = ["chair", "table", "lamp"]
+    first = enc.encode_kept(names)
+    np.testing.assert_array_equal(first, enc.encode(names))
+    kept = list((cache.parent.parent / "embeddings").glob("*.npy"))
+    assert len(kept) == 1
+
+    def no_encode(texts, batch_size=64):
+        raise AssertionError("encoded again")
+
+    other = TextEncoder(str(tiny_st))  # a new process would build a new encoder
+    monkeypatch.setattr(other, "encode", no_encode)
+    np.testing.assert_array_equal(other.encode_kept(names), first)
+    with pytest.raises(AssertionError, match="encoded again"):
+        other.encode_kept(names + ["sofa"])  # another list is another file
+    kept[0].write_bytes(b"not an array")  # damaged: computed again
+    third = TextEncoder(str(tiny_st))
+    np.testing.assert_array_equal(third.encode_kept(names), first)
+    np.testing.assert_array_equal(np.load(kept[0]), first)
+    assert third.identity() != TextEncoder(str(tiny_st), backend="torch").identity()

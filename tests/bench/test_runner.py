@@ -106,3 +106,23 @@ def test_targets_show_the_training_floor_and_the_visual_head():
     train["step_over_floor"] = 1.5
     rows = {t: met for t, _, met in targets({"parts": {"train": train}, "ratios": {}})}
     assert rows["training step / its floor <= x1.3 (fp32 fused head+loss)"] == "no"
+
+
+def test_text_encoding_rows_need_the_time_and_the_cosine():
+    from clipfields.bench.runner import targets
+
+    def result(p50, cos):
+        row = {"prompts": 1, "tokens_p50": 4, "floor_ms": 5.0, "min_cosine": cos,
+               "default": {"backend": "onnx", "p50_ms": p50, "over_floor": p50 / 5.0},
+               "torch": {"backend": "torch", "p50_ms": 60.0}}  # fmt: skip
+        te = {"target_ms": 25.0, "plain": row}
+        return {"parts": {"query": {"text_encoding": te}}, "ratios": {}}
+
+    def verdict(p50, cos):
+        (row,) = [r for r in targets(result(p50, cos)) if r[0].startswith("text encoding")]
+        assert "floor 5.0 ms" in row[1] and "sentence-transformers 60.0 ms" in row[1]
+        return row[2]
+
+    assert verdict(20.0, 0.99999) == "yes"
+    assert verdict(30.0, 0.99999) == "no"  # too slow
+    assert verdict(20.0, 0.9990) == "no"  # fast but not the same embeddings

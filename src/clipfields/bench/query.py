@@ -4,12 +4,16 @@
 (used by ``clipfields bench``).
 
 - **text query** on scenes of 50k, 200k and 1M points: :meth:`Memory.query` end to end
-  (Sentence-BERT encoding of a query never seen before, the matrix product with the cached
-  ``[M,768]`` semantic features, top-k with non-maximum suppression). The cached features are
-  random unit vectors: the latency does not depend on their values, and a paper-config field's
-  pass over 1M points is a one-off cost of :func:`clipfields.memory.load`, not of a query.
-  Reported: p50 / p99 over distinct queries, and the encoder's share. Target: p50 <= 100 ms at
-  200k points.
+  (Sentence-BERT encoding of a query never seen before, the scores of the feature store, the
+  objects' ranking, top-k with non-maximum suppression). The store is what ``load`` gives a
+  room: int8 codes of :data:`STORE_DIMS` projected dims with one scale a point (random: the
+  latency does not depend on their values; a paper-config field's pass over the points is a
+  one-off cost of :func:`clipfields.memory.load`, not of a query). Reported: p50 / p99 over
+  distinct queries, and the encoder's share. Target: p50 <= 100 ms at 200k points (issue 19:
+  50 ms).
+- **text encoding** alone (:func:`bench_text_encoding`): ONNX Runtime against
+  sentence-transformers, one prompt and the default template's four, with the machine's floor.
+  Target (issue 19): <= 25 ms.
 - **segment** a 640x480 depth view (a plane 2 m away, every pixel valid) of a 200k-point scene
   with a randomly initialised paper-config field (18 x 8 hash grid, 600-wide heads, 768-d text):
   ``method="auto"`` (cached features of the nearest scene point) and, outside ``--quick``,
@@ -33,10 +37,16 @@ import torch
 from clipfields.encoders import TextEncoder
 from clipfields.field.model import ClipField, FieldConfig
 from clipfields.memory import Memory
+from clipfields.store import FeatureStore, HeadStore
 
 #: Targets (issue 5): text query p50 at 200k points, segmentation of a 640x480 view.
 TARGET_QUERY_P50_MS = 100.0
 TARGET_SEGMENT_S = 1.0
+#: Target (issue 19): a query's text encoded in at most this, on the CPU.
+TARGET_TEXT_ENCODING_MS = 25.0
+#: The store dims of the text query part: the room benchmark's apartment keeps 32 of 768
+#: (``StoreConfig.energy``).
+STORE_DIMS = 32
 
 QUERIES = [
     "tissue box", "a book with a bunny on the cover", "something to blow my nose",
@@ -64,7 +74,7 @@ class _Encoder:
     def __init__(self):
 
         self.enc = TextEncoder("mpnet")
-        self.name, self.dim = self.enc.name, self.enc.dim
+        self.name, self.dim, self.backend = self.enc.name, self.enc.dim, self.enc.backend
         self.last = 0.0
 
     def encode(self, texts):
@@ -74,16 +84,24 @@ class _Encoder:
         return out
 
 
-def bench_text_query(sizes, n_queries: int, enc) -> dict:
-
+def bench_text_query(sizes, n_queries: int, enc, dims: int | None = STORE_DIMS) -> dict:
+    """Text queries on scenes of ``sizes`` points whose feature store is as ``load`` gives it
+    for a room (int8 codes with a per-point scale, ``dims`` of the text encoder's dims; None:
+    float32 ``[M,D]`` features, what an in-memory :class:`Memory` of raw arrays holds)."""
     out = {}
     rng = np.random.default_rng(0)
     enc.encode(["warm-up"])
     for m in sizes:
         xyz = rng.uniform(-3, 3, (m, 3)).astype(np.float32)
-        feats = rng.standard_normal((m, enc.dim), dtype=np.float32)
-        mem = Memory(xyz, None, {"semantic": feats}, ["x"], np.ones((1, enc.dim)), text_encoder=enc)
-        del feats
+        if dims is None:
+            store = {"semantic": rng.standard_normal((m, enc.dim), dtype=np.float32)}
+        else:
+            basis = np.linalg.qr(rng.standard_normal((enc.dim, dims)))[0].T.astype(np.float32)
+            codes = rng.integers(-127, 128, (m, dims), dtype=np.int8)
+            scale = rng.uniform(0.5, 1.0, m).astype(np.float32) / 127.0
+            store = FeatureStore({"semantic": HeadStore(codes, scale, basis)})
+        mem = Memory(xyz, None, store, ["x"], np.ones((1, enc.dim)), text_encoder=enc)
+        del store
         mem.query("warm-up query")  # first matmul touches the pages
         total, encode = [], []
         qs = (QUERIES * (1 + n_queries // len(QUERIES)))[:n_queries]
@@ -102,10 +120,56 @@ def bench_text_query(sizes, n_queries: int, enc) -> dict:
                 1e3 * (a - b) for a, b in zip(total, encode, strict=True)
             ),
             "dtype": mem.store.describe()["heads"]["semantic"]["dtype"],
+            "dims": mem.store.heads["semantic"].dims,
             "n": len(total),
             "load_avg": _load(),
         }
         del mem
+    return out
+
+
+def bench_text_encoding(enc, queries: list[str]) -> dict:
+    """Text encoding alone, per backend (ONNX Runtime, the default on the CPU, and
+    sentence-transformers): p50 over ``queries`` of one prompt (template ``plain``) and of the
+    default template's prompts in one batch (:data:`clipfields.text.DEFAULT_TEMPLATE`), the
+    least cosine between the two backends, and the machine's floor for each: the transformer
+    layers' FLOPs (2 x their parameters x the padded tokens) at the fp32 rate torch measures
+    for a matmul of the feed-forward layer's shape at that many tokens. Target (issue 19):
+    <= 25 ms for a query's text."""
+    from clipfields.bench.limits import matmul_flops
+    from clipfields.text import DEFAULT_TEMPLATE, template_texts
+
+    torch_enc = TextEncoder(enc.enc.path, backend="torch")
+    bert = torch_enc.model[0].auto_model
+    hidden = int(bert.config.hidden_size)
+    layer_params = sum(p.numel() for n, p in bert.named_parameters() if "embeddings" not in n)
+    tok = torch_enc.model.tokenizer
+    out: dict = {"text_encoder": enc.name, "layer_params": int(layer_params),
+                 "target_ms": TARGET_TEXT_ENCODING_MS}  # fmt: skip
+    for template in ("plain", DEFAULT_TEMPLATE):
+        prompts = [template_texts([q], template)[0] for q in queries]
+        tokens = [int(np.prod(tok(p, padding=True, return_tensors="np")["input_ids"].shape))
+                  for p in prompts]  # fmt: skip
+        t_med = int(statistics.median(tokens))
+        flops = 2 * layer_params * t_med
+        rate = matmul_flops(t_med, hidden, 4 * hidden)
+        floor_ms = 1e3 * flops / rate
+        row: dict = {"prompts": len(prompts[0]), "tokens_p50": t_med,
+                     "floor_ms": round(floor_ms, 2), "fp32_flops_at_shape": rate}  # fmt: skip
+        embs = {}
+        for name, e in (("default", enc.enc), ("torch", torch_enc)):
+            e.encode(prompts[0])  # warm-up
+            ts = []
+            for p in prompts:
+                t0 = time.perf_counter()
+                e.encode(p)
+                ts.append(time.perf_counter() - t0)
+            embs[name] = np.concatenate([e.encode(p) for p in prompts[:8]])
+            row[name] = {"backend": e.backend, "p50_ms": round(_pct(ts, 50), 2),
+                         "over_floor": round(_pct(ts, 50) / floor_ms, 2)}  # fmt: skip
+        row["min_cosine"] = float((embs["default"] * embs["torch"]).sum(1).min())
+        row["load_avg"] = _load()
+        out[template] = row
     return out
 
 
@@ -202,6 +266,7 @@ def run(quick: bool = False) -> dict:
         "torch_threads": torch.get_num_threads(),
         "text_encoder": enc.name,
         "text_query": bench_text_query(sizes, 5 if quick else 20, enc),
+        "text_encoding": bench_text_encoding(enc, QUERIES[:8] if quick else QUERIES),
         "segment_640x480": bench_segment(20_000 if quick else 200_000, not quick, enc),
         "look_at": bench_look_at(),
     }
@@ -220,11 +285,22 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     r = run(args.quick)
     print(f"text encoder {r['text_encoder']}, torch threads {r['torch_threads']}")
-    print("| scene | p50 ms | p99 ms | encode p50 ms | search p50 ms | features | load |")
+    print("| scene | p50 ms | p99 ms | encode p50 ms | search p50 ms | store | load |")
     print("| --- | --- | --- | --- | --- | --- | --- |")
     for k, v in r["text_query"].items():
         print(f"| {k} | {v['p50_ms']:.1f} | {v['p99_ms']:.1f} | {v['encode_p50_ms']:.1f} | "
-              f"{v['search_p50_ms']:.1f} | {v['dtype']} | {v['load_avg']:.1f} |")  # fmt: skip
+              f"{v['search_p50_ms']:.1f} | {v['dtype']}, {v['dims']} dims | {v['load_avg']:.1f} |")  # fmt: skip
+    te = r["text_encoding"]
+    print(
+        "| text encoding | backend | p50 ms | floor ms | x floor | sentence-transformers p50 ms "
+        "| min cosine |"
+    )
+    print("| --- | --- | --- | --- | --- | --- | --- |")
+    for k in (k for k, v in te.items() if isinstance(v, dict)):
+        v = te[k]
+        print(f"| {k} ({v['prompts']} prompts, {v['tokens_p50']} tokens) | {v['default']['backend']} "
+              f"| {v['default']['p50_ms']:.1f} | {v['floor_ms']:.1f} | x{v['default']['over_floor']:.2f} "
+              f"| {v['torch']['p50_ms']:.1f} | {v['min_cosine']:.7f} |")  # fmt: skip
     s = r["segment_640x480"]
     line = f"segment 640x480 ({s['scene_points']} points, {s['labels']} labels): auto {s['auto_s']:.3f} s"
     line += f" ({s['auto_method']}), open vocabulary {s['auto_open_vocab_s']:.3f} s"

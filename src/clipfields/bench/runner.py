@@ -268,6 +268,17 @@ def targets(result: dict) -> list[tuple[str, str, str]]:
             if k in q["text_query"]:
                 rows.append((f"text query p50 at {k} points", f"{q['text_query'][k]['p50_ms']:.1f} ms",
                              "-"))  # fmt: skip
+    te = q.get("text_encoding", {})
+    for k, v in te.items():
+        if not (isinstance(v, dict) and "default" in v):
+            continue
+        d, lim = v["default"], te.get("target_ms")
+        rows.append((f"text encoding, `{k}` template ({v['prompts']} prompts, {v['tokens_p50']} "
+                     f"tokens): <= {lim:g} ms, cosine >= 0.9999 to sentence-transformers",
+                     f"{d['p50_ms']:.1f} ms ({d['backend']}; floor {v['floor_ms']:.1f} ms: "
+                     f"x{d['over_floor']:.2f}); sentence-transformers {v['torch']['p50_ms']:.1f} "
+                     f"ms; cosine {v['min_cosine']:.7f}",
+                     _both(_met(d["p50_ms"], lim), _met(0.9999, v["min_cosine"]))))  # fmt: skip
     seg = _get(q, "segment_640x480.auto_s")
     if seg is not None:
         lim = q.get("target_segment_s", _query.TARGET_SEGMENT_S)

@@ -224,15 +224,26 @@ class Memory:
         if missing:
             enc = self._encoder(kind)
             with self._encode_lock:  # tokenizers are not thread-safe
-                e = enc.encode(missing) if kind == "text" else enc.encode_text(missing)
-            found.update(zip(missing, l2n(e), strict=True))
+                # the same text asked by concurrent requests is encoded once: the ones that
+                # waited for the lock find it in the cache
+                with self._cache_lock:
+                    for t in missing:
+                        found[t] = self._text_cache.get((kind, t))
+                missing = [t for t, v in found.items() if v is None]
+                if missing:
+                    e = enc.encode(missing) if kind == "text" else enc.encode_text(missing)
+                    found.update(zip(missing, l2n(e), strict=True))
+                    self._remember(kind, missing, found)  # before the next waiter looks
+        self._remember(kind, texts, found)
+        return np.stack([found[t] for t in texts])
+
+    def _remember(self, kind: str, texts: list[str], found: dict) -> None:
         with self._cache_lock:  # concurrent queries (the server) share the cache
             for t in texts:
                 self._text_cache[(kind, t)] = found[t]
                 self._text_cache.move_to_end((kind, t))
             while len(self._text_cache) > 512:
                 self._text_cache.popitem(last=False)
-        return np.stack([found[t] for t in texts])
 
     def embed_kept(self, texts: list[str]) -> np.ndarray:
         """:meth:`embed_text` of a fixed list (the found rule's reference names): through the
