@@ -126,9 +126,9 @@ def folder_key(folder: Path) -> str:
 def _key(folder: Path) -> str:
     """The exported copy's cache key: :func:`folder_key`, the export version and onnx's major
     version."""
-    import onnx
+    from importlib.metadata import version  # not `import onnx`: ~1 s of a cold start
 
-    tag = f"{folder_key(folder)} v{EXPORT_VERSION} onnx{onnx.__version__.split('.')[0]}"
+    tag = f"{folder_key(folder)} v{EXPORT_VERSION} onnx{version('onnx').split('.')[0]}"
     return hashlib.sha256(tag.encode()).hexdigest()[:16]
 
 
