@@ -197,3 +197,24 @@ def test_only_the_cli_sets_process_wide_threading_policy():
         if setters.search(p.read_text(encoding="utf-8"))
     ]
     assert places == ["cli.py"]
+
+
+def test_a_one_shot_command_imports_its_own_command_module_only():
+    """``clipfields query`` (a cold start) loads the query command, not the server, the
+    trainer or the labellers; ``--help`` and a mistyped command still see every command."""
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(SRC.parent) + os.pathsep + env.get("PYTHONPATH", "")
+    code = (
+        "import sys, clipfields.cli as c\n"
+        "rc = c.main(['query', '/no/such/run', 'sofa'])\n"
+        "mods = sorted(m for m in sys.modules if m.startswith('clipfields.commands.'))\n"
+        "print(rc, ' '.join(mods), 'fastapi' in sys.modules)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    rc, mods, fastapi = out.stdout.split()
+    assert rc == "2" and "no such run folder" in out.stderr
+    assert mods == "clipfields.commands.query" and fastapi == "False"
+    assert cli.command_of(["query", "run", "x"]) == "query"
+    assert cli.command_of(["--help"]) is None and cli.command_of(["qurey", "x"]) is None
+    assert set(cli.build_parser()._subparsers._group_actions[0].choices) == set(cli.COMMANDS)

@@ -91,12 +91,13 @@ def typed_flags(table: dict[str, str], argv: list[str]) -> dict[str, str]:
     return {**COMMON_FLAGS, **mine}
 
 
-def _load_commands():
-    """``{name: module}`` of :data:`COMMANDS`. A command module that fails to import is an
-    error naming it (a broken install or a bug), never a command silently missing: no command
-    module imports an optional dependency at import time (each does so in ``run``)."""
+def _load_commands(names=None):
+    """``{name: module}`` of :data:`COMMANDS` (or of ``names``). A command module that fails to
+    import is an error naming it (a broken install or a bug), never a command silently
+    missing: no command module imports an optional dependency at import time (each does so in
+    ``run``)."""
     mods = {}
-    for name in COMMANDS:
+    for name in names or COMMANDS:
         modname = f"clipfields.commands.{name}"
         try:
             mods[name] = importlib.import_module(modname)
@@ -108,13 +109,23 @@ def _load_commands():
     return mods
 
 
-def build_parser() -> argparse.ArgumentParser:
+def command_of(argv: list[str]) -> str | None:
+    """The command a command line names (its first word, when it is one of :data:`COMMANDS`),
+    else None (``--help``, ``--version``, a typo)."""
+    first = next((a for a in argv if not a.startswith("-")), None)
+    return first if first in COMMANDS else None
+
+
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """The parser of every command, or of ``only`` that one: a one-shot ``clipfields query``
+    then imports the query command's modules alone, not the server's, the trainer's or the
+    labellers' (seconds of a cold start). ``--help`` and a mistyped command list them all."""
     parser = argparse.ArgumentParser(
         prog="clipfields", description="CLIP-Fields: a semantic spatial memory for robots."
     )
     parser.add_argument("--version", action="version", version=f"clipfields {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for name, mod in _load_commands().items():
+    for name, mod in _load_commands([only] if only else None).items():
         p = sub.add_parser(
             name,
             help=mod.HELP,
@@ -128,9 +139,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     set_threading_policy()
-    parser = build_parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = build_parser(command_of(argv))
     args = parser.parse_args(argv)
-    args._argv = list(sys.argv[1:] if argv is None else argv)  # for "resume with:" lines
+    args._argv = argv  # for "resume with:" lines
     if not getattr(args, "_run", None):
         parser.print_help()
         return 1

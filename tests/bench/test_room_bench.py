@@ -63,3 +63,26 @@ def test_room_targets_give_verdicts_from_the_numbers():
     assert all("kitchen" not in t for t in good if t.startswith("peak RSS of load + query <="))
     r = ratios(result(900.0, 80.0, 280))
     assert r["room_apartment_dense_search_over_bandwidth_floor"] == 40.0
+
+
+def test_cold_start_row_needs_both_the_time_and_the_memory():
+    def verdict(wall, mb):
+        r = result(900.0, 80.0, 280)
+        r["parts"]["room"]["kitchen"]["cold_start"] = {
+            "text": "sofa", "n": 3, "wall_s_p50": wall, "wall_s_max": wall + 0.1,
+            "peak_rss_mb": mb, "target_s": 2.0, "target_mb": 1000.0}  # fmt: skip
+        (row,) = [x for x in targets(r) if x[0].startswith("cold start")]
+        assert "kitchen" in row[0] and f"{wall:.2f} s" in row[1]
+        return row[2]
+
+    assert verdict(1.5, 900.0) == "yes"
+    assert verdict(3.5, 900.0) == "no"
+    assert verdict(1.5, 1200.0) == "no"
+
+
+def test_cold_start_times_a_real_process_and_reports_its_own_memory(tmp_path):
+    """A query on a folder that is not a memory exits 2: the measurement says so, loudly."""
+    import pytest
+
+    with pytest.raises(RuntimeError, match="exit 2.*no such run folder"):
+        room.cold_start(tmp_path / "missing", repeats=1)

@@ -72,6 +72,9 @@ TARGET_RSS_POINTS = 2_000_000
 TARGET_QUERY_P50_MS = 100.0
 TARGET_QUERY_POINTS = 1_000_000
 TARGET_EXPORT_MB = 300.0
+#: Issue 19: ``clipfields query MEMORY TEXT`` as a one-shot process.
+TARGET_COLD_START_S = 2.0
+TARGET_COLD_START_MB = 1000.0
 
 
 def _hwm_mb() -> float:
@@ -319,6 +322,32 @@ def child_refuse(capture: str, src_run: str, dst_run: str, voxel: float) -> dict
             "seconds": round(time.perf_counter() - t0, 2), "peak_rss_mb": _hwm_mb()}  # fmt: skip
 
 
+def cold_start(mem: Path, text: str = "sofa", repeats: int = 3) -> dict:
+    """``clipfields query MEM TEXT`` as a new process, ``repeats`` times: wall seconds from the
+    process's start to its exit (the answer printed) and its own peak RSS (``os.wait4``'s
+    ``ru_maxrss``), median and max. The encoder's one-off ONNX export is done already (the
+    query child ran first); what is measured is every later process. Targets (issue 19):
+    <= 2 s and <= 1 GB."""
+    env = {**os.environ, "OMP_WAIT_POLICY": os.environ.get("OMP_WAIT_POLICY", "PASSIVE")}
+    walls, rss = [], []
+    for _ in range(repeats):
+        with tempfile.TemporaryFile() as err:
+            t0 = time.perf_counter()
+            p = subprocess.Popen([sys.executable, "-m", "clipfields", "query", str(mem), text],
+                                 stdout=subprocess.DEVNULL, stderr=err, env=env)  # fmt: skip
+            _, status, usage = os.wait4(p.pid, 0)  # the child's own rusage (Popen not reaping)
+            walls.append(time.perf_counter() - t0)
+            p.returncode = os.waitstatus_to_exitcode(status)
+            if p.returncode:
+                err.seek(0)
+                raise RuntimeError(f"clipfields query {mem}: exit {p.returncode}: "
+                                   f"{err.read().decode(errors='replace')[-400:]}")  # fmt: skip
+        rss.append(usage.ru_maxrss / 1024)
+    return {"text": text, "n": repeats, "wall_s_p50": round(sorted(walls)[len(walls) // 2], 2),
+            "wall_s_max": round(max(walls), 2), "peak_rss_mb": round(max(rss), 1),
+            "target_s": TARGET_COLD_START_S, "target_mb": TARGET_COLD_START_MB}  # fmt: skip
+
+
 def _deploy(run: Path, mem: Path, quality: str | None, quick: bool, limits, points: int) -> dict:
     """Export, then load and query in children; ``quality``: None (skip the exact pass),
     ``"generic"`` or ``"apartment"`` (classes found)."""
@@ -329,6 +358,7 @@ def _deploy(run: Path, mem: Path, quality: str | None, quick: bool, limits, poin
     out["load_run"] = _child(f"child_load({str(run)!r})")
     out["load_memory"] = _child(f"child_load({str(mem)!r})")
     out["query"] = _child(f"child_query({str(mem)!r}, {8 if quick else 40})")
+    out["cold_start"] = cold_start(mem, repeats=1 if quick else 3)
     out["peak_rss_mb"] = {
         "store": out["export"]["store_peak_rss_mb"],
         "load": out["load_memory"]["peak_rss_mb"],

@@ -141,6 +141,14 @@ def _room_rows(room: dict) -> list[tuple[str, str, str]]:
                          _met(at["p50_ms"], q_lim)))  # fmt: skip
         rows.append((f"text query, {what}", f"p50 {q['p50_ms']:.1f} ms, p99 {q['p99_ms']:.1f} ms "
                      f"(search {q['search_p50_ms']:.1f})", "-"))  # fmt: skip
+        cs = x.get("cold_start")
+        if cs:
+            rows.append((f"cold start: `clipfields query MEMORY \"{cs['text']}\"` as a new process "
+                         f"<= {cs['target_s']:g} s, <= {cs['target_mb']:g} MB: {what}",
+                         f"{cs['wall_s_p50']:.2f} s (max {cs['wall_s_max']:.2f} of {cs['n']}), "
+                         f"{cs['peak_rss_mb']:.0f} MB",
+                         _both(_met(cs["wall_s_p50"], cs["target_s"]),
+                               _met(cs["peak_rss_mb"], cs["target_mb"]))))  # fmt: skip
         mb = x["memory_size"]["bytes"] / 1e6
         size = f"{mb:.0f} MB (run folder {x['run_size']['bytes'] / 1e6:.0f} MB)"
         if name.endswith("_dense"):  # the target is for the default resolution's scene
