@@ -74,7 +74,9 @@ def test_tiny_model_matches_sentence_transformers(tiny_st, cache):
     # one at a time (no padding) as well as in one padded batch
     alone = np.concatenate([enc.encode([t]) for t in TEXTS])
     assert (alone * ref).sum(1).min() >= onnx_text.MIN_COSINE
-    meta = json.loads(next(cache.glob("*.json")).read_text())
+    (copy,) = cache.iterdir()  # one folder: the graph, its mapped weights and its record
+    assert sorted(p.name for p in copy.iterdir()) == ["meta.json", "model.onnx", "weights.bin"]
+    meta = json.loads((copy / "meta.json").read_text())
     assert meta["min_cosine"] >= onnx_text.MIN_COSINE
 
 
@@ -123,14 +125,21 @@ def test_mpnet_onnx_matches_sentence_transformers():
 
 def test_export_is_cached(tiny_st, cache, monkeypatch):
     TextEncoder(str(tiny_st))
-    files = sorted(p.name for p in cache.iterdir())
-    assert len(files) == 2  # the graph and its record, nothing left over
+    assert len(list(cache.iterdir())) == 1  # one export folder, no temp folder left over
 
     def no_export(*a, **k):
         raise AssertionError("exported again")
 
-    monkeypatch.setattr(onnx_text, "_export", no_export)
-    assert TextEncoder(str(tiny_st)).backend == "onnx"
+    with monkeypatch.context() as m:
+        m.setattr(onnx_text, "_export", no_export)
+        assert TextEncoder(str(tiny_st)).backend == "onnx"
+    (copy,) = cache.iterdir()
+    (copy / "meta.json").unlink()  # an interrupted or damaged copy: exported again, replaced
+    (copy / "weights.bin").write_bytes(b"")
+    enc = TextEncoder(str(tiny_st), backend="onnx")
+    assert [p.name for p in cache.iterdir()] == [copy.name] and (copy / "meta.json").is_file()
+    _, ref = _reference(tiny_st, TEXTS[:2])
+    assert (enc.encode(TEXTS[:2]) * ref).sum(1).min() >= onnx_text.MIN_COSINE
 
 
 def test_a_copy_that_fails_its_check_is_not_kept(tiny_st, cache, monkeypatch):

@@ -5,13 +5,14 @@ the model in eager torch; the same graph in ONNX Runtime (fused attention and la
 Python between layers) encodes a short query about twice as fast on a 2-core CPU, in float32
 (no precision is traded: :data:`MIN_COSINE`).
 
-:func:`prepare` exports a sentence-transformers folder once to
-``cache_dir()/models/onnx/<name>-<key>.onnx`` (the transformer, mean pooling and L2
-normalisation in one graph; ``key`` identifies the weights), then checks it against
-sentence-transformers on :data:`PROBES` (a single text, a padded batch, a text longer than the
-model's ``max_seq_length``); a copy that is not within :data:`MIN_COSINE` is not used. The
-export is atomic (written beside, renamed into place), so concurrent processes at worst both
-export. :class:`OnnxText` then needs neither torch nor sentence-transformers: the tokenizer is
+:func:`prepare` exports a sentence-transformers folder once to the folder
+``cache_dir()/models/onnx/<name>-<key>/`` (``model.onnx``: the transformer, mean pooling and
+L2 normalisation in one graph; ``weights.bin``: its weights, which ONNX Runtime maps rather
+than copies; ``meta.json``: the record, written last; ``key`` identifies the weights), then
+checks it against sentence-transformers on :data:`PROBES` (a single text, a padded batch, a
+text longer than the model's ``max_seq_length``); a copy that is not within
+:data:`MIN_COSINE` is not used. The export is atomic (written in a temp folder beside, renamed
+into place), so concurrent processes at worst both export. :class:`OnnxText` then needs neither torch nor sentence-transformers: the tokenizer is
 the folder's ``tokenizer.json`` through ``tokenizers``, set up as sentence-transformers calls it
 (truncation at ``max_seq_length``, padding to the longest text of a batch).
 
@@ -25,7 +26,9 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import shutil
 import sys
+import tempfile
 import time
 import warnings
 from importlib import util as importlib_util
@@ -34,11 +37,12 @@ from pathlib import Path
 import numpy as np
 
 from clipfields.errors import ClipFieldsError
-from clipfields.files import atomic_write_json, fix_mode, temp_file_beside
+from clipfields.files import atomic_write_json, fix_mode
 from clipfields.paths import cache_dir
 
 #: Bumped when the exported graph changes; part of the cache key.
-EXPORT_VERSION = 1
+EXPORT_VERSION = 2  # 2: one folder per export, the weights as external data
+MODEL_FILE, WEIGHTS_FILE, META_FILE = "model.onnx", "weights.bin", "meta.json"
 #: The least cosine to sentence-transformers' output a copy must reach on every probe text.
 MIN_COSINE = 0.9999
 #: Texts the exported copy is checked on: short, padded together, and one past any model's
@@ -204,10 +208,13 @@ class OnnxText:
         return out
 
 
-def _export(folder: Path, dest: Path) -> tuple[OnnxText, dict, float]:
-    """Export ``folder``'s Transformer + mean pooling + L2 normalisation to ``dest``, checked
-    (:func:`_check`); returns the loaded copy, its tokenizer settings and its least probe
-    cosine."""
+def _export(folder: Path, tmp: Path) -> tuple[OnnxText, dict, float]:
+    """Export ``folder``'s Transformer + mean pooling + L2 normalisation into the new folder
+    ``tmp`` (``model.onnx``, its weights beside in ``weights.bin``: ONNX Runtime maps them
+    instead of copying them, half the resident memory and a session made in a third of the
+    time), checked (:func:`_check`); returns the loaded copy, its tokenizer settings and its
+    least probe cosine."""
+    import onnx
     import torch
     from sentence_transformers import SentenceTransformer
 
@@ -227,26 +234,22 @@ def _export(folder: Path, dest: Path) -> tuple[OnnxText, dict, float]:
 
     t = st.tokenizer(list(PROBES[:2]), padding=True, return_tensors="pt")  # a padded batch
     dyn = {0: "batch", 1: "tokens"}
-    tmp = temp_file_beside(dest)
-    try:
-        with warnings.catch_warnings(), torch.inference_mode():
-            warnings.simplefilter("ignore")
-            torch.onnx.export(
-                Graph(), (t["input_ids"], t["attention_mask"]), tmp,
-                input_names=["input_ids", "attention_mask"], output_names=["embedding"],
-                dynamic_axes={"input_ids": dyn, "attention_mask": dyn, "embedding": {0: "batch"}},
-                opset_version=17, dynamo=False,
-            )  # fmt: skip
-        fix_mode(tmp)
-        reference = st.encode(list(PROBES), convert_to_numpy=True, normalize_embeddings=True)
-        settings = tokenizer_settings(st)
-        got = OnnxText(folder, Path(tmp), settings)
-        cos = _check(got, reference)
-        os.replace(tmp, dest)  # the session holds the graph already: renaming is safe
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return got, settings, cos
+    graph = tmp / "graph.onnx"
+    with warnings.catch_warnings(), torch.inference_mode():
+        warnings.simplefilter("ignore")
+        torch.onnx.export(
+            Graph(), (t["input_ids"], t["attention_mask"]), str(graph),
+            input_names=["input_ids", "attention_mask"], output_names=["embedding"],
+            dynamic_axes={"input_ids": dyn, "attention_mask": dyn, "embedding": {0: "batch"}},
+            opset_version=17, dynamo=False,
+        )  # fmt: skip
+    onnx.save_model(onnx.load(str(graph)), str(tmp / MODEL_FILE), save_as_external_data=True,
+                    all_tensors_to_one_file=True, location=WEIGHTS_FILE, size_threshold=1024)  # fmt: skip
+    graph.unlink()
+    reference = st.encode(list(PROBES), convert_to_numpy=True, normalize_embeddings=True)
+    settings = tokenizer_settings(st)
+    got = OnnxText(folder, tmp / MODEL_FILE, settings)
+    return got, settings, _check(got, reference)
 
 
 def _check(model: OnnxText, reference: np.ndarray) -> float:
@@ -273,34 +276,50 @@ def prepare(folder: Path, name: str, *, quiet: bool = False) -> OnnxText:
     if reason:
         raise ClipFieldsError(f"{name}: cannot export to ONNX: {reason}")
     out = cache_dir() / "models" / "onnx"
-    model = out / f"{name}-{_key(folder)}.onnx"
-    meta = model.with_suffix(".json")
-    if model.is_file() and meta.is_file():
-        try:
-            settings = json.loads(meta.read_text())["tokenizer"]
-        except (OSError, ValueError, KeyError):
-            settings = None  # a damaged record: export again
-        if settings is not None:
-            return OnnxText(folder, model, settings)
+    dest = out / f"{name}-{_key(folder)}"
+    try:
+        settings = json.loads((dest / META_FILE).read_text())["tokenizer"]
+    except (OSError, ValueError, KeyError):
+        settings = None  # not exported yet (the record is written last), or damaged
+    if settings is not None:
+        return OnnxText(folder, dest / MODEL_FILE, settings)
     out.mkdir(parents=True, exist_ok=True)
+    for stale in out.glob(".*.tmp"):  # exports interrupted an hour or more ago
+        try:
+            if time.time() - stale.stat().st_mtime > 3600:
+                shutil.rmtree(stale, ignore_errors=True)
+        except OSError:
+            pass
     if not quiet:
         print(f"preparing the ONNX copy of text encoder {name} (once) in {out}", file=sys.stderr)
     t0 = time.perf_counter()
+    # exported into a temp folder beside, renamed into place whole: a concurrent export that
+    # loses the race discards its copy, an interrupted one leaves only a temp folder
+    tmp = Path(tempfile.mkdtemp(dir=out, prefix=f".{dest.name}.", suffix=".tmp"))
     try:
-        got, settings, cos = _export(folder, model)
+        got, settings, cos = _export(folder, tmp)
+        import onnxruntime
+
+        atomic_write_json(tmp / META_FILE, {
+            "name": name, "source": str(folder), "export_version": EXPORT_VERSION,
+            "onnxruntime": onnxruntime.__version__, "min_cosine": cos, "tokenizer": settings,
+            "seconds": round(time.perf_counter() - t0, 2),
+        })  # fmt: skip
+        for f in tmp.iterdir():
+            fix_mode(str(f))
+        if dest.exists():  # a damaged copy (no record) or another process's: replace/keep
+            if (dest / META_FILE).is_file():
+                return OnnxText(folder, dest / MODEL_FILE, settings)
+            shutil.rmtree(dest, ignore_errors=True)
+        os.rename(tmp, dest)  # the session maps weights.bin by inode: renaming is safe
+        return got
     except ClipFieldsError:
         raise
     except Exception as e:
         raise ClipFieldsError(f"{name}: ONNX export failed ({type(e).__name__}: "
                               f"{str(e).splitlines()[0][:200]})") from None  # fmt: skip
-    import onnxruntime
-
-    atomic_write_json(meta, {
-        "name": name, "source": str(folder), "export_version": EXPORT_VERSION,
-        "onnxruntime": onnxruntime.__version__, "min_cosine": cos, "tokenizer": settings,
-        "seconds": round(time.perf_counter() - t0, 2),
-    })  # fmt: skip
-    return got
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
 
 
 __all__ = [
