@@ -7,9 +7,18 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from clipfields.fusion import VoxelGrid, ply_bytes, read_ply, reduce_points, write_ply
+from clipfields.fusion import (
+    VoxelGrid,
+    combine_rows,
+    ply_bytes,
+    read_ply,
+    reduce_columns,
+    reduce_points,
+    reduce_rows,
+    write_ply,
+)
 from clipfields.geometry import unproject
-from clipfields.ingest import frame_points, ingest
+from clipfields.ingest import frame_columns, frame_points, ingest
 from clipfields.io import open_capture
 
 
@@ -44,6 +53,67 @@ def test_grid_matches_naive_reference(merge_every):
     np.testing.assert_array_equal(rgb, np.clip(np.rint(ref[:, 3:]), 0, 255).astype(np.uint8))
     np.testing.assert_array_equal(g.counts(), cnt)
     assert g.counts().sum() == len(P)
+
+
+def naive_reduce(points, rgb, vs):
+    """Reference per-batch reduction: ``np.unique`` on the packed voxel keys, float64 sums with
+    ``np.add.at`` in point order, stored as float32 (what :func:`reduce_points` promises)."""
+    keys = VoxelGrid(vs).keys(points)
+    u, inv = np.unique(keys, return_inverse=True)
+    s = np.zeros((len(u), 7))
+    cols = [points.astype(np.float64)]
+    cols.append(np.zeros((len(points), 3)) if rgb is None else rgb.astype(np.float64))
+    np.add.at(s, inv.ravel(), np.c_[cols[0], cols[1], np.ones(len(points))])
+    return u, s.astype(np.float32).T
+
+
+def _assert_same_batch(got, ref):
+    np.testing.assert_array_equal(got[0], ref[0])
+    assert got[1].shape == ref[1].shape and got[1].dtype == np.float32
+    np.testing.assert_array_equal(got[1], ref[1])  # bit for bit, not to a tolerance
+
+
+def test_reduce_points_equals_the_naive_reduction_bit_for_bit():
+    rng = np.random.default_rng(3)
+    for n, scale in ((1, 1.0), (5000, 2.0), (20000, 0.3)):
+        p = (rng.normal(size=(n, 3)) * scale + [0.5, -1, 2]).astype(np.float32)
+        c = rng.integers(0, 256, (n, 3), dtype=np.uint8)
+        _assert_same_batch(reduce_points(p, c, 0.05), naive_reduce(p, c, 0.05))
+        _assert_same_batch(reduce_points(p, None, 0.05), naive_reduce(p, None, 0.05))
+    # many points in one voxel: the colour sums outgrow the packed float64 and are summed apart
+    p = np.full((70000, 3), 0.25, np.float32)
+    c = np.full((70000, 3), 255, np.uint8)
+    _assert_same_batch(reduce_points(p, c, 1.0), naive_reduce(p, c, 1.0))
+
+
+def test_kitchen_frame_reduction_equals_the_naive_reduction_bit_for_bit(kitchen_path):
+    f = open_capture(kitchen_path).read(7)
+    x, y, z, rgb = frame_columns(f)
+    got = reduce_columns(x, y, z, rgb, 0.01)
+    _assert_same_batch(got, naive_reduce(np.stack([x, y, z], 1), rgb, 0.01))
+    keys, rows = reduce_rows(x, y, z, rgb, 0.01)
+    assert rows.shape == (len(keys), 7) and rows.flags.c_contiguous
+
+
+def test_combined_batches_add_like_the_batches_one_by_one():
+    """combine_rows then one add gives the grid of adding each batch: bit for bit here, as on
+    the kitchen (see :func:`clipfields.fusion.combine_rows` for when float64 could round)."""
+    rng = np.random.default_rng(4)
+    batches = []
+    for _ in range(6):
+        n = int(rng.integers(1, 4000))
+        p = (rng.normal(size=(n, 3)) * 0.5 + [3, 2, 1]).astype(np.float32)
+        batches.append(reduce_rows(*p.T, rng.integers(0, 256, (n, 3), dtype=np.uint8), 0.1))
+    one = VoxelGrid(0.1)
+    for k, r in batches:
+        one.add_rows(k, r)
+    keys, rows = combine_rows(batches)
+    assert np.all(np.diff(keys) > 0) and rows.dtype == np.float64
+    combined = VoxelGrid(0.1)
+    combined.add_rows(keys, rows)
+    for a, b in zip(one.sums(), combined.sums(), strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert combine_rows([])[0].shape == (0,) and combine_rows(batches[:1])[0] is batches[0][0]
 
 
 def test_grid_without_colour_and_empty():
@@ -113,6 +183,21 @@ def test_kitchen_overlapping_frames_agree(kitchen_path, i):
     med, frac = _pair(cap, i, i + 20)
     assert frac > 0.3, f"frames {i} and {i + 20} barely overlap ({frac:.0%})"
     assert med < 0.01, f"frames {i}, {i + 20}: median distance {med * 1000:.1f} mm"
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_ingest_equals_adding_frame_by_frame(kitchen_path, workers):
+    """The ingest pipeline (chunks of frames summed in worker threads, then merged) writes the
+    cloud of the plain loop: every frame's points added to one grid in order. Bit for bit."""
+    cap = open_capture(kitchen_path, stop=200, stride=10)  # 20 frames: chunks of 8, 8, 4
+    ref = VoxelGrid(0.02)
+    for i in cap.frame_ids:
+        ref.add(*frame_points(cap.read(i)))
+    res = ingest(cap, voxel_size=0.02, workers=workers)
+    xyz, rgb = ref.points()
+    assert res.frames_read == 20 and res.points_in == ref.counts().sum()
+    np.testing.assert_array_equal(res.xyz, xyz)
+    np.testing.assert_array_equal(res.rgb, rgb)
 
 
 def test_kitchen_fused_cloud_is_consistent_quick(kitchen_path):

@@ -80,9 +80,19 @@ def reduce_columns(
 ) -> tuple[np.ndarray, np.ndarray]:
     """:func:`reduce_points` for points given as three ``[N] float32`` coordinate columns
     (metres) and ``[N,3] uint8`` colours (or None); avoids building an ``[N,3]`` array."""
+    keys, rows = reduce_rows(x, y, z, rgb, voxel_size)
+    return keys, rows.T
+
+
+def reduce_rows(
+    x: np.ndarray, y: np.ndarray, z: np.ndarray, rgb: np.ndarray | None, voxel_size: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`reduce_columns` with the sums as rows: ``(keys [U] int64, rows [U,7] float32)``,
+    one C-contiguous row per voxel (the layout :meth:`VoxelGrid.add_rows` and
+    :func:`combine_rows` take without a transpose)."""
     n = len(x)
     if n == 0:
-        return np.zeros(0, np.int64), np.zeros((7, 0), np.float32)
+        return np.zeros(0, np.int64), np.zeros((0, 7), np.float32)
     inv = np.float32(1.0 / voxel_size)
     fl = []
     for c in (x, y, z):
@@ -95,65 +105,69 @@ def reduce_columns(
             "points lie too far from the origin for this voxel size "
             f"(|coordinate| must be < {_OFF} voxels of {voxel_size:g} m)"
         )
-    # integer voxel coordinates relative to the batch's minimum (exact: |values| < 2**21)
-    cols = []
-    for f, lo_ in zip(fl, lo, strict=True):
-        f -= np.float32(lo_)
-        cols.append(f.astype(np.int64))
-    del fl
     nb = max(max(h - lo_ for h, lo_ in zip(hi, lo, strict=True)).bit_length(), 1)
     pb = max((n - 1).bit_length(), 1)
+    ii = [f.astype(np.int32) for f in fl]  # exact: |values| < 2**21
+    del fl
     if 3 * nb + pb <= 63:
         # One plain sort of (local voxel key << pb | point index): cheaper than an argsort.
-        comb = cols[0] << (2 * nb)
-        comb |= cols[1] << nb
-        comb |= cols[2]
+        # Local voxel coordinates are relative to the batch's minimum.
+        comb = np.subtract(ii[0], lo[0], dtype=np.int64)
+        for c, lo_ in ((ii[1], lo[1]), (ii[2], lo[2])):
+            comb <<= nb
+            comb |= np.subtract(c, lo_, dtype=np.int64)
+        del ii
         comb <<= pb
         comb |= np.arange(n, dtype=np.int64)
         comb.sort()
         order = comb & ((1 << pb) - 1)
-        skey = comb >> pb
+        skey = comb
+        skey >>= pb
         local = True
     else:  # a batch spanning a huge extent: fall back to an argsort of the global keys
-        o = [lo_ + _OFF for lo_ in lo]
-        gk = ((cols[0] + o[0]) << (2 * _BITS)) | ((cols[1] + o[1]) << _BITS) | (cols[2] + o[2])
-        order = np.argsort(gk)
+        gk = np.add(ii[0], _OFF, dtype=np.int64) << (2 * _BITS)
+        gk |= np.add(ii[1], _OFF, dtype=np.int64) << _BITS
+        gk |= np.add(ii[2], _OFF, dtype=np.int64)
+        del ii
+        order = np.argsort(gk, kind="stable")
         skey = gk[order]
         local = False
-    flags = np.empty(n, bool)
-    flags[0] = True
-    np.not_equal(skey[1:], skey[:-1], out=flags[1:])
-    starts = np.flatnonzero(flags)
-    u = len(starts)
-    # group id of every point, in the batch's original order
-    gid = np.empty(n, np.int64)
-    counts = np.diff(np.append(starts, n))
-    np.put(gid, order, np.repeat(np.arange(u), counts))
-    acc = np.empty((7, u), np.float64)
-    for j, c in enumerate((x, y, z)):
-        acc[j] = np.bincount(gid, weights=c, minlength=u)
+    starts = _run_starts(skey)
+    counts = np.diff(starts)
+    u = len(counts)
+    # per-voxel sums in float64, in one sparse product (each voxel's points in their batch
+    # order): exact for the colours and counts, and the same float64 sums bincount gives
+    cols = [x, y, z]
+    packed = None
     if rgb is not None:
         rgb = np.asarray(rgb)
         s = (255 * int(counts.max())).bit_length()
         if 3 * s <= 53 and rgb.dtype == np.uint8:
-            # r, g, b packed into one float64 with room for each channel's sum: one bincount,
-            # still exact (integers below 2**53)
+            # r, g, b packed into one float64 with room for each channel's sum: still exact
+            # (integers below 2**53)
+            # (no matrix product here: BLAS threads would spin against the ingest workers)
             w = rgb[:, 0].astype(np.float64)
             w += rgb[:, 1] * np.float64(1 << s)
             w += rgb[:, 2] * np.float64(1 << (2 * s))
-            packed = np.bincount(gid, weights=w, minlength=u).astype(np.int64)
-            m = (1 << s) - 1
-            acc[3] = packed & m
-            acc[4] = (packed >> s) & m
-            acc[5] = packed >> (2 * s)
+            cols.append(w)
+            packed = s
         else:
-            for j in range(3):
-                acc[3 + j] = np.bincount(gid, weights=rgb[:, j], minlength=u)
+            cols += [rgb[:, 0], rgb[:, 1], rgb[:, 2]]
+    sums = _group_sums(order, starts, cols)  # [u, len(cols)] float64
+    acc = np.empty((u, 7), np.float32)  # per-batch sums: float32 is ample, halves merge traffic
+    acc[:, :3] = sums[:, :3]
+    if packed is not None:
+        p = sums[:, 3].astype(np.int64)
+        m = (1 << packed) - 1
+        acc[:, 3] = p & m
+        acc[:, 4] = (p >> packed) & m
+        acc[:, 5] = p >> (2 * packed)
+    elif rgb is not None:
+        acc[:, 3:6] = sums[:, 3:6]
     else:
-        acc[3:6] = 0.0
-    acc[6] = counts
-    acc = acc.astype(np.float32)  # per-batch sums: float32 is ample, halves merge traffic
-    ukey = skey[starts]
+        acc[:, 3:6] = 0.0
+    acc[:, 6] = counts
+    ukey = skey[starts[:-1]]
     if local:  # local key -> global key
         m = (1 << nb) - 1
         i = (ukey >> (2 * nb)) + (lo[0] + _OFF)
@@ -161,6 +175,112 @@ def reduce_columns(
         k = (ukey & m) + (lo[2] + _OFF)
         ukey = (i << (2 * _BITS)) | (j << _BITS) | k
     return ukey, acc
+
+
+def _run_starts(skey: np.ndarray) -> np.ndarray:
+    """``[U+1] int64``: the positions where the sorted ``[N]`` keys change value, then ``N``
+    (so ``np.diff`` gives the run lengths)."""
+    n = len(skey)
+    flags = np.empty(n + 1, bool)
+    flags[0] = flags[n] = True
+    np.not_equal(skey[1:], skey[:-1], out=flags[1:n])
+    return np.flatnonzero(flags)
+
+
+def _group_matrix(order: np.ndarray, starts: np.ndarray):
+    """The ``[U, N]`` 0/1 CSR matrix whose row ``g`` picks the rows ``order[starts[g]:starts[g+1]]``
+    (``order`` a permutation of ``N`` rows, ascending inside each group): multiplying by it sums
+    each group (scipy's CSR products release the GIL and accumulate each row's sum in float64
+    in index order, exactly like ``np.bincount`` with weights)."""
+    import scipy.sparse as sp
+
+    n = len(order)
+    return sp.csr_array((_ones(n), order, starts), shape=(len(starts) - 1, n))
+
+
+def _group_sums(order: np.ndarray, starts: np.ndarray, cols: list[np.ndarray]) -> np.ndarray:
+    """``[U, C] float64`` sums of ``C`` columns ``[N]`` over the groups of
+    :func:`_group_matrix`, one sparse product per column (no ``[N, C]`` copy)."""
+    a = _group_matrix(order, starts)
+    out = np.empty((len(starts) - 1, len(cols)), np.float64)
+    for j, c in enumerate(cols):
+        out[:, j] = a @ np.asarray(c, np.float64)
+    return out
+
+
+def _group_rows(order: np.ndarray, starts: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """``[U, C] float64`` sums of the rows of ``rows [N, C]`` (any real dtype) over the groups
+    of :func:`_group_matrix`, in one sparse product."""
+    a = _group_matrix(order, starts)
+    return np.asarray(a @ np.ascontiguousarray(rows, np.float64))
+
+
+_ONES = np.ones(0)
+
+
+def _ones(n: int) -> np.ndarray:
+    """A read-only ``[n] float64`` array of ones (one cached buffer, grown as needed)."""
+    global _ONES
+    if len(_ONES) < n:
+        o = np.ones(max(n, 2 * len(_ONES)))
+        o.flags.writeable = False
+        _ONES = o
+    return _ONES[:n]
+
+
+def combine_rows(batches: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
+    """Sum several reduced batches (``(keys [U_i] sorted unique, rows [U_i,7])`` from
+    :func:`reduce_rows`, of one voxel size) into one: ``(keys [U] int64 sorted unique, rows
+    [U,7] float64)``.
+
+    Each voxel's sums are added in float64 in the batches' order, so adding the result to a
+    grid gives what adding the batches one by one does, up to float64 rounding of the order
+    of additions: none in practice, since a voxel's per-batch sums are float32 values of
+    similar magnitude whose float64 sums are exact (the ingest test pins the kitchen cloud
+    bit for bit). Colours and counts are integers: always exact.
+    """
+    batches = [(k, a) for k, a in batches if len(k)]
+    if not batches:
+        return np.zeros(0, np.int64), np.zeros((0, 7), np.float64)
+    if len(batches) == 1:
+        k, a = batches[0]
+        return k, np.asarray(a, np.float64)
+    keys = np.concatenate([k for k, _ in batches])
+    n = len(keys)
+    # sort (key relative to the batches' minimum voxel << pb | position), like reduce_columns
+    ijk = [keys >> (2 * _BITS), (keys >> _BITS) & _MASK, keys & _MASK]
+    lo = [int(c.min()) for c in ijk]
+    nb = max(max(int(c.max()) - lo_ for c, lo_ in zip(ijk, lo, strict=True)).bit_length(), 1)
+    pb = max((n - 1).bit_length(), 1)
+    if 3 * nb + pb <= 63:
+        comb = ijk[0]
+        comb -= lo[0]
+        for c, lo_ in ((ijk[1], lo[1]), (ijk[2], lo[2])):
+            comb <<= nb
+            c -= lo_
+            comb |= c
+        del ijk
+        comb <<= pb
+        comb |= np.arange(n, dtype=np.int64)
+        comb.sort()
+        order = comb & ((1 << pb) - 1)
+        skey = comb
+        skey >>= pb
+        starts = _run_starts(skey)
+        ukey = skey[starts[:-1]]
+        m = (1 << nb) - 1
+        i = (ukey >> (2 * nb)) + lo[0]
+        j = ((ukey >> nb) & m) + lo[1]
+        k = (ukey & m) + lo[2]
+        ukey = (i << (2 * _BITS)) | (j << _BITS) | k
+    else:
+        del ijk
+        order = np.argsort(keys, kind="stable")  # stable: batch order inside each voxel
+        skey = keys[order]
+        starts = _run_starts(skey)
+        ukey = skey[starts[:-1]]
+    rows = np.concatenate([a for _, a in batches], axis=0)  # [n, 7]
+    return ukey, _group_rows(order, starts, rows)
 
 
 def _update_existing(keys, acc, bk, ba):
@@ -246,9 +366,14 @@ class VoxelGrid:
     def add_reduced(self, keys: np.ndarray, acc: np.ndarray) -> None:
         """Add a batch already reduced by :func:`reduce_points` / :func:`reduce_columns` with
         this grid's voxel size (``keys [U]`` sorted unique, ``acc [7,U]``)."""
+        self.add_rows(keys, np.asarray(acc).T)
+
+    def add_rows(self, keys: np.ndarray, rows: np.ndarray) -> None:
+        """:meth:`add_reduced` with the sums as rows (``rows [U,7]``, e.g. from
+        :func:`reduce_rows` or :func:`combine_rows`)."""
         if len(keys) == 0:
             return
-        acc = np.ascontiguousarray(np.asarray(acc).T)  # [U, 7]: one row per voxel
+        acc = np.ascontiguousarray(rows)  # [U, 7]: one row per voxel
         rk, ra = _update_existing(self._keys, self._acc, keys, acc)
         rk, ra = _update_existing(self._skeys, self._sacc, rk, ra)
         if len(rk):

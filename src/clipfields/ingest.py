@@ -1,10 +1,15 @@
 """Capture -> fused, voxel-downsampled coloured point cloud (the ``clipfields ingest`` job).
 
-Pipeline: a small thread pool decodes frames (``cv2`` and numpy release the GIL), unprojects
-their valid depth pixels to world points and pre-reduces them to per-voxel sums
-(:func:`clipfields.fusion.reduce_points`); the calling thread merges the reduced batches into
-one :class:`~clipfields.fusion.VoxelGrid`, in frame order. At most ``2 * workers`` frames are in
-flight at any time, so memory does not grow with the capture's length.
+Pipeline: a small thread pool takes the frames in chunks of consecutive frames
+(:data:`CHUNK_FRAMES`); a worker decodes each frame of its chunk (``cv2`` and numpy release the
+GIL), unprojects its valid depth pixels to world points, reduces them to per-voxel sums
+(:func:`clipfields.fusion.reduce_rows`, exactly the per-frame sums the dataset builder adds) and
+sums the chunk's frames into one batch (:func:`clipfields.fusion.combine_rows`: consecutive
+frames mostly see the same voxels, so a chunk of 8 is ~4x smaller than its frames together).
+The calling thread merges the chunks into one :class:`~clipfields.fusion.VoxelGrid`, in frame
+order; merging is the only serial step, so it runs once per chunk, not once per frame. At most
+``2 * workers`` chunks are in flight at any time, so memory does not grow with the capture's
+length.
 """
 
 from __future__ import annotations
@@ -20,8 +25,12 @@ import numpy as np
 
 from clipfields.errors import CaptureError
 from clipfields.frame import Frame
-from clipfields.fusion import VoxelGrid, reduce_columns
+from clipfields.fusion import VoxelGrid, combine_rows, reduce_rows
 from clipfields.io.base import Capture, SkippedFrame
+
+CHUNK_FRAMES = 8
+"""Consecutive frames a worker sums into one batch before the grid merges it (8: the merge
+work per frame falls ~4x on the kitchen, while the chunks in flight stay a few MB)."""
 
 
 @dataclass
@@ -124,17 +133,18 @@ def frame_columns(frame: Frame, rays: tuple[np.ndarray, np.ndarray] | None = Non
     depth = frame.depth if stride == 1 else frame.depth[::stride, ::stride]
     d = depth.reshape(-1)
     idx = np.flatnonzero(d > 0)
-    zc = d[idx]
-    xc = rays[0][idx]
+    zc = np.take(d, idx)
+    xc = np.take(rays[0], idx)
     xc *= zc
-    yc = rays[1][idx]
+    yc = np.take(rays[1], idx)
     yc *= zc
     T = np.asarray(frame.pose, np.float64)
     out = []
-    for r in range(3):
-        a = xc * np.float32(T[r, 0])
-        a += yc * np.float32(T[r, 1])
-        a += zc * np.float32(T[r, 2])
+    tmp = np.empty_like(zc)
+    for r in range(3):  # a = x T[r,0] + y T[r,1] + z T[r,2] + T[r,3], in float32, left to right
+        a = np.multiply(xc, np.float32(T[r, 0]))
+        a += np.multiply(yc, np.float32(T[r, 1]), out=tmp)
+        a += np.multiply(zc, np.float32(T[r, 2]), out=tmp)
         a += np.float32(T[r, 3])
         out.append(a)
     rgb = frame.rgb if stride == 1 else frame.rgb[::stride, ::stride]
@@ -172,14 +182,23 @@ def reduce_frame(
         CaptureError: naming the frame, when its points lie too far from the origin for the
             voxel size.
     """
+    keys, rows, n = reduce_frame_rows(frame, voxel_size, stride, rays)
+    return keys, rows.T, n
+
+
+def reduce_frame_rows(
+    frame: Frame, voxel_size: float, stride: int = 1, rays: RayCache | None = None
+) -> tuple[np.ndarray, np.ndarray, int]:
+    """:func:`reduce_frame` with the sums as rows: ``(keys [U] int64, rows [U,7] float32,
+    points)`` (see :func:`clipfields.fusion.reduce_rows`)."""
     h, w = frame.depth.shape
     r = (rays or RayCache()).get(frame.K, h, w, stride)
     x, y, z, rgb = frame_columns(frame, r, stride)
     try:
-        keys, acc = reduce_columns(x, y, z, rgb, voxel_size)
+        keys, rows = reduce_rows(x, y, z, rgb, voxel_size)
     except ValueError as e:
         raise CaptureError(str(e), frame.source or None, frame.index) from None
-    return keys, acc, len(x)
+    return keys, rows, len(x)
 
 
 def ingest(
@@ -218,16 +237,24 @@ def ingest(
     skipped: list[SkippedFrame] = []
     rays_cache: dict[int, RayCache] = {}
 
-    def work(i: int):
+    def work(chunk: list[int]):
+        """Read and reduce the frames of ``chunk``; ``(skipped, (keys, rows), frames, points)``."""
         rc = rays_cache.setdefault(threading.get_ident(), RayCache())
-        try:
-            frame = capture.read(i)
-            keys, acc, n = reduce_frame(frame, voxel_size, pixel_stride, rc)
-        except CaptureError as e:
-            if not skip:
-                raise
-            return i, str(e), None
-        return i, None, ((keys, acc), n)
+        bad: list[SkippedFrame] = []
+        batches = []
+        points = 0
+        for i in chunk:
+            try:
+                frame = capture.read(i)
+                keys, rows, n = reduce_frame_rows(frame, voxel_size, pixel_stride, rc)
+            except CaptureError as e:
+                if not skip:
+                    raise
+                bad.append(SkippedFrame(i, str(e)))
+                continue
+            batches.append((keys, rows))
+            points += n
+        return bad, combine_rows(batches), len(batches), points
 
     bar = None
     if progress:
@@ -237,29 +264,27 @@ def ingest(
     frames_read = 0
     points_in = 0
     window: deque = deque()
-    it = iter(ids)
+    chunks = iter([ids[k : k + CHUNK_FRAMES] for k in range(0, len(ids), CHUNK_FRAMES)])
     with ThreadPoolExecutor(max_workers=workers, thread_name_prefix="ingest") as pool:
         try:
-            for i in it:
-                window.append(pool.submit(work, i))
+            for c in chunks:
+                window.append((len(c), pool.submit(work, c)))
                 if len(window) >= 2 * workers:
                     break
             while window:
-                i, reason, out = window.popleft().result()
-                nxt = next(it, None)
+                size, fut = window.popleft()
+                bad, red, n_frames, n_points = fut.result()
+                nxt = next(chunks, None)
                 if nxt is not None:
-                    window.append(pool.submit(work, nxt))
-                if reason is not None:
-                    skipped.append(SkippedFrame(i, reason))
-                else:
-                    red, n = out
-                    grid.add_reduced(*red)
-                    frames_read += 1
-                    points_in += n
+                    window.append((len(nxt), pool.submit(work, nxt)))
+                skipped += bad
+                grid.add_rows(*red)
+                frames_read += n_frames
+                points_in += n_points
                 if bar is not None:
-                    bar.update(1)
+                    bar.update(size)
         except BaseException:
-            for f in window:
+            for _, f in window:
                 f.cancel()
             raise
         finally:

@@ -106,3 +106,20 @@ def test_targets_show_the_training_floor_and_the_visual_head():
     train["step_over_floor"] = 1.5
     rows = {t: met for t, _, met in targets({"parts": {"train": train}, "ratios": {}})}
     assert rows["training step / its floor <= x1.3 (fp32 fused head+loss)"] == "no"
+
+
+def test_ingest_rows_show_the_decode_floor_beside_the_rate():
+    from clipfields.bench.runner import ratios, targets
+
+    g = {"frames": 1000, "frames_per_s": 120.0, "peak_rss_mb": 500.0, "target_frames_per_s": 150,
+         "target_peak_rss_mb": 1500, "decode_floor_frames_per_s": 300.0,
+         "ratio_to_decode_floor": 0.4, "load_avg_1min_at_start": 0.8}  # fmt: skip
+    result = {"parts": {"ingest": g}, "limits": {}}
+    rows = {t: (v, met) for t, v, met in targets(result)}
+    rate = "ingestion, 1000 kitchen frames: >= 150 frames/s, peak RSS <= 1500 MB"
+    assert rows[rate] == ("120.0 frames/s, 500 MB", "no")
+    floor = [v for t, (v, _) in rows.items() if "decode floor" in t]
+    assert floor == ["floor 300.0 frames/s: 0.40 (1-min load 0.8)"]
+    assert ratios(result)["ingest_time_over_decode_floor"] == 2.5
+    del g["decode_floor_frames_per_s"]  # an older bench.json: no floor row
+    assert not [t for t, _, _ in targets(result) if "decode floor" in t]

@@ -95,6 +95,9 @@ def ratios(result: dict) -> dict:
     for name, x in _room_scenes(parts.get("room", {})):
         if "search_over_floor" in x:
             out[f"room_{name}_search_over_bandwidth_floor"] = x["search_over_floor"]
+    g = parts.get("ingest", {})
+    if g.get("ratio_to_decode_floor"):
+        out["ingest_time_over_decode_floor"] = 1.0 / g["ratio_to_decode_floor"]
     t = parts.get("train", {})
     if "heads_floor_ms" in t and "breakdown_ms" in t:
         b = t["breakdown_ms"]
@@ -240,6 +243,12 @@ def targets(result: dict) -> list[tuple[str, str, str]]:
                      f"<= {rss} MB", f"{g['frames_per_s']:.1f} frames/s, {g['peak_rss_mb']:.0f} MB",
                      _both(_met(g["frames_per_s"], fps, at_most=False),
                            _met(g["peak_rss_mb"], rss))))  # fmt: skip
+        if "decode_floor_frames_per_s" in g:  # older bench.json files lack the floor
+            rows.append(("ingestion vs its decode floor (colour + depth decoding alone, same "
+                         "threads; measured / floor frames/s)",
+                         f"floor {g['decode_floor_frames_per_s']:.1f} frames/s: "
+                         f"{g['ratio_to_decode_floor']:.2f} (1-min load "
+                         f"{g['load_avg_1min_at_start']:g})", "-"))  # fmt: skip
     d = p.get("dataset", {})
     if "builder_frames_per_s" in d:
         fps, rss = d.get("target_frames_per_s"), d.get("target_peak_rss_mb")
