@@ -8,9 +8,13 @@ How it stays fast (measured on the 7-Scenes kitchen, ~270k valid points per fram
 1. :func:`reduce_points` pre-reduces each batch (a frame) to per-voxel sums. Instead of
    ``np.unique`` (an argsort plus bookkeeping), it packs the voxel coordinates *relative to the
    batch's own bounding box* together with the point's position in the batch into one int64 and
-   runs a single ``np.sort`` (SIMD-accelerated), then takes per-voxel sums with a cumulative
-   sum. A frame shrinks ~5-10x. It touches no shared state and releases the GIL in its heavy
-   steps, so worker threads can run it in parallel.
+   runs a single ``np.sort`` (SIMD-accelerated); the sorted positions and the run starts are
+   then a 0/1 CSR matrix, and one sparse product per column gives the per-voxel float64 sums
+   (each in the points' batch order, exactly what ``np.bincount`` gives, without building a
+   per-point group id). A frame shrinks ~5-10x. It touches no shared state and releases the
+   GIL in its heavy steps, so worker threads can run it in parallel. :func:`combine_rows` sums
+   several reduced batches the same way (ingestion sums chunks of consecutive frames so the
+   grid merges once per chunk).
 2. :meth:`VoxelGrid.add_reduced` looks the batch's (sorted) keys up in the grid's sorted key
    arrays with ``np.searchsorted``: voxels seen before (most of them, since consecutive frames
    overlap) are updated in place; only new voxels are spliced into a small level of recent
