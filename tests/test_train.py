@@ -425,3 +425,29 @@ def test_fit_stops_between_steps_when_asked(dataset_dir):
     for k, v in short.state_dict().items():
         assert torch.equal(v, tr.model.state_dict()[k]), k
     assert fit_loop(tr, progress=False).stopped_by == "steps" and tr.step == 20
+
+
+def test_normalized_heads_do_not_decay_unless_asked_and_old_runs_keep_their_decay():
+    from clipfields.field import ClipField
+    from clipfields.train._trainer import make_optimizers
+
+    model = ClipField(
+        FieldConfig(grid=HashGridConfig(levels=2, log2_table_size=8), hidden=8, text_dim=4,
+                    clip_dim=3, num_instances=5, backend="torch"),
+        bounds=[[0, 0, 0], [1, 1, 1]],
+    )  # fmt: skip
+
+    def decay_of(cfg):
+        groups = make_optimizers(model, cfg)["heads"].param_groups
+        assert len(groups) == 2  # one layout either way (checkpoints keep their shape)
+        return {name: next(g["weight_decay"] for g in groups
+                           if any(p is q for q in g["params"]))
+                for name, h in model.heads.items() for p in list(h.parameters())[:1]}  # fmt: skip
+
+    cfg = TrainConfig(weight_decay=0.01)
+    assert decay_of(cfg) == {"semantic": 0.0, "visual": 0.0, "instance": 0.01}
+    old = TrainConfig.from_dict({k: v for k, v in cfg.to_dict().items()
+                                 if k != "decay_normalized_heads"})  # fmt: skip
+    assert old.decay_normalized_heads  # a run saved before the option resumes as trained
+    assert decay_of(old) == {"semantic": 0.01, "visual": 0.01, "instance": 0.01}
+    assert not TrainConfig.from_dict(cfg.to_dict()).decay_normalized_heads

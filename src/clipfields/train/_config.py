@@ -28,7 +28,8 @@ class TrainConfig:
             first of ``steps`` / ``minutes``.
         batch_size: points per step.
         lr, weight_decay, betas, eps: Adam's (L2 weight decay, as torch Adam; not applied to the
-            learned temperatures).
+            learned temperatures, nor by default to the semantic and visual heads:
+            ``decay_normalized_heads``).
         seed: seeds the initialisation and the batch sampler.
         checkpoint_every: steps between checkpoints (one is always written at the end).
         precision: ``"auto"`` (bf16 autocast for the heads when the CPU has AMX-BF16 or
@@ -41,6 +42,14 @@ class TrainConfig:
             ``Trainer.fused_heads = False``, equal to float tolerance, tested).
         instance_alpha: weight of the instance cross-entropy (paper: 100).
         instance_head: train an instance head when the dataset has instance ids.
+        decay_normalized_heads: apply ``weight_decay`` to the semantic and visual heads too
+            (default False: only the hash table and the instance head decay). Their losses see
+            only the direction of their outputs, so nothing resists the decay: it shrinks
+            those heads, which makes Adam's steps on their direction ever larger, until a late
+            loss spike. On the room benchmark's apartment (lr 1e-3, 400 steps) 5 of 6 runs
+            with the decay spiked between steps 310 and 390 and 3 ended with classes lost (9
+            of 25 in one); 4 of 4 runs without it had no spike and a lower final loss. Runs
+            saved before this field existed resume with it True, as they were trained.
     """
 
     steps: int | None = 3000
@@ -55,6 +64,7 @@ class TrainConfig:
     precision: str = "auto"
     instance_alpha: float = 100.0
     instance_head: bool = True
+    decay_normalized_heads: bool = False
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -103,6 +113,7 @@ class TrainConfig:
     @classmethod
     def from_dict(cls, d: dict) -> TrainConfig:
         d = {k: v for k, v in d.items() if k in cls.__dataclass_fields__}
+        d.setdefault("decay_normalized_heads", True)  # a run saved before the field existed
         if "betas" in d:
             d["betas"] = tuple(d["betas"])
         return cls(**d)

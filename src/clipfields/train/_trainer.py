@@ -65,12 +65,17 @@ class BatchSampler:
         }
 
 
+#: The heads whose losses use only the direction of their outputs (L2-normalised).
+NORMALIZED_HEADS = ("semantic", "visual")
+
+
 def make_optimizers(model: ClipField, cfg: TrainConfig) -> dict:
     """``{"table": TableAdam or torch Adam for grid.table, "heads": torch Adam for the rest}``.
 
     The table uses :class:`clipfields.field.optim.TableAdam` (lazy: only rows touched by the
     batch) when that module exists, else a fused torch Adam. The learned temperatures get no
-    weight decay.
+    weight decay, nor do the :data:`NORMALIZED_HEADS` unless
+    ``TrainConfig.decay_normalized_heads``. Two parameter groups either way (decayed, not).
     """
     table = model.grid.table
     try:
@@ -85,11 +90,21 @@ def make_optimizers(model: ClipField, cfg: TrainConfig) -> dict:
             [table], lr=cfg.lr, betas=cfg.betas, eps=cfg.eps, weight_decay=cfg.weight_decay,
             fused=True,
         )  # fmt: skip
-    heads_opt = torch.optim.Adam(
-        [
+    if cfg.decay_normalized_heads:  # as runs were trained before the option existed
+        groups = [
             {"params": list(model.heads.parameters()), "weight_decay": cfg.weight_decay},
             {"params": list(model.log_logit_scales.parameters()), "weight_decay": 0.0},
-        ],
+        ]
+    else:  # the heads whose losses see only their outputs' direction do not decay
+        free = [n for n in model.heads if n in NORMALIZED_HEADS]
+        groups = [
+            {"params": [p for n, h in model.heads.items() if n not in free
+                        for p in h.parameters()], "weight_decay": cfg.weight_decay},
+            {"params": [p for n in free for p in model.heads[n].parameters()]
+             + list(model.log_logit_scales.parameters()), "weight_decay": 0.0},
+        ]  # fmt: skip
+    heads_opt = torch.optim.Adam(
+        groups,
         lr=cfg.lr,
         betas=cfg.betas,
         eps=cfg.eps,
