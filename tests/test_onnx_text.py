@@ -1,6 +1,7 @@
 """The ONNX Runtime text encoder (clipfields.onnx_text) against sentence-transformers."""
 
 import json
+import os
 import shutil
 import warnings
 
@@ -203,3 +204,25 @@ def test_kept_embeddings_are_read_back_not_recomputed(tiny_st, cache, monkeypatc
     np.testing.assert_array_equal(third.encode_kept(names), first)
     np.testing.assert_array_equal(np.load(kept[0]), first)
     assert third.identity() != TextEncoder(str(tiny_st), backend="torch").identity()
+
+
+def test_a_damaged_graph_is_exported_again_and_a_read_only_cache_falls_back(
+    tiny_st, cache, tmp_path, monkeypatch
+):
+    TextEncoder(str(tiny_st))
+    (copy,) = cache.iterdir()
+    (copy / "model.onnx").write_bytes(b"not a graph")  # the record is intact
+    enc = TextEncoder(str(tiny_st), backend="onnx")
+    assert enc.backend == "onnx" and (copy / "model.onnx").stat().st_size > 100
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    ro.chmod(0o500)
+    monkeypatch.setenv("CLIPFIELDS_CACHE", str(ro / "cache"))
+    try:
+        if os.access(ro, os.W_OK):  # root ignores the mode: make mkdir fail another way
+            (ro / "cache").write_text("a file where the cache folder should be")
+        with pytest.warns(UserWarning, match="cannot write the ONNX copy"):
+            enc = TextEncoder(str(tiny_st))
+        assert enc.backend == "torch"
+    finally:
+        ro.chmod(0o700)

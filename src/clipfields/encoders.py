@@ -490,6 +490,8 @@ def _onnx_text(folder: Path, name: str, device: str):
         return onnx_text.prepare(folder, name), None
     except ClipFieldsError as e:
         return None, str(e)
+    except OSError as e:  # a read-only or full cache folder
+        return None, f"cannot write the ONNX copy ({type(e).__name__}: {e})"
 
 
 def _l2(x: np.ndarray) -> np.ndarray:

@@ -282,7 +282,10 @@ def prepare(folder: Path, name: str, *, quiet: bool = False) -> OnnxText:
     except (OSError, ValueError, KeyError):
         settings = None  # not exported yet (the record is written last), or damaged
     if settings is not None:
-        return OnnxText(folder, dest / MODEL_FILE, settings)
+        try:
+            return OnnxText(folder, dest / MODEL_FILE, settings)
+        except ClipFieldsError:  # a damaged copy (its graph or weights): exported again
+            pass
     out.mkdir(parents=True, exist_ok=True)
     for stale in out.glob(".*.tmp"):  # exports interrupted an hour or more ago
         try:
@@ -307,10 +310,8 @@ def prepare(folder: Path, name: str, *, quiet: bool = False) -> OnnxText:
         })  # fmt: skip
         for f in tmp.iterdir():
             fix_mode(str(f))
-        if dest.exists():  # a damaged copy (no record) or another process's: replace/keep
-            if (dest / META_FILE).is_file():
-                return OnnxText(folder, dest / MODEL_FILE, settings)
-            shutil.rmtree(dest, ignore_errors=True)
+        if dest.exists():  # a damaged copy, or another process's as good as ours: replaced
+            shutil.rmtree(dest, ignore_errors=True)  # (a session that mapped it keeps its pages)
         os.rename(tmp, dest)  # the session maps weights.bin by inode: renaming is safe
         return got
     except ClipFieldsError:
