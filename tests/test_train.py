@@ -427,7 +427,7 @@ def test_fit_stops_between_steps_when_asked(dataset_dir):
     assert fit_loop(tr, progress=False).stopped_by == "steps" and tr.step == 20
 
 
-def test_normalized_heads_do_not_decay_unless_asked_and_old_runs_keep_their_decay():
+def test_normalized_heads_decay_unless_asked_and_runs_resume_as_trained():
     from clipfields.field import ClipField
     from clipfields.train._trainer import make_optimizers
 
@@ -444,10 +444,11 @@ def test_normalized_heads_do_not_decay_unless_asked_and_old_runs_keep_their_deca
                            if any(p is q for q in g["params"]))
                 for name, h in model.heads.items() for p in list(h.parameters())[:1]}  # fmt: skip
 
-    cfg = TrainConfig(weight_decay=0.01)
-    assert decay_of(cfg) == {"semantic": 0.0, "visual": 0.0, "instance": 0.01}
-    old = TrainConfig.from_dict({k: v for k, v in cfg.to_dict().items()
+    paper = TrainConfig(weight_decay=0.01)  # the default: every head decays
+    assert decay_of(paper) == {"semantic": 0.01, "visual": 0.01, "instance": 0.01}
+    free = TrainConfig(weight_decay=0.01, decay_normalized_heads=False)
+    assert decay_of(free) == {"semantic": 0.0, "visual": 0.0, "instance": 0.01}
+    assert not TrainConfig.from_dict(free.to_dict()).decay_normalized_heads  # resumes as trained
+    old = TrainConfig.from_dict({k: v for k, v in free.to_dict().items()
                                  if k != "decay_normalized_heads"})  # fmt: skip
-    assert old.decay_normalized_heads  # a run saved before the option resumes as trained
-    assert decay_of(old) == {"semantic": 0.01, "visual": 0.01, "instance": 0.01}
-    assert not TrainConfig.from_dict(cfg.to_dict()).decay_normalized_heads
+    assert old.decay_normalized_heads  # a run saved before the option: as it was trained

@@ -60,11 +60,9 @@ from clipfields.errors import ClipFieldsError
 from clipfields.fusion import voxel_coords
 from clipfields.labels.vocab import SCANNET200
 
-#: Calibrated "found" rule settings (see the module docstring and docs/results.md); calibrated
-#: again on 2026-12-18 for fields trained without weight decay on the semantic head (before:
-#: near 0.35, margin -0.079 with the ``ensemble`` template).
-FOUND_MARGIN = -0.164
-FOUND_NEAR = 0.40
+#: Calibrated "found" rule settings (see the module docstring and docs/results.md).
+FOUND_MARGIN = -0.079
+FOUND_NEAR = 0.35
 
 # The 13 "forward" neighbour offsets of the 26-neighbourhood (each edge is found once).
 _OFFSETS = np.array(

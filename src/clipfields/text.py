@@ -27,9 +27,8 @@ TEMPLATES: dict[str, tuple[str, ...]] = {
     "ensemble": ("{}", "a {}", "a photo of a {}", "there is a {} in the scene"),
 }
 
-#: The query template :class:`clipfields.memory.Memory` uses by default (``ensemble`` until
-#: the calibration of 2026-12-18, for fields trained without weight decay on the semantic head).
-DEFAULT_TEMPLATE = "scene"
+#: The query template :class:`clipfields.memory.Memory` uses by default.
+DEFAULT_TEMPLATE = "ensemble"
 
 _SPACE = re.compile(r"\s+")
 

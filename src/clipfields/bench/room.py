@@ -18,7 +18,8 @@ For each, in its own child process (so each peak RSS is that stage's alone; the 
 ``VmHWM`` of ``/proc/self/status``, the peak resident set of the process including the pages
 of memory-mapped files it touched): the dataset build, training the paper's field (18 x 8 hash
 grid, 2**20 rows a level, 600-wide heads, 768-d all-mpnet-base-v2 text; CLIP off: no weights
-here; ``--preset fast``, 400 / 150 steps), ``export`` (which first computes the run's feature
+here; ``--preset fast``, 400 / 150 steps, no weight decay on the semantic head:
+``TrainConfig.decay_normalized_heads``), ``export`` (which first computes the run's feature
 store), and, on the exported memory, ``load`` alone and ``load`` + queries (``load_run``: the
 run folder, its store cached). Reported: scene points, the run folder's and the exported
 memory's sizes (and per file), each stage's seconds and peak RSS, text query p50/p99 over 40
@@ -153,7 +154,9 @@ def child_build(capture: str, out: str, build: dict) -> dict:
 
 def child_train(dataset: str, run: str, steps: int) -> dict:
 
-    cfg = TrainConfig.preset("fast", steps=steps, checkpoint_every=0)
+    # no decay on the semantic head: with it, 3 of 6 runs of this scene ended in a late loss
+    # spike that lost classes (TrainConfig.decay_normalized_heads; docs/benchmarks.md)
+    cfg = TrainConfig.preset("fast", steps=steps, checkpoint_every=0, decay_normalized_heads=False)
     t0 = time.perf_counter()
     res = train(dataset, run, cfg, FieldConfig(clip_dim=None), progress=False)
     return {"seconds": round(time.perf_counter() - t0, 2), "steps": res.step,

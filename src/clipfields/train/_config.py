@@ -28,8 +28,8 @@ class TrainConfig:
             first of ``steps`` / ``minutes``.
         batch_size: points per step.
         lr, weight_decay, betas, eps: Adam's (L2 weight decay, as torch Adam; not applied to the
-            learned temperatures, nor by default to the semantic and visual heads:
-            ``decay_normalized_heads``).
+            learned temperatures; ``decay_normalized_heads``: nor to the semantic and visual
+            heads).
         seed: seeds the initialisation and the batch sampler.
         checkpoint_every: steps between checkpoints (one is always written at the end).
         precision: ``"auto"`` (bf16 autocast for the heads when the CPU has AMX-BF16 or
@@ -43,13 +43,14 @@ class TrainConfig:
         instance_alpha: weight of the instance cross-entropy (paper: 100).
         instance_head: train an instance head when the dataset has instance ids.
         decay_normalized_heads: apply ``weight_decay`` to the semantic and visual heads too
-            (default False: only the hash table and the instance head decay). Their losses see
-            only the direction of their outputs, so nothing resists the decay: it shrinks
-            those heads, which makes Adam's steps on their direction ever larger, until a late
-            loss spike. On the room benchmark's apartment (lr 1e-3, 400 steps) 5 of 6 runs
-            with the decay spiked between steps 310 and 390 and 3 ended with classes lost (9
-            of 25 in one); 4 of 4 runs without it had no spike and a lower final loss. Runs
-            saved before this field existed resume with it True, as they were trained.
+            (default True, the paper's training). Their losses see only the direction of their
+            outputs, so nothing resists the decay: it shrinks those heads, which makes Adam's
+            steps on their direction ever larger, until a late loss spike. With the paper's
+            field on the room benchmark's apartment (lr 1e-3, 400 steps), 5 of 6 runs with the
+            decay spiked between steps 310 and 390 and 3 ended with classes lost (9 of 25 in
+            one); 4 of 4 runs without it had no spike. But the room-scale test's smaller field
+            (``tests/test_room_scale.py``) lost a class without it (1 run), so the paper's
+            setting stays the default until a wider study; the room benchmark sets False.
     """
 
     steps: int | None = 3000
@@ -64,7 +65,7 @@ class TrainConfig:
     precision: str = "auto"
     instance_alpha: float = 100.0
     instance_head: bool = True
-    decay_normalized_heads: bool = False
+    decay_normalized_heads: bool = True
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -113,7 +114,6 @@ class TrainConfig:
     @classmethod
     def from_dict(cls, d: dict) -> TrainConfig:
         d = {k: v for k, v in d.items() if k in cls.__dataclass_fields__}
-        d.setdefault("decay_normalized_heads", True)  # a run saved before the field existed
         if "betas" in d:
             d["betas"] = tuple(d["betas"])
         return cls(**d)

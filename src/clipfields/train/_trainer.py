@@ -90,7 +90,7 @@ def make_optimizers(model: ClipField, cfg: TrainConfig) -> dict:
             [table], lr=cfg.lr, betas=cfg.betas, eps=cfg.eps, weight_decay=cfg.weight_decay,
             fused=True,
         )  # fmt: skip
-    if cfg.decay_normalized_heads:  # as runs were trained before the option existed
+    if cfg.decay_normalized_heads:  # the paper's training: every head decays
         groups = [
             {"params": list(model.heads.parameters()), "weight_decay": cfg.weight_decay},
             {"params": list(model.log_logit_scales.parameters()), "weight_decay": 0.0},
