@@ -114,19 +114,8 @@ def reduce_rows(
     ii = [f.astype(np.int32) for f in fl]  # exact: |values| < 2**21
     del fl
     if 3 * nb + pb <= 63:
-        # One plain sort of (local voxel key << pb | point index): cheaper than an argsort.
-        # Local voxel coordinates are relative to the batch's minimum.
-        comb = np.subtract(ii[0], lo[0], dtype=np.int64)
-        for c, lo_ in ((ii[1], lo[1]), (ii[2], lo[2])):
-            comb <<= nb
-            comb |= np.subtract(c, lo_, dtype=np.int64)
+        order, skey = _packed_sort(ii, lo, nb, pb)
         del ii
-        comb <<= pb
-        comb |= np.arange(n, dtype=np.int64)
-        comb.sort()
-        order = comb & ((1 << pb) - 1)
-        skey = comb
-        skey >>= pb
         local = True
     else:  # a batch spanning a huge extent: fall back to an argsort of the global keys
         gk = np.add(ii[0], _OFF, dtype=np.int64) << (2 * _BITS)
@@ -173,12 +162,37 @@ def reduce_rows(
     acc[:, 6] = counts
     ukey = skey[starts[:-1]]
     if local:  # local key -> global key
-        m = (1 << nb) - 1
-        i = (ukey >> (2 * nb)) + (lo[0] + _OFF)
-        j = ((ukey >> nb) & m) + (lo[1] + _OFF)
-        k = (ukey & m) + (lo[2] + _OFF)
-        ukey = (i << (2 * _BITS)) | (j << _BITS) | k
+        ukey = _global_keys(ukey, [lo_ + _OFF for lo_ in lo], nb)
     return ukey, acc
+
+
+def _packed_sort(cols, lo, nb: int, pb: int) -> tuple[np.ndarray, np.ndarray]:
+    """One plain sort of ``(local voxel key << pb | row index)``, cheaper than an argsort.
+
+    ``cols``: three ``[N]`` integer voxel coordinates; ``lo``: their minima; ``nb``: bits of a
+    local coordinate, ``pb``: bits of a row index (``3 * nb + pb <= 63``). Returns ``(order
+    [N] int64, skey [N] int64)``: the rows in key order (ascending inside a voxel) and their
+    sorted local keys (:func:`_global_keys` turns those back into grid keys)."""
+    comb = np.subtract(cols[0], lo[0], dtype=np.int64)
+    for c, lo_ in zip(cols[1:], lo[1:], strict=True):
+        comb <<= nb
+        comb |= np.subtract(c, lo_, dtype=np.int64)
+    comb <<= pb
+    comb |= np.arange(len(comb), dtype=np.int64)
+    comb.sort()
+    order = comb & ((1 << pb) - 1)
+    comb >>= pb
+    return order, comb
+
+
+def _global_keys(local: np.ndarray, origin, nb: int) -> np.ndarray:
+    """Local keys of :func:`_packed_sort` -> grid keys (``origin``: the grid coordinates of the
+    local origin, per axis)."""
+    m = (1 << nb) - 1
+    i = (local >> (2 * nb)) + origin[0]
+    j = ((local >> nb) & m) + origin[1]
+    k = (local & m) + origin[2]
+    return (i << (2 * _BITS)) | (j << _BITS) | k
 
 
 def _run_starts(skey: np.ndarray) -> np.ndarray:
@@ -257,26 +271,10 @@ def combine_rows(batches: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarr
     nb = max(max(int(c.max()) - lo_ for c, lo_ in zip(ijk, lo, strict=True)).bit_length(), 1)
     pb = max((n - 1).bit_length(), 1)
     if 3 * nb + pb <= 63:
-        comb = ijk[0]
-        comb -= lo[0]
-        for c, lo_ in ((ijk[1], lo[1]), (ijk[2], lo[2])):
-            comb <<= nb
-            c -= lo_
-            comb |= c
+        order, skey = _packed_sort(ijk, lo, nb, pb)
         del ijk
-        comb <<= pb
-        comb |= np.arange(n, dtype=np.int64)
-        comb.sort()
-        order = comb & ((1 << pb) - 1)
-        skey = comb
-        skey >>= pb
         starts = _run_starts(skey)
-        ukey = skey[starts[:-1]]
-        m = (1 << nb) - 1
-        i = (ukey >> (2 * nb)) + lo[0]
-        j = ((ukey >> nb) & m) + lo[1]
-        k = (ukey & m) + lo[2]
-        ukey = (i << (2 * _BITS)) | (j << _BITS) | k
+        ukey = _global_keys(skey[starts[:-1]], lo, nb)
     else:
         del ijk
         order = np.argsort(keys, kind="stable")  # stable: batch order inside each voxel
