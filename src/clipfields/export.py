@@ -23,14 +23,13 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
 from clipfields._version import __version__
 from clipfields.errors import ClipFieldsError, RunError
-from clipfields.files import atomic_write_json, sha256_file
+from clipfields.files import atomic_write_json, sha256_file, temp_dir_beside
 from clipfields.store import (
     NP_DTYPES,
     StoreConfig,
@@ -152,8 +151,9 @@ def export_memory(
     fstore, field = run_store(run_dir, store, progress=progress)
     xyz, _ = read_scene(run_dir / SCENE_FILE)
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent))
+    tmp = None
     try:
+        tmp = temp_dir_beside(out)
         write_half_weights(run_dir / MODEL_FILE, tmp / MODEL_FILE)
         _copy(run_dir / SCENE_FILE, tmp / SCENE_FILE)
         _copy(run_dir / CONFIG_FILE, tmp / CONFIG_FILE)
@@ -176,12 +176,12 @@ def export_memory(
             "files": files,
         }
         atomic_write_json(tmp / MEMORY_FILE, manifest)
-        os.chmod(tmp, 0o777 & ~_umask())  # mkdtemp makes it 0700
         if out.exists():
             shutil.rmtree(out)
         os.replace(tmp, out)
     except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
+        if tmp is not None:
+            shutil.rmtree(tmp, ignore_errors=True)
         raise
     total = sum(p.stat().st_size for p in out.iterdir())
     return {
@@ -191,12 +191,6 @@ def export_memory(
         "points": int(len(xyz)),
         "store": fstore.describe(),
     }
-
-
-def _umask() -> int:
-    m = os.umask(0)
-    os.umask(m)
-    return m
 
 
 def read_manifest(path: Path) -> dict:

@@ -1,7 +1,7 @@
 """Atomic file writes and checksums: how every run, dataset and memory folder is written.
 
 A file is written to a temp file beside it (``.<name>.XXXX.tmp``, the mode a plain ``open()``
-would give it), fsynced and renamed onto its name, so a reader never sees half a file; sha256
+would give it), fsynced and renamed onto its name (a folder likewise, :func:`temp_dir_beside`), so a reader never sees half a file; sha256
 digests let a folder's manifest check what it lists. The bottom of the storage code: it imports
 nothing of clipfields, so any layer may use it.
 """
@@ -11,7 +11,8 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import tempfile
+import secrets
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -28,31 +29,67 @@ def _umask_mode() -> int:
 def atomic_write_bytes(path: Path, data: bytes) -> None:
     """Write ``data`` to ``path`` via a temp file in the same folder and a rename."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    tmp = None
     try:
-        with os.fdopen(fd, "wb") as f:
+        tmp = temp_file_beside(path)
+        with open(tmp, "wb") as f:
             f.write(data)
             f.flush()
             os.fsync(f.fileno())
-        os.chmod(tmp, _umask_mode())
         os.replace(tmp, path)
     except BaseException:
-        Path(tmp).unlink(missing_ok=True)
+        if tmp is not None:
+            Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def _temp_name(path: Path) -> Path:
+    """A fresh temp name ``.<name>.XXXXXXXX.tmp`` beside ``path`` (48 random bits)."""
+    return path.parent / f".{path.name}.{secrets.token_hex(6)}.tmp"
 
 
 def temp_file_beside(path: Path) -> str:
     """A new empty temp file ``.<name>.XXXX.tmp`` in ``path``'s folder, with the mode a plain
-    ``open()`` would give it (``mkstemp`` alone makes it 0600), to be renamed onto ``path``.
-    Writers that replace the file instead of writing into it (safetensors' ``save_file``) call
-    :func:`fix_mode` after writing."""
+    ``open()`` would give it, to be renamed onto ``path``. Writers that replace the file
+    instead of writing into it (safetensors' ``save_file``) call :func:`fix_mode` after writing.
+
+    The name is chosen before the file is created, so a signal that lands while ``open``
+    creates it (the exception is raised as the call returns) removes it again; callers call
+    this inside their own ``try`` (``tmp = None`` before it) and remove ``tmp`` on the way out.
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    os.chmod(tmp, _umask_mode())
-    return tmp
+    for _ in range(100):
+        tmp = _temp_name(path)
+        try:
+            # 0o666 less the umask, as a plain open() gives; O_EXCL: never someone else's file
+            os.close(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))
+            return str(tmp)
+        except FileExistsError:
+            continue
+        except BaseException:
+            tmp.unlink(missing_ok=True)
+            raise
+    raise FileExistsError(f"{path.parent}: no free temp name for {path.name}")
+
+
+def temp_dir_beside(path: Path) -> Path:
+    """A new empty temp folder ``.<name>.XXXX.tmp`` beside ``path``, with the mode a plain
+    ``mkdir`` would give it, to be renamed onto ``path``; removed again when a signal lands as
+    it is made (see :func:`temp_file_beside`)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    for _ in range(100):
+        tmp = _temp_name(path)
+        try:
+            os.mkdir(tmp, 0o777)
+            return tmp
+        except FileExistsError:
+            continue
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+    raise FileExistsError(f"{path.parent}: no free temp name for {path.name}")
 
 
 def fix_mode(tmp: str) -> None:
@@ -63,8 +100,9 @@ def fix_mode(tmp: str) -> None:
 def atomic_save_safetensors(path: Path, tensors: dict[str, np.ndarray], metadata=None) -> str:
     """Save numpy arrays as safetensors atomically; returns the file's sha256 hex digest."""
     path = Path(path)
-    tmp = temp_file_beside(path)
+    tmp = None
     try:
+        tmp = temp_file_beside(path)
         save_file({k: np.ascontiguousarray(v) for k, v in tensors.items()}, tmp, metadata=metadata)
         digest = sha256_file(Path(tmp))
         with open(tmp, "rb") as f:
@@ -72,7 +110,8 @@ def atomic_save_safetensors(path: Path, tensors: dict[str, np.ndarray], metadata
         fix_mode(tmp)
         os.replace(tmp, path)
     except BaseException:
-        Path(tmp).unlink(missing_ok=True)
+        if tmp is not None:
+            Path(tmp).unlink(missing_ok=True)
         raise
     return digest
 

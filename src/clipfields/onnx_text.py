@@ -28,7 +28,6 @@ import json
 import os
 import shutil
 import sys
-import tempfile
 import time
 import warnings
 from importlib import util as importlib_util
@@ -37,7 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from clipfields.errors import ClipFieldsError
-from clipfields.files import atomic_write_json, fix_mode
+from clipfields.files import atomic_write_json, fix_mode, temp_dir_beside
 from clipfields.paths import cache_dir
 
 #: Bumped when the exported graph changes; part of the cache key.
@@ -298,8 +297,9 @@ def prepare(folder: Path, name: str, *, quiet: bool = False) -> OnnxText:
     t0 = time.perf_counter()
     # exported into a temp folder beside, renamed into place whole: a concurrent export that
     # loses the race discards its copy, an interrupted one leaves only a temp folder
-    tmp = Path(tempfile.mkdtemp(dir=out, prefix=f".{dest.name}.", suffix=".tmp"))
+    tmp = None
     try:
+        tmp = temp_dir_beside(dest)
         got, settings, cos = _export(folder, tmp)
         import onnxruntime
 
@@ -320,7 +320,8 @@ def prepare(folder: Path, name: str, *, quiet: bool = False) -> OnnxText:
         raise ClipFieldsError(f"{name}: ONNX export failed ({type(e).__name__}: "
                               f"{str(e).splitlines()[0][:200]})") from None  # fmt: skip
     finally:
-        shutil.rmtree(tmp, ignore_errors=True)
+        if tmp is not None:
+            shutil.rmtree(tmp, ignore_errors=True)
 
 
 __all__ = [

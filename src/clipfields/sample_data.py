@@ -14,12 +14,12 @@ import hashlib
 import json
 import os
 import shutil
-import tempfile
 import urllib.request
 from importlib import resources
 from pathlib import Path
 
 from clipfields.errors import ClipFieldsError
+from clipfields.files import temp_dir_beside
 from clipfields.paths import cache_dir, sample_scene
 
 
@@ -54,8 +54,9 @@ def get_sample_scene(name: str, download: bool = True, log=print) -> Path:
         f"into {dest} ..."
     )
     dest.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(dir=dest.parent, prefix=f".{name}."))
+    tmp = None
     try:
+        tmp = temp_dir_beside(dest)
         for rel, f in m["files"].items():
             url = template.format(repository=m["repository"], commit=m["commit"], rel=rel, **f)
             try:
@@ -77,7 +78,8 @@ def get_sample_scene(name: str, download: bool = True, log=print) -> Path:
         else:
             os.replace(tmp, dest)
     except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
+        if tmp is not None:
+            shutil.rmtree(tmp, ignore_errors=True)
         raise
     log(f"sample scene ready in {dest} (license: {m['license']})")
     return dest

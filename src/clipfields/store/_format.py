@@ -115,15 +115,21 @@ class StreamedSafetensors:
             [(n, np.dtype(d), tuple(s)) for n, d, s in specs], metadata
         )
         self._specs = {n: (np.dtype(d), tuple(s)) for n, d, s in specs}
-        self._tmp = temp_file_beside(self.path)
-        with open(self._tmp, "wb") as f:
-            f.write(head)
-            f.truncate(len(head) + total)
-        self._data = (
-            np.memmap(self._tmp, np.uint8, "r+", offset=len(head), shape=(total,))
-            if total
-            else np.zeros(0, np.uint8)
-        )
+        self._tmp = None
+        try:
+            self._tmp = temp_file_beside(self.path)
+            with open(self._tmp, "wb") as f:
+                f.write(head)
+                f.truncate(len(head) + total)
+            self._data = (
+                np.memmap(self._tmp, np.uint8, "r+", offset=len(head), shape=(total,))
+                if total
+                else np.zeros(0, np.uint8)
+            )
+        except BaseException:  # a full disk or a signal: no temp file left behind
+            if self._tmp is not None:
+                Path(self._tmp).unlink(missing_ok=True)
+            raise
 
     def array(self, name: str) -> np.ndarray:
         dtype, shape = self._specs[name]

@@ -36,15 +36,17 @@ from clipfields.train._trainer import Trainer, _opt_kind
 
 def _tmp_safetensors(path: Path, tensors: dict, metadata: dict) -> tuple[str, str]:
     """Write a safetensors temp file beside ``path``; returns ``(tmp path, sha256)``."""
-    tmp = temp_file_beside(path)
+    tmp = None
     try:
+        tmp = temp_file_beside(path)
         save_file({k: v.contiguous() for k, v in tensors.items()}, tmp, metadata=metadata)
         fix_mode(tmp)  # save_file recreates the file: give it a normal mode, not mkstemp's 0600
         with open(tmp, "rb") as f:
             os.fsync(f.fileno())
         return tmp, sha256_file(Path(tmp))
     except BaseException:
-        Path(tmp).unlink(missing_ok=True)
+        if tmp is not None:
+            Path(tmp).unlink(missing_ok=True)
         raise
 
 
@@ -248,12 +250,14 @@ def _copy_scene(dataset_dir: Path | None, run_dir: Path) -> None:
     src = dataset_dir / SCENE_FILE
     if not src.is_file():
         return
-    tmp = temp_file_beside(run_dir / SCENE_FILE)
+    tmp = None
     try:
+        tmp = temp_file_beside(run_dir / SCENE_FILE)
         shutil.copyfile(src, tmp)
         os.replace(tmp, run_dir / SCENE_FILE)
     except BaseException:
-        Path(tmp).unlink(missing_ok=True)
+        if tmp is not None:
+            Path(tmp).unlink(missing_ok=True)
         raise
 
 
