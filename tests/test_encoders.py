@@ -170,3 +170,18 @@ def test_clip_off_and_missing(monkeypatch, tmp_path):
     assert len([w for w in rec if "visual objective is off" in str(w.message)]) == 1
     with pytest.raises(ClipFieldsError, match="CLIP model folder not found"):
         load_clip(str(tmp_path / "nothing-here"))
+
+
+def test_the_hugging_face_cache_is_found_without_the_network(tmp_path, monkeypatch):
+    """A model in the Hugging Face cache layout (refs/main -> snapshots/<sha>) is found there,
+    and a repository that is not cached gives None (no download is tried)."""
+    from huggingface_hub import constants
+
+    snap = tmp_path / "models--org--tiny" / "snapshots" / "abc123"
+    snap.mkdir(parents=True)
+    (snap / "modules.json").write_text("[]")
+    (tmp_path / "models--org--tiny" / "refs").mkdir()
+    (tmp_path / "models--org--tiny" / "refs" / "main").write_text("abc123")
+    monkeypatch.setattr(constants, "HF_HUB_CACHE", str(tmp_path))
+    assert encoders.hf_cached_snapshot("org/tiny") == snap
+    assert encoders.hf_cached_snapshot("org/absent") is None

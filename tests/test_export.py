@@ -143,3 +143,42 @@ def test_a_damaged_exported_memory_is_refused(run, tmp_path):
         export_memory(run, tmp_path / "other", overwrite=True, progress=False)
     assert (tmp_path / "other" / "keep.txt").read_text() == "mine"
     assert not list(tmp_path.glob(".*tmp"))
+
+
+ONE_SHOT = """
+import sys
+import numpy as np
+import clipfields
+
+def word_vec(text, dim={dim}):
+    seed = sum((i + 1) * ord(c) for i, c in enumerate(text)) % (2**32)
+    v = np.random.default_rng(seed).normal(size=dim).astype(np.float32)
+    return v / np.linalg.norm(v)
+
+class Text:
+    name, dim = "fake-text", {dim}
+    def encode(self, texts):
+        return np.stack([word_vec(t) for t in texts])
+
+mem = clipfields.load(sys.argv[1], text_encoder=Text())
+res = mem.query("book")
+print(res.best_index, "torch" in sys.modules)
+"""
+
+
+def test_a_query_on_an_exported_memory_does_not_import_torch(run, tmp_path):
+    """Answering from an exported memory's store needs neither the field nor torch (issue 19's
+    cold start: torch's import is about a second), and the answer is the one a process with
+    torch loaded (this one) gives."""
+    import subprocess
+    import sys
+
+    export_memory(run, tmp_path / "mem", progress=False)
+    code = ONE_SHOT.format(dim=D)
+    p = subprocess.run([sys.executable, "-c", code, str(tmp_path / "mem")], capture_output=True,
+                       text=True, timeout=300)  # fmt: skip
+    assert p.returncode == 0, p.stderr[-2000:]
+    best, torch_loaded = p.stdout.split()
+    assert torch_loaded == "False"
+    here = clipfields.load(tmp_path / "mem", text_encoder=FakeText()).query("book")
+    assert int(best) == here.best_index

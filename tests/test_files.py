@@ -28,7 +28,7 @@ def _interrupt_as(monkeypatch, name: str):
     calls = []
 
     def landed(*a, **kw):
-        out = real(*a, **kw)
+        real(*a, **kw)
         calls.append(a[0])
         raise Signal
 

@@ -5,6 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from safetensors.numpy import load_file
 
 import clipfields.store._search as store_search
@@ -118,12 +120,34 @@ def test_int8_scores_match_the_decoded_features(monkeypatch, int_mm):
     assert got.shape == (1000, 3) and got.dtype == np.float32
     # the two-part int8 query: each coordinate of B e within s / 508, s = max|B e| / 127
     s = np.abs(basis @ E.T).max(0) / 127
-    bound = (np.abs(codes).sum(1) * scale)[:, None] * s / 508 if int_mm else 0.0
+    bound = (np.abs(codes).sum(1) * scale)[:, None] * s / 508
     assert (np.abs(got - ref) <= bound + 1e-6 * np.abs(ref).max()).all()
     ids, best = h.best(E)
     np.testing.assert_array_equal(best, got.max(1))
     np.testing.assert_array_equal(ids, got.argmax(1))
     assert torch.get_num_threads() >= 1  # restored after the one-thread search
+
+
+@settings(max_examples=25, deadline=None)
+@given(m=st.integers(1, 300), k=st.integers(1, 96), n=st.integers(1, 6),
+       chunk=st.integers(1, 128), seed=st.integers(0, 2**16))  # fmt: skip
+def test_int8_scores_are_the_same_bits_with_or_without_torch(m, k, n, chunk, seed):
+    """torch's integer kernel (a process that has torch loaded) and numpy's float32 sums (a
+    one-shot query, torch never imported) give identical scores."""
+    rng = np.random.default_rng(seed)
+    codes = rng.integers(-127, 128, (m, k)).astype(np.int8)
+    scale = rng.uniform(0.001, 0.01, m).astype(np.float32)
+    h = HeadStore(codes, scale, None, chunk=chunk)
+    E = rng.normal(size=(n, k)).astype(np.float32)
+    try:
+        store_search._INT_MM = None
+        with_torch = h.scores(E)
+        assert store_search._INT_MM is not None  # the torch kernel was tried (torch is loaded)
+        store_search._INT_MM = False
+        without = h.scores(E)
+    finally:
+        store_search._INT_MM = None
+    np.testing.assert_array_equal(with_torch, without)
 
 
 def test_write_store_projects_quantises_and_answers_like_float32(tmp_path):

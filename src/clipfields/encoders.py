@@ -85,11 +85,14 @@ def hub_reachable(timeout: float = 2.0) -> bool:
 
 
 def hf_cached_snapshot(repo_id: str) -> Path | None:
-    """The local Hugging Face cache folder of ``repo_id``, or None (never uses the network)."""
+    """The local Hugging Face cache folder of ``repo_id`` (its snapshot holding
+    ``modules.json``), or None; never uses the network, and leaves ``snapshot_download``'s
+    imports (a third of a second) to the download itself."""
     try:
-        from huggingface_hub import snapshot_download
+        from huggingface_hub import try_to_load_from_cache
 
-        return Path(snapshot_download(repo_id, local_files_only=True))
+        got = try_to_load_from_cache(repo_id, "modules.json")
+        return Path(got).parent if isinstance(got, str) else None
     except Exception:
         return None
 

@@ -30,6 +30,7 @@ import numpy as np
 from clipfields._version import __version__
 from clipfields.errors import ClipFieldsError, RunError
 from clipfields.files import atomic_write_json, sha256_file, temp_dir_beside
+from clipfields.runfiles import CONFIG_FILE, MODEL_FILE, SCENE_FILE, read_run_config
 from clipfields.store import (
     NP_DTYPES,
     StoreConfig,
@@ -38,14 +39,6 @@ from clipfields.store import (
     read_scene,
     run_store,
     write_store,
-)
-from clipfields.train import (
-    CONFIG_FILE,
-    MODEL_FILE,
-    SCENE_FILE,
-    check_field_files,
-    load_field,
-    read_run_config,
 )
 
 MEMORY_VERSION = 1
@@ -226,13 +219,13 @@ def verify_file(root: Path, manifest: dict, name: str) -> Path:
 
 def open_exported(path):
     """Open an exported memory: ``(config, xyz, rgb, store)``, every file but the weights
-    checked against ``memory.json`` (the weights are checked when the field is loaded)."""
+    checked against ``memory.json`` (the weights, and the field config against them, are
+    checked when the field is loaded: answering from the store needs neither, nor torch)."""
 
     root = Path(path)
     manifest = read_manifest(root)
     verify_file(root, manifest, CONFIG_FILE)
     cfg = read_run_config(root)
-    check_field_files(root, cfg)
     cfg["exported"] = {k: manifest.get(k) for k in ("source_run", "step", "weights_dtype")}
     xyz, rgb = read_scene(verify_file(root, manifest, SCENE_FILE))
     store = open_store(verify_file(root, manifest, FEATURES_FILE))
@@ -245,6 +238,7 @@ def open_exported(path):
 
 def load_exported_field(path, backend: str = "auto"):
     """The field of an exported memory (float16 weights, checked, loaded as float32)."""
+    from clipfields.train import load_field  # torch and the field: only when a query needs it
 
     root = Path(path)
     verify_file(root, read_manifest(root), MODEL_FILE)

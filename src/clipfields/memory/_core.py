@@ -10,12 +10,12 @@ from a run folder or an exported memory.
 
 from __future__ import annotations
 
+import sys
 import threading
 from collections import OrderedDict
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from clipfields.errors import ClipFieldsError, RunError
 from clipfields.memory import _goal, _query, _render, _segment
@@ -33,6 +33,13 @@ from clipfields.objects import (
 from clipfields.render import heatmap_ply
 from clipfields.store import FeatureStore
 from clipfields.text import DEFAULT_TEMPLATE, TEMPLATES, normalize_text
+
+
+def _is_module(obj) -> bool:
+    """Whether ``obj`` is a torch module (without importing torch: if torch is not loaded,
+    nothing is one)."""
+    torch = sys.modules.get("torch")
+    return torch is not None and isinstance(obj, torch.nn.Module)
 
 
 class Memory:
@@ -108,7 +115,7 @@ class Memory:
         self._clip = clip_encoder
         # a loader is told apart from a field once, here: what the setter or the loader gives
         # is the field, whatever its type (the server wraps it in a checking proxy)
-        loader = field is not None and not isinstance(field, torch.nn.Module)
+        loader = field is not None and not _is_module(field)
         self._field_loader = field if loader else None
         self._field = None if loader else field
         self._field_lock = threading.Lock()

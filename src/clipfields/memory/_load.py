@@ -19,8 +19,8 @@ from clipfields.encoders import ClipEncoder, TextEncoder
 from clipfields.errors import RunError
 from clipfields.export import MEMORY_FILE, load_exported_field, open_exported
 from clipfields.memory._core import Memory
+from clipfields.runfiles import read_run_config
 from clipfields.store import StoreConfig, read_scene, run_store
-from clipfields.train import check_field_files, load_field, read_run_config
 
 
 def label_embeddings(model_path: Path) -> np.ndarray:
@@ -69,6 +69,8 @@ def load(
         cfg, xyz, rgb, fstore = open_exported(run_dir)
         field = None
     else:
+        from clipfields.train import check_field_files  # a run folder: its field is loaded here
+
         cfg = read_run_config(run_dir)
         check_field_files(run_dir, cfg)  # a damaged config or weights fail now, not later
         xyz, rgb = read_scene(run_dir / "scene.safetensors")
@@ -78,6 +80,8 @@ def load(
         def field():
             if exported:
                 return load_exported_field(run_dir, backend=backend)
+            from clipfields.train import load_field
+
             return load_field(run_dir, backend=backend)[0]
 
     enc = cfg.get("encoders") or {}

@@ -10,7 +10,6 @@ nearest scene point, or by the field itself where no scene point is near.
 from __future__ import annotations
 
 import numpy as np
-import torch
 
 from clipfields.errors import ClipFieldsError
 from clipfields.geometry import intrinsics_problem, rigid_problem, unproject
@@ -112,7 +111,9 @@ def segment(mem, depth, pose, K, *, labels, method, radius, chunk, unknown) -> S
         if method == "auto" and mem.has_field:
             use_field = ~near
     nf = int(use_field.sum())
-    if nf:
+    if nf:  # the field itself: torch (a segment from the store alone needs none)
+        import torch
+
         Et = torch.from_numpy(E)
         p = torch.from_numpy(pts[use_field])
         fi = flat[use_field]

@@ -1,17 +1,22 @@
 """Searching a feature store: :class:`HeadStore` (one head's projected codes, scored against
 query embeddings chunk by chunk; int8 codes in exact integer products against a two-part int8
-query where ``torch._int_mm`` runs), :class:`FeatureStore` (the heads of a scene) and
-:func:`open_store` (a store file, memory-mapped).
+query), :class:`FeatureStore` (the heads of a scene) and :func:`open_store` (a store file,
+memory-mapped).
+
+The integer products run in ``torch._int_mm`` when the process has torch loaded already (a
+server, training, the viewer), else in numpy float32, whose sums of int8 products are exact
+too (below 2**24): the scores are the same bits either way, and a one-shot query does not
+import torch (about a second) for one product.
 """
 
 from __future__ import annotations
 
 import json
+import sys
 from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from clipfields.errors import RunError
 from clipfields.store._format import (
@@ -24,6 +29,8 @@ from clipfields.store._format import (
 
 def _int_mm_ok() -> bool:
     """Whether ``torch._int_mm`` (int8 x int8 -> exact int32) runs on this CPU build."""
+    import torch
+
     try:
         a = torch.ones(17, 8, dtype=torch.int8)
         return bool((torch._int_mm(a, torch.ones(8, 8, dtype=torch.int8)) == 8).all())
@@ -34,6 +41,17 @@ def _int_mm_ok() -> bool:
 _INT_MM: bool | None = None
 
 
+def _torch_int_mm():
+    """torch, when it is loaded in this process and its ``_int_mm`` runs here; else None."""
+    global _INT_MM
+    torch = sys.modules.get("torch")
+    if torch is None or _INT_MM is False:
+        return None
+    if _INT_MM is None:
+        _INT_MM = _int_mm_ok()
+    return torch if _INT_MM else None
+
+
 @contextmanager
 def one_thread():
     """Run torch ops of the calling thread on one thread (torch's thread count is per calling
@@ -42,6 +60,8 @@ def one_thread():
     and with OpenMP's default spin-waiting on a machine whose cores are busy with other work
     every chunk's fork/join can stall on a descheduled thread. One thread is also what a
     query should take of a robot's CPU."""
+    import torch
+
     n = torch.get_num_threads()
     if n == 1:
         yield
@@ -57,7 +77,7 @@ def one_thread():
 LO_STEPS = 254.0
 
 
-def _split_int8(q: np.ndarray) -> tuple[torch.Tensor, np.ndarray]:
+def _split_int8(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``q [k,n] float`` -> ``(Q [k, 2n] int8, s [n])`` with
     ``q[:, j] ~ s[j] * (Q[:, 2j] + Q[:, 2j+1] / LO_STEPS)``, ``s[j] = max|q[:, j]| / 127``:
     each coordinate within ``s[j] / (2 * LO_STEPS)`` (the high part's rounding residual, at
@@ -69,7 +89,15 @@ def _split_int8(q: np.ndarray) -> tuple[torch.Tensor, np.ndarray]:
     Q = np.zeros((k, 2 * n), np.int8)
     Q[:, 0 : 2 * n : 2] = hi
     Q[:, 1 : 2 * n : 2] = lo
-    return torch.from_numpy(Q), s
+    return Q, s
+
+
+def _combine(r: np.ndarray, s: np.ndarray, s_lo: np.ndarray, out: np.ndarray) -> None:
+    """Scores ``out [C,n]`` from the exact integer sums ``r [C,2n]`` (float32) of the rows with
+    each query's high and low int8 parts (:func:`_split_int8`), elementwise: the same bits
+    whichever kernel summed them."""
+    np.multiply(r[:, 0::2], s, out=out)
+    out += r[:, 1::2] * s_lo
 
 
 class HeadStore:
@@ -110,32 +138,28 @@ class HeadStore:
 
     def scores(self, emb: np.ndarray) -> np.ndarray:
         """``[M,n] float32``: the stored features' dot products with ``emb [n,D]``."""
-        global _INT_MM
         q = self.project(emb)  # [n,k]
         m, n = len(self.codes), q.shape[0]
         out = np.empty((m, n), np.float32)
         dt = self.codes.dtype
         if dt == np.int8:
-            if _INT_MM is None:
-                _INT_MM = _int_mm_ok()
-        if dt == np.int8 and _INT_MM:
             Q, s = _split_int8(q.T.astype(np.float64))
-            W = np.zeros((Q.shape[1], n), np.float32)  # int32 sums [C, 2n] -> scores [C, n]
-            W[0 : 2 * n : 2, :] = np.diag(s)
-            W[1 : 2 * n : 2, :] = np.diag(s / LO_STEPS)
-            tw = torch.from_numpy(W)
-            tout = torch.from_numpy(out)
-            with one_thread():
-                for a, b in self._chunks():
-                    r = torch._int_mm(torch.from_numpy(self.codes[a:b]), Q)
-                    torch.mm(r.float(), tw, out=tout[a:b])  # exact: |sums| < 2**24
-        elif dt == np.int8:  # no integer kernel: convert one chunk at a time
-            tq = torch.from_numpy(np.ascontiguousarray(q.T, np.float32))
-            tout = torch.from_numpy(out)
-            with one_thread():
-                for a, b in self._chunks():
-                    tout[a:b] = torch.from_numpy(self.codes[a:b]).float() @ tq
-        else:  # float codes: one product over the rows as they are (torch's threads)
+            s = s.astype(np.float32)
+            s_lo = (s / np.float32(LO_STEPS)).astype(np.float32)
+            torch = _torch_int_mm()
+            if torch is not None:
+                tq = torch.from_numpy(Q)
+                with one_thread():
+                    for a, b in self._chunks():
+                        r = torch._int_mm(torch.from_numpy(self.codes[a:b]), tq).numpy()
+                        _combine(r.astype(np.float32), s, s_lo, out[a:b])
+            else:
+                qf = Q.astype(np.float32)
+                for a, b in self._chunks():  # exact: |sums| < 2**24
+                    _combine(self.codes[a:b].astype(np.float32) @ qf, s, s_lo, out[a:b])
+        else:  # float codes (an in-memory store of full features): torch's float16 products
+            import torch
+
             tq = torch.from_numpy(np.ascontiguousarray(q.T, dt))
             with torch.inference_mode():
                 out[:] = (torch.from_numpy(np.asarray(self.codes)) @ tq).float().numpy()

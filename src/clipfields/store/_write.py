@@ -11,7 +11,6 @@ from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from clipfields.errors import RunError
 from clipfields.files import sha256_file
@@ -26,10 +25,12 @@ from clipfields.store._format import (
     mmap_safetensors,
 )
 from clipfields.store._search import FeatureStore, open_store
-from clipfields.train import load_field
 
 
-def _normalize(x: torch.Tensor) -> np.ndarray:
+def _normalize(x) -> np.ndarray:
+    """``[n,D]`` torch rows -> unit rows, float32 numpy."""
+    import torch
+
     return torch.nn.functional.normalize(x.float(), dim=-1).numpy()
 
 
@@ -78,6 +79,7 @@ def write_store(
         config: :class:`StoreConfig` (default: int8, projection keeping 99.5%).
         metadata: extra string metadata (e.g. the sha256 of the weights and the scene).
     """
+    import torch  # a query on a written store needs no torch: imported here
     from tqdm import tqdm
 
     config = config or StoreConfig()
@@ -249,6 +251,8 @@ def run_store(
                 return store, None
         except RunError:
             pass  # unreadable cache: recompute
+    from clipfields.train import load_field  # torch and the field: only to compute a store
+
     field, _ = load_field(run_dir, backend=backend)
     meta = {"cache_version": str(CACHE_VERSION), "model_sha256": m_sha, "scene_sha256": s_sha}
     try:

@@ -42,6 +42,15 @@ Code that patches a module-level name (``SAVE_RETRY_WAITS``, ``save_file``) patc
 private module that looks it up (:mod:`._checkpoint`).
 """
 
+from clipfields.runfiles import (
+    CONFIG_FILE,
+    MODEL_FILE,
+    OPTIM_FILE,
+    RUN_VERSION,
+    SCENE_FILE,
+    STATE_FILE,
+    read_run_config,
+)
 from clipfields.train._checkpoint import (
     RESCUE_ENV,
     RETRY_ENV,
@@ -58,17 +67,7 @@ from clipfields.train._config import (
     resolve_precision,
 )
 from clipfields.train._fit import FitProgress, fit, fit_loop
-from clipfields.train._run import (
-    CONFIG_FILE,
-    MODEL_FILE,
-    OPTIM_FILE,
-    RUN_VERSION,
-    SCENE_FILE,
-    STATE_FILE,
-    check_field_files,
-    load_field,
-    read_run_config,
-)
+from clipfields.train._run import check_field_files, load_field
 from clipfields.train._signals import StopRequest, Terminated, TrainingStopped, is_disk_full
 from clipfields.train._train import train
 from clipfields.train._trainer import BatchSampler, Trainer, make_optimizers

@@ -20,16 +20,16 @@ from safetensors.torch import save_file
 
 from clipfields.errors import ClipFieldsError, RunError
 from clipfields.files import atomic_write_json, fix_mode, sha256_file, temp_file_beside
-from clipfields.train._run import (
+from clipfields.runfiles import (
     CONFIG_FILE,
     MODEL_FILE,
     OPTIM_FILE,
     RUN_VERSION,
     SCENE_FILE,
     STATE_FILE,
-    _load_safetensors,
-    _read_json,
+    read_json,
 )
+from clipfields.train._run import _load_safetensors
 from clipfields.train._signals import is_disk_full
 from clipfields.train._trainer import Trainer, _opt_kind
 
@@ -214,7 +214,7 @@ def recover_checkpoint(run_dir: str | Path) -> bool:
         except Exception:  # unreadable optimizer file: resume reports it properly
             emb = None
         try:
-            st = _read_json(run_dir / STATE_FILE) if (run_dir / STATE_FILE).exists() else None
+            st = read_json(run_dir / STATE_FILE) if (run_dir / STATE_FILE).exists() else None
         except ClipFieldsError:
             st = None
         if isinstance(emb, dict) and (st is None or st.get("step") != emb.get("step")):
@@ -231,7 +231,7 @@ def recover_checkpoint(run_dir: str | Path) -> bool:
             atomic_write_json(run_dir / STATE_FILE, emb)
             cfg_path = run_dir / CONFIG_FILE
             if cfg_path.exists():
-                cfg = _read_json(cfg_path)
+                cfg = read_json(cfg_path)
                 cfg["step"] = emb["step"]
                 atomic_write_json(cfg_path, cfg)
             rolled = True

@@ -1,12 +1,11 @@
-"""Reading run folders: the file names and format version, ``config.json``
-(:func:`read_run_config`), the weights checked against the field config before anything is
+"""Reading run folders: the file names, format version and ``config.json``
+(:func:`read_run_config`, from :mod:`clipfields.runfiles`), the weights checked against the field config before anything is
 allocated (:func:`check_field_files`), :func:`load_field`, and what a run that stopped before
 its first checkpoint looks like. Writing is :mod:`clipfields.train._checkpoint`'s.
 """
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import torch
@@ -15,33 +14,15 @@ from safetensors.torch import load_file
 
 from clipfields.errors import ClipFieldsError, RunError
 from clipfields.field.model import ClipField, FieldConfig
-
-RUN_VERSION = 1
-MODEL_FILE = "model.safetensors"
-OPTIM_FILE = "optimizer.safetensors"
-STATE_FILE = "state.json"
-CONFIG_FILE = "config.json"
-SCENE_FILE = "scene.safetensors"
-
-
-def _read_json(path: Path) -> dict:
-    if not path.is_file():
-        raise RunError(f"{path}: missing (not a clipfields run folder, or the run never saved)")
-    try:
-        return json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise RunError(f"{path}: corrupt JSON ({e})") from None
-
-
-def _check_version(cfg: dict, path: Path) -> None:
-    if not isinstance(cfg, dict):
-        raise RunError(f"{path}: corrupt (the top level is not a JSON object)")
-    v = cfg.get("run_version")
-    if v != RUN_VERSION:
-        raise RunError(
-            f"{path}: run format version {v!r}, this clipfields reads {RUN_VERSION}; "
-            "retrain with `clipfields train`"
-        )
+from clipfields.runfiles import (
+    CONFIG_FILE,
+    MODEL_FILE,
+    OPTIM_FILE,
+    RUN_VERSION,
+    STATE_FILE,
+    read_json,
+    read_run_config,
+)
 
 
 def _load_safetensors(path: Path) -> tuple[dict, dict]:
@@ -53,14 +34,6 @@ def _load_safetensors(path: Path) -> tuple[dict, dict]:
         return load_file(str(path)), meta
     except Exception as e:  # safetensors raises several types on truncated/corrupt files
         raise RunError(f"{path}: unreadable, truncated or corrupt ({e})") from None
-
-
-def read_run_config(run_dir: str | Path) -> dict:
-    """``config.json`` of a run folder, version-checked (raises :class:`RunError`)."""
-    path = Path(run_dir) / CONFIG_FILE
-    cfg = _read_json(path)
-    _check_version(cfg, path)
-    return cfg
 
 
 def _saved_shapes(path: Path) -> dict[str, tuple[int, ...]]:
@@ -214,6 +187,6 @@ def _never_checkpointed(run_dir: Path) -> bool:
 def _is_unstarted(run_dir: Path) -> bool:
     """True if ``run_dir`` holds only the config of a run that never saved a checkpoint."""
     try:
-        return _read_json(run_dir / CONFIG_FILE).get("step", 0) == 0
+        return read_json(run_dir / CONFIG_FILE).get("step", 0) == 0
     except ClipFieldsError:
         return False

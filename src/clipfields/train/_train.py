@@ -18,6 +18,17 @@ from clipfields.dataset import PointDataset, load_dataset
 from clipfields.errors import ClipFieldsError, RunError
 from clipfields.field.model import FieldConfig
 from clipfields.files import atomic_write_json
+from clipfields.runfiles import (
+    CONFIG_FILE,
+    MODEL_FILE,
+    OPTIM_FILE,
+    RUN_VERSION,
+    SCENE_FILE,
+    STATE_FILE,
+    check_version,
+    read_json,
+    read_run_config,
+)
 from clipfields.train._checkpoint import (
     _copy_scene,
     _resume_into,
@@ -28,20 +39,11 @@ from clipfields.train._checkpoint import (
 from clipfields.train._config import TrainConfig, TrainResult, deterministic_mode
 from clipfields.train._fit import FitProgress, fit_loop
 from clipfields.train._run import (
-    CONFIG_FILE,
-    MODEL_FILE,
-    OPTIM_FILE,
-    RUN_VERSION,
-    SCENE_FILE,
-    STATE_FILE,
     _check_shapes_before_allocating,
-    _check_version,
     _is_temp_name,
     _is_unstarted,
     _never_checkpointed,
-    _read_json,
     _saved_shapes,
-    read_run_config,
 )
 from clipfields.train._signals import StopRequest, TrainingStopped, _warn_unsaved, is_disk_full
 from clipfields.train._trainer import Trainer
@@ -98,8 +100,8 @@ def train(
     if resume:
         recover_checkpoint(run_dir)
         run_cfg = read_run_config(run_dir)
-        state = _read_json(run_dir / STATE_FILE)
-        _check_version(state, run_dir / STATE_FILE)
+        state = read_json(run_dir / STATE_FILE)
+        check_version(state, run_dir / STATE_FILE)
         cfg = TrainConfig.from_dict(run_cfg["train"])
         if config is not None:
             cfg.steps, cfg.minutes = config.steps, config.minutes
