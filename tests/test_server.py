@@ -69,28 +69,44 @@ class HashTextEncoder:
 
 
 class InstrumentedMemory(Memory):
-    """Counts how many queries run at once; ``barrier`` makes queries wait for each other;
-    the query "explode" raises a user error."""
+    """Counts how many calls answer queries at once (``query`` and ``query_many``, which the
+    server's batches call); ``barrier`` makes those calls wait for each other; ``gate`` (an
+    Event) holds them until set; the query "explode" raises a user error."""
 
     def __init__(self, *a, **kw):
         super().__init__(*a, **kw)
         self.active = self.max_active = 0
         self._lock = threading.Lock()
         self.barrier = None
+        self.gate = None
+        self.batches: list[list[str]] = []
 
-    def query(self, text, *a, **kw):
+    def _answering(self, texts, answer):
         with self._lock:
             self.active += 1
             self.max_active = max(self.max_active, self.active)
         try:
+            if self.gate is not None:
+                assert self.gate.wait(timeout=30)
             if self.barrier is not None:
                 self.barrier.wait(timeout=10)
-            if text == "explode":
+            if "explode" in texts:
                 raise ClipFieldsError("cannot answer 'explode': a user error")
-            return super().query(text, *a, **kw)
+            return answer()
         finally:
             with self._lock:
                 self.active -= 1
+
+    def query(self, text, *a, **kw):
+        return self._answering(
+            [text], lambda: super(InstrumentedMemory, self).query(text, *a, **kw)
+        )
+
+    def query_many(self, texts, *a, **kw):
+        self.batches.append(list(texts))
+        return self._answering(
+            list(texts), lambda: super(InstrumentedMemory, self).query_many(texts, *a, **kw)
+        )
 
 
 def fast_memory(visual=False, seed=0) -> InstrumentedMemory:
@@ -447,8 +463,9 @@ def test_openapi_schema_lists_the_endpoints(client):
 
 
 def test_queries_run_concurrently_in_worker_threads():
-    """Two requests must be inside memory.query at the same time (a barrier of 2 would time
-    out if the server ran them one after another)."""
+    """A query that arrives while a batch is being answered starts a second batch on the other
+    worker thread: two calls must be inside the memory at the same time (a barrier of 2 would
+    time out if the server answered them one after another)."""
     m = fast_memory()
     m.barrier = threading.Barrier(2)
     with ServerThread(create_app(m, workers=2), bind_socket("127.0.0.1", 0)) as srv:
@@ -457,13 +474,69 @@ def test_queries_run_concurrently_in_worker_threads():
         def ask(text):
             results.append(httpx.post(srv.url + "query", json={"text": text}, timeout=30))
 
-        threads = [threading.Thread(target=ask, args=(t,)) for t in ("chair", "table")]
-        for t in threads:
-            t.start()
-        for t in threads:
+        first = threading.Thread(target=ask, args=("chair",))
+        first.start()
+        for _ in range(200):  # the first batch is inside the memory, at the barrier
+            if m.active == 1:
+                break
+            time.sleep(0.02)
+        second = threading.Thread(target=ask, args=("table",))
+        second.start()
+        for t in (first, second):
             t.join()
     assert [r.status_code for r in results] == [200, 200], [r.text for r in results]
-    assert m.max_active == 2
+    assert m.max_active == 2 and sorted(map(tuple, m.batches)) == [("chair",), ("table",)]
+
+
+def test_concurrent_queries_are_answered_in_one_batch_as_one_by_one():
+    """Queries that wait while a batch runs are answered together (one call, one pass over the
+    store), each with the answer it gets alone."""
+    m = fast_memory()
+    m.gate = threading.Event()
+    texts = ["chair", "table", "lamp", "sofa", "plant", "chair", "a table", "the lamp"]
+    app = create_app(m, workers=1)
+    with ServerThread(app, bind_socket("127.0.0.1", 0)) as srv:
+        got = {}
+
+        def ask(i, text):
+            got[i] = httpx.post(srv.url + "query", json={"text": text, "top_k": 3}, timeout=60)
+
+        threads = [threading.Thread(target=ask, args=(0, "bed"))]
+        threads[0].start()
+        for _ in range(200):  # the first batch holds the one worker
+            if m.active == 1:
+                break
+            time.sleep(0.02)
+        threads += [threading.Thread(target=ask, args=(i + 1, t)) for i, t in enumerate(texts)]
+        for t in threads[1:]:
+            t.start()
+        for _ in range(200):
+            if _health(srv.url, "query_batches")["waiting"] == len(texts):
+                break
+            time.sleep(0.02)
+        m.gate.set()
+        for t in threads:
+            t.join()
+        stats = _health(srv.url, "query_batches")
+    m.gate = None
+    assert m.batches[0] == ["bed"] and sorted(m.batches[1]) == sorted(texts)  # (arrival order)
+    assert len(m.batches) == 2
+    assert stats["batches"] == 2 and stats["largest"] == len(texts) and stats["queries"] == 9
+    for i, text in enumerate(["bed", *texts]):
+        assert got[i].status_code == 200, got[i].text
+        same_answer(got[i].json(), m.query(text, top_k=3).to_json())
+
+
+def same_answer(a: dict, b: dict) -> None:
+    """The same answer to a query, up to float rounding of the scores (a batch's product has
+    more columns than one query's, so its sums may round in another order)."""
+    assert a["query"] == b["query"] and a["found"] == b["found"], (a["query"], b["query"])
+    assert [t["index"] for t in a["top_k"]] == [t["index"] for t in b["top_k"]], a["query"]
+    assert [o["id"] for o in a["objects"]] == [o["id"] for o in b["objects"]], a["query"]
+    np.testing.assert_allclose(a["best"], b["best"], atol=1e-9)
+    sa = [a["score"], *(t["score"] for t in a["top_k"]), *(o["query_score"] for o in a["objects"])]
+    sb = [b["score"], *(t["score"] for t in b["top_k"]), *(o["query_score"] for o in b["objects"])]
+    np.testing.assert_allclose(sa, sb, rtol=1e-5, atol=1e-6)
 
 
 def test_bind_socket_errors():
@@ -770,8 +843,8 @@ def slow_memory(steps=1000) -> SlowMemory:
                       steps=steps)  # fmt: skip
 
 
-def _health(url):
-    return httpx.get(url + "health", timeout=10).json()["pools"]
+def _health(url, part="pools"):
+    return httpx.get(url + "health", timeout=10).json()[part]
 
 
 def test_time_limit_is_503_and_the_server_goes_on():

@@ -131,9 +131,10 @@ def test_int8_scores_match_the_decoded_features(monkeypatch, int_mm):
 @settings(max_examples=25, deadline=None)
 @given(m=st.integers(1, 300), k=st.integers(1, 96), n=st.integers(1, 6),
        chunk=st.integers(1, 128), seed=st.integers(0, 2**16))  # fmt: skip
-def test_int8_scores_are_the_same_bits_with_or_without_torch(m, k, n, chunk, seed):
-    """torch's integer kernel (a process that has torch loaded) and numpy's float32 sums (a
-    one-shot query, torch never imported) give identical scores."""
+def test_int8_scores_agree_with_or_without_torch(m, k, n, chunk, seed):
+    """torch's integer kernel (a process that has torch loaded) and numpy's float32 chunks (a
+    one-shot query, torch never imported) give the same scores, within the two-part int8
+    query's rounding."""
     rng = np.random.default_rng(seed)
     codes = rng.integers(-127, 128, (m, k)).astype(np.int8)
     scale = rng.uniform(0.001, 0.01, m).astype(np.float32)
@@ -147,7 +148,9 @@ def test_int8_scores_are_the_same_bits_with_or_without_torch(m, k, n, chunk, see
         without = h.scores(E)
     finally:
         store_search._INT_MM = None
-    np.testing.assert_array_equal(with_torch, without)
+    s = np.abs(E).max(1) / 127  # the high part's step, per query
+    bound = (np.abs(codes).sum(1) * scale)[:, None] * s / 508
+    assert (np.abs(with_torch - without) <= bound + 1e-6 * np.abs(without).max()).all()
 
 
 def test_write_store_projects_quantises_and_answers_like_float32(tmp_path):

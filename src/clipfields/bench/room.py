@@ -1,7 +1,8 @@
 """Room-scale benchmark: build, export, load and query whole scenes, with the paper's field.
 
 ``python -m clipfields.bench.room [--quick] [--only apartment|kitchen] [--keep DIR]``
-(``--requery DIR``: only time the queries again on the memories ``--keep`` left); :func:`run`
+(``--requery DIR``: only time the queries and cold starts again on the memories ``--keep``
+left); :func:`run`
 returns the numbers (``clipfields bench`` part ``room``). Two scenes:
 
 - ``apartment``: the generated four-room apartment (:mod:`clipfields.bench.apartment`, 25
@@ -449,13 +450,14 @@ def main(argv=None) -> int:
     ap.add_argument("--keep", metavar="DIR", default=None,
                     help="leave the exported memories in DIR (default: a temporary folder)")  # fmt: skip
     ap.add_argument("--requery", metavar="DIR", default=None,
-                    help="only time queries again (40, in a child each) on the memories --keep "
-                         "left in DIR")  # fmt: skip
+                    help="only time queries again (40, in a child each) and cold starts on the "
+                         "memories --keep left in DIR")  # fmt: skip
     a = ap.parse_args(argv)
     if a.requery:
         res = {"load_avg_1min_at_start": round(os.getloadavg()[0], 2)}
         for m in sorted(Path(a.requery).glob("*-mem*")):
-            res[m.name] = _child(f"child_query({str(m)!r}, 40)")
+            res[m.name] = {"query": _child(f"child_query({str(m)!r}, 40)"),
+                           "cold_start": cold_start(m)}  # fmt: skip
         res["load_avg_1min_at_end"] = round(os.getloadavg()[0], 2)
         print(json.dumps(res, indent=2))
         return 0

@@ -254,6 +254,10 @@ def _good(resp) -> bool:
 
 
 async def _load(url, texts, clients, time_limit, token=None):
+    """Send ``texts`` as ``/query`` requests from ``clients`` concurrent clients, each with its
+    own connection (one ``httpx.AsyncClient`` per client: one pool shared by 50 connections
+    costs the load generator ~6 CPU ms a request here, and on 2 cores the load generator, not
+    the server, was then the limit). Returns ``(latencies s, errors, unsent, wall s)``."""
     import httpx
 
     headers = {"Authorization": f"Bearer {token}"} if token else {}
@@ -261,30 +265,33 @@ async def _load(url, texts, clients, time_limit, token=None):
     errors: list[str] = []
     next_i = 0
     deadline = time.monotonic() + time_limit
-    limits = httpx.Limits(max_connections=clients, max_keepalive_connections=clients)
-    async with httpx.AsyncClient(
-        base_url=url, limits=limits, timeout=httpx.Timeout(60.0), headers=headers
-    ) as client:
+    limits = httpx.Limits(max_connections=1, max_keepalive_connections=1)
 
-        async def worker():
-            nonlocal next_i
-            while next_i < len(texts) and time.monotonic() < deadline:
-                text = texts[next_i]
-                next_i += 1
-                t0 = time.perf_counter()
-                try:
-                    r = await client.post("query", json={"text": text, "top_k": 5})
-                    ok = _good(r)
-                    why = f"{r.status_code}: {r.text[:200]}"
-                except httpx.HTTPError as e:
-                    ok, why = False, f"{type(e).__name__}: {e}"
-                latencies.append(time.perf_counter() - t0)
-                if not ok:
-                    errors.append(why)
+    async def worker(client):
+        nonlocal next_i
+        while next_i < len(texts) and time.monotonic() < deadline:
+            text = texts[next_i]
+            next_i += 1
+            t0 = time.perf_counter()
+            try:
+                r = await client.post("query", json={"text": text, "top_k": 5})
+                ok = _good(r)
+                why = f"{r.status_code}: {r.text[:200]}"
+            except httpx.HTTPError as e:
+                ok, why = False, f"{type(e).__name__}: {e}"
+            latencies.append(time.perf_counter() - t0)
+            if not ok:
+                errors.append(why)
 
+    pool = [httpx.AsyncClient(base_url=url, limits=limits, timeout=httpx.Timeout(60.0),
+                              headers=headers) for _ in range(clients)]  # fmt: skip
+    try:
         t0 = time.perf_counter()
-        await asyncio.gather(*(worker() for _ in range(clients)))
+        await asyncio.gather(*(worker(c) for c in pool))
         wall = time.perf_counter() - t0
+    finally:
+        for c in pool:
+            await c.aclose()
     unsent = len(texts) - next_i
     return latencies, errors, unsent, wall
 

@@ -267,9 +267,15 @@ class Memory:
     def query_embedding(self, text: str, kind: str = "text") -> np.ndarray:
         """``[1,D]`` embedding of a query: the normalised mean of its prompts under
         ``prompt_template`` (:data:`clipfields.text.TEMPLATES`; ``"plain"`` is the text)."""
-        prompts = [t.replace("{}", normalize_text(text)) for t in TEMPLATES[self.prompt_template]]
-        e = self.embed_text(prompts, kind)
-        return l2n(e.mean(axis=0, keepdims=True))
+        return self.query_embeddings([text], kind)
+
+    def query_embeddings(self, texts: list[str], kind: str = "text") -> np.ndarray:
+        """``[n,D]``: :meth:`query_embedding` of each of ``texts``, the prompts of all of them
+        encoded in one call (the ones not cached yet: one batch for the encoder)."""
+        template = TEMPLATES[self.prompt_template]
+        prompts = [t.replace("{}", normalize_text(x)) for x in texts for t in template]
+        e = self.embed_text(prompts, kind).reshape(len(texts), len(template), -1)
+        return l2n(e.mean(axis=1))
 
     def _head(self, head: str, emb: np.ndarray):
         h = self.store.heads[head]
@@ -331,6 +337,25 @@ class Memory:
         """
         return _query.query(
             self, text, mode=mode, top_k=top_k, nms_radius=nms_radius, weights=weights
+        )
+
+    def query_many(
+        self,
+        texts: list[str],
+        mode: str = "semantic",
+        top_k: int = 10,
+        nms_radius: float = 0.1,
+        weights: str | tuple[float, float] = "balanced",
+    ) -> list[QueryResult]:
+        """:meth:`query` for each of ``texts`` (options as there), the same answers; in
+        ``"semantic"`` mode the scores of all texts come from one pass over the feature store,
+        which is what a server answering concurrent requests wants.
+
+        Raises:
+            ClipFieldsError: as :meth:`query`, for the first text that is not a valid query.
+        """
+        return _query.query_many(
+            self, list(texts), mode=mode, top_k=top_k, nms_radius=nms_radius, weights=weights
         )
 
     def _reference(self) -> tuple[np.ndarray, np.ndarray]:

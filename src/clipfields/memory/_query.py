@@ -23,13 +23,36 @@ MODES = ("semantic", "visual", "both")
 WEIGHT_PRESETS = {"balanced": (1.0, 1.0), "literal": (10.0, 1.0), "visual": (1.0, 10.0)}
 
 
-def query(mem, text, *, mode, top_k, nms_radius, weights) -> QueryResult:
-    """:meth:`~clipfields.memory.Memory.query` over ``mem`` (arguments as there)."""
+def _check_query(text, mode) -> str:
+    """The query text, stripped; :class:`ClipFieldsError` for an empty one or a bad mode."""
     if not isinstance(text, str) or not text.strip():
         raise ClipFieldsError("the query is empty; ask for something, e.g. 'tissue box'")
-    text = text.strip()
     if mode not in MODES:
         raise ClipFieldsError(f"unknown query mode {mode!r}; use one of {', '.join(MODES)}")
+    return text.strip()
+
+
+def query_many(mem, texts, *, mode, top_k, nms_radius, weights) -> list[QueryResult]:
+    """:meth:`~clipfields.memory.Memory.query_many` over ``mem``: the results of
+    :func:`query` for each of ``texts``, with the semantic scores of all of them in one pass
+    over the feature store (``[M,n]``: the store is read once, not once a text)."""
+    texts = [_check_query(t, mode) for t in texts]
+    if mode != "semantic" or len(texts) < 2:
+        return [query(mem, t, mode=mode, top_k=top_k, nms_radius=nms_radius, weights=weights)
+                for t in texts]  # fmt: skip
+    q = mem.query_embeddings(texts, "text")  # [n,D]: the new texts' prompts in one batch
+    sem = mem._scores("semantic", q)  # [M,n]
+    out = []
+    for j, t in enumerate(texts):
+        s = np.ascontiguousarray(sem[:, j])  # its own [M] (a result keeps its scores)
+        out.append(result(mem, t, mode, s, top_k=top_k, nms_radius=nms_radius, semantic=s,
+                          query_embedding=q[j : j + 1]))  # fmt: skip
+    return out
+
+
+def query(mem, text, *, mode, top_k, nms_radius, weights) -> QueryResult:
+    """:meth:`~clipfields.memory.Memory.query` over ``mem`` (arguments as there)."""
+    text = _check_query(text, mode)
     w = None
     if mode != "semantic":
         mem._require_visual(f"a {mode} query")

@@ -17,6 +17,7 @@ from fastapi.staticfiles import StaticFiles
 from clipfields._version import __version__
 from clipfields.errors import ClipFieldsError
 from clipfields.server._adapter import _RunView
+from clipfields.server._batch import MAX_BATCH, QueryBatcher
 from clipfields.server._decode import (
     _decode_image,
     _depth_from_png,
@@ -126,6 +127,15 @@ def create_app(
         "request_timeout_s": request_timeout,
     }
 
+    app.state.batcher = None
+    if hasattr(memory, "query_many"):  # (a look-alike memory may answer one query at a time)
+
+        def answer(key, texts):
+            mode, top_k = key
+            return [_to_json(r) for r in memory.query_many(texts, mode=mode, top_k=top_k)]
+
+        app.state.batcher = QueryBatcher(light, answer, max_waiting=max(max_queued, MAX_BATCH),
+                                         timeout=request_timeout)  # fmt: skip
     cpu = _runner(light, request_timeout)
     _error_handlers(app)
     _meta_routes(app, run)
@@ -197,8 +207,13 @@ def _meta_routes(app: FastAPI, run: _RunView) -> None:
     async def health() -> dict:
         """Liveness probe (no token needed): ``status``, and per worker pool its threads,
         running and queued requests, and counts of finished / abandoned (client gone) /
-        timed-out / refused (queue full) requests."""
-        return {"status": "ok", "pools": {k: p.snapshot() for k, p in app.state.pools.items()}}
+        timed-out / refused (queue full) requests; ``query_batches``: text queries waiting
+        for a batch, batches running, and counts of batches, queries, the largest batch and
+        the queries refused."""
+        out = {"status": "ok", "pools": {k: p.snapshot() for k, p in app.state.pools.items()}}
+        if app.state.batcher is not None:
+            out["query_batches"] = app.state.batcher.snapshot()
+        return out
 
     @app.get("/info", tags=["meta"], dependencies=_AUTH, response_model=InfoResponse)
     async def info():
@@ -209,10 +224,15 @@ def _meta_routes(app: FastAPI, run: _RunView) -> None:
 def _query_routes(app: FastAPI, memory, run: _RunView, cpu) -> None:
     """``POST /query`` and ``POST /goto`` (light pool)."""
 
+    batcher = app.state.batcher
+
     @app.post("/query", tags=["memory"], dependencies=_AUTH, response_model=QueryResponse)
     async def query(req: QueryRequest, request: Request):
-        """Where is ``text``? The best point (metres, world frame), its score and the top k."""
+        """Where is ``text``? The best point (metres, world frame), its score and the top k.
+        Concurrent queries are answered in batches (one pass over the store for a batch)."""
         _need_visual(run, req.mode)
+        if batcher is not None:
+            return await batcher.submit((req.mode, req.top_k), req.text)
         result = await cpu(request, memory.query, req.text, mode=req.mode, top_k=req.top_k)
         return _to_json(result)
 

@@ -34,6 +34,10 @@ def bind_socket(host: str = "127.0.0.1", port: int = 8000) -> socket.socket:
     family = socket.AF_INET6 if ":" in host else socket.AF_INET
     sock = socket.socket(family, socket.SOCK_STREAM)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    # Accepted connections inherit it: uvicorn writes a response's headers and body apart,
+    # and with Nagle's algorithm the body then waits for the client's delayed ACK (~40 ms a
+    # request on Linux loopback, for a client asking one question at a time).
+    sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
     try:
         sock.bind((host, port))
     except OSError as e:

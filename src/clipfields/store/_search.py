@@ -3,10 +3,11 @@ query embeddings chunk by chunk; int8 codes in exact integer products against a 
 query), :class:`FeatureStore` (the heads of a scene) and :func:`open_store` (a store file,
 memory-mapped).
 
-The integer products run in ``torch._int_mm`` when the process has torch loaded already (a
-server, training, the viewer), else in numpy float32, whose sums of int8 products are exact
-too (below 2**24): the scores are the same bits either way, and a one-shot query does not
-import torch (about a second) for one product.
+The int8 products run in ``torch._int_mm`` (exact int32 sums against a two-part int8 query)
+when the process has torch loaded already (a server, training, the viewer); otherwise in numpy,
+each chunk of codes in float32 against the float query: within the two-part query's rounding
+of the same scores, and a one-shot query does not import torch (about a second) for one
+product.
 """
 
 from __future__ import annotations
@@ -92,14 +93,6 @@ def _split_int8(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return Q, s
 
 
-def _combine(r: np.ndarray, s: np.ndarray, s_lo: np.ndarray, out: np.ndarray) -> None:
-    """Scores ``out [C,n]`` from the exact integer sums ``r [C,2n]`` (float32) of the rows with
-    each query's high and low int8 parts (:func:`_split_int8`), elementwise: the same bits
-    whichever kernel summed them."""
-    np.multiply(r[:, 0::2], s, out=out)
-    out += r[:, 1::2] * s_lo
-
-
 class HeadStore:
     """One head's stored features (arrays may be memory-mapped).
 
@@ -142,21 +135,21 @@ class HeadStore:
         m, n = len(self.codes), q.shape[0]
         out = np.empty((m, n), np.float32)
         dt = self.codes.dtype
-        if dt == np.int8:
+        torch = _torch_int_mm() if dt == np.int8 else None
+        if torch is not None:
             Q, s = _split_int8(q.T.astype(np.float64))
-            s = s.astype(np.float32)
-            s_lo = (s / np.float32(LO_STEPS)).astype(np.float32)
-            torch = _torch_int_mm()
-            if torch is not None:
-                tq = torch.from_numpy(Q)
-                with one_thread():
-                    for a, b in self._chunks():
-                        r = torch._int_mm(torch.from_numpy(self.codes[a:b]), tq).numpy()
-                        _combine(r.astype(np.float32), s, s_lo, out[a:b])
-            else:
-                qf = Q.astype(np.float32)
-                for a, b in self._chunks():  # exact: |sums| < 2**24
-                    _combine(self.codes[a:b].astype(np.float32) @ qf, s, s_lo, out[a:b])
+            W = np.zeros((Q.shape[1], n), np.float32)  # int32 sums [C, 2n] -> scores [C, n]
+            W[0 : 2 * n : 2, :] = np.diag(s)
+            W[1 : 2 * n : 2, :] = np.diag(s / LO_STEPS)
+            tq, tw, tout = torch.from_numpy(Q), torch.from_numpy(W), torch.from_numpy(out)
+            with one_thread():
+                for a, b in self._chunks():
+                    r = torch._int_mm(torch.from_numpy(self.codes[a:b]), tq)
+                    torch.mm(r.float(), tw, out=tout[a:b])  # exact: |sums| < 2**24
+        elif dt == np.int8:  # numpy: one chunk of codes in float32 at a time, the float query
+            qf = np.ascontiguousarray(q.T, np.float32)
+            for a, b in self._chunks():
+                np.matmul(self.codes[a:b].astype(np.float32), qf, out=out[a:b])
         else:  # float codes (an in-memory store of full features): torch's float16 products
             import torch
 
