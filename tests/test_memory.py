@@ -9,6 +9,8 @@ import json
 import numpy as np
 import pytest
 import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from clipfields.dataset import PointDataset, save_dataset
 from clipfields.errors import ClipFieldsError, RunError
@@ -124,6 +126,32 @@ def test_top_k_answers_are_spatially_distinct():
     # Without suppression the top-k are the k best scores, neighbours included.
     res0 = mem.query("tissue box", top_k=6, nms_radius=0)
     assert [t["index"] for t in res0.top_k] == list(np.argsort(-res0.scores)[:6])
+
+
+def _top_k_distinct_reference(xyz, s, k, radius):
+    """The plain greedy suppression: best first, kept unless within ``radius`` of a kept one."""
+    n = len(s)
+    c = min(n, max(2000, 200 * k))
+    cand = np.argpartition(-s, c - 1)[:c] if c < n else np.arange(n)
+    cand = cand[np.argsort(-s[cand], kind="stable")]
+    keep = []
+    for i in cand:
+        if len(keep) == k:
+            break
+        if all(((xyz[i].astype(np.float64) - xyz[j]) ** 2).sum() >= radius**2 for j in keep):
+            keep.append(int(i))
+    return keep
+
+
+@settings(max_examples=40, deadline=None)
+@given(n=st.integers(1, 3000), k=st.integers(1, 12), radius=st.floats(0.01, 0.5),
+       seed=st.integers(0, 2**16))  # fmt: skip
+def test_top_k_distinct_is_the_plain_greedy_suppression(n, k, radius, seed):
+    rng = np.random.default_rng(seed)
+    xyz = rng.uniform(0, 1, (n, 3)).astype(np.float32)
+    s = rng.normal(size=n).astype(np.float32)
+    got = top_k_distinct(xyz, s, k, radius).tolist()
+    assert got == _top_k_distinct_reference(xyz, s, k, radius)
 
 
 def test_top_k_distinct_greedy_by_hand():

@@ -657,6 +657,11 @@ def test_server_load_quick(demo_run):
     assert res["completed"] == 200 and res["unsent"] == 0
     assert res["server"].startswith("http://127.0.0.1:")
     assert 0 < res["p50_ms"] <= res["p99_ms"] <= res["max_ms"]
+    # the second pass (every text cached) and the HTTP floor (GET /health) ran too
+    assert res["again"]["errors"] == 0 and res["http_floor_qps"] > 0
+    assert res["ratio_to_http_floor"] == pytest.approx(
+        res["throughput_qps"] / res["http_floor_qps"], rel=0.01
+    )
 
 
 def test_view_prints_the_viewer_url(monkeypatch, capsys, tmp_path):

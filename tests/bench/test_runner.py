@@ -143,3 +143,17 @@ def test_ingest_rows_show_the_decode_floor_beside_the_rate():
     assert ratios(result)["ingest_time_over_decode_floor"] == 2.5
     del g["decode_floor_frames_per_s"]  # an older bench.json: no floor row
     assert not [t for t, _, _ in targets(result) if "decode floor" in t]
+
+
+def test_server_rows_give_both_passes_against_the_targets_and_the_floor():
+    from clipfields.bench.runner import targets
+
+    s = {"clients": 50, "queries": 2000, "errors": 0, "throughput_qps": 350.0, "p50_ms": 110.0,
+         "p99_ms": 620.0, "again": {"throughput_qps": 400.0, "p99_ms": 290.0, "errors": 0},
+         "http_floor_qps": 1600.0, "target_qps": 300, "target_p99_ms": 300}  # fmt: skip
+    rows = {t: (m, met) for t, m, met in targets({"parts": {"server_load": s}, "ratios": {}})}
+    first = [k for k in rows if "first pass" in k]
+    again = [k for k in rows if "again" in k]
+    assert len(first) == len(again) == 1
+    assert rows[first[0]][1] == "no" and "p99 620 ms" in rows[first[0]][0]  # p99 over 300
+    assert rows[again[0]][1] == "yes" and "1600 requests/s: 0.25" in rows[again[0]][0]

@@ -310,6 +310,17 @@ def targets(result: dict) -> list[tuple[str, str, str]]:
         rows.append((f"server: {s['clients']} clients, {s['queries']} queries, 0 errors",
                      f"{s['errors']} errors, {s['throughput_qps']:.1f} queries/s, p50 "
                      f"{s['p50_ms']:.0f} ms, p99 {s['p99_ms']:.0f} ms", _met(s["errors"], 0)))  # fmt: skip
+        if "again" in s:  # older bench.json files lack the second pass and the floor
+            a, qps, p99 = s["again"], s.get("target_qps"), s.get("target_p99_ms")
+            for name, r in (("first pass, every text new to the server", s),
+                            ("again, every text cached", a)):  # fmt: skip
+                rows.append((f"server, {s['clients']} clients, {name}: >= {qps} queries/s, p99 "
+                             f"<= {p99} ms", f"{r['throughput_qps']:.1f} queries/s, p99 "
+                             f"{r['p99_ms']:.0f} ms; HTTP floor (GET /health, same clients) "
+                             f"{s['http_floor_qps']:.0f} requests/s: "
+                             f"{r['throughput_qps'] / s['http_floor_qps']:.2f}",
+                             _both(_met(r["throughput_qps"], qps, at_most=False),
+                                   _met(r["p99_ms"], p99))))  # fmt: skip
     a = p.get("accuracy", {})
     if "time_to_95pct_s" in a:
         rows.append(("time to accuracy: APC, 3 labelled views, 95% of the 10x-longer run's "

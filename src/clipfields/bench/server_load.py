@@ -38,6 +38,9 @@ from clipfields.encoders import TextEncoder
 from clipfields.field import FieldConfig, HashGridConfig
 from clipfields.train import TrainConfig, train
 
+#: Issue 19's targets for 50 clients: queries/s at least, p99 latency at most (ms).
+TARGET_QPS = 300
+TARGET_P99_MS = 300
 FULL = {"clients": 50, "queries": 2000}
 QUICK = {"clients": 10, "queries": 200}
 DEMO_VOCABULARY = ["floor", "wall", "table", "chair", "tissue box", "plant", "lamp"]
@@ -253,11 +256,13 @@ def _good(resp) -> bool:
     return isinstance(best, list) and len(best) == 3 and all(math.isfinite(v) for v in best)
 
 
-async def _load(url, texts, clients, time_limit, token=None):
+async def _load(url, texts, clients, time_limit, token=None, path="query"):
     """Send ``texts`` as ``/query`` requests from ``clients`` concurrent clients, each with its
     own connection (one ``httpx.AsyncClient`` per client: one pool shared by 50 connections
     costs the load generator ~6 CPU ms a request here, and on 2 cores the load generator, not
-    the server, was then the limit). Returns ``(latencies s, errors, unsent, wall s)``."""
+    the server, was then the limit). ``path="health"``: ``GET /health`` instead, one per
+    text (the HTTP stack's own rate with these clients: the floor a query's rate is compared
+    with). Returns ``(latencies s, errors, unsent, wall s)``."""
     import httpx
 
     headers = {"Authorization": f"Bearer {token}"} if token else {}
@@ -274,8 +279,12 @@ async def _load(url, texts, clients, time_limit, token=None):
             next_i += 1
             t0 = time.perf_counter()
             try:
-                r = await client.post("query", json={"text": text, "top_k": 5})
-                ok = _good(r)
+                if path == "health":
+                    r = await client.get("health")
+                    ok = r.status_code == 200
+                else:
+                    r = await client.post("query", json={"text": text, "top_k": 5})
+                    ok = _good(r)
                 why = f"{r.status_code}: {r.text[:200]}"
             except httpx.HTTPError as e:
                 ok, why = False, f"{type(e).__name__}: {e}"
@@ -296,6 +305,17 @@ async def _load(url, texts, clients, time_limit, token=None):
     return latencies, errors, unsent, wall
 
 
+def _summary(lat, errors, unsent, wall) -> dict:
+    """``{throughput_qps, p50_ms, p99_ms, errors}`` of one :func:`_load` pass."""
+    ms = np.asarray(lat) * 1000.0
+    return {
+        "throughput_qps": round(len(lat) / wall, 1) if wall > 0 else 0.0,
+        "p50_ms": round(float(np.percentile(ms, 50)), 2) if len(ms) else None,
+        "p99_ms": round(float(np.percentile(ms, 99)), 2) if len(ms) else None,
+        "errors": len(errors) + unsent,
+    }
+
+
 def run(
     quick: bool = False,
     run_dir: str | Path | None = None,
@@ -306,7 +326,10 @@ def run(
     warmup: bool = False,
 ) -> dict:
     """Run the load test; returns ``{clients, queries, completed, errors, unsent, seconds,
-    throughput_qps, p50_ms, p99_ms, max_ms, error_samples, server}``.
+    throughput_qps, p50_ms, p99_ms, max_ms, error_samples, server}`` for the first pass, then
+    ``again`` (the same queries once more: every text cached, the steady state) and
+    ``http_floor_qps`` (``GET /health`` from the same clients: what the HTTP stack and the load
+    generator manage with no work behind them) with ``ratio_to_http_floor``.
 
     Args:
         quick: 10 clients x 200 queries instead of 50 x 2,000.
@@ -337,6 +360,9 @@ def run(
             lat, errors, unsent, wall = asyncio.run(
                 _load(srv.url, texts, sizes["clients"], time_limit)
             )
+            again = _summary(*asyncio.run(_load(srv.url, texts, sizes["clients"], time_limit)))
+            floor = _summary(*asyncio.run(_load(srv.url, texts, sizes["clients"], time_limit,
+                                                path="health")))  # fmt: skip
             server = srv.url
     lat_ms = np.asarray(lat) * 1000.0
     done = len(lat)
@@ -354,6 +380,13 @@ def run(
         "p99_ms": round(float(np.percentile(lat_ms, 99)), 2) if done else None,
         "max_ms": round(float(lat_ms.max()), 2) if done else None,
         "error_samples": errors[:5],
+        "again": again,
+        "target_qps": TARGET_QPS,
+        "target_p99_ms": TARGET_P99_MS,
+        "http_floor_qps": floor["throughput_qps"],
+        "ratio_to_http_floor": round(done / wall / floor["throughput_qps"], 3)
+        if wall > 0 and floor["throughput_qps"]
+        else None,
         "server": server,
         "cpu_count": os.cpu_count(),
     }
@@ -391,9 +424,14 @@ def main(argv: list[str] | None = None) -> int:
             f"p99 {res['p99_ms']} ms, max {res['max_ms']} ms ({res['cpu_count']} cores, loopback; "
             f"{res['distinct_texts']} distinct texts, warm-up {'on' if res['warmup'] else 'off'})"
         )
+        a = res["again"]
+        print(f"  again (every text cached): {a['throughput_qps']:.1f} queries/s, p50 "
+              f"{a['p50_ms']} ms, p99 {a['p99_ms']} ms, {a['errors']} errors; HTTP floor "
+              f"(GET /health, same clients) {res['http_floor_qps']:.1f} requests/s: ratio "
+              f"{res['ratio_to_http_floor']}")  # fmt: skip
         for e in res["error_samples"]:
             print(f"  error: {e}")
-    return 0 if res["errors"] == 0 else 1
+    return 0 if res["errors"] == 0 and res["again"]["errors"] == 0 else 1
 
 
 if __name__ == "__main__":

@@ -51,7 +51,8 @@ def add_arguments(p) -> None:
         "--max-queued",
         type=int,
         default=DEFAULT_MAX_QUEUED,
-        help="requests that may wait for a thread of each pool (default %(default)d); more get 429",
+        help="requests that may wait for a thread of each pool (default %(default)d; text "
+        "queries wait in batches of up to 64, so 64 times as many of them); more get 429",
     )
     p.add_argument(
         "--max-body-mb",

@@ -144,22 +144,32 @@ def not_found_reason(res: QueryResult) -> str:
 
 def top_k_distinct(xyz: np.ndarray, scores: np.ndarray, k: int, radius: float) -> np.ndarray:
     """Indices of up to ``k`` best-scoring points, each at least ``radius`` m from every better
-    one kept (greedy non-maximum suppression over the best ``max(2000, 200k)`` candidates)."""
+    one kept (greedy non-maximum suppression over the best ``max(2000, 200k)`` candidates).
+
+    The candidates are visited best first in blocks of 256: a block's points are first checked
+    against the points kept so far, then against each other as they are kept, so a query whose
+    answers lie among its first few hundred candidates never measures the other ones."""
     n = len(scores)
     c = min(n, max(2000, 200 * k))
     cand = np.argpartition(-scores, c - 1)[:c] if c < n else np.arange(n)
     cand = cand[np.argsort(-scores[cand], kind="stable")]
     if radius <= 0:
         return cand[:k]
-    P = xyz[cand].astype(np.float64)
-    alive = np.ones(len(cand), bool)
-    keep = []
     r2 = radius * radius
-    for j in range(len(cand)):
-        if not alive[j]:
-            continue
-        keep.append(cand[j])
-        if len(keep) == k:
-            break
-        alive &= ((P - P[j]) ** 2).sum(axis=1) >= r2
+    keep: list[int] = []
+    kept = np.empty((0, 3), np.float64)
+    for start in range(0, len(cand), 256):
+        block = cand[start : start + 256]
+        P = xyz[block].astype(np.float64)
+        alive = ((P[:, None, :] - kept[None, :, :]) ** 2).sum(axis=2).min(
+            axis=1, initial=np.inf
+        ) >= r2
+        for j in np.flatnonzero(alive):
+            if not alive[j]:
+                continue
+            keep.append(int(block[j]))
+            if len(keep) == k:
+                return np.asarray(keep, dtype=np.int64)
+            kept = np.vstack([kept, P[j]])
+            alive &= ((P - P[j]) ** 2).sum(axis=1) >= r2
     return np.asarray(keep, dtype=np.int64)

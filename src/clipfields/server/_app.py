@@ -87,7 +87,9 @@ def create_app(
         heavy_workers: worker threads for image requests (decoding, segmentation, localize);
             default ``max(1, workers // 2)``. A separate pool: uploads never hold the threads
             small queries need.
-        max_queued: requests that may wait for a worker of each pool; more get 429.
+        max_queued: requests that may wait for a worker of each pool; more get 429. Text
+            queries wait in batches (:class:`~clipfields.server._batch.QueryBatcher`, up to
+            64 a batch): ``max_queued`` x 64 of them may wait.
         request_timeout: seconds of work a request may take once a worker starts it (checked
             between chunks of work); past it the request is abandoned with 503. None: no limit.
         max_viewer_points: cap on the points sent to the viewer.
@@ -134,7 +136,7 @@ def create_app(
             mode, top_k = key
             return [_to_json(r) for r in memory.query_many(texts, mode=mode, top_k=top_k)]
 
-        app.state.batcher = QueryBatcher(light, answer, max_waiting=max(max_queued, MAX_BATCH),
+        app.state.batcher = QueryBatcher(light, answer, max_waiting=max_queued * MAX_BATCH,
                                          timeout=request_timeout)  # fmt: skip
     cpu = _runner(light, request_timeout)
     _error_handlers(app)
