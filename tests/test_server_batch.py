@@ -24,26 +24,31 @@ def _batcher(answer, max_waiting=8, threads=1, max_batch=64):
 
 
 def test_a_bad_query_in_a_batch_gets_its_own_error_and_the_others_their_answers():
+    """A user error (422) or a bug (500) in one query of a batch is that query's alone."""
     calls = []
 
     def answer(key, texts):
         calls.append(list(texts))
         if "bad" in texts:
             raise ClipFieldsError("cannot answer 'bad'")
+        if "boom" in texts:
+            raise RuntimeError("a bug answering 'boom'")
         return [f"{key[0]}:{t}" for t in texts]
 
     async def main():
         b = _batcher(answer)
-        got = await asyncio.gather(*(b.submit(("semantic", 5), t) for t in ("a", "bad", "c")),
+        asked = ("a", "bad", "c", "boom")
+        got = await asyncio.gather(*(b.submit(("semantic", 5), t) for t in asked),
                                    return_exceptions=True)  # fmt: skip
         return got, b.snapshot()
 
     got, snap = asyncio.run(main())
     assert got[0] == "semantic:a" and got[2] == "semantic:c"
     assert isinstance(got[1], ClipFieldsError) and "bad" in str(got[1])
-    assert calls[0] == ["a", "bad", "c"]  # one batch, then each on its own
-    assert sorted(map(tuple, calls[1:])) == [("a",), ("bad",), ("c",)]
-    assert snap["batches"] == 1 and snap["queries"] == 3 and snap["waiting"] == 0
+    assert isinstance(got[3], RuntimeError) and "boom" in str(got[3])
+    assert calls[0] == ["a", "bad", "c", "boom"]  # one batch, then each on its own
+    assert sorted(map(tuple, calls[1:])) == [("a",), ("bad",), ("boom",), ("c",)]
+    assert snap["batches"] == 1 and snap["queries"] == 4 and snap["waiting"] == 0
 
 
 def test_queries_of_different_options_are_answered_apart_in_one_batch():

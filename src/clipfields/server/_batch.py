@@ -15,7 +15,6 @@ from collections.abc import Callable
 
 from fastapi import HTTPException
 
-from clipfields.errors import ClipFieldsError
 from clipfields.server._pools import WorkPool
 
 #: Most queries one batch answers (one worker call).
@@ -28,9 +27,9 @@ class QueryBatcher:
     Args:
         pool: the worker pool the batches run on (at most ``pool.threads`` at once).
         answer: ``answer(key, texts) -> list`` (one JSON-ready answer per text, in order): the
-            queries of one ``key`` (mode, top k) at once. A :class:`ClipFieldsError` it raises
-            sends the batch's queries of that key one by one, so each gets its own answer or
-            error.
+            queries of one ``key`` (mode, top k) at once. An error it raises (a
+            :class:`~clipfields.errors.ClipFieldsError`, or any other) sends the batch's queries
+            of that key one by one, so each gets its own answer or error.
         max_waiting: queries that may wait for a batch; more get 429.
         timeout: seconds of work a batch may take (the pool's time limit), or None.
         max_batch: most queries in one batch.
@@ -114,10 +113,10 @@ class QueryBatcher:
             try:
                 for i, a in zip(idx, self.answer(key, texts), strict=True):
                     out[i] = (True, a)
-            except ClipFieldsError:  # one bad query: each on its own
+            except Exception:  # one bad query (a user error, or a bug): each on its own
                 for i, t in zip(idx, texts, strict=True):
                     try:
                         out[i] = (True, self.answer(key, [t])[0])
-                    except ClipFieldsError as e:
+                    except Exception as e:  # noqa: BLE001 - that query's own answer (422/500)
                         out[i] = (False, e)
         return out
