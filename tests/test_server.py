@@ -659,6 +659,7 @@ def test_server_load_quick(demo_run):
     assert 0 < res["p50_ms"] <= res["p99_ms"] <= res["max_ms"]
     # the second pass (every text cached) and the HTTP floor (GET /health) ran too
     assert res["again"]["errors"] == 0 and res["http_floor_qps"] > 0
+    assert res["one_client"]["errors"] == 0 and res["one_client"]["p50_ms"] > 0
     assert res["ratio_to_http_floor"] == pytest.approx(
         res["throughput_qps"] / res["http_floor_qps"], rel=0.01
     )

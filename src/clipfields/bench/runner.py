@@ -321,6 +321,10 @@ def targets(result: dict) -> list[tuple[str, str, str]]:
                              f"{r['throughput_qps'] / s['http_floor_qps']:.2f}",
                              _both(_met(r["throughput_qps"], qps, at_most=False),
                                    _met(r["p99_ms"], p99))))  # fmt: skip
+        if "one_client" in s:
+            o = s["one_client"]
+            rows.append(("server, one client asking one query after another (latency)",
+                         f"p50 {o['p50_ms']:.1f} ms, p99 {o['p99_ms']:.1f} ms", "-"))  # fmt: skip
     a = p.get("accuracy", {})
     if "time_to_95pct_s" in a:
         rows.append(("time to accuracy: APC, 3 labelled views, 95% of the 10x-longer run's "

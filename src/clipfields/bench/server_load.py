@@ -258,9 +258,9 @@ def _good(resp) -> bool:
 
 async def _load(url, texts, clients, time_limit, token=None, path="query"):
     """Send ``texts`` as ``/query`` requests from ``clients`` concurrent clients, each with its
-    own connection (one ``httpx.AsyncClient`` per client: one pool shared by 50 connections
-    costs the load generator ~6 CPU ms a request here, and on 2 cores the load generator, not
-    the server, was then the limit). ``path="health"``: ``GET /health`` instead, one per
+    own connection (one ``httpx.AsyncClient`` per client: with one pool shared by 50
+    connections the load generator took a whole core by itself, and on 2 cores it, not the
+    server, was then the limit). ``path="health"``: ``GET /health`` instead, one per
     text (the HTTP stack's own rate with these clients: the floor a query's rate is compared
     with). Returns ``(latencies s, errors, unsent, wall s)``."""
     import httpx
@@ -329,7 +329,8 @@ def run(
     throughput_qps, p50_ms, p99_ms, max_ms, error_samples, server}`` for the first pass, then
     ``again`` (the same queries once more: every text cached, the steady state) and
     ``http_floor_qps`` (``GET /health`` from the same clients: what the HTTP stack and the load
-    generator manage with no work behind them) with ``ratio_to_http_floor``.
+    generator manage with no work behind them) with ``ratio_to_http_floor``, and
+    ``one_client`` (200 of the queries from one client, one after another: a robot's latency).
 
     Args:
         quick: 10 clients x 200 queries instead of 50 x 2,000.
@@ -363,6 +364,7 @@ def run(
             again = _summary(*asyncio.run(_load(srv.url, texts, sizes["clients"], time_limit)))
             floor = _summary(*asyncio.run(_load(srv.url, texts, sizes["clients"], time_limit,
                                                 path="health")))  # fmt: skip
+            one = _summary(*asyncio.run(_load(srv.url, texts[:200], 1, time_limit)))
             server = srv.url
     lat_ms = np.asarray(lat) * 1000.0
     done = len(lat)
@@ -381,6 +383,7 @@ def run(
         "max_ms": round(float(lat_ms.max()), 2) if done else None,
         "error_samples": errors[:5],
         "again": again,
+        "one_client": one,
         "target_qps": TARGET_QPS,
         "target_p99_ms": TARGET_P99_MS,
         "http_floor_qps": floor["throughput_qps"],
@@ -429,9 +432,12 @@ def main(argv: list[str] | None = None) -> int:
               f"{a['p50_ms']} ms, p99 {a['p99_ms']} ms, {a['errors']} errors; HTTP floor "
               f"(GET /health, same clients) {res['http_floor_qps']:.1f} requests/s: ratio "
               f"{res['ratio_to_http_floor']}")  # fmt: skip
+        o = res["one_client"]
+        print(f"  one client, one query after another: p50 {o['p50_ms']} ms, p99 {o['p99_ms']} "
+              f"ms, {o['errors']} errors")  # fmt: skip
         for e in res["error_samples"]:
             print(f"  error: {e}")
-    return 0 if res["errors"] == 0 and res["again"]["errors"] == 0 else 1
+    return 0 if res["errors"] + res["again"]["errors"] + res["one_client"]["errors"] == 0 else 1
 
 
 if __name__ == "__main__":
