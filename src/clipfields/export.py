@@ -238,7 +238,7 @@ def open_exported(path):
 
 def load_exported_field(path, backend: str = "auto"):
     """The field of an exported memory (float16 weights, checked, loaded as float32)."""
-    from clipfields.train import load_field  # torch and the field: only when a query needs it
+    from clipfields.train import load_field  # lazy: torch and the field, when a query needs it
 
     root = Path(path)
     verify_file(root, read_manifest(root), MODEL_FILE)

@@ -1,9 +1,9 @@
 """Atomic file writes and checksums: how every run, dataset and memory folder is written.
 
 A file is written to a temp file beside it (``.<name>.XXXX.tmp``, the mode a plain ``open()``
-would give it), fsynced and renamed onto its name (a folder likewise, :func:`temp_dir_beside`), so a reader never sees half a file; sha256
-digests let a folder's manifest check what it lists. The bottom of the storage code: it imports
-nothing of clipfields, so any layer may use it.
+would give it), fsynced and renamed onto its name (a folder likewise, :func:`temp_dir_beside`),
+so a reader never sees half a file; sha256 digests let a folder's manifest check what it lists.
+The bottom of the storage code: it imports nothing of clipfields, so any layer may use it.
 """
 
 from __future__ import annotations

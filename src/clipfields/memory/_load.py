@@ -69,7 +69,7 @@ def load(
         cfg, xyz, rgb, fstore = open_exported(run_dir)
         field = None
     else:
-        from clipfields.train import check_field_files  # a run folder: its field is loaded here
+        from clipfields.train import check_field_files  # lazy: a run folder, its field checked
 
         cfg = read_run_config(run_dir)
         check_field_files(run_dir, cfg)  # a damaged config or weights fail now, not later
@@ -80,7 +80,7 @@ def load(
         def field():
             if exported:
                 return load_exported_field(run_dir, backend=backend)
-            from clipfields.train import load_field
+            from clipfields.train import load_field  # lazy: torch and the field
 
             return load_field(run_dir, backend=backend)[0]
 

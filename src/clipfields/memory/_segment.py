@@ -112,7 +112,7 @@ def segment(mem, depth, pose, K, *, labels, method, radius, chunk, unknown) -> S
             use_field = ~near
     nf = int(use_field.sum())
     if nf:  # the field itself: torch (a segment from the store alone needs none)
-        import torch
+        import torch  # lazy: the field itself runs here
 
         Et = torch.from_numpy(E)
         p = torch.from_numpy(pts[use_field])

@@ -30,7 +30,7 @@ from clipfields.store._format import (
 
 def _int_mm_ok() -> bool:
     """Whether ``torch._int_mm`` (int8 x int8 -> exact int32) runs on this CPU build."""
-    import torch
+    import torch  # lazy: only a process that has torch loaded gets here
 
     try:
         a = torch.ones(17, 8, dtype=torch.int8)
@@ -61,7 +61,7 @@ def one_thread():
     and with OpenMP's default spin-waiting on a machine whose cores are busy with other work
     every chunk's fork/join can stall on a descheduled thread. One thread is also what a
     query should take of a robot's CPU."""
-    import torch
+    import torch  # lazy: (as above)
 
     n = torch.get_num_threads()
     if n == 1:
@@ -151,7 +151,7 @@ class HeadStore:
             for a, b in self._chunks():
                 np.matmul(self.codes[a:b].astype(np.float32), qf, out=out[a:b])
         else:  # float codes (an in-memory store of full features): torch's float16 products
-            import torch
+            import torch  # lazy: float stores are in-memory ones, beside a field
 
             tq = torch.from_numpy(np.ascontiguousarray(q.T, dt))
             with torch.inference_mode():

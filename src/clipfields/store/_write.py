@@ -29,7 +29,7 @@ from clipfields.store._search import FeatureStore, open_store
 
 def _normalize(x) -> np.ndarray:
     """``[n,D]`` torch rows -> unit rows, float32 numpy."""
-    import torch
+    import torch  # lazy: writing a store runs the field
 
     return torch.nn.functional.normalize(x.float(), dim=-1).numpy()
 
@@ -79,7 +79,7 @@ def write_store(
         config: :class:`StoreConfig` (default: int8, projection keeping 99.5%).
         metadata: extra string metadata (e.g. the sha256 of the weights and the scene).
     """
-    import torch  # a query on a written store needs no torch: imported here
+    import torch  # lazy: a query on a written store needs no torch
     from tqdm import tqdm
 
     config = config or StoreConfig()
@@ -251,7 +251,7 @@ def run_store(
                 return store, None
         except RunError:
             pass  # unreadable cache: recompute
-    from clipfields.train import load_field  # torch and the field: only to compute a store
+    from clipfields.train import load_field  # lazy: torch and the field, to compute a store
 
     field, _ = load_field(run_dir, backend=backend)
     meta = {"cache_version": str(CACHE_VERSION), "model_sha256": m_sha, "scene_sha256": s_sha}
