@@ -385,14 +385,16 @@ def test_soak(demo_run, tmp_path):
                 r = c.request(req.pop("method"), req.pop("url"), **req)
                 assert r.status_code in ok, (kind, r.status_code, r.text[:300])
             seq_rss = rss_mb(pid)
-            # ... and one short round at the soak's own concurrency (60 requests, 20 clients):
-            # what 20 clients at once build once (the worker threads' heap arenas, the
-            # allocator's high-water pages at that concurrency) is part of the start too; the
-            # 200 requests after it must not add to it
+            # ... and one round at the soak's own concurrency (200 requests, 20 clients): what
+            # 20 clients at once build once (the worker threads' heap arenas, the allocator's
+            # high-water pages at that concurrency) is part of the start too; the 200 requests
+            # after it must not add to it. Since queries are answered in batches, a 60-request
+            # round left the start 7-11% below what the next 200 reached, while a 600-request
+            # soak ended below its start: a high-water reached later, not a leak
             w = subprocess.run(
                 [sys.executable, str(SOAK_CLIENT), srv.url, TOKEN, str(tmp_path / "warm.json"),
-                 "--requests", "60", "--clients", "20", "--time-limit", "60"],
-                capture_output=True, text=True, timeout=120, env={**os.environ, **env},
+                 "--requests", "200", "--clients", "20", "--time-limit", "170"],
+                capture_output=True, text=True, timeout=240, env={**os.environ, **env},
             )  # fmt: skip
             assert w.returncode == 0, w.stderr[-3000:]
             _wait_idle(srv, "heavy")
@@ -415,7 +417,7 @@ def test_soak(demo_run, tmp_path):
         f"\nsoak: {res['sent']} requests from {res['clients']} clients in {res['seconds']:.1f} s;"
         f" statuses {res['statuses']}; /health: {len(lat)} probes, p50 {p50:.1f} ms, p99 "
         f"{p99:.1f} ms, max {worst:.1f} ms; server RSS {seq_rss:.0f} MB after one request of "
-        f"each kind, {start_rss:.0f} MB after the 60-request round (the start), peak "
+        f"each kind, {start_rss:.0f} MB after the 200-request round (the start), peak "
         f"{probe.peak_rss:.0f} MB, {end_rss:.0f} MB at the end\nby kind: {res['by_kind']}"
     )
     assert alive
