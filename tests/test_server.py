@@ -468,7 +468,9 @@ def test_queries_run_concurrently_in_worker_threads():
     time out if the server answered them one after another)."""
     m = fast_memory()
     m.barrier = threading.Barrier(2)
-    with ServerThread(create_app(m, workers=2), bind_socket("127.0.0.1", 0)) as srv:
+    with ServerThread(
+        create_app(m, workers=2, batch_queries=True), bind_socket("127.0.0.1", 0)
+    ) as srv:
         results = []
 
         def ask(text):
@@ -488,13 +490,34 @@ def test_queries_run_concurrently_in_worker_threads():
     assert m.max_active == 2 and sorted(map(tuple, m.batches)) == [("chair",), ("table",)]
 
 
+def test_queries_run_one_by_one_in_worker_threads_by_default():
+    """Without ``batch_queries`` (the default), each query is its own worker call: two must be
+    inside ``memory.query`` at the same time, and no batch is made."""
+    m = fast_memory()
+    m.barrier = threading.Barrier(2)
+    with ServerThread(create_app(m, workers=2), bind_socket("127.0.0.1", 0)) as srv:
+        results = []
+
+        def ask(text):
+            results.append(httpx.post(srv.url + "query", json={"text": text}, timeout=30))
+
+        threads = [threading.Thread(target=ask, args=(t,)) for t in ("chair", "table")]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        assert "query_batches" not in httpx.get(srv.url + "health", timeout=10).json()
+    assert [r.status_code for r in results] == [200, 200], [r.text for r in results]
+    assert m.max_active == 2 and m.batches == []
+
+
 def test_concurrent_queries_are_answered_in_one_batch_as_one_by_one():
     """Queries that wait while a batch runs are answered together (one call, one pass over the
     store), each with the answer it gets alone."""
     m = fast_memory()
     m.gate = threading.Event()
     texts = ["chair", "table", "lamp", "sofa", "plant", "chair", "a table", "the lamp"]
-    app = create_app(m, workers=1)
+    app = create_app(m, workers=1, batch_queries=True)
     with ServerThread(app, bind_socket("127.0.0.1", 0)) as srv:
         got = {}
 

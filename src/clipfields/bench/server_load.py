@@ -324,6 +324,7 @@ def run(
     time_limit: float = 300.0,
     seed: int = 0,
     warmup: bool = False,
+    batch: bool = True,
 ) -> dict:
     """Run the load test; returns ``{clients, queries, completed, errors, unsent, seconds,
     throughput_qps, p50_ms, p99_ms, max_ms, error_samples, server}`` for the first pass, then
@@ -339,6 +340,8 @@ def run(
         time_limit: stop sending after this many seconds (unsent queries count as errors).
         warmup: first send each distinct text once, untimed (the server then answers from its
             text-embedding cache: measures the steady state rather than cold encodes).
+        batch: serve with ``--batch-queries`` (concurrent queries answered in batches; off by
+            default in ``clipfields serve``, see :func:`clipfields.server.create_app`).
     """
     sizes = dict(QUICK if quick else FULL)
     if clients:
@@ -350,7 +353,7 @@ def run(
             run_dir = make_demo_run(Path(tmp) / "run")
         vocab = json.loads((Path(run_dir) / "config.json").read_text())["vocabulary"]
         texts = query_texts(vocab, sizes["queries"], seed)
-        with ServerProcess(run_dir) as srv:
+        with ServerProcess(run_dir, extra_args=["--batch-queries"] if batch else []) as srv:
             warm_errors = 0
             if warmup:
                 import httpx
@@ -375,6 +378,7 @@ def run(
         "errors": len(errors) + unsent + warm_errors,
         "distinct_texts": len(set(texts)),
         "warmup": warmup,
+        "batch_queries": batch,
         "unsent": unsent,
         "seconds": round(wall, 3),
         "throughput_qps": round(done / wall, 1) if wall > 0 else 0.0,
@@ -409,13 +413,21 @@ def main(argv: list[str] | None = None) -> int:
         "--warmup", action="store_true", help="send each distinct text once first (untimed)"
     )
     p.add_argument("--json", action="store_true", help="print the results as one JSON object")
+    p.add_argument("--one-by-one", action="store_true",
+                   help="serve without --batch-queries (each query its own worker call)")  # fmt: skip
     args = p.parse_args(argv)
     for name in ("clients", "queries"):
         v = getattr(args, name)
         if v is not None and not 1 <= v <= 100_000:
             p.error(f"--{name} must be in 1..100000")
     res = run(
-        args.quick, args.run_dir, args.clients, args.queries, args.time_limit, warmup=args.warmup
+        args.quick,
+        args.run_dir,
+        args.clients,
+        args.queries,
+        args.time_limit,
+        warmup=args.warmup,
+        batch=not args.one_by_one,
     )
     if args.json:
         print(json.dumps(res))
@@ -425,7 +437,8 @@ def main(argv: list[str] | None = None) -> int:
             f"{res['completed']} ok, {res['errors']} errors in {res['seconds']:.2f} s: "
             f"{res['throughput_qps']:.1f} queries/s, p50 {res['p50_ms']} ms, "
             f"p99 {res['p99_ms']} ms, max {res['max_ms']} ms ({res['cpu_count']} cores, loopback; "
-            f"{res['distinct_texts']} distinct texts, warm-up {'on' if res['warmup'] else 'off'})"
+            f"{res['distinct_texts']} distinct texts, warm-up {'on' if res['warmup'] else 'off'}, "
+            f"queries {'in batches' if res['batch_queries'] else 'one by one'})"
         )
         a = res["again"]
         print(f"  again (every text cached): {a['throughput_qps']:.1f} queries/s, p50 "

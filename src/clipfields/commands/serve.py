@@ -51,8 +51,15 @@ def add_arguments(p) -> None:
         "--max-queued",
         type=int,
         default=DEFAULT_MAX_QUEUED,
-        help="requests that may wait for a thread of each pool (default %(default)d; text "
-        "queries wait in batches of up to 64, so 64 times as many of them); more get 429",
+        help="requests that may wait for a thread of each pool (default %(default)d; with "
+        "--batch-queries text queries wait in batches of up to 64, so 64 times as many of them); "
+        "more get 429",
+    )
+    p.add_argument(
+        "--batch-queries",
+        action="store_true",
+        help="answer concurrent text queries in batches (one pass over the store each; "
+        "more queries/s under load)",
     )
     p.add_argument(
         "--max-body-mb",
@@ -132,6 +139,7 @@ def start(args, announce) -> int:
         max_pixels=args.max_pixels,
         heavy_workers=args.heavy_workers,
         max_queued=args.max_queued,
+        batch_queries=args.batch_queries,
         request_timeout=args.request_timeout or None,
         max_viewer_points=args.max_viewer_points,
         log_level=args.log_level,

@@ -49,7 +49,8 @@ refused with a message that names it:
                               between stages and before every chunk of network evaluation:
                               503
 ``max_queued`` (32)           requests waiting for a worker of each pool: 429, with
-                              ``Retry-After``; text queries wait in batches of up to 64
+                              ``Retry-After``; with ``batch_queries`` text queries wait in
+                              batches of up to 64
                               (:class:`~clipfields.server._batch.QueryBatcher`), so up to
                               ``max_queued`` x 64 of them
 ============================  =============================================================
@@ -59,7 +60,8 @@ running it stops at its next check (:func:`checkpoint`).
 
 Concurrency: the endpoints are ``async``; CPU work runs in worker threads of two separate
 pools (:class:`WorkPool`): ``light`` (``workers`` threads, default the number of CPU cores, at
-most 8: text queries, in batches of the queries waiting, goals, viewer scores) and ``heavy`` (``heavy_workers``, default half of
+most 8: text queries, in batches of the queries waiting with ``batch_queries``, goals, viewer
+scores) and ``heavy`` (``heavy_workers``, default half of
 ``workers``: parsing posted depth maps, decoding uploads, segmentation, localize), so uploads
 never take the threads small queries need, and ``/health`` (answered on the event loop,
 reporting both pools' load) needs neither. Torch, Pillow's decoders and scipy's KD-tree release

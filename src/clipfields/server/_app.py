@@ -71,6 +71,7 @@ def create_app(
     request_timeout: float | None = DEFAULT_REQUEST_TIMEOUT_S,
     max_viewer_points: int = DEFAULT_MAX_POINTS,
     run_name: str | None = None,
+    batch_queries: bool = False,
 ):
     """The ASGI app serving ``memory`` (a :class:`clipfields.memory.Memory` or look-alike).
 
@@ -87,13 +88,18 @@ def create_app(
         heavy_workers: worker threads for image requests (decoding, segmentation, localize);
             default ``max(1, workers // 2)``. A separate pool: uploads never hold the threads
             small queries need.
-        max_queued: requests that may wait for a worker of each pool; more get 429. Text
-            queries wait in batches (:class:`~clipfields.server._batch.QueryBatcher`, up to
-            64 a batch): ``max_queued`` x 64 of them may wait.
+        max_queued: requests that may wait for a worker of each pool; more get 429. With
+            ``batch_queries``, text queries wait in batches (up to 64 a batch):
+            ``max_queued`` x 64 of them may wait.
         request_timeout: seconds of work a request may take once a worker starts it (checked
             between chunks of work); past it the request is abandoned with 503. None: no limit.
         max_viewer_points: cap on the points sent to the viewer.
         run_name: the run's name shown in ``/info`` and the viewer.
+        batch_queries: answer concurrent text queries in batches
+            (:class:`~clipfields.server._batch.QueryBatcher`): 50 clients are served without
+            429s at ~1.6x the rate, but the server's RSS after a mixed soak varied more (up to
+            +19% against +6% one by one, not a leak by a 600-request run), so it is off by
+            default until that is understood.
 
     Returns:
         The app, wrapped in :class:`Guard` (token and body-size checks before the body is read;
@@ -130,7 +136,7 @@ def create_app(
     }
 
     app.state.batcher = None
-    if hasattr(memory, "query_many"):  # (a look-alike memory may answer one query at a time)
+    if batch_queries and hasattr(memory, "query_many"):  # (a look-alike may answer one by one)
 
         def answer(key, texts):
             mode, top_k = key
