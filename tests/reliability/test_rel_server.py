@@ -388,9 +388,10 @@ def test_soak(demo_run, tmp_path):
             # ... and one round at the soak's own concurrency (200 requests, 20 clients): what
             # 20 clients at once build once (the worker threads' heap arenas, the allocator's
             # high-water pages at that concurrency) is part of the start too; the 200 requests
-            # after it must not add to it. Since queries are answered in batches, a 60-request
+            # after it must not add to it. (With batched queries, --batch-queries, a 60-request
             # round left the start 7-11% below what the next 200 reached, while a 600-request
-            # soak ended below its start: a high-water reached later, not a leak
+            # soak ended below its start; one by one, the server this test starts, 200 give the
+            # start with more margin than 60 did.)
             w = subprocess.run(
                 [sys.executable, str(SOAK_CLIENT), srv.url, TOKEN, str(tmp_path / "warm.json"),
                  "--requests", "200", "--clients", "20", "--time-limit", "170"],
