@@ -96,6 +96,32 @@ def test_past_max_waiting_a_query_is_refused_with_429_and_the_rest_are_answered(
     assert snap["refused_busy"] == 1 and snap["batches"] == 2 and snap["largest"] == 2
 
 
+def test_the_batcher_holds_its_drain_task_while_it_runs_and_lets_go_after():
+    """asyncio keeps only weak references to tasks: a drain loop nobody holds could be
+    garbage-collected mid-batch, leaving its queries waiting for ever."""
+    release = threading.Event()
+    started = threading.Event()
+
+    def answer(key, texts):
+        started.set()
+        assert release.wait(30)
+        return list(texts)
+
+    async def main():
+        b = _batcher(answer)
+        asked = asyncio.ensure_future(b.submit((), "q"))
+        while not started.is_set():
+            await asyncio.sleep(0.01)
+        held = set(b._tasks)
+        release.set()
+        got = await asked
+        await asyncio.sleep(0)  # the task's done callbacks run
+        return held, got, set(b._tasks)
+
+    held, got, after = asyncio.run(main())
+    assert len(held) == 1 and got == "q" and after == set()
+
+
 def test_query_many_answers_each_text_as_query_does():
     mem = fast_memory()
     texts = ["chair", "a table", "lamp", "chair", "something to sit on"]
@@ -104,7 +130,9 @@ def test_query_many_answers_each_text_as_query_does():
     for r, t in zip(many, texts, strict=True):
         same_answer(r.to_json(), mem.query(t, top_k=4).to_json())
         assert r.scores.flags.c_contiguous and r.scores.shape == (mem.num_points,)
-    np.testing.assert_array_equal(many[0].scores, many[3].scores)  # the same text, once
+    # The same text is encoded once; its two columns of the batch's product may still round
+    # apart (seen on AVX2: a GEMM's edge columns sum in another order), by an ulp or so.
+    np.testing.assert_allclose(many[0].scores, many[3].scores, rtol=0, atol=1e-6)
     with pytest.raises(ClipFieldsError, match="empty"):
         mem.query_many(["chair", "  "])
     assert mem.query_many([]) == []

@@ -44,6 +44,9 @@ class QueryBatcher:
         self.max_batch = int(max_batch)
         self._waiting: list[tuple[tuple, str, asyncio.Future]] = []
         self._running = 0
+        # The drain loops running now: asyncio keeps only a weak reference to a task, so one
+        # nobody holds may be garbage-collected while it runs.
+        self._tasks: set[asyncio.Task] = set()
         self.stats = {"batches": 0, "queries": 0, "largest": 0, "refused_busy": 0}
 
     def snapshot(self) -> dict:
@@ -71,7 +74,9 @@ class QueryBatcher:
         self._waiting.append((key, text, fut))
         if self._running < self.pool.threads:
             self._running += 1
-            asyncio.ensure_future(self._drain())
+            task = asyncio.ensure_future(self._drain())
+            self._tasks.add(task)
+            task.add_done_callback(self._tasks.discard)
         return await fut
 
     async def _drain(self) -> None:
