@@ -22,10 +22,13 @@ def test_probe_reads_this_cpu():
     assert info.model and info.flags
     assert info.isa == [f for f in cpu.ISA_FLAGS if f in info.flags]
     d = info.describe()
-    assert set(d) == {"model", "isa", "torch_capability", "bf16"}
+    assert set(d) == {"model", "isa", "torch_capability", "bf16", "int8_dot"}
     # bf16 is claimed only where the CPU reports bf16 matrix units
     if not ({"amx_bf16", "avx512_bf16"} & info.flags):
         assert not info.bf16
+    # int8 dot-product units are read from the flags (VNNI, AMX-INT8)
+    assert d["int8_dot"] is info.int8_dot is cpu.has_int8_dot()
+    assert info.int8_dot == bool(cpu.INT8_DOT_FLAGS & info.flags)
 
 
 @pytest.mark.parametrize("bf16", [True, False])

@@ -10,6 +10,7 @@ from hypothesis import strategies as st
 from safetensors.numpy import load_file
 
 import clipfields.store._search as store_search
+from clipfields import cpu
 from clipfields.errors import ClipFieldsError, RunError
 from clipfields.store import (
     FeatureStore,
@@ -109,6 +110,11 @@ def test_int8_scores_match_the_decoded_features(monkeypatch, int_mm):
     """The search computes exactly the dot products of the stored (decoded) features, chunk by
     chunk, on either kernel (integer products with a two-part int8 query, or float chunks)."""
     monkeypatch.setattr(store_search, "_INT_MM", None if int_mm else False)
+    with cpu.override(int8_dot=True):  # the integer kernel's branch on any CPU
+        _check_int8_scores_match_the_decoded_features()
+
+
+def _check_int8_scores_match_the_decoded_features():
     rng = np.random.default_rng(2)
     codes = rng.integers(-127, 128, (1000, 32)).astype(np.int8)
     scale = rng.uniform(0.001, 0.01, 1000).astype(np.float32)
@@ -142,7 +148,8 @@ def test_int8_scores_agree_with_or_without_torch(m, k, n, chunk, seed):
     E = rng.normal(size=(n, k)).astype(np.float32)
     try:
         store_search._INT_MM = None
-        with_torch = h.scores(E)
+        with cpu.override(int8_dot=True):  # the integer kernel's branch on any CPU
+            with_torch = h.scores(E)
         assert store_search._INT_MM is not None  # the torch kernel was tried (torch is loaded)
         store_search._INT_MM = False
         without = h.scores(E)
@@ -151,6 +158,57 @@ def test_int8_scores_agree_with_or_without_torch(m, k, n, chunk, seed):
     s = np.abs(E).max(1) / 127  # the high part's step, per query
     bound = (np.abs(codes).sum(1) * scale)[:, None] * s / 508
     assert (np.abs(with_torch - without) <= bound + 1e-6 * np.abs(without).max()).all()
+
+
+@pytest.mark.parametrize("int8_dot", [True, False])
+def test_the_int8_kernel_follows_the_cpus_int8_units(monkeypatch, int8_dot):
+    """With torch loaded, ``torch._int_mm`` runs only on a CPU with int8 dot-product units
+    (VNNI, AMX-INT8); on AVX2 alone numpy's float32 chunks are the faster kernel (about 5x on
+    an AMD EPYC Zen 2), so the search takes them."""
+    calls = []
+    real = torch._int_mm
+
+    def counting(a, b):
+        calls.append(a.shape)
+        return real(a, b)
+
+    monkeypatch.setattr(store_search, "_INT_MM", None)
+    monkeypatch.setattr(torch, "_int_mm", counting)
+    rng = np.random.default_rng(4)
+    codes = rng.integers(-127, 128, (300, 16)).astype(np.int8)
+    h = HeadStore(codes, np.full(300, 0.01, np.float32), None, chunk=100)
+    E = rng.normal(size=(2, 16)).astype(np.float32)
+    with cpu.override(int8_dot=int8_dot):
+        got = h.scores(E)
+    # the probe runs one product; the search, one a chunk
+    assert len([c for c in calls if c[0] == 100]) == (3 if int8_dot else 0)
+    ref = (codes.astype(np.float64) * 0.01) @ E.T.astype(np.float64)
+    np.testing.assert_allclose(got, ref, rtol=1e-3, atol=1e-3)
+
+
+def test_the_numpy_search_runs_on_one_blas_thread(monkeypatch):
+    """OpenBLAS's idle threads spin after a product; beside the text encoder's threads they
+    took its CPU, so the numpy search keeps BLAS to one thread (and gives the others back)."""
+    from threadpoolctl import threadpool_info
+
+    def blas_threads():
+        return [p["num_threads"] for p in threadpool_info() if p["user_api"] == "blas"]
+
+    seen, real = [], np.matmul
+
+    def spying(*a, **kw):
+        seen.append(blas_threads())
+        return real(*a, **kw)
+
+    before = blas_threads()
+    monkeypatch.setattr(store_search, "_INT_MM", False)  # the numpy kernel
+    monkeypatch.setattr(np, "matmul", spying)
+    codes = np.ones((50, 8), np.int8)
+    got = HeadStore(codes, np.full(50, 0.5, np.float32), None, chunk=20).scores(np.ones((1, 8)))
+    monkeypatch.undo()
+    np.testing.assert_array_equal(got, np.full((50, 1), 4.0, np.float32))
+    assert len(seen) == 3 and all(t and set(t) == {1} for t in seen)
+    assert blas_threads() == before
 
 
 def test_write_store_projects_quantises_and_answers_like_float32(tmp_path):

@@ -11,6 +11,8 @@ with AVX2 only the next), and so do users'. Every CPU-dependent choice goes thro
   Without them oneDNN refuses bf16 primitives ("could not create a primitive descriptor") and
   plain bf16 matmuls are emulated at ~1.5 GFLOP/s.
 - :func:`require_bf16` is the clear refusal used where bf16 is asked for explicitly.
+- :func:`has_int8_dot` says whether int8 GEMMs have dot-product units (VNNI, AMX-INT8); the
+  feature store's int8 search picks its kernel from it.
 
 Tests force the probe with :func:`override` so that both branches of every choice run on any
 machine.
@@ -38,6 +40,7 @@ ISA_FLAGS = (
     "avx512bw",
     "avx512vl",
     "avx512_vnni",
+    "avx_vnni",
     "avx512_bf16",
     "avx512_fp16",
     "amx_tile",
@@ -55,12 +58,15 @@ class CpuInfo:
         flags: every ISA flag the kernel reports, lower case.
         torch_capability: torch's dispatch level (``"AVX512"``, ``"AVX2"``, ``"DEFAULT"``...).
         bf16: bf16 GEMMs run natively here (see :func:`has_bf16`).
+        int8_dot: the CPU has int8 dot-product instructions (VNNI or AMX-INT8), which make
+            ``torch._int_mm`` faster than float32 products (see :func:`has_int8_dot`).
     """
 
     model: str
     flags: frozenset[str] = field(repr=False)
     torch_capability: str
     bf16: bool
+    int8_dot: bool = False
 
     @property
     def isa(self) -> list[str]:
@@ -79,6 +85,7 @@ class CpuInfo:
             "isa": self.isa,
             "torch_capability": self.torch_capability,
             "bf16": self.bf16,
+            "int8_dot": self.int8_dot,
         }
 
 
@@ -138,6 +145,7 @@ def _probe() -> CpuInfo:
         flags=flags,
         torch_capability=str(torch.backends.cpu.get_cpu_capability()),
         bf16=units and _onednn_bf16_works(),
+        int8_dot=bool(INT8_DOT_FLAGS & flags),
     )
 
 
@@ -163,6 +171,19 @@ def cpu_info() -> CpuInfo:
 def has_bf16() -> bool:
     """Whether bf16 GEMMs run natively on this CPU (matrix units and a working oneDNN path)."""
     return cpu_info().bf16
+
+
+#: ISA flags of int8 dot-product units. Without them (AVX2 only) torch's int8 GEMM widens
+#: pairs of bytes in several instructions: measured on an AMD EPYC (Zen 2), ``torch._int_mm``
+#: of ``[65536,32] x [32,2]`` took 3.0 ms, converting the codes to float32 and multiplying in
+#: numpy 0.6 ms; on an Intel Xeon with AMX the integer kernel was the faster of the two.
+INT8_DOT_FLAGS = frozenset({"avx512_vnni", "avx_vnni", "amx_int8"})
+
+
+def has_int8_dot() -> bool:
+    """Whether int8 GEMMs have dot-product units here (VNNI or AMX-INT8): the store's int8
+    search (:mod:`clipfields.store`) uses ``torch._int_mm`` only then."""
+    return cpu_info().int8_dot
 
 
 def require_bf16(what: str) -> None:

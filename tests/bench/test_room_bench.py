@@ -80,6 +80,15 @@ def test_cold_start_row_needs_both_the_time_and_the_memory():
     assert verdict(1.5, 1200.0) == "no"
 
 
+def test_cold_start_row_shows_its_floor_and_ratio():
+    r = result(900.0, 80.0, 280)
+    r["parts"]["room"]["kitchen"]["cold_start"] = {
+        "text": "sofa", "n": 3, "wall_s_p50": 1.5, "wall_s_max": 1.6, "peak_rss_mb": 600.0,
+        "floor_s": 0.12, "over_floor": 12.5, "target_s": 2.0, "target_mb": 1000.0}  # fmt: skip
+    (row,) = [x for x in targets(r) if x[0].startswith("cold start")]
+    assert '`python -c "import numpy"`) 0.12 s: x12.5' in row[1] and row[2] == "yes"
+
+
 def test_cold_start_times_a_real_process_and_reports_its_own_memory(tmp_path):
     """A query on a folder that is not a memory exits 2: the measurement says so, loudly."""
     import pytest

@@ -87,6 +87,33 @@ def test_targets_give_verdicts_from_the_numbers():
     assert rows[step] == "no"
 
 
+def test_text_query_rows_of_issue_19_show_the_floor_beside_the_target():
+    from clipfields.bench.query import text_query_floors
+    from clipfields.bench.runner import targets
+
+    tq = {k: {"points": n, "p50_ms": p50, "p99_ms": p50 + 9, "encode_p50_ms": 30.0,
+              "dtype": "int8", "dims": 32}
+          for k, n, p50 in (("50k", 50_000, 40.0), ("200k", 200_000, 45.0),
+                            ("1000k", 1_000_000, 120.0))}  # fmt: skip
+    te = {"ensemble": {"floor_ms": 30.0}, "plain": {"floor_ms": 10.0}}
+    f = text_query_floors(tq, te, {"memory_bandwidth_Bps": 1e10})
+    # the default template's encoding floor plus points x dims bytes at 10 GB/s
+    assert f["1000k"]["search_floor_ms"] == 3.2 and f["1000k"]["floor_ms"] == 33.2
+    assert f["200k"]["over_floor"] == round(45.0 / 30.64, 2)
+    assert f["50k"]["target_p50_ms"] is None and f["1000k"]["target_p50_ms"] == 100.0
+    assert text_query_floors(tq, te, {}) == {}  # no bandwidth measured: no floor
+    q = {"text_query": tq, "text_query_floors": f}
+    rows = {t: (m, met) for t, m, met in targets({"parts": {"query": q}, "ratios": {}})}
+    row = [(k, v) for k, v in rows.items() if "issue 19" in k]
+    assert [k.split(" (")[0] for k, _ in row] == [
+        "text query p50 <= 50 ms at 200,000 points",
+        "text query p50 <= 100 ms at 1,000,000 points",
+    ]
+    assert row[0][1] == ("45.0 ms; floor 30.6 ms (encoding 30.0 + reading the store 0.64): "
+                         "x1.47", "yes")  # fmt: skip
+    assert row[1][1][1] == "no"
+
+
 def test_targets_show_the_training_floor_and_the_visual_head():
     from clipfields.bench.runner import targets
 

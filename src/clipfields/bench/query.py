@@ -44,6 +44,9 @@ TARGET_QUERY_P50_MS = 100.0
 TARGET_SEGMENT_S = 1.0
 #: Target (issue 19): a query's text encoded in at most this, on the CPU.
 TARGET_TEXT_ENCODING_MS = 25.0
+#: Targets (issue 19): text query p50, encoding included, by scene size (the keys of
+#: ``text_query``), each beside its floor (:func:`text_query_floors`).
+TARGET_QUERY_P50_MS_BY_SIZE = {"200k": 50.0, "1000k": 100.0}
 #: The store dims of the text query part: the room benchmark's apartment keeps 32 of 768
 #: (``StoreConfig.energy``).
 STORE_DIMS = 32
@@ -133,9 +136,9 @@ def bench_text_encoding(enc, queries: list[str]) -> dict:
     sentence-transformers): p50 over ``queries`` of one prompt (template ``plain``) and of the
     default template's prompts in one batch (:data:`clipfields.text.DEFAULT_TEMPLATE`), the
     least cosine between the two backends, and the machine's floor for each: the transformer
-    layers' FLOPs (2 x their parameters x the padded tokens) at the fp32 rate torch measures
-    for a matmul of the feed-forward layer's shape at that many tokens. Target (issue 19):
-    <= 25 ms for a query's text."""
+    layers' FLOPs (2 x their parameters x the padded tokens) at the best fp32 rate torch
+    measures here, that of a 2048^3 product (or of the feed-forward layer's shape at that many
+    tokens, were it higher). Target (issue 19): <= 25 ms for a query's text."""
     from clipfields.bench.limits import matmul_flops
     from clipfields.text import DEFAULT_TEMPLATE, template_texts
 
@@ -144,18 +147,23 @@ def bench_text_encoding(enc, queries: list[str]) -> dict:
     hidden = int(bert.config.hidden_size)
     layer_params = sum(p.numel() for n, p in bert.named_parameters() if "embeddings" not in n)
     tok = torch_enc.model.tokenizer
+    # The floor's rate: the best fp32 rate torch reaches here, a large square product's (at a
+    # few tokens torch's own rate is far lower, and ONNX Runtime beats it: no floor at all).
+    peak = matmul_flops(2048, 2048, 2048)
     out: dict = {"text_encoder": enc.name, "layer_params": int(layer_params),
-                 "target_ms": TARGET_TEXT_ENCODING_MS}  # fmt: skip
+                 "target_ms": TARGET_TEXT_ENCODING_MS, "fp32_peak_flops": peak}  # fmt: skip
     for template in ("plain", DEFAULT_TEMPLATE):
         prompts = [template_texts([q], template)[0] for q in queries]
         tokens = [int(np.prod(tok(p, padding=True, return_tensors="np")["input_ids"].shape))
                   for p in prompts]  # fmt: skip
         t_med = int(statistics.median(tokens))
         flops = 2 * layer_params * t_med
-        rate = matmul_flops(t_med, hidden, 4 * hidden)
+        at_shape = matmul_flops(t_med, hidden, 4 * hidden)
+        rate = max(at_shape, peak)
         floor_ms = 1e3 * flops / rate
         row: dict = {"prompts": len(prompts[0]), "tokens_p50": t_med,
-                     "floor_ms": round(floor_ms, 2), "fp32_flops_at_shape": rate}  # fmt: skip
+                     "floor_ms": round(floor_ms, 2), "fp32_flops_at_shape": at_shape,
+                     "fp32_flops_floor_rate": rate}  # fmt: skip
         embs = {}
         for name, e in (("default", enc.enc), ("torch", torch_enc)):
             e.encode(prompts[0])  # warm-up
@@ -258,8 +266,32 @@ def bench_look_at() -> dict:
     }
 
 
-def run(quick: bool = False) -> dict:
-    """Run the query benchmark; returns a nested dict of timings."""
+def text_query_floors(text_query: dict, text_encoding: dict, limits: dict | None) -> dict:
+    """The floor of each scene's text query, ms: the default template's encoding floor
+    (:func:`bench_text_encoding`) plus one read of the store's codes (``points x dims`` bytes of
+    int8) at the memory bandwidth ``limits`` measured; with the measured p50 over it and the
+    issue-19 target where there is one. Empty without a bandwidth."""
+    from clipfields.text import DEFAULT_TEMPLATE
+
+    bw = (limits or {}).get("memory_bandwidth_Bps")
+    enc = text_encoding.get(DEFAULT_TEMPLATE, {}).get("floor_ms")
+    if not bw or enc is None:
+        return {}
+    out = {}
+    for k, v in text_query.items():
+        width = 1 if v["dtype"] == "int8" else 4
+        search = 1e3 * v["points"] * v["dims"] * width / bw
+        floor = enc + search
+        out[k] = {"floor_ms": round(floor, 2), "encoding_floor_ms": enc,
+                  "search_floor_ms": round(search, 3),
+                  "over_floor": round(v["p50_ms"] / floor, 2),
+                  "target_p50_ms": TARGET_QUERY_P50_MS_BY_SIZE.get(k)}  # fmt: skip
+    return out
+
+
+def run(quick: bool = False, limits: dict | None = None) -> dict:
+    """Run the query benchmark; returns a nested dict of timings. ``limits`` (the machine's,
+    :func:`clipfields.bench.limits.measure`) gives the text queries their floors."""
     enc = _Encoder()
     sizes = [5_000, 20_000] if quick else [50_000, 200_000, 1_000_000]
     res = {
@@ -270,6 +302,7 @@ def run(quick: bool = False) -> dict:
         "segment_640x480": bench_segment(20_000 if quick else 200_000, not quick, enc),
         "look_at": bench_look_at(),
     }
+    res["text_query_floors"] = text_query_floors(res["text_query"], res["text_encoding"], limits)
     q200 = res["text_query"].get("200k")
     res["target_text_query_p50_ms"] = TARGET_QUERY_P50_MS
     res["target_segment_s"] = TARGET_SEGMENT_S

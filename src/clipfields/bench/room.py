@@ -332,24 +332,36 @@ def cold_start(mem: Path, text: str = "sofa", repeats: int = 3) -> dict:
     ``ru_maxrss``), median and max. The encoder's one-off ONNX export is done already (the
     query child ran first); what is measured is every later process. Targets (issue 19):
     <= 2 s and <= 1 GB."""
+    walls, rss = _processes([sys.executable, "-m", "clipfields", "query", str(mem), text],
+                            repeats)  # fmt: skip
+    floor, _ = _processes([sys.executable, "-c", "import numpy"], repeats)
+    p50 = sorted(walls)[len(walls) // 2]
+    floor_p50 = sorted(floor)[len(floor) // 2]
+    return {"text": text, "n": repeats, "wall_s_p50": round(p50, 2),
+            "wall_s_max": round(max(walls), 2), "peak_rss_mb": round(max(rss), 1),
+            "floor_s": round(floor_p50, 3), "over_floor": round(p50 / floor_p50, 1),
+            "target_s": TARGET_COLD_START_S, "target_mb": TARGET_COLD_START_MB}  # fmt: skip
+
+
+def _processes(cmd: list[str], repeats: int) -> tuple[list[float], list[float]]:
+    """Run ``cmd`` ``repeats`` times: wall seconds from start to exit and peak RSS (MB) of
+    each run. The floor of a cold start is ``python -c "import numpy"``: a new interpreter
+    and the one library any answer from the store needs, nothing of ours."""
     env = {**os.environ, "OMP_WAIT_POLICY": os.environ.get("OMP_WAIT_POLICY", "PASSIVE")}
     walls, rss = [], []
     for _ in range(repeats):
         with tempfile.TemporaryFile() as err:
             t0 = time.perf_counter()
-            p = subprocess.Popen([sys.executable, "-m", "clipfields", "query", str(mem), text],
-                                 stdout=subprocess.DEVNULL, stderr=err, env=env)  # fmt: skip
+            p = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=err, env=env)
             _, status, usage = os.wait4(p.pid, 0)  # the child's own rusage (Popen not reaping)
             walls.append(time.perf_counter() - t0)
             p.returncode = os.waitstatus_to_exitcode(status)
             if p.returncode:
                 err.seek(0)
-                raise RuntimeError(f"clipfields query {mem}: exit {p.returncode}: "
+                raise RuntimeError(f"{' '.join(cmd[1:])}: exit {p.returncode}: "
                                    f"{err.read().decode(errors='replace')[-400:]}")  # fmt: skip
         rss.append(usage.ru_maxrss / 1024)
-    return {"text": text, "n": repeats, "wall_s_p50": round(sorted(walls)[len(walls) // 2], 2),
-            "wall_s_max": round(max(walls), 2), "peak_rss_mb": round(max(rss), 1),
-            "target_s": TARGET_COLD_START_S, "target_mb": TARGET_COLD_START_MB}  # fmt: skip
+    return walls, rss
 
 
 def _deploy(run: Path, mem: Path, quality: str | None, quick: bool, limits, points: int) -> dict:

@@ -149,7 +149,9 @@ def _room_rows(room: dict) -> list[tuple[str, str, str]]:
             rows.append((f"cold start: `clipfields query MEMORY \"{cs['text']}\"` as a new process "
                          f"<= {cs['target_s']:g} s, <= {cs['target_mb']:g} MB: {what}",
                          f"{cs['wall_s_p50']:.2f} s (max {cs['wall_s_max']:.2f} of {cs['n']}), "
-                         f"{cs['peak_rss_mb']:.0f} MB",
+                         f"{cs['peak_rss_mb']:.0f} MB" + (
+                             f"; floor (`python -c \"import numpy\"`) {cs['floor_s']:.2f} s: "
+                             f"x{cs['over_floor']:g}" if "floor_s" in cs else ""),
                          _both(_met(cs["wall_s_p50"], cs["target_s"]),
                                _met(cs["peak_rss_mb"], cs["target_mb"]))))  # fmt: skip
         mb = x["memory_size"]["bytes"] / 1e6
@@ -285,6 +287,15 @@ def targets(result: dict) -> list[tuple[str, str, str]]:
             if k in q["text_query"]:
                 rows.append((f"text query p50 at {k} points", f"{q['text_query'][k]['p50_ms']:.1f} ms",
                              "-"))  # fmt: skip
+    for k, f in q.get("text_query_floors", {}).items():  # issue 19: beside its floor
+        if f.get("target_p50_ms") is None:
+            continue
+        v = q["text_query"][k]
+        rows.append((f"text query p50 <= {f['target_p50_ms']:g} ms at {v['points']:,} points "
+                     "(issue 19; default template, encoding included)",
+                     f"{v['p50_ms']:.1f} ms; floor {f['floor_ms']:.1f} ms (encoding "
+                     f"{f['encoding_floor_ms']:.1f} + reading the store {f['search_floor_ms']:.2f})"
+                     f": x{f['over_floor']:.2f}", _met(v["p50_ms"], f["target_p50_ms"])))  # fmt: skip
     te = q.get("text_encoding", {})
     for k, v in te.items():
         if not (isinstance(v, dict) and "default" in v):

@@ -4,10 +4,11 @@ query), :class:`FeatureStore` (the heads of a scene) and :func:`open_store` (a s
 memory-mapped).
 
 The int8 products run in ``torch._int_mm`` (exact int32 sums against a two-part int8 query)
-when the process has torch loaded already (a server, training, the viewer); otherwise in numpy,
-each chunk of codes in float32 against the float query: within the two-part query's rounding
-of the same scores, and a one-shot query does not import torch (about a second) for one
-product.
+when the process has torch loaded already (a server, training, the viewer) and the CPU has
+int8 dot-product units (VNNI, AMX-INT8: :func:`clipfields.cpu.has_int8_dot`); otherwise in
+numpy, each chunk of codes in float32 against the float query: within the two-part query's
+rounding of the same scores, and a one-shot query does not import torch (about a second) for
+one product. On an AVX2-only CPU the numpy chunks are the faster kernel (about 5x).
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from clipfields import cpu
 from clipfields.errors import RunError
 from clipfields.store._format import (
     FLOAT32_LIMIT_BYTES,
@@ -43,10 +45,14 @@ _INT_MM: bool | None = None
 
 
 def _torch_int_mm():
-    """torch, when it is loaded in this process and its ``_int_mm`` runs here; else None."""
+    """torch, when it is loaded in this process, its ``_int_mm`` runs here and the CPU has
+    int8 dot-product units (:func:`clipfields.cpu.has_int8_dot`); else None (numpy's float32
+    chunks, the faster kernel without those units)."""
     global _INT_MM
     torch = sys.modules.get("torch")
     if torch is None or _INT_MM is False:
+        return None
+    if not cpu.has_int8_dot():  # (its probe imports torch, loaded by now)
         return None
     if _INT_MM is None:
         _INT_MM = _int_mm_ok()
@@ -72,6 +78,22 @@ def one_thread():
         yield
     finally:
         torch.set_num_threads(n)
+
+
+_BLAS = None
+
+
+def one_blas_thread():
+    """numpy's BLAS (OpenBLAS) on one thread for the block, as :func:`one_thread` does for
+    torch, and for the same reasons. OpenBLAS's idle threads also spin for a while after each
+    call (they ignore ``OMP_WAIT_POLICY``): beside the text encoder's ONNX Runtime threads on 2
+    cores, a query's encoding took 100 ms instead of 60 (AMD EPYC, 200k points)."""
+    global _BLAS
+    if _BLAS is None:
+        from threadpoolctl import ThreadpoolController  # lazy: the numpy search's alone
+
+        _BLAS = ThreadpoolController()  # the BLAS libraries loaded now (numpy's)
+    return _BLAS.limit(limits=1, user_api="blas")
 
 
 #: The low part of a split query counts in steps of ``s / LO_STEPS`` (``s``: the high part's).
@@ -148,8 +170,9 @@ class HeadStore:
                     torch.mm(r.float(), tw, out=tout[a:b])  # exact: |sums| < 2**24
         elif dt == np.int8:  # numpy: one chunk of codes in float32 at a time, the float query
             qf = np.ascontiguousarray(q.T, np.float32)
-            for a, b in self._chunks():
-                np.matmul(self.codes[a:b].astype(np.float32), qf, out=out[a:b])
+            with one_blas_thread():
+                for a, b in self._chunks():
+                    np.matmul(self.codes[a:b].astype(np.float32), qf, out=out[a:b])
         else:  # float codes (an in-memory store of full features): torch's float16 products
             import torch  # lazy: float stores are in-memory ones, beside a field
 
