@@ -59,7 +59,7 @@ format: setup
 
 # The whole suite, slow real-data tests included (what CI runs; ~10 min on 2 cores).
 test: lint setup-browser
-	$(BIN)/python -m pytest -m "slow or not slow" -q
+	$(BIN)/python -m pytest -m "slow or not slow" -q --durations=25
 
 # The fast default set (plain `pytest` runs the same): ~1 min.
 test-fast: lint
