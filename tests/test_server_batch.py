@@ -68,7 +68,9 @@ def test_queries_of_different_options_are_answered_apart_in_one_batch():
     assert sorted(calls) == [(("semantic", 3), ["y"]), (("semantic", 5), ["x", "z"])]
 
 
-def test_past_max_waiting_a_query_is_refused_with_429_and_the_rest_are_answered():
+def _held_answer():
+    """``(answer, started, release)``: an ``answer`` that echoes its texts once ``release`` is
+    set, and sets ``started`` when a batch reaches it (so a test can hold the one worker)."""
     release = threading.Event()
     started = threading.Event()
 
@@ -76,6 +78,12 @@ def test_past_max_waiting_a_query_is_refused_with_429_and_the_rest_are_answered(
         started.set()
         assert release.wait(30)
         return list(texts)
+
+    return answer, started, release
+
+
+def test_past_max_waiting_a_query_is_refused_with_429_and_the_rest_are_answered():
+    answer, started, release = _held_answer()
 
     async def main():
         b = _batcher(answer, max_waiting=2, max_batch=2)
@@ -99,13 +107,7 @@ def test_past_max_waiting_a_query_is_refused_with_429_and_the_rest_are_answered(
 def test_the_batcher_holds_its_drain_task_while_it_runs_and_lets_go_after():
     """asyncio keeps only weak references to tasks: a drain loop nobody holds could be
     garbage-collected mid-batch, leaving its queries waiting for ever."""
-    release = threading.Event()
-    started = threading.Event()
-
-    def answer(key, texts):
-        started.set()
-        assert release.wait(30)
-        return list(texts)
+    answer, started, release = _held_answer()
 
     async def main():
         b = _batcher(answer)
