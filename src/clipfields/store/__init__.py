@@ -19,7 +19,10 @@ the ``[k,D]`` basis: one pass over the codes, in chunks of ``StoreConfig.chunk``
 codes the product runs in integers (``torch._int_mm``, exact int32 sums) against the query
 quantised in two int8 parts, ``B e ~ s (q_hi + q_lo / 254)``: each query coordinate within
 ``max|B e| / 64516``, so the query side costs ~1e-5 of the score's range; the codes' rounding
-(at most ``scale_i / 2`` a coordinate) is the store's own error. Where that kernel is missing, chunks are converted to float32 one at a time.
+(at most ``scale_i / 2`` a coordinate) is the store's own error. That kernel runs where torch
+is loaded and the CPU has int8 dot-product units (:func:`clipfields.cpu.has_int8_dot`);
+elsewhere chunks are converted to float32 one at a time and multiplied by the float query in
+numpy on one BLAS thread (on an AVX2-only CPU, the faster of the two).
 
 Storage: one safetensors file, written in a single streamed pass (the header is known before
 the data: shapes follow from the scene size and ``k``), read back memory-mapped

@@ -87,7 +87,11 @@ def one_blas_thread():
     """numpy's BLAS (OpenBLAS) on one thread for the block, as :func:`one_thread` does for
     torch, and for the same reasons. OpenBLAS's idle threads also spin for a while after each
     call (they ignore ``OMP_WAIT_POLICY``): beside the text encoder's ONNX Runtime threads on 2
-    cores, a query's encoding took 100 ms instead of 60 (AMD EPYC, 200k points)."""
+    cores, a query's encoding took 100 ms instead of 60 (AMD EPYC, 200k points).
+
+    The BLAS thread count is process-wide: two threads searching at once (a server's workers)
+    may leave it at one after both blocks, as the second restores what it saw. One BLAS thread
+    is what such a process wants anyway; nothing else of ours relies on more."""
     global _BLAS
     if _BLAS is None:
         from threadpoolctl import ThreadpoolController  # lazy: the numpy search's alone
