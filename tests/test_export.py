@@ -160,10 +160,15 @@ class Text:
     def encode(self, texts):
         return np.stack([word_vec(t) for t in texts])
 
+UNNEEDED = {unneeded!r}
 mem = clipfields.load(sys.argv[1], text_encoder=Text())
 res = mem.query("book")
-print(res.best_index, "torch" in sys.modules)
+print(res.best_index, "torch" in sys.modules,
+      ",".join(m for m in UNNEEDED if m in sys.modules) or "-")
 """
+#: Modules a query never needs (look_at's occupancy grid): ~170 ms of a cold start on the AMD
+#: EPYC (``python -X importtime``).
+UNNEEDED = ("scipy.ndimage",)
 
 
 def test_a_query_on_an_exported_memory_does_not_import_torch(run, tmp_path):
@@ -174,11 +179,12 @@ def test_a_query_on_an_exported_memory_does_not_import_torch(run, tmp_path):
     import sys
 
     export_memory(run, tmp_path / "mem", progress=False)
-    code = ONE_SHOT.format(dim=D)
+    code = ONE_SHOT.format(dim=D, unneeded=UNNEEDED)
     p = subprocess.run([sys.executable, "-c", code, str(tmp_path / "mem")], capture_output=True,
                        text=True, timeout=300)  # fmt: skip
     assert p.returncode == 0, p.stderr[-2000:]
-    best, torch_loaded = p.stdout.split()
+    best, torch_loaded, unneeded = p.stdout.split()
     assert torch_loaded == "False"
+    assert unneeded == "-"  # nor scipy's image module
     here = clipfields.load(tmp_path / "mem", text_encoder=FakeText()).query("book")
     assert int(best) == here.best_index

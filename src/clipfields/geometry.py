@@ -11,7 +11,6 @@ Conventions used throughout clipfields:
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 # Flips the camera's y and z axes: OpenGL (x right, y up, z back) <-> OpenCV (x right, y down,
 # z forward). Its own inverse.
@@ -40,6 +39,8 @@ def opencv_to_opengl(pose: np.ndarray) -> np.ndarray:
 
 def pose_from_quaternion(q_xyzw, t) -> np.ndarray:
     """``[4,4]`` pose from a unit quaternion ``(qx, qy, qz, qw)`` and a translation ``[3]``."""
+    from scipy.spatial.transform import Rotation  # lazy: ~90 ms of imports, poses only
+
     T = np.eye(4)
     T[:3, :3] = Rotation.from_quat(np.asarray(q_xyzw, dtype=np.float64)).as_matrix()
     T[:3, 3] = np.asarray(t, dtype=np.float64)

@@ -31,12 +31,14 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
-from scipy import ndimage
-from scipy.spatial import cKDTree
 
 from clipfields.errors import ClipFieldsError
+
+if TYPE_CHECKING:  # annotations only; scipy.spatial and ndimage load where a plan needs them
+    from scipy.spatial import cKDTree
 
 
 def _unit(v) -> np.ndarray:
@@ -70,6 +72,8 @@ def point_normals(
     xyz = np.asarray(xyz, dtype=np.float64)
     rng = np.random.default_rng(seed)
     idx = rng.choice(len(xyz), min(sample, len(xyz)), replace=False)
+    from scipy.spatial import cKDTree  # lazy: a query that plans nothing never loads it
+
     tree = cKDTree(xyz)
     _, nn = tree.query(xyz[idx], k=min(k, len(xyz)))
     nb = xyz[nn] - xyz[nn].mean(axis=1, keepdims=True)
@@ -267,6 +271,8 @@ def build_occupancy(
     occ = np.zeros(shape, bool)
     fl = np.abs(h) <= floor_tolerance
     floor[ij[fl, 0], ij[fl, 1]] = True
+    from scipy import ndimage  # lazy: ~170 ms of imports, occupancy grids only
+
     # Fill one-cell gaps between floor samples (sparse voxels, sensor speckle).
     floor = ndimage.binary_closing(floor, structure=np.ones((3, 3), bool)) | floor
     ob = (h > step_height) & (h < robot_height)
@@ -471,6 +477,8 @@ def plan_look_at(
     clr = occ.clearance[ij[:, 0], ij[:, 1]]
     order = np.lexsort((-np.minimum(clr, 1.0), np.round(np.abs(dist - preferred_distance), 2)))
     if tree is None:
+        from scipy.spatial import cKDTree  # lazy: (as above)
+
         tree = cKDTree(xyz)
     cams = frame.to_world(centres, camera_height)
     checked = 0

@@ -54,7 +54,6 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import sparse
 from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components as _cc
 
 from clipfields.errors import ClipFieldsError
 from clipfields.fusion import voxel_coords
@@ -245,8 +244,11 @@ def connected_components(xyz: np.ndarray, cell: float) -> np.ndarray:
         rows.append(np.flatnonzero(hit))
         cols.append(pos[hit])
     r, c = np.concatenate(rows), np.concatenate(cols)
+    # lazy: csgraph loads scipy.sparse.linalg and scipy.linalg (~180 ms), grouping only
+    from scipy.sparse.csgraph import connected_components
+
     g = coo_matrix((np.ones(len(r), np.int8), (r, c)), shape=(len(uniq), len(uniq)))
-    _, lab = _cc(g, directed=False)
+    _, lab = connected_components(g, directed=False)
     comp = lab[inv]
     sizes = np.bincount(comp)
     rank = np.empty_like(sizes)
