@@ -193,3 +193,30 @@ def test_segment_answers_unknown_where_no_label_is_likely(minilm):
 
     with pytest.raises(ClipFieldsError, match="fraction in"):
         mem.segment(depth, np.eye(4), K, unknown=1.5)
+
+
+def test_structure_answers_only_the_query_that_names_it(minilm):
+    vocab = ["wall", "tissue box", "book"]  # the floor slab of the shelf, labelled wall
+    xyz, lab, _ = shelf()
+    E = minilm.encode(vocab)
+    sem = E[lab] + 0.02 * np.random.default_rng(0).normal(size=(len(xyz), E.shape[1]))
+    mem = Memory(xyz, None, {"semantic": sem.astype(np.float32)}, vocab, E, text_encoder=minilm)
+    assert [o.label for o in mem.objects()[0] if o.structure] == ["wall"]
+    r = mem.query("the wall")
+    assert r.objects[0]["label"] == "wall" and r.objects[0]["structure"] is True
+    for text in ("a book", "a black screen on the wall", "a red bicycle"):
+        r = mem.query(text)
+        assert all(o["label"] != "wall" for o in r.objects), (text, r.objects)
+
+
+def test_a_label_whose_object_grouping_lost_is_not_its_own_reference(minilm):
+    vocab = VOCAB + ["lamp"]  # a label with no points: grouping has no lamp object
+    xyz, lab, _ = shelf()
+    E = minilm.encode(vocab)
+    sem = E[lab] + 0.02 * np.random.default_rng(0).normal(size=(len(xyz), E.shape[1]))
+    mem = Memory(xyz, None, {"semantic": sem.astype(np.float32)}, vocab, E, text_encoder=minilm)
+    assert "lamp" not in {o.label for o in mem.objects()[0]}
+    ref = mem.query("lamp").found_rule["reference"]
+    assert ref != "lamp"
+    names = list(mem.found_rule.names())
+    assert mem._reference()[1][names.index("lamp")]  # near: taken to be in the scene

@@ -16,10 +16,13 @@ from clipfields.objects import (
     connected_components,
     group_objects,
     instances_are_real,
+    is_structure,
     mean_operator,
+    names_structure,
     object_index,
     object_means,
     rank_objects,
+    reference_near,
 )
 
 
@@ -200,3 +203,92 @@ def test_object_means_is_the_mean_over_each_objects_points(owner, seed):
     op = mean_operator(owner, n)
     np.testing.assert_allclose(object_means(scores, owner, n), want, rtol=1e-6, atol=1e-7)
     np.testing.assert_allclose(object_means(scores, owner, n, op), want, rtol=1e-6, atol=1e-7)
+
+
+def fridge_and_sliver():
+    """A large 'refrigerator' slab (confident), a 40-point sliver labelled refrigerator too but
+    with low confidence (a piece of wall), a 'box' slab and a 'wall' slab."""
+    big = slab(0.0, 0.3, 0.0, 0.3, z=0.5)  # 3600 points
+    sliver = slab(1.0, 1.04, 0.0, 0.05, z=0.5)  # 8 x 10 = 80 points... keep 40 of them
+    sliver = sliver[:40]
+    box = slab(0.0, 0.1, 0.6, 0.7, z=0.2)
+    wall = slab(-0.5, 1.5, 1.0, 1.5, z=0.0, step=0.01)
+    xyz = np.concatenate([big, sliver, box, wall])
+    ids = np.concatenate([np.zeros(len(big)), np.zeros(len(sliver)), np.ones(len(box)),
+                          np.full(len(wall), 2)]).astype(np.int64)  # fmt: skip
+    best = np.concatenate([np.full(len(big), 0.8), np.full(len(sliver), 0.75),
+                           np.full(len(box), 0.8), np.full(len(wall), 0.8)]).astype(np.float32)  # fmt: skip
+    part = np.concatenate([np.full(len(big), 0), np.full(len(sliver), 1), np.full(len(box), 2),
+                           np.full(len(wall), 3)])  # fmt: skip
+    return xyz, ids, best, part
+
+
+FRIDGE_VOCAB = ["refrigerator", "box", "wall"]
+
+
+def test_slivers_are_dropped_relative_to_their_labels_largest_object():
+    xyz, ids, best, part = fridge_and_sliver()
+    objs = group_objects(xyz, ids, best, FRIDGE_VOCAB, point_spacing=0.005)
+    fridges = [o for o in objs if o.label == "refrigerator"]
+    assert len(fridges) == 1 and fridges[0].point_count == int((part == 0).sum())
+    # an absolute floor alone keeps it (40 >= 30 points)
+    loose = ObjectConfig(min_label_fraction=0.0, min_scene_fraction=0.0)
+    objs = group_objects(xyz, ids, best, FRIDGE_VOCAB, config=loose, point_spacing=0.005)
+    assert [o.label for o in objs].count("refrigerator") == 2
+    # the confidence floor, relative to the label's largest object's score
+    strict = ObjectConfig(min_label_fraction=0.0, min_scene_fraction=0.0, min_label_score=0.95)
+    objs = group_objects(xyz, ids, best, FRIDGE_VOCAB, config=strict, point_spacing=0.005)
+    assert [o.label for o in objs].count("refrigerator") == 1
+    # the scene floor: a label whose only object is tiny beside the scene's objects
+    ids2 = ids.copy()
+    ids2[part == 1] = 1  # the sliver is now a 'box' part far from the box: 40 of 400 points
+    cfg = ObjectConfig(min_label_fraction=0.0, min_scene_fraction=0.05)
+    objs = group_objects(xyz, ids2, best, FRIDGE_VOCAB, config=cfg, point_spacing=0.005)
+    assert all(o.point_count >= 0.05 * 400 for o in objs)
+
+
+def test_a_low_confidence_sliver_does_not_outrank_the_large_object_of_its_label():
+    xyz, ids, best, part = fridge_and_sliver()
+    loose = ObjectConfig(min_label_fraction=0.0, min_scene_fraction=0.0)
+    # the sliver's own cosine (0.75) is lower than the real refrigerator's (0.8), its query
+    # score a little below the refrigerator's
+    objs = group_objects(xyz, ids, best, FRIDGE_VOCAB, config=loose, point_spacing=0.005)
+    owner = object_index(objs, len(xyz))
+    s = np.select([part == 0, part == 1], [0.7, 0.68], 0.0).astype(np.float32)
+    ans = rank_objects(objs, owner, s, s)
+    top = objs[int(ans.order[0])]
+    assert top.label == "refrigerator" and top.point_count == int((part == 0).sum())
+    # the old relative score (mean over the object's own score) put the sliver first
+    sliver = next(o for o in objs if o.point_count == 40)
+    assert 0.68 / sliver.score > 0.7 / top.score
+    # support: of two equally scored objects the larger comes first, a small one weighs less
+    assert ans.support[sliver.id] < ans.support[top.id] <= 1.0
+
+
+def test_structure_objects_answer_only_a_query_that_names_them():
+    xyz, ids, best, part = fridge_and_sliver()
+    objs = group_objects(xyz, ids, best, FRIDGE_VOCAB, point_spacing=0.005)
+    wall = next(o for o in objs if o.label == "wall")
+    assert wall.structure and wall.to_json()["structure"] is True
+    assert not any(o.structure for o in objs if o.label != "wall")
+    owner = object_index(objs, len(xyz))
+    s = np.where(part == 3, 0.9, np.where(part == 0, 0.3, 0.1)).astype(np.float32)
+    ans = rank_objects(objs, owner, s, s)  # the wall scores best but is not asked for
+    assert wall.id not in ans.order and objs[int(ans.order[0])].label == "refrigerator"
+    named = rank_objects(objs, owner, s, s, structure_label=FRIDGE_VOCAB.index("wall"))
+    assert objs[int(named.order[0])].label == "wall"
+    # which label a query names: the nearest vocabulary label, a structure one, close enough
+    structure = np.array([False, False, True])
+    assert names_structure(np.array([0.3, 0.2, 0.85]), structure) == 2
+    assert names_structure(np.array([0.3, 0.2, 0.55]), structure) is None  # "a screen on the wall"
+    assert names_structure(np.array([0.9, 0.2, 0.8]), structure) is None  # nearer a fridge
+    assert is_structure("Floor") and is_structure("shelf", {"shelf"}) and not is_structure("sofa")
+
+
+def test_a_labels_own_name_is_never_its_reference():
+    names = ["lamp", "bicycle", "tissue box"]
+    E = np.eye(3, dtype=np.float32)
+    L = np.array([[0.0, 0.0, 1.0]], np.float32)  # the vocabulary: "Lamp" (far in text) ...
+    near = reference_near(E, L[:0], names, ["Lamp"], near=0.99)
+    assert near.tolist() == [True, False, False]  # ... is no reference, even with no objects
+    assert reference_near(E, L, names, ["kleenex tissue box"], 0.9).tolist() == [False, False, True]

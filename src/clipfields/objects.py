@@ -58,10 +58,41 @@ from scipy.sparse import coo_matrix
 from clipfields.errors import ClipFieldsError
 from clipfields.fusion import voxel_coords
 from clipfields.labels.vocab import SCANNET200
+from clipfields.text import normalize_text
 
 #: Calibrated "found" rule settings (see the module docstring and docs/results.md).
-FOUND_MARGIN = -0.079
-FOUND_NEAR = 0.35
+FOUND_MARGIN = -0.245
+FOUND_NEAR = 0.55
+
+#: The 80 COCO class names: with ScanNet200 (indoor furniture and objects), the default
+#: reference names of the found rule (animals, vehicles, food and sports gear too).
+COCO80 = (
+    "person", "bicycle", "car", "motorcycle", "airplane", "bus", "train", "truck", "boat",
+    "traffic light", "fire hydrant", "stop sign", "parking meter", "bench", "bird", "cat", "dog",
+    "horse", "sheep", "cow", "elephant", "bear", "zebra", "giraffe", "backpack", "umbrella",
+    "handbag", "tie", "suitcase", "frisbee", "skis", "snowboard", "sports ball", "kite",
+    "baseball bat", "baseball glove", "skateboard", "surfboard", "tennis racket", "bottle",
+    "wine glass", "cup", "fork", "knife", "spoon", "bowl", "banana", "apple", "sandwich",
+    "orange", "broccoli", "carrot", "hot dog", "pizza", "donut", "cake", "chair", "couch",
+    "potted plant", "bed", "dining table", "toilet", "tv", "laptop", "mouse", "remote",
+    "keyboard", "cell phone", "microwave", "oven", "toaster", "sink", "refrigerator", "book",
+    "clock", "vase", "scissors", "teddy bear", "hair drier", "toothbrush",
+)  # fmt: skip
+
+#: The found rule's default reference names: ScanNet200 then the COCO names it lacks.
+REFERENCE_NAMES = tuple(dict.fromkeys(normalize_text(n) for n in SCANNET200 + COCO80))
+
+#: Structure classes: answer a query only when it names them (:func:`names_structure`); the
+#: run's everything-else (background) class is one too.
+STRUCTURE_LABELS = ("wall", "floor", "ceiling")
+
+#: A query names a structure label when that label is the vocabulary label nearest the query's
+#: text and their text cosine is at least this.
+STRUCTURE_NAME_COS = 0.7
+
+#: The ranking's support weight: an object of ``n`` points weighs ``n / (n + n0)``, ``n0`` this
+#: fraction of the median point count of the scene's answerable objects.
+SUPPORT_FRACTION = 0.02
 
 # The 13 "forward" neighbour offsets of the 26-neighbourhood (each edge is found once).
 _OFFSETS = np.array(
@@ -84,7 +115,15 @@ class ObjectConfig:
         min_relative: a point is confidently labelled when its cosine to its best label is at
             least this fraction of the median cosine of the points that label wins.
         cell: voxel size (m) of the connected-component grid; None: 2.5 x the point spacing.
-        min_points: objects with fewer points are dropped.
+        min_points: objects with fewer points are dropped (an absolute noise floor).
+        min_label_fraction: objects with fewer points than this fraction of their label's
+            largest object are dropped (a sliver of wall labelled refrigerator beside the real
+            refrigerator).
+        min_scene_fraction: objects with fewer points than this fraction of the median, over
+            the scene's labels, of each label's largest object are dropped (slivers of a label
+            with no real object in the scene).
+        min_label_score: objects whose score (mean cosine of their points to their label) is
+            below this fraction of the score of their label's largest object are dropped.
         instance_min_fraction: with an instance head, the voxel-connected parts of one instance
             id holding less than this fraction of its points are dropped.
         use_instances: use the instance head when the run has one trained on real instance ids.
@@ -93,6 +132,9 @@ class ObjectConfig:
     min_relative: float = 0.9
     cell: float | None = None
     min_points: int = 30
+    min_label_fraction: float = 0.05
+    min_scene_fraction: float = 0.02
+    min_label_score: float = 0.0
     instance_min_fraction: float = 0.1
     use_instances: bool = True
 
@@ -106,6 +148,10 @@ class ObjectConfig:
             raise ClipFieldsError(f"ObjectConfig.cell must be > 0 metres, got {self.cell}")
         if self.min_points < 1:
             raise ClipFieldsError(f"ObjectConfig.min_points must be >= 1, got {self.min_points}")
+        for name in ("min_label_fraction", "min_scene_fraction", "min_label_score"):
+            v = getattr(self, name)
+            if not 0.0 <= v <= 1.0:
+                raise ClipFieldsError(f"ObjectConfig.{name} must be in [0, 1], got {v}")
         if not 0.0 <= self.instance_min_fraction <= 1.0:
             raise ClipFieldsError(
                 "ObjectConfig.instance_min_fraction must be in [0, 1], got "
@@ -122,7 +168,7 @@ class FoundRule:
             match the query than the best reference name not near the scene.
         near: a reference name whose text cosine to a scene object's label is at least this is
             taken to be in the scene and is not a reference.
-        reference: the reference names (default ScanNet200).
+        reference: the reference names (default :data:`REFERENCE_NAMES`: ScanNet200 and COCO).
     """
 
     margin: float = FOUND_MARGIN
@@ -133,7 +179,7 @@ class FoundRule:
         if self.reference is not None:
             return tuple(self.reference)
 
-        return SCANNET200
+        return REFERENCE_NAMES
 
     def decide(
         self, best_relative: float, query_ref: np.ndarray, ref_near: np.ndarray
@@ -177,6 +223,8 @@ class SceneObject:
         indices: ``[n] int64`` its rows in the scene cloud (not in the JSON).
         background: whether the label is the run's everything-else class.
         source: ``"instance"`` (instance head) or ``"cluster"`` (spatial clustering).
+        structure: a structure class (wall, floor, ceiling, background: :func:`is_structure`),
+            which answers only a query that names it.
     """
 
     id: int
@@ -190,6 +238,7 @@ class SceneObject:
     indices: np.ndarray = field(repr=False)
     background: bool = False
     source: str = "cluster"
+    structure: bool = False
 
     @property
     def extent(self) -> np.ndarray:
@@ -209,6 +258,7 @@ class SceneObject:
             "point_count": int(self.point_count),
             "background": bool(self.background),
             "source": self.source,
+            "structure": bool(self.structure),
         }
 
 
@@ -279,7 +329,7 @@ def instances_are_real(config: dict) -> bool:
     return str(config.get("instance_ids", "source")) != "class"
 
 
-def _make(idx, xyz, label_index, vocab, best, background, source) -> SceneObject:
+def _make(idx, xyz, label_index, vocab, best, background, source, structure) -> SceneObject:
     p = xyz[idx].astype(np.float64)
     return SceneObject(
         id=-1,
@@ -293,6 +343,7 @@ def _make(idx, xyz, label_index, vocab, best, background, source) -> SceneObject
         indices=np.asarray(idx, np.int64),
         background=bool(background),
         source=source,
+        structure=bool(structure),
     )
 
 
@@ -328,7 +379,7 @@ def group_objects(
     cell = cfg.cell if cfg.cell is not None else 2.5 * float(point_spacing or 0.005)
     ok = confident_points(ids, best, cfg.min_relative)
     is_bg = np.array([n in background for n in vocabulary], bool)
-    out: list[SceneObject] = []
+    parts: list[tuple[np.ndarray, int, str]] = []  # (points, label, source)
     rest = ok.copy()
     if instance is not None and cfg.use_instances:
         inst = np.asarray(instance, np.int64)
@@ -348,7 +399,7 @@ def group_objects(
                 part = idx[np.isin(comp, keep)]
                 rest[idx] = False
                 if len(part) >= cfg.min_points:
-                    out.append(_make(part, xyz, int(j), vocabulary, best, is_bg[j], "instance"))
+                    parts.append((part, int(j), "instance"))
     for j in np.unique(ids[rest]):
         idx = np.flatnonzero(rest & (ids == j))
         comp = connected_components(xyz[idx], cell)
@@ -356,11 +407,62 @@ def group_objects(
             part = idx[comp == c]
             if len(part) < cfg.min_points:
                 break  # components are numbered by decreasing size
-            out.append(_make(part, xyz, int(j), vocabulary, best, is_bg[j], "cluster"))
+            parts.append((part, int(j), "cluster"))
+    out = [
+        _make(p, xyz, j, vocabulary, best, is_bg[j], src, is_structure(vocabulary[j], background))
+        for p, j, src in _drop_slivers(parts, best, cfg)
+    ]
     out.sort(key=lambda o: (o.label_index, -o.point_count))
     for i, o in enumerate(out):
         o.id = i
     return out
+
+
+def _drop_slivers(parts, best, cfg: ObjectConfig):
+    """The parts that pass the floors relative to the scene (:class:`ObjectConfig`
+    ``min_label_fraction``, ``min_scene_fraction``, ``min_label_score``)."""
+    if not parts:
+        return []
+    largest: dict[int, tuple[int, float]] = {}  # label -> (its largest part's size, score)
+    for p, j, _ in parts:
+        if len(p) > largest.get(j, (0, 0.0))[0]:
+            largest[j] = (len(p), float(np.mean(best[p])))
+    scene = float(np.median([n for n, _ in largest.values()]))
+    keep = []
+    for p, j, src in parts:
+        n, sc = largest[j]
+        if len(p) < cfg.min_label_fraction * n or len(p) < cfg.min_scene_fraction * scene:
+            continue
+        if float(np.mean(best[p])) < cfg.min_label_score * sc:
+            continue
+        keep.append((p, j, src))
+    return keep
+
+
+def is_structure(label: str, background=frozenset()) -> bool:
+    """Whether ``label`` is a structure class (:data:`STRUCTURE_LABELS`, or one of the run's
+    everything-else ``background`` names)."""
+    return label in background or normalize_text(label) in STRUCTURE_LABELS
+
+
+def names_structure(query_label_cos: np.ndarray, structure: np.ndarray,
+                    threshold: float = STRUCTURE_NAME_COS) -> int | None:  # fmt: skip
+    """The structure label a query names, or None.
+
+    Args:
+        query_label_cos: ``[L]`` the query's text cosine to each vocabulary label.
+        structure: ``[L] bool`` which labels are structure classes.
+        threshold: :data:`STRUCTURE_NAME_COS`.
+
+    Returns:
+        the label index when the label nearest the query is a structure class at cosine
+        ``>= threshold``, else None.
+    """
+    c = np.asarray(query_label_cos, np.float64)
+    if len(c) == 0:
+        return None
+    j = int(np.argmax(c))
+    return j if bool(np.asarray(structure)[j]) and c[j] >= threshold else None
 
 
 def object_index(objects: list[SceneObject], num_points: int) -> np.ndarray:
@@ -398,16 +500,22 @@ class ObjectAnswer:
     """The object-level part of an answer (see :func:`rank_objects`).
 
     Attributes:
-        order: object ids, best first.
+        order: ids of the objects that may answer (structure objects only when the query names
+            them), best first.
         mean: ``[n_objects]`` mean query score over each object's points.
-        relative: ``[n_objects]`` semantic relative score (mean semantic cosine / own score).
-        best_relative: the largest relative score (NaN without objects).
+        relative: ``[n_objects]`` semantic relative score (mean semantic cosine over the
+            object's own score, that own score floored at the scene's median: see the module
+            docstring).
+        best_relative: the relative score of the best object of the semantic ranking (relative
+            score times support) among those in ``order`` (NaN: none).
+        support: ``[n_objects]`` the ranking's support weight of each object.
     """
 
     order: np.ndarray
     mean: np.ndarray
     relative: np.ndarray
     best_relative: float
+    support: np.ndarray | None = None
 
 
 def rank_objects(
@@ -418,6 +526,8 @@ def rank_objects(
     rank_by: str = "relative",
     *,
     op: sparse.csr_matrix | None = None,
+    structure_label: int | None = None,
+    support_fraction: float = SUPPORT_FRACTION,
 ) -> ObjectAnswer:
     """Rank objects for one query.
 
@@ -425,28 +535,55 @@ def rank_objects(
         objects, owner: from :func:`group_objects` / :func:`object_index`.
         scores: ``[M]`` the query's scores in its mode; ``semantic_scores``: ``[M]`` the query's
             semantic cosines (the same array in semantic mode).
-        rank_by: ``"relative"`` (semantic relative score) or ``"mean"`` (mean of ``scores``);
-            ties (two instances of one class) put the larger object first.
+        rank_by: ``"relative"`` (semantic relative score) or ``"mean"`` (mean of ``scores``),
+            each times the object's support weight; ties (two instances of one class) put the
+            larger object first.
         op: :func:`mean_operator` of ``owner``, when built already (a memory keeps one).
+        structure_label: the structure label the query names (:func:`names_structure`): its
+            objects may answer; other structure objects never do.
+        support_fraction: an object of ``n`` points weighs ``n / (n + n0)``, ``n0`` this
+            fraction of the median point count of the objects that may answer.
     """
     n = len(objects)
     if n == 0:
         e = np.zeros(0)
-        return ObjectAnswer(np.zeros(0, np.int64), e, e, float("nan"))
+        return ObjectAnswer(np.zeros(0, np.int64), e, e, float("nan"), e)
     own = np.array([max(o.score, 1e-6) for o in objects])
+    size = np.array([o.point_count for o in objects], np.float64)
+    ok = np.array([not o.structure or o.label_index == structure_label for o in objects])
     op = mean_operator(owner, n) if op is None else op
     mean = object_means(scores, owner, n, op)
     sem = mean if semantic_scores is scores else object_means(semantic_scores, owner, n, op)
-    rel = sem / own
-    key = rel if rank_by == "relative" else mean
-    size = np.array([o.point_count for o in objects])
-    order = np.lexsort((-size, -np.round(key, 6)))
-    return ObjectAnswer(order.astype(np.int64), mean, rel, float(rel.max()))
+    base = ok if ok.any() else np.ones(n, bool)
+    rel = sem / np.maximum(own, float(np.median(own[base])))
+    n0 = support_fraction * float(np.median(size[base]))
+    support = size / (size + n0) if n0 > 0 else np.ones(n)
+    key = (rel if rank_by == "relative" else mean) * support
+    cand = np.flatnonzero(ok)
+    order = cand[np.lexsort((-size[cand], -np.round(key[cand], 6)))]
+    # the found rule judges the semantic ranking's best object, whatever mode ranked
+    best = float(rel[cand[np.argmax((rel * support)[cand])]]) if len(cand) else float("nan")
+    return ObjectAnswer(order.astype(np.int64), mean, rel, best, support)
+
+
+def reference_near(E, L, names, vocabulary, near: float) -> np.ndarray:
+    """``[R] bool``: the reference names (``E [R,D]``) taken to be in the scene: text cosine
+    ``>= near`` to a vocabulary label (``L [V,D]``), or the same name once normalised."""
+    own = {normalize_text(v) for v in vocabulary}
+    same = np.array([normalize_text(n) in own for n in names], bool)
+    if len(L) == 0:
+        return same
+    return same | ((np.asarray(E) @ np.asarray(L).T).max(axis=1) >= near)
 
 
 __all__ = [
     "FOUND_MARGIN",
     "FOUND_NEAR",
+    "COCO80",
+    "REFERENCE_NAMES",
+    "STRUCTURE_LABELS",
+    "STRUCTURE_NAME_COS",
+    "SUPPORT_FRACTION",
     "FoundRule",
     "ObjectAnswer",
     "ObjectConfig",
@@ -455,8 +592,11 @@ __all__ = [
     "connected_components",
     "group_objects",
     "instances_are_real",
+    "is_structure",
+    "names_structure",
     "object_index",
     "mean_operator",
     "object_means",
     "rank_objects",
+    "reference_near",
 ]

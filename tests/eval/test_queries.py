@@ -101,3 +101,50 @@ def test_apc_scene_names_the_demo_frames(apc_path):
     sc = apc_scene()
     assert sc.label_frames == [0, 5, 10] and sc.test_frames == [2, 7, 12]
     assert sc.queries.is_file()
+
+
+def test_joint_margin_is_best_for_the_worst_scene():
+    from clipfields.eval.queries._tune import _best_joint_margin, calibrate_found_joint
+
+    # scene a separates at any margin in (-0.2, 0.1]; scene b only in (-0.5, -0.3]: both at
+    # once can do no better than (-0.2, 0.1] with b's recall 1/2
+    a = (np.array([0.5, 0.3, 0.1, -0.2, -0.4]), np.array([True, True, True, False, False]))
+    b = (np.array([0.2, -0.3, -0.5, -0.6]), np.array([True, True, False, False]))
+    m = _best_joint_margin([a[0], b[0]], [a[1], b[1]])
+    assert m["j"] == pytest.approx(0.5) and m["scenes"][0] == {"recall": 1.0, "fpr": 0.0}
+    assert m["scenes"][1]["recall"] == 0.5 and m["scenes"][1]["fpr"] == 0.0
+    # one scene: the same choice as _best_margin
+    assert _best_joint_margin([a[0]], [a[1]])["margin"] == _best_margin(*a)["margin"]
+    # a reference that is a vocabulary label (close = inf) is never compared with
+    x = {"r": np.array([0.8, 0.2]), "cq": np.array([[0.9, 0.1], [0.1, 0.7]]),
+         "close": np.array([np.inf, 0.1]), "present": np.array([True, False])}  # fmt: skip
+    cal = calibrate_found_joint([x, x], nears=[0.5], names=["s1", "s2"])
+    assert cal["j"] == 1.0 and [s["scene"] for s in cal["scenes"]] == ["s1", "s2"]
+
+
+def test_the_apartment_scene_is_registered_with_its_training():
+    from clipfields.eval.queries import SCENES
+    from clipfields.eval.queries._scenes import APARTMENT_TRAIN
+
+    assert {"apc", "apartment"} <= set(SCENES)
+    assert APARTMENT_TRAIN["steps"] == 400 and APARTMENT_TRAIN["preset"] == "fast"
+
+
+@pytest.fixture(scope="module")
+def apc_memory(tmp_path_factory, apc_path):
+    from clipfields.eval.apc import DEMO_TRAIN
+    from clipfields.eval.queries import build_dataset_for, train_run
+    from clipfields.memory import load
+
+    work = tmp_path_factory.mktemp("apc-queries")
+    ds = build_dataset_for(apc_scene(), work / "dataset")
+    return load(train_run(ds, work / "run", DEMO_TRAIN), progress=False)
+
+
+@pytest.mark.slow
+def test_a_book_on_the_apc_shelf_returns_both_books_first(apc_memory):
+    r = apc_memory.query("a book", top_k=5)
+    assert {o["label"] for o in r.objects[:2]} == {"i_am_a_bunny_book", "laugh_out_loud_joke_book"}
+    # the shelf (the background class) answers only when asked by name
+    assert all(not o["structure"] for o in r.objects)
+    assert apc_memory.query("the background").objects[0]["label"] == "background"

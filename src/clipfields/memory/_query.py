@@ -17,7 +17,7 @@ import numpy as np
 
 from clipfields.errors import ClipFieldsError
 from clipfields.memory._result import QueryResult, l2n, top_k_distinct, zscore
-from clipfields.objects import rank_objects
+from clipfields.objects import is_structure, names_structure, rank_objects, reference_near
 
 MODES = ("semantic", "visual", "both")
 WEIGHT_PRESETS = {"balanced": (1.0, 1.0), "literal": (10.0, 1.0), "visual": (1.0, 10.0)}
@@ -112,8 +112,12 @@ def result(
     ]
     objs, owner = mem.objects()
     sem = s if semantic is None else np.asarray(semantic, np.float32)
+    named = None  # the structure label the query names (walls answer only "the wall")
+    if query_embedding is not None:
+        named = names_structure(mem.label_embeddings @ query_embedding.reshape(-1),
+                                structure_mask(mem))  # fmt: skip
     ans = rank_objects(objs, owner, s, sem, rank_by="relative" if mode == "semantic" else "mean",
-                       op=mem.object_mean_operator())  # fmt: skip
+                       op=mem.object_mean_operator(), structure_label=named)  # fmt: skip
     ranked = []
     for oid in ans.order[: int(top_k)]:
         o = objs[int(oid)]
@@ -153,20 +157,26 @@ def result(
     )
 
 
+def structure_mask(mem) -> np.ndarray:
+    """``[L] bool``: which of the run's labels are structure classes (:func:`~clipfields.
+    objects.is_structure`)."""
+    bg = set(mem.background)
+    return np.array([is_structure(n, bg) for n in mem.vocabulary], bool)
+
+
 def reference(mem) -> tuple[np.ndarray, np.ndarray]:
     """``(E [R,Dt], near [R] bool)``: the found rule's reference names embedded with the
-    run's text encoder, and which are near a label of the scene's objects (memoised for the
+    run's text encoder, and which are near a label of the run's vocabulary (the whole of it:
+    a label whose object the grouping lost is still no reference for itself; memoised for the
     rule's names and ``near``: a memory given another rule recomputes them)."""
     rule = mem.found_rule
     key = (rule.reference, float(rule.near))  # cheap per query: names() follows reference
     with mem._objects_lock:
         ref = mem._ref
     if ref is None or ref[0] != key:
-        objs, _ = mem.objects()
-        E = mem.embed_kept(list(rule.names()))
-        labels = sorted({o.label_index for o in objs})
-        L = mem.label_embeddings[labels] if labels else np.zeros((0, E.shape[1]), np.float32)
-        near = (E @ L.T).max(axis=1) >= key[1] if len(labels) else np.zeros(len(E), bool)
+        names = list(rule.names())
+        E = mem.embed_kept(names)
+        near = reference_near(E, mem.label_embeddings, names, mem.vocabulary, key[1])
         ref = (key, (E, near))
         with mem._objects_lock:
             mem._ref = ref

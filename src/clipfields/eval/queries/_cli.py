@@ -17,7 +17,7 @@ from clipfields.errors import ClipFieldsError
 from clipfields.eval.apc import (
     DEMO_TRAIN,
 )
-from clipfields.eval.queries._methods import build_dataset_for, train_run
+from clipfields.eval.queries._methods import DEFAULT_TRAIN, build_dataset_for, train_run
 from clipfields.eval.queries._scenes import SCENES, SPLITS, QueryScene, load_queries
 from clipfields.eval.queries._score import evaluate, summarise, table
 from clipfields.eval.queries._tune import calibrate, select_field
@@ -60,13 +60,21 @@ def main(argv=None, log=print) -> int:
     p.add_argument("--background", default="background", help="with --capture: id 0's name")
     p.add_argument("--format", default=None, help="with --capture: capture format")
     p.add_argument("--split", choices=SPLITS, default="test", help="which queries (default test)")
-    p.add_argument("--run", help="a trained run of this scene's label frames (default: train)")
+    p.add_argument("--scenes", help="with --calibrate: several registered scenes, comma-separated "
+                   "(e.g. apc,apartment): one found rule chosen for all of them at once")  # fmt: skip
+    p.add_argument("--run", action="append",
+                   help="a trained run of this scene's label frames (default: train); with "
+                   "--scenes, NAME=RUN (repeatable)")  # fmt: skip
+    p.add_argument("--default-training", action="store_true",
+                   help="train each field with the default build settings (TrainConfig(), "
+                   "FieldConfig()) instead of the scene's hand-picked ones")  # fmt: skip
     p.add_argument("--calibrate", action="store_true",
                    help="choose the found rule and compare prompt templates (calibration split)")  # fmt: skip
     p.add_argument("--select", action="store_true",
                    help="compare the candidate field settings (validation frames)")  # fmt: skip
     p.add_argument("--template", choices=list(TEMPLATES),
-                   help="answer with this query template (default: the memory's)")  # fmt: skip
+                   help="answer with this query template (default: the memory's); with "
+                   "--calibrate, calibrate the found rule for this template only")  # fmt: skip
     p.add_argument("--near", type=float, help="the found rule's near (default: the calibrated)")
     p.add_argument("--margin", type=float,
                    help="the found rule's margin (default: the calibrated)")  # fmt: skip
@@ -80,8 +88,67 @@ def main(argv=None, log=print) -> int:
         return e.exit_code
 
 
-def _main(args, log) -> int:
+def _train_or_load(scene: QueryScene, run: str | None, work: Path, default: bool, log):
+    if run:
+        return load(Path(run), progress=False)
+    settings = DEFAULT_TRAIN if default else (scene.train or DEMO_TRAIN)
+    t0 = time.perf_counter()
+    ds = build_dataset_for(scene, work / "dataset")
+    train_run(ds, work / "run", settings)
+    what = "the default build settings" if default else settings
+    log(f"trained the {scene.name} field ({what}) in {time.perf_counter() - t0:.0f} s")
+    return load(work / "run", progress=False)
 
+
+def _runs(args) -> dict[str, str]:
+    out = {}
+    for r in args.run or []:
+        if "=" not in r:
+            raise ClipFieldsError(f"with --scenes, --run takes NAME=RUN, got {r!r}")
+        k, v = r.split("=", 1)
+        out[k.strip()] = v
+    return out
+
+
+def _main_scenes(args, log) -> int:
+    if not args.calibrate:
+        raise ClipFieldsError("--scenes goes with --calibrate (evaluate one scene at a time)")
+    names = [n.strip() for n in args.scenes.split(",") if n.strip()]
+    bad = [n for n in names if n not in SCENES]
+    if bad or len(names) < 1:
+        raise ClipFieldsError(f"unknown scene(s) {bad}; choose from {', '.join(SCENES)}")
+    runs = _runs(args)
+    tmp = None
+    if args.work_dir:
+        work = Path(args.work_dir)
+        work.mkdir(parents=True, exist_ok=True)
+    else:
+        tmp = tempfile.TemporaryDirectory(prefix="cf-queries-")
+        work = Path(tmp.name)
+    try:
+        scenes = [SCENES[n]() for n in names]
+        mems = []
+        for sc in scenes:
+            m = _train_or_load(sc, runs.get(sc.name), work / sc.name, args.default_training, log)
+            if args.template:
+                m.prompt_template = args.template
+            mems.append(m)
+        cal = calibrate(scenes, mems, log, templates=[args.template] if args.template else None)
+        result = {"scenes": names, "calibration": cal,
+                  "default_training": bool(args.default_training)}  # fmt: skip
+        if args.output:
+            Path(args.output).write_text(json.dumps(result, indent=1, default=float))
+    finally:
+        if tmp is not None:
+            tmp.cleanup()
+    return 0
+
+
+def _main(args, log) -> int:
+    if args.scenes:
+        return _main_scenes(args, log)
+    if args.run and len(args.run) > 1:
+        raise ClipFieldsError("one --run per scene; several go with --scenes NAME=RUN")
     scene = scene_from_args(args)
     tmp = None
     if args.work_dir:
@@ -98,14 +165,8 @@ def _main(args, log) -> int:
             log(f"field settings on validation frames of {scene.name} (calibration queries):")
             result["select"] = select_field(scene, work, log)
         else:
-            if args.run:
-                run = Path(args.run)
-            else:
-                t0 = time.perf_counter()
-                ds = build_dataset_for(scene, work / "dataset")
-                run = train_run(ds, work / "run", DEMO_TRAIN)
-                log(f"trained the field ({DEMO_TRAIN}) in {time.perf_counter() - t0:.0f} s")
-            mem = load(run, progress=False)
+            mem = _train_or_load(scene, args.run[0] if args.run else None, work,
+                                 args.default_training, log)  # fmt: skip
             if args.template:  # e.g. what --calibrate chose on this scene's calibration queries
                 mem.prompt_template = args.template
             if args.near is not None or args.margin is not None:
@@ -114,7 +175,9 @@ def _main(args, log) -> int:
                     near=mem.found_rule.near if args.near is None else args.near,
                 )
             if args.calibrate:
-                result["calibration"] = calibrate(scene, mem, log)
+                result["calibration"] = calibrate(
+                    scene, mem, log, templates=[args.template] if args.template else None
+                )
             else:
                 qs = load_queries(scene.queries, args.split)
                 rows = evaluate(scene, mem, qs)

@@ -54,14 +54,48 @@ def build_dataset_for(scene: QueryScene, out: Path, progress: bool = False) -> P
     return build_dataset(scene.capture, out, bc, progress=progress).path
 
 
+#: ``train_run`` settings meaning "what ``clipfields build`` does with no training flags".
+DEFAULT_TRAIN = {"default": True}
+
+
 def train_run(dataset: Path, out: Path, settings: dict, progress: bool = False) -> Path:
-    """Train a field with ``settings`` (``grid``, ``lr``, ``steps``) into ``out``."""
+    """Train a field with ``settings`` into ``out``: ``grid`` (``"compact"``, ``"eval"`` or a
+    dict of :class:`~clipfields.field.HashGridConfig` fields), ``lr``, ``steps``, and optionally
+    ``batch``, ``seed``, ``hidden``, ``preset``; :data:`DEFAULT_TRAIN`: the defaults of
+    ``TrainConfig()`` / ``FieldConfig()`` (through ``clipfields.train.auto_config`` where the
+    package has one)."""
 
     ds = load_dataset(dataset)
-    fc = field_config(settings["grid"], int(ds.text_embeddings.shape[1]))
-    tc = TrainConfig(steps=int(settings["steps"]), batch_size=int(settings.get("batch", 2048)),
-                     lr=float(settings["lr"]), checkpoint_every=0,
-                     seed=int(settings.get("seed", 0)))  # fmt: skip
+    text_dim = int(ds.text_embeddings.shape[1])
+    if settings.get("default"):
+        import clipfields.train as T
+
+        tc, fc = TrainConfig(checkpoint_every=0), FieldConfig(text_dim=text_dim, clip_dim=None)
+        if getattr(T, "auto_config", None) is not None:  # the scene's own settings, if any
+            got = T.auto_config(ds)
+            tc, fc = (got[0], got[1]) if isinstance(got, tuple) else (tc, got)
+        elif getattr(T, "auto_field_config", None) is not None:
+            fc = T.auto_field_config(ds)
+        tc.checkpoint_every = 0
+        fc.text_dim, fc.clip_dim = text_dim, None
+        train(dataset, out, tc, fc, progress=progress, dataset=ds)
+        return out
+    g = settings["grid"]
+    if isinstance(g, dict):
+        fc = FieldConfig(grid=HashGridConfig(**g), text_dim=text_dim, clip_dim=None)
+    else:
+        fc = field_config(g, text_dim)
+    if "hidden" in settings:
+        fc.hidden = int(settings["hidden"])
+    common = {"steps": int(settings["steps"]), "checkpoint_every": 0,
+              "seed": int(settings.get("seed", 0))}  # fmt: skip
+    if "preset" in settings:  # as `clipfields build --preset P --steps N --seed S`
+        extra = {"lr": float(settings["lr"])} if "lr" in settings else {}
+        extra |= {"batch_size": int(settings["batch"])} if "batch" in settings else {}
+        tc = TrainConfig.preset(settings["preset"], **common, **extra)
+    else:
+        tc = TrainConfig(batch_size=int(settings.get("batch", 2048)), lr=float(settings["lr"]),
+                         **common)  # fmt: skip
     train(dataset, out, tc, fc, progress=progress, dataset=ds)
     return out
 
@@ -115,10 +149,8 @@ class Baselines:
             big = c[comp == 0]
             self.parts[j] = big[np.argmin(np.linalg.norm(big - big.mean(0), axis=1))]
         self.mem = mem
-        E_ref = mem._reference()[0]
-        L = mem.label_embeddings[self.present]
-        self.ref_near = (E_ref @ L.T).max(axis=1) >= mem.found_rule.near
-        self.E_ref = E_ref
+        # the same references as the field's rule (near a label of the run's vocabulary)
+        self.E_ref, self.ref_near = mem._reference()
         self.capture = capture
         self.scene = scene
         self._views = {}

@@ -46,6 +46,8 @@ class QueryScene:
             shelf bin's 5 mm, what the settings were chosen with).
         hit_radius: m; gt_stride: pixel stride of the ground-truth cloud.
         min_view_pixels: a test frame shows an object when it has this many ground-truth pixels.
+        train: the scene's hand-picked training settings (:func:`~clipfields.eval.queries.
+            train_run`; None: the demo's, :data:`clipfields.eval.apc.DEMO_TRAIN`).
     """
 
     name: str
@@ -60,6 +62,7 @@ class QueryScene:
     hit_radius: float = 0.02
     gt_stride: int = 2
     min_view_pixels: int = 200
+    train: dict | None = None
 
 
 def apc_scene() -> QueryScene:
@@ -74,8 +77,42 @@ def apc_scene() -> QueryScene:
     )
 
 
+#: The apartment's training settings (docs/results.md "Room scale": the room-scale test's
+#: field, 400 steps of the fast preset), as they were, not tuned on its queries.
+APARTMENT_TRAIN = {"preset": "fast", "steps": 400, "seed": 0, "hidden": 128,
+                   "grid": {"levels": 12, "features": 4, "log2_table_size": 18}}  # fmt: skip
+
+
+def apartment_scene() -> QueryScene:
+    """The synthetic apartment (:mod:`clipfields.bench.apartment`, the fixed layout 0): 120
+    views at 192x144, labels from every fourth; the capture is ``$CLIPFIELDS_APARTMENT``
+    (default ``cache_dir()/data/apartment-0-120-192x144``), written beforehand with
+    ``python -m clipfields.bench.apartment DIR --frames 120 --width 192 --height 144 --seed 0``
+    (the evaluation does not import the benchmarks)."""
+    import os
+
+    from clipfields.paths import cache_dir
+
+    env = os.environ.get("CLIPFIELDS_APARTMENT")
+    cap = Path(env) if env else cache_dir() / "data" / "apartment-0-120-192x144"
+    if not (cap / "apartment.json").is_file():
+        raise ClipFieldsError(
+            f"{cap}: no apartment capture; write it with python -m clipfields.bench.apartment "
+            f"{cap} --frames 120 --width 192 --height 144 --seed 0 (or set CLIPFIELDS_APARTMENT)"
+        )
+    return QueryScene(
+        name="apartment",
+        capture=cap,
+        label_frames=list(range(0, 120, 4)),
+        test_frames=[2, 26, 50, 74, 98, 118],
+        queries=Path(__file__).resolve().parents[2] / "data" / "queries-apartment.json",
+        voxel_size=0.02,
+        train=APARTMENT_TRAIN,
+    )
+
+
 #: Scene factories by name; a room-scale scene registers itself with :func:`register_scene`.
-SCENES: dict[str, Callable[[], QueryScene]] = {"apc": apc_scene}
+SCENES: dict[str, Callable[[], QueryScene]] = {"apc": apc_scene, "apartment": apartment_scene}
 
 
 def register_scene(name: str, factory: Callable[[], QueryScene]) -> None:
