@@ -17,34 +17,48 @@ how far a given loss pushes features towards their labels. Then:
   split into connected components on a voxel grid (``cell`` m, default 2.5 x the cloud's point
   spacing; 26-connectivity; :func:`connected_components`): each component is an object.
 
-Parts with fewer than ``min_points`` points are dropped. Each :class:`SceneObject` has an id,
-label, score (mean cosine of its points to its label), centroid, axis-aligned 3D box (world
-frame, metres) and point count; ``background`` marks objects of the run's everything-else class.
+**No slivers.** A part is dropped when it has fewer than ``min_points`` points (an absolute
+noise floor, 30), fewer than ``min_label_fraction`` (0.05) of the points of its label's largest
+part (a 30-point piece of wall labelled refrigerator beside the real refrigerator), or fewer than
+``min_scene_fraction`` (0.02) of the median, over the labels, of each label's largest part; and
+optionally (``min_label_score``) when its score is low beside its label's largest part's. Each
+:class:`SceneObject` has an id, label, score (mean cosine of its points to its label),
+centroid, axis-aligned 3D box (world frame, metres) and point count; ``background`` marks
+objects of the run's everything-else class, ``structure`` those of a structure class
+(:data:`STRUCTURE_LABELS`: wall, floor, ceiling, and the background class).
 
 **Answering** (:func:`rank_objects`). A query's per-point scores ``s`` (from
 :meth:`~clipfields.memory.Memory.query`) are averaged over each object's points. In the semantic
 space the object's *relative score* is that mean divided by the object's own score (mean cosine
-of its points to its own label): about the cosine between the query text and what the field
-learned the object is, independent of the scale of the field's cosines. Objects are ranked by
-relative score (semantic mode) or by mean score (visual and both modes).
+of its points to its own label), that own score floored at the median own score of the scene's
+answerable objects: about the cosine between the query text and what the field learned the
+object is, independent of the scale of the field's cosines, and a low-confidence object is not
+lifted by its own low score. Objects are ranked by relative score (semantic mode) or mean score
+(visual and both modes) times a support weight ``n / (n + n0)`` (``n`` its points, ``n0``
+:data:`SUPPORT_FRACTION` of the median object's). Structure objects answer only a query that
+names them (:func:`names_structure`: the vocabulary label nearest the query's text is that
+structure label, at text cosine >= :data:`STRUCTURE_NAME_COS`): "the wall" returns the wall,
+"the black screen on the wall" does not.
 
 **"Not here"** (:class:`FoundRule`). A query is *found* when the scene explains it better than
-things known not to be in it. The reference things are the ScanNet200 class names
-(:data:`clipfields.labels.vocab.SCANNET200`, 200 indoor object names) minus those *near* a
-label of the scene's objects (text cosine >= ``near`` to any of them, e.g. "tissue box" on the
-APC shelf, whose objects include kleenex_tissue_box). With ``r`` the best object relative
+things known not to be in it. The reference things are :data:`REFERENCE_NAMES` (the 200
+ScanNet200 class names and the COCO names they lack: 255 names) minus those *near* a label of
+the run's whole vocabulary (text cosine >= ``near``, or the same name): a label whose object
+the grouping lost is still never its own reference. With ``r`` the best object's relative
 score and ``c`` the query's best text cosine to a remaining reference name::
 
     found  =  r - c >= margin
 
-("a red bicycle" is closer to the reference "bicycle" than to anything on the shelf: not
-found). ``near`` and ``margin`` (:data:`FOUND_NEAR`, :data:`FOUND_MARGIN`) were chosen with
-``python -m clipfields.eval.queries --calibrate`` on the APC scene's *calibration* queries only
-(a list kept apart from the queries docs/results.md reports): the pair maximising recall minus
-false-positive rate, the margin at the middle of the best interval, together with the query
-template (:data:`clipfields.text.DEFAULT_TEMPLATE`) they go with. For visual and both modes
-the same semantic rule decides ``found`` (the semantic head is the one that knows the scene's
-labels).
+("a motorcycle" in the apartment is closer to the reference "motorcycle" than to anything
+there: not found). ``near`` and ``margin`` (:data:`FOUND_NEAR`, :data:`FOUND_MARGIN`) are ONE
+pair for every scene, chosen with ``python -m clipfields.eval.queries --calibrate --scenes
+apc,apartment --template ensemble`` on the *calibration* queries of the APC shelf and of the
+apartment at once (lists kept apart from the queries docs/results.md reports): for each ``near``
+the margin interval maximising the smaller of the two scenes' recall minus false-positive rate
+(ties: the larger mean), the widest interval, its middle; the ``near`` with the best of these
+(ties: the widest interval, then the larger ``near``). The numbers are in docs/results.md. For
+visual and both modes the same semantic rule decides ``found`` (the semantic head is the one
+that knows the scene's labels).
 """
 
 from __future__ import annotations

@@ -29,13 +29,17 @@ found.
 
 ``--calibrate`` runs the calibration split and chooses the found rule's ``near`` and ``margin``
 (the pair maximising recall minus false-positive rate, the margin at the middle of the best
-interval) and compares the prompt templates of :data:`clipfields.text.TEMPLATES`. ``--select``
+interval) and compares the prompt templates of :data:`clipfields.text.TEMPLATES` (``--template T``:
+that one only); ``--calibrate --scenes apc,apartment`` chooses ONE rule for several registered
+scenes at once (the smallest per-scene recall - FPR maximised) and prints each scene's recall
+and FPR under it (``--run NAME=RUN`` reuses trained runs). ``--default-training`` trains each
+field with the default build settings instead of the scene's hand-picked ones. ``--select``
 trains the candidate field settings of :data:`FIELD_CANDIDATES` and scores them on the scene's
 *validation* frames (neither label nor test frames) and the calibration queries. Neither ever
 looks at the test queries or test frames.
 
-Scenes are registered in :data:`SCENES` (``register_scene``): the APC shelf now; a room-scale
-scene plugs in with its capture, frames and query file.
+Scenes are registered in :data:`SCENES` (``register_scene``): the APC shelf and the synthetic
+apartment (layout 0, its capture written beforehand: :func:`~._scenes.apartment_scene`).
 
 The package: :mod:`._scenes` (scenes, query files, the ground-truth judge), :mod:`._methods`
 (the field and the baselines), :mod:`._score` (the scoring harness and the table),
