@@ -430,7 +430,8 @@ def test_load_caches_features_keyed_to_the_weights(tmp_path, monkeypatch):
     scale = np.abs(ref).max(1, keepdims=True) / 127
     assert (np.abs(mem.features("semantic") - ref) <= scale / 2 + 1e-6).all()
     res = mem.query("tissue box")
-    assert np.allclose(res.scores, ref @ word_vec("tissue box"), atol=3e-3)
+    q = word_vec("tissue box")  # the scores: the int8 rows against q, each within its bound
+    assert (np.abs(res.scores - ref @ q) <= scale[:, 0] / 2 * np.abs(q).sum() + 1e-6).all()
     # the store is memory-mapped from the cache file, never held as float32
     codes = mem.store.heads["semantic"].codes
     assert isinstance(codes, np.memmap) and codes.dtype == np.int8

@@ -85,8 +85,11 @@ def _cfg(**kw):
 
 
 def test_presets():
-    assert TrainConfig.preset("paper") == TrainConfig()
-    assert TrainConfig.preset("fast").lr == 1e-3
+    assert TrainConfig.preset("auto") == TrainConfig()
+    paper = TrainConfig.preset("paper")
+    assert (paper.lr, paper.steps, paper.stop) == (1e-4, 3000, "steps")
+    assert (paper.instance_alpha, paper.instance_normalize) == (100.0, False)
+    assert TrainConfig.preset("fast") == TrainConfig.preset("paper", lr=1e-3)
     assert TrainConfig.preset("fast", lr=5e-4, steps=7).steps == 7
     with pytest.raises(ClipFieldsError, match="unknown preset"):
         TrainConfig.preset("turbo")

@@ -139,7 +139,7 @@ def run_demo(config: DemoConfig, progress: bool = True, log=print) -> dict:
     log(f"[2/5] training ({steps} steps, lr {DEMO_TRAIN['lr']:g}"
         + (f", at most {minutes:g} min" if minutes else "") + ")")  # fmt: skip
     tc = TrainConfig(steps=steps, minutes=minutes, batch_size=DEMO_TRAIN["batch"],
-                     lr=DEMO_TRAIN["lr"], checkpoint_every=0)  # fmt: skip
+                     lr=DEMO_TRAIN["lr"], checkpoint_every=0, stop="steps")  # fmt: skip
     tr = train(out / "dataset", out / "run", tc, fc, progress=progress, dataset=dset)
     summary["training"] = {"steps": tr.step, "seconds": tr.seconds, "final_loss": tr.final_loss,
                            "train_accuracy": tr.train_accuracy, "finished": tr.finished,

@@ -212,9 +212,21 @@ def test_semantic_and_visual_wrappers():
 def test_instance_loss_is_scaled_cross_entropy_with_none_as_class_zero():
     logits = torch.randn(10, 4)
     inst = torch.tensor([-1, 0, 1, 2, -1, 2, 1, 0, 0, -1])
-    want = 100.0 * F.cross_entropy(logits, inst + 1)
-    torch.testing.assert_close(instance_loss(logits, inst), want)
-    torch.testing.assert_close(instance_loss(logits, inst, alpha=2.0), want / 50.0)
+    ce = F.cross_entropy(logits, inst + 1)
+    torch.testing.assert_close(instance_loss(logits, inst), ce / math.log(4))
+    torch.testing.assert_close(instance_loss(logits, inst, alpha=2.0), 2.0 * ce / math.log(4))
+    # the paper's form: alpha x cross-entropy, no division
+    torch.testing.assert_close(instance_loss(logits, inst, 100.0, normalize=False), 100.0 * ce)
+
+
+@pytest.mark.parametrize("instances", [1, 9, 200, 5000])
+def test_normalized_instance_loss_of_a_uniform_guess_is_alpha_for_any_instance_count(instances):
+    """The term's scale does not grow with the number of instances: a uniform guess costs
+    exactly ``alpha`` (the paper's form costs ``100 log(I+1)``: 230 for 9 instances)."""
+    logits = torch.zeros(64, instances + 1)
+    inst = torch.randint(-1, instances, (64,), generator=torch.Generator().manual_seed(0))
+    torch.testing.assert_close(instance_loss(logits, inst), torch.tensor(1.0))
+    torch.testing.assert_close(instance_loss(logits, inst, alpha=0.5), torch.tensor(0.5))
 
 
 @settings(max_examples=40, deadline=None)

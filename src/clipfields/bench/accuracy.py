@@ -106,7 +106,9 @@ def run(quick: bool = False, limits: dict | None = None, out_dir: str | Path | N
 
         def chunk(steps: int) -> dict:
             nonlocal train_s
-            tc = TrainConfig(steps=steps, batch_size=2048, lr=1e-3, checkpoint_every=0)
+            tc = TrainConfig(
+                steps=steps, batch_size=2048, lr=1e-3, checkpoint_every=0, stop="steps"
+            )
             tr = train(tmp / "dataset", run_dir, tc, fc, resume=bool(curve), progress=False,
                        dataset=dset)  # fmt: skip
             train_s += tr.seconds

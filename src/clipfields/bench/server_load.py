@@ -146,7 +146,7 @@ def make_demo_run(run_dir: str | Path, steps: int = 100, seed: int = 0, text_enc
     grid = HashGridConfig(levels=8, features=2, log2_table_size=14, base_resolution=4,
                           per_level_scale=1.6)  # fmt: skip
     cfg = TrainConfig(steps=steps, batch_size=1024, lr=5e-2, seed=seed, checkpoint_every=0,
-                      precision="fp32")  # fmt: skip
+                      precision="fp32", stop="steps")  # fmt: skip
     train(ds_dir, run_dir, cfg, FieldConfig(grid=grid, hidden=64, backend="torch"), progress=False)
     return run_dir
 

@@ -298,7 +298,7 @@ def _time_trainer(
     (fused <-> plain) on the same trainer; ``other`` is then ``(its step_s list, its cpu_s
     list, its summed breakdown, its name)``, else None."""
 
-    cfg = TrainConfig(batch_size=batch, seed=0, **{"precision": "auto", **over})
+    cfg = TrainConfig(batch_size=batch, seed=0, **{"precision": "auto", "stop": "steps", **over})
     with deterministic_mode():  # as `clipfields train` runs
         t0 = time.perf_counter()
         tr = Trainer(ds, cfg, field_config)

@@ -71,8 +71,9 @@ def add_arguments(p):
     p.add_argument("--depth-min", type=float, default=0.0, help="metres")
     p.add_argument("--depth-max", type=float, default=math.inf, help="metres")
     p.add_argument("--voxel-size", type=float, default=d.voxel_size, metavar="M",
-                   help=f"query resolution: the voxel the scene cloud is fused into, metres "
-                        f"(default {d.voxel_size:g}; 0.005 for a table-top)")  # fmt: skip
+                   help="query resolution: the voxel the scene cloud is fused into, metres "
+                        "(default: from the scene's size, 0.005 for a shelf bin, 0.02 for a "
+                        "room)")  # fmt: skip
     p.add_argument("--frames-per-shard", type=int, default=d.frames_per_shard)
     p.add_argument("--overwrite", action="store_true", help="discard what DATASET_DIR holds")
 

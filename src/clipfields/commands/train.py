@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from clipfields.commands import stopping
 from clipfields.field import FieldConfig, HashGridConfig
-from clipfields.train import PRESETS, TrainConfig, train
+from clipfields.train import PRESETS, TrainConfig, auto_field_config, train
 
 HELP = "train a CLIP-Field on a labelled point dataset and write a run folder"
 
@@ -39,9 +39,10 @@ def add_training_options(p):
                    "when only --minutes is given)")  # fmt: skip
     p.add_argument("--minutes", type=float, default=None, help="time budget for this invocation")
     p.add_argument("--batch-size", type=int, default=_DEFAULTS.batch_size, help="points per step")
-    p.add_argument("--preset", choices=sorted(PRESETS), default="paper",
-                   help="paper: the paper's hyper-parameters; fast: lr 1e-3, measured to reach "
-                   "the same held-out accuracy in ~2/3 of the steps on APC")  # fmt: skip
+    p.add_argument("--preset", choices=sorted(PRESETS), default="auto",
+                   help="auto: a field sized from the dataset, lr 1e-3, stop when held-out "
+                   "accuracy stops improving (--steps/--minutes cap it); paper: the paper's "
+                   "hyper-parameters and field, fixed steps; fast: paper with lr 1e-3")  # fmt: skip
     p.add_argument("--lr", type=float, default=None,
                    help=f"Adam learning rate (default {_DEFAULTS.lr}; fast preset 1e-3)")  # fmt: skip
     p.add_argument("--weight-decay", type=float, default=_DEFAULTS.weight_decay)
@@ -52,7 +53,8 @@ def add_training_options(p):
     p.add_argument("--backend", choices=["auto", "cpp", "torch"], default="auto",
                    help="hash grid implementation")  # fmt: skip
     p.add_argument("--no-instance", action="store_true", help="no instance head")
-    g = p.add_argument_group("field shape (default: the paper's)")
+    g = p.add_argument_group("field shape (default: sized from the dataset; --preset paper: "
+                             "the paper's)")  # fmt: skip
     g.add_argument("--grid-levels", type=int, default=None)
     g.add_argument("--grid-features", type=int, default=None)
     g.add_argument("--grid-log2-table-size", type=int, default=None)
@@ -67,7 +69,7 @@ def configs_from_args(args):
 
     steps = args.steps
     if steps is None and args.minutes is None:
-        steps = _DEFAULTS.steps
+        steps = TrainConfig.preset(args.preset).steps
     extra = {} if args.lr is None else {"lr": args.lr}
     cfg = TrainConfig.preset(
         args.preset,
@@ -81,15 +83,28 @@ def configs_from_args(args):
         precision=args.precision,
         instance_head=not args.no_instance,
     )
-    grid = HashGridConfig()
-    for name in ("levels", "features", "log2_table_size", "base_resolution"):
-        v = getattr(args, f"grid_{name}")
-        if v is not None:
-            setattr(grid, name, v)
-    fc = FieldConfig(grid=grid, backend=args.backend)
+    shape = {n: getattr(args, f"grid_{n}") for n in _GRID.split()}
+    shape = {n: v for n, v in shape.items() if v is not None}
+    cfg.check()
+    if args.preset != "paper":
+        # sized from the dataset (auto_field_config), then the shape flags given
+        def sized(ds, shape=shape, hidden=args.hidden, backend=args.backend):
+            fc = auto_field_config(ds, backend=backend)
+            for n, v in shape.items():
+                setattr(fc.grid, n, v)
+            if hidden is not None:
+                fc.hidden = hidden
+            return fc
+
+        sized.backend = args.backend  # what a resumed run takes from the flags
+        probe = FieldConfig(grid=HashGridConfig(**shape), backend=args.backend)
+        if args.hidden is not None:
+            probe.hidden = args.hidden
+        probe.check()  # the flags' values, before any work
+        return cfg, sized
+    fc = FieldConfig(grid=HashGridConfig(**shape), backend=args.backend)
     if args.hidden is not None:
         fc.hidden = args.hidden
-    cfg.check()
     fc.check()
     return cfg, fc
 
@@ -99,15 +114,21 @@ def format_result(res) -> str:
     acc = "" if res.train_accuracy is None else f", train accuracy {res.train_accuracy:.3f}"
     if res.heldout_accuracy is not None:
         acc += f", held-out accuracy {res.heldout_accuracy:.3f}"
+    curve = ""
+    if res.curve:
+        from clipfields.train import Plateau
+
+        p = Plateau(1, 1, 0.0, 0, curve=res.curve)
+        curve = f"held-out accuracy by step: {p.format_curve()}\n"
+    reason = f"stopped by {res.stop_reason}\n" if res.stop_reason else ""
     return (
-        f"trained steps {res.start_step}->{res.step} in {res.seconds:.1f} s "
+        curve + reason + f"trained steps {res.start_step}->{res.step} in {res.seconds:.1f} s "
         f"({res.points_per_s:,.0f} points/s; heads {res.precision}, grid {res.backend}, "
         f"table optimizer {res.table_optimizer})\n"
         f"final loss {res.final_loss:.4f} (last-10 mean {res.smoothed_loss:.4f}: "
         + ", ".join(f"{k} {v:.4f}" for k, v in res.losses.items() if k != "total")
         + f"){acc}\n"
         f"run: {res.run_dir}"
-        + ("" if res.stopped_by == "steps" else " (stopped by the time budget)")
     )
 
 

@@ -26,7 +26,13 @@ builder's settings and their checks), :mod:`._build` (:func:`build_dataset` in s
 """
 
 from clipfields.dataset._build import build_dataset
-from clipfields.dataset._config import BuildConfig, BuildResult, choose_label_frames
+from clipfields.dataset._config import (
+    SCENE_VOXELS,
+    BuildConfig,
+    BuildResult,
+    choose_label_frames,
+    scene_voxel,
+)
 from clipfields.dataset._ledger import PROGRESS_VERSION
 from clipfields.dataset._storage import (
     DATASET_VERSION,
@@ -42,6 +48,7 @@ __all__ = [
     "DATASET_VERSION",
     "POINT_FIELDS",
     "PROGRESS_VERSION",
+    "SCENE_VOXELS",
     "BuildConfig",
     "BuildResult",
     "PointDataset",
@@ -49,6 +56,7 @@ __all__ = [
     "check_contents",
     "check_points",
     "choose_label_frames",
+    "scene_voxel",
     "load_dataset",
     "save_dataset",
 ]

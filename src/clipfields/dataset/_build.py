@@ -16,13 +16,19 @@ import time
 import warnings
 from collections import deque
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 from safetensors.numpy import load_file
 
-from clipfields.dataset._config import BuildConfig, BuildResult, _jsonable, choose_label_frames
+from clipfields.dataset._config import (
+    BuildConfig,
+    BuildResult,
+    _jsonable,
+    choose_label_frames,
+    scene_voxel,
+)
 from clipfields.dataset._ledger import (
     _fingerprint,
     _finished,
@@ -36,6 +42,7 @@ from clipfields.encoders import TextEncoder, load_clip
 from clipfields.errors import CaptureError, DatasetError
 from clipfields.files import atomic_save_safetensors, atomic_write_json
 from clipfields.fusion import VoxelGrid
+from clipfields.geometry import unproject
 from clipfields.ingest import RayCache, pixel_stride_for, reduce_frame
 from clipfields.io import open_capture
 from clipfields.labels import check_instance, make_source
@@ -69,6 +76,7 @@ class _Inputs:
     text_encoder: object
     clip_encoder: object | None
     visual_reason: str | None
+    config: BuildConfig  # the build's, its voxel chosen (:func:`scene_voxel`) when it was None
 
 
 @dataclass
@@ -144,6 +152,7 @@ def build_dataset(
 
     timer = _Timer()
     inp = _open_inputs(capture, config, source, text_encoder, clip_encoder, timer)
+    config = inp.config  # with the voxel chosen from the scene when it was None
     settings = _settings(capture, config, inp)
     fp = _fingerprint(settings)
     finished = _finished(out, fp)
@@ -214,6 +223,8 @@ def _open_inputs(capture, config, source, text_encoder, clip_encoder, timer) -> 
     frame_ids = cap.frame_ids
     if not frame_ids:
         raise DatasetError(f"{capture}: the capture has no frames (after BuildConfig.stride)")
+    if config.voxel_size is None:
+        config = replace(config, voxel_size=scene_voxel(_sample_scene(cap, frame_ids)))
     label_frames = choose_label_frames(frame_ids, config, getattr(source, "frames", None))
     if not label_frames:
         annotated = getattr(source, "frames", None)
@@ -241,7 +252,21 @@ def _open_inputs(capture, config, source, text_encoder, clip_encoder, timer) -> 
         visual_reason = None
     timer.t["model_load"] += time.perf_counter() - t0  # capture open + model loading
     return _Inputs(cap, cap_labels, source, frame_ids, label_frames, scene_stride,
-                   text_encoder, clip_encoder, visual_reason)  # fmt: skip
+                   text_encoder, clip_encoder, visual_reason, config)  # fmt: skip
+
+
+def _sample_scene(cap, frame_ids, frames: int = 16, pixels: int = 4096) -> np.ndarray:
+    """``[N,3]`` world points (metres) from up to ``frames`` evenly spaced frames, about
+    ``pixels`` valid depth pixels each: what :func:`scene_voxel` sizes the scene by."""
+    pick = sorted({frame_ids[int(k)] for k in np.linspace(0, len(frame_ids) - 1, frames)})
+    out = []
+    for i in pick:
+        f = cap.read(i)
+        pts, _ = unproject(f.depth, f.K, f.pose)
+        if len(pts) > pixels:
+            pts = pts[:: len(pts) // pixels]
+        out.append(pts)
+    return np.concatenate(out) if out else np.zeros((0, 3), np.float32)
 
 
 def _settings(capture, config: BuildConfig, inp: _Inputs) -> dict:

@@ -41,10 +41,12 @@ class BuildConfig:
         subsample: keep each labelled pixel with this probability (before the cap).
         depth_min, depth_max: metres; depth outside is invalid (labels and scene cloud).
         voxel_size: the query resolution: edge of the voxels the scene cloud is fused into,
-            metres. The memory answers over one point per occupied voxel,
-            so this sets its size: the default 2 cm gives a few hundred thousand points for a
-            room or an apartment (0.2-0.5 M for the 1000-frame 7-Scenes kitchen) where 5 mm
-            gave millions; 5 mm suits a table-top or a shelf bin. Fused in one pass over
+            metres, or None (default) for :func:`scene_voxel` of the capture (5 mm for a
+            table-top or a shelf bin, 1 cm for a kitchen, 2 cm for a room or an apartment).
+            The memory answers over one point per occupied voxel, so this sets its size: 2 cm
+            gives a few hundred thousand points for a room or an apartment (0.2-0.5 M for the
+            1000-frame 7-Scenes kitchen) where 5 mm gave millions; at 2 cm the APC shelf's
+            tissue box falls into pieces too small to be an object. Fused in one pass over
             the capture with the code ``clipfields ingest`` uses
             (:func:`clipfields.ingest.reduce_frame`), in bounded memory: one voxel grid per
             chunk of frames, whose exact sums merge at the end.
@@ -74,7 +76,7 @@ class BuildConfig:
     subsample: float = 1.0
     depth_min: float = 0.0
     depth_max: float = float("inf")
-    voxel_size: float = 0.02
+    voxel_size: float | None = None
     scene_pixel_stride: int | None = None
     frames_per_shard: int = 64
 
@@ -91,7 +93,7 @@ class BuildConfig:
             )
         if self.num_labelled is not None and self.num_labelled < 1:
             raise DatasetError(f"BuildConfig.num_labelled must be >= 1, got {self.num_labelled}")
-        if not self.voxel_size > 0:
+        if self.voxel_size is not None and not self.voxel_size > 0:
             raise DatasetError(f"BuildConfig.voxel_size must be > 0 m, got {self.voxel_size}")
         if self.scene_pixel_stride is not None and self.scene_pixel_stride < 1:
             raise DatasetError(
@@ -139,3 +141,27 @@ def choose_label_frames(frame_ids: list[int], config: BuildConfig, default=None)
 def _jsonable(d: dict) -> dict:
     """Config dict with infinities as None (strict JSON)."""
     return {k: (None if isinstance(v, float) and not np.isfinite(v) else v) for k, v in d.items()}
+
+
+#: The query resolutions :func:`scene_voxel` chooses from, metres.
+SCENE_VOXELS = (0.005, 0.01, 0.02)
+#: :func:`scene_voxel` aims at about this many voxels along the scene's diagonal.
+VOXELS_PER_DIAGONAL = 400
+
+
+def scene_voxel(points: np.ndarray) -> float:
+    """The query resolution for a scene sampled by ``points`` (``[N,3]`` metres, world frame;
+    a few thousand points from a spread of its views are enough): the voxel of
+    :data:`SCENE_VOXELS` nearest (in log scale) to the diagonal of the points' 2nd-98th
+    percentile box over :data:`VOXELS_PER_DIAGONAL`, so that a room gets 2 cm and a shelf bin
+    5 mm. No points: the coarsest."""
+    p = np.asarray(points, np.float64)
+    p = p[np.isfinite(p).all(axis=1)]
+    if len(p) < 2:
+        return SCENE_VOXELS[-1]
+    lo, hi = np.percentile(p, 2, axis=0), np.percentile(p, 98, axis=0)
+    want = float(np.linalg.norm(hi - lo)) / VOXELS_PER_DIAGONAL
+    if not want > 0:
+        return SCENE_VOXELS[0]
+    logs = np.abs(np.log(np.asarray(SCENE_VOXELS)) - np.log(want))
+    return float(SCENE_VOXELS[int(np.argmin(logs))])

@@ -168,6 +168,7 @@ def fit_field(scene, view_labels, spec, opt) -> FieldFitted:
         checkpoint_every=0,
         instance_head=True,
         lr=opt.field_lr,
+        stop="steps",  # the protocol's fixed step count
     )
     keep = bool(opt.work_dir)
     root = Path(opt.work_dir) if keep else Path(tempfile.mkdtemp(prefix="cf-eval-"))

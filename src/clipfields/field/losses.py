@@ -54,11 +54,19 @@ autograd Function, :class:`_UniqueTargetLoss`: no ``[B, D]`` conversion to float
 logits and everything after them in float32 (loss within 1e-2 relative of the float32 loss of the
 same outputs, tested; ~1e-5 measured).
 
-Instance loss: ``alpha * cross_entropy(logits, instance + 1)`` (class 0 = no instance),
-``alpha = 100`` by default.
+Instance loss: ``alpha * cross_entropy(logits, instance + 1) / log(I + 1)`` (class 0 = no
+instance, ``I + 1`` classes): divided by the cross-entropy of a uniform guess, the term starts
+at ``alpha`` whatever the number of instances, the scale of the contrastive terms (InfoNCE over
+the batch's labels starts near ``log U``, ~1-3). ``alpha = 1`` by default. The paper's
+``alpha = 100`` without the division (``normalize=False``, the ``paper`` preset) made the term
+~100x the semantic one at room scale: the instance head learned "no instance" everywhere and
+the shared grid served it, not the semantics (issue 25: semantic loss 1.85 against instance
+178.8 on a 60-frame room).
 """
 
 from __future__ import annotations
+
+import math
 
 import torch
 import torch.nn.functional as F
@@ -249,6 +257,14 @@ def visual_loss(
     return contrastive_loss(pred, view_embeddings, view, torch.exp(-distance), logit_scale)
 
 
-def instance_loss(logits: torch.Tensor, instance: torch.Tensor, alpha: float = 100.0):
-    """``alpha * cross_entropy(logits [B, I+1], instance [B] + 1)``; instance -1 is class 0."""
-    return alpha * F.cross_entropy(logits.float(), instance.long() + 1)
+def instance_loss(
+    logits: torch.Tensor, instance: torch.Tensor, alpha: float = 1.0, normalize: bool = True
+):
+    """``alpha * cross_entropy(logits [B, I+1], instance [B] + 1)``, divided by ``log(I+1)``
+    (a uniform guess's cross-entropy; 1 for a single class) when ``normalize``; instance -1 is
+    class 0."""
+    ce = F.cross_entropy(logits.float(), instance.long() + 1)
+    if normalize:
+        c = int(logits.shape[-1])
+        ce = ce / (math.log(c) if c > 1 else 1.0)
+    return alpha * ce

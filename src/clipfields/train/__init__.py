@@ -36,7 +36,7 @@ epoch)``), so a resumed run samples exactly the batches the uninterrupted run wo
 The package: :mod:`._config` (hyper-parameters, presets, precision), :mod:`._trainer` (the
 in-memory :class:`Trainer`: sampler, optimisers, one step), :mod:`._fit` (the training loop and
 :func:`fit`, in memory, reporting by callback), :mod:`._signals` (stopping, full disks),
-:mod:`._run` (run-folder names, reading, :func:`load_field`), :mod:`._checkpoint` (writing,
+:mod:`._auto` (the field a dataset gets by default), :mod:`._run` (run-folder names, reading, :func:`load_field`), :mod:`._checkpoint` (writing,
 recovering and resuming checkpoints) and :mod:`._train` (:func:`train` = fit + checkpointing).
 Code that patches a module-level name (``SAVE_RETRY_WAITS``, ``save_file``) patches it in the
 private module that looks it up (:mod:`._checkpoint`).
@@ -51,6 +51,7 @@ from clipfields.runfiles import (
     STATE_FILE,
     read_run_config,
 )
+from clipfields.train._auto import auto_field_config, describe_field
 from clipfields.train._checkpoint import (
     RESCUE_ENV,
     RETRY_ENV,
@@ -66,7 +67,7 @@ from clipfields.train._config import (
     deterministic_mode,
     resolve_precision,
 )
-from clipfields.train._fit import FitProgress, fit, fit_loop
+from clipfields.train._fit import FitProgress, Plateau, fit, fit_loop
 from clipfields.train._run import check_field_files, load_field
 from clipfields.train._signals import StopRequest, Terminated, TrainingStopped, is_disk_full
 from clipfields.train._train import train
@@ -85,14 +86,17 @@ __all__ = [
     "STATE_FILE",
     "BatchSampler",
     "FitProgress",
+    "Plateau",
     "StopRequest",
     "Terminated",
     "TrainConfig",
     "TrainResult",
     "Trainer",
     "TrainingStopped",
+    "auto_field_config",
     "check_field_files",
     "deterministic_mode",
+    "describe_field",
     "fit",
     "fit_loop",
     "is_disk_full",

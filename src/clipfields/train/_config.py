@@ -18,19 +18,22 @@ from clipfields.errors import ClipFieldsError, bad_option, check_int
 
 @dataclass
 class TrainConfig:
-    """Training hyper-parameters; defaults are the paper's (Adam, lr 1e-4, weight decay 3e-3,
-    betas (0.9, 0.999), batch 12,544 points).
+    """Training hyper-parameters. The defaults are chosen for a CPU and the minutes a user
+    waits (issue 25): Adam lr 1e-3, the paper's batch (12,544 points) and weight decay (3e-3),
+    the instance term on the contrastive terms' scale, and a stop when held-out quality stops
+    improving (``stop="plateau"``), with ``steps`` as a cap. The paper's own training (lr 1e-4,
+    3000 steps, instance weight 100) is the ``paper`` preset (:data:`PRESETS`).
 
     Attributes:
         steps: optimisation steps to reach (total, counting resumed ones), or None for no limit
-            (then ``minutes`` must be set).
+            (then ``minutes`` must be set, or ``stop`` be ``"plateau"``).
         minutes: wall-clock budget of this invocation in minutes, or None; training stops at the
-            first of ``steps`` / ``minutes``.
+            first of ``steps`` / ``minutes`` / the plateau.
         batch_size: points per step.
         lr, weight_decay, betas, eps: Adam's (L2 weight decay, as torch Adam; not applied to the
             learned temperatures; ``decay_normalized_heads``: nor to the semantic and visual
             heads).
-        seed: seeds the initialisation and the batch sampler.
+        seed: seeds the initialisation, the batch sampler and the validation slice.
         checkpoint_every: steps between checkpoints (one is always written at the end).
         precision: ``"auto"`` (bf16 autocast for the heads when the CPU has AMX-BF16 or
             AVX512-BF16), ``"bf16"`` or ``"fp32"``. The hash grid is float32. In bf16 the
@@ -40,7 +43,12 @@ class TrainConfig:
             (:mod:`clipfields.field.fused`: an exact rewrite that never forms the ``[B, D]``
             outputs, ~1.6x less work for the paper's semantic head; the plain autograd path is
             ``Trainer.fused_heads = False``, equal to float tolerance, tested).
-        instance_alpha: weight of the instance cross-entropy (paper: 100).
+        instance_alpha: weight of the instance cross-entropy (paper: 100, without
+            ``instance_normalize``).
+        instance_normalize: divide the instance cross-entropy by ``log(I+1)``, a uniform
+            guess's, so the term starts at ``instance_alpha`` for any number of instances
+            (:func:`clipfields.field.losses.instance_loss`). Runs saved without this field
+            were trained without it and resume so.
         instance_head: train an instance head when the dataset has instance ids.
         decay_normalized_heads: apply ``weight_decay`` to the semantic and visual heads too
             (default True, the paper's training). Their losses see only the direction of their
@@ -51,21 +59,35 @@ class TrainConfig:
             one); 4 of 4 runs without it had no spike. But the room-scale test's smaller field
             (``tests/test_room_scale.py``) lost a class without it (1 run), so the paper's
             setting stays the default until a wider study; the room benchmark sets False.
+        stop: ``"plateau"``: every ``eval_every`` steps score the held-out points (the
+            dataset's held-out frames, else ``val_points`` labelled points kept back from
+            training, drawn with ``seed``) by their mean per-label accuracy, and stop once it
+            has not improved by ``min_delta`` for ``patience`` evaluations (never before
+            ``min_steps``); ``"steps"``: train to ``steps`` / ``minutes`` only. Runs saved
+            without this field resume with ``"steps"``.
+        eval_every, patience, min_delta, min_steps, val_points: the plateau rule's settings.
     """
 
     steps: int | None = 3000
     minutes: float | None = None
     batch_size: int = 12544
-    lr: float = 1e-4
+    lr: float = 1e-3
     weight_decay: float = 3e-3
     betas: tuple[float, float] = (0.9, 0.999)
     eps: float = 1e-8
     seed: int = 0
     checkpoint_every: int = 500
     precision: str = "auto"
-    instance_alpha: float = 100.0
+    instance_alpha: float = 1.0
+    instance_normalize: bool = True
     instance_head: bool = True
     decay_normalized_heads: bool = True
+    stop: str = "plateau"
+    eval_every: int = 25
+    patience: int = 6
+    min_delta: float = 0.003
+    min_steps: int = 100
+    val_points: int = 8192
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -80,7 +102,9 @@ class TrainConfig:
         def real(v) -> bool:
             return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
 
-        if self.steps is None and self.minutes is None:
+        if self.stop not in ("plateau", "steps"):
+            bad_option("TrainConfig.stop", self.stop, "plateau or steps")
+        if self.steps is None and self.minutes is None and self.stop == "steps":
             raise ClipFieldsError("give a step count, a time budget in minutes, or both")
         check_int("TrainConfig.batch_size", self.batch_size, 1, 1 << 26)
         if self.steps is not None:
@@ -103,10 +127,17 @@ class TrainConfig:
             cpu.require_bf16("TrainConfig.precision='bf16'")
         if not (real(self.instance_alpha) and self.instance_alpha >= 0):
             bad_option("TrainConfig.instance_alpha", self.instance_alpha, "a finite number >= 0")
+        check_int("TrainConfig.eval_every", self.eval_every, 1, 1 << 40)
+        check_int("TrainConfig.patience", self.patience, 1, 1 << 40)
+        check_int("TrainConfig.min_steps", self.min_steps, 0, 1 << 40)
+        check_int("TrainConfig.val_points", self.val_points, 1, 1 << 30)
+        if not (real(self.min_delta) and self.min_delta >= 0):
+            bad_option("TrainConfig.min_delta", self.min_delta, "a finite number >= 0")
 
     @classmethod
     def preset(cls, name: str, **overrides) -> TrainConfig:
-        """A :data:`PRESETS` configuration (``"paper"`` or ``"fast"``) with ``overrides``."""
+        """A :data:`PRESETS` configuration (``"auto"``, ``"paper"`` or ``"fast"``) with
+        ``overrides``."""
         if name not in PRESETS:
             raise ClipFieldsError(f"unknown preset {name!r} ({', '.join(PRESETS)})")
         return cls(**{**PRESETS[name], **overrides})
@@ -114,19 +145,25 @@ class TrainConfig:
     @classmethod
     def from_dict(cls, d: dict) -> TrainConfig:
         d = {k: v for k, v in d.items() if k in cls.__dataclass_fields__}
+        # fields a run saved before them did not have: it trained (and resumes) without them
+        d.setdefault("instance_normalize", False)
+        d.setdefault("stop", "steps")
         if "betas" in d:
             d["betas"] = tuple(d["betas"])
         return cls(**d)
 
 
-#: Named configurations. ``paper``: the paper's hyper-parameters (the defaults). ``fast``: the
-#: same with Adam lr 1e-3. Measured on the APC shelf scene (3 ground-truth views trained, 2 held
-#: out, paper field and batch, bf16 heads, seed 0; ``tests/test_train.py::
-#: test_apc_three_views_converges`` runs it): held-out point accuracy after 25/50/75/100 steps
-#: was 0.14/0.47/0.98/0.98 with lr 1e-4 and 0.49/0.99/0.99/0.99 with lr 1e-3, i.e. ``fast``
-#: reaches the paper lr's final accuracy in about 2/3 of the steps and does not end worse. One
-#: scene only: keep ``paper`` for faithful reproductions.
-PRESETS: dict[str, dict] = {"paper": {}, "fast": {"lr": 1e-3}}
+#: Named configurations. ``auto``: the defaults (see :class:`TrainConfig`; the field is sized
+#: from the dataset by :func:`clipfields.train.auto_field_config`). ``paper``: the paper's
+#: hyper-parameters (Adam lr 1e-4, 3000 steps, instance weight 100 on the plain
+#: cross-entropy, no early stop; with the paper's field). ``fast``: ``paper`` with lr 1e-3.
+#: Measured on the APC shelf scene (3 ground-truth views trained, 2 held out, paper field and
+#: batch, bf16 heads, seed 0; ``tests/test_train.py::test_apc_three_views_converges`` runs it):
+#: held-out point accuracy after 25/50/75/100 steps was 0.14/0.47/0.98/0.98 with lr 1e-4 and
+#: 0.49/0.99/0.99/0.99 with lr 1e-3, i.e. lr 1e-3 reaches the paper lr's final accuracy in
+#: about 2/3 of the steps and does not end worse (hence the default lr).
+_PAPER = {"lr": 1e-4, "instance_alpha": 100.0, "instance_normalize": False, "stop": "steps"}
+PRESETS: dict[str, dict] = {"auto": {}, "paper": _PAPER, "fast": {**_PAPER, "lr": 1e-3}}
 
 
 @dataclass
@@ -146,8 +183,13 @@ class TrainResult:
         train_accuracy: label accuracy (argmax over the vocabulary) on up to 20,000 training
             points, or None.
         heldout_accuracy: same on the held-out points (``meta["heldout_frames"]``), or None.
-        finished: whether the loop ended normally (``steps`` reached or time budget spent).
-        stopped_by: ``"steps"`` or ``"time"``.
+        finished: whether the loop ended normally (``steps`` reached, time budget spent or
+            the plateau).
+        stopped_by: ``"steps"``, ``"time"`` or ``"plateau"``.
+        stop_reason: the stop in words (e.g. ``"plateau: held-out accuracy 0.912 at step
+            300, no gain >= 0.003 in the 150 steps after"``).
+        curve: ``[[step, held-out mean per-label accuracy], ...]`` of the plateau rule's
+            evaluations (this invocation's and, resumed, the earlier ones), or empty.
     """
 
     run_dir: Path
@@ -166,6 +208,8 @@ class TrainResult:
     finished: bool = False
     stopped_by: str = "steps"
     history: list = field(default_factory=list)
+    stop_reason: str = ""
+    curve: list = field(default_factory=list)
 
 
 def resolve_precision(precision: str) -> str:

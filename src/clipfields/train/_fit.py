@@ -12,10 +12,76 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
+import numpy as np
+
 from clipfields.dataset import PointDataset
 from clipfields.field.model import ClipField, FieldConfig
+from clipfields.train._auto import auto_field_config
 from clipfields.train._config import TrainConfig, deterministic_mode
 from clipfields.train._trainer import Trainer
+
+
+@dataclass
+class Plateau:
+    """The early stop of ``TrainConfig.stop == "plateau"``: held-out quality scored every
+    ``every`` steps; stop once no score has risen more than ``min_delta`` above the best for
+    ``patience`` evaluations, never before ``min_steps``.
+
+    Attributes:
+        curve: ``[[step, score], ...]`` every evaluation so far (score: mean per-label accuracy
+            of the held-out points, :meth:`~clipfields.train._trainer.Trainer.label_accuracy`).
+        best, best_step: the best score and the step it was reached at.
+    """
+
+    every: int
+    patience: int
+    min_delta: float
+    min_steps: int
+    curve: list = field(default_factory=list)
+    best: float = -math.inf
+    best_step: int = 0
+
+    @classmethod
+    def from_config(cls, cfg: TrainConfig, state: dict | None = None) -> Plateau:
+        """The rule for ``cfg``, continuing a saved :meth:`state` when given."""
+        p = cls(cfg.eval_every, cfg.patience, cfg.min_delta, cfg.min_steps)
+        for step, score in (state or {}).get("curve", []):
+            p.update(int(step), float(score))
+        return p
+
+    def update(self, step: int, score: float) -> bool:
+        """Record ``score`` at ``step``; True when training should stop there."""
+        self.curve.append([int(step), float(score)])
+        if score > self.best + self.min_delta or len(self.curve) == 1:
+            self.best, self.best_step = float(score), int(step)
+        return self.done(step)
+
+    def done(self, step: int) -> bool:
+        """Whether the rule has stopped at ``step`` (the last evaluation is ``patience``
+        evaluations past the best one, and ``min_steps`` are done)."""
+        if not self.curve or step < self.min_steps:
+            return False
+        return step - self.best_step >= self.patience * self.every
+
+    def state(self) -> dict:
+        """JSON-able state (what a checkpoint keeps to resume the rule)."""
+        return {"curve": [list(c) for c in self.curve]}
+
+    def reason(self) -> str:
+        """The stop in words."""
+        return (
+            f"plateau: held-out accuracy {self.best:.3f} at step {self.best_step}, no gain over "
+            f"{self.min_delta:g} in the {self.curve[-1][0] - self.best_step} steps after"
+        )
+
+    def format_curve(self, width: int = 12) -> str:
+        """The curve as one line of ``step: score`` pairs (at most ``width`` of them, evenly
+        spaced, the last always shown)."""
+        c = self.curve
+        if len(c) > width:
+            keep = sorted(set(np.linspace(0, len(c) - 1, width).round().astype(int).tolist()))
+            c = [c[k] for k in keep]
+        return ", ".join(f"{s}: {v:.3f}" for s, v in c)
 
 
 @dataclass
@@ -33,8 +99,10 @@ class FitProgress:
         step_seconds: wall time of the steps alone (callbacks and the bar left out), s.
         history: total loss of each step of this loop.
         last: the last step's losses (``{objective: float, "total": float}``).
-        stopped_by: None while running; then ``"steps"``, ``"time"`` or ``"stop"`` (the
-            ``should_stop`` callback ended it).
+        stopped_by: None while running; then ``"steps"``, ``"time"``, ``"plateau"`` (the
+            :class:`Plateau` rule) or ``"stop"`` (the ``should_stop`` callback ended it).
+        plateau: the :class:`Plateau` rule's state, or None (``TrainConfig.stop == "steps"``
+            or nothing to score).
     """
 
     trainer: Trainer
@@ -46,6 +114,7 @@ class FitProgress:
     history: list = field(default_factory=list)
     last: dict = field(default_factory=lambda: {"total": float("nan")})
     stopped_by: str | None = None
+    plateau: Plateau | None = None
 
     @property
     def points_per_s(self) -> float:
@@ -62,9 +131,11 @@ def fit_loop(
     on_checkpoint: Callable[[FitProgress], None] | None = None,
     should_stop: Callable[[], bool] | None = None,
     progress: bool = True,
+    plateau_state: dict | None = None,
 ) -> FitProgress:
     """Run optimisation steps of ``tr`` from ``tr.step`` until ``TrainConfig.steps`` is reached,
-    ``TrainConfig.minutes`` is spent (counted from this call) or ``should_stop()`` is true
+    ``TrainConfig.minutes`` is spent (counted from this call), the :class:`Plateau` rule stops
+    it (``TrainConfig.stop == "plateau"``, on ``tr.val_idx``) or ``should_stop()`` is true
     (checked before each step).
 
     Args:
@@ -74,6 +145,7 @@ def fit_loop(
             ``TrainConfig.checkpoint_every`` (never when that is 0), after ``on_step``.
         should_stop: asked before each step; true ends the loop between steps.
         progress: show a tqdm bar on stderr (hidden off a TTY).
+        plateau_state: a saved :meth:`Plateau.state` to continue (a resumed run).
 
     Returns:
         the :class:`FitProgress` at the end (``stopped_by`` set).
@@ -85,6 +157,8 @@ def fit_loop(
     target = cfg.steps if cfg.steps is not None else math.inf
     deadline = time.monotonic() + cfg.minutes * 60 if cfg.minutes is not None else math.inf
     p = FitProgress(tr, start_step, target, deadline, started=time.monotonic())
+    if cfg.stop == "plateau" and len(tr.val_idx):
+        p.plateau = Plateau.from_config(cfg, plateau_state)
     bar = tqdm(
         total=None if target == math.inf else int(target),
         initial=start_step,
@@ -93,8 +167,9 @@ def fit_loop(
         dynamic_ncols=True,
     )
     stopped = False
+    plateaued = p.plateau is not None and p.plateau.done(tr.step)
     with bar:
-        while tr.step < target and time.monotonic() < deadline:
+        while not plateaued and tr.step < target and time.monotonic() < deadline:
             if should_stop is not None and should_stop():
                 stopped = True
                 break
@@ -108,6 +183,10 @@ def fit_loop(
             post = {"loss": f"{p.last['total']:.4f}", "pts/s": f"{pps:,.0f}"}
             if deadline != math.inf:
                 post["left"] = f"{max(deadline - time.monotonic(), 0):.0f}s"
+            if p.plateau is not None and tr.step % p.plateau.every == 0:
+                plateaued = p.plateau.update(tr.step, tr.label_accuracy(tr.val_idx))
+            if p.plateau is not None and p.plateau.curve:
+                post["held-out"] = f"{p.plateau.curve[-1][1]:.3f}"
             bar.set_postfix(post, refresh=False)
             bar.update(1)
             if on_step is not None:
@@ -115,7 +194,10 @@ def fit_loop(
             if on_checkpoint is not None and cfg.checkpoint_every:
                 if tr.step % cfg.checkpoint_every == 0:
                     on_checkpoint(p)
-    p.stopped_by = "stop" if stopped else "steps" if tr.step >= target else "time"
+    p.stopped_by = (
+        "stop" if stopped else "plateau" if plateaued
+        else "steps" if tr.step >= target else "time"
+    )  # fmt: skip
     return p
 
 
@@ -141,8 +223,9 @@ def fit(
         dataset: the labelled points (see :class:`~clipfields.dataset.PointDataset`).
         config: hyper-parameters (default: the paper's); checked first
             (:meth:`TrainConfig.check`).
-        field_config: grid/hidden/backend (default: the paper's); ``text_dim``, ``clip_dim``
-            and ``num_instances`` come from the dataset.
+        field_config: grid/hidden/backend (default: :func:`~clipfields.train.auto_field_config`
+            of the dataset); ``text_dim``, ``clip_dim`` and ``num_instances`` come from the
+            dataset.
         on_step, on_checkpoint, should_stop, progress: see :func:`fit_loop`.
 
     Returns:
@@ -151,7 +234,7 @@ def fit(
         dataset's ``text_embeddings``).
     """
     cfg = config or TrainConfig()
-    fc = field_config or FieldConfig()
+    fc = field_config or auto_field_config(dataset)
     cfg.check()
     fc.check()
     with deterministic_mode():

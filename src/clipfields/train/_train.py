@@ -29,6 +29,7 @@ from clipfields.runfiles import (
     read_json,
     read_run_config,
 )
+from clipfields.train._auto import auto_field_config
 from clipfields.train._checkpoint import (
     _copy_scene,
     _resume_into,
@@ -68,9 +69,13 @@ def train(
             None means the one recorded in ``config.json``.
         run_dir: the run folder to create (must be empty or absent) or, with ``resume``, to
             continue.
-        config: hyper-parameters. On resume only ``steps``, ``minutes`` and
-            ``checkpoint_every`` are taken from it (the rest is the run's own).
-        field_config: grid/hidden/backend of a new run (default: the paper's).
+        config: hyper-parameters (default :class:`TrainConfig`: sized for a CPU, stopping at
+            a plateau). On resume only ``steps``, ``minutes`` and ``checkpoint_every`` are
+            taken from it (the rest is the run's own).
+        field_config: grid/hidden/backend of a new run: a
+            :class:`~clipfields.field.model.FieldConfig`, a callable that makes one from the
+            :class:`~clipfields.dataset.PointDataset`, or None for
+            :func:`~clipfields.train.auto_field_config` of the dataset.
         resume: continue from the run's last checkpoint.
         progress: show a tqdm bar on stderr (hidden off a TTY).
         dataset: an in-memory dataset to use instead of reading ``dataset_dir``.
@@ -92,7 +97,7 @@ def train(
         if config is not None:
             config0.steps, config0.minutes = config.steps, config.minutes
             config0.checkpoint_every = config.checkpoint_every
-        if field_config is not None:
+        if getattr(field_config, "backend", None) is not None:
             fc0.backend = field_config.backend
         config, field_config, resume = config0, fc0, False
         if dataset_dir is None:
@@ -110,14 +115,14 @@ def train(
             fc = FieldConfig.from_dict(run_cfg["field"])
         except (KeyError, TypeError, ValueError, AttributeError) as e:
             raise RunError(f"{run_dir / CONFIG_FILE}: bad field config ({e})") from None
-        if field_config is not None:
+        if getattr(field_config, "backend", None) is not None:
             fc.backend = field_config.backend
         cfg.precision = run_cfg.get("precision", cfg.precision)
         if dataset_dir is None:
             dataset_dir = run_cfg.get("dataset")
     else:
         cfg = config or TrainConfig()
-        fc = field_config or FieldConfig()
+        fc = field_config  # None or a callable: sized from the dataset once it is loaded
         if run_dir.exists():
             # Allowed: a `dataset/` folder (`clipfields build`), and what a run stopped before
             # its first checkpoint leaves (config.json at step 0, the scene copy, temp files):
@@ -132,12 +137,17 @@ def train(
             for n in temps:
                 (run_dir / n).unlink(missing_ok=True)
     cfg.check()
-    try:
-        fc.check()
-    except ClipFieldsError as e:
-        if resume:  # the values come from the run's own config.json
-            raise RunError(f"{run_dir / CONFIG_FILE}: {e}") from None
-        raise
+
+    def check_field(fc):
+        try:
+            fc.check()
+        except ClipFieldsError as e:
+            if resume:  # the values come from the run's own config.json
+                raise RunError(f"{run_dir / CONFIG_FILE}: {e}") from None
+            raise
+
+    if isinstance(fc, FieldConfig):
+        check_field(fc)
     if resume:  # the run's config against its saved weights, before building anything
         _check_shapes_before_allocating(fc, _saved_shapes(run_dir / MODEL_FILE), run_dir)
     dataset_path = Path(dataset_dir).resolve() if dataset_dir is not None else None
@@ -145,6 +155,11 @@ def train(
         if dataset_path is None:
             raise ClipFieldsError("no dataset given")
         dataset = load_dataset(dataset_path)
+    if fc is None:
+        fc = auto_field_config(dataset)
+    elif not isinstance(fc, FieldConfig):
+        fc = fc(dataset)
+    check_field(fc)
 
     with deterministic_mode(), StopRequest() as stop:
         tr = Trainer(dataset, cfg, fc)
@@ -181,10 +196,20 @@ def train(
         backend = tr.model.grid.backend
         saved_step = state["step"] if state is not None else None
 
+        def extra(p: FitProgress | None) -> dict:  # what state.json keeps besides the step
+            e = {"train_seconds": step_seconds if p is None else p.step_seconds}
+            pl = plateau_state if p is None or p.plateau is None else p.plateau.state()
+            if pl is not None:
+                e["plateau"] = pl
+            return e
+
+        plateau_state = (state or {}).get("plateau")
+        step_seconds = 0.0
+
         def checkpoint(p: FitProgress) -> None:  # every checkpoint_every steps
             nonlocal saved_step
             try:
-                save_checkpoint(tr, run_dir, run_cfg, {"train_seconds": p.step_seconds})
+                save_checkpoint(tr, run_dir, run_cfg, extra(p))
                 saved_step = tr.step
             except Exception as e:
                 if not is_disk_full(e):
@@ -193,22 +218,30 @@ def train(
 
         fp = fit_loop(
             tr, on_checkpoint=checkpoint, should_stop=lambda: bool(stop.signum),
-            progress=progress,
+            progress=progress, plateau_state=plateau_state,
         )  # fmt: skip
         start_step, target, t_start = fp.start_step, fp.target, fp.started
         step_seconds, history, last = fp.step_seconds, fp.history, fp.last
+        if fp.plateau is not None:
+            plateau_state = fp.plateau.state()
         if stop.signum:  # SIGINT/SIGTERM: checkpoint where the loop stopped (between steps)
             saved = saved_step == tr.step
             if not saved:
                 try:
-                    save_checkpoint(tr, run_dir, run_cfg, {"train_seconds": step_seconds})
+                    save_checkpoint(tr, run_dir, run_cfg, extra(None))
                     saved, saved_step = True, tr.step
                 except Exception as e:
                     if not is_disk_full(e):
                         raise
             raise TrainingStopped(stop.signum, run_dir, tr.step, saved_step, int(target)
                                   if target != math.inf else None)  # fmt: skip
-        stopped_by = "steps" if tr.step >= target else "time"
+        stopped_by = fp.stopped_by if fp.stopped_by in ("plateau", "steps") else "time"
+        if stopped_by == "plateau":
+            reason = fp.plateau.reason()
+        elif stopped_by == "steps":
+            reason = f"steps: reached the step cap {tr.step}"
+        else:
+            reason = f"time: spent the budget of {cfg.minutes:g} min"
         train_acc = tr.accuracy(tr.train_idx)
         held_acc = tr.accuracy(tr.heldout_idx)
         seconds = time.monotonic() - t_start
@@ -230,10 +263,12 @@ def train(
             finished=True,
             stopped_by=stopped_by,
             history=history,
+            stop_reason=reason,
+            curve=[] if fp.plateau is None else fp.plateau.curve,
         )
         run_cfg["finished"] = True
         run_cfg["summary"] = {
             k: v for k, v in asdict(result).items() if k not in ("history", "run_dir")
         }
-        save_final(tr, run_dir, run_cfg, {"train_seconds": step_seconds}, saved_step)
+        save_final(tr, run_dir, run_cfg, extra(None), saved_step)
         return result

@@ -189,6 +189,14 @@ class Trainer:
         is_held = np.isin(frame, list(heldout)) if heldout else np.zeros(len(frame), bool)
         self.train_idx = np.nonzero(~is_held)[0]
         self.heldout_idx = np.nonzero(is_held)[0]
+        #: the points the plateau rule scores (``TrainConfig.stop == "plateau"``): the held-out
+        #: frames' points when the dataset has them, else ``val_points`` labelled points kept
+        #: back from training (a seeded draw, at most 1/10 of them); empty otherwise
+        self.val_idx = np.zeros(0, np.int64)
+        if cfg.stop == "plateau":
+            self.val_idx, self.train_idx = validation_split(
+                self.train_idx, self.heldout_idx, cfg.val_points, cfg.seed
+            )
         P = ds.points
         self.data = {
             "xyz": torch.from_numpy(np.ascontiguousarray(P["xyz"], dtype=np.float32)),
@@ -233,7 +241,10 @@ class Trainer:
                 m.logit_scale("visual"),
             )  # fmt: skip
         if "instance" in out:
-            ls["instance"] = instance_loss(out["instance"], b["instance"], self.cfg.instance_alpha)
+            ls["instance"] = instance_loss(
+                out["instance"], b["instance"], self.cfg.instance_alpha,
+                self.cfg.instance_normalize,
+            )  # fmt: skip
         return ls
 
     def fused_losses(self, f: torch.Tensor, b: dict) -> dict:
@@ -259,7 +270,10 @@ class Trainer:
             )  # fmt: skip
         if "instance" in m.heads:
             out = m.decode(f, ["instance"])
-            ls["instance"] = instance_loss(out["instance"], b["instance"], self.cfg.instance_alpha)
+            ls["instance"] = instance_loss(
+                out["instance"], b["instance"], self.cfg.instance_alpha,
+                self.cfg.instance_normalize,
+            )  # fmt: skip
         return ls
 
     def train_step(self, b: dict, timings: dict | None = None, clock=time.perf_counter) -> dict:
@@ -302,6 +316,34 @@ class Trainer:
         return res
 
     @torch.no_grad()
+    def predict(self, idx: np.ndarray, chunk: int = 8192) -> np.ndarray:
+        """``[len(idx)] int64``: the label (row of the vocabulary) the semantic head gives
+        points ``idx`` (argmax of cosine similarity)."""
+        t = torch.from_numpy(np.asarray(idx, np.int64))
+        bank = torch.nn.functional.normalize(self.label_embeddings, dim=-1)
+        out = []
+        for s in range(0, len(t), chunk):
+            j = t[s : s + chunk]
+            sem = self.model(self.data["xyz"][j], heads=["semantic"])["semantic"]
+            out.append((torch.nn.functional.normalize(sem, dim=-1) @ bank.T).argmax(1))
+        return torch.cat(out).numpy() if out else np.zeros(0, np.int64)
+
+    def label_accuracy(self, idx: np.ndarray) -> float | None:
+        """Mean per-label accuracy on points ``idx`` (each label present among them counts
+        once, so a small object weighs as much as the floor), or None without points."""
+        if len(idx) == 0:
+            return None
+        was = self.model.training
+        self.model.eval()
+        try:
+            pred = self.predict(idx)
+        finally:
+            self.model.train(was)
+        true = self.data["label"].numpy()[np.asarray(idx, np.int64)]
+        labels = np.unique(true)
+        return float(np.mean([np.mean(pred[true == k] == k) for k in labels]))
+
+    @torch.no_grad()
     def accuracy(self, idx: np.ndarray, limit: int = 20000, chunk: int = 8192) -> float | None:
         """Label accuracy (argmax of cosine similarity over the vocabulary) on points ``idx``
         (an evenly spaced subset of at most ``limit``)."""
@@ -330,3 +372,25 @@ class Trainer:
     def load_optimizer_state(self, tensors: dict, tree: dict) -> None:
         for k, o in self.optimizers.items():
             o.load_state_dict(_unflatten(tree[k], tensors))
+
+
+def validation_split(
+    train_idx: np.ndarray, heldout_idx: np.ndarray, val_points: int, seed: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """``(val_idx, train_idx)``: the points the plateau rule scores and those left to train.
+
+    With held-out points (the dataset's held-out frames) they are scored, evenly thinned to
+    ``val_points``, and training keeps every other point. Without, ``min(val_points,
+    len(train_idx) // 10)`` training points (a draw seeded by ``seed``, sorted) are kept back.
+    """
+    if len(heldout_idx):
+        k = min(val_points, len(heldout_idx))
+        pick = np.linspace(0, len(heldout_idx) - 1, k).round().astype(np.int64)
+        return np.unique(heldout_idx[pick]), train_idx
+    k = min(val_points, len(train_idx) // 10)
+    if k == 0:
+        return np.zeros(0, np.int64), train_idx
+    rng = np.random.default_rng([seed, 0x7A1])
+    sel = np.zeros(len(train_idx), bool)
+    sel[rng.choice(len(train_idx), k, replace=False)] = True
+    return train_idx[sel], train_idx[~sel]

@@ -95,7 +95,7 @@ def train_run(dataset: Path, out: Path, settings: dict, progress: bool = False) 
         tc = TrainConfig.preset(settings["preset"], **common, **extra)
     else:
         tc = TrainConfig(batch_size=int(settings.get("batch", 2048)), lr=float(settings["lr"]),
-                         **common)  # fmt: skip
+                         stop="steps", **common)  # fmt: skip
     train(dataset, out, tc, fc, progress=progress, dataset=ds)
     return out
 

@@ -1,0 +1,217 @@
+"""The defaults a new user trains with (issue 25): the instance term on the contrastive terms'
+scale, the field sized from the dataset, the scene voxel from the capture, the stop at a
+plateau of held-out quality."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+import clipfields
+from clipfields.dataset import BuildConfig, PointDataset, build_dataset, load_dataset, scene_voxel
+from clipfields.field import FieldConfig
+from clipfields.train import (
+    Plateau,
+    TrainConfig,
+    Trainer,
+    auto_field_config,
+    deterministic_mode,
+    fit_loop,
+    train,
+)
+from clipfields.train._trainer import validation_split
+from scenes.apartment import APARTMENT_CLASSES, write_apartment
+
+
+def _tiny_dataset(n=4000, labels=3, bounds=((0, 0, 0), (8, 6, 2.6)), voxel=0.02, seed=0):
+    rng = np.random.default_rng(seed)
+    lo, hi = (np.asarray(b, np.float32) for b in bounds)
+    xyz = (lo + rng.random((n, 3), dtype=np.float32) * (hi - lo)).astype(np.float32)
+    lab = (xyz[:, 0] * labels / hi[0]).astype(np.int64).clip(0, labels - 1)
+    pts = {
+        "xyz": xyz,
+        "label": lab,
+        "confidence": np.ones(n, np.float32),
+        "instance": -np.ones(n, np.int64),
+        "distance": np.ones(n, np.float32),
+        "view": -np.ones(n, np.int64),
+        "frame": np.arange(n) % 10,
+    }
+    emb = np.eye(labels, 16, dtype=np.float32)
+    meta = {"build": {"voxel_size": voxel}, "vocabulary": [f"l{k}" for k in range(labels)]}
+    return PointDataset(
+        points=pts,
+        text_embeddings=emb,
+        view_embeddings=None,
+        vocabulary=[f"l{k}" for k in range(labels)],
+        bounds=np.stack([lo, hi]).astype(np.float64),
+        meta=meta,
+    )
+
+
+# ------------------------------------------------------------------------ the field's size
+
+
+def test_auto_field_reaches_two_cells_a_voxel_at_its_finest_level():
+    room = auto_field_config(_tiny_dataset())  # 8 m, 2 cm voxels
+    shelf = auto_field_config(_tiny_dataset(bounds=((0, 0, 0), (0.7, 0.5, 0.4)), voxel=0.005))
+    for fc, extent, voxel in ((room, 8.0, 0.02), (shelf, 0.7, 0.005)):
+        res = fc.grid.resolutions()
+        assert res[0] == 16 and fc.grid.levels == 12 and fc.grid.features == 4
+        assert res[-1] == pytest.approx(2 * extent / voxel, rel=0.02)
+        assert fc.hidden == 128 and fc.grid.log2_table_size == 18
+        fc.check()
+    # a large vocabulary gets wider heads; a tiny scene still gets a 64-cell finest level
+    assert auto_field_config(_tiny_dataset(labels=80)).hidden == 256
+    tiny = auto_field_config(_tiny_dataset(bounds=((0, 0, 0), (0.05, 0.05, 0.05))))
+    assert tiny.grid.resolutions()[-1] == pytest.approx(64, rel=0.02)
+
+
+def test_fit_and_train_size_the_field_from_the_dataset(tmp_path):
+    ds = _tiny_dataset()
+    cfg = TrainConfig(steps=3, batch_size=256, stop="steps", checkpoint_every=0)
+    res = train(None, tmp_path / "run", cfg, dataset=ds, progress=False)
+    saved = json.loads((tmp_path / "run" / "config.json").read_text())["field"]
+    want = auto_field_config(ds).to_dict()
+    assert saved["grid"] == want["grid"] and saved["hidden"] == want["hidden"]
+    assert res.step == 3
+
+
+# ------------------------------------------------------------------------ the scene voxel
+
+
+def test_scene_voxel_from_the_scene_size():
+    rng = np.random.default_rng(0)
+    assert scene_voxel(rng.random((5000, 3)) * [0.6, 0.45, 0.35]) == 0.005  # a shelf bin
+    assert scene_voxel(rng.random((5000, 3)) * [4.0, 2.2, 2.2]) == 0.01  # a kitchen
+    assert scene_voxel(rng.random((5000, 3)) * [8.0, 6.0, 2.6]) == 0.02  # an apartment
+    assert scene_voxel(np.zeros((0, 3))) == 0.02
+    # a few far outliers do not change it (2nd-98th percentile box)
+    pts = np.concatenate([rng.random((5000, 3)) * 0.5, [[100.0, 100.0, 100.0]] * 20])
+    assert scene_voxel(pts) == 0.005
+
+
+def test_the_real_captures_get_their_voxel(apc_path, kitchen_path):
+    from clipfields.dataset._build import _sample_scene
+    from clipfields.io import open_capture
+
+    for path, want in ((apc_path, 0.005), (kitchen_path, 0.01)):
+        cap = open_capture(path)
+        assert scene_voxel(_sample_scene(cap, cap.frame_ids)) == want, path
+
+
+# ------------------------------------------------------------------------ the plateau rule
+
+
+def test_plateau_stops_patience_evaluations_after_the_best():
+    p = Plateau(every=10, patience=3, min_delta=0.01, min_steps=0)
+    scores = [0.2, 0.5, 0.7, 0.705, 0.709, 0.70, 0.71]  # best (by >= 0.01) at step 30
+    stops = [p.update(10 * (k + 1), s) for k, s in enumerate(scores)]
+    assert stops == [False] * 5 + [True, True]
+    assert (p.best, p.best_step) == (0.7, 30)
+    assert "0.700 at step 30" in p.reason() and "in the 40 steps after" in p.reason()
+    # a rise of min_delta resets the count
+    q = Plateau(every=10, patience=2, min_delta=0.01, min_steps=0)
+    assert [q.update(s, v) for s, v in ((10, 0.5), (20, 0.5), (30, 0.6), (40, 0.6))] == [
+        False, False, False, False,
+    ]  # fmt: skip
+    assert q.update(50, 0.6)
+
+
+def test_plateau_waits_for_min_steps_and_resumes_from_its_state():
+    p = Plateau(every=10, patience=1, min_delta=0.0, min_steps=50)
+    assert not any(p.update(s, 0.9) for s in (10, 20, 30, 40))  # flat, but before min_steps
+    assert p.update(50, 0.9)
+    again = Plateau.from_config(
+        TrainConfig(eval_every=10, patience=1, min_delta=0.0, min_steps=50), p.state()
+    )
+    assert again.curve == p.curve and again.best_step == p.best_step and again.done(50)
+
+
+def test_validation_split_is_seeded_disjoint_and_prefers_heldout_frames():
+    train_idx = np.arange(1000)
+    v1, t1 = validation_split(train_idx, np.zeros(0, np.int64), 50, seed=3)
+    v2, t2 = validation_split(train_idx, np.zeros(0, np.int64), 50, seed=3)
+    assert len(v1) == 50 and len(t1) == 950 and not np.intersect1d(v1, t1).size
+    np.testing.assert_array_equal(v1, v2)
+    assert not np.array_equal(v1, validation_split(train_idx, np.zeros(0, np.int64), 50, 4)[0])
+    v, t = validation_split(train_idx, np.arange(1000, 1300), 100, seed=0)
+    assert len(v) == 100 and set(v) <= set(range(1000, 1300)) and len(t) == 1000
+    assert validation_split(np.arange(5), np.zeros(0, np.int64), 50, 0)[0].size == 0
+
+
+def test_training_stops_at_the_plateau_and_says_so(tmp_path):
+    ds = _tiny_dataset(n=6000)
+    cfg = TrainConfig(steps=2000, batch_size=512, eval_every=10, patience=3, min_steps=20,
+                      checkpoint_every=0, precision="fp32")  # fmt: skip
+    fc = FieldConfig(hidden=32)
+    fc.grid.levels, fc.grid.features, fc.grid.log2_table_size = 4, 2, 12
+    res = train(None, tmp_path / "run", cfg, fc, dataset=ds, progress=False)
+    assert res.stopped_by == "plateau" and res.step < 2000
+    assert res.stop_reason.startswith("plateau: held-out accuracy")
+    steps = [s for s, _ in res.curve]
+    assert steps == list(range(10, res.step + 1, 10))
+    p = Plateau.from_config(cfg, {"curve": res.curve})
+    assert p.done(res.step) and res.step - p.best_step == cfg.patience * cfg.eval_every
+    # the rule's state is checkpointed: resuming a plateaued run trains no further step
+    again = train(None, tmp_path / "run", cfg, resume=True, dataset=ds, progress=False)
+    assert again.step == res.step and again.stopped_by == "plateau"
+    summary = json.loads((tmp_path / "run" / "config.json").read_text())["summary"]
+    assert summary["stopped_by"] == "plateau" and summary["curve"] == res.curve
+
+
+def test_paper_preset_and_old_runs_train_as_before():
+    old = TrainConfig.from_dict({"steps": 10, "lr": 1e-4, "instance_alpha": 100.0})
+    assert old.stop == "steps" and old.instance_normalize is False
+    ds = _tiny_dataset()
+    tr = Trainer(ds, TrainConfig.preset("paper", batch_size=64), FieldConfig(hidden=16))
+    assert len(tr.val_idx) == 0 and len(tr.train_idx) == len(ds)  # nothing kept back
+
+
+# ------------------------------------------------------------- the instance term's scale
+
+
+@pytest.mark.slow
+def test_the_instance_head_does_not_cost_semantics(tmp_path):
+    """A generated room with real instance ids (ground-truth instance maps), the default
+    TrainConfig and field, equal steps with and without the instance head: held-out semantic
+    accuracy with the head is at least that without, and every class query lands on its class
+    with the head. The paper's weighting (alpha 100 on the plain cross-entropy) is the check
+    that the test can fail: it loses semantic accuracy on the same steps."""
+    apt = write_apartment(tmp_path / "apt", frames=60, width=160, height=120, seed=1)
+    label = list(range(0, 60, 3))
+    held = [f for f in range(1, 60, 6)]
+    bc = BuildConfig(labels="gt", label_frames=sorted(label + held), text_encoder="minilm",
+                     clip="none")  # fmt: skip
+    build_dataset(tmp_path / "apt", tmp_path / "ds", bc, progress=False)
+    ds = load_dataset(tmp_path / "ds")
+    ds.meta["heldout_frames"] = held
+    assert ds.points["instance"].max() >= 20  # real instance ids, chairs apart
+
+    def arm(**kw):
+        cfg = TrainConfig(steps=200, stop="steps", checkpoint_every=0, **kw)
+        with deterministic_mode():
+            tr = Trainer(ds, cfg, auto_field_config(ds))
+            fit_loop(tr, progress=False)
+        return tr, tr.accuracy(tr.heldout_idx)
+
+    tr_head, with_head = arm()
+    _, without = arm(instance_head=False)
+    _, paper_weight = arm(instance_alpha=100.0, instance_normalize=False)
+    print(f"held-out semantic accuracy: with head {with_head:.4f}, without {without:.4f}, "
+          f"paper weighting {paper_weight:.4f}")  # fmt: skip
+    assert "instance" in tr_head.model.heads
+    assert with_head >= without
+    assert paper_weight < without - 0.02  # the unscaled term does cost semantics
+    # every class query lands on its class, with the head (default TrainConfig, equal steps)
+    train(None, tmp_path / "run", TrainConfig(steps=200, stop="steps", checkpoint_every=0),
+          dataset=ds, progress=False)  # fmt: skip
+    mem = clipfields.load(tmp_path / "run", progress=False)
+    misses = []
+    for name in APARTMENT_CLASSES[1:]:
+        got = apt.class_at(mem.query(name).best[None])[0]
+        if got != APARTMENT_CLASSES.index(name):
+            misses.append((name, APARTMENT_CLASSES[got] if got >= 0 else None))
+    assert not misses, misses
