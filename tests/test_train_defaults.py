@@ -12,15 +12,7 @@ import pytest
 import clipfields
 from clipfields.dataset import BuildConfig, PointDataset, build_dataset, load_dataset, scene_voxel
 from clipfields.field import FieldConfig
-from clipfields.train import (
-    Plateau,
-    TrainConfig,
-    Trainer,
-    auto_field_config,
-    deterministic_mode,
-    fit_loop,
-    train,
-)
+from clipfields.train import Plateau, TrainConfig, Trainer, auto_field_config, train
 from clipfields.train._trainer import validation_split
 from scenes.apartment import APARTMENT_CLASSES, write_apartment
 
@@ -32,12 +24,13 @@ def _tiny_dataset(n=4000, labels=3, bounds=((0, 0, 0), (8, 6, 2.6)), voxel=0.02,
     lab = (xyz[:, 0] * labels / hi[0]).astype(np.int64).clip(0, labels - 1)
     pts = {
         "xyz": xyz,
-        "label": lab,
+        "label": lab.astype(np.int32),
         "confidence": np.ones(n, np.float32),
-        "instance": -np.ones(n, np.int64),
+        "instance": -np.ones(n, np.int32),
         "distance": np.ones(n, np.float32),
-        "view": -np.ones(n, np.int64),
-        "frame": np.arange(n) % 10,
+        "view": -np.ones(n, np.int32),
+        "frame": (np.arange(n) % 10).astype(np.int32),
+        "rgb": np.zeros((n, 3), np.uint8),
     }
     emb = np.eye(labels, 16, dtype=np.float32)
     meta = {"build": {"voxel_size": voxel}, "vocabulary": [f"l{k}" for k in range(labels)]}
@@ -190,28 +183,47 @@ def test_the_instance_head_does_not_cost_semantics(tmp_path):
     ds.meta["heldout_frames"] = held
     assert ds.points["instance"].max() >= 20  # real instance ids, chairs apart
 
-    def arm(**kw):
-        cfg = TrainConfig(steps=200, stop="steps", checkpoint_every=0, **kw)
-        with deterministic_mode():
-            tr = Trainer(ds, cfg, auto_field_config(ds))
-            fit_loop(tr, progress=False)
-        return tr, tr.accuracy(tr.heldout_idx)
+    def arm(name, **kw):
+        cfg = TrainConfig(steps=150, stop="steps", checkpoint_every=0, **kw)
+        res = train(None, tmp_path / name, cfg, dataset=ds, progress=False)
+        return res.heldout_accuracy
 
-    tr_head, with_head = arm()
-    _, without = arm(instance_head=False)
-    _, paper_weight = arm(instance_alpha=100.0, instance_normalize=False)
+    with_head = arm("head")
+    without = arm("no-head", instance_head=False)
+    paper_weight = arm("paper-weight", instance_alpha=100.0, instance_normalize=False)
     print(f"held-out semantic accuracy: with head {with_head:.4f}, without {without:.4f}, "
           f"paper weighting {paper_weight:.4f}")  # fmt: skip
-    assert "instance" in tr_head.model.heads
     assert with_head >= without
     assert paper_weight < without - 0.02  # the unscaled term does cost semantics
     # every class query lands on its class, with the head (default TrainConfig, equal steps)
-    train(None, tmp_path / "run", TrainConfig(steps=200, stop="steps", checkpoint_every=0),
-          dataset=ds, progress=False)  # fmt: skip
-    mem = clipfields.load(tmp_path / "run", progress=False)
+    mem = clipfields.load(tmp_path / "head", progress=False)
+    assert "instance" in mem.field.heads  # the head was trained (real instance ids)
     misses = []
     for name in APARTMENT_CLASSES[1:]:
         got = apt.class_at(mem.query(name).best[None])[0]
         if got != APARTMENT_CLASSES.index(name):
             misses.append((name, APARTMENT_CLASSES[got] if got >= 0 else None))
     assert not misses, misses
+
+
+def test_cli_train_prints_the_curve_and_why_it_stopped(tmp_path, capsys):
+    from clipfields.cli import main
+    from clipfields.dataset import save_dataset
+
+    save_dataset(_tiny_dataset(n=6000), tmp_path / "ds")
+    args = ["train", str(tmp_path / "ds"), "-o", str(tmp_path / "run"), "--batch-size", "512",
+            "--eval-every", "10", "--patience", "3", "--min-steps", "20", "--grid-levels", "4",
+            "--grid-features", "2", "--grid-log2-table-size", "12", "--hidden", "32"]  # fmt: skip
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    assert "held-out accuracy by step: 10: " in out
+    assert "stopped by plateau: held-out accuracy" in out
+    cfg = json.loads((tmp_path / "run" / "config.json").read_text())
+    assert cfg["field"]["grid"]["levels"] == 4 and cfg["field"]["hidden"] == 32
+    assert (
+        cfg["field"]["grid"]["per_level_scale"]
+        == auto_field_config(_tiny_dataset()).grid.per_level_scale
+    )
+    # a bad plateau setting is one error naming the flag
+    assert main([*args[:3], str(tmp_path / "r2"), "--patience", "0"]) == 2
+    assert "--patience" in capsys.readouterr().err

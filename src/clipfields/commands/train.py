@@ -11,7 +11,10 @@ HELP = "train a CLIP-Field on a labelled point dataset and write a run folder"
 _DEFAULTS = TrainConfig()
 
 #: The library's names for what the training options set (:func:`clipfields.cli.translate`).
-_TRAIN = "steps minutes batch_size lr weight_decay checkpoint_every precision seed"
+_TRAIN = (
+    "steps minutes batch_size lr weight_decay checkpoint_every precision seed stop eval_every "
+    "patience min_delta min_steps val_points instance_alpha"
+)
 _GRID = "levels features log2_table_size base_resolution"
 FLAGS = {
     **{f"TrainConfig.{k}": "--" + k.replace("_", "-") for k in _TRAIN.split()},
@@ -53,6 +56,23 @@ def add_training_options(p):
     p.add_argument("--backend", choices=["auto", "cpp", "torch"], default="auto",
                    help="hash grid implementation")  # fmt: skip
     p.add_argument("--no-instance", action="store_true", help="no instance head")
+    p.add_argument("--instance-alpha", type=float, default=None,
+                   help=f"weight of the instance term (default {_DEFAULTS.instance_alpha:g}; "
+                   "the paper preset: 100 on the unscaled cross-entropy)")  # fmt: skip
+    s = p.add_argument_group("when to stop (default: at a plateau of held-out accuracy)")
+    s.add_argument("--stop", choices=["plateau", "steps"], default=None,
+                   help="plateau: stop when held-out accuracy stops improving; steps: train to "
+                   "--steps/--minutes (default: plateau; the paper preset: steps)")  # fmt: skip
+    s.add_argument("--eval-every", type=int, default=_DEFAULTS.eval_every, metavar="N",
+                   help="steps between held-out evaluations")  # fmt: skip
+    s.add_argument("--patience", type=int, default=_DEFAULTS.patience, metavar="K",
+                   help="stop after K evaluations without a gain")  # fmt: skip
+    s.add_argument("--min-delta", type=float, default=_DEFAULTS.min_delta,
+                   help="the gain in held-out accuracy that counts")  # fmt: skip
+    s.add_argument("--min-steps", type=int, default=_DEFAULTS.min_steps,
+                   help="never stop at a plateau before this step")  # fmt: skip
+    s.add_argument("--val-points", type=int, default=_DEFAULTS.val_points,
+                   help="labelled points kept back to score (when no frame is held out)")  # fmt: skip
     g = p.add_argument_group("field shape (default: sized from the dataset; --preset paper: "
                              "the paper's)")  # fmt: skip
     g.add_argument("--grid-levels", type=int, default=None)
@@ -71,6 +91,10 @@ def configs_from_args(args):
     if steps is None and args.minutes is None:
         steps = TrainConfig.preset(args.preset).steps
     extra = {} if args.lr is None else {"lr": args.lr}
+    if args.stop is not None:
+        extra["stop"] = args.stop
+    if args.instance_alpha is not None:
+        extra["instance_alpha"] = args.instance_alpha
     cfg = TrainConfig.preset(
         args.preset,
         steps=steps,
@@ -82,6 +106,11 @@ def configs_from_args(args):
         checkpoint_every=args.checkpoint_every,
         precision=args.precision,
         instance_head=not args.no_instance,
+        eval_every=args.eval_every,
+        patience=args.patience,
+        min_delta=args.min_delta,
+        min_steps=args.min_steps,
+        val_points=args.val_points,
     )
     shape = {n: getattr(args, f"grid_{n}") for n in _GRID.split()}
     shape = {n: v for n, v in shape.items() if v is not None}

@@ -93,7 +93,7 @@ def _train_or_load(scene: QueryScene, run: str | None, work: Path, default: bool
         return load(Path(run), progress=False)
     settings = DEFAULT_TRAIN if default else (scene.train or DEMO_TRAIN)
     t0 = time.perf_counter()
-    ds = build_dataset_for(scene, work / "dataset")
+    ds = build_dataset_for(scene, work / "dataset", default=default)
     train_run(ds, work / "run", settings)
     what = "the default build settings" if default else settings
     log(f"trained the {scene.name} field ({what}) in {time.perf_counter() - t0:.0f} s")

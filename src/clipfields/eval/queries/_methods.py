@@ -45,12 +45,15 @@ def field_config(kind: str, text_dim: int, clip_dim: int | None = None):
     raise ClipFieldsError(f"unknown field kind {kind!r}")
 
 
-def build_dataset_for(scene: QueryScene, out: Path, progress: bool = False) -> Path:
-    """The ``gt`` dataset of the scene's label frames (CLIP off), built once into ``out``."""
+def build_dataset_for(scene: QueryScene, out: Path, progress: bool = False,
+                      default: bool = False) -> Path:  # fmt: skip
+    """The ``gt`` dataset of the scene's label frames (CLIP off), built once into ``out``;
+    ``default``: at the voxel :func:`clipfields.dataset.scene_voxel` chooses (what
+    ``clipfields build`` does), not the scene's ``voxel_size``."""
 
     bc = BuildConfig(labels="gt", label_frames=list(scene.label_frames), clip="none",
                      background=scene.background, format=scene.format,
-                     voxel_size=scene.voxel_size)  # fmt: skip
+                     voxel_size=None if default else scene.voxel_size)  # fmt: skip
     return build_dataset(scene.capture, out, bc, progress=progress).path
 
 
@@ -61,24 +64,13 @@ DEFAULT_TRAIN = {"default": True}
 def train_run(dataset: Path, out: Path, settings: dict, progress: bool = False) -> Path:
     """Train a field with ``settings`` into ``out``: ``grid`` (``"compact"``, ``"eval"`` or a
     dict of :class:`~clipfields.field.HashGridConfig` fields), ``lr``, ``steps``, and optionally
-    ``batch``, ``seed``, ``hidden``, ``preset``; :data:`DEFAULT_TRAIN`: the defaults of
-    ``TrainConfig()`` / ``FieldConfig()`` (through ``clipfields.train.auto_config`` where the
-    package has one)."""
+    ``batch``, ``seed``, ``hidden``, ``preset``; :data:`DEFAULT_TRAIN`: ``train()`` with no
+    configs (``TrainConfig()``, the field from :func:`clipfields.train.auto_field_config`)."""
 
     ds = load_dataset(dataset)
     text_dim = int(ds.text_embeddings.shape[1])
     if settings.get("default"):
-        import clipfields.train as T
-
-        tc, fc = TrainConfig(checkpoint_every=0), FieldConfig(text_dim=text_dim, clip_dim=None)
-        if getattr(T, "auto_config", None) is not None:  # the scene's own settings, if any
-            got = T.auto_config(ds)
-            tc, fc = (got[0], got[1]) if isinstance(got, tuple) else (tc, got)
-        elif getattr(T, "auto_field_config", None) is not None:
-            fc = T.auto_field_config(ds)
-        tc.checkpoint_every = 0
-        fc.text_dim, fc.clip_dim = text_dim, None
-        train(dataset, out, tc, fc, progress=progress, dataset=ds)
+        train(dataset, out, TrainConfig(checkpoint_every=0), None, progress=progress, dataset=ds)
         return out
     g = settings["grid"]
     if isinstance(g, dict):

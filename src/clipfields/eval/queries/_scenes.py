@@ -111,8 +111,48 @@ def apartment_scene() -> QueryScene:
     )
 
 
+#: The generated homes' capture settings (:func:`home_scene`): 60 views at 192x144, labels from
+#: every third, the 2D test frames among the others.
+HOME_FRAMES, HOME_SIZE = 60, (192, 144)
+
+
+def home_scene(layout: int) -> QueryScene:
+    """Generated home ``layout`` (:func:`clipfields.bench.apartment.build_apartment`; layouts
+    1-3 calibrate, 4-7 are held out): 60 views at 192x144, labels from every third view, its
+    query file (``home_queries``) beside the capture as ``queries.json``. The capture is
+    ``$CLIPFIELDS_HOMES/home-K`` (default ``cache_dir()/data/home-K-60-192x144``), written
+    beforehand with ``python -m clipfields.bench.apartment DIR --layout K --frames 60 --width
+    192 --height 144 --queries DIR/queries.json``."""
+    import os
+
+    from clipfields.paths import cache_dir
+
+    env = os.environ.get("CLIPFIELDS_HOMES")
+    w, h = HOME_SIZE
+    cap = (Path(env) / f"home-{layout}" if env
+           else cache_dir() / "data" / f"home-{layout}-{HOME_FRAMES}-{w}x{h}")  # fmt: skip
+    if not (cap / "apartment.json").is_file() or not (cap / "queries.json").is_file():
+        raise ClipFieldsError(
+            f"{cap}: no home capture with its queries; write it with python -m "
+            f"clipfields.bench.apartment {cap} --layout {layout} --frames {HOME_FRAMES} --width "
+            f"{w} --height {h} --queries {cap / 'queries.json'} (or set CLIPFIELDS_HOMES)"
+        )
+    return QueryScene(
+        name=f"home{layout}",
+        capture=cap,
+        label_frames=list(range(0, HOME_FRAMES, 3)),
+        test_frames=[1, 13, 25, 37, 49, 58],
+        queries=cap / "queries.json",
+        voxel_size=0.02,
+    )
+
+
 #: Scene factories by name; a room-scale scene registers itself with :func:`register_scene`.
-SCENES: dict[str, Callable[[], QueryScene]] = {"apc": apc_scene, "apartment": apartment_scene}
+SCENES: dict[str, Callable[[], QueryScene]] = {
+    "apc": apc_scene,
+    "apartment": apartment_scene,
+    **{f"home{k}": (lambda k=k: home_scene(k)) for k in range(1, 8)},
+}
 
 
 def register_scene(name: str, factory: Callable[[], QueryScene]) -> None:
