@@ -281,3 +281,83 @@ def test_unknown_format_option(tmp_path):
     write_scannet(root, n=1, labels=False)
     msg = error_of(lambda: open_capture(root, format_options={"resolutoin": "depth"}))
     assert "unknown scannet format option" in msg and "resolution" in msg
+
+
+# --- image headers: sizes refused before any pixel is decoded -----------------------------------
+
+
+def _claim_png(path, width: int, height: int) -> None:
+    """Make the PNG at ``path`` claim ``width`` x ``height`` pixels in its header (its CRC
+    fixed, so the header reads as valid; the pixel data stays the small image's)."""
+    import struct
+    import zlib
+
+    data = bytearray(path.read_bytes())
+    at = data.index(b"IHDR")
+    data[at + 4 : at + 12] = struct.pack(">II", width, height)
+    data[at + 17 : at + 21] = struct.pack(">I", zlib.crc32(bytes(data[at : at + 17])))
+    path.write_bytes(bytes(data))
+
+
+def _claim_jpeg(path, width: int, height: int) -> None:
+    import struct
+
+    data = bytearray(path.read_bytes())
+    at = data.index(b"\xff\xc0")  # SOF0: length (2), precision (1), height (2), width (2)
+    data[at + 5 : at + 9] = struct.pack(">HH", height, width)
+    path.write_bytes(bytes(data))
+
+
+def test_a_depth_png_claiming_60000x60000_is_refused_from_its_header(tmp_path):
+    root = tmp_path / "room"
+    write_replica(root, n=2)
+    p = root / "results" / "depth000001.png"
+    _claim_png(p, 60000, 60000)
+    msg = error_of(lambda: open_capture(root).read(1))
+    assert str(p) in msg and "frame 1" in msg and "60000x60000" in msg and "pixels" in msg
+    assert [f.index for f in open_capture(root, skip_bad_frames=True)] == [0]
+
+
+def test_huge_colour_images_are_refused_before_decoding(tmp_path, monkeypatch):
+    """A 20000 x 20000 colour PNG (a 1 MB file can claim it; 1.2 GB decoded) or JPEG is
+    refused from its header: the decoder is never called for it."""
+    import cv2
+
+    import clipfields.io.base as base
+
+    frames_manifest(tmp_path)
+    png = sorted((tmp_path / "img").glob("*.png"))[1]
+    _claim_png(png, 20000, 20000)
+    decoded = []
+    real = cv2.imdecode
+    monkeypatch.setattr(base.cv2, "imdecode", lambda d, f: decoded.append(len(d)) or real(d, f))
+    msg = error_of(lambda: open_capture(tmp_path).read(1))
+    assert str(png) in msg and "frame 1" in msg and "20000x20000" in msg
+    assert decoded == [] or all(n != png.stat().st_size for n in decoded)
+    # Pillow's own bomb limit (179 MP) is past ours; either way one error, no warning
+    _claim_png(png, 30000, 30000)
+    msg = error_of(lambda: open_capture(tmp_path).read(1))
+    assert str(png) in msg and "pixels" in msg
+    root = tmp_path / "room"
+    write_replica(root, n=2)
+    jpg = root / "results" / "frame000000.jpg"
+    _claim_jpeg(jpg, 20000, 20000)
+    msg = error_of(lambda: open_capture(root).read(0))
+    assert str(jpg) in msg and "frame 0" in msg and "20000x20000" in msg
+
+
+def test_an_image_of_another_size_than_the_caller_expects_is_refused(tmp_path):
+    from iosynth import write_png as wp
+
+    from clipfields.io.base import MAX_IMAGE_PIXELS, read_image, read_png16
+
+    p = tmp_path / "d.png"
+    wp(p, np.ones((48, 64), np.uint16))
+    assert read_png16(p, 3, size=(64, 48)).shape == (48, 64)
+    msg = error_of(lambda: read_png16(p, 3, size=(640, 480)))
+    assert str(p) in msg and "frame 3" in msg and "64x48" in msg and "640x480" in msg
+    c = tmp_path / "c.png"
+    wp(c, np.zeros((48, 64, 3), np.uint8))
+    msg = error_of(lambda: read_image(c, 2, size=(32, 24)))
+    assert str(c) in msg and "frame 2" in msg and "64x48" in msg
+    assert MAX_IMAGE_PIXELS >= 4096 * 3072  # a 12 MP camera's frames pass

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import abc
 import math
+import struct
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -172,15 +173,62 @@ def validate_frame(frame: Frame) -> None:
 # --- decoding helpers shared by readers --------------------------------------------------
 
 
-def read_image(path: Path, frame: int | None = None) -> np.ndarray:
-    """Decode a colour image to ``[H,W,3] uint8`` RGB, or raise a CaptureError naming it."""
+#: The most pixels an image of a capture may have (8192 x 8192, 67 MP: beyond any RGB-D
+#: camera's frames); a header claiming more is refused before any pixel is decoded (a 1 MB
+#: PNG can claim 20000 x 20000 pixels, 1.2 GB decoded).
+MAX_IMAGE_PIXELS = 1 << 26
+
+
+def check_image_header(data, path, frame: int | None = None, what: str = "colour image",
+                       size: tuple[int, int] | None = None) -> tuple[int, int] | None:  # fmt: skip
+    """The ``(width, height)`` a PNG's or JPEG's header claims (Pillow's readers of the two
+    formats parse the header alone, as the server's upload check does), refused with a :class:`CaptureError` naming the file and frame when it
+    is over :data:`MAX_IMAGE_PIXELS` or is not ``size`` ``(width, height)``, where the caller
+    knows the size its frames have. None for other formats (their decoder decides).
+
+    Args:
+        data: the encoded bytes (``bytes`` or a ``[N] uint8`` array).
+    """
+    import io
+
+    from PIL import JpegImagePlugin, PngImagePlugin
+
+    w = h = None
+    # the formats' own classes: Image.open would add Pillow's bomb check (a warning over 89
+    # MP, an error without the size over 179 MP) to ours
+    for cls in (PngImagePlugin.PngImageFile, JpegImagePlugin.JpegImageFile):
+        try:
+            with cls(io.BytesIO(data)) as img:
+                w, h = img.size
+            break
+        except (OSError, ValueError, SyntaxError, EOFError, struct.error):
+            continue  # not this format, or a broken header: the decoder reports it
+    if w is None:
+        return None
+    if w * h > MAX_IMAGE_PIXELS:
+        raise CaptureError(
+            f"{what} is {w}x{h}: more than {MAX_IMAGE_PIXELS} pixels (the most a capture's "
+            "image may have)", path, frame,
+        )  # fmt: skip
+    if size is not None and (w, h) != tuple(size):
+        raise CaptureError(f"{what} is {w}x{h}, the capture's are {size[0]}x{size[1]}", path, frame)
+    return w, h
+
+
+def read_image(path: Path, frame: int | None = None,
+               size: tuple[int, int] | None = None) -> np.ndarray:  # fmt: skip
+    """Decode a colour image to ``[H,W,3] uint8`` RGB, or raise a CaptureError naming it
+    (its header checked first: :func:`check_image_header`)."""
     if not path.is_file():
         raise CaptureError("colour image is missing", path, frame)
-    return decode_image(np.fromfile(path, dtype=np.uint8), path, frame)
+    return decode_image(np.fromfile(path, dtype=np.uint8), path, frame, size)
 
 
-def decode_image(data: np.ndarray, path, frame: int | None = None) -> np.ndarray:
-    """Decode encoded image bytes (``[N] uint8``) to ``[H,W,3] uint8`` RGB.
+def decode_image(data: np.ndarray, path, frame: int | None = None,
+                 size: tuple[int, int] | None = None) -> np.ndarray:  # fmt: skip
+    """Decode encoded image bytes (``[N] uint8``) to ``[H,W,3] uint8`` RGB, after checking the
+    size its header claims (:func:`check_image_header`; ``size``: the ``(width, height)`` the
+    capture's colour images have, where the caller knows it).
 
     A JPEG without its end-of-image marker is reported as truncated (libjpeg would otherwise
     return the missing part as grey with only a warning).
@@ -189,17 +237,32 @@ def decode_image(data: np.ndarray, path, frame: int | None = None) -> np.ndarray
         tail = data[-32:].tobytes()
         if b"\xff\xd9" not in tail:
             raise CaptureError("colour image is a truncated JPEG (no end marker)", path, frame)
-    img = cv2.imdecode(data, cv2.IMREAD_COLOR) if len(data) else None
+    check_image_header(data, path, frame, "colour image", size)
+    img = _imdecode(data, cv2.IMREAD_COLOR)
     if img is None:
         raise CaptureError("colour image cannot be decoded (truncated or corrupt?)", path, frame)
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 
-def read_png16(path: Path, frame: int | None = None, what: str = "depth image") -> np.ndarray:
-    """Decode a single-channel 16-bit (or 8-bit) PNG unchanged, or raise naming the file."""
+def _imdecode(data: np.ndarray, flags: int):
+    """``cv2.imdecode``, None where it cannot decode (OpenCV raises for some such files)."""
+    if not len(data):
+        return None
+    try:
+        return cv2.imdecode(data, flags)
+    except cv2.error:
+        return None
+
+
+def read_png16(path: Path, frame: int | None = None, what: str = "depth image",
+               size: tuple[int, int] | None = None) -> np.ndarray:  # fmt: skip
+    """Decode a single-channel 16-bit (or 8-bit) PNG unchanged, or raise naming the file (its
+    header checked first: :func:`check_image_header`)."""
     if not path.is_file():
         raise CaptureError(f"{what} is missing", path, frame)
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    data = np.fromfile(path, dtype=np.uint8)
+    check_image_header(data, path, frame, what, size)
+    img = _imdecode(data, cv2.IMREAD_UNCHANGED)
     if img is None:
         raise CaptureError(f"{what} cannot be decoded (truncated or corrupt?)", path, frame)
     if img.ndim != 2:
