@@ -188,3 +188,206 @@ def test_a_query_on_an_exported_memory_does_not_import_torch(run, tmp_path):
     assert unneeded == "-"  # nor scipy's image module
     here = clipfields.load(tmp_path / "mem", text_encoder=FakeText()).query("book")
     assert int(best) == here.best_index
+
+
+# --- issue 28: every file that decides an answer is verified; no fallback to a run folder -------
+
+MEMORY_FILES = ("memory.json", "config.json", "model.safetensors", "scene.safetensors",
+                "features.safetensors")  # fmt: skip
+
+
+def _flip_middle(p) -> None:
+    data = bytearray(p.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    p.write_bytes(bytes(data))
+
+
+def _resign(mem, name) -> None:
+    """Record ``mem/name``'s size and sha256 in ``memory.json``, as a forger would."""
+    from clipfields.files import sha256_file
+
+    m = json.loads((mem / "memory.json").read_text())
+    m["files"][name] = {"bytes": (mem / name).stat().st_size, "sha256": sha256_file(mem / name)}
+    (mem / "memory.json").write_text(json.dumps(m))
+
+
+def _refused(mem, *fragments) -> str:
+    with pytest.raises(RunError) as e:
+        clipfields.load(mem, text_encoder=FakeText()).query("book")
+    msg = str(e.value)
+    assert "\n" not in msg and all(f in msg for f in fragments), msg
+    return msg
+
+
+@pytest.fixture(scope="module")
+def memory(run, tmp_path_factory):
+    from clipfields.store import StoreConfig
+
+    out = tmp_path_factory.mktemp("mem28") / "mem"
+    export_memory(run, out, StoreConfig(dims=8), progress=False)  # a projected store
+    return out
+
+
+def _copy(memory, tmp_path):
+    import shutil
+
+    return shutil.copytree(memory, tmp_path / "mem")
+
+
+@pytest.mark.parametrize("name", MEMORY_FILES)
+def test_a_byte_flipped_in_any_file_of_a_memory_is_refused(memory, tmp_path, name):
+    mem = _copy(memory, tmp_path)
+    _flip_middle(mem / name)
+    _refused(mem, str(mem / name))
+
+
+def test_label_embeddings_changed_inside_the_weights_are_refused(memory, tmp_path):
+    """NaNs or swapped rows in ``label_embeddings`` (``memory.json`` untouched) were answered:
+    the weights are checked against ``memory.json`` when the memory is opened."""
+    from safetensors.numpy import load_file, save_file
+
+    for change in ("nan", "swap"):
+        mem = _copy(memory, tmp_path / change)
+        p = mem / "model.safetensors"
+        with safe_open(str(p), "np") as f:
+            meta = f.metadata()
+        t = load_file(p)
+        le = t["label_embeddings"]
+        t["label_embeddings"] = le[::-1].copy() if change == "swap" else le * np.nan
+        save_file(t, p, metadata=meta)
+        _refused(mem, str(p), "does not match memory.json")
+        if change == "nan":  # re-signed: refused for what it holds
+            _resign(mem, "model.safetensors")
+            _refused(mem, str(p), "label_embeddings has NaN")
+
+
+def _rewrite_features(mem, fn, meta_fn=None) -> None:
+    from safetensors.numpy import load_file, save_file
+
+    p = mem / "features.safetensors"
+    with safe_open(str(p), "np") as f:
+        meta = dict(f.metadata())
+    t = load_file(p)
+    fn(t)
+    if meta_fn:
+        meta_fn(meta)
+    save_file(t, p, metadata=meta)
+    _resign(mem, "features.safetensors")
+
+
+def test_a_resigned_but_inconsistent_memory_is_refused(memory, tmp_path):
+    """A memory whose files match a forged ``memory.json`` but not each other: one RunError
+    naming the file, never an answer, a ValueError or an IndexError."""
+    feats = "features.safetensors"
+
+    def codes_7(t):
+        t["semantic.codes"] = np.zeros((len(t["semantic.codes"]), 7), np.int8)  # basis [8, D]
+
+    def nan_basis(t):
+        t["semantic.basis"] = t["semantic.basis"] * np.nan
+
+    def nan_scale(t):
+        t["semantic.scale"][3] = np.nan
+
+    def fewer_points(t):
+        for k in [k for k in t if not k.endswith(".basis")]:
+            t[k] = t[k][:-1].copy()
+
+    cases = [
+        (codes_7, None, "basis for codes of 7 dims"),
+        (nan_basis, None, "basis has NaN"),
+        (nan_scale, None, "scales have"),
+        (fewer_points, None, "points"),
+        (lambda t: None, lambda m: m.update(chunk="-5"), "chunk -5"),
+    ]
+    with safe_open(str(memory / feats), "np") as f:
+        assert "semantic.basis" in f.keys()  # (the cases below assume a projected head)
+    for i, (fn, meta_fn, what) in enumerate(cases):
+        mem = _copy(memory, tmp_path / str(i))
+        _rewrite_features(mem, fn, meta_fn)
+        _refused(mem, str(mem / feats), what)
+    # scene points that are not finite, re-signed
+    from safetensors.numpy import load_file, save_file
+
+    mem = _copy(memory, tmp_path / "scene")
+    t = load_file(mem / "scene.safetensors")
+    t["xyz"][5, 1] = np.nan
+    save_file(t, mem / "scene.safetensors")
+    _resign(mem, "scene.safetensors")
+    _refused(mem, str(mem / "scene.safetensors"), "NaN")
+
+
+def test_a_memory_without_a_regular_memory_json_is_an_error_not_a_run(memory, tmp_path):
+    """Deleted, or replaced by a FIFO (never opened: it would block): one error naming it;
+    the folder is never loaded as a run folder, and no ``cache/`` is written into it."""
+    import os
+    import threading
+
+    mem = _copy(memory, tmp_path)
+    (mem / "memory.json").unlink()
+    _refused(mem, str(mem / "memory.json"), "missing")
+    os.mkfifo(mem / "memory.json")
+    done = []
+    t = threading.Thread(target=lambda: done.append(_refused(mem, "not a regular file")))
+    t.start()
+    t.join(60)
+    assert done, "blocked on the FIFO"
+    assert not (mem / "cache").exists()
+    (mem / "memory.json").unlink()
+    (mem / "features.safetensors").unlink()  # float16 weights, no training state: a memory
+    _refused(mem, str(mem / "memory.json"))
+    assert not (mem / "cache").exists()
+    with pytest.raises(ClipFieldsError, match="already an exported memory"):
+        export_memory(mem, tmp_path / "again", progress=False)
+
+
+def test_deeply_nested_json_is_one_error_naming_the_file(run, memory, tmp_path):
+    import shutil
+
+    deep = "[" * 100_000 + "]" * 100_000
+    mem = _copy(memory, tmp_path)
+    (mem / "memory.json").write_text(deep)
+    _refused(mem, str(mem / "memory.json"), "nested 100000 deep")
+    mem = _copy(memory, tmp_path / "c")
+    (mem / "config.json").write_text(deep)
+    _resign(mem, "config.json")
+    _refused(mem, str(mem / "config.json"), "nested")
+    for name in ("config.json", "state.json"):
+        r = shutil.copytree(run, tmp_path / f"run-{name}")
+        (r / name).write_text(deep)
+        _refused(r, str(r / name), "nested")
+        with pytest.raises(RunError, match=str(r / name)):
+            export_memory(r, tmp_path / f"out-{name}", progress=False)
+    # the dataset's meta.json only adds advice: a deep one is not read, the run answers
+    r = shutil.copytree(run, tmp_path / "run-meta")
+    cfg = json.loads((r / "config.json").read_text())
+    meta = tmp_path / "ds-deep" / "meta.json"
+    meta.parent.mkdir()
+    meta.write_text(deep)
+    cfg["dataset"] = str(meta.parent)
+    cfg.pop("background", None)
+    (r / "config.json").write_text(json.dumps(cfg))
+    clipfields.load(r, text_encoder=FakeText()).query("book")
+
+
+def test_overwrite_keeps_the_old_memory_until_the_new_one_is_in_place(run, tmp_path, monkeypatch):
+    import clipfields.export as ex
+
+    out = tmp_path / "mem"
+    export_memory(run, out, progress=False)
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    real = ex.os.replace
+    calls = []
+
+    def replace(a, b):  # the signal lands between setting the old memory aside and the swap
+        calls.append((a, b))
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        real(a, b)
+
+    monkeypatch.setattr(ex.os, "replace", replace)
+    with pytest.raises(KeyboardInterrupt):
+        export_memory(run, out, overwrite=True, progress=False)
+    monkeypatch.setattr(ex.os, "replace", real)
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+    assert not list(tmp_path.glob(".*tmp"))

@@ -23,6 +23,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import stat
 from pathlib import Path
 
 import numpy as np
@@ -30,7 +31,16 @@ import numpy as np
 from clipfields._version import __version__
 from clipfields.errors import ClipFieldsError, RunError
 from clipfields.files import atomic_write_json, sha256_file, temp_dir_beside
-from clipfields.runfiles import CONFIG_FILE, MODEL_FILE, SCENE_FILE, read_run_config
+from clipfields.runfiles import (
+    CONFIG_FILE,
+    MODEL_FILE,
+    OPTIM_FILE,
+    SCENE_FILE,
+    STATE_FILE,
+    check_run_state,
+    read_json,
+    read_run_config,
+)
 from clipfields.store import (
     NP_DTYPES,
     StoreConfig,
@@ -128,9 +138,10 @@ def export_memory(
     run_dir, out = Path(run_dir), Path(out)
     if not run_dir.is_dir():
         raise RunError(f"{run_dir}: no such run folder")
-    if (run_dir / MEMORY_FILE).is_file():
+    if is_memory_folder(run_dir):
         raise ClipFieldsError(f"{run_dir}: is already an exported memory, not a run folder")
     cfg = read_run_config(run_dir)
+    check_run_state(run_dir)  # (its checksum verifies the weights the memory is made from)
     if out.exists():
         if not (overwrite and out.is_dir() and (out / MEMORY_FILE).is_file()):
             raise ClipFieldsError(
@@ -144,7 +155,7 @@ def export_memory(
     fstore, field = run_store(run_dir, store, progress=progress)
     xyz, _ = read_scene(run_dir / SCENE_FILE)
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = None
+    tmp = aside = None
     try:
         tmp = temp_dir_beside(out)
         write_half_weights(run_dir / MODEL_FILE, tmp / MODEL_FILE)
@@ -169,12 +180,21 @@ def export_memory(
             "files": files,
         }
         atomic_write_json(tmp / MEMORY_FILE, manifest)
-        if out.exists():
-            shutil.rmtree(out)
+        if out.exists():  # the old memory set aside (renamed) until the new one is in place
+            aside = temp_dir_beside(out)
+            os.replace(out, aside)
         os.replace(tmp, out)
-    except BaseException:
+        tmp = None
+        if aside is not None:
+            shutil.rmtree(aside)
+    except BaseException:  # a signal (SIGTERM raises, see clipfields.commands) or an error
         if tmp is not None:
             shutil.rmtree(tmp, ignore_errors=True)
+        if aside is not None:
+            if out.exists():
+                shutil.rmtree(aside, ignore_errors=True)
+            else:  # interrupted between the two renames: the old memory goes back
+                os.replace(aside, out)
         raise
     total = sum(p.stat().st_size for p in out.iterdir())
     return {
@@ -186,13 +206,42 @@ def export_memory(
     }
 
 
+def is_memory_folder(path) -> bool:
+    """Whether folder ``path`` is (or was) an exported memory, not a run folder: it has a
+    ``memory.json`` of any kind (a FIFO, a link, a folder), or an exported memory's other
+    files (``features.safetensors`` at its top, which a run keeps in ``cache/``; or float16
+    weights with no training state beside them). Such a folder is opened only as a memory
+    (:func:`read_manifest` refuses one without a readable ``memory.json``), never as a run
+    whose feature cache would be written into it."""
+    root = Path(path)
+    if os.path.lexists(root / MEMORY_FILE) or os.path.lexists(root / FEATURES_FILE):
+        return True
+    if (root / STATE_FILE).exists() or (root / OPTIM_FILE).exists():
+        return False
+    return _weights_dtype(root / MODEL_FILE) == "float16"
+
+
+def _weights_dtype(model_path: Path) -> str | None:
+    """The ``weights_dtype`` an exported weights file records in its header (None: none, or
+    not a readable regular file: the run's checks report that)."""
+    from safetensors import safe_open
+
+    try:
+        if not stat.S_ISREG(os.stat(model_path).st_mode):
+            return None
+        with safe_open(str(model_path), framework="np") as f:
+            return (f.metadata() or {}).get("weights_dtype")
+    except Exception:  # missing, truncated, corrupt: not the question asked here
+        return None
+
+
 def read_manifest(path: Path) -> dict:
     """``memory.json`` of an exported memory, version-checked (:class:`RunError` naming it)."""
     p = Path(path) / MEMORY_FILE
-    try:
-        m = json.loads(p.read_text())
-    except (OSError, ValueError) as e:
-        raise RunError(f"{p}: unreadable ({e})") from None
+    m = read_json(
+        p, missing="the folder holds an exported memory's files but not its manifest; export "
+        "the run again"
+    )  # fmt: skip
     if not isinstance(m, dict) or m.get("memory_version") != MEMORY_VERSION:
         got = m.get("memory_version") if isinstance(m, dict) else None
         raise RunError(
@@ -208,9 +257,13 @@ def verify_file(root: Path, manifest: dict, name: str) -> Path:
     want = (manifest.get("files") or {}).get(name)
     if not isinstance(want, dict):
         raise RunError(f"{root / MEMORY_FILE}: does not list {name}")
-    if not p.is_file():
-        raise RunError(f"{p}: missing")
-    if p.stat().st_size != want.get("bytes") or sha256_file(p) != want.get("sha256"):
+    try:
+        st = os.stat(p)
+    except FileNotFoundError:
+        raise RunError(f"{p}: missing") from None
+    if not stat.S_ISREG(st.st_mode):  # never opened: a FIFO would block the reader
+        raise RunError(f"{p}: not a regular file")
+    if st.st_size != want.get("bytes") or sha256_file(p) != want.get("sha256"):
         raise RunError(
             f"{p}: does not match {MEMORY_FILE} (modified, truncated or only partly copied)"
         )
@@ -218,22 +271,79 @@ def verify_file(root: Path, manifest: dict, name: str) -> Path:
 
 
 def open_exported(path):
-    """Open an exported memory: ``(config, xyz, rgb, store)``, every file but the weights
-    checked against ``memory.json`` (the weights, and the field config against them, are
-    checked when the field is loaded: answering from the store needs neither, nor torch)."""
+    """Open an exported memory: ``(config, xyz, rgb, store)``, every file checked against
+    ``memory.json`` (the weights too: the label embeddings the answers are scored against are
+    read from them; loading the field checks them again and the field config against them,
+    when a view needs it: answering from the store needs neither torch nor the field), and
+    what the files hold checked for consistency (:func:`check_memory`)."""
 
     root = Path(path)
     manifest = read_manifest(root)
     verify_file(root, manifest, CONFIG_FILE)
     cfg = read_run_config(root)
     cfg["exported"] = {k: manifest.get(k) for k in ("source_run", "step", "weights_dtype")}
+    verify_file(root, manifest, MODEL_FILE)
     xyz, rgb = read_scene(verify_file(root, manifest, SCENE_FILE))
     store = open_store(verify_file(root, manifest, FEATURES_FILE))
-    if store.num_points != len(xyz):
-        raise RunError(
-            f"{root / FEATURES_FILE}: holds {store.num_points} points, the scene {len(xyz)}"
-        )
+    check_memory(root, cfg, xyz, rgb, store)
     return cfg, xyz, rgb, store
+
+
+def _bad(path: Path, problem: str):
+    raise RunError(f"{path}: {problem} (a damaged or inconsistent memory; export the run again)")
+
+
+def check_memory(root: Path, cfg: dict, xyz, rgb, store) -> None:
+    """Refuse an exported memory whose files agree with ``memory.json`` (re-signed) but not
+    with each other or with what a query needs: points that are not finite, a store whose
+    heads, bases, scales or chunk size do not fit together or the run's encoders
+    (:class:`RunError` naming the file). Cheap beside the checksums: the bases and scales
+    are read whole, the codes only where they are floats (int8 codes have no bad value)."""
+    scene, feats = root / SCENE_FILE, root / FEATURES_FILE
+    m = len(xyz)
+    if not np.isfinite(xyz).all():
+        _bad(scene, "the scene points have NaN or infinite coordinates")
+    if rgb is not None and (rgb.shape != (m, 3) or rgb.dtype != np.uint8):
+        _bad(scene, f"rgb is {rgb.dtype} {list(rgb.shape)}, not uint8 [{m}, 3]")
+    if store.num_points != m:
+        _bad(feats, f"holds {store.num_points} points, the scene {m}")
+    enc = cfg.get("encoders") if isinstance(cfg.get("encoders"), dict) else {}
+    want_dims = {"semantic": enc.get("text"), "visual": enc.get("clip")}
+    for name, h in store.heads.items():
+        what = f"head {name!r}"
+        if name not in want_dims:
+            _bad(feats, f"has an unknown {what}")
+        codes = h.codes
+        if codes.ndim != 2 or codes.dtype not in (np.int8, np.float16, np.float32):
+            _bad(feats, f"{what}: codes are {codes.dtype} {list(codes.shape)}, not a 2-D "
+                 "int8/float16/float32 array")  # fmt: skip
+        k = codes.shape[1]
+        if h.basis is not None:
+            b = h.basis
+            if b.ndim != 2 or b.shape[0] != k or b.shape[1] < k:
+                _bad(feats, f"{what}: a {list(b.shape)} basis for codes of {k} dims")
+            if not np.isfinite(b).all():
+                _bad(feats, f"{what}: the basis has NaN or infinite values")
+        if codes.dtype == np.int8:
+            sc = h.scale
+            if sc is None or sc.shape != (m,):
+                got = None if sc is None else list(sc.shape)
+                _bad(feats, f"{what}: int8 codes need a [{m}] scale, got {got}")
+            if not (np.isfinite(sc).all() and (sc >= 0).all()):
+                _bad(feats, f"{what}: the scales have negative, NaN or infinite values")
+        else:
+            for a in range(0, m, 65536):
+                if not np.isfinite(codes[a : a + 65536]).all():
+                    _bad(feats, f"{what}: the codes have NaN or infinite values")
+        if not isinstance(h.chunk, int) or h.chunk < 1:
+            _bad(feats, f"{what}: chunk {h.chunk} is not a positive number of rows")
+        info = want_dims[name]
+        dim = info.get("dim") if isinstance(info, dict) else None
+        if isinstance(dim, int) and h.dim != dim:
+            _bad(feats, f"{what}: features of {h.dim} dims, the run's encoder gives {dim}")
+    inst = store.instance
+    if inst is not None and (inst.shape != (m,) or inst.dtype != np.int32):
+        _bad(feats, f"instance is {inst.dtype} {list(inst.shape)}, not int32 [{m}]")
 
 
 def load_exported_field(path, backend: str = "auto"):

@@ -7,7 +7,12 @@ opens it without them; :mod:`clipfields.train` re-exports these names and writes
 from __future__ import annotations
 
 import json
+import os
+import re
+import stat
 from pathlib import Path
+
+import numpy as np
 
 from clipfields.errors import RunError
 
@@ -19,14 +24,65 @@ CONFIG_FILE = "config.json"
 SCENE_FILE = "scene.safetensors"
 
 
-def read_json(path: Path) -> dict:
-    """A run file's JSON (:class:`RunError` naming it when missing or corrupt)."""
-    if not path.is_file():
-        raise RunError(f"{path}: missing (not a clipfields run folder, or the run never saved)")
+#: Deepest nesting of arrays and objects :func:`read_json` accepts (the run, memory and dataset
+#: files nest a few levels; a deeper file is damaged or hostile, and Python's parser would
+#: recurse into it until a RecursionError).
+JSON_MAX_DEPTH = 64
+_JSON_STRING = re.compile(rb'"[^"\\]*(?:\\.[^"\\]*)*"')
+_JSON_BRACKETS = re.compile(rb"[^\[\]{}]+")
+
+
+def json_depth(data: bytes) -> int:
+    """The deepest nesting of arrays and objects in JSON text ``data`` (strings skipped), found
+    without parsing it (so without recursing)."""
+    b = _JSON_BRACKETS.sub(b"", _JSON_STRING.sub(b"", data))
+    if not b:
+        return 0
+    a = np.frombuffer(b, np.uint8)
+    step = np.where((a == ord("[")) | (a == ord("{")), 1, -1).astype(np.int32)
+    return int(np.cumsum(step).max())
+
+
+def parse_json(data: bytes, where) -> object:
+    """JSON text ``data`` parsed, with nesting up to :data:`JSON_MAX_DEPTH`; any problem is one
+    :class:`RunError` naming ``where`` (the file)."""
+    depth = json_depth(data)
+    if depth > JSON_MAX_DEPTH:
+        raise RunError(f"{where}: corrupt JSON (nested {depth} deep; at most {JSON_MAX_DEPTH})")
     try:
-        return json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise RunError(f"{path}: corrupt JSON ({e})") from None
+        return json.loads(data)
+    except (ValueError, RecursionError) as e:  # JSONDecodeError, UnicodeDecodeError
+        raise RunError(f"{where}: corrupt JSON ({e})") from None
+
+
+def read_json(path: Path, missing: str = "not a clipfields run folder, or the run never saved"):
+    """A run's, memory's or dataset's JSON file, parsed (:func:`parse_json`): the one reader of
+    the files clipfields writes. :class:`RunError` naming it when it is missing (``missing``
+    says what that means), not a regular file (a FIFO is never opened for reading: it would
+    block), unreadable or corrupt."""
+    path = Path(path)
+    try:
+        st = os.stat(path)
+    except FileNotFoundError:
+        raise RunError(f"{path}: missing ({missing})") from None
+    except OSError as e:
+        raise RunError(f"{path}: unreadable ({e.strerror or e})") from None
+    if not stat.S_ISREG(st.st_mode):
+        raise RunError(f"{path}: not a regular file")
+    try:
+        # O_NONBLOCK: should a FIFO replace the file between the stat and the open, the open
+        # returns at once and the fstat below refuses it (a regular file ignores the flag)
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
+    except OSError as e:
+        raise RunError(f"{path}: unreadable ({e.strerror or e})") from None
+    with os.fdopen(fd, "rb") as f:
+        if not stat.S_ISREG(os.fstat(f.fileno()).st_mode):
+            raise RunError(f"{path}: not a regular file")
+        try:
+            data = f.read()
+        except OSError as e:
+            raise RunError(f"{path}: unreadable ({e.strerror or e})") from None
+    return parse_json(data, path)
 
 
 def check_version(cfg: dict, path: Path) -> None:
@@ -49,7 +105,16 @@ def read_run_config(run_dir: str | Path) -> dict:
     return cfg
 
 
+def check_run_state(run_dir: str | Path) -> None:
+    """:class:`RunError` naming a run's ``state.json`` when it has one that does not parse
+    (:func:`read_json`): the sha256 it records verifies the weights, so a damaged record is
+    not silently skipped. Training recovers it from the checkpoint (``resume=True``)."""
+    path = Path(run_dir) / STATE_FILE
+    if os.path.lexists(path):
+        read_json(path)
+
+
 __all__ = [
-    "CONFIG_FILE", "MODEL_FILE", "OPTIM_FILE", "RUN_VERSION", "SCENE_FILE", "STATE_FILE",
-    "check_version", "read_json", "read_run_config",
+    "CONFIG_FILE", "JSON_MAX_DEPTH", "MODEL_FILE", "OPTIM_FILE", "RUN_VERSION", "SCENE_FILE",
+    "STATE_FILE", "check_run_state", "check_version", "json_depth", "parse_json", "read_json", "read_run_config",
 ]  # fmt: skip

@@ -10,28 +10,39 @@ the weights; ``_background`` and ``_clip_reason`` read what the run's config (or
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
 
 from clipfields.encoders import ClipEncoder, TextEncoder
 from clipfields.errors import RunError
-from clipfields.export import MEMORY_FILE, load_exported_field, open_exported
+from clipfields.export import is_memory_folder, load_exported_field, open_exported
 from clipfields.memory._core import Memory
-from clipfields.runfiles import read_run_config
+from clipfields.runfiles import check_run_state, read_json, read_run_config
 from clipfields.store import StoreConfig, read_scene, run_store
 
 
-def label_embeddings(model_path: Path) -> np.ndarray:
-    """``[L,Dt] float32`` label embeddings from a weights file, without loading the weights."""
+def label_embeddings(model_path: Path, vocabulary=None, dim: int | None = None) -> np.ndarray:
+    """``[L,Dt] float32`` label embeddings from a weights file, without loading the weights;
+    checked to be finite and, where given, one row per ``vocabulary`` label of ``dim`` values
+    (:class:`RunError` naming the file)."""
     from safetensors import safe_open
 
     try:
         with safe_open(str(model_path), framework="np") as f:
-            return f.get_tensor("label_embeddings").astype(np.float32)
+            le = f.get_tensor("label_embeddings").astype(np.float32)
     except Exception as e:  # missing tensor, truncated or corrupt file
         raise RunError(f"{model_path}: no readable label_embeddings ({e})") from None
+    rows = None if vocabulary is None else len(vocabulary)
+    if le.ndim != 2 or (rows is not None and len(le) != rows) or (dim and le.shape[1] != dim):
+        want = f"[{rows if rows is not None else 'L'}, {dim or 'D'}]"
+        raise RunError(
+            f"{model_path}: label_embeddings is {list(le.shape)}, the run's vocabulary and "
+            f"features need {want}"
+        )
+    if not np.isfinite(le).all():
+        raise RunError(f"{model_path}: label_embeddings has NaN or infinite values")
+    return le
 
 
 def load(
@@ -64,7 +75,7 @@ def load(
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
         raise RunError(f"{run_dir}: no such run folder")
-    exported = (run_dir / MEMORY_FILE).is_file()
+    exported = is_memory_folder(run_dir)  # (one without its memory.json is refused)
     if exported:
         cfg, xyz, rgb, fstore = open_exported(run_dir)
         field = None
@@ -73,6 +84,7 @@ def load(
 
         cfg = read_run_config(run_dir)
         check_field_files(run_dir, cfg)  # a damaged config or weights fail now, not later
+        check_run_state(run_dir)  # state.json's checksum verifies the weights
         xyz, rgb = read_scene(run_dir / "scene.safetensors")
         fstore, field = run_store(run_dir, store, backend=backend, progress=progress)
     if field is None:
@@ -88,7 +100,7 @@ def load(
     tinfo = enc.get("text") or {}
     cinfo = enc.get("clip") or None
     vocab = list(cfg.get("vocabulary") or [])
-    le = label_embeddings(run_dir / "model.safetensors")
+    le = label_embeddings(run_dir / "model.safetensors", vocab, fstore.heads["semantic"].dim)
     if text_encoder is None:
         spec = tinfo.get("path") if tinfo.get("path") and Path(tinfo["path"]).is_dir() else None
         spec = spec or tinfo.get("name")
@@ -123,30 +135,30 @@ def load(
     )
 
 
+def _dataset_meta(cfg: dict) -> dict:
+    """The run's dataset's ``meta.json`` (read with :func:`~clipfields.runfiles.read_json`'s
+    depth limit), or ``{}`` when there is none or it cannot be read: what it adds is advice."""
+    ds = cfg.get("dataset")
+    if not ds or not isinstance(ds, str):
+        return {}
+    try:
+        meta = read_json(Path(ds) / "meta.json")
+    except RunError:
+        return {}
+    return meta if isinstance(meta, dict) else {}
+
+
 def _background(cfg: dict) -> list[str] | None:
     """The run's everything-else class: ``config.json``'s ``background``, else the dataset's
     ``meta.json`` one (runs trained before it was recorded), else None (``"background"`` if the
     vocabulary has it)."""
     if "background" in cfg:
         return [cfg["background"]] if cfg["background"] else []
-    ds = cfg.get("dataset")
-    if ds:
-        try:
-            bg = json.loads((Path(ds) / "meta.json").read_text()).get("background")
-        except (OSError, ValueError, AttributeError):
-            bg = None
-        if isinstance(bg, str):
-            return [bg]
-    return None
+    bg = _dataset_meta(cfg).get("background")
+    return [bg] if isinstance(bg, str) else None
 
 
 def _clip_reason(cfg: dict) -> str:
     """Why a run has no visual head: the dataset's recorded reason when it can be read."""
-    reason = cfg.get("visual_disabled_reason")
-    ds = cfg.get("dataset")
-    if not reason and ds:
-        try:
-            reason = json.loads((Path(ds) / "meta.json").read_text()).get("visual_disabled_reason")
-        except (OSError, ValueError):
-            reason = None
-    return reason or "the dataset had no CLIP embeddings"
+    reason = cfg.get("visual_disabled_reason") or _dataset_meta(cfg).get("visual_disabled_reason")
+    return reason if isinstance(reason, str) and reason else "the dataset had no CLIP embeddings"
