@@ -4,7 +4,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.clipfields-installed
 
-.PHONY: setup setup-browser lock demo test test-fast lint format bench clean
+.PHONY: setup setup-browser lock demo test test-all test-fast lint format bench clean
 
 setup: $(STAMP)
 
@@ -57,8 +57,13 @@ format: setup
 	$(BIN)/ruff format src tests
 	$(BIN)/ruff check --fix src tests
 
-# The whole suite, slow real-data tests included (what CI runs; ~10 min on 2 cores).
-test: lint setup-browser
+# The whole suite, slow real-data tests included (what CI runs; <= 15 min on 2 cores), then
+# its total wall time, lint and setup included ("make test: N s"; printed when it fails too).
+test:
+	@start=$$(date +%s); $(MAKE) --no-print-directory test-all; rc=$$?; \
+	echo "make test: $$(( $$(date +%s) - start )) s"; exit $$rc
+
+test-all: lint setup-browser
 	$(BIN)/python -m pytest -m "slow or not slow" -q --durations=25
 
 # The fast default set (plain `pytest` runs the same): ~1 min.
