@@ -10,10 +10,11 @@ returns the numbers (``clipfields bench`` part ``room``). Two scenes:
   the scene fused at the default 2 cm. Then ``apartment.dense``: the same run with its scene
   fused again at 1 cm (:func:`child_refuse`, ~2 M points: the size of the load + query memory
   target), exported, loaded and queried the same way. ``--quick``: 40 frames at 128x96, 10
-  training steps, the dense scene at 1.4 cm.
+  training steps, the dense scene at 1.4 cm, and a compact field (:data:`QUICK_FIELD`, a
+  smoke test of the stages: its sizes and times are not the paper field's).
 - ``kitchen``: the 1000-frame 7-Scenes RedKitchen (no labels: three depth-band masks on 20
   labelled frames, :class:`~clipfields.bench.dataset.DepthBandSource`; a scale test, its
-  answers mean nothing), at the default 2 cm. ``--quick``: every 20th frame.
+  answers mean nothing), at the default 2 cm. ``--quick``: every 20th frame, the compact field.
 
 For each, in its own child process (so each peak RSS is that stage's alone; the figure is
 ``VmHWM`` of ``/proc/self/status``, the peak resident set of the process including the pages
@@ -60,7 +61,7 @@ from clipfields.bench.query import QUERIES, _Encoder
 from clipfields.dataset import BuildConfig, build_dataset
 from clipfields.encoders import TextEncoder
 from clipfields.export import export_memory
-from clipfields.field import FieldConfig
+from clipfields.field import FieldConfig, HashGridConfig
 from clipfields.files import atomic_save_safetensors
 from clipfields.ingest import ingest, pixel_stride_for
 from clipfields.io import open_capture
@@ -77,6 +78,9 @@ TARGET_EXPORT_MB = 300.0
 #: Issue 19: ``clipfields query MEMORY TEXT`` as a one-shot process.
 TARGET_COLD_START_S = 2.0
 TARGET_COLD_START_MB = 1000.0
+#: ``--quick``'s field (the full bench trains the paper's, :class:`FieldConfig`'s defaults):
+#: the stages run the same code on a field whose run folder is megabytes, not 1.5 GB.
+QUICK_FIELD = {"levels": 8, "features": 2, "log2_table_size": 14, "hidden": 64}
 
 
 def _hwm_mb() -> float:
@@ -115,6 +119,7 @@ def config(scene: str, quick: bool) -> dict:
             },
             "steps": 10 if quick else 400,
             "dense_voxel": 0.014 if quick else 0.01,
+            "field": QUICK_FIELD if quick else None,
         }
     return {
         "build": {
@@ -126,6 +131,7 @@ def config(scene: str, quick: bool) -> dict:
             "max_points_per_frame": 20_000,
         },
         "steps": 10 if quick else 150,
+        "field": QUICK_FIELD if quick else None,
     }
 
 
@@ -153,13 +159,23 @@ def child_build(capture: str, out: str, build: dict) -> dict:
             "peak_rss_mb": _hwm_mb()}  # fmt: skip
 
 
-def child_train(dataset: str, run: str, steps: int) -> dict:
+def _field_config(field: dict | None) -> FieldConfig:
+    """The paper's field (``None``), or a smaller one: ``{levels, features, log2_table_size,
+    hidden}`` (:data:`QUICK_FIELD`)."""
+    if field is None:
+        return FieldConfig(clip_dim=None)
+    grid = HashGridConfig(levels=field["levels"], features=field["features"],
+                          log2_table_size=field["log2_table_size"])  # fmt: skip
+    return FieldConfig(grid=grid, hidden=field["hidden"], clip_dim=None)
+
+
+def child_train(dataset: str, run: str, steps: int, field: dict | None = None) -> dict:
 
     # no decay on the semantic head: with it, 3 of 6 runs of this scene ended in a late loss
     # spike that lost classes (TrainConfig.decay_normalized_heads; docs/benchmarks.md)
     cfg = TrainConfig.preset("fast", steps=steps, checkpoint_every=0, decay_normalized_heads=False)
     t0 = time.perf_counter()
-    res = train(dataset, run, cfg, FieldConfig(clip_dim=None), progress=False)
+    res = train(dataset, run, cfg, _field_config(field), progress=False)
     return {"seconds": round(time.perf_counter() - t0, 2), "steps": res.step,
             "points_per_s": round(res.points_per_s), "train_accuracy": round(res.train_accuracy, 4),
             "peak_rss_mb": _hwm_mb()}  # fmt: skip
@@ -404,7 +420,8 @@ def bench_scene(scene: str, quick: bool, tmp: Path, limits: dict | None = None) 
         capture = sample_scene("7scenes-redkitchen")
     ds, run, mem = tmp / f"{scene}-ds", tmp / f"{scene}-run", tmp / f"{scene}-mem"
     out["build"] = _child(f"child_build({str(capture)!r}, {str(ds)!r}, {cfg['build']!r})")
-    out["train"] = _child(f"child_train({str(ds)!r}, {str(run)!r}, {cfg['steps']})")
+    out["train"] = _child(f"child_train({str(ds)!r}, {str(run)!r}, {cfg['steps']}, "
+                          f"{cfg['field']!r})")  # fmt: skip
     shutil.rmtree(ds, ignore_errors=True)
     out.update(_deploy(run, mem, scene if scene == "apartment" else "generic", quick, limits,
                        out["build"]["scene_points"]))  # fmt: skip
