@@ -28,6 +28,23 @@ def apc_path():
     return _scene("apc-shelf-scene-0000")
 
 
+@pytest.fixture(scope="session")
+def bench_quick(tmp_path_factory):
+    """``clipfields bench --quick -o DIR``, run once for the tests that read its output
+    (``tests/bench``: the runner's smoke test, the accuracy part's checks):
+    ``(exit code, DIR, stdout)``."""
+    import contextlib
+    import io
+
+    from clipfields.cli import main
+
+    out = tmp_path_factory.mktemp("bench-quick")
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        rc = main(["bench", "--quick", "-o", str(out)])
+    return rc, out, buf.getvalue()
+
+
 def pytest_terminal_summary(terminalreporter):
     """Which branch the CPU-dependent tests took on this machine: bf16 kernels run, or their
     clear refusal asserted instead (never skipped). Printed even under ``-q``."""

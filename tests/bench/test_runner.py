@@ -9,9 +9,8 @@ from clipfields.cli import main
 
 
 @pytest.mark.slow
-def test_bench_quick_runs_every_part(tmp_path, capsys):
-    rc = main(["bench", "--quick", "-o", str(tmp_path)])
-    out = capsys.readouterr().out
+def test_bench_quick_runs_every_part(bench_quick, capsys):
+    rc, tmp_path, out = bench_quick  # `clipfields bench --quick -o tmp_path` (tests/conftest.py)
     result = json.loads((tmp_path / "bench.json").read_text())
     failed = {k: v for k, v in result["parts"].items() if "error" in v}
     assert rc == 0 and not failed, failed

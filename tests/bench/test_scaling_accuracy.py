@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from clipfields.bench import accuracy, scaling
+from clipfields.bench import scaling
 
 
 def test_fit_exponent_verdicts():
@@ -45,9 +45,17 @@ def test_scaling_quick():
 
 
 @pytest.mark.slow
-def test_accuracy_quick(tmp_path):
-    r = accuracy.run(quick=True, out_dir=tmp_path)
-    json.dumps(r)
+def test_accuracy_quick(bench_quick):
+    """The accuracy part of the shared ``clipfields bench --quick`` run (tests/conftest.py),
+    which runs ``accuracy.run(quick=True, out_dir=...)`` in a child."""
+    _, tmp_path, _ = bench_quick
+    r = json.loads((tmp_path / "bench.json").read_text())["parts"]["accuracy"]
+    assert "error" not in r, r
+    # accuracy.json is the part's own json.dumps(r) (no default=): r is JSON as returned
+    assert json.loads((tmp_path / "accuracy.json").read_text()) == {
+        k: v for k, v in r.items() if k != "part_wall_s"
+    }
+    assert r["final_is_10x_converged"] is False  # the quick schedule
     curve = r["curve"]
     assert len(curve) >= 3
     assert all(a["steps"] < b["steps"] for a, b in zip(curve, curve[1:], strict=False))
