@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
+from clipfields.commands import stopping
 from clipfields.export import export_memory
 from clipfields.store import DTYPES, StoreConfig
 
@@ -36,14 +39,30 @@ def _mb(n: int) -> str:
 
 
 def run(args) -> int:
+    """Export, with SIGINT/SIGTERM ending it in one ``interrupted:`` line and no temp folder
+    left (:func:`clipfields.commands.stopping.guarded`): the memory is written whole or not at
+    all, and one that ``--overwrite`` replaces is kept until the new one takes its place."""
+    out = Path(args.output)
+    had = out.exists()
 
-    cfg = StoreConfig(dtype=args.dtype, dims=args.dims)
-    res = export_memory(args.run, args.output, cfg, overwrite=args.overwrite)
-    heads = ", ".join(
-        f"{n} {h['dims']}/{h['dim']} dims {h['dtype']}" for n, h in res["store"]["heads"].items()
-    )
-    files = ", ".join(f"{n} {_mb(b)}" for n, b in res["files"].items())
-    print(f"scene points: {res['points']:,}; feature store: {heads}")
-    print(f"files: {files}")
-    print(f"wrote {res['path']} ({_mb(res['bytes'])})")
-    return 0
+    def body() -> int:
+        cfg = StoreConfig(dtype=args.dtype, dims=args.dims)
+        res = export_memory(args.run, args.output, cfg, overwrite=args.overwrite)
+        heads = ", ".join(
+            f"{n} {h['dims']}/{h['dim']} dims {h['dtype']}"
+            for n, h in res["store"]["heads"].items()
+        )
+        files = ", ".join(f"{n} {_mb(b)}" for n, b in res["files"].items())
+        print(f"scene points: {res['points']:,}; feature store: {heads}")
+        print(f"files: {files}")
+        print(f"wrote {res['path']} ({_mb(res['bytes'])})")
+        return 0
+
+    def saved() -> str:
+        if had:
+            return f"{out} holds a whole memory (the one it held, unless the export had finished)"
+        if out.exists():
+            return f"{out} was written whole (the export had finished)"
+        return f"nothing was written to {out}"
+
+    return stopping.guarded(body, saved, lambda: stopping.command_line(args))

@@ -11,7 +11,6 @@ defers both signals to the end of the current step and checkpoints there
 
 from __future__ import annotations
 
-import json
 import shlex
 import signal
 import sys
@@ -20,6 +19,7 @@ from contextlib import contextmanager
 from pathlib import Path
 
 from clipfields.errors import ClipFieldsError
+from clipfields.runfiles import STATE_FILE, read_json
 from clipfields.train import Terminated, TrainingStopped, is_disk_full
 
 
@@ -77,8 +77,8 @@ def dataset_saved(out: Path) -> str:
     if (out / "meta.json").is_file():
         return f"the dataset {out} is complete"
     try:
-        chunks = json.loads((out / "progress.json").read_text()).get("chunks") or []
-    except (OSError, ValueError, AttributeError):
+        chunks = read_json(out / "progress.json").get("chunks") or []
+    except (ClipFieldsError, AttributeError):
         return f"nothing of the dataset {out} was saved yet"
     if not chunks:
         return f"no chunk of frames of the dataset {out} was finished yet"
@@ -90,9 +90,9 @@ def run_saved(run_dir: Path) -> str:
     """What a run folder holds, in words (its last checkpoint's step)."""
     run_dir = Path(run_dir)
     try:
-        st = json.loads((run_dir / "state.json").read_text())
+        st = read_json(run_dir / STATE_FILE)
         return f"the run {run_dir} holds the checkpoint of step {st['step']}"
-    except (OSError, ValueError, KeyError, TypeError):
+    except (ClipFieldsError, KeyError, TypeError):
         return f"the run {run_dir} holds no checkpoint yet"
 
 
