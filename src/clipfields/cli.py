@@ -11,6 +11,10 @@ and exit non-zero with no traceback. The library itself never names a flag
 
 Process-wide threading policy is set in one place, :func:`set_threading_policy`, which
 :func:`main` calls before anything imports torch.
+
+Ctrl-C or SIGTERM from a command's first instant (its imports take seconds) to its end
+ends it with one ``interrupted:`` line and exit 130 / 143 (:func:`main`); the long commands
+print a fuller line themselves (:mod:`clipfields.commands.stopping`).
 """
 
 from __future__ import annotations
@@ -21,6 +25,7 @@ import os
 import re
 import signal
 import sys
+import threading
 import warnings
 
 from clipfields._version import __version__
@@ -137,11 +142,61 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     return parser
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM raised as an exception while a command runs (from its first instant: its
+    imports take seconds), so that it ends as Ctrl-C does, with one ``interrupted:`` line;
+    :class:`clipfields.train.Terminated` is the long commands' own (this module does not
+    import the trainer, nor torch, before a command needs it)."""
+
+    def __init__(self, signum: int):
+        super().__init__(signum)
+        self.signum = signum
+
+
+def _raise_terminated(signum, frame):
+    raise Terminated(signum)
+
+
+def forget_interrupt() -> None:
+    """Tell CPython that the KeyboardInterrupt being handled was handled. One that passed
+    through ``exec``/``eval`` of a string (numpy's and scipy's imports run some) sets a flag
+    that makes the interpreter kill itself with SIGINT at exit (exit status -2, whatever
+    ``sys.exit`` said); every such evaluation clears it as it starts, so one more does."""
+    exec("None")  # a string: the path that resets the flag (a code object does not)
+
+
+def _interrupted(e: BaseException, when: str = "") -> int:
+    """The ``interrupted:`` line of a signal the command did not report itself (the long
+    commands print a fuller one: :mod:`clipfields.commands.stopping`); the exit code, 128 +
+    the signal's number."""
+    signum = getattr(e, "signum", None) or signal.SIGINT
+    print(f"interrupted: {signal.Signals(signum).name}{when}", file=sys.stderr)
+    return 128 + int(signum)
+
+
 def main(argv: list[str] | None = None) -> int:
+    """Run the command line ``argv``; its exit code. SIGTERM raises :class:`Terminated` while
+    it runs, as SIGINT raises KeyboardInterrupt (the handler it replaced is restored after;
+    commands that report more install their own inside)."""
     set_threading_policy()
     argv = list(sys.argv[1:] if argv is None else argv)
-    parser = build_parser(command_of(argv))
-    args = parser.parse_args(argv)
+    old = None
+    if threading.current_thread() is threading.main_thread():
+        old = signal.signal(signal.SIGTERM, _raise_terminated)
+    try:
+        return _main(argv)
+    finally:
+        if old is not None:
+            signal.signal(signal.SIGTERM, old)
+        forget_interrupt()  # a signal the command reported (one line) stays reported
+
+
+def _main(argv: list[str]) -> int:
+    try:
+        parser = build_parser(command_of(argv))
+        args = parser.parse_args(argv)
+    except KeyboardInterrupt as e:  # SIGINT, SIGTERM while starting: nothing was done yet
+        return _interrupted(e, " (while starting; nothing was done)")
     args._argv = argv  # for "resume with:" lines
     if not getattr(args, "_run", None):
         parser.print_help()
@@ -166,9 +221,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {translate(msg, flags)}", file=sys.stderr)
         return e.exit_code
     except KeyboardInterrupt as e:  # the long commands print their own, fuller line
-        signum = getattr(e, "signum", None) or 2
-        print(f"interrupted: {signal.Signals(signum).name}", file=sys.stderr)
-        return 128 + int(signum)
+        return _interrupted(e)
     except BrokenPipeError:
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 1
