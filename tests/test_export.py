@@ -391,3 +391,12 @@ def test_overwrite_keeps_the_old_memory_until_the_new_one_is_in_place(run, tmp_p
     monkeypatch.setattr(ex.os, "replace", real)
     assert {p.name: p.read_bytes() for p in out.iterdir()} == before
     assert not list(tmp_path.glob(".*tmp"))
+
+
+def test_a_forged_manifest_of_another_shape_is_one_error(memory, tmp_path):
+    for files in ([], "x", {"config.json": []}):
+        mem = _copy(memory, tmp_path / str(len(str(files))))
+        m = json.loads((mem / "memory.json").read_text())
+        m["files"] = files
+        (mem / "memory.json").write_text(json.dumps(m))
+        _refused(mem, str(mem / "memory.json"), "does not list config.json")

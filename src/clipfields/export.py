@@ -254,16 +254,20 @@ def read_manifest(path: Path) -> dict:
 def verify_file(root: Path, manifest: dict, name: str) -> Path:
     """Check one file of an exported memory against ``memory.json`` (size, sha256)."""
     p = root / name
-    want = (manifest.get("files") or {}).get(name)
+    listed = manifest.get("files")
+    want = listed.get(name) if isinstance(listed, dict) else None
     if not isinstance(want, dict):
         raise RunError(f"{root / MEMORY_FILE}: does not list {name}")
     try:
         st = os.stat(p)
+        if not stat.S_ISREG(st.st_mode):  # never opened: a FIFO would block the reader
+            raise RunError(f"{p}: not a regular file")
+        same = st.st_size == want.get("bytes") and sha256_file(p) == want.get("sha256")
     except FileNotFoundError:
         raise RunError(f"{p}: missing") from None
-    if not stat.S_ISREG(st.st_mode):  # never opened: a FIFO would block the reader
-        raise RunError(f"{p}: not a regular file")
-    if st.st_size != want.get("bytes") or sha256_file(p) != want.get("sha256"):
+    except OSError as e:
+        raise RunError(f"{p}: unreadable ({e.strerror or e})") from None
+    if not same:
         raise RunError(
             f"{p}: does not match {MEMORY_FILE} (modified, truncated or only partly copied)"
         )
