@@ -163,10 +163,11 @@ def test_frame_points_equals_unproject(kitchen_path):
     assert rgb.shape == b.shape and rgb.dtype == np.uint8
 
 
-def median_nn(a: np.ndarray, b: np.ndarray, gate: float = 0.05) -> tuple[float, float]:
+def median_nn(a: np.ndarray, b: np.ndarray | None, gate: float = 0.05,
+              tree: cKDTree | None = None) -> tuple[float, float]:  # fmt: skip
     """Median distance from points of ``a`` to the nearest point of ``b`` (within ``gate``),
-    and the fraction of ``a`` within the gate."""
-    d, _ = cKDTree(b).query(a, distance_upper_bound=gate)
+    and the fraction of ``a`` within the gate. ``tree``: ``cKDTree(b)``, built already."""
+    d, _ = (tree if tree is not None else cKDTree(b)).query(a, distance_upper_bound=gate)
     ok = np.isfinite(d)
     return float(np.median(d[ok])), float(ok.mean())
 
@@ -220,22 +221,39 @@ def test_kitchen_full_sequence_consistency(kitchen_path):
     11.1 mm, 48 of 49 under 1 cm, the exception (440, 460) overlapping only 62%. Then every
     50th frame must lie on the cloud fused from all 1000 frames."""
     cap = open_capture(kitchen_path)
-    for gap in (10, 20):
-        meds = []
-        for i in range(0, 1000 - gap, 20):
-            med, frac = _pair(cap, i, i + gap)
-            assert frac > 0.3, (i, gap, frac)
-            meds.append(med)
-        meds = np.array(meds)
-        assert np.median(meds) < 0.007, (gap, np.median(meds))
-        assert meds.max() < (0.01 if gap == 10 else 0.0125), (gap, meds.max())
-        assert (meds < 0.01).mean() >= (1.0 if gap == 10 else 0.95), (gap, meds)
+    # The pairs of _pair(cap, i, i + gap), each frame read and each tree of frame i built once
+    # (both gaps in one pass over i; frame i + 20 is the next i).
+    clouds: dict[int, np.ndarray] = {}
+
+    def cloud(i):
+        if i not in clouds:
+            f = cap.read(i)
+            clouds[i] = unproject(f.depth, f.K, f.pose)[0]
+        return clouds[i]
+
+    meds: dict[int, list] = {10: [], 20: []}
+    for i in range(0, 1000 - 10, 20):
+        tree = cKDTree(cloud(i))
+        for gap in (10, 20):
+            if i + gap < 1000:
+                med, frac = median_nn(cloud(i + gap)[::2], None, tree=tree)
+                assert frac > 0.3, (i, gap, frac)
+                meds[gap].append(med)
+        for k in [k for k in clouds if k <= i + 10]:
+            del clouds[k]
+    assert len(meds[10]) == 50 and len(meds[20]) == 49
+    for gap, m in meds.items():
+        m = np.array(m)
+        assert np.median(m) < 0.007, (gap, np.median(m))
+        assert m.max() < (0.01 if gap == 10 else 0.0125), (gap, m.max())
+        assert (m < 0.01).mean() >= (1.0 if gap == 10 else 0.95), (gap, m)
     res = ingest(cap, voxel_size=0.01)
     assert res.frames_read == 1000
+    fused = cKDTree(res.xyz)  # once, not once per checked frame
     for i in range(0, 1000, 50):
         f = cap.read(i)
         p, _ = unproject(f.depth, f.K, f.pose)
-        med, frac = median_nn(p[::4], res.xyz)
+        med, frac = median_nn(p[::4], None, tree=fused)
         assert med < 0.01 and frac > 0.9, (i, med, frac)
 
 
