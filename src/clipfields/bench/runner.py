@@ -26,6 +26,7 @@ from clipfields.files import atomic_write_bytes, atomic_write_json
 
 PARTS = [
     "hashgrid", "train", "ingest", "dataset", "query", "server_load", "scaling", "accuracy", "room",
+    "quality",
 ]  # fmt: skip
 
 
@@ -342,6 +343,7 @@ def targets(result: dict) -> list[tuple[str, str, str]]:
                      "held-out mIoU", f"{a['time_to_95pct_s']:.2f} s ({a['steps_to_95pct']} "
                      f"steps; final mIoU {a['final']['miou']:.3f})", "-"))  # fmt: skip
     rows += _room_rows(p.get("room", {}))
+    rows += [tuple(r) for r in p.get("quality", {}).get("target_rows", [])]  # as it recorded them
     sc = p.get("scaling", {})
     for name in ("ingest", "dataset", "query"):
         if name in sc:
