@@ -165,6 +165,29 @@ def test_rank_objects_by_relative_score_and_ties_by_size():
     assert len(empty.order) == 0 and np.isnan(empty.best_relative)
 
 
+def test_rank_by_label_puts_the_querys_nearest_label_first_and_its_objects_by_score():
+    """The semantic ranking (``rank_by="label"``): objects of the label whose text is nearest
+    the query come first, whatever the field's per-point scores say; among them the relative
+    score times support decides (the larger book first at equal scores); the found rule then
+    judges that label's text cosine."""
+    xyz, ids, best, parts = two_books_and_a_box(gap=0.1)
+    objs = group_objects(xyz, ids, best, VOCAB, background={"background"}, point_spacing=0.005)
+    owner = object_index(objs, len(xyz))
+    s = np.where(ids == 1, 0.6, np.where(ids == 0, 0.2, 0.0)).astype(np.float32)  # box best
+    label_scores = np.zeros(len(VOCAB))
+    label_scores[VOCAB.index("book")], label_scores[VOCAB.index("box")] = 0.8, 0.5
+    ans = rank_objects(objs, owner, s, s, rank_by="label", label_scores=label_scores)
+    labels = [objs[i].label for i in ans.order]
+    assert labels[:2] == ["book", "book"] and "box" in labels[2:]
+    assert objs[ans.order[0]].point_count >= objs[ans.order[1]].point_count
+    assert ans.best_relative == pytest.approx(0.8)
+    np.testing.assert_allclose(ans.label[ans.order[:2]], 0.8)
+    # the relative scores are still reported (and rank the other modes)
+    assert ans.relative[ans.order[-1]] > ans.relative[ans.order[0]]
+    with pytest.raises(ValueError, match="label_scores"):
+        rank_objects(objs, owner, s, s, rank_by="label")
+
+
 def test_found_rule_compares_with_references_not_near_the_scene():
     rule = FoundRule(margin=-0.1, near=0.5, reference=("bicycle", "lamp", "tissue box"))
     near = np.array([False, False, True])  # "tissue box" is near a scene label: not a reference

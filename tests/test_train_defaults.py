@@ -227,3 +227,35 @@ def test_cli_train_prints_the_curve_and_why_it_stopped(tmp_path, capsys):
     # a bad plateau setting is one error naming the flag
     assert main([*args[:3], str(tmp_path / "r2"), "--patience", "0"]) == 2
     assert "--patience" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_the_default_build_of_an_unseen_home_answers(tmp_path, capsys):
+    """``clipfields build HOME --labels gt --label-frames ... --clip none`` and nothing else, on
+    generated home 8 (used by no setting: defaults were chosen on layouts 0-3, reported on
+    4-7): every class asked by its name lands within 5 cm of one of its objects, and the
+    bank's absent things (never placed in any home) are not found."""
+    from clipfields.bench.apartment import load_home_bank
+    from clipfields.cli import main
+
+    apt = write_apartment(tmp_path / "home", frames=60, width=192, height=144, seed=0, layout=8)
+    frames = ",".join(str(i) for i in range(0, 60, 3))
+    rc = main(["build", str(tmp_path / "home"), "--labels", "gt", "--label-frames", frames,
+               "--clip", "none", "-o", str(tmp_path / "run")])  # fmt: skip
+    out = capsys.readouterr().out
+    print(out)
+    assert rc == 0 and "stopped by " in out
+    mem = clipfields.load(tmp_path / "run", progress=False)
+    misses, unfound = [], []
+    for name in apt.object_classes:
+        r = mem.query(name)
+        if apt.distance_to_class(r.best[None], name)[0] > 0.05:
+            misses.append((name, r.object.label if r.object is not None else None))
+        elif not r.found:
+            unfound.append(name)
+    assert not misses, misses
+    absent = load_home_bank()["absent"]
+    found = [t for t in absent if mem.query(t).found]
+    print(f"classes {len(apt.object_classes)}, not found: {unfound}; absent found: {found}")
+    assert len(unfound) <= 0.1 * len(apt.object_classes), unfound
+    assert len(found) <= 0.1 * len(absent), found

@@ -32,10 +32,14 @@ objects of the run's everything-else class, ``structure`` those of a structure c
 space the object's *relative score* is that mean divided by the object's own score (mean cosine
 of its points to its own label), that own score floored at the median own score of the scene's
 answerable objects: about the cosine between the query text and what the field learned the
-object is, independent of the scale of the field's cosines, and a low-confidence object is not
-lifted by its own low score. Objects are ranked by relative score (semantic mode) or mean score
-(visual and both modes) times a support weight ``n / (n + n0)`` (``n`` its points, ``n0``
-:data:`SUPPORT_FRACTION` of the median object's). Structure objects answer only a query that
+object is. A text query in semantic mode ranks objects by their **label score**, the query's
+text cosine to the label the field gave the object (``rank_by="label"``), and objects of one
+label by relative score times a support weight ``n / (n + n0)`` (``n`` its points, ``n0``
+:data:`SUPPORT_FRACTION` of the median object's); its answer is the best point inside the best
+object. (The field's per-point cosines are the object's label learned back, blurred where the
+field is unsure; ranking by them lost queries to the voxel-map baseline, which matches the query
+to the label names, on the calibration homes.) Visual and both modes, and image queries, rank by
+mean score times support. Structure objects answer only a query that
 names them (:func:`names_structure`: the vocabulary label nearest the query's text is that
 structure label, at text cosine >= :data:`STRUCTURE_NAME_COS`): "the wall" returns the wall,
 "the black screen on the wall" does not.
@@ -44,19 +48,23 @@ structure label, at text cosine >= :data:`STRUCTURE_NAME_COS`): "the wall" retur
 things known not to be in it. The reference things are :data:`REFERENCE_NAMES` (the 200
 ScanNet200 class names and the COCO names they lack: 255 names) minus those *near* a label of
 the run's whole vocabulary (text cosine >= ``near``, or the same name): a label whose object
-the grouping lost is still never its own reference. With ``r`` the best object's relative
-score and ``c`` the query's best text cosine to a remaining reference name::
+the grouping lost is still never its own reference. With ``r`` the best object's label score
+(a text cosine, like ``c``: the rule does not depend on how far training went) and ``c`` the
+query's best text cosine to a remaining reference name::
 
     found  =  r - c >= margin
 
 ("a motorcycle" in the apartment is closer to the reference "motorcycle" than to anything
 there: not found). ``near`` and ``margin`` (:data:`FOUND_NEAR`, :data:`FOUND_MARGIN`) are ONE
 pair for every scene, chosen with ``python -m clipfields.eval.queries --calibrate --scenes
-apc,apartment --template ensemble`` on the *calibration* queries of the APC shelf and of the
-apartment at once (lists kept apart from the queries docs/results.md reports): for each ``near``
-the margin interval maximising the smaller of the two scenes' recall minus false-positive rate
-(ties: the larger mean), the widest interval, its middle; the ``near`` with the best of these
-(ties: the widest interval, then the larger ``near``). The numbers are in docs/results.md. For
+apc,apartment,home1,home2,home3`` on the *calibration* queries of the APC shelf, the apartment
+and generated homes 1-3 at once (lists kept apart from the queries reported; homes 4-7 are held
+out), with each scene's field trained by the default build: for each ``near`` the margin
+interval maximising the smallest of the scenes' recall minus false-positive rate (ties: the
+larger mean), the widest interval, its middle; the ``near`` with the best of these (ties: the
+widest interval, then the larger ``near``), together with the query template
+(:data:`clipfields.text.DEFAULT_TEMPLATE`). The numbers are in docs/results.md; the rule meets
+neither recall 0.9 nor false-positive rate 0.1 on every scene. For
 visual and both modes the same semantic rule decides ``found`` (the semantic head is the one
 that knows the scene's labels).
 """
@@ -75,8 +83,8 @@ from clipfields.labels.vocab import SCANNET200
 from clipfields.text import normalize_text
 
 #: Calibrated "found" rule settings (see the module docstring and docs/results.md).
-FOUND_MARGIN = -0.245
-FOUND_NEAR = 0.55
+FOUND_MARGIN = -0.018
+FOUND_NEAR = 0.85
 
 #: The 80 COCO class names: with ScanNet200 (indoor furniture and objects), the default
 #: reference names of the found rule (animals, vehicles, food and sports gear too).
@@ -520,9 +528,12 @@ class ObjectAnswer:
         relative: ``[n_objects]`` semantic relative score (mean semantic cosine over the
             object's own score, that own score floored at the scene's median: see the module
             docstring).
-        best_relative: the relative score of the best object of the semantic ranking (relative
-            score times support) among those in ``order`` (NaN: none).
+        best_relative: the score the found rule judges: the best object's label score
+            (``rank_by="label"``), else the relative score of the best object of the semantic
+            ranking (relative score times support) among those in ``order`` (NaN: none).
         support: ``[n_objects]`` the ranking's support weight of each object.
+        label: ``[n_objects]`` the query's text cosine to each object's label (``rank_by=
+            "label"``), or None.
     """
 
     order: np.ndarray
@@ -530,6 +541,7 @@ class ObjectAnswer:
     relative: np.ndarray
     best_relative: float
     support: np.ndarray | None = None
+    label: np.ndarray | None = None
 
 
 def rank_objects(
@@ -542,6 +554,7 @@ def rank_objects(
     op: sparse.csr_matrix | None = None,
     structure_label: int | None = None,
     support_fraction: float = SUPPORT_FRACTION,
+    label_scores: np.ndarray | None = None,
 ) -> ObjectAnswer:
     """Rank objects for one query.
 
@@ -549,14 +562,18 @@ def rank_objects(
         objects, owner: from :func:`group_objects` / :func:`object_index`.
         scores: ``[M]`` the query's scores in its mode; ``semantic_scores``: ``[M]`` the query's
             semantic cosines (the same array in semantic mode).
-        rank_by: ``"relative"`` (semantic relative score) or ``"mean"`` (mean of ``scores``),
-            each times the object's support weight; ties (two instances of one class) put the
-            larger object first.
+        rank_by: ``"label"`` (the query's text cosine to the object's label, ``label_scores``;
+            between objects of one label, the relative score times support), ``"relative"``
+            (semantic relative score) or ``"mean"`` (mean of ``scores``), these two times the
+            object's support weight; ties (two instances of one class) put the larger object
+            first.
         op: :func:`mean_operator` of ``owner``, when built already (a memory keeps one).
         structure_label: the structure label the query names (:func:`names_structure`): its
             objects may answer; other structure objects never do.
         support_fraction: an object of ``n`` points weighs ``n / (n + n0)``, ``n0`` this
             fraction of the median point count of the objects that may answer.
+        label_scores: ``[L]`` the query's text cosine to each vocabulary label (``rank_by=
+            "label"``).
     """
     n = len(objects)
     if n == 0:
@@ -572,8 +589,17 @@ def rank_objects(
     rel = sem / np.maximum(own, float(np.median(own[base])))
     n0 = support_fraction * float(np.median(size[base]))
     support = size / (size + n0) if n0 > 0 else np.ones(n)
-    key = (rel if rank_by == "relative" else mean) * support
     cand = np.flatnonzero(ok)
+    if rank_by == "label":
+        if label_scores is None:
+            raise ValueError("rank_by='label' needs label_scores")
+        lab = np.asarray(label_scores, np.float64)[[o.label_index for o in objects]]
+        within = rel * support
+        order = cand[np.lexsort((-size[cand], -np.round(within[cand], 6),
+                                 -np.round(lab[cand], 6)))]  # fmt: skip
+        best = float(lab[order[0]]) if len(order) else float("nan")
+        return ObjectAnswer(order.astype(np.int64), mean, rel, best, support, lab)
+    key = (rel if rank_by == "relative" else mean) * support
     order = cand[np.lexsort((-size[cand], -np.round(key[cand], 6)))]
     # the found rule judges the semantic ranking's best object, whatever mode ranked
     best = float(rel[cand[np.argmax((rel * support)[cand])]]) if len(cand) else float("nan")

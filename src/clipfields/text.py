@@ -8,8 +8,9 @@ same text the field was trained on.
 
 Prompt templates (:data:`TEMPLATES`) wrap a normalised *query* before embedding (label names
 are embedded as they are, at build time). :data:`DEFAULT_TEMPLATE` is the one ``python -m
-clipfields.eval.queries --calibrate`` chose on the APC calibration queries (best hit rate, then
-best found-rule recall minus false-positive rate); see docs/results.md.
+clipfields.eval.queries --calibrate --scenes apc,apartment,home1,home2,home3`` chose on those
+scenes' calibration queries (best hit rate, then best found-rule recall minus false-positive
+rate); ``plain`` embeds a query as the labels are embedded; see docs/results.md.
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ TEMPLATES: dict[str, tuple[str, ...]] = {
 }
 
 #: The query template :class:`clipfields.memory.Memory` uses by default.
-DEFAULT_TEMPLATE = "ensemble"
+DEFAULT_TEMPLATE = "plain"
 
 _SPACE = re.compile(r"\s+")
 

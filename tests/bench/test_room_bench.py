@@ -46,8 +46,10 @@ def test_room_is_a_bench_part_with_room_scale_settings():
     assert "room" in PARTS
     full = room.config("apartment", quick=False)
     assert full["dense_voxel"] == 0.01 and full["generate"]["frames"] >= 200
-    assert "voxel_size" not in full["build"]  # the builder's default query resolution
-    assert room.config("kitchen", quick=False)["build"]["stride"] == 1  # all 1000 frames
+    # the room-scale resolution, pinned: the builder's automatic voxel gives the kitchen 1 cm
+    assert full["build"]["voxel_size"] == 0.02
+    kitchen = room.config("kitchen", quick=False)["build"]
+    assert kitchen["stride"] == 1 and kitchen["voxel_size"] == 0.02  # all 1000 frames at 2 cm
 
 
 def test_room_targets_give_verdicts_from_the_numbers():

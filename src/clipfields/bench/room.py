@@ -14,7 +14,8 @@ returns the numbers (``clipfields bench`` part ``room``). Two scenes:
   smoke test of the stages: its sizes and times are not the paper field's).
 - ``kitchen``: the 1000-frame 7-Scenes RedKitchen (no labels: three depth-band masks on 20
   labelled frames, :class:`~clipfields.bench.dataset.DepthBandSource`; a scale test, its
-  answers mean nothing), at the default 2 cm. ``--quick``: every 20th frame, the compact field.
+  answers mean nothing), at 2 cm (pinned: the automatic voxel would be 1 cm). ``--quick``: every
+  20th frame, the compact field.
 
 For each, in its own child process (so each peak RSS is that stage's alone; the figure is
 ``VmHWM`` of ``/proc/self/status``, the peak resident set of the process including the pages
@@ -110,12 +111,13 @@ def config(scene: str, quick: bool) -> dict:
                 "height": 96 if quick else 240,
                 "seed": 0,
             },
-            # ground truth on every 4th frame; the scene at the default 2 cm
+            # ground truth on every 4th frame; the scene at 2 cm (what the automatic voxel gives)
             "build": {
                 "labels": "gt",
                 "label_frames": list(range(0, frames, 4)),
                 "text_encoder": "mpnet",
                 "clip": "none",
+                "voxel_size": 0.02,
             },
             "steps": 10 if quick else 400,
             "dense_voxel": 0.014 if quick else 0.01,
@@ -129,6 +131,7 @@ def config(scene: str, quick: bool) -> dict:
             "text_encoder": "mpnet",
             "clip": "none",
             "max_points_per_frame": 20_000,
+            "voxel_size": 0.02,  # the scale test's resolution (the automatic one is 1 cm)
         },
         "steps": 10 if quick else 150,
         "field": QUICK_FIELD if quick else None,

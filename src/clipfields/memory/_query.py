@@ -112,12 +112,13 @@ def result(
     ]
     objs, owner = mem.objects()
     sem = s if semantic is None else np.asarray(semantic, np.float32)
-    named = None  # the structure label the query names (walls answer only "the wall")
-    if query_embedding is not None:
-        named = names_structure(mem.label_embeddings @ query_embedding.reshape(-1),
-                                structure_mask(mem))  # fmt: skip
-    ans = rank_objects(objs, owner, s, sem, rank_by="relative" if mode == "semantic" else "mean",
-                       op=mem.object_mean_operator(), structure_label=named)  # fmt: skip
+    named, label_scores = None, None  # the structure label the query names (walls answer
+    if query_embedding is not None:  # only "the wall"); the query's cosine to each label
+        label_scores = mem.label_embeddings @ query_embedding.reshape(-1)
+        named = names_structure(label_scores, structure_mask(mem))
+    rank_by = "mean" if mode != "semantic" else "relative" if label_scores is None else "label"
+    ans = rank_objects(objs, owner, s, sem, rank_by=rank_by, op=mem.object_mean_operator(),
+                       structure_label=named, label_scores=label_scores)  # fmt: skip
     ranked = []
     for oid in ans.order[: int(top_k)]:
         o = objs[int(oid)]
@@ -127,6 +128,7 @@ def result(
             | {
                 "query_score": float(ans.mean[oid]),
                 "relative_score": float(ans.relative[oid]),
+                **({} if ans.label is None else {"label_score": float(ans.label[oid])}),
                 "best_point": {
                     "xyz": [float(c) for c in mem.xyz[b]],
                     "score": float(s[b]),
