@@ -102,15 +102,22 @@ def test_semantic_query_finds_the_object_and_its_peak():
     xyz, _, _, _, left, peak = scene()
     res = mem.query("tissue box", top_k=5)
     assert isinstance(res, QueryResult)
-    assert res.best_index == peak and np.allclose(res.best, xyz[peak])
+    # the peak is the first top-k point; the answer is the object's central best-scoring point
+    assert res.top_k[0]["index"] == peak
+    obj = res.object
+    assert obj.label == "tissue box" and res.best_index in set(obj.indices.tolist())
+    core = obj.indices[res.scores[obj.indices] >= np.quantile(res.scores[obj.indices], 0.75)]
+    assert res.best_index in set(core.tolist()) and np.allclose(res.best, xyz[res.best_index])
+    d = np.linalg.norm(xyz[core] - xyz[core].mean(axis=0), axis=1)
+    assert np.linalg.norm(res.best - xyz[core].mean(axis=0)) == pytest.approx(d.min())
     assert res.scores.shape == (len(xyz),)
     assert left[[t["index"] for t in res.top_k]].all()  # every answer on the tissue box half
     res_b = mem.query("book")
     assert not left[res_b.best_index]
     out = json.loads(json.dumps(res.to_json()))
     assert set(out) >= {"query", "mode", "best", "score", "top_k"}
-    assert out["best"] == pytest.approx(xyz[peak].tolist())
-    assert out["score"] == pytest.approx(res.scores.max())
+    assert out["best"] == pytest.approx(res.best.tolist())
+    assert out["score"] == pytest.approx(res.scores[res.best_index])
 
 
 def test_top_k_answers_are_spatially_distinct():

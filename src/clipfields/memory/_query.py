@@ -122,7 +122,7 @@ def result(
     ranked = []
     for oid in ans.order[: int(top_k)]:
         o = objs[int(oid)]
-        b = int(o.indices[int(np.argmax(s[o.indices]))])
+        b = answer_point(mem.xyz, o.indices, s)
         ranked.append(
             o.to_json()
             | {
@@ -164,6 +164,19 @@ def structure_mask(mem) -> np.ndarray:
     objects.is_structure`)."""
     bg = set(mem.background)
     return np.array([is_structure(n, bg) for n in mem.vocabulary], bool)
+
+
+def answer_point(xyz: np.ndarray, idx: np.ndarray, s: np.ndarray, top: float = 0.75) -> int:
+    """The point an object answers with: of its points ``idx`` (rows of ``xyz [M,3]``, metres)
+    scoring at least the ``top`` quantile of their scores ``s``, the one nearest those points'
+    centroid: inside the object's best-matching part, away from its edges, where the single
+    best-scoring point can sit on a boundary the field blurred (on the APC shelf it fell on
+    the shelf beside the chenille stems)."""
+    idx = np.asarray(idx, np.int64)
+    sc = s[idx]
+    core = idx[sc >= np.quantile(sc, top)]
+    p = xyz[core].astype(np.float64)
+    return int(core[int(np.argmin(((p - p.mean(axis=0)) ** 2).sum(axis=1)))])
 
 
 def reference(mem) -> tuple[np.ndarray, np.ndarray]:

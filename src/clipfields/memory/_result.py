@@ -36,7 +36,7 @@ class QueryResult:
     Attributes:
         query: the text (``"<image>"`` for :meth:`~clipfields.memory.Memory.localize`).
         mode: ``"semantic"``, ``"visual"``, ``"both"`` or ``"image"``.
-        best: ``[3]`` float64, the best-scoring scene point inside the best object (the best
+        best: ``[3]`` float64, the best object's answer point (its ``best_point``; the best
             point overall when the scene has no objects), metres, world frame.
         score: its score (cosine in [-1, 1]; a weighted sum of z-scores for ``"both"``).
         best_index: its row in the scene cloud.
@@ -47,10 +47,13 @@ class QueryResult:
         objects: distinct objects, best first (at most ``top_k``): the
             :meth:`~clipfields.objects.SceneObject.to_json` dicts plus ``query_score`` (mean
             query score over the object's points), ``relative_score`` (see
-            :mod:`clipfields.objects`) and ``best_point`` ``{"xyz", "score", "index"}``.
+            :mod:`clipfields.objects`), ``label_score`` (semantic text queries: the query's
+            text cosine to the object's label, what ranks them) and ``best_point`` ``{"xyz",
+            "score", "index"}`` (:func:`~clipfields.memory._query.answer_point`: the point of
+            the object's top-scoring quarter nearest that quarter's centroid).
         found: whether what the query asks for is in the scene (:class:`~clipfields.objects.
             FoundRule`); None for image queries (no calibrated rule).
-        found_rule: the rule's evidence (``score``: best relative score, ``reference`` and
+        found_rule: the rule's evidence (``score``: the best object's label score, ``reference`` and
             ``reference_score``: the best reference name not near the scene and the query's
             cosine to it, ``margin``, ``near``); None for image queries.
         object: the best object's :class:`~clipfields.objects.SceneObject`, or None.
