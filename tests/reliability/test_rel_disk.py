@@ -223,8 +223,10 @@ def test_label_on_a_real_full_disk_then_resume(small_disk, tmp_path):
 
     cap = write_capture(tmp_path / "cap", n=48)
     lm = labelme_folder(tmp_path / "lm", frames=tuple(range(48)))
+    # 2 cm voxels (the automatic voxel of this small capture is 5 mm): the 400k disk then
+    # holds the first chunks and fills on a later one
     args = ["--labels", f"labelme:{lm}", "--text-encoder", "minilm", "--clip", "none",
-            "--frames-per-shard", "4"]  # fmt: skip
+            "--frames-per-shard", "4", "--voxel-size", "0.02"]  # fmt: skip
     assert _cli("label", cap, "-o", tmp_path / "ref", *args).returncode == 0
     subprocess.run(["mount", "-o", "remount,size=400k", str(small_disk)], check=True)
     p = _cli("label", cap, "-o", small_disk / "ds", *args)
