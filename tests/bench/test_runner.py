@@ -95,10 +95,13 @@ def test_text_query_rows_of_issue_19_show_the_floor_beside_the_target():
           for k, n, p50 in (("50k", 50_000, 40.0), ("200k", 200_000, 45.0),
                             ("1000k", 1_000_000, 120.0))}  # fmt: skip
     te = {"ensemble": {"floor_ms": 30.0}, "plain": {"floor_ms": 10.0}}
+    from clipfields.text import DEFAULT_TEMPLATE
+
     f = text_query_floors(tq, te, {"memory_bandwidth_Bps": 1e10})
     # the default template's encoding floor plus points x dims bytes at 10 GB/s
-    assert f["1000k"]["search_floor_ms"] == 3.2 and f["1000k"]["floor_ms"] == 33.2
-    assert f["200k"]["over_floor"] == round(45.0 / 30.64, 2)
+    enc = te[DEFAULT_TEMPLATE]["floor_ms"]
+    assert f["1000k"]["search_floor_ms"] == 3.2 and f["1000k"]["floor_ms"] == enc + 3.2
+    assert f["200k"]["over_floor"] == round(45.0 / (enc + 0.64), 2)
     assert f["50k"]["target_p50_ms"] is None and f["1000k"]["target_p50_ms"] == 100.0
     assert text_query_floors(tq, te, {}) == {}  # no bandwidth measured: no floor
     q = {"text_query": tq, "text_query_floors": f}
@@ -108,8 +111,9 @@ def test_text_query_rows_of_issue_19_show_the_floor_beside_the_target():
         "text query p50 <= 50 ms at 200,000 points",
         "text query p50 <= 100 ms at 1,000,000 points",
     ]
-    assert row[0][1] == ("45.0 ms; floor 30.6 ms (encoding 30.0 + reading the store 0.64): "
-                         "x1.47", "yes")  # fmt: skip
+    want = (f"45.0 ms; floor {enc + 0.64:.1f} ms (encoding {enc:.1f} + reading the store 0.64): "
+            f"x{45.0 / (enc + 0.64):.2f}")  # fmt: skip
+    assert row[0][1] == (want, "yes")
     assert row[1][1][1] == "no"
 
 
