@@ -100,6 +100,17 @@ def _train_or_load(scene: QueryScene, run: str | None, work: Path, default: bool
     return load(work / "run", progress=False)
 
 
+def _work_dir(args):
+    """``(folder, temp)``: ``--work-dir`` (made if missing), else a temporary folder that the
+    caller cleans up (``temp``, None for ``--work-dir``)."""
+    if args.work_dir:
+        work = Path(args.work_dir)
+        work.mkdir(parents=True, exist_ok=True)
+        return work, None
+    tmp = tempfile.TemporaryDirectory(prefix="cf-queries-")
+    return Path(tmp.name), tmp
+
+
 def _runs(args) -> dict[str, str]:
     out = {}
     for r in args.run or []:
@@ -118,13 +129,7 @@ def _main_scenes(args, log) -> int:
     if bad or len(names) < 1:
         raise ClipFieldsError(f"unknown scene(s) {bad}; choose from {', '.join(SCENES)}")
     runs = _runs(args)
-    tmp = None
-    if args.work_dir:
-        work = Path(args.work_dir)
-        work.mkdir(parents=True, exist_ok=True)
-    else:
-        tmp = tempfile.TemporaryDirectory(prefix="cf-queries-")
-        work = Path(tmp.name)
+    work, tmp = _work_dir(args)
     try:
         scenes = [SCENES[n]() for n in names]
         mems = []
@@ -150,13 +155,7 @@ def _main(args, log) -> int:
     if args.run and len(args.run) > 1:
         raise ClipFieldsError("one --run per scene; several go with --scenes NAME=RUN")
     scene = scene_from_args(args)
-    tmp = None
-    if args.work_dir:
-        work = Path(args.work_dir)
-        work.mkdir(parents=True, exist_ok=True)
-    else:
-        tmp = tempfile.TemporaryDirectory(prefix="cf-queries-")
-        work = Path(tmp.name)
+    work, tmp = _work_dir(args)
     result: dict = {"scene": scene.name, "capture": str(scene.capture),
                     "label_frames": scene.label_frames, "test_frames": scene.test_frames,
                     "queries": str(scene.queries)}  # fmt: skip
