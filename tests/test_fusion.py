@@ -291,13 +291,13 @@ def test_grid_sums_merge_into_the_one_pass_grid():
 
 @pytest.mark.slow
 def test_kitchen_at_the_default_query_resolution_is_a_few_hundred_thousand_points(kitchen_path):
-    """All 1000 kitchen frames at the builder's default resolution (2 cm) and pixel stride:
-    measured 229,179 points (7.6 M pixels in)."""
-    from clipfields.dataset import BuildConfig
+    """All 1000 kitchen frames at the room-scale resolution (2 cm; the builder's automatic
+    voxel gives this kitchen 1 cm) and its pixel stride: measured 229,179 points (7.6 M pixels
+    in)."""
     from clipfields.ingest import pixel_stride_for
 
     cap = open_capture(kitchen_path)
-    vs = BuildConfig().voxel_size
+    vs = 0.02
     res = ingest(cap, voxel_size=vs, pixel_stride=pixel_stride_for(cap.read(0), vs))
     assert res.frames_read == 1000
     assert 100_000 < res.points_out < 600_000, res.points_out
