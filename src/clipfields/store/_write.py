@@ -14,6 +14,7 @@ import numpy as np
 
 from clipfields.errors import RunError
 from clipfields.files import sha256_file
+from clipfields.runfiles import MODEL_FILE, STATE_FILE, read_json
 from clipfields.store._format import (
     CACHE_VERSION,
     DTYPES,
@@ -189,9 +190,10 @@ def _verify_model_checksum(run_dir: Path, m_sha: str) -> None:
     """Refuse weights whose sha256 differs from the one ``state.json`` recorded when they were
     saved: a bit flip or a partly replaced file still parses as safetensors."""
     try:
-        want = json.loads((run_dir / "state.json").read_text())["sha256"]["model.safetensors"]
-    except (OSError, ValueError, KeyError, TypeError):
-        return  # no (readable) record: nothing to verify against
+        want = read_json(run_dir / STATE_FILE)["sha256"][MODEL_FILE]
+    except (RunError, KeyError, TypeError):
+        return  # no (readable) record: nothing to verify against (load and export refuse a
+        # corrupt state.json before this: runfiles.check_run_state)
     if isinstance(want, str) and want != m_sha:
         raise RunError(
             f"{run_dir / 'model.safetensors'}: sha256 does not match the one recorded in "
