@@ -59,7 +59,6 @@ import argparse
 import json
 import os
 import resource
-import subprocess
 import sys
 import tempfile
 import time
@@ -72,6 +71,7 @@ from scipy.spatial import cKDTree
 from clipfields import cpu
 from clipfields.bench import save_figure
 from clipfields.bench.apartment import TEST_LAYOUTS, write_apartment, write_home_queries
+from clipfields.bench.room import run_child
 from clipfields.bench.runner import machine_description
 from clipfields.dataset import BuildConfig, build_dataset, load_dataset
 from clipfields.encoders import TextEncoder
@@ -342,22 +342,9 @@ def child_apc(quick: bool, work: str) -> dict:
     return out
 
 
-_CODE = """
-import json, sys
-from clipfields.bench import quality
-sys.stdout.write("\\n@@RESULT@@" + json.dumps(quality.{call}, default=float))
-"""
-
-
 def _child(call: str) -> dict:
     """Run ``quality.<call>`` in a fresh interpreter (its own peak RSS); returns its value."""
-    # passive OpenMP waiting, as the CLI sets it (clipfields.cli)
-    env = {**os.environ, "OMP_WAIT_POLICY": os.environ.get("OMP_WAIT_POLICY", "PASSIVE")}
-    p = subprocess.run([sys.executable, "-c", _CODE.format(call=call)], capture_output=True,
-                       text=True, env=env)  # fmt: skip
-    if p.returncode != 0 or "@@RESULT@@" not in p.stdout:
-        raise RuntimeError(f"quality bench child {call[:60]} failed:\n{p.stderr[-3000:]}")
-    return json.loads(p.stdout.rsplit("@@RESULT@@", 1)[1])
+    return run_child("quality", call)
 
 
 def _build_s(s: dict) -> float:

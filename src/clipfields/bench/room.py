@@ -314,19 +314,28 @@ def child_query(path: str, n_queries: int) -> dict:
     return out
 
 
-_CODE = "import json, sys; from clipfields.bench import room; print('@@RESULT@@' + json.dumps(room.{call}))"
+_CODE = """
+import json, sys
+from clipfields.bench import {module}
+sys.stdout.write("\\n@@RESULT@@" + json.dumps({module}.{call}, default=float))
+"""
 
 
-def _child(call: str) -> dict:
-    """Run ``room.<call>`` in a fresh interpreter (its own peak RSS); returns its value."""
+def run_child(module: str, call: str) -> dict:
+    """Run ``clipfields.bench.<module>.<call>`` in a fresh interpreter (so its peak RSS is its
+    own) and return its JSON value; the bench parts' one way to run a stage apart."""
     # passive OpenMP waiting, as the CLI sets it (clipfields.cli): with the default spinning,
     # an mpnet query ran many times slower on the busy 2-core machine
     env = {**os.environ, "OMP_WAIT_POLICY": os.environ.get("OMP_WAIT_POLICY", "PASSIVE")}
-    p = subprocess.run([sys.executable, "-c", _CODE.format(call=call)], capture_output=True,
-                       text=True, env=env)  # fmt: skip
+    p = subprocess.run([sys.executable, "-c", _CODE.format(module=module, call=call)],
+                       capture_output=True, text=True, env=env)  # fmt: skip
     if p.returncode != 0 or "@@RESULT@@" not in p.stdout:
-        raise RuntimeError(f"room bench child {call[:60]} failed:\n{p.stderr[-3000:]}")
+        raise RuntimeError(f"{module} bench child {call[:60]} failed:\n{p.stderr[-3000:]}")
     return json.loads(p.stdout.rsplit("@@RESULT@@", 1)[1])
+
+
+def _child(call: str) -> dict:
+    return run_child("room", call)
 
 
 # ----------------------------------------------------------------------------- driver
