@@ -57,6 +57,7 @@ from clipfields.render import (
     save_png,
     segmentation_image,
 )
+from clipfields.runs import RunFolder
 from clipfields.sample_data import get_sample_scene
 from clipfields.train import TrainConfig, train
 
@@ -103,7 +104,7 @@ def run_demo(config: DemoConfig, progress: bool = True, log=print) -> dict:
 
     scene = get_sample_scene(SCENE, log=log)  # local copy, else a verified download
     out = Path(config.out_dir)
-    rerun = (out / "run" / "config.json").exists()
+    rerun = RunFolder(out / "run").config.exists()
     if rerun:  # only a folder an earlier demo wrote (it holds the demo's run)
         log(f"replacing the previous demo in {out}")
         shutil.rmtree(out / "run")

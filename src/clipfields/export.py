@@ -31,15 +31,14 @@ import numpy as np
 from clipfields._version import __version__
 from clipfields.errors import ClipFieldsError, RunError
 from clipfields.files import atomic_write_json, sha256_file, temp_dir_beside
-from clipfields.runfiles import (
-    CONFIG_FILE,
-    MODEL_FILE,
-    OPTIM_FILE,
-    SCENE_FILE,
-    STATE_FILE,
+from clipfields.runs import (
+    MemoryFolder,
+    RunFolder,
     check_run_state,
+    load_field,
     read_json,
     read_run_config,
+    run_store,
 )
 from clipfields.store import (
     NP_DTYPES,
@@ -47,13 +46,10 @@ from clipfields.store import (
     StreamedSafetensors,
     open_store,
     read_scene,
-    run_store,
     write_store,
 )
 
 MEMORY_VERSION = 1
-MEMORY_FILE = "memory.json"
-FEATURES_FILE = "features.safetensors"
 #: Float tensors kept in float32: positions (bounds, metres), temperatures, label embeddings.
 KEEP_FLOAT32 = ("bounds_min", "bounds_max", "label_embeddings", "log_logit_scales.")
 
@@ -143,7 +139,7 @@ def export_memory(
     cfg = read_run_config(run_dir)
     check_run_state(run_dir)  # (its checksum verifies the weights the memory is made from)
     if out.exists():
-        if not (overwrite and out.is_dir() and (out / MEMORY_FILE).is_file()):
+        if not (overwrite and out.is_dir() and MemoryFolder(out).manifest.is_file()):
             raise ClipFieldsError(
                 f"{out}: already exists; choose a new folder"
                 + (
@@ -152,22 +148,24 @@ def export_memory(
                     else " or pass overwrite=True to replace an exported memory"
                 )  # fmt: skip
             )
+    run = RunFolder(run_dir)
     fstore, field = run_store(run_dir, store, progress=progress)
-    xyz, _ = read_scene(run_dir / SCENE_FILE)
+    xyz, _ = read_scene(run.scene)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = aside = None
     try:
         tmp = temp_dir_beside(out)
-        write_half_weights(run_dir / MODEL_FILE, tmp / MODEL_FILE)
-        _copy(run_dir / SCENE_FILE, tmp / SCENE_FILE)
-        _copy(run_dir / CONFIG_FILE, tmp / CONFIG_FILE)
+        mem = MemoryFolder(tmp)
+        write_half_weights(run.model, mem.model)
+        _copy(run.scene, mem.scene)
+        _copy(run.config, mem.config)
         if fstore.path is not None and fstore.path.is_file():
-            _copy(fstore.path, tmp / FEATURES_FILE)
+            _copy(fstore.path, mem.features)
         else:  # the run folder is read-only: its store was temporary
-            write_store(tmp / FEATURES_FILE, field, xyz, store, fstore.meta)
+            write_store(mem.features, field, xyz, store, fstore.meta)
         files = {}
-        for name in (CONFIG_FILE, MODEL_FILE, SCENE_FILE, FEATURES_FILE):
-            p = tmp / name
+        for name in MemoryFolder.FILES:
+            p = mem / name
             files[name] = {"bytes": p.stat().st_size, "sha256": sha256_file(p)}
         manifest = {
             "memory_version": MEMORY_VERSION,
@@ -179,7 +177,7 @@ def export_memory(
             "store": fstore.describe() | {"heads_info": json.loads(fstore.meta.get("heads", "{}"))},
             "files": files,
         }
-        atomic_write_json(tmp / MEMORY_FILE, manifest)
+        atomic_write_json(mem.manifest, manifest)
         if out.exists():  # the old memory set aside (renamed) until the new one is in place
             aside = temp_dir_beside(out)
             os.replace(out, aside)
@@ -213,12 +211,12 @@ def is_memory_folder(path) -> bool:
     weights with no training state beside them). Such a folder is opened only as a memory
     (:func:`read_manifest` refuses one without a readable ``memory.json``), never as a run
     whose feature cache would be written into it."""
-    root = Path(path)
-    if os.path.lexists(root / MEMORY_FILE) or os.path.lexists(root / FEATURES_FILE):
+    mem = MemoryFolder(path)
+    if os.path.lexists(mem.manifest) or os.path.lexists(mem.features):
         return True
-    if (root / STATE_FILE).exists() or (root / OPTIM_FILE).exists():
+    if RunFolder(path).has_checkpoint():
         return False
-    return _weights_dtype(root / MODEL_FILE) == "float16"
+    return _weights_dtype(mem.model) == "float16"
 
 
 def _weights_dtype(model_path: Path) -> str | None:
@@ -237,7 +235,7 @@ def _weights_dtype(model_path: Path) -> str | None:
 
 def read_manifest(path: Path) -> dict:
     """``memory.json`` of an exported memory, version-checked (:class:`RunError` naming it)."""
-    p = Path(path) / MEMORY_FILE
+    p = MemoryFolder(path).manifest
     m = read_json(
         p, missing="the folder holds an exported memory's files but not its manifest; export "
         "the run again"
@@ -251,13 +249,13 @@ def read_manifest(path: Path) -> dict:
     return m
 
 
-def verify_file(root: Path, manifest: dict, name: str) -> Path:
-    """Check one file of an exported memory against ``memory.json`` (size, sha256)."""
-    p = root / name
+def verify_file(p: Path, manifest: dict) -> Path:
+    """Check file ``p`` of an exported memory against its ``memory.json`` (size, sha256)."""
+    name, listing = p.name, MemoryFolder(p.parent).manifest
     listed = manifest.get("files")
     want = listed.get(name) if isinstance(listed, dict) else None
     if not isinstance(want, dict):
-        raise RunError(f"{root / MEMORY_FILE}: does not list {name}")
+        raise RunError(f"{listing}: does not list {name}")
     try:
         st = os.stat(p)
         if not stat.S_ISREG(st.st_mode):  # never opened: a FIFO would block the reader
@@ -269,7 +267,7 @@ def verify_file(root: Path, manifest: dict, name: str) -> Path:
         raise RunError(f"{p}: unreadable ({e.strerror or e})") from None
     if not same:
         raise RunError(
-            f"{p}: does not match {MEMORY_FILE} (modified, truncated or only partly copied)"
+            f"{p}: does not match {listing.name} (modified, truncated or only partly copied)"
         )
     return p
 
@@ -281,15 +279,15 @@ def open_exported(path):
     when a view needs it: answering from the store needs neither torch nor the field), and
     what the files hold checked for consistency (:func:`check_memory`)."""
 
-    root = Path(path)
-    manifest = read_manifest(root)
-    verify_file(root, manifest, CONFIG_FILE)
-    cfg = read_run_config(root)
+    mem = MemoryFolder(path)
+    manifest = read_manifest(mem.path)
+    verify_file(mem.config, manifest)
+    cfg = read_run_config(mem.path)
     cfg["exported"] = {k: manifest.get(k) for k in ("source_run", "step", "weights_dtype")}
-    verify_file(root, manifest, MODEL_FILE)
-    xyz, rgb = read_scene(verify_file(root, manifest, SCENE_FILE))
-    store = open_store(verify_file(root, manifest, FEATURES_FILE))
-    check_memory(root, cfg, xyz, rgb, store)
+    verify_file(mem.model, manifest)
+    xyz, rgb = read_scene(verify_file(mem.scene, manifest))
+    store = open_store(verify_file(mem.features, manifest))
+    check_memory(mem.path, cfg, xyz, rgb, store)
     return cfg, xyz, rgb, store
 
 
@@ -303,7 +301,8 @@ def check_memory(root: Path, cfg: dict, xyz, rgb, store) -> None:
     heads, bases, scales or chunk size do not fit together or the run's encoders
     (:class:`RunError` naming the file). Cheap beside the checksums: the bases and scales
     are read whole, the codes only where they are floats (int8 codes have no bad value)."""
-    scene, feats = root / SCENE_FILE, root / FEATURES_FILE
+    mem = MemoryFolder(root)
+    scene, feats = mem.scene, mem.features
     m = len(xyz)
     if not np.isfinite(xyz).all():
         _bad(scene, "the scene points have NaN or infinite coordinates")
@@ -352,8 +351,6 @@ def check_memory(root: Path, cfg: dict, xyz, rgb, store) -> None:
 
 def load_exported_field(path, backend: str = "auto"):
     """The field of an exported memory (float16 weights, checked, loaded as float32)."""
-    from clipfields.train import load_field  # lazy: torch and the field, when a query needs it
-
-    root = Path(path)
-    verify_file(root, read_manifest(root), MODEL_FILE)
-    return load_field(root, backend=backend)[0]
+    mem = MemoryFolder(path)
+    verify_file(mem.model, read_manifest(mem.path))
+    return load_field(mem.path, backend=backend)[0]

@@ -68,7 +68,8 @@ from clipfields.ingest import ingest, pixel_stride_for
 from clipfields.io import open_capture
 from clipfields.memory import Memory
 from clipfields.paths import sample_scene
-from clipfields.store import FeatureStore, HeadStore, read_scene, run_store
+from clipfields.runs import RunFolder, run_store
+from clipfields.store import FeatureStore, HeadStore, read_scene
 from clipfields.train import TrainConfig, load_field, read_run_config, train
 
 TARGET_LOAD_QUERY_RSS_GB = 2.0
@@ -215,7 +216,7 @@ def child_export(run: str, out: str, quality: str | None = "generic") -> dict:
     }
     if quality is None:
         return res_out | {"peak_rss_mb": _hwm_mb()}
-    xyz, _ = read_scene(Path(run) / "scene.safetensors")
+    xyz, _ = read_scene(RunFolder(run).scene)
 
     classes = _class_queries(run)
     queries = classes + [x for x in QUERIES if x not in classes]
@@ -349,7 +350,7 @@ def child_refuse(capture: str, src_run: str, dst_run: str, voxel: float) -> dict
     cap = open_capture(capture)
     t0 = time.perf_counter()
     res = ingest(cap, voxel_size=voxel, pixel_stride=pixel_stride_for(cap.read(0), voxel))
-    atomic_save_safetensors(Path(dst_run) / "scene.safetensors", {"xyz": res.xyz, "rgb": res.rgb})
+    atomic_save_safetensors(RunFolder(dst_run).scene, {"xyz": res.xyz, "rgb": res.rgb})
     return {"voxel_m": voxel, "scene_points": res.points_out,
             "seconds": round(time.perf_counter() - t0, 2), "peak_rss_mb": _hwm_mb()}  # fmt: skip
 

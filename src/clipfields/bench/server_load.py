@@ -36,6 +36,7 @@ import numpy as np
 from clipfields.dataset import PointDataset, save_dataset
 from clipfields.encoders import TextEncoder
 from clipfields.field import FieldConfig, HashGridConfig
+from clipfields.runs import RunFolder
 from clipfields.train import TrainConfig, train
 
 #: Issue 19's targets for 50 clients: queries/s at least, p99 latency at most (ms).
@@ -155,7 +156,7 @@ def ensure_demo_run(run_dir: str | Path, **kwargs) -> Path:
     """:func:`make_demo_run` into ``run_dir`` unless a finished run is already there (tests
     share one per session this way)."""
     run_dir = Path(run_dir)
-    cfg = run_dir / "config.json"
+    cfg = RunFolder(run_dir).config
     if cfg.is_file():
         try:
             if json.loads(cfg.read_text()).get("finished"):
@@ -351,7 +352,7 @@ def run(
     with tempfile.TemporaryDirectory(prefix="clipfields-load-") as tmp:
         if run_dir is None:
             run_dir = make_demo_run(Path(tmp) / "run")
-        vocab = json.loads((Path(run_dir) / "config.json").read_text())["vocabulary"]
+        vocab = json.loads(RunFolder(run_dir).config.read_text())["vocabulary"]
         texts = query_texts(vocab, sizes["queries"], seed)
         with ServerProcess(run_dir, extra_args=["--batch-queries"] if batch else []) as srv:
             warm_errors = 0

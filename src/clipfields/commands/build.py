@@ -12,7 +12,8 @@ from clipfields.commands import label as _label
 from clipfields.commands import stopping
 from clipfields.commands import train as _train
 from clipfields.dataset import build_dataset
-from clipfields.train import OPTIM_FILE, STATE_FILE, train
+from clipfields.runs import DatasetFolder, RunFolder
+from clipfields.train import train
 
 HELP = "label a capture and train a field on it (label + train)"
 CONFLICT_HANDLER = "resolve"  # -o is the run folder here, not the dataset folder
@@ -38,7 +39,7 @@ def run(args) -> int:
     command to resume (:mod:`clipfields.commands.stopping`)."""
 
     run_dir = Path(args.output)
-    ds_dir = Path(args.dataset) if args.dataset else run_dir / "dataset"
+    ds_dir = Path(args.dataset) if args.dataset else RunFolder(run_dir).dataset_dir
     cfg, fc = _train.configs_from_args(args)
     label_cfg = _label.config_from_args(args)
 
@@ -47,13 +48,13 @@ def run(args) -> int:
         print(_label.format_summary(res.summary))
         print(f"dataset: {res.path}")
         # A run with a checkpoint (or one committed just before a kill): continue it.
-        resume = (run_dir / STATE_FILE).exists() or (run_dir / OPTIM_FILE).exists()
+        resume = RunFolder(run_dir).has_checkpoint()
         tres = train(res.path, run_dir, cfg, fc, resume=resume)
         print(_train.format_result(tres))
         return 0
 
     def saved():
-        if not (ds_dir / "meta.json").is_file():
+        if not DatasetFolder(ds_dir).meta.is_file():
             return stopping.dataset_saved(ds_dir) + "; training has not started"
         return stopping.dataset_saved(ds_dir) + "; " + stopping.run_saved(run_dir)
 

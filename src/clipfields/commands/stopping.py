@@ -19,7 +19,7 @@ from contextlib import contextmanager
 from pathlib import Path
 
 from clipfields.errors import ClipFieldsError
-from clipfields.runfiles import STATE_FILE, read_json
+from clipfields.runs import DatasetFolder, RunFolder
 from clipfields.train import Terminated, TrainingStopped, is_disk_full
 
 
@@ -74,11 +74,10 @@ def disk_full(e: BaseException, saved: str, resume: str) -> int:
 def dataset_saved(out: Path) -> str:
     """What a dataset folder holds after an interrupted build, in words."""
     out = Path(out)
-    if (out / "meta.json").is_file():
+    if DatasetFolder(out).meta.is_file():
         return f"the dataset {out} is complete"
-    try:
-        chunks = read_json(out / "progress.json").get("chunks") or []
-    except (ClipFieldsError, AttributeError):
+    chunks = DatasetFolder(out).saved_chunks()
+    if chunks is None:
         return f"nothing of the dataset {out} was saved yet"
     if not chunks:
         return f"no chunk of frames of the dataset {out} was finished yet"
@@ -89,11 +88,10 @@ def dataset_saved(out: Path) -> str:
 def run_saved(run_dir: Path) -> str:
     """What a run folder holds, in words (its last checkpoint's step)."""
     run_dir = Path(run_dir)
-    try:
-        st = read_json(run_dir / STATE_FILE)
-        return f"the run {run_dir} holds the checkpoint of step {st['step']}"
-    except (ClipFieldsError, KeyError, TypeError):
+    step = RunFolder(run_dir).checkpoint_step()
+    if step is None:
         return f"the run {run_dir} holds no checkpoint yet"
+    return f"the run {run_dir} holds the checkpoint of step {step}"
 
 
 def stopped_training(e, resume: str) -> int:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from clipfields.commands import stopping
 from clipfields.field import FieldConfig, HashGridConfig
+from clipfields.runs import RunFolder
 from clipfields.train import PRESETS, TrainConfig, auto_field_config, train
 
 HELP = "train a CLIP-Field on a labelled point dataset and write a run folder"
@@ -179,5 +180,5 @@ def run(args) -> int:
         lambda: stopping.run_saved(out),
         # a folder holding a run (or its config, from a start stopped before any checkpoint)
         # is continued with --resume; otherwise the same command starts it again
-        lambda: stopping.command_line(args, resume=(out / "config.json").is_file()),
+        lambda: stopping.command_line(args, resume=RunFolder(out).is_run()),
     )

@@ -47,6 +47,7 @@ from clipfields.ingest import RayCache, pixel_stride_for, reduce_frame
 from clipfields.io import open_capture
 from clipfields.labels import check_instance, make_source
 from clipfields.labels.boxes import depth_box_mask
+from clipfields.runs import DatasetFolder
 from clipfields.text import normalize_text
 
 
@@ -407,19 +408,19 @@ def _write_chunk(run: _Run, ci: int, frame_ids, chunk: _Chunk) -> dict:
     if buf["xyz"]:
         part = {k: np.concatenate(v).astype(POINT_FIELDS[k][0], copy=False) for k, v in buf.items()}
         npts = check_points(part)
-        rel = f"points/shard-{ci:05d}.safetensors"
+        rel = DatasetFolder.shard_name(ci)
         files[rel] = atomic_save_safetensors(out / rel, part)
         ids, cnt = np.unique(part["label"], return_counts=True)
         counts = {vocab[a]: int(b) for a, b in zip(ids, cnt, strict=True)}
     for job in chunk.scene_jobs:
         job.result()  # re-raises a fusion error here
     skeys, sacc = chunk.grid.sums()  # exact sums, so the parts merge into the one-pass grid
-    rel = f"parts/scene-{ci:05d}.safetensors"
+    rel = DatasetFolder.scene_part_name(ci)
     files[rel] = atomic_save_safetensors(out / rel, {"keys": skeys, "sums": sacc})
     chunk.grid = None
     del skeys, sacc
     if views_emb:
-        rel = f"parts/views-{ci:05d}.safetensors"
+        rel = DatasetFolder.views_part_name(ci)
         files[rel] = atomic_save_safetensors(
             out / rel,
             {
@@ -457,9 +458,10 @@ def _finalise(run: _Run, done: list[dict], *, capture, fp: str, resumed_from, t_
     for c in done:
         for k, v in c["label_counts"].items():
             counts[k] = counts.get(k, 0) + v
+    ds = DatasetFolder(out)
     grid = VoxelGrid(config.voxel_size)
     for c in done:
-        s = load_file(str(out / f"parts/scene-{c['chunk']:05d}.safetensors"))
+        s = load_file(str(ds.scene_part(c["chunk"])))
         grid.add_reduced(s["keys"], s["sums"])
         del s
     scene_xyz, scene_rgb = grid.points()
@@ -467,7 +469,7 @@ def _finalise(run: _Run, done: list[dict], *, capture, fp: str, resumed_from, t_
     lo, hi = scene_xyz.min(0).astype(np.float64), scene_xyz.max(0).astype(np.float64)
     for c in done:  # labelled points lie in the scene's voxels; include them to be exact
         if c["points"]:
-            xyz = load_file(str(out / f"points/shard-{c['chunk']:05d}.safetensors"))["xyz"]
+            xyz = load_file(str(ds.shard(c["chunk"])))["xyz"]
             lo, hi = np.minimum(lo, xyz.min(0)), np.maximum(hi, xyz.max(0))
     emb = {}
     t_text = time.perf_counter()
@@ -475,24 +477,18 @@ def _finalise(run: _Run, done: list[dict], *, capture, fp: str, resumed_from, t_
     emb["text_embeddings"] = text_encoder.encode(prompts).astype(np.float32)
     timer.t["text_encoder"] += time.perf_counter() - t_text
     if clip_encoder is not None:
-        vparts = [
-            load_file(str(out / f"parts/views-{c['chunk']:05d}.safetensors"))
-            for c in done
-            if c["views"]
-        ]
+        vparts = [load_file(str(ds.views_part(c["chunk"]))) for c in done if c["views"]]
         emb["view_embeddings"] = np.concatenate([v["view_embeddings"] for v in vparts])
         emb["view_frame"] = np.concatenate([v["view_frame"] for v in vparts]).astype(np.int32)
     files = {
-        "embeddings.safetensors": atomic_save_safetensors(out / "embeddings.safetensors", emb),
-        "scene.safetensors": atomic_save_safetensors(
-            out / "scene.safetensors", {"xyz": scene_xyz, "rgb": scene_rgb}
-        ),
+        ds.EMBEDDINGS: atomic_save_safetensors(ds.embeddings, emb),
+        ds.SCENE: atomic_save_safetensors(ds.scene, {"xyz": scene_xyz, "rgb": scene_rgb}),
     }
     shards = [
         {"file": f, "points": c["points"], "sha256": d}
         for c in done
         for f, d in c["files"].items()
-        if f.startswith("points/")
+        if f.startswith(ds.POINTS + "/")
     ]
     timer.t["unproject_write"] += time.perf_counter() - t7 - timer.t["text_encoder"]
     summary = {
@@ -531,8 +527,8 @@ def _finalise(run: _Run, done: list[dict], *, capture, fp: str, resumed_from, t_
     }
     if clip_encoder is None:
         meta["visual_disabled_reason"] = inp.visual_reason or "no CLIP encoder given"
-    atomic_write_json(out / "meta.json", meta)
-    shutil.rmtree(out / "parts", ignore_errors=True)
+    atomic_write_json(ds.meta, meta)
+    shutil.rmtree(ds.parts_dir, ignore_errors=True)
     return BuildResult(out, summary)
 
 

@@ -21,6 +21,7 @@ from pathlib import Path
 from clipfields.dataset._config import BuildResult
 from clipfields.errors import DatasetError
 from clipfields.files import atomic_write_json, sha256_file
+from clipfields.runs import DatasetFolder
 
 PROGRESS_VERSION = 2  # 2: scene parts hold voxel keys and sums (1: voxel means)
 
@@ -33,11 +34,7 @@ def _prepare_out(out: Path, overwrite: bool) -> None:
     """Clear ``out`` for ``overwrite`` (only a clipfields build or an empty folder), and refuse
     an ``out`` that is a file."""
     if overwrite and out.exists():
-        if out.is_dir() and (
-            (out / "meta.json").exists()
-            or (out / "progress.json").exists()
-            or not any(out.iterdir())
-        ):
+        if out.is_dir() and (DatasetFolder(out).is_dataset() or not any(out.iterdir())):
             shutil.rmtree(out)
         else:
             raise DatasetError(f"{out}: exists and is not a clipfields dataset; not overwriting")
@@ -48,7 +45,7 @@ def _prepare_out(out: Path, overwrite: bool) -> None:
 def _finished(out: Path, fp: str) -> BuildResult | None:
     """The finished build in ``out`` with fingerprint ``fp``, or None when ``out`` holds no
     finished build; a finished build with other settings is refused."""
-    meta_path = out / "meta.json"
+    meta_path = DatasetFolder(out).meta
     if meta_path.is_file():
         try:
             old = json.loads(meta_path.read_text())
@@ -90,7 +87,7 @@ def _open_ledger(
 ) -> _Ledger:  # fmt: skip
     """Read ``out``'s ledger (an unfinished build with these settings, fingerprint ``fp``),
     keep the longest prefix of finished chunks whose files verify, and record that prefix."""
-    prog_path = out / "progress.json"
+    prog_path = DatasetFolder(out).progress
     prog = None
     if prog_path.is_file():
         try:
@@ -104,7 +101,9 @@ def _open_ledger(
                 f"{out}: holds an unfinished build with other settings; rerun it with the same "
                 "options to resume, or pass overwrite=True"
             )
-    elif out.is_dir() and any(p.name not in ("points", "parts") for p in out.iterdir()):
+    elif out.is_dir() and any(
+        p.name not in (DatasetFolder.POINTS, DatasetFolder.PARTS) for p in out.iterdir()
+    ):
         raise DatasetError(f"{out}: folder is not empty and holds no clipfields build")
 
     # Verify finished chunks; keep the longest verified prefix.

@@ -16,6 +16,7 @@ from safetensors.numpy import load_file
 
 from clipfields.errors import DatasetError
 from clipfields.files import atomic_save_safetensors, atomic_write_json, sha256_file
+from clipfields.runs import DatasetFolder
 
 DATASET_VERSION = 1
 
@@ -83,12 +84,12 @@ def check_points(points: dict[str, np.ndarray]) -> int:
 
 def save_dataset(ds: PointDataset, out_dir: str | Path, shard_size: int = 1 << 20) -> None:
     """Write a whole in-memory dataset to ``out_dir`` (meta.json written last)."""
-    out = Path(out_dir)
+    out = DatasetFolder(out_dir)
     n = check_points(ds.points)
     shards = []
     for k, s in enumerate(range(0, max(n, 1), shard_size)):
         part = {name: a[s : s + shard_size] for name, a in ds.points.items()}
-        fname = f"points/shard-{k:05d}.safetensors"
+        fname = out.shard_name(k)
         digest = atomic_save_safetensors(out / fname, part)
         shards.append({"file": fname, "points": int(part["xyz"].shape[0]), "sha256": digest})
     emb = {"text_embeddings": ds.text_embeddings.astype(np.float32)}
@@ -99,10 +100,10 @@ def save_dataset(ds: PointDataset, out_dir: str | Path, shard_size: int = 1 << 2
             if ds.view_frame is not None
             else np.full(len(ds.view_embeddings), -1, np.int32)
         ).astype(np.int32)
-    files = {"embeddings.safetensors": atomic_save_safetensors(out / "embeddings.safetensors", emb)}
+    files = {out.EMBEDDINGS: atomic_save_safetensors(out.embeddings, emb)}
     if ds.scene_xyz is not None:
-        files["scene.safetensors"] = atomic_save_safetensors(
-            out / "scene.safetensors",
+        files[out.SCENE] = atomic_save_safetensors(
+            out.scene,
             {"xyz": ds.scene_xyz.astype(np.float32), "rgb": ds.scene_rgb.astype(np.uint8)},
         )
     meta = dict(ds.meta)
@@ -116,20 +117,21 @@ def save_dataset(ds: PointDataset, out_dir: str | Path, shard_size: int = 1 << 2
         files=files,
         visual=ds.view_embeddings is not None,
     )
-    atomic_write_json(out / "meta.json", meta)
+    atomic_write_json(out.meta, meta)
 
 
 def load_dataset(path: str | Path, verify: bool = True) -> PointDataset:
     """Load a dataset folder, verifying version, completeness and file checksums."""
     root = Path(path)
-    mpath = root / "meta.json"
+    folder = DatasetFolder(root)
+    mpath = folder.meta
     if not mpath.is_file():
-        if (root / "progress.json").is_file():
+        if folder.progress.is_file():
             raise DatasetError(
                 f"{root}: dataset build did not finish; rerun the same `clipfields label` "
                 "command to resume it"
             )
-        raise DatasetError(f"{root}: not a clipfields dataset (no meta.json)")
+        raise DatasetError(f"{root}: not a clipfields dataset (no {folder.META})")
     try:
         meta = json.loads(mpath.read_text())
     except ValueError as e:  # JSONDecodeError, UnicodeDecodeError
@@ -171,14 +173,10 @@ def load_dataset(path: str | Path, verify: bool = True) -> PointDataset:
             for name, (dtype, tail) in POINT_FIELDS.items()
         }
     except (KeyError, ValueError) as e:
-        raise DatasetError(f"{root / 'points'}: shards disagree or lack a field ({e})") from None
+        raise DatasetError(f"{folder.points_dir}: shards disagree or lack a field ({e})") from None
     check_points(points)
-    emb = _load("embeddings.safetensors", files.get("embeddings.safetensors"))
-    scene = (
-        _load("scene.safetensors", files.get("scene.safetensors"))
-        if "scene.safetensors" in files
-        else None
-    )
+    emb = _load(folder.EMBEDDINGS, files.get(folder.EMBEDDINGS))
+    scene = _load(folder.SCENE, files.get(folder.SCENE)) if folder.SCENE in files else None
     if "text_embeddings" not in emb or (scene is not None and "xyz" not in scene):
         raise DatasetError(f"{root}: embeddings or scene file lacks its arrays")
     ds = PointDataset(

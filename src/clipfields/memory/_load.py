@@ -18,8 +18,16 @@ from clipfields.encoders import ClipEncoder, TextEncoder
 from clipfields.errors import RunError
 from clipfields.export import is_memory_folder, load_exported_field, open_exported
 from clipfields.memory._core import Memory
-from clipfields.runfiles import check_run_state, read_json, read_run_config
-from clipfields.store import StoreConfig, read_scene, run_store
+from clipfields.runs import (
+    DatasetFolder,
+    RunFolder,
+    check_field_files,
+    check_run_state,
+    load_field,
+    read_run_config,
+    run_store,
+)
+from clipfields.store import StoreConfig, read_scene
 
 
 def label_embeddings(model_path: Path, vocabulary=None, dim: int | None = None) -> np.ndarray:
@@ -80,27 +88,23 @@ def load(
         cfg, xyz, rgb, fstore = open_exported(run_dir)
         field = None
     else:
-        from clipfields.train import check_field_files  # lazy: a run folder, its field checked
-
         cfg = read_run_config(run_dir)
         check_field_files(run_dir, cfg)  # a damaged config or weights fail now, not later
         check_run_state(run_dir)  # state.json's checksum verifies the weights
-        xyz, rgb = read_scene(run_dir / "scene.safetensors")
+        xyz, rgb = read_scene(RunFolder(run_dir).scene)
         fstore, field = run_store(run_dir, store, backend=backend, progress=progress)
     if field is None:
 
         def field():
             if exported:
                 return load_exported_field(run_dir, backend=backend)
-            from clipfields.train import load_field  # lazy: torch and the field
-
             return load_field(run_dir, backend=backend)[0]
 
     enc = cfg.get("encoders") or {}
     tinfo = enc.get("text") or {}
     cinfo = enc.get("clip") or None
     vocab = list(cfg.get("vocabulary") or [])
-    le = label_embeddings(run_dir / "model.safetensors", vocab, fstore.heads["semantic"].dim)
+    le = label_embeddings(RunFolder(run_dir).model, vocab, fstore.heads["semantic"].dim)
     if text_encoder is None:
         spec = tinfo.get("path") if tinfo.get("path") and Path(tinfo["path"]).is_dir() else None
         spec = spec or tinfo.get("name")
@@ -136,16 +140,12 @@ def load(
 
 
 def _dataset_meta(cfg: dict) -> dict:
-    """The run's dataset's ``meta.json`` (read with :func:`~clipfields.runfiles.read_json`'s
-    depth limit), or ``{}`` when there is none or it cannot be read: what it adds is advice."""
+    """The run's dataset's ``meta.json`` (:meth:`~clipfields.runs.DatasetFolder.read_meta`),
+    or ``{}`` when there is none or it cannot be read: what it adds is advice."""
     ds = cfg.get("dataset")
     if not ds or not isinstance(ds, str):
         return {}
-    try:
-        meta = read_json(Path(ds) / "meta.json")
-    except RunError:
-        return {}
-    return meta if isinstance(meta, dict) else {}
+    return DatasetFolder(ds).read_meta()
 
 
 def _background(cfg: dict) -> list[str] | None:

@@ -37,13 +37,15 @@ with metadata ``store_version``, ``dtype`` and ``heads`` (JSON ``{head: {"dim", 
 "energy"}}``) plus the caller's keys. Peak memory while writing is one chunk of field outputs;
 while searching, one chunk of converted codes and the ``[M]`` scores.
 
-A run folder's store (:func:`run_store`) is cached in ``cache/points-<key>.safetensors``, keyed
-to the sha256 of its weights and scene (:func:`read_scene`) and to the :class:`StoreConfig`.
+A store can be cached in a file whose metadata holds the caller's key (:func:`cached_store`):
+a run folder's (:func:`clipfields.runs.run_store`) is keyed to the sha256 of its weights and
+scene (:func:`read_scene`) and to the :class:`StoreConfig`. This package knows no file names:
+every path comes from the caller.
 
 The package: :mod:`._format` (:class:`StoreConfig`, the constants, streamed and memory-mapped
 safetensors I/O), :mod:`._search` (:class:`HeadStore`, :class:`FeatureStore`, the chunked
 int8 search, :func:`open_store`) and :mod:`._write` (:func:`fit_basis`, :func:`write_store`,
-:func:`quality`, a run folder's cached store :func:`run_store`).
+:func:`quality`, :func:`read_scene`, :func:`cached_store`).
 """
 
 from clipfields.store._format import (
@@ -60,7 +62,7 @@ from clipfields.store._format import (
     mmap_safetensors,
 )
 from clipfields.store._search import LO_STEPS, FeatureStore, HeadStore, one_thread, open_store
-from clipfields.store._write import fit_basis, quality, read_scene, run_store, write_store
+from clipfields.store._write import cached_store, fit_basis, quality, read_scene, write_store
 
 __all__ = [
     "CACHE_VERSION",
@@ -76,12 +78,12 @@ __all__ = [
     "HeadStore",
     "StoreConfig",
     "StreamedSafetensors",
+    "cached_store",
     "fit_basis",
     "mmap_safetensors",
     "one_thread",
     "open_store",
     "quality",
     "read_scene",
-    "run_store",
     "write_store",
 ]

@@ -1,20 +1,20 @@
 """Writing a feature store: the projection fit (:func:`fit_basis`), the streamed write of a
 field's outputs at the scene points (:func:`write_store`), the store's error against a
-reference (:func:`quality`), and a run folder's store, cached in ``cache/`` and keyed to its
-weights and scene (:func:`run_store`, :func:`read_scene`).
+reference (:func:`quality`), a scene cloud read (:func:`read_scene`) and a store cached in a
+file keyed by the caller (:func:`cached_store`; a run folder's is
+:func:`clipfields.runs.run_store`'s). Paths come from the caller: no file names here.
 """
 
 from __future__ import annotations
 
 import json
+from collections.abc import Callable, Iterable
 from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
 
 from clipfields.errors import RunError
-from clipfields.files import sha256_file
-from clipfields.runfiles import MODEL_FILE, STATE_FILE, read_json
 from clipfields.store._format import (
     CACHE_VERSION,
     DTYPES,
@@ -180,27 +180,6 @@ def quality(reference: FeatureStore, store: FeatureStore, emb: np.ndarray, xyz=N
 # ------------------------------------------------------------- the store of a run folder
 
 
-def _cache_key(run_dir: Path, config: StoreConfig) -> tuple[str, str, str]:
-    m = sha256_file(run_dir / "model.safetensors")
-    s = sha256_file(run_dir / "scene.safetensors")
-    return m, s, f"{m[:16]}-{s[:8]}-{config.key()}"
-
-
-def _verify_model_checksum(run_dir: Path, m_sha: str) -> None:
-    """Refuse weights whose sha256 differs from the one ``state.json`` recorded when they were
-    saved: a bit flip or a partly replaced file still parses as safetensors."""
-    try:
-        want = read_json(run_dir / STATE_FILE)["sha256"][MODEL_FILE]
-    except (RunError, KeyError, TypeError):
-        return  # no (readable) record: nothing to verify against (load and export refuse a
-        # corrupt state.json before this: runfiles.check_run_state)
-    if isinstance(want, str) and want != m_sha:
-        raise RunError(
-            f"{run_dir / 'model.safetensors'}: sha256 does not match the one recorded in "
-            "state.json (the file was modified or only partly written); not loading it"
-        )
-
-
 def read_scene(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
     """``(xyz [M,3] float32, rgb [M,3] uint8 | None)`` of a ``scene.safetensors``,
     memory-mapped (:func:`clipfields.store.mmap_safetensors`)."""
@@ -216,51 +195,45 @@ def read_scene(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
     return xyz, rgb
 
 
-def run_store(
-    run_dir, config: StoreConfig | None = None, backend: str = "auto", progress: bool = True
+def cached_store(
+    path: Path,
+    xyz: np.ndarray,
+    key: dict[str, str],
+    load_field: Callable[[], object],
+    config: StoreConfig | None = None,
+    stale: Iterable[Path] = (),
+    progress: bool = True,
 ) -> tuple[FeatureStore, object | None]:
-    """The feature store of a run folder: its valid cache, or computed now (in chunks) and
-    cached in ``cache/points-<key>.safetensors`` (stale caches removed).
+    """The store of the scene points ``xyz [M,3]`` (metres) cached at ``path``: the file when
+    its metadata holds ``key`` (e.g. the weights' and scene's sha256), this
+    :data:`CACHE_VERSION` and ``M`` points; else written there now from the field
+    ``load_field()`` returns (the files in ``stale`` other than ``path`` removed after).
 
     Returns:
-        ``(store, field)``: the store (memory-mapped) and the field when it had to be loaded
-        to compute the store, else None. A read-only run folder gets its store in a temporary
-        file, unlinked once mapped.
-
-    Raises:
-        RunError: not a run, corrupt weights (checked against ``state.json``), no scene.
+        ``(store, field)``: the store (memory-mapped) and the field when it had to be loaded,
+        else None. Where ``path`` cannot be written (a read-only folder), the store goes to a
+        temporary file, unlinked once mapped.
     """
-
-    run_dir = Path(run_dir)
     config = config or StoreConfig()
-    config.check()
-    if not (run_dir / "model.safetensors").is_file():
-        raise RunError(f"{run_dir / 'model.safetensors'}: missing (the run has no saved weights)")
-    xyz, _ = read_scene(run_dir / "scene.safetensors")
-    m_sha, s_sha, key = _cache_key(run_dir, config)
-    _verify_model_checksum(run_dir, m_sha)
-    cpath = run_dir / "cache" / f"points-{key}.safetensors"
-    if cpath.is_file():
+    path = Path(path)
+    if path.is_file():
         try:
-            store = open_store(cpath, config.chunk)
+            store = open_store(path, config.chunk)
             meta = store.meta
             if (
-                meta.get("model_sha256") == m_sha
-                and meta.get("scene_sha256") == s_sha
+                all(meta.get(k) == v for k, v in key.items())
                 and meta.get("cache_version") == str(CACHE_VERSION)
                 and store.num_points == len(xyz)
             ):
                 return store, None
         except RunError:
             pass  # unreadable cache: recompute
-    from clipfields.train import load_field  # lazy: torch and the field, to compute a store
-
-    field, _ = load_field(run_dir, backend=backend)
-    meta = {"cache_version": str(CACHE_VERSION), "model_sha256": m_sha, "scene_sha256": s_sha}
+    field = load_field()
+    meta = {"cache_version": str(CACHE_VERSION), **key}
     try:
-        cpath.parent.mkdir(parents=True, exist_ok=True)
-        store = write_store(cpath, field, xyz, config, meta, progress=progress)
-    except OSError:  # a read-only run folder: a temporary store, mapped, then unlinked
+        path.parent.mkdir(parents=True, exist_ok=True)
+        store = write_store(path, field, xyz, config, meta, progress=progress)
+    except OSError:  # a read-only folder: a temporary store, mapped, then unlinked
         import os
         import tempfile
 
@@ -271,7 +244,7 @@ def run_store(
         finally:
             Path(tmp).unlink(missing_ok=True)
         return store, field
-    for old in cpath.parent.glob("points-*.safetensors"):
-        if old != cpath:
+    for old in stale:
+        if old != path:
             old.unlink(missing_ok=True)
     return store, field

@@ -36,19 +36,22 @@ epoch)``), so a resumed run samples exactly the batches the uninterrupted run wo
 The package: :mod:`._config` (hyper-parameters, presets, precision), :mod:`._trainer` (the
 in-memory :class:`Trainer`: sampler, optimisers, one step), :mod:`._fit` (the training loop and
 :func:`fit`, in memory, reporting by callback), :mod:`._signals` (stopping, full disks),
-:mod:`._auto` (the field a dataset gets by default), :mod:`._run` (run-folder names, reading, :func:`load_field`), :mod:`._checkpoint` (writing,
-recovering and resuming checkpoints) and :mod:`._train` (:func:`train` = fit + checkpointing).
+:mod:`._auto` (the field a dataset gets by default), :mod:`._checkpoint` (writing, recovering
+and resuming checkpoints) and :mod:`._train` (:func:`train` = fit + checkpointing). The run
+folder's names, reading it and :func:`load_field` are :mod:`clipfields.runs`' (re-exported).
 Code that patches a module-level name (``SAVE_RETRY_WAITS``, ``save_file``) patches it in the
 private module that looks it up (:mod:`._checkpoint`).
 """
 
-from clipfields.runfiles import (
+from clipfields.runs import (
     CONFIG_FILE,
     MODEL_FILE,
     OPTIM_FILE,
     RUN_VERSION,
     SCENE_FILE,
     STATE_FILE,
+    check_field_files,
+    load_field,
     read_run_config,
 )
 from clipfields.train._auto import auto_field_config, describe_field
@@ -68,7 +71,6 @@ from clipfields.train._config import (
     resolve_precision,
 )
 from clipfields.train._fit import FitProgress, Plateau, fit, fit_loop
-from clipfields.train._run import check_field_files, load_field
 from clipfields.train._signals import StopRequest, Terminated, TrainingStopped, is_disk_full
 from clipfields.train._train import train
 from clipfields.train._trainer import BatchSampler, Trainer, make_optimizers

@@ -20,7 +20,7 @@ from safetensors.torch import save_file
 
 from clipfields.errors import ClipFieldsError, RunError
 from clipfields.files import atomic_write_json, fix_mode, sha256_file, temp_file_beside
-from clipfields.runfiles import (
+from clipfields.runs import (
     CONFIG_FILE,
     MODEL_FILE,
     OPTIM_FILE,
@@ -29,7 +29,7 @@ from clipfields.runfiles import (
     STATE_FILE,
     read_json,
 )
-from clipfields.train._run import _load_safetensors
+from clipfields.runs._weights import load_safetensors
 from clipfields.train._signals import is_disk_full
 from clipfields.train._trainer import Trainer, _opt_kind
 
@@ -271,7 +271,7 @@ def _resume_into(tr: Trainer, run_dir: Path, state: dict) -> None:
                 f"{p}: does not match {STATE_FILE} (the run was killed while checkpointing?); "
                 "the checkpoint cannot be resumed"
             )
-    tensors, meta = _load_safetensors(mpath)
+    tensors, meta = load_safetensors(mpath)
     tensors.pop("label_embeddings", None)
     if meta.get("step") != str(step):
         raise RunError(f"{mpath}: step {meta.get('step')} but {STATE_FILE} says {step}")
@@ -279,7 +279,7 @@ def _resume_into(tr: Trainer, run_dir: Path, state: dict) -> None:
         tr.model.load_state_dict(tensors, strict=True)
     except RuntimeError as e:
         raise RunError(f"{mpath}: weights do not match the run config ({e})") from None
-    opt_t, ometa = _load_safetensors(opath)
+    opt_t, ometa = load_safetensors(opath)
     if ometa.get("step") != str(step):
         raise RunError(f"{opath}: step {ometa.get('step')} but {STATE_FILE} says {step}")
     kinds = {k: _opt_kind(o) for k, o in tr.optimizers.items()}

@@ -18,7 +18,7 @@ from clipfields.dataset import PointDataset, load_dataset
 from clipfields.errors import ClipFieldsError, RunError
 from clipfields.field.model import FieldConfig
 from clipfields.files import atomic_write_json
-from clipfields.runfiles import (
+from clipfields.runs import (
     CONFIG_FILE,
     MODEL_FILE,
     OPTIM_FILE,
@@ -29,6 +29,12 @@ from clipfields.runfiles import (
     read_json,
     read_run_config,
 )
+from clipfields.runs._folders import CACHE_DIR, DATASET_DIR
+from clipfields.runs._folders import is_temp_name as _is_temp_name
+from clipfields.runs._folders import is_unstarted as _is_unstarted
+from clipfields.runs._folders import never_checkpointed as _never_checkpointed
+from clipfields.runs._weights import check_shapes as _check_shapes_before_allocating
+from clipfields.runs._weights import saved_shapes as _saved_shapes
 from clipfields.train._auto import auto_field_config
 from clipfields.train._checkpoint import (
     _copy_scene,
@@ -39,13 +45,6 @@ from clipfields.train._checkpoint import (
 )
 from clipfields.train._config import TrainConfig, TrainResult, deterministic_mode
 from clipfields.train._fit import FitProgress, fit_loop
-from clipfields.train._run import (
-    _check_shapes_before_allocating,
-    _is_temp_name,
-    _is_unstarted,
-    _never_checkpointed,
-    _saved_shapes,
-)
 from clipfields.train._signals import StopRequest, TrainingStopped, _warn_unsaved, is_disk_full
 from clipfields.train._trainer import Trainer
 
@@ -129,10 +128,10 @@ def train(
             # nothing to resume, so it starts afresh without hand cleanup.
             if (run_dir / STATE_FILE).exists() or (run_dir / OPTIM_FILE).exists():
                 raise RunError(f"{run_dir}: already holds a run; pass resume=True or a new folder")
-            left = {p.name for p in run_dir.iterdir()} - {"dataset"}
+            left = {p.name for p in run_dir.iterdir()} - {DATASET_DIR}
             temps = {n for n in left if _is_temp_name(n)}
             kept = left - temps
-            if kept - {CONFIG_FILE, SCENE_FILE, "cache"} or (kept and not _is_unstarted(run_dir)):
+            if kept - {CONFIG_FILE, SCENE_FILE, CACHE_DIR} or (kept and not _is_unstarted(run_dir)):
                 raise RunError(f"{run_dir}: exists and is not empty; choose a new run folder")
             for n in temps:
                 (run_dir / n).unlink(missing_ok=True)

@@ -1,8 +1,5 @@
-"""A run folder's files, by name, and its ``config.json`` read and version-checked
-(:func:`read_run_config`): what anything reading a run or an exported memory needs before it
-touches the weights. Imports neither torch nor the field, so a query on an exported memory
-opens it without them; :mod:`clipfields.train` re-exports these names and writes the files.
-"""
+"""The one reader of the JSON files clipfields writes (runs, memories, datasets):
+:func:`read_json`, depth-limited (:data:`JSON_MAX_DEPTH`) and safe against FIFOs."""
 
 from __future__ import annotations
 
@@ -15,14 +12,6 @@ from pathlib import Path
 import numpy as np
 
 from clipfields.errors import RunError
-
-RUN_VERSION = 1
-MODEL_FILE = "model.safetensors"
-OPTIM_FILE = "optimizer.safetensors"
-STATE_FILE = "state.json"
-CONFIG_FILE = "config.json"
-SCENE_FILE = "scene.safetensors"
-
 
 #: Deepest nesting of arrays and objects :func:`read_json` accepts (the run, memory and dataset
 #: files nest a few levels; a deeper file is damaged or hostile, and Python's parser would
@@ -83,38 +72,3 @@ def read_json(path: Path, missing: str = "not a clipfields run folder, or the ru
         except OSError as e:
             raise RunError(f"{path}: unreadable ({e.strerror or e})") from None
     return parse_json(data, path)
-
-
-def check_version(cfg: dict, path: Path) -> None:
-    """:class:`RunError` unless ``cfg`` (read from ``path``) is an object of this run format."""
-    if not isinstance(cfg, dict):
-        raise RunError(f"{path}: corrupt (the top level is not a JSON object)")
-    v = cfg.get("run_version")
-    if v != RUN_VERSION:
-        raise RunError(
-            f"{path}: run format version {v!r}, this clipfields reads {RUN_VERSION}; "
-            "retrain with `clipfields train`"
-        )
-
-
-def read_run_config(run_dir: str | Path) -> dict:
-    """``config.json`` of a run folder, version-checked (raises :class:`RunError`)."""
-    path = Path(run_dir) / CONFIG_FILE
-    cfg = read_json(path)
-    check_version(cfg, path)
-    return cfg
-
-
-def check_run_state(run_dir: str | Path) -> None:
-    """:class:`RunError` naming a run's ``state.json`` when it has one that does not parse
-    (:func:`read_json`): the sha256 it records verifies the weights, so a damaged record is
-    not silently skipped. Training recovers it from the checkpoint (``resume=True``)."""
-    path = Path(run_dir) / STATE_FILE
-    if os.path.lexists(path):
-        read_json(path)
-
-
-__all__ = [
-    "CONFIG_FILE", "JSON_MAX_DEPTH", "MODEL_FILE", "OPTIM_FILE", "RUN_VERSION", "SCENE_FILE",
-    "STATE_FILE", "check_run_state", "check_version", "json_depth", "parse_json", "read_json", "read_run_config",
-]  # fmt: skip

@@ -1,53 +1,62 @@
-"""Reading run folders: the file names, format version and ``config.json``
-(:func:`read_run_config`, from :mod:`clipfields.runfiles`), the weights checked against the field config before anything is
-allocated (:func:`check_field_files`), :func:`load_field`, and what a run that stopped before
-its first checkpoint looks like. Writing is :mod:`clipfields.train._checkpoint`'s.
+"""A run's (or exported memory's) weights: ``model.safetensors`` read (:func:`load_safetensors`,
+header only: :func:`saved_shapes`), checked against the field config before anything is
+allocated (:func:`check_field_files`), and the field loaded (:func:`load_field`). Torch and the
+field are imported only when called, so importing :mod:`clipfields.runs` needs neither.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
-
-import torch
-from safetensors import safe_open
-from safetensors.torch import load_file
+from typing import TYPE_CHECKING
 
 from clipfields.errors import ClipFieldsError, RunError
-from clipfields.field.model import ClipField, FieldConfig
-from clipfields.runfiles import (
+from clipfields.runs._folders import (
     CONFIG_FILE,
     MODEL_FILE,
-    OPTIM_FILE,
     RUN_VERSION,
-    STATE_FILE,
-    read_json,
+    never_checkpointed,
     read_run_config,
 )
 
+if TYPE_CHECKING:
+    from clipfields.field.model import ClipField, FieldConfig
 
-def _load_safetensors(path: Path) -> tuple[dict, dict]:
+
+def _missing(path: Path) -> RunError:
+    return RunError(f"{path}: missing (the run has no saved weights)")
+
+
+def _corrupt(path: Path, e: Exception) -> RunError:
+    return RunError(f"{path}: unreadable, truncated or corrupt ({e})")
+
+
+def load_safetensors(path: Path) -> tuple[dict, dict]:
+    """``(tensors, metadata)`` of a safetensors file (torch tensors), read in one pass."""
+    from safetensors import safe_open
+
     if not path.is_file():
-        raise RunError(f"{path}: missing (the run has no saved weights)")
+        raise _missing(path)
     try:
         with safe_open(str(path), framework="pt") as f:
-            meta = f.metadata() or {}
-        return load_file(str(path)), meta
+            return {k: f.get_tensor(k) for k in f.keys()}, f.metadata() or {}
     except Exception as e:  # safetensors raises several types on truncated/corrupt files
-        raise RunError(f"{path}: unreadable, truncated or corrupt ({e})") from None
+        raise _corrupt(path, e) from None
 
 
-def _saved_shapes(path: Path) -> dict[str, tuple[int, ...]]:
+def saved_shapes(path: Path) -> dict[str, tuple[int, ...]]:
     """``{name: shape}`` of a safetensors file, read from its header alone."""
+    from safetensors import safe_open
+
     if not path.is_file():
-        raise RunError(f"{path}: missing (the run has no saved weights)")
+        raise _missing(path)
     try:
         with safe_open(str(path), framework="pt") as f:
             return {k: tuple(f.get_slice(k).get_shape()) for k in f.keys()}
     except Exception as e:  # safetensors raises several types on truncated/corrupt files
-        raise RunError(f"{path}: unreadable, truncated or corrupt ({e})") from None
+        raise _corrupt(path, e) from None
 
 
-def _check_shapes_before_allocating(fc: FieldConfig, tensors: dict, run_dir: Path) -> None:
+def check_shapes(fc: FieldConfig, tensors: dict, run_dir: Path) -> None:
     """Refuse a config whose field does not match the saved weights *before* building it (an
     absurd size in a damaged config.json must not be allocated): every parameter's shape
     (:meth:`FieldConfig.tensor_shapes`) against the tensor (or shape) saved under its name."""
@@ -74,6 +83,8 @@ def _field_config(run_dir: Path, cfg: dict, wpath: Path, meta: dict, backend=Non
     Raises:
         RunError: naming ``model.safetensors`` (version) or ``config.json``.
     """
+    from clipfields.field.model import FieldConfig
+
     if meta.get("run_version") != str(RUN_VERSION):
         raise RunError(
             f"{wpath}: run format version {meta.get('run_version')!r}, expected {RUN_VERSION}"
@@ -99,19 +110,24 @@ def check_field_files(run_dir: str | Path, cfg: dict | None = None) -> FieldConf
     Raises:
         RunError: naming ``config.json`` or ``model.safetensors``.
     """
+    import torch
+    from safetensors import safe_open
+
+    from clipfields.field.model import ClipField, FieldConfig
+
     run_dir = Path(run_dir)
     cfg = read_run_config(run_dir) if cfg is None else cfg
     wpath = run_dir / MODEL_FILE
     if not wpath.is_file():
-        raise RunError(f"{wpath}: missing (the run has no saved weights)")
+        raise _missing(wpath)
     try:
         with safe_open(str(wpath), framework="pt") as f:
             meta = f.metadata() or {}
             shapes = {k: tuple(f.get_slice(k).get_shape()) for k in f.keys()}
     except Exception as e:  # safetensors raises several types on truncated/corrupt files
-        raise RunError(f"{wpath}: unreadable, truncated or corrupt ({e})") from None
+        raise _corrupt(wpath, e) from None
     fc = _field_config(run_dir, cfg, wpath, meta)
-    _check_shapes_before_allocating(fc, shapes, run_dir)  # before any field is built
+    check_shapes(fc, shapes, run_dir)  # before any field is built
     if "label_embeddings" not in shapes:
         raise RunError(f"{wpath}: no label_embeddings")
     meta_fc = FieldConfig.from_dict(fc.to_dict() | {"backend": "torch"})
@@ -128,10 +144,12 @@ def check_field_files(run_dir: str | Path, cfg: dict | None = None) -> FieldConf
 
 
 def load_field(run_dir: str | Path, backend: str = "auto") -> tuple[ClipField, dict]:
-    """Load a trained field from its run folder alone.
+    """Load a trained field from its run folder (or exported memory) alone, reading
+    ``model.safetensors`` once: its header (version, shapes checked against the field config
+    before anything is allocated), then its tensors.
 
     Args:
-        run_dir: the run folder written by :func:`train`.
+        run_dir: the run folder written by :func:`clipfields.train.train`.
         backend: hash grid backend for inference (``"auto"``, ``"cpp"``, ``"torch"``).
 
     Returns:
@@ -143,21 +161,40 @@ def load_field(run_dir: str | Path, backend: str = "auto") -> tuple[ClipField, d
         RunError: missing/corrupt ``config.json``, wrong run version, missing or truncated
             ``model.safetensors``, or weights that do not match the config.
     """
+    from safetensors import safe_open
+
+    from clipfields.field.model import ClipField
+
     run_dir = Path(run_dir)
     cfg = read_run_config(run_dir)
     wpath = run_dir / MODEL_FILE
-    if not wpath.is_file() and _never_checkpointed(run_dir):
-        raise RunError(
-            f"{run_dir}: the run stopped before its first checkpoint, so it has no weights yet; "
-            "resume its training (train(..., resume=True))"
-        )
-    tensors, meta = _load_safetensors(wpath)
-    fc = _field_config(run_dir, cfg, wpath, meta, backend=backend)
-    _check_shapes_before_allocating(fc, tensors, run_dir)
+    if not wpath.is_file():
+        if never_checkpointed(run_dir):
+            raise RunError(
+                f"{run_dir}: the run stopped before its first checkpoint, so it has no weights "
+                "yet; resume its training (train(..., resume=True))"
+            )
+        raise _missing(wpath)
+    try:
+        f = safe_open(str(wpath), framework="pt")
+    except Exception as e:  # safetensors raises several types on truncated/corrupt files
+        raise _corrupt(wpath, e) from None
+    with f:
+        try:
+            meta = f.metadata() or {}
+            shapes = {k: tuple(f.get_slice(k).get_shape()) for k in f.keys()}
+        except Exception as e:
+            raise _corrupt(wpath, e) from None
+        fc = _field_config(run_dir, cfg, wpath, meta, backend=backend)
+        check_shapes(fc, shapes, run_dir)
+        if "label_embeddings" not in shapes:
+            raise RunError(f"{wpath}: no label_embeddings")
+        try:
+            tensors = {k: f.get_tensor(k) for k in shapes}
+        except Exception as e:
+            raise _corrupt(wpath, e) from None
     field_ = ClipField(fc)
-    label_embeddings = tensors.pop("label_embeddings", None)
-    if label_embeddings is None:
-        raise RunError(f"{wpath}: no label_embeddings")
+    label_embeddings = tensors.pop("label_embeddings")
     try:
         field_.load_state_dict(tensors, strict=True)
     except RuntimeError as e:
@@ -166,27 +203,3 @@ def load_field(run_dir: str | Path, backend: str = "auto") -> tuple[ClipField, d
     out = dict(cfg)
     out["label_embeddings"] = label_embeddings
     return field_, out
-
-
-def _is_temp_name(name: str) -> bool:
-    """A temp file of an interrupted atomic write: ours (``.NAME.XXXX.tmp``) or safetensors'
-    own (``.tmpXXXXXX``)."""
-    return (name.startswith(".") and name.endswith(".tmp")) or name.startswith(".tmp")
-
-
-def _never_checkpointed(run_dir: Path) -> bool:
-    """True for a run folder whose training started but never wrote a checkpoint."""
-    return (
-        (run_dir / CONFIG_FILE).is_file()
-        and not (run_dir / STATE_FILE).exists()
-        and not (run_dir / OPTIM_FILE).exists()
-        and _is_unstarted(run_dir)
-    )
-
-
-def _is_unstarted(run_dir: Path) -> bool:
-    """True if ``run_dir`` holds only the config of a run that never saved a checkpoint."""
-    try:
-        return read_json(run_dir / CONFIG_FILE).get("step", 0) == 0
-    except ClipFieldsError:
-        return False
