@@ -350,6 +350,7 @@ def test_time_budget_stops_the_run(dataset_dir, tmp_path):
     load_field(tmp_path / "run", backend="torch")
 
 
+@pytest.mark.serial  # the stages timed apart add up to the timed step
 def test_bench_structure_on_a_tiny_field():
     from clipfields.bench.train import format_result, run
 
@@ -368,7 +369,9 @@ APC_TRAIN = dict(steps=60, checkpoint_every=0)  # with TrainConfig.preset("fast"
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("precision", ["auto", "fp32"])
+# ``auto`` is bf16 where the CPU has bf16 units and fp32 elsewhere: there it would train the
+# fp32 run twice (what ``auto`` resolves to is tested in tests/test_cpu.py)
+@pytest.mark.parametrize("precision", ["auto", "fp32"] if cpu.has_bf16() else ["fp32"])
 def test_apc_three_views_converges(apc_path, tmp_path, precision):
     """The paper's field and losses on 3 ground-truth-labelled APC views (frames 0, 5, 10);
     frames 3 and 12 are held out: their points are never trained on, only scored. ``auto``
@@ -414,6 +417,52 @@ def test_fit_in_memory_equals_train_bit_for_bit(dataset_dir, tmp_path):
     for k in a:
         assert torch.equal(a[k], b[k]), k
     assert list(tmp_path.iterdir()) == [tmp_path / "ds", tmp_path / "run"]  # fit wrote nothing
+
+
+def test_memory_from_field_equals_the_loaded_run(dataset_dir, tmp_path):
+    """``Memory.from_field`` on ``fit``'s field is the memory ``load`` opens from the run that
+    ``train`` wrote with the same configs: the same cloud, label embeddings, stored features
+    and answers, bit for bit, with nothing written."""
+    from clipfields.memory import Memory, load
+
+    ds = load_dataset(dataset_dir)
+
+    class Text:  # "label i" -> the dataset's embedding of label i; other texts: fixed noise
+        name, dim = "fake-text", ds.text_embeddings.shape[1]
+
+        def encode(self, texts):
+            vocab = list(ds.vocabulary)
+            return np.stack([
+                ds.text_embeddings[vocab.index(t)] if t in vocab
+                else np.random.default_rng(len(t)).normal(size=self.dim).astype(np.float32)
+                for t in texts
+            ])  # fmt: skip
+
+    train(dataset_dir, tmp_path / "run", _cfg(steps=12), SMALL_FIELD, progress=False)
+    before = sorted(p.name for p in tmp_path.iterdir())
+    a = load(
+        tmp_path / "run",
+        text_encoder=Text(),
+        backend="torch",
+        progress=False,
+        options={"prompt_template": "plain"},
+    )  # fmt: skip (the backend fit's field has)
+    b = Memory.from_field(fit(ds, _cfg(steps=12), SMALL_FIELD), ds, text_encoder=Text(),
+                          prompt_template="plain")  # fmt: skip
+    assert b.run_dir is None and b.vocabulary == a.vocabulary and b.background == a.background
+    for x, y in [(a.xyz, b.xyz), (a.rgb, b.rgb), (a.label_embeddings, b.label_embeddings),
+                 (a.instance, b.instance)]:  # fmt: skip
+        np.testing.assert_array_equal(x, y)
+    assert a.store.heads.keys() == b.store.heads.keys() == {"semantic", "visual"}
+    for h in a.store.heads:
+        for part in ("codes", "scale", "basis"):
+            np.testing.assert_array_equal(getattr(a.store.heads[h], part),
+                                          getattr(b.store.heads[h], part), err_msg=f"{h}.{part}")  # fmt: skip
+    for text in ("label 0", "label 3"):
+        qa, qb = a.query(text, top_k=3), b.query(text, top_k=3)
+        np.testing.assert_array_equal(qa.scores, qb.scores)
+        assert qa.top_k == qb.top_k and qa.found == qb.found
+    assert sorted(p.name for p in tmp_path.iterdir()) == before  # from_field wrote nothing
 
 
 def test_fit_stops_between_steps_when_asked(dataset_dir):

@@ -133,12 +133,10 @@ def test_the_apartment_scene_is_registered_with_its_training():
 @pytest.fixture(scope="module")
 def apc_memory(tmp_path_factory, apc_path):
     from clipfields.eval.apc import DEMO_TRAIN
-    from clipfields.eval.queries import build_dataset_for, train_run
-    from clipfields.memory import load
+    from clipfields.eval.queries import build_dataset_for, field_memory
 
     work = tmp_path_factory.mktemp("apc-queries")
-    ds = build_dataset_for(apc_scene(), work / "dataset")
-    return load(train_run(ds, work / "run", DEMO_TRAIN), progress=False)
+    return field_memory(build_dataset_for(apc_scene(), work / "dataset"), DEMO_TRAIN)
 
 
 @pytest.mark.slow

@@ -6,11 +6,11 @@
 The demo's setting (:mod:`clipfields.demo`): a dataset from the 3 ground-truth-labelled views
 (frames 0, 5, 10; mpnet text, CLIP off), the demo's compact field
 (:func:`~clipfields.eval.apc.demo_field_config`) and its training settings (batch 2048, lr 1e-3).
-Training runs in chunks (:func:`clipfields.train.train` with ``resume=True``) on a step
-schedule that doubles: 10, 20, 40, 80, ... steps in total. After each chunk the run is loaded
-(:func:`clipfields.load`) and frames 2, 7, 12 are segmented and scored against their ground
-truth (:func:`~clipfields.eval.apc.heldout_scores`). The time axis is the training loop's own
-cumulative wall time (``TrainResult.seconds``; loading and evaluation excluded).
+One :func:`clipfields.train.fit` is looked at on a step schedule that doubles: 10, 20, 40,
+80, ... steps in total. At each point a memory of the field as it is
+(:meth:`clipfields.memory.Memory.from_field`, in RAM) segments frames 2, 7, 12, scored
+against their ground truth (:func:`~clipfields.eval.apc.heldout_scores`). The time axis is the
+training steps' own cumulative wall time (``FitProgress.step_seconds``; evaluation excluded).
 
 - **converged**: the first chunk whose mIoU moved by less than 0.01 from the previous one
   (or the last doubling chunk, 320 steps, if none did);
@@ -44,9 +44,9 @@ from clipfields.eval.apc import (
     heldout_scores,
 )
 from clipfields.io import open_capture
-from clipfields.memory import load
+from clipfields.memory import Memory
 from clipfields.paths import sample_scene
-from clipfields.train import TrainConfig, train
+from clipfields.train import TrainConfig, fit
 
 CONVERGED_DELTA = 0.01
 DOUBLING = [10, 20, 40, 80, 160, 320]
@@ -100,37 +100,37 @@ def run(quick: bool = False, limits: dict | None = None, out_dir: str | Path | N
         clip_dim = None if dset.view_embeddings is None else int(dset.view_embeddings.shape[1])
         fc = demo_field_config(clip_dim, int(dset.text_embeddings.shape[1]))
         cap = open_capture(scene, load_labels=True)
-        run_dir = tmp / "run"
         curve: list[dict] = []
-        train_s = 0.0
-
-        def chunk(steps: int) -> dict:
-            nonlocal train_s
-            tc = TrainConfig(
-                steps=steps, batch_size=2048, lr=1e-3, checkpoint_every=0, stop="steps"
-            )
-            tr = train(tmp / "dataset", run_dir, tc, fc, resume=bool(curve), progress=False,
-                       dataset=dset)  # fmt: skip
-            train_s += tr.seconds
-            mem = load(run_dir, text_encoder=enc, progress=False)
-            hs = heldout_scores(mem, cap, HELDOUT_FRAMES, mem.vocabulary)
-            pt = {"steps": tr.step, "seconds": round(train_s, 3), "miou": round(hs["miou"], 4),
-                  "pixel_accuracy": round(hs["pixel_accuracy"], 4),
-                  "train_loss": round(float(tr.final_loss), 4)}  # fmt: skip
-            curve.append(pt)
-            return pt
-
+        # the held-out scores at these total steps of one fit; after the DOUBLING points
+        # converge at c (or run out), 2c, 5c and 10c
+        points = list(QUICK if quick else DOUBLING)
         converged = None
-        for s in QUICK if quick else DOUBLING:
-            pt = chunk(s)
-            if not quick and len(curve) > 1:
-                if abs(pt["miou"] - curve[-2]["miou"]) < CONVERGED_DELTA:
-                    converged = pt
-                    break
-        if not quick:
-            converged = converged or curve[-1]
-            for mult in (2, 5, 10):
-                chunk(mult * converged["steps"])
+
+        def evaluate(p) -> None:  # on_step: at a listed step, a memory of the field as it is
+            nonlocal points, converged
+            if not points or p.trainer.step != points[0]:
+                return
+            points.pop(0)
+            with p.field_as_fitted() as field:
+                mem = Memory.from_field(field, dset, text_encoder=enc)
+                hs = heldout_scores(mem, cap, HELDOUT_FRAMES, mem.vocabulary)
+            pt = {"steps": p.trainer.step, "seconds": round(p.step_seconds, 3),
+                  "miou": round(hs["miou"], 4), "pixel_accuracy": round(hs["pixel_accuracy"], 4),
+                  "train_loss": round(float(p.last["total"]), 4)}  # fmt: skip
+            curve.append(pt)
+            if quick or converged is not None:
+                return
+            if len(curve) > 1 and abs(pt["miou"] - curve[-2]["miou"]) < CONVERGED_DELTA:
+                converged = pt
+            elif not points:
+                converged = pt
+            if converged is not None:
+                points = [m * converged["steps"] for m in (2, 5, 10)]
+
+        cap_steps = QUICK[-1] if quick else 10 * DOUBLING[-1]
+        tc = TrainConfig(steps=cap_steps, batch_size=2048, lr=1e-3, checkpoint_every=0,
+                         stop="steps")  # fmt: skip
+        fit(dset, tc, fc, on_step=evaluate, should_stop=lambda: not points)
         final = curve[-1]
         reach = next((c for c in curve if c["miou"] >= 0.95 * final["miou"]), final)
         res = {

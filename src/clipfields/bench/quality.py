@@ -16,16 +16,15 @@ Scenes, each in its own child process (so its peak RSS is its own):
 - **the APC shelf** (:func:`clipfields.eval.queries.apc_scene`: its 3 label frames, its held-out
   frames and its *test* queries), the same default build (5 mm voxel from the scene).
 
-**Against wall time.** Training runs in chunks: the same run resumed with a growing step cap
-(:data:`SCHEDULE`; ``TrainConfig(steps=s)``, ``resume=True`` after the first). The plateau
-rule's state is checkpointed, so the run stops where one uninterrupted run would; the chunk
-whose ``train()`` stops by ``"plateau"`` (or reaches the cap) is the last. After each chunk the
-run is loaded (:func:`clipfields.load`) and scored; loading and scoring are not counted in the
-time axis, which is the labelling's wall seconds plus the ``train()`` calls' so far. Each chunk
-boundary costs a resume and a final checkpoint that one uninterrupted ``clipfields build`` would
-not (``train_loop_s``, the loops' own seconds, is beside), so the build times are pessimistic.
+**Against wall time.** One :func:`~clipfields.train.fit` with ``TrainConfig(steps=3000)`` (the
+plateau rule stops it first, as it stops ``clipfields build``) is looked at on the way, at the
+steps of :data:`SCHEDULE` it reaches and where it stops: a memory of the field as it is
+(:meth:`clipfields.memory.Memory.from_field`, in RAM) is scored. Scoring is not counted in the
+time axis, which is the labelling's wall seconds plus reading the dataset back and the fit's
+wall time so far (``train_loop_s``: the fit without scoring, beside). A build also writes
+checkpoints, which this leaves out.
 
-Scores per chunk:
+Scores at each point:
 
 - **located**: the fraction of the present test queries whose answer (the memory's
   ``best`` point, :func:`clipfields.eval.queries.answer_field`) lies on an expected object:
@@ -47,7 +46,7 @@ class, as in a generated home). It needs no training: one level per scene.
 **Targets** (issue 25): each test layout's default build (labels + training) takes <= 300 s and
 its field locates at least as many queries as the voxel map.
 
-``--quick``: layout 4 only, 12 frames at 96x72, training capped at 20 steps (chunks of 10, 20),
+``--quick``: layout 4 only, 12 frames at 96x72, training capped at 20 steps (scored at 10 and 20),
 every 4th query, and no APC: it checks the plumbing, its numbers mean nothing. With an output
 folder (``run``'s ``out_dir``), the curves are drawn to ``quality.png`` there; ``main``'s
 ``-o OUT.json`` draws them to ``OUT.png`` beside the JSON.
@@ -84,14 +83,13 @@ from clipfields.eval.queries import (
     evaluate,
     load_queries,
 )
-from clipfields.field import FieldConfig
 from clipfields.geometry import unproject
 from clipfields.io import open_capture
-from clipfields.memory import load
+from clipfields.memory import Memory
 from clipfields.text import TEMPLATES, normalize_text
-from clipfields.train import TrainConfig, describe_field, read_run_config, train
+from clipfields.train import TrainConfig, describe_field, fit
 
-#: Step caps of the chunks (total steps); the last is ``TrainConfig().steps``, the default cap.
+#: The steps a fit is scored at (total steps); the last is ``TrainConfig().steps``, the default cap.
 SCHEDULE = (50, 100, 200, 400, 800, 1600, 3000)
 QUICK_SCHEDULE = (10, 20)
 #: The generated homes' captures (full, quick): frames, image size, walk seed; labels on every
@@ -177,8 +175,8 @@ def _heldout(mem, capture, frames, background: str | None) -> dict:
 
 
 class _CachedText:
-    """The text encoder, memoising every text it encodes, so the memory loaded after each
-    chunk does not encode the same queries again (the memory's own cache is per memory)."""
+    """The text encoder, memoising every text it encodes, so the memory made at each look
+    does not encode the same queries again (the memory's own cache is per memory)."""
 
     def __init__(self, enc):
         self.enc, self.cache = enc, {}
@@ -213,36 +211,36 @@ def _rates(rows: list[dict], method: str) -> dict:
     }
 
 
-def _score_chunks(scene, cap, judge, queries, heldout, ds_dir: Path, run_dir: Path,
-                  label_s: float, schedule) -> dict:  # fmt: skip
-    """Train ``run_dir`` on ``ds_dir`` in chunks (``schedule``), scoring after each; the voxel
-    map once. Returns the curve, the training's result and the voxel map's numbers."""
+def _score_fit(scene, cap, judge, queries, heldout, ds_dir: Path, label_s: float,
+                  schedule) -> dict:  # fmt: skip
+    """One :func:`~clipfields.train.fit` of the default build on ``ds_dir``, scored at each
+    step of ``schedule`` it reaches and where it stops; the voxel map once. Returns the curve,
+    the training's result and the voxel map's numbers."""
     t0 = time.perf_counter()
     ds = load_dataset(ds_dir)
-    train_s = time.perf_counter() - t0  # what `clipfields build` spends reading it back
-    loop_s, eval_s = 0.0, 0.0
+    read_s = time.perf_counter() - t0  # what `clipfields build` spends reading it back
     enc = _CachedText(TextEncoder("mpnet"))
-    curve, tr, voxel = [], None, None
-    for k, steps in enumerate(schedule):
+    curve, out = [], {"voxel": None, "rows": None, "eval_s": 0.0}
+    t_fit = time.perf_counter()
+
+    def score(p) -> None:  # a memory of the field as it is now, scored (not timed)
         t0 = time.perf_counter()
-        tr = train(ds_dir, run_dir, TrainConfig(steps=steps), None, resume=k > 0,
-                   progress=False, dataset=ds)  # fmt: skip
-        train_s += time.perf_counter() - t0
-        loop_s += tr.seconds
-        t0 = time.perf_counter()
-        mem = load(run_dir, text_encoder=enc, progress=False)
-        if k == 0:  # every query's prompts in one batch, once
-            enc.encode([p for e in _prompts(mem, [q.text for q in queries]) for p in e])
-        rows = evaluate(scene, mem, queries, capture=cap, judge=judge, methods=("field",))
-        bg = mem.background[0] if mem.background else None
-        hs = _heldout(mem, cap, heldout, bg)
+        train_s = read_s + (t0 - t_fit) - out["eval_s"]
+        with p.field_as_fitted() as field:
+            mem = Memory.from_field(field, ds, text_encoder=enc)
+            if not curve:  # every query's prompts in one batch, once
+                enc.encode([p for e in _prompts(mem, [q.text for q in queries]) for p in e])
+            rows = evaluate(scene, mem, queries, capture=cap, judge=judge, methods=("field",))
+            bg = mem.background[0] if mem.background else None
+            hs = _heldout(mem, cap, heldout, bg)
+        held = p.trainer.accuracy(p.trainer.heldout_idx)
         f = _rates(rows, "field")
-        curve.append({"seconds": round(label_s + train_s, 2), "steps": tr.step,
+        curve.append({"seconds": round(label_s + train_s, 2), "steps": p.trainer.step,
                       "located": f["located_rate"], "miou": round(hs["miou"], 4),
                       "recall": f["recall"], "fpr": f["fpr"],
-                      "heldout_accuracy": None if tr.heldout_accuracy is None
-                      else round(tr.heldout_accuracy, 4)})  # fmt: skip
-        if voxel is None:  # needs no training: one level (the memory gives the embeddings)
+                      "heldout_accuracy": None if held is None else round(held, 4)})  # fmt: skip
+        out["rows"], out["train_s"] = rows, train_s
+        if out["voxel"] is None:  # needs no training: one level (the memory gives the embeddings)
             bl = Baselines(scene, cap, mem)
             vrows = evaluate(scene, mem, queries, capture=cap, judge=judge, baselines=bl,
                              methods=("voxelmap",))  # fmt: skip
@@ -253,28 +251,38 @@ def _score_chunks(scene, cap, judge, queries, heldout, ds_dir: Path, run_dir: Pa
             voxel["rows"] = [{"text": r["text"], "kind": r["kind"], "hit": r["voxelmap"]["hit"],
                               "found": r["voxelmap"]["found"], "label": r["voxelmap"]["label"]}
                              for r in vrows]  # fmt: skip
-        eval_s += time.perf_counter() - t0
-        if tr.stopped_by == "plateau" or tr.step < steps:
-            break
+            out["voxel"] = voxel
+        out["eval_s"] += time.perf_counter() - t0
+
+    def on_step(p) -> None:
+        if p.trainer.step in schedule[:-1]:
+            score(p)
+
+    def on_end(p) -> None:  # the stop (plateau or the cap): scored unless it just was
+        if not curve or curve[-1]["steps"] != p.trainer.step:
+            score(p)
+        out["result"], out["field"] = p.result(), p.trainer.field_config
+
+    fit(ds, TrainConfig(steps=schedule[-1]), None, on_step=on_step, on_end=on_end)
+    tr, rows = out["result"], out["rows"]
     field_rows = [{"text": r["text"], "kind": r["kind"], "hit": r["field"]["hit"],
                    "found": r["field"]["found"], "object": r["field"].get("object")}
                   for r in rows]  # fmt: skip
-    cfg = read_run_config(run_dir)
     return {
         "curve": curve,
         "final": _rates(rows, "field") | {"miou": curve[-1]["miou"]},
         "field_rows": field_rows,
-        "voxelmap": voxel,
+        "voxelmap": out["voxel"],
         "steps": tr.step,
         "stopped_by": tr.stopped_by,
         "stop_reason": tr.stop_reason,
         "plateau_curve": tr.curve,
-        "train_s": round(train_s, 2),
-        "train_loop_s": round(loop_s, 2),
-        "eval_s": round(eval_s, 2),
+        "train_s": round(out["train_s"], 2),
+        "train_loop_s": round(tr.seconds - out["eval_s"], 2),
+        "eval_s": round(out["eval_s"], 2),
         "points_per_s": round(tr.points_per_s),
         "precision": tr.precision,
-        "field": describe_field(FieldConfig.from_dict(cfg["field"])),
+        "field": describe_field(out["field"]),
         "dataset_points": len(ds),
         "voxel_m": (ds.meta.get("build") or {}).get("voxel_size"),
         "vocabulary": len(ds.vocabulary),
@@ -285,7 +293,7 @@ def child_home(layout: int, quick: bool, work: str) -> dict:
     """One generated home, start to end (see the module docstring)."""
     g = QUICK_HOME if quick else HOME
     work = Path(work)
-    cap_dir, run_dir = work / f"home-{layout}", work / f"home-{layout}-run"
+    cap_dir = work / f"home-{layout}"
     t0 = time.perf_counter()
     apt = write_apartment(cap_dir, frames=g["frames"], width=g["width"], height=g["height"],
                           seed=g["seed"], layout=layout)  # fmt: skip
@@ -300,7 +308,7 @@ def child_home(layout: int, quick: bool, work: str) -> dict:
                        test_frames=heldout, queries=cap_dir / "queries.json")  # fmt: skip
     bc = BuildConfig(labels="gt", label_frames=label_frames, clip="none")
     t0 = time.perf_counter()
-    res = build_dataset(cap_dir, run_dir / "dataset", bc, progress=False)
+    res = build_dataset(cap_dir, work / f"home-{layout}-dataset", bc, progress=False)
     label_s = time.perf_counter() - t0
     rss_label = _hwm_mb()
     cap = open_capture(cap_dir, load_labels=True)
@@ -309,7 +317,7 @@ def child_home(layout: int, quick: bool, work: str) -> dict:
            "generate_s": round(generate_s, 2), "label_s": round(label_s, 2),
            "scene_points": res.summary["scene_points"],
            "label_breakdown_s": res.summary.get("seconds")}  # fmt: skip
-    out |= _score_chunks(scene, cap, HomeJudge(apt), queries, heldout, res.path, run_dir, label_s,
+    out |= _score_fit(scene, cap, HomeJudge(apt), queries, heldout, res.path, label_s,
                          QUICK_SCHEDULE if quick else SCHEDULE)  # fmt: skip
     out["judge"] = f"best point within {HIT_RADIUS_M * 100:g} cm of a box of an expected class"
     out["peak_rss_mb"] = {"label": rss_label, "all": _hwm_mb()}
@@ -319,10 +327,9 @@ def child_home(layout: int, quick: bool, work: str) -> dict:
 def child_apc(quick: bool, work: str) -> dict:
     """The APC shelf scene (see the module docstring)."""
     scene = apc_scene()
-    run_dir = Path(work) / "apc-run"
     bc = BuildConfig(labels="gt", label_frames=list(scene.label_frames), clip="none")
     t0 = time.perf_counter()
-    res = build_dataset(scene.capture, run_dir / "dataset", bc, progress=False)
+    res = build_dataset(scene.capture, Path(work) / "apc-dataset", bc, progress=False)
     label_s = time.perf_counter() - t0
     rss_label = _hwm_mb()
     cap = open_capture(scene.capture, scene.format, load_labels=True)
@@ -334,8 +341,8 @@ def child_apc(quick: bool, work: str) -> dict:
            "heldout_frames": list(scene.test_frames), "label_s": round(label_s, 2),
            "scene_points": res.summary["scene_points"],
            "label_breakdown_s": res.summary.get("seconds")}  # fmt: skip
-    out |= _score_chunks(scene, cap, judge, queries, list(scene.test_frames), res.path, run_dir,
-                         label_s, QUICK_SCHEDULE if quick else SCHEDULE)  # fmt: skip
+    out |= _score_fit(scene, cap, judge, queries, list(scene.test_frames), res.path, label_s,
+                         QUICK_SCHEDULE if quick else SCHEDULE)  # fmt: skip
     out["judge"] = (f"the harness's Judge: nearest ground-truth-labelled point within "
                     f"{scene.hit_radius * 100:g} cm carries an expected label")  # fmt: skip
     out["peak_rss_mb"] = {"label": rss_label, "all": _hwm_mb()}

@@ -45,9 +45,6 @@ def add_arguments(p):
         help="keep every N-th pixel per direction of every map, for all methods "
         "(default 2; 4 with --quick)",
     )
-    p.add_argument(
-        "--work-dir", default=None, help="keep the field's run folders here (default: deleted)"
-    )
     p.add_argument("--ks", default=None, help="comma-separated K values (labelled views)")
     p.add_argument(
         "--noise-ks", default=None, help="comma-separated K values of the noise experiment"
@@ -92,7 +89,6 @@ def run(args) -> int:
         args.stride = 4 if args.quick else 2
     if args.stride < 1:
         raise ClipFieldsError("--stride must be >= 1")
-    cfg.options.work_dir = args.work_dir
     scene = load_scene(args.scene or sample_scene("apc-shelf-scene-0000"), stride=args.stride)
 
     def log(msg):

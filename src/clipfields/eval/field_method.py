@@ -25,10 +25,7 @@ derives them from the whole capture's cloud.
 
 from __future__ import annotations
 
-import shutil
-import tempfile
 import time
-from pathlib import Path
 
 import numpy as np
 
@@ -38,7 +35,7 @@ from clipfields.eval.metrics import Prediction
 from clipfields.field.hashgrid import HashGridConfig
 from clipfields.field.model import FieldConfig
 from clipfields.geometry import transform_points, unproject
-from clipfields.train import TrainConfig, load_field, train
+from clipfields.train import TrainConfig, fit
 
 _TEXT: dict = {}
 
@@ -110,16 +107,16 @@ class FieldFitted:
     name = "field"
     has_instances = True
 
-    def __init__(self, spec, model, config, run_dir, train_result):
+    def __init__(self, spec, model, label_embeddings):
+        """``model``: the fitted :class:`~clipfields.field.model.ClipField`;
+        ``label_embeddings``: ``[L,Dt] float32``, its labels' text embeddings."""
         import torch
 
         self.spec = spec
         self.model = model
-        self.run_dir = run_dir
-        self.train_result = train_result
         self.fit_seconds = 0.0
         self.has_instances = "instance" in model.head_names
-        emb = torch.as_tensor(config["label_embeddings"], dtype=torch.float32)
+        emb = torch.as_tensor(label_embeddings, dtype=torch.float32)
         self.bank = torch.nn.functional.normalize(emb, dim=-1)
 
     def predict(self, view):
@@ -155,7 +152,7 @@ class FieldFitted:
 
 
 def fit_field(scene, view_labels, spec, opt) -> FieldFitted:
-    """Train a field on the labels and load it back from its run folder."""
+    """Fit a field on the labels, in memory (:func:`~clipfields.train.fit`)."""
 
     t = time.perf_counter()
     ds = build_point_dataset(scene, view_labels, opt.extra.get("text_encoder", "mpnet"))
@@ -170,16 +167,6 @@ def fit_field(scene, view_labels, spec, opt) -> FieldFitted:
         lr=opt.field_lr,
         stop="steps",  # the protocol's fixed step count
     )
-    keep = bool(opt.work_dir)
-    root = Path(opt.work_dir) if keep else Path(tempfile.mkdtemp(prefix="cf-eval-"))
-    tag = f"{spec.source}-p{spec.noise:.2f}-s{spec.seed}-v{'_'.join(map(str, spec.views))}"
-    run_dir = root / f"run-{tag}-{time.time_ns()}"
-    try:
-        res = train(None, run_dir, tc, fc, dataset=ds, progress=False)
-        model, cfg = load_field(run_dir)
-    finally:
-        if not keep:  # runs are ~100 MB each; keep them only when asked (keep=True)
-            shutil.rmtree(root, ignore_errors=True)
-    f = FieldFitted(spec, model, cfg, run_dir, res)
+    f = FieldFitted(spec, fit(ds, tc, fc), ds.text_embeddings)
     f.fit_seconds = time.perf_counter() - t
     return f

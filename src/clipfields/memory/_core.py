@@ -42,6 +42,24 @@ def _is_module(obj) -> bool:
     return torch is not None and isinstance(obj, torch.nn.Module)
 
 
+def encoder_loaders(encoders: dict, has_visual: bool) -> tuple:
+    """``(text, clip)``: zero-argument callables building the encoders a run or dataset names
+    (``encoders``: ``{"text": {"name", "path"}, "clip": {...} | None}``, as ``config.json``
+    and a dataset's ``meta.json`` record them; a recorded ``path`` that still exists is
+    preferred to the ``name``); ``clip`` is None without a visual head or a recorded model."""
+
+    def spec(info: dict):
+        p = info.get("path")
+        return p if p and Path(p).is_dir() else info.get("name")
+
+    from clipfields.encoders import ClipEncoder, TextEncoder
+
+    tspec = spec(encoders.get("text") or {})
+    cinfo = encoders.get("clip") or None
+    cspec = spec(cinfo) if cinfo and has_visual else None
+    return (lambda: TextEncoder(tspec)), (None if cspec is None else lambda: ClipEncoder(cspec))
+
+
 class Memory:
     """A queryable semantic memory over a scene cloud.
 
@@ -147,6 +165,64 @@ class Memory:
         self._means = None
         self._objects_lock = threading.Lock()
         self._ref: tuple | None = None  # ((reference, near), (E, near mask)): _query.reference
+
+    @classmethod
+    def from_field(
+        cls,
+        field,
+        dataset,
+        *,
+        text_encoder=None,
+        clip_encoder=None,
+        store=None,
+        progress: bool = False,
+        **options,
+    ) -> Memory:
+        """A memory in RAM of a field fitted on ``dataset`` (:func:`clipfields.train.fit`):
+        its feature store computed over the dataset's scene cloud, nothing read or written.
+        The same memory, answer for answer, as :func:`clipfields.memory.load` opens from the
+        run folder :func:`clipfields.train.train` writes with those weights.
+
+        Args:
+            field: the :class:`~clipfields.field.model.ClipField` (eval mode).
+            dataset: its :class:`~clipfields.dataset.PointDataset`, with its scene cloud
+                (``scene_xyz [M,3]`` float32 metres, ``scene_rgb``), vocabulary, label
+                embeddings and ``meta`` (encoders, background).
+            text_encoder / clip_encoder: encoders, or callables building them (default: the
+                ones the dataset's ``meta`` names, built on first use).
+            store: :class:`~clipfields.store.StoreConfig` (default int8, 99.5% energy).
+            progress: tqdm bar while computing the store.
+            options: further :class:`Memory` arguments (``object_config``, ``found_rule``,
+                ``prompt_template``).
+        """
+        from clipfields.store import write_store
+
+        if dataset.scene_xyz is None:
+            raise RunError("the dataset has no scene cloud (PointDataset.scene_xyz)")
+        fstore = write_store(None, field, dataset.scene_xyz, store, progress=progress)
+        meta = dataset.meta
+        encoders = {"text": meta.get("text_encoder"), "clip": meta.get("clip")}
+        text0, clip0 = encoder_loaders(encoders, "visual" in fstore.heads)
+        bg = meta.get("background")
+        reason = meta.get("visual_disabled_reason") or "the dataset had no CLIP embeddings"
+        return cls(
+            dataset.scene_xyz,
+            dataset.scene_rgb,
+            fstore,
+            list(dataset.vocabulary),
+            np.asarray(dataset.text_embeddings, np.float32),
+            text_encoder=text_encoder if text_encoder is not None else text0,
+            clip_encoder=clip_encoder if clip_encoder is not None else clip0,
+            field=field,
+            config={
+                "encoders": encoders,
+                "vocabulary": list(dataset.vocabulary),
+                "background": bg,
+            },  # fmt: skip
+            clip_reason=None if "visual" in fstore.heads else reason,
+            background=[bg] if isinstance(bg, str) and bg else [],
+            **options,
+        )
 
     # ----------------------------------------------------------------------------- helpers
     @property

@@ -14,10 +14,9 @@ from pathlib import Path
 
 import numpy as np
 
-from clipfields.encoders import ClipEncoder, TextEncoder
 from clipfields.errors import RunError
 from clipfields.export import is_memory_folder, load_exported_field, open_exported
-from clipfields.memory._core import Memory
+from clipfields.memory._core import Memory, encoder_loaders
 from clipfields.runs import (
     DatasetFolder,
     RunFolder,
@@ -100,28 +99,12 @@ def load(
                 return load_exported_field(run_dir, backend=backend)
             return load_field(run_dir, backend=backend)[0]
 
-    enc = cfg.get("encoders") or {}
-    tinfo = enc.get("text") or {}
-    cinfo = enc.get("clip") or None
     vocab = list(cfg.get("vocabulary") or [])
     le = label_embeddings(RunFolder(run_dir).model, vocab, fstore.heads["semantic"].dim)
-    if text_encoder is None:
-        spec = tinfo.get("path") if tinfo.get("path") and Path(tinfo["path"]).is_dir() else None
-        spec = spec or tinfo.get("name")
-
-        def text_encoder():
-
-            return TextEncoder(spec)
-
     has_visual = "visual" in fstore.heads
-    if clip_encoder is None and cinfo and has_visual:
-        cspec = cinfo.get("path") if cinfo.get("path") and Path(cinfo["path"]).is_dir() else None
-        cspec = cspec or cinfo.get("name")
-
-        def clip_encoder():
-
-            return ClipEncoder(cspec)
-
+    text0, clip0 = encoder_loaders(cfg.get("encoders") or {}, has_visual)
+    text_encoder = text_encoder if text_encoder is not None else text0
+    clip_encoder = clip_encoder if clip_encoder is not None else clip0
     return Memory(
         xyz,
         rgb,

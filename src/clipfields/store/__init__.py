@@ -61,7 +61,14 @@ from clipfields.store._format import (
     StreamedSafetensors,
     mmap_safetensors,
 )
-from clipfields.store._search import LO_STEPS, FeatureStore, HeadStore, one_thread, open_store
+from clipfields.store._search import (
+    LO_STEPS,
+    FeatureStore,
+    HeadStore,
+    one_thread,
+    open_store,
+    store_of_arrays,
+)
 from clipfields.store._write import cached_store, fit_basis, quality, read_scene, write_store
 
 __all__ = [
@@ -85,5 +92,6 @@ __all__ = [
     "open_store",
     "quality",
     "read_scene",
+    "store_of_arrays",
     "write_store",
 ]

@@ -276,9 +276,17 @@ def open_store(path, chunk: int | None = None) -> FeatureStore:
         RunError: missing, corrupt, another store version, or missing tensors (named file).
     """
     arrays, meta = mmap_safetensors(path)
+    return store_of_arrays(arrays, meta, chunk, path)
+
+
+def store_of_arrays(arrays: dict, meta: dict, chunk: int | None = None, path=None) -> FeatureStore:
+    """The :class:`FeatureStore` of a store's tensors ``arrays`` (by name, as
+    :func:`write_store` lays them out) and metadata ``meta``: what :func:`open_store` reads
+    from a file, or what ``write_store(None, ...)`` computed in memory (``path`` None)."""
+    where = path if path is not None else "in-memory feature store"
     if meta.get("store_version") != str(STORE_VERSION):
         raise RunError(
-            f"{path}: feature store version {meta.get('store_version')!r}, this clipfields "
+            f"{where}: feature store version {meta.get('store_version')!r}, this clipfields "
             f"reads {STORE_VERSION}"
         )
     try:
@@ -289,5 +297,5 @@ def open_store(path, chunk: int | None = None) -> FeatureStore:
             heads[name] = HeadStore(arrays[f"{name}.codes"], arrays.get(f"{name}.scale"),
                                     arrays.get(f"{name}.basis"), chunk)  # fmt: skip
     except (KeyError, ValueError, TypeError) as e:
-        raise RunError(f"{path}: malformed feature store ({type(e).__name__}: {e})") from None
+        raise RunError(f"{where}: malformed feature store ({type(e).__name__}: {e})") from None
     return FeatureStore(heads, arrays.get("instance"), meta, path)

@@ -25,7 +25,7 @@ from clipfields.store._format import (
     StreamedSafetensors,
     mmap_safetensors,
 )
-from clipfields.store._search import FeatureStore, open_store
+from clipfields.store._search import FeatureStore, open_store, store_of_arrays
 
 
 def _normalize(x) -> np.ndarray:
@@ -73,7 +73,8 @@ def write_store(
     progress: bool = False,
 ) -> FeatureStore:
     """Run ``field`` over the scene points ``xyz [M,3]`` (metres) and write its store to
-    ``path`` (atomically), in chunks; returns it opened (memory-mapped).
+    ``path`` (atomically), in chunks; returns it opened (memory-mapped). ``path`` None: the
+    same store held in RAM (nothing written).
 
     Args:
         field: a :class:`~clipfields.field.model.ClipField` (eval mode).
@@ -124,7 +125,7 @@ def write_store(
     meta = {"store_version": str(STORE_VERSION), "dtype": config.dtype, "heads": json.dumps(info),
             "chunk": str(config.chunk), "config": json.dumps(asdict(config)),
             **(metadata or {})}  # fmt: skip
-    w = StreamedSafetensors(path, specs, meta)
+    w = StreamedSafetensors(path, specs, meta) if path is not None else _InMemory(specs)
     try:
         for h in heads:
             if bases[h] is not None:
@@ -154,7 +155,25 @@ def write_store(
     except BaseException:
         w.abort()
         raise
+    if path is None:
+        return store_of_arrays(w.arrays, meta, config.chunk)
     return open_store(path, config.chunk)
+
+
+class _InMemory:
+    """:class:`StreamedSafetensors`'s interface over arrays in RAM (``write_store(None, ...)``)."""
+
+    def __init__(self, specs: list[tuple[str, object, tuple]]):
+        self.arrays = {n: np.zeros(shape, dtype) for n, dtype, shape in specs}
+
+    def array(self, name: str) -> np.ndarray:
+        return self.arrays[name]
+
+    def commit(self) -> None:
+        pass
+
+    def abort(self) -> None:
+        self.arrays = {}
 
 
 def quality(reference: FeatureStore, store: FeatureStore, emb: np.ndarray, xyz=None) -> dict:

@@ -171,7 +171,7 @@ class TrainResult:
     """What a :func:`train` call did.
 
     Attributes:
-        run_dir: the run folder.
+        run_dir: the run folder (None: a :func:`~clipfields.train.fit`, nothing written).
         start_step, step: first and last step of this invocation (``step`` = total so far).
         seconds: wall time of the training loop (checkpoints included), s.
         points_per_s: ``batch_size * steps done / seconds`` of the steps alone (no checkpoints).
@@ -192,7 +192,7 @@ class TrainResult:
             evaluations (this invocation's and, resumed, the earlier ones), or empty.
     """
 
-    run_dir: Path
+    run_dir: Path | None
     start_step: int
     step: int
     seconds: float

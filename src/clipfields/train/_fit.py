@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -17,7 +18,7 @@ import numpy as np
 from clipfields.dataset import PointDataset
 from clipfields.field.model import ClipField, FieldConfig
 from clipfields.train._auto import auto_field_config
-from clipfields.train._config import TrainConfig, deterministic_mode
+from clipfields.train._config import TrainConfig, TrainResult, deterministic_mode
 from clipfields.train._trainer import Trainer
 
 
@@ -116,6 +117,54 @@ class FitProgress:
     stopped_by: str | None = None
     plateau: Plateau | None = None
 
+    @contextmanager
+    def field_as_fitted(self):
+        """The trainer's field as :func:`fit` returns it (eval mode, ``bf16`` off) for the
+        length of the block, for a look mid-way (e.g. :meth:`clipfields.memory.Memory.
+        from_field` in ``on_step``); then back to training as it was. No weight changes."""
+        model = self.trainer.model
+        bf16, training = model.bf16, model.training
+        model.bf16 = False
+        model.eval()
+        try:
+            yield model
+        finally:
+            model.bf16 = bf16
+            model.train(training)
+
+    def result(self, run_dir=None) -> TrainResult:
+        """The :class:`~clipfields.train.TrainResult` of a loop that ended by its steps, time or
+        plateau (accuracies on the trainer's training and held-out points; ``run_dir`` as
+        given: :func:`~clipfields.train.train`'s run folder, None for :func:`fit`)."""
+        tr, cfg = self.trainer, self.trainer.cfg
+        stopped_by = self.stopped_by if self.stopped_by in ("plateau", "steps") else "time"
+        if stopped_by == "plateau":
+            reason = self.plateau.reason()
+        elif stopped_by == "steps":
+            reason = f"steps: reached the step cap {tr.step}"
+        else:
+            reason = f"time: spent the budget of {cfg.minutes:g} min"
+        return TrainResult(
+            run_dir=run_dir,
+            start_step=self.start_step,
+            step=tr.step,
+            seconds=time.monotonic() - self.started,
+            points_per_s=self.points_per_s,
+            final_loss=self.last["total"],
+            smoothed_loss=float(np.mean(self.history[-10:])) if self.history else float("nan"),
+            losses=self.last,
+            precision=tr.precision,
+            backend=tr.model.grid.backend,
+            table_optimizer=tr.table_optimizer,
+            train_accuracy=tr.accuracy(tr.train_idx),
+            heldout_accuracy=tr.accuracy(tr.heldout_idx),
+            finished=True,
+            stopped_by=stopped_by,
+            history=self.history,
+            stop_reason=reason,
+            curve=[] if self.plateau is None else self.plateau.curve,
+        )
+
     @property
     def points_per_s(self) -> float:
         """``batch_size * steps done / step_seconds`` (0 before the first step)."""
@@ -206,10 +255,13 @@ def fit(
     config: TrainConfig | None = None,
     field_config: FieldConfig | None = None,
     *,
+    on_start: Callable[[Trainer], None] | None = None,
     on_step: Callable[[FitProgress], None] | None = None,
     on_checkpoint: Callable[[FitProgress], None] | None = None,
+    on_end: Callable[[FitProgress], None] | None = None,
     should_stop: Callable[[], bool] | None = None,
     progress: bool = False,
+    plateau_state: dict | None = None,
 ) -> ClipField:
     """Train a field on an in-memory dataset and return it; nothing is read or written.
 
@@ -226,7 +278,11 @@ def fit(
         field_config: grid/hidden/backend (default: :func:`~clipfields.train.auto_field_config`
             of the dataset); ``text_dim``, ``clip_dim`` and ``num_instances`` come from the
             dataset.
-        on_step, on_checkpoint, should_stop, progress: see :func:`fit_loop`.
+        on_start: called with the :class:`~clipfields.train._trainer.Trainer` before the first
+            step (a resumed run loads its checkpoint into it and moves ``trainer.step``).
+        on_end: called with the loop's :class:`FitProgress` when it ends, before the field is
+            returned (``train()`` writes its last checkpoint there).
+        on_step, on_checkpoint, should_stop, progress, plateau_state: see :func:`fit_loop`.
 
     Returns:
         the :class:`~clipfields.field.model.ClipField` in eval mode with ``bf16`` False, as
@@ -239,10 +295,14 @@ def fit(
     fc.check()
     with deterministic_mode():
         tr = Trainer(dataset, cfg, fc)
-        fit_loop(
+        if on_start is not None:
+            on_start(tr)
+        p = fit_loop(
             tr, on_step=on_step, on_checkpoint=on_checkpoint, should_stop=should_stop,
-            progress=progress,
+            progress=progress, plateau_state=plateau_state,
         )  # fmt: skip
+        if on_end is not None:
+            on_end(p)
     model = tr.model
     model.bf16 = False
     return model.eval()

@@ -1,4 +1,4 @@
-"""``train()``: fit a field (:mod:`clipfields.train._fit`) and persist it by callback into a
+"""``train()``: :func:`~clipfields.train.fit` a field, persisted by its callbacks into a
 run folder: a new run's ``config.json`` and scene copy, a checkpoint every
 ``checkpoint_every`` steps and at the end, resuming from the last one, and the stop on
 SIGINT/SIGTERM with a checkpoint where the loop stopped.
@@ -7,11 +7,8 @@ SIGINT/SIGTERM with a checkpoint where the loop stopped.
 from __future__ import annotations
 
 import math
-import time
 from dataclasses import asdict
 from pathlib import Path
-
-import numpy as np
 
 from clipfields._version import __version__
 from clipfields.dataset import PointDataset, load_dataset
@@ -29,12 +26,14 @@ from clipfields.runs import (
     read_json,
     read_run_config,
 )
-from clipfields.runs._folders import CACHE_DIR, DATASET_DIR
-from clipfields.runs._folders import is_temp_name as _is_temp_name
-from clipfields.runs._folders import is_unstarted as _is_unstarted
-from clipfields.runs._folders import never_checkpointed as _never_checkpointed
-from clipfields.runs._weights import check_shapes as _check_shapes_before_allocating
-from clipfields.runs._weights import saved_shapes as _saved_shapes
+from clipfields.runs._folders import (
+    CACHE_DIR,
+    DATASET_DIR,
+    is_temp_name,
+    is_unstarted,
+    never_checkpointed,
+)
+from clipfields.runs._weights import check_shapes, saved_shapes
 from clipfields.train._auto import auto_field_config
 from clipfields.train._checkpoint import (
     _copy_scene,
@@ -43,8 +42,8 @@ from clipfields.train._checkpoint import (
     save_checkpoint,
     save_final,
 )
-from clipfields.train._config import TrainConfig, TrainResult, deterministic_mode
-from clipfields.train._fit import FitProgress, fit_loop
+from clipfields.train._config import TrainConfig, TrainResult
+from clipfields.train._fit import FitProgress, fit
 from clipfields.train._signals import StopRequest, TrainingStopped, _warn_unsaved, is_disk_full
 from clipfields.train._trainer import Trainer
 
@@ -59,9 +58,10 @@ def train(
     progress: bool = True,
     dataset: PointDataset | None = None,
 ) -> TrainResult:
-    """Train a field on a dataset folder and write (or continue) a run folder: the loop of
-    :func:`~clipfields.train.fit` (:func:`~clipfields.train.fit_loop`), persisted by its
-    checkpoint callback.
+    """Train a field on a dataset folder and write (or continue) a run folder:
+    :func:`~clipfields.train.fit` with callbacks that write the run (``on_start``: its
+    ``config.json`` and scene copy, or a resumed checkpoint loaded; ``on_checkpoint``;
+    ``on_end``: the last checkpoint and the summary).
 
     Args:
         dataset_dir: the dataset folder (:func:`clipfields.dataset.load_dataset`); on resume
@@ -83,22 +83,13 @@ def train(
         a :class:`TrainResult`.
     """
     run_dir = Path(run_dir)
-    state = None
-    if resume and _never_checkpointed(run_dir):
+    state = run_cfg = None
+    if resume and never_checkpointed(run_dir):
         # stopped before its first checkpoint: nothing to resume, so start it afresh with the
         # run's own settings (what resuming it would have continued)
         run_cfg = read_run_config(run_dir)
-        try:
-            config0 = TrainConfig.from_dict(run_cfg["train"])
-            fc0 = FieldConfig.from_dict(run_cfg["field"])
-        except (KeyError, TypeError, ValueError, AttributeError) as e:
-            raise RunError(f"{run_dir / CONFIG_FILE}: bad train/field config ({e})") from None
-        if config is not None:
-            config0.steps, config0.minutes = config.steps, config.minutes
-            config0.checkpoint_every = config.checkpoint_every
-        if getattr(field_config, "backend", None) is not None:
-            fc0.backend = field_config.backend
-        config, field_config, resume = config0, fc0, False
+        config, field_config = _run_configs(run_dir, run_cfg, config, field_config)
+        resume = False
         if dataset_dir is None:
             dataset_dir = run_cfg.get("dataset")
     if resume:
@@ -106,16 +97,7 @@ def train(
         run_cfg = read_run_config(run_dir)
         state = read_json(run_dir / STATE_FILE)
         check_version(state, run_dir / STATE_FILE)
-        cfg = TrainConfig.from_dict(run_cfg["train"])
-        if config is not None:
-            cfg.steps, cfg.minutes = config.steps, config.minutes
-            cfg.checkpoint_every = config.checkpoint_every
-        try:
-            fc = FieldConfig.from_dict(run_cfg["field"])
-        except (KeyError, TypeError, ValueError, AttributeError) as e:
-            raise RunError(f"{run_dir / CONFIG_FILE}: bad field config ({e})") from None
-        if getattr(field_config, "backend", None) is not None:
-            fc.backend = field_config.backend
+        cfg, fc = _run_configs(run_dir, run_cfg, config, field_config)
         cfg.precision = run_cfg.get("precision", cfg.precision)
         if dataset_dir is None:
             dataset_dir = run_cfg.get("dataset")
@@ -129,9 +111,9 @@ def train(
             if (run_dir / STATE_FILE).exists() or (run_dir / OPTIM_FILE).exists():
                 raise RunError(f"{run_dir}: already holds a run; pass resume=True or a new folder")
             left = {p.name for p in run_dir.iterdir()} - {DATASET_DIR}
-            temps = {n for n in left if _is_temp_name(n)}
+            temps = {n for n in left if is_temp_name(n)}
             kept = left - temps
-            if kept - {CONFIG_FILE, SCENE_FILE, CACHE_DIR} or (kept and not _is_unstarted(run_dir)):
+            if kept - {CONFIG_FILE, SCENE_FILE, CACHE_DIR} or (kept and not is_unstarted(run_dir)):
                 raise RunError(f"{run_dir}: exists and is not empty; choose a new run folder")
             for n in temps:
                 (run_dir / n).unlink(missing_ok=True)
@@ -148,7 +130,7 @@ def train(
     if isinstance(fc, FieldConfig):
         check_field(fc)
     if resume:  # the run's config against its saved weights, before building anything
-        _check_shapes_before_allocating(fc, _saved_shapes(run_dir / MODEL_FILE), run_dir)
+        check_shapes(fc, saved_shapes(run_dir / MODEL_FILE), run_dir)
     dataset_path = Path(dataset_dir).resolve() if dataset_dir is not None else None
     if dataset is None:
         if dataset_path is None:
@@ -160,8 +142,20 @@ def train(
         fc = fc(dataset)
     check_field(fc)
 
-    with deterministic_mode(), StopRequest() as stop:
-        tr = Trainer(dataset, cfg, fc)
+    plateau_state = (state or {}).get("plateau")
+    saved_step = state["step"] if state is not None else None
+    run_cfg = run_cfg if resume else None  # a new one is written when the loop starts
+    out: dict = {}
+
+    def extra(p: FitProgress) -> dict:  # what state.json keeps besides the step
+        e = {"train_seconds": p.step_seconds}
+        pl = plateau_state if p.plateau is None else p.plateau.state()
+        if pl is not None:
+            e["plateau"] = pl
+        return e
+
+    def start(tr: Trainer) -> None:  # the run folder: continued, or written new
+        nonlocal run_cfg
         if resume:
             if tr.field_config.to_dict() | {"backend": ""} != fc.to_dict() | {"backend": ""}:
                 raise RunError(f"{run_dir}: the dataset no longer matches the run's field")
@@ -170,104 +164,88 @@ def train(
             _resume_into(tr, run_dir, state)
             run_cfg["train"] = cfg.to_dict()
             run_cfg["finished"] = False
-            atomic_write_json(run_dir / CONFIG_FILE, run_cfg)
         else:
             run_dir.mkdir(parents=True, exist_ok=True)
-            meta = dataset.meta
-            run_cfg = {
-                "clipfields_version": __version__,
-                "run_version": RUN_VERSION,
-                "field": tr.field_config.to_dict(),
-                "train": cfg.to_dict(),
-                "precision": tr.precision,
-                "dataset": None if dataset_path is None else str(dataset_path),
-                "encoders": {"text": meta.get("text_encoder"), "clip": meta.get("clip")},
-                "vocabulary": list(dataset.vocabulary),
-                "text_prompts": list(meta.get("text_prompts") or dataset.vocabulary),
-                "background": meta.get("background"),
-                "num_points": len(dataset),
-                "heldout_frames": list(meta.get("heldout_frames") or []),
-                "step": 0,
-                "finished": False,
-            }
-            atomic_write_json(run_dir / CONFIG_FILE, run_cfg)
+            run_cfg = _new_run_config(tr, cfg, dataset, dataset_path)
+        atomic_write_json(run_dir / CONFIG_FILE, run_cfg)
+        if not resume:
             _copy_scene(dataset_path, run_dir)
-        backend = tr.model.grid.backend
-        saved_step = state["step"] if state is not None else None
 
-        def extra(p: FitProgress | None) -> dict:  # what state.json keeps besides the step
-            e = {"train_seconds": step_seconds if p is None else p.step_seconds}
-            pl = plateau_state if p is None or p.plateau is None else p.plateau.state()
-            if pl is not None:
-                e["plateau"] = pl
-            return e
+    def checkpoint(p: FitProgress) -> None:  # every checkpoint_every steps
+        nonlocal saved_step
+        try:
+            save_checkpoint(p.trainer, run_dir, run_cfg, extra(p))
+            saved_step = p.trainer.step
+        except Exception as e:
+            if not is_disk_full(e):
+                raise
+            _warn_unsaved(run_dir, p.trainer.step, saved_step, e)
 
-        plateau_state = (state or {}).get("plateau")
-        step_seconds = 0.0
-
-        def checkpoint(p: FitProgress) -> None:  # every checkpoint_every steps
-            nonlocal saved_step
-            try:
-                save_checkpoint(tr, run_dir, run_cfg, extra(p))
-                saved_step = tr.step
-            except Exception as e:
-                if not is_disk_full(e):
-                    raise
-                _warn_unsaved(run_dir, tr.step, saved_step, e)
-
-        fp = fit_loop(
-            tr, on_checkpoint=checkpoint, should_stop=lambda: bool(stop.signum),
-            progress=progress, plateau_state=plateau_state,
-        )  # fmt: skip
-        start_step, target, t_start = fp.start_step, fp.target, fp.started
-        step_seconds, history, last = fp.step_seconds, fp.history, fp.last
-        if fp.plateau is not None:
-            plateau_state = fp.plateau.state()
+    def end(p: FitProgress) -> None:  # the last checkpoint, the summary and the result
+        nonlocal saved_step
+        tr = p.trainer
         if stop.signum:  # SIGINT/SIGTERM: checkpoint where the loop stopped (between steps)
-            saved = saved_step == tr.step
-            if not saved:
+            if saved_step != tr.step:
                 try:
-                    save_checkpoint(tr, run_dir, run_cfg, extra(None))
-                    saved, saved_step = True, tr.step
+                    save_checkpoint(tr, run_dir, run_cfg, extra(p))
+                    saved_step = tr.step
                 except Exception as e:
                     if not is_disk_full(e):
                         raise
-            raise TrainingStopped(stop.signum, run_dir, tr.step, saved_step, int(target)
-                                  if target != math.inf else None)  # fmt: skip
-        stopped_by = fp.stopped_by if fp.stopped_by in ("plateau", "steps") else "time"
-        if stopped_by == "plateau":
-            reason = fp.plateau.reason()
-        elif stopped_by == "steps":
-            reason = f"steps: reached the step cap {tr.step}"
-        else:
-            reason = f"time: spent the budget of {cfg.minutes:g} min"
-        train_acc = tr.accuracy(tr.train_idx)
-        held_acc = tr.accuracy(tr.heldout_idx)
-        seconds = time.monotonic() - t_start
-        done = tr.step - start_step
-        result = TrainResult(
-            run_dir=run_dir,
-            start_step=start_step,
-            step=tr.step,
-            seconds=seconds,
-            points_per_s=done * cfg.batch_size / step_seconds if step_seconds else 0.0,
-            final_loss=last["total"],
-            smoothed_loss=float(np.mean(history[-10:])) if history else float("nan"),
-            losses=last,
-            precision=tr.precision,
-            backend=backend,
-            table_optimizer=tr.table_optimizer,
-            train_accuracy=train_acc,
-            heldout_accuracy=held_acc,
-            finished=True,
-            stopped_by=stopped_by,
-            history=history,
-            stop_reason=reason,
-            curve=[] if fp.plateau is None else fp.plateau.curve,
-        )
+            raise TrainingStopped(stop.signum, run_dir, tr.step, saved_step, int(p.target)
+                                  if p.target != math.inf else None)  # fmt: skip
+        out["result"] = result = p.result(run_dir)
         run_cfg["finished"] = True
         run_cfg["summary"] = {
             k: v for k, v in asdict(result).items() if k not in ("history", "run_dir")
         }
-        save_final(tr, run_dir, run_cfg, extra(None), saved_step)
-        return result
+        save_final(tr, run_dir, run_cfg, extra(p), saved_step)
+
+    with StopRequest() as stop:
+        fit(
+            dataset, cfg, fc, on_start=start, on_checkpoint=checkpoint, on_end=end,
+            should_stop=lambda: bool(stop.signum), progress=progress,
+            plateau_state=plateau_state,
+        )  # fmt: skip
+    return out["result"]
+
+
+def _run_configs(
+    run_dir: Path, run_cfg: dict, config: TrainConfig | None, field_config
+) -> tuple[TrainConfig, FieldConfig]:
+    """A run's own :class:`TrainConfig` and :class:`FieldConfig` (its ``config.json``), with the
+    caps of ``config`` (``steps``, ``minutes``, ``checkpoint_every``) and the ``backend`` of
+    ``field_config`` when given: what a resumed run continues with."""
+    try:
+        cfg = TrainConfig.from_dict(run_cfg["train"])
+        fc = FieldConfig.from_dict(run_cfg["field"])
+    except (KeyError, TypeError, ValueError, AttributeError) as e:
+        raise RunError(f"{run_dir / CONFIG_FILE}: bad train/field config ({e})") from None
+    if config is not None:
+        cfg.steps, cfg.minutes = config.steps, config.minutes
+        cfg.checkpoint_every = config.checkpoint_every
+    if getattr(field_config, "backend", None) is not None:
+        fc.backend = field_config.backend
+    return cfg, fc
+
+
+def _new_run_config(tr: Trainer, cfg: TrainConfig, dataset: PointDataset, dataset_path) -> dict:
+    """A new run's ``config.json``: versions, the configs, the dataset's encoders, vocabulary
+    and background, at step 0."""
+    meta = dataset.meta
+    return {
+        "clipfields_version": __version__,
+        "run_version": RUN_VERSION,
+        "field": tr.field_config.to_dict(),
+        "train": cfg.to_dict(),
+        "precision": tr.precision,
+        "dataset": None if dataset_path is None else str(dataset_path),
+        "encoders": {"text": meta.get("text_encoder"), "clip": meta.get("clip")},
+        "vocabulary": list(dataset.vocabulary),
+        "text_prompts": list(meta.get("text_prompts") or dataset.vocabulary),
+        "background": meta.get("background"),
+        "num_points": len(dataset),
+        "heldout_frames": list(meta.get("heldout_frames") or []),
+        "step": 0,
+        "finished": False,
+    }

@@ -51,7 +51,6 @@ class MethodOptions:
         field_steps, field_batch, field_lr: training steps, batch size and Adam learning rate
             of the field (1e-2, Instant-NGP's rate: the paper's 1e-4 does not converge in the
             few hundred steps a CPU evaluation can afford).
-        work_dir: where the field's datasets and runs go (a temporary folder when None).
     """
 
     voxel_size: float = 0.01
@@ -61,7 +60,6 @@ class MethodOptions:
     field_steps: int = 300
     field_batch: int = 2048
     field_lr: float = 1e-2
-    work_dir: str | None = None
     extra: dict = field(default_factory=dict)
 
 

@@ -53,7 +53,8 @@ from clipfields.eval.queries._methods import (
     Baselines,
     build_dataset_for,
     field_config,
-    train_run,
+    field_memory,
+    train_configs,
 )
 from clipfields.eval.queries._scenes import (
     KINDS,
@@ -102,8 +103,9 @@ __all__ = [
     "register_scene",
     "scene_from_args",
     "select_field",
+    "field_memory",
+    "train_configs",
     "summarise",
     "table",
-    "train_run",
     "validation_frames",
 ]

@@ -17,7 +17,7 @@ from clipfields.errors import ClipFieldsError
 from clipfields.eval.apc import (
     DEMO_TRAIN,
 )
-from clipfields.eval.queries._methods import DEFAULT_TRAIN, build_dataset_for, train_run
+from clipfields.eval.queries._methods import DEFAULT_TRAIN, build_dataset_for, field_memory
 from clipfields.eval.queries._scenes import SCENES, SPLITS, QueryScene, load_queries
 from clipfields.eval.queries._score import evaluate, summarise, table
 from clipfields.eval.queries._tune import calibrate, select_field
@@ -78,7 +78,8 @@ def main(argv=None, log=print) -> int:
     p.add_argument("--near", type=float, help="the found rule's near (default: the calibrated)")
     p.add_argument("--margin", type=float,
                    help="the found rule's margin (default: the calibrated)")  # fmt: skip
-    p.add_argument("--work-dir", help="keep the dataset and runs here (default: a temp folder)")
+    p.add_argument("--work-dir", help="keep the datasets and the runs here (default: datasets in "
+                   "a temp folder, the fields in memory)")  # fmt: skip
     p.add_argument("-o", "--output", help="write the rows and summary as JSON here")
     args = p.parse_args(argv)
     try:
@@ -88,16 +89,19 @@ def main(argv=None, log=print) -> int:
         return e.exit_code
 
 
-def _train_or_load(scene: QueryScene, run: str | None, work: Path, default: bool, log):
+def _train_or_load(scene: QueryScene, run: str | None, work: Path, default: bool, log,
+                   keep: bool = False):  # fmt: skip
+    """The scene's memory: ``run`` loaded, else a field trained on its dataset (built into
+    ``work``), in RAM, or into ``work / "run"`` when ``keep`` (``--work-dir``)."""
     if run:
         return load(Path(run), progress=False)
     settings = DEFAULT_TRAIN if default else (scene.train or DEMO_TRAIN)
     t0 = time.perf_counter()
     ds = build_dataset_for(scene, work / "dataset", default=default)
-    train_run(ds, work / "run", settings)
+    mem = field_memory(ds, settings, work / "run" if keep else None)
     what = "the default build settings" if default else settings
     log(f"trained the {scene.name} field ({what}) in {time.perf_counter() - t0:.0f} s")
-    return load(work / "run", progress=False)
+    return mem
 
 
 def _work_dir(args):
@@ -134,7 +138,8 @@ def _main_scenes(args, log) -> int:
         scenes = [SCENES[n]() for n in names]
         mems = []
         for sc in scenes:
-            m = _train_or_load(sc, runs.get(sc.name), work / sc.name, args.default_training, log)
+            m = _train_or_load(sc, runs.get(sc.name), work / sc.name, args.default_training, log,
+                               keep=tmp is None)  # fmt: skip
             if args.template:
                 m.prompt_template = args.template
             mems.append(m)
@@ -162,10 +167,10 @@ def _main(args, log) -> int:
     try:
         if args.select:
             log(f"field settings on validation frames of {scene.name} (calibration queries):")
-            result["select"] = select_field(scene, work, log)
+            result["select"] = select_field(scene, work, log, keep=tmp is None)
         else:
             mem = _train_or_load(scene, args.run[0] if args.run else None, work,
-                                 args.default_training, log)  # fmt: skip
+                                 args.default_training, log, keep=tmp is None)  # fmt: skip
             if args.template:  # e.g. what --calibrate chose on this scene's calibration queries
                 mem.prompt_template = args.template
             if args.near is not None or args.margin is not None:

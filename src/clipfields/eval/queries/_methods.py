@@ -1,5 +1,5 @@
 """The query table's methods: the field (the candidate settings :data:`FIELD_CANDIDATES`,
-:func:`field_config`, the scene's dataset and a trained run) and the baselines answering the
+:func:`field_config`, the scene's dataset and a memory of a field trained on it) and the baselines answering the
 same queries (:class:`Baselines`: the voxel map and 2D reprojection), each giving an
 :class:`Answer`.
 """
@@ -20,9 +20,10 @@ from clipfields.eval.baselines import Reprojection, VoxelMap
 from clipfields.eval.field_method import EVAL_GRID, EVAL_HIDDEN
 from clipfields.eval.queries._scenes import QueryScene
 from clipfields.field import FieldConfig, HashGridConfig
+from clipfields.memory import Memory, load
 from clipfields.objects import connected_components
 from clipfields.text import normalize_text
-from clipfields.train import TrainConfig, train
+from clipfields.train import TrainConfig, fit, train
 
 #: The field settings ``--select`` compares (the demo uses the chosen one).
 FIELD_CANDIDATES = {
@@ -57,21 +58,18 @@ def build_dataset_for(scene: QueryScene, out: Path, progress: bool = False,
     return build_dataset(scene.capture, out, bc, progress=progress).path
 
 
-#: ``train_run`` settings meaning "what ``clipfields build`` does with no training flags".
+#: ``field_memory`` settings meaning "what ``clipfields build`` does with no training flags".
 DEFAULT_TRAIN = {"default": True}
 
 
-def train_run(dataset: Path, out: Path, settings: dict, progress: bool = False) -> Path:
-    """Train a field with ``settings`` into ``out``: ``grid`` (``"compact"``, ``"eval"`` or a
-    dict of :class:`~clipfields.field.HashGridConfig` fields), ``lr``, ``steps``, and optionally
-    ``batch``, ``seed``, ``hidden``, ``preset``; :data:`DEFAULT_TRAIN`: ``train()`` with no
-    configs (``TrainConfig()``, the field from :func:`clipfields.train.auto_field_config`)."""
-
-    ds = load_dataset(dataset)
-    text_dim = int(ds.text_embeddings.shape[1])
+def train_configs(ds, settings: dict) -> tuple[TrainConfig, FieldConfig | None]:
+    """The configs of ``settings`` for the dataset ``ds``: ``grid`` (``"compact"``, ``"eval"``
+    or a dict of :class:`~clipfields.field.HashGridConfig` fields), ``lr``, ``steps``, and
+    optionally ``batch``, ``seed``, ``hidden``, ``preset``; :data:`DEFAULT_TRAIN`:
+    ``TrainConfig()`` and no field config (:func:`clipfields.train.auto_field_config`)."""
     if settings.get("default"):
-        train(dataset, out, TrainConfig(checkpoint_every=0), None, progress=progress, dataset=ds)
-        return out
+        return TrainConfig(checkpoint_every=0), None
+    text_dim = int(ds.text_embeddings.shape[1])
     g = settings["grid"]
     if isinstance(g, dict):
         fc = FieldConfig(grid=HashGridConfig(**g), text_dim=text_dim, clip_dim=None)
@@ -84,12 +82,24 @@ def train_run(dataset: Path, out: Path, settings: dict, progress: bool = False) 
     if "preset" in settings:  # as `clipfields build --preset P --steps N --seed S`
         extra = {"lr": float(settings["lr"])} if "lr" in settings else {}
         extra |= {"batch_size": int(settings["batch"])} if "batch" in settings else {}
-        tc = TrainConfig.preset(settings["preset"], **common, **extra)
-    else:
-        tc = TrainConfig(batch_size=int(settings.get("batch", 2048)), lr=float(settings["lr"]),
-                         stop="steps", **common)  # fmt: skip
-    train(dataset, out, tc, fc, progress=progress, dataset=ds)
-    return out
+        return TrainConfig.preset(settings["preset"], **common, **extra), fc
+    tc = TrainConfig(batch_size=int(settings.get("batch", 2048)), lr=float(settings["lr"]),
+                     stop="steps", **common)  # fmt: skip
+    return tc, fc
+
+
+def field_memory(dataset: Path, settings: dict, run: Path | None = None,
+                 progress: bool = False) -> Memory:  # fmt: skip
+    """A memory of a field trained with ``settings`` (:func:`train_configs`) on the dataset
+    folder: fitted in RAM (:func:`~clipfields.train.fit`, :meth:`Memory.from_field`), or,
+    with ``run``, a run folder :func:`~clipfields.train.train` writes there (kept, for
+    ``--run``), loaded. Both give the same answers."""
+    ds = load_dataset(dataset)
+    tc, fc = train_configs(ds, settings)
+    if run is None:
+        return Memory.from_field(fit(ds, tc, fc, progress=progress), ds)
+    train(dataset, run, tc, fc, progress=progress, dataset=ds)
+    return load(run, progress=False)
 
 
 def _vocab_ids(capture, vocabulary: list[str], background: str) -> np.ndarray:

@@ -13,11 +13,10 @@ import numpy as np
 from clipfields.eval.apc import (
     heldout_scores,
 )
-from clipfields.eval.queries._methods import FIELD_CANDIDATES, build_dataset_for, train_run
+from clipfields.eval.queries._methods import FIELD_CANDIDATES, build_dataset_for, field_memory
 from clipfields.eval.queries._scenes import Judge, Query, QueryScene, load_queries
 from clipfields.eval.queries._score import answer_field
 from clipfields.io import open_capture
-from clipfields.memory import load
 from clipfields.objects import reference_near
 from clipfields.text import TEMPLATES
 
@@ -205,10 +204,11 @@ def validation_frames(scene: QueryScene, capture) -> list[int]:
     return [i for i in capture.frame_ids if i not in used]
 
 
-def select_field(scene: QueryScene, work: Path, log=print) -> list[dict]:
+def select_field(scene: QueryScene, work: Path, log=print, keep: bool = False) -> list[dict]:
     """Train each of :data:`FIELD_CANDIDATES` and score it on the validation frames (mIoU and
     pixel accuracy over all pixels with depth, background included) and on the calibration
-    queries (field hit rate on present ones)."""
+    queries (field hit rate on present ones). The dataset is built into ``work``; the fields
+    stay in memory, or with ``keep`` their runs go to ``work / "run-<candidate>"``."""
 
     cap = open_capture(scene.capture, scene.format, load_labels=True)
     frames = validation_frames(scene, cap)
@@ -218,9 +218,8 @@ def select_field(scene: QueryScene, work: Path, log=print) -> list[dict]:
     rows = []
     for name, st in FIELD_CANDIDATES.items():
         t0 = time.perf_counter()
-        run = train_run(ds, work / f"run-{name}", st)
+        mem = field_memory(ds, st, work / f"run-{name}" if keep else None)
         secs = time.perf_counter() - t0
-        mem = load(run, progress=False)
         hs = heldout_scores(mem, cap, frames, background=scene.background)
         hits = [judge.hit(answer_field(mem, q.text).point, q.expect)[0] for q in queries]
         row = {"candidate": name, **st, "validation_frames": frames, "miou": hs["miou"],
