@@ -63,8 +63,13 @@ test:
 	@start=$$(date +%s); $(MAKE) --no-print-directory test-all; rc=$$?; \
 	echo "make test: $$(( $$(date +%s) - start )) s"; exit $$rc
 
+# Two parts: every test but the `serial` ones on all cores (pytest-xdist; a module's tests on one
+# worker, see tests/conftest.py), then the `serial` ones (latency, RSS, timed signals) alone.
+JOBS ?= auto
 test-all: lint setup-browser
-	$(BIN)/python -m pytest -m "slow or not slow" -q --durations=25
+	$(BIN)/python -m pytest -m "not serial" -n $(JOBS) --dist loadgroup --no-loadscope-reorder -q \
+	  --durations=25
+	$(BIN)/python -m pytest -m serial -q --durations=10
 
 # The fast default set (plain `pytest` runs the same): ~1 min.
 test-fast: lint

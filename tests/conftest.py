@@ -3,6 +3,8 @@ the tests that need it fail with a message saying where it was looked for (never
 
 from __future__ import annotations
 
+import os
+
 import pytest
 
 from clipfields.errors import ClipFieldsError
@@ -53,3 +55,50 @@ def pytest_terminal_summary(terminalreporter):
     info = cpu.cpu_info()
     how = "run" if info.bf16 else "refused clearly (the tests assert the refusal)"
     terminalreporter.write_line(f"cpu: {info.model} [{' '.join(info.isa)}]; bf16 kernels: {how}")
+
+
+# --- running in parallel (`make test`: pytest-xdist, -n auto --dist loadgroup --no-loadscope-reorder)
+
+# Modules whose tests, in a serial run on 2 cores, take minutes: they are handed out first so the
+# workers do not end on them one after the other. Order only; nothing is skipped or selected.
+LONG_FIRST = (
+    "tests/bench/",  # the shared `clipfields bench --quick` run
+    "tests/reliability/test_rel_signals.py",
+    "tests/test_fusion.py",
+    "tests/eval/",
+    "tests/reliability/test_rel_server.py",
+    "tests/test_room_scale.py",
+    "tests/test_train",
+    "tests/reliability/",
+    "tests/test_server",
+)
+
+
+def _rank(nodeid: str) -> int:
+    return next((i for i, p in enumerate(LONG_FIRST) if nodeid.startswith(p)), len(LONG_FIRST))
+
+
+def pytest_configure(config):
+    """Under pytest-xdist each worker gets its share of the cores (torch's threads, and
+    ``OMP_NUM_THREADS`` for the commands the tests start), so two workers on two cores do not
+    fight over them."""
+    workers = os.environ.get("PYTEST_XDIST_WORKER_COUNT")
+    if workers:
+        share = str(max(1, (os.cpu_count() or 1) // int(workers)))
+        for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+            os.environ.setdefault(var, share)
+        import torch
+
+        torch.set_num_threads(int(share))
+
+
+def pytest_collection_modifyitems(config, items):
+    """Under ``--dist loadgroup`` a module's tests stay on one worker (its module fixtures are
+    built once), and the tests that read the shared ``bench_quick`` run share one worker with
+    it; long modules go first (a stable sort: the order within a module is kept)."""
+    for item in items:
+        group = item.nodeid.split("::")[0]
+        if "bench_quick" in getattr(item, "fixturenames", ()):
+            group = "bench_quick"
+        item.add_marker(pytest.mark.xdist_group(group))
+    items.sort(key=lambda it: _rank(it.nodeid))

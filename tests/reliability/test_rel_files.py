@@ -164,6 +164,7 @@ def _package_import_s() -> float:
 
 
 @pytest.mark.slow
+@pytest.mark.serial  # the signal lands at a time measured from an import
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 def test_a_signal_while_a_command_starts_is_one_line(base, sig):
     """Ctrl-C or SIGTERM while ``clipfields query`` imports its modules (seconds, before any
