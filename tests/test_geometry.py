@@ -85,3 +85,31 @@ def test_bounds():
     np.testing.assert_allclose(hi, [3.5, 1.5, 5.5])
     with pytest.raises(ValueError):
         g.bounds(np.zeros((0, 3)))
+
+
+def test_observe_points_seen_carved_occluded_and_out_of_view():
+    """A camera at the origin looking down +z at points 2 m away: a frame that sees a wall at
+    2 m sees them; one that sees 3 m carves them; a nearer occluder (1.5 m), no depth, or
+    being out of view leaves them alone; a pixel that sees past the edge of a nearer surface
+    does not carve (its neighbours do not agree)."""
+    K = np.array([[50.0, 0, 31.5], [0, 50.0, 23.5], [0, 0, 1]])
+    pose = np.eye(4)
+    pts = np.array([[0.0, 0.0, 2.0], [0.4, 0.2, 2.0], [10.0, 0.0, 2.0], [0, 0, -2.0]])
+    wall = lambda z: np.full((48, 64), z, np.float32)  # noqa: E731
+    seen, carved = g.observe_points(pts, wall(2.01), K, pose)
+    assert seen.tolist() == [True, True, False, False] and not carved.any()
+    seen, carved = g.observe_points(pts, wall(3.0), K, pose)
+    assert carved.tolist() == [True, True, False, False] and not seen.any()
+    for d in (wall(1.5), wall(0.0)):
+        seen, carved = g.observe_points(pts, d, K, pose)
+        assert not seen.any() and not carved.any()
+    edge = wall(3.0)
+    u, v = g.project(pts[:1], K)[0][0]
+    edge[int(round(v)), int(round(u)) + 1] = 2.0  # the nearer surface starts next to it
+    seen, carved = g.observe_points(pts[:1], edge, K, pose)
+    assert not carved[0] and not seen[0]
+    # the tolerance grows with distance: 2 cm at 2 m plus 3 cm
+    seen, carved = g.observe_points(pts[:1], wall(2.06), K, pose)
+    assert seen[0] and not carved[0]
+    seen, carved = g.observe_points(pts[:1], wall(2.08), K, pose)
+    assert carved[0] and not seen[0]

@@ -104,6 +104,29 @@ def test_sampler_is_a_function_of_seed_and_step():
     assert not torch.equal(BatchSampler(10, 4, seed=2).indices(0), a.indices(0))
 
 
+def test_label_balance_draws_rare_labels_as_often_and_stays_a_function_of_the_step():
+    """``label_balance`` 1: every label drawn about equally often however rare (a 9:1 split);
+    0.5 in between; 0 the plain permutation. Batches stay a pure function of (seed, step), so a
+    resumed run draws what an uninterrupted one does."""
+    from clipfields.train._trainer import label_weights
+
+    labels = np.array([0] * 900 + [1] * 100)
+    assert label_weights(labels, 0.0) is None
+    share = {}
+    for bal in (1.0, 0.5):
+        w = label_weights(labels, bal)
+        a, b = BatchSampler(1000, 500, 3, w), BatchSampler(1000, 500, 3, w)
+        stream = torch.cat([a.indices(k) for k in range(40)]).numpy()  # 20 epochs of draws
+        assert torch.equal(b.indices(17), a.indices(17))
+        share[bal] = float(np.mean(labels[stream] == 1))
+        assert a.state(4)["kind"] == "epoch-weighted-draws"
+    assert abs(share[1.0] - 0.5) < 0.02  # 10% of the points, half the draws
+    assert abs(share[0.5] - 0.25) < 0.02  # sqrt(100) / (sqrt(900) + sqrt(100))
+    assert BatchSampler(1000, 500, 3).state(4)["kind"] == "epoch-permutation"
+    with pytest.raises(ClipFieldsError, match="TrainConfig.label_balance"):
+        TrainConfig(label_balance=2).check()
+
+
 def test_run_folder_layout_and_load_field(dataset_dir, tmp_path):
     run = tmp_path / "run"
     res = train(dataset_dir, run, _cfg(), SMALL_FIELD, progress=False)

@@ -41,6 +41,7 @@ COMMANDS = [
     "localize",
     "goto",
     "export",
+    "update",
     "demo",
     "eval",
     "bench",

@@ -117,7 +117,8 @@ def export_memory(
     """Write the exported memory of a run folder to ``out`` (see the module docstring).
 
     Args:
-        run_dir: a run folder (``clipfields train``).
+        run_dir: a run folder (``clipfields train``; with updates, :mod:`clipfields.update`,
+            its newest finished one is exported).
         out: the memory folder to create; it must not exist, unless ``overwrite`` and it holds
             an exported memory (it is then replaced).
         store: the feature store settings (default: the run's default, whose cache ``load``
@@ -136,6 +137,7 @@ def export_memory(
         raise RunError(f"{run_dir}: no such run folder")
     if is_memory_folder(run_dir):
         raise ClipFieldsError(f"{run_dir}: is already an exported memory, not a run folder")
+    run_dir = RunFolder(run_dir).current().path  # its newest finished update, if any
     cfg = read_run_config(run_dir)
     check_run_state(run_dir)  # (its checksum verifies the weights the memory is made from)
     if out.exists():

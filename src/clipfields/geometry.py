@@ -1,4 +1,4 @@
-"""Pure geometry functions: camera models, pose conventions, bounds.
+"""Pure geometry functions: camera models, pose conventions, free-space tests, bounds.
 
 Conventions used throughout clipfields:
 - poses are ``[4,4] float64`` camera-to-world transforms, metres;
@@ -169,6 +169,54 @@ def project(
         uvw = pts @ np.asarray(K, dtype=np.float32).T
         uv = uvw[:, :2] / zs[:, None]
     return uv.astype(np.float32), z.astype(np.float32)
+
+
+def observe_points(
+    points: np.ndarray,
+    depth: np.ndarray,
+    K: np.ndarray,
+    pose: np.ndarray,
+    *,
+    tolerance: float = 0.03,
+    relative: float = 0.02,
+) -> tuple[np.ndarray, np.ndarray]:
+    """What one posed depth frame says about known points: seen again, or seen through.
+
+    A point in view whose pixel's depth agrees with its own (within ``tolerance + relative *
+    z`` metres) is *seen*. A point whose ray the frame measured ending farther than that behind
+    it at its pixel *and* its 8 neighbours (the free-space carving test; the neighbours keep the
+    edge of a nearer surface, where one pixel may see past it, from carving) is *carved*: the
+    space where it was is empty now. Points out of view, behind something nearer, or at pixels
+    without depth are neither.
+
+    Args:
+        points: ``[N,3]`` metres, world frame.
+        depth: ``[H,W]`` metres along the optical axis (0: no depth).
+        K: ``[3,3]`` intrinsics of the depth image.
+        pose: ``[4,4]`` camera-to-world pose.
+        tolerance, relative: the depth agreement, ``tolerance + relative * z`` metres (the
+            sensor's noise grows with distance).
+
+    Returns:
+        ``(seen, carved)``: ``[N] bool`` each, never both true.
+    """
+    import cv2  # lazy: the rest of this module needs numpy only
+
+    uv, z = project(points, K, pose)
+    h, w = depth.shape
+    d = np.asarray(depth, np.float32)
+    with np.errstate(invalid="ignore"):
+        u = np.rint(uv[:, 0])
+        v = np.rint(uv[:, 1])
+        inside = (z > 1e-6) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    iu = np.where(inside, u, 0).astype(np.int64)
+    iv = np.where(inside, v, 0).astype(np.int64)
+    here = d[iv, iu]
+    nearest = cv2.erode(d, np.ones((3, 3), np.uint8), borderType=cv2.BORDER_REPLICATE)[iv, iu]
+    tol = tolerance + relative * np.maximum(z, 0)
+    seen = inside & (here > 0) & (np.abs(here - z) <= tol)
+    carved = inside & (nearest > 0) & (nearest > z + tol)
+    return seen, carved
 
 
 def bounds(points: np.ndarray, padding: float = 0.0) -> tuple[np.ndarray, np.ndarray]:

@@ -247,6 +247,9 @@ class SceneObject:
         source: ``"instance"`` (instance head) or ``"cluster"`` (spatial clustering).
         structure: a structure class (wall, floor, ceiling, background: :func:`is_structure`),
             which answers only a query that names it.
+        first_seen, last_seen: the capture its points were first and last seen in (0 the
+            run's own, k its k-th update, :mod:`clipfields.update`), None when the memory has
+            no history.
     """
 
     id: int
@@ -261,6 +264,8 @@ class SceneObject:
     background: bool = False
     source: str = "cluster"
     structure: bool = False
+    first_seen: int | None = None
+    last_seen: int | None = None
 
     @property
     def extent(self) -> np.ndarray:
@@ -281,6 +286,8 @@ class SceneObject:
             "background": bool(self.background),
             "source": self.source,
             "structure": bool(self.structure),
+            "first_seen": self.first_seen,
+            "last_seen": self.last_seen,
         }
 
 

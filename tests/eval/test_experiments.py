@@ -259,13 +259,13 @@ def test_cli_quick_baselines_on_apc(apc_path, tmp_path, capsys):
 
 @pytest.mark.slow
 def test_field_method_end_to_end_on_synthetic_scene():
-    """The field is trained through clipfields.train into a run folder, loaded back, and
-    segments held-out views of the synthetic plane."""
+    """The field is fitted in memory (clipfields.train.fit, no run folder) and segments
+    held-out views of the synthetic plane."""
     sc = _scene()
     opt = E.MethodOptions(field_steps=60, field_batch=512, extra={"text_encoder": "minilm"})
     spec = E.LabelSpec((0, 1), "gt", 0.0, 0)
     f = E.fit_field(sc, spec, opt)
-    assert f.has_instances and f.train_result.step == 60
+    assert f.has_instances and not f.model.training
     r = E.evaluate(f, sc, [2, 3])
     assert r["miou"] > 0.8 and r["instance_ap50"] is not None
     # the two objects of class a come back as two instances (class k of the head = id k - 1)

@@ -906,6 +906,9 @@ def write_apartment(
     seed: int = 0,
     color_format: str = "jpg",
     layout: int = 0,
+    *,
+    apt: Apartment | None = None,
+    poses: list[np.ndarray] | None = None,
 ) -> Apartment:
     """Write a home's capture to ``out`` (see the module docstring); returns the layout.
 
@@ -915,9 +918,15 @@ def write_apartment(
         seed: seeds the walk's jitter (same seed, same files).
         color_format: ``"jpg"`` (quality 95) or ``"png"`` (lossless).
         layout: which home (:func:`build_apartment`): 0 the fixed apartment, k >= 1 generated.
+        apt: a home of the caller's instead of ``layout``'s (e.g. one changed between two
+            captures).
+        poses: the camera-to-world ``[4,4]`` poses instead of :func:`trajectory`'s walk
+            (``frames`` is then their number).
     """
     out = Path(out)
-    apt = build_apartment(layout)
+    apt = build_apartment(layout) if apt is None else apt
+    poses = trajectory(frames, seed, apt) if poses is None else list(poses)
+    frames = len(poses)
     K = make_K(width, height)
     for d in ("color", "depth", "pose", "intrinsic", "label-filt", "instance-filt"):
         (out / d).mkdir(parents=True, exist_ok=True)
@@ -928,7 +937,7 @@ def write_apartment(
     rows = ["id\traw_category\tcategory"]
     rows += [f"{i}\t{n}\t{n}" for i, n in enumerate(apt.classes) if i > 0]
     (out / "scannetv2-labels.combined.tsv").write_text("\n".join(rows) + "\n")
-    for i, T in enumerate(trajectory(frames, seed, apt)):
+    for i, T in enumerate(poses):
         depth, cls, inst, rgb = render_view(apt, K, T, width, height)
         if color_format == "jpg":
             bgr = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)

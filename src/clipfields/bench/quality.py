@@ -212,7 +212,7 @@ def _rates(rows: list[dict], method: str) -> dict:
 
 
 def _score_fit(scene, cap, judge, queries, heldout, ds_dir: Path, label_s: float,
-                  schedule) -> dict:  # fmt: skip
+              schedule, train: dict | None = None) -> dict:  # fmt: skip
     """One :func:`~clipfields.train.fit` of the default build on ``ds_dir``, scored at each
     step of ``schedule`` it reaches and where it stops; the voxel map once. Returns the curve,
     the training's result and the voxel map's numbers."""
@@ -263,7 +263,8 @@ def _score_fit(scene, cap, judge, queries, heldout, ds_dir: Path, label_s: float
             score(p)
         out["result"], out["field"] = p.result(), p.trainer.field_config
 
-    fit(ds, TrainConfig(steps=schedule[-1]), None, on_step=on_step, on_end=on_end)
+    tc = TrainConfig(**{**(train or {}), "steps": schedule[-1]})
+    fit(ds, tc, None, on_step=on_step, on_end=on_end)
     tr, rows = out["result"], out["rows"]
     field_rows = [{"text": r["text"], "kind": r["kind"], "hit": r["field"]["hit"],
                    "found": r["field"]["found"], "object": r["field"].get("object")}
@@ -289,7 +290,7 @@ def _score_fit(scene, cap, judge, queries, heldout, ds_dir: Path, label_s: float
     }
 
 
-def child_home(layout: int, quick: bool, work: str) -> dict:
+def child_home(layout: int, quick: bool, work: str, train: dict | None = None) -> dict:
     """One generated home, start to end (see the module docstring)."""
     g = QUICK_HOME if quick else HOME
     work = Path(work)
@@ -318,13 +319,13 @@ def child_home(layout: int, quick: bool, work: str) -> dict:
            "scene_points": res.summary["scene_points"],
            "label_breakdown_s": res.summary.get("seconds")}  # fmt: skip
     out |= _score_fit(scene, cap, HomeJudge(apt), queries, heldout, res.path, label_s,
-                         QUICK_SCHEDULE if quick else SCHEDULE)  # fmt: skip
+                      QUICK_SCHEDULE if quick else SCHEDULE, train)  # fmt: skip
     out["judge"] = f"best point within {HIT_RADIUS_M * 100:g} cm of a box of an expected class"
     out["peak_rss_mb"] = {"label": rss_label, "all": _hwm_mb()}
     return out
 
 
-def child_apc(quick: bool, work: str) -> dict:
+def child_apc(quick: bool, work: str, train: dict | None = None) -> dict:
     """The APC shelf scene (see the module docstring)."""
     scene = apc_scene()
     bc = BuildConfig(labels="gt", label_frames=list(scene.label_frames), clip="none")
@@ -342,7 +343,7 @@ def child_apc(quick: bool, work: str) -> dict:
            "scene_points": res.summary["scene_points"],
            "label_breakdown_s": res.summary.get("seconds")}  # fmt: skip
     out |= _score_fit(scene, cap, judge, queries, list(scene.test_frames), res.path, label_s,
-                         QUICK_SCHEDULE if quick else SCHEDULE)  # fmt: skip
+                      QUICK_SCHEDULE if quick else SCHEDULE, train)  # fmt: skip
     out["judge"] = (f"the harness's Judge: nearest ground-truth-labelled point within "
                     f"{scene.hit_radius * 100:g} cm carries an expected label")  # fmt: skip
     out["peak_rss_mb"] = {"label": rss_label, "all": _hwm_mb()}
@@ -447,10 +448,11 @@ def plot(res: dict, path: Path) -> Path:
 
 
 def run(quick: bool = False, limits: dict | None = None, out_dir: str | Path | None = None,
-        layouts=None, apc: bool | None = None) -> dict:  # fmt: skip
+        layouts=None, apc: bool | None = None, train: dict | None = None) -> dict:  # fmt: skip
     """Every scene (see the module docstring); returns a JSON-able dict. ``layouts``: the
     homes (default :data:`TEST_LAYOUTS`, quick: 4); ``apc``: the APC shelf too (default: not
-    in quick mode)."""
+    in quick mode); ``train``: :class:`~clipfields.train.TrainConfig` fields to change from
+    the defaults (to compare a setting on the calibration layouts, 1-3)."""
     layouts = list(layouts or ((4,) if quick else TEST_LAYOUTS))
     apc = (not quick) if apc is None else apc
     out: dict = {
@@ -461,6 +463,7 @@ def run(quick: bool = False, limits: dict | None = None, out_dir: str | Path | N
         "cpu": cpu.cpu_info().model,
         "load_avg_1min_at_start": round(os.getloadavg()[0], 2),
         "schedule": list(QUICK_SCHEDULE if quick else SCHEDULE),
+        "train": dict(train or {}),
         "targets": {
             "build_s": TARGET_BUILD_S,
             "located": "field >= voxel map",
@@ -471,9 +474,13 @@ def run(quick: bool = False, limits: dict | None = None, out_dir: str | Path | N
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="cf-bench-quality-") as tmp:
         for k in layouts:
-            out["scenes"][f"home{k}"] = _child(f"child_home({int(k)}, {bool(quick)}, {tmp!r})")
+            out["scenes"][f"home{k}"] = _child(
+                f"child_home({int(k)}, {bool(quick)}, {tmp!r}, {dict(train or {})!r})"
+            )
         if apc:
-            out["scenes"]["apc"] = _child(f"child_apc({bool(quick)}, {tmp!r})")
+            out["scenes"]["apc"] = _child(
+                f"child_apc({bool(quick)}, {tmp!r}, {dict(train or {})!r})"
+            )
     out["summary"] = summarise(out["scenes"])
     out["target_rows"] = target_rows(out)
     out["seconds"] = round(time.perf_counter() - t0, 1)
@@ -551,13 +558,25 @@ def main(argv=None) -> int:
     )
     ap.add_argument("--no-apc", action="store_true", help="leave the APC shelf out")
     ap.add_argument("--apc", action="store_true", help="the APC shelf even with --quick")
+    ap.add_argument("--train", action="append", default=[], metavar="FIELD=VALUE",
+                    help="a TrainConfig field to change (JSON value; repeatable), e.g. "
+                    "label_balance=0.5")  # fmt: skip
     ap.add_argument("-o", "--out", default=None, metavar="OUT.json",
                     help="write the numbers there and the curves to OUT.png beside")  # fmt: skip
     a = ap.parse_args(argv)
+    train = {}
+    for kv in a.train:
+        k, sep, v = kv.partition("=")
+        if not sep or k not in TrainConfig.__dataclass_fields__:
+            ap.error(f"--train takes FIELD=VALUE with a TrainConfig field, got {kv!r}")
+        try:
+            train[k] = json.loads(v)
+        except ValueError:
+            ap.error(f"--train {k}: {v!r} is not a JSON value")
 
     layouts = [int(x) for x in a.layouts.split(",")] if a.layouts else None
     apc = False if a.no_apc else (True if a.apc else None)
-    res = run(quick=a.quick, layouts=layouts, apc=apc)
+    res = run(quick=a.quick, layouts=layouts, apc=apc, train=train)
     res["machine"] = machine_description()
     if a.out:
         out = Path(a.out)

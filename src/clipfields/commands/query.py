@@ -100,7 +100,12 @@ def emit(mem, res, args) -> None:
     def v3(p):
         return f"({p[0]:.3f}, {p[1]:.3f}, {p[2]:.3f})"
 
-    if res.found is False:
+    if res.found is False and res.seen_gone:
+        g = res.seen_gone
+        print(f"{res.query!r} ({res.mode}): NOT FOUND: seen gone: the {g['label']} last seen "
+              f"at {v3(g['xyz'])} m in capture {g['last_seen']}, gone in capture "
+              f"{g['gone_in']}")  # fmt: skip
+    elif res.found is False:
         print(f"{res.query!r} ({res.mode}): NOT FOUND: {not_found_reason(res)}")
     elif res.object is not None:
         print(f"{res.query!r} ({res.mode}): found: {res.object.label}")

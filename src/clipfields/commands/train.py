@@ -14,7 +14,7 @@ _DEFAULTS = TrainConfig()
 #: The library's names for what the training options set (:func:`clipfields.cli.translate`).
 _TRAIN = (
     "steps minutes batch_size lr weight_decay checkpoint_every precision seed stop eval_every "
-    "patience min_delta min_steps val_points instance_alpha"
+    "patience min_delta min_steps val_points instance_alpha label_balance"
 )
 _GRID = "levels features log2_table_size base_resolution"
 FLAGS = {
@@ -60,6 +60,10 @@ def add_training_options(p):
     p.add_argument("--instance-alpha", type=float, default=None,
                    help=f"weight of the instance term (default {_DEFAULTS.instance_alpha:g}; "
                    "the paper preset: 100 on the unscaled cross-entropy)")  # fmt: skip
+    p.add_argument("--label-balance", type=float, default=None, metavar="B",
+                   help="draw a point in proportion to its label's count ** -B: 0 every point "
+                   f"once an epoch, 1 every label equally often (default "
+                   f"{_DEFAULTS.label_balance:g})")  # fmt: skip
     s = p.add_argument_group("when to stop (default: at a plateau of held-out accuracy)")
     s.add_argument("--stop", choices=["plateau", "steps"], default=None,
                    help="plateau: stop when held-out accuracy stops improving; steps: train to "
@@ -96,6 +100,8 @@ def configs_from_args(args):
         extra["stop"] = args.stop
     if args.instance_alpha is not None:
         extra["instance_alpha"] = args.instance_alpha
+    if args.label_balance is not None:
+        extra["label_balance"] = args.label_balance
     cfg = TrainConfig.preset(
         args.preset,
         steps=steps,

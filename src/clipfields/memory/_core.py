@@ -88,6 +88,8 @@ class Memory:
         found_rule: :class:`~clipfields.objects.FoundRule` (the "not here" decision).
         prompt_template: a :data:`clipfields.text.TEMPLATES` name wrapping text queries
             (default :data:`clipfields.text.DEFAULT_TEMPLATE`).
+        observations: the scene's capture history (:class:`clipfields.runs.Observations`:
+            when each point was seen, what later views carved away), or None.
     """
 
     def __init__(
@@ -107,6 +109,7 @@ class Memory:
         object_config: ObjectConfig | None = None,
         found_rule: FoundRule | None = None,
         prompt_template: str = DEFAULT_TEMPLATE,
+        observations=None,
     ):
         self.xyz = np.ascontiguousarray(xyz, dtype=np.float32)
         m = len(self.xyz)
@@ -165,6 +168,9 @@ class Memory:
         self._means = None
         self._objects_lock = threading.Lock()
         self._ref: tuple | None = None  # ((reference, near), (E, near mask)): _query.reference
+        if observations is not None and len(observations.first_seen) != m:
+            raise RunError(f"observations of {len(observations.first_seen)} points for {m}")
+        self.observations = observations
 
     @classmethod
     def from_field(
@@ -450,6 +456,10 @@ class Memory:
                     self.xyz, ids, best, self.vocabulary, background=set(self.background),
                     instance=inst, config=self.object_config, point_spacing=self.point_spacing,
                 )  # fmt: skip
+                if self.observations is not None:
+                    for o in self._objects:
+                        o.first_seen = int(self.observations.first_seen[o.indices].min())
+                        o.last_seen = int(self.observations.last_seen[o.indices].max())
                 self._owner = object_index(self._objects, self.num_points)
                 self._means = mean_operator(self._owner, len(self._objects))
             return self._objects, self._owner

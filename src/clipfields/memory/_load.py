@@ -19,6 +19,7 @@ from clipfields.export import is_memory_folder, load_exported_field, open_export
 from clipfields.memory._core import Memory, encoder_loaders
 from clipfields.runs import (
     DatasetFolder,
+    Observations,
     RunFolder,
     check_field_files,
     check_run_state,
@@ -65,7 +66,8 @@ def load(
     :class:`Memory`.
 
     Args:
-        run_dir: a run folder written by ``clipfields train``, or an exported memory.
+        run_dir: a run folder written by ``clipfields train`` (the run of its newest finished
+            update, :mod:`clipfields.update`, when it has one), or an exported memory.
         text_encoder / clip_encoder: encoders to use instead of the ones named in the run's
             ``config.json`` (built lazily on the first query that needs them).
         backend: hash grid backend for the field (loaded on first use).
@@ -87,11 +89,19 @@ def load(
         cfg, xyz, rgb, fstore = open_exported(run_dir)
         field = None
     else:
+        run_dir = RunFolder(run_dir).current().path  # its newest finished update, if any
         cfg = read_run_config(run_dir)
         check_field_files(run_dir, cfg)  # a damaged config or weights fail now, not later
         check_run_state(run_dir)  # state.json's checksum verifies the weights
         xyz, rgb = read_scene(RunFolder(run_dir).scene)
         fstore, field = run_store(run_dir, store, backend=backend, progress=progress)
+    observations = None
+    ds = cfg.get("dataset")
+    if not exported and isinstance(ds, str) and DatasetFolder(ds).observations.is_file():
+        observations = Observations.load(DatasetFolder(ds).observations)
+        if len(observations.first_seen) != len(xyz):
+            raise RunError(f"{DatasetFolder(ds).observations}: {len(observations.first_seen)} "
+                           f"points for a scene of {len(xyz)}")  # fmt: skip
     if field is None:
 
         def field():
@@ -118,6 +128,7 @@ def load(
         config={k: v for k, v in cfg.items() if k != "label_embeddings"},
         clip_reason=None if has_visual else _clip_reason(cfg),
         background=_background(cfg),
+        observations=observations,
         **(options or {}),
     )
 

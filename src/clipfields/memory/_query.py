@@ -138,10 +138,13 @@ def result(
         )
     best_obj = objs[int(ans.order[0])] if len(ans.order) else None
     b = ranked[0]["best_point"]["index"] if ranked else int(keep[0])
-    found, evidence = None, None
+    found, evidence, gone = None, None, None
     if query_embedding is not None:
         q_ref = reference(mem)[0] @ query_embedding.reshape(-1)
         found, evidence = mem.found_rule.decide(ans.best_relative, q_ref, reference(mem)[1])
+    if found is False and label_scores is not None:
+        here = None if ans.label is None or not len(ans.order) else float(ans.label[ans.order[0]])
+        gone = seen_gone(mem, label_scores, here)
     return QueryResult(
         query=text,
         mode=mode,
@@ -156,7 +159,38 @@ def result(
         found=found,
         found_rule=evidence,
         object=best_obj,
+        seen_gone=gone,
     )
+
+
+def seen_gone(mem, label_scores: np.ndarray, here: float | None) -> dict | None:
+    """Where what a query asks for was seen before later views carved it away
+    (:class:`~clipfields.runs.Observations`), or None: the carved points' label closest to the
+    query in text (``label_scores [L]``: the query's cosine to each label), when it is closer
+    than the label of the best object still here (``here``); structure and the everything-else
+    class never count. ``{"label", "xyz": [3] (the centroid of that label's points the latest
+    carving removed, metres), "points", "last_seen", "gone_in", "label_score"}``."""
+    obs = mem.observations
+    if obs is None or not len(obs.gone_label):
+        return None
+    ok = (obs.gone_label >= 0) & ~structure_mask(mem)[np.maximum(obs.gone_label, 0)]
+    if not ok.any():
+        return None
+    cand = np.unique(obs.gone_label[ok])
+    j = int(cand[np.argmax(label_scores[cand])])
+    r = float(label_scores[j])
+    if here is not None and here >= r:
+        return None
+    sel = ok & (obs.gone_label == j)
+    sel &= obs.gone_in == obs.gone_in[sel].max()
+    return {
+        "label": mem.vocabulary[j],
+        "xyz": [float(v) for v in obs.gone_xyz[sel].mean(axis=0)],
+        "points": int(sel.sum()),
+        "last_seen": int(obs.gone_last_seen[sel].max()),
+        "gone_in": int(obs.gone_in[sel].max()),
+        "label_score": r,
+    }
 
 
 def structure_mask(mem) -> np.ndarray:

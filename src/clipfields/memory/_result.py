@@ -57,6 +57,10 @@ class QueryResult:
             ``reference_score``: the best reference name not near the scene and the query's
             cosine to it, ``margin``, ``near``); None for image queries.
         object: the best object's :class:`~clipfields.objects.SceneObject`, or None.
+        seen_gone: when not found and a later capture carved away what the query asks for
+            (an updated memory, :mod:`clipfields.update`): ``{"label", "xyz": [3] metres (its
+            last place), "points", "last_seen" and "gone_in" (capture numbers),
+            "label_score"}``; None otherwise (never seen, or found).
     """
 
     query: str
@@ -72,10 +76,11 @@ class QueryResult:
     found: bool | None = None
     found_rule: dict | None = None
     object: SceneObject | None = None
+    seen_gone: dict | None = None
 
     def to_json(self, include_scores: bool = False) -> dict:
         """``{"query", "mode", "best": [x,y,z], "score", "top_k": [...], "nms_radius",
-        "objects": [...], "found", "found_rule": {...}}`` (+ ``"weights"``;
+        "objects": [...], "found", "found_rule": {...}, "seen_gone"}`` (+ ``"weights"``;
         ``"scores"`` when asked: one float per scene point)."""
         out = {
             "query": self.query,
@@ -86,6 +91,7 @@ class QueryResult:
             "nms_radius": self.nms_radius,
             "found": self.found,
             "found_rule": self.found_rule,
+            "seen_gone": self.seen_gone,
             "objects": self.objects,
         }
         if self.weights is not None:

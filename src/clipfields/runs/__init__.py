@@ -48,6 +48,7 @@ from clipfields.runs._folders import (
     read_run_config,
 )
 from clipfields.runs._json import JSON_MAX_DEPTH, read_json
+from clipfields.runs._observations import Observations
 from clipfields.runs._weights import check_field_files, load_field
 
 __all__ = [
@@ -60,6 +61,7 @@ __all__ = [
     "STATE_FILE",
     "DatasetFolder",
     "MemoryFolder",
+    "Observations",
     "RunConfig",
     "RunFolder",
     "check_field_files",

@@ -24,6 +24,9 @@ CACHE_DIR = "cache"
 DATASET_DIR = "dataset"  # the dataset `clipfields build` writes inside its run folder
 _POINTS_CACHE = "points-{}.safetensors"
 # an exported memory (and CONFIG_FILE, MODEL_FILE, SCENE_FILE)
+UPDATES_DIR = "updates"  # a run's updates (clipfields.update): one folder each, 001, 002, ...
+UPDATE_RUN_DIR = "run"  # inside an update's folder: the fine-tuned run
+OBSERVATIONS_FILE = "observations.safetensors"  # inside an update's dataset folder
 MEMORY_FILE = "memory.json"
 FEATURES_FILE = "features.safetensors"
 # a dataset folder (and SCENE_FILE)
@@ -135,6 +138,37 @@ class RunFolder(_Folder):
         except (RunError, KeyError, TypeError):
             return None
 
+    def update_dir(self, k: int) -> Path:
+        """The folder of this run's ``k``-th update (``k >= 1``): its dataset and its run."""
+        return self.path / UPDATES_DIR / f"{int(k):03d}"
+
+    def updates(self) -> list[int]:
+        """The numbers of the updates begun in this run (finished or not), ascending."""
+        d = self.path / UPDATES_DIR
+        if not d.is_dir():
+            return []
+        return sorted(int(p.name) for p in d.iterdir() if p.name.isdigit() and p.is_dir())
+
+    def update_run(self, k: int) -> RunFolder:
+        """The run of update ``k`` (:meth:`update_dir` / ``run``)."""
+        return RunFolder(self.update_dir(k) / UPDATE_RUN_DIR)
+
+    def is_finished(self) -> bool:
+        """Whether the run's ``config.json`` says it finished (False when unreadable)."""
+        try:
+            return read_json(self.config).get("finished") is True
+        except (RunError, AttributeError):
+            return False
+
+    def current(self) -> RunFolder:
+        """What a memory of this run opens: the run of its newest finished update, else the run
+        itself (an update still running or killed leaves the previous one current)."""
+        for k in reversed(self.updates()):
+            run = self.update_run(k)
+            if run.is_finished():
+                return run
+        return self
+
     def recorded_sha256(self, name: str = MODEL_FILE) -> str | None:
         """The sha256 ``state.json`` recorded for file ``name`` when it was saved (None: no
         readable record)."""
@@ -205,6 +239,8 @@ class DatasetFolder(_Folder):
             return read_json(self.progress).get("chunks") or []
         except (ClipFieldsError, AttributeError):
             return None
+
+    observations = property(lambda self: self.path / OBSERVATIONS_FILE)
 
     def read_meta(self) -> dict:
         """``meta.json`` (depth-limited :func:`read_json`), or ``{}`` when it is missing or

@@ -178,6 +178,12 @@ class QueryObject(BaseModel):
         None, description="Mean semantic query score / the object's own score."
     )
     best_point: PointScore | None = Field(None, description="Its best-scoring point.")
+    first_seen: int | None = Field(
+        None, description="The capture its points were first seen in (0: the run's own)."
+    )
+    last_seen: int | None = Field(
+        None, description="The capture its points were last seen in (k: the run's k-th update)."
+    )
 
 
 class QueryResponse(BaseModel):
@@ -195,6 +201,11 @@ class QueryResponse(BaseModel):
         None, description="Whether what the query asks for is in the scene (calibrated rule)."
     )
     found_rule: dict[str, Any] | None = Field(None, description="The found rule's evidence.")
+    seen_gone: dict[str, Any] | None = Field(
+        None,
+        description="Not found, but seen before and carved away by a later capture: its label, "
+        "last place (xyz, metres), last_seen and gone_in (capture numbers).",
+    )
     objects: list[QueryObject] = Field(
         default_factory=list, description="Distinct scene objects, best first."
     )

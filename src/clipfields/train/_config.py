@@ -50,6 +50,10 @@ class TrainConfig:
             (:func:`clipfields.field.losses.instance_loss`). Runs saved without this field
             were trained without it and resume so.
         instance_head: train an instance head when the dataset has instance ids.
+        label_balance: how batches weigh the labels: a point is drawn with probability in
+            proportion to ``(training points of its label) ** -label_balance``; 0 (runs saved
+            without this field) takes every point once an epoch, so a label is seen as often
+            as it has points; 1 draws every label equally often.
         decay_normalized_heads: apply ``weight_decay`` to the semantic and visual heads too
             (default True, the paper's training). Their losses see only the direction of their
             outputs, so nothing resists the decay: it shrinks those heads, which makes Adam's
@@ -81,6 +85,7 @@ class TrainConfig:
     instance_alpha: float = 1.0
     instance_normalize: bool = True
     instance_head: bool = True
+    label_balance: float = 0.0
     decay_normalized_heads: bool = True
     stop: str = "plateau"
     eval_every: int = 25
@@ -127,6 +132,8 @@ class TrainConfig:
             cpu.require_bf16("TrainConfig.precision='bf16'")
         if not (real(self.instance_alpha) and self.instance_alpha >= 0):
             bad_option("TrainConfig.instance_alpha", self.instance_alpha, "a finite number >= 0")
+        if not (real(self.label_balance) and 0 <= self.label_balance <= 1):
+            bad_option("TrainConfig.label_balance", self.label_balance, "a number in [0, 1]")
         check_int("TrainConfig.eval_every", self.eval_every, 1, 1 << 40)
         check_int("TrainConfig.patience", self.patience, 1, 1 << 40)
         check_int("TrainConfig.min_steps", self.min_steps, 0, 1 << 40)
@@ -148,6 +155,7 @@ class TrainConfig:
         # fields a run saved before them did not have: it trained (and resumes) without them
         d.setdefault("instance_normalize", False)
         d.setdefault("stop", "steps")
+        d.setdefault("label_balance", 0.0)
         if "betas" in d:
             d["betas"] = tuple(d["betas"])
         return cls(**d)

@@ -57,6 +57,7 @@ def train(
     resume: bool = False,
     progress: bool = True,
     dataset: PointDataset | None = None,
+    init=None,
 ) -> TrainResult:
     """Train a field on a dataset folder and write (or continue) a run folder:
     :func:`~clipfields.train.fit` with callbacks that write the run (``on_start``: its
@@ -78,6 +79,9 @@ def train(
         resume: continue from the run's last checkpoint.
         progress: show a tqdm bar on stderr (hidden off a TTY).
         dataset: an in-memory dataset to use instead of reading ``dataset_dir``.
+        init: a :class:`~clipfields.field.model.ClipField` whose weights a new run starts
+            from instead of a random initialisation (fine-tuning: its field must be the one
+            ``field_config`` and the dataset give, shape for shape); ignored on resume.
 
     Returns:
         a :class:`TrainResult`.
@@ -165,6 +169,15 @@ def train(
             run_cfg["train"] = cfg.to_dict()
             run_cfg["finished"] = False
         else:
+            if init is not None:
+                mine, theirs = tr.model.state_dict(), init.state_dict()
+                bad = sorted(k for k in mine.keys() | theirs.keys()
+                             if k not in mine or k not in theirs or mine[k].shape != theirs[k].shape)  # fmt: skip
+                if bad:
+                    raise ClipFieldsError(
+                        f"the initial field does not fit this run's field ({', '.join(bad[:4])})"
+                    )
+                tr.model.load_state_dict(theirs, strict=True)
             run_dir.mkdir(parents=True, exist_ok=True)
             run_cfg = _new_run_config(tr, cfg, dataset, dataset_path)
         atomic_write_json(run_dir / CONFIG_FILE, run_cfg)

@@ -23,15 +23,18 @@ from clipfields.train._config import TrainConfig, resolve_precision
 class BatchSampler:
     """Batches of point indices, a pure function of ``(seed, step)``.
 
-    The index stream is the concatenation of epoch permutations; epoch ``e``'s permutation is
-    ``randperm(n)`` from a generator seeded with ``seed * 1_000_003 + e``. Batch ``k`` is
-    positions ``[k*B, (k+1)*B)`` of the stream (crossing epoch boundaries when needed).
+    The index stream is the concatenation of epochs of ``n`` indices each; epoch ``e`` is
+    ``randperm(n)`` from a generator seeded with ``seed * 1_000_003 + e`` (every point once), or,
+    with ``weights`` (``[n]``, >= 0), ``n`` draws with replacement in proportion to them from
+    that generator. Batch ``k`` is positions ``[k*B, (k+1)*B)`` of the stream (crossing epoch
+    boundaries when needed).
     """
 
-    def __init__(self, n: int, batch_size: int, seed: int):
+    def __init__(self, n: int, batch_size: int, seed: int, weights=None):
         if n <= 0:
             raise ClipFieldsError("the dataset has no training points")
         self.n, self.batch_size, self.seed = n, batch_size, seed
+        self.weights = None if weights is None else torch.as_tensor(weights, dtype=torch.float64)
         self._cache: dict[int, torch.Tensor] = {}
 
     def _perm(self, epoch: int) -> torch.Tensor:
@@ -39,7 +42,10 @@ class BatchSampler:
             if len(self._cache) > 2:
                 self._cache.pop(min(self._cache))
             g = torch.Generator().manual_seed(self.seed * 1_000_003 + epoch)
-            self._cache[epoch] = torch.randperm(self.n, generator=g)
+            self._cache[epoch] = (
+                torch.randperm(self.n, generator=g) if self.weights is None
+                else torch.multinomial(self.weights, self.n, replacement=True, generator=g)
+            )  # fmt: skip
         return self._cache[epoch]
 
     def indices(self, step: int) -> torch.Tensor:
@@ -56,13 +62,23 @@ class BatchSampler:
     def state(self, step: int) -> dict:
         epoch, pos = divmod(step * self.batch_size, self.n)
         return {
-            "kind": "epoch-permutation",
+            "kind": "epoch-permutation" if self.weights is None else "epoch-weighted-draws",
             "seed": self.seed,
             "n": self.n,
             "batch_size": self.batch_size,
             "epoch": epoch,
             "position": pos,
         }
+
+
+def label_weights(labels: np.ndarray, balance: float) -> np.ndarray | None:
+    """``[n] float64`` sampling weight of each training point, ``count(label) ** -balance``
+    (``TrainConfig.label_balance``), or None for ``balance == 0`` (every point once an epoch):
+    1 draws every label equally often, 0.5 a label in proportion to the root of its count."""
+    if balance == 0:
+        return None
+    _, inv, counts = np.unique(np.asarray(labels), return_inverse=True, return_counts=True)
+    return counts.astype(np.float64)[inv] ** -float(balance)
 
 
 #: The heads whose losses use only the direction of their outputs (L2-normalised).
@@ -152,7 +168,8 @@ class Trainer:
         ds: the labelled points (see :class:`~clipfields.dataset.PointDataset`).
         cfg: training hyper-parameters.
         field_config: the field's grid, hidden width and backend; ``text_dim``, ``clip_dim`` and
-            ``num_instances`` are taken from the dataset.
+            ``num_instances`` are taken from the dataset (``num_instances``: its largest id + 1,
+            or the config's own when that is larger).
     """
 
     def __init__(self, ds: PointDataset, cfg: TrainConfig, field_config: FieldConfig | None = None):
@@ -161,9 +178,11 @@ class Trainer:
         fc.text_dim = int(ds.text_embeddings.shape[1])
         fc.clip_dim = int(ds.view_embeddings.shape[1]) if ds.has_visual else None
         inst = ds.points["instance"]
-        fc.num_instances = (
-            int(inst.max()) + 1 if cfg.instance_head and len(inst) and inst.max() >= 0 else None
-        )
+        need = int(inst.max()) + 1 if len(inst) and inst.max() >= 0 else 0
+        # a field config's own count is kept when it covers the dataset's ids (a field
+        # fine-tuned on new points keeps its instance head)
+        need = max(need, (field_config.num_instances or 0) if field_config else 0)
+        fc.num_instances = need if cfg.instance_head and need else None
         try:  # the dataset sets these dims: check them before allocating
             fc.check()
         except ClipFieldsError as e:
@@ -210,7 +229,8 @@ class Trainer:
         self.view_embeddings = (
             torch.from_numpy(np.asarray(ds.view_embeddings, np.float32)) if ds.has_visual else None
         )
-        self.sampler = BatchSampler(len(self.train_idx), cfg.batch_size, cfg.seed)
+        self.sampler = BatchSampler(len(self.train_idx), cfg.batch_size, cfg.seed,
+                                    label_weights(P["label"][self.train_idx], cfg.label_balance))  # fmt: skip
         self._train_idx_t = torch.from_numpy(self.train_idx.astype(np.int64))
         self.step = 0
 

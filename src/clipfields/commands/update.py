@@ -1,0 +1,74 @@
+"""``clipfields update RUN_DIR CAPTURE --labels SOURCE``: a new capture of the run's place
+folded into its memory (:mod:`clipfields.update`): what is gone carved away, what is new
+added, the field fine-tuned; ``clipfields query RUN_DIR`` then answers from the update."""
+
+from __future__ import annotations
+
+from clipfields.commands import stopping
+from clipfields.commands.label import _frames
+from clipfields.dataset import BuildConfig
+from clipfields.runs import RunFolder
+from clipfields.update import UpdateConfig, update_run
+
+HELP = "add a new capture of the same place to a run: carve what is gone, learn what is new"
+
+#: The library's names for what the options set (:func:`clipfields.cli.translate`).
+FLAGS = {
+    "UpdateConfig.replay": "--replay",
+    "UpdateConfig.steps": "--steps",
+    "UpdateConfig.tolerance": "--tolerance",
+    "UpdateConfig.relative": "--relative",
+    "BuildConfig.stride": "--stride",
+}
+
+
+def add_arguments(p):
+    d = UpdateConfig()
+    p.add_argument("run", metavar="RUN_DIR", help="run folder (`clipfields build`)")
+    p.add_argument("capture", metavar="CAPTURE", help="the new capture (same place, same world)")
+    p.add_argument("--labels", required=True, metavar="SOURCE",
+                   help="how the new capture is labelled (as `clipfields label --labels`)")  # fmt: skip
+    p.add_argument("--format", default=None, help="capture format (default: auto-detect)")
+    p.add_argument("--stride", type=int, default=1, help="keep every N-th frame")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--label-frames", default=None, metavar="I,J,K",
+                   help="frames that carry labels (capture indices)")  # fmt: skip
+    g.add_argument("--num-labelled", type=int, default=None, metavar="K",
+                   help="label K frames drawn with --seed (default: every frame)")  # fmt: skip
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--replay", type=float, default=d.replay,
+                   help=f"old labelled points trained beside each new one (default {d.replay:g})")  # fmt: skip
+    p.add_argument("--steps", type=int, default=d.steps,
+                   help=f"fine-tuning steps at most (default {d.steps})")  # fmt: skip
+    p.add_argument("--tolerance", type=float, default=d.tolerance, metavar="M",
+                   help="depth agreement, metres, plus --relative x depth (default "
+                   f"{d.tolerance:g})")  # fmt: skip
+    p.add_argument("--relative", type=float, default=d.relative,
+                   help=f"depth agreement growing with distance (default {d.relative:g})")  # fmt: skip
+
+
+def run(args) -> int:
+    """Update; SIGINT/SIGTERM or a full disk end with what was saved and the same command to
+    resume (:mod:`clipfields.commands.stopping`): the previous memory stays what queries see
+    until the update has finished."""
+    bc = BuildConfig(labels=args.labels, format=args.format, stride=args.stride,
+                     label_frames=None if args.label_frames is None else _frames(args.label_frames),
+                     num_labelled=args.num_labelled, seed=args.seed)  # fmt: skip
+    cfg = UpdateConfig(replay=args.replay, steps=args.steps, tolerance=args.tolerance,
+                       relative=args.relative)  # fmt: skip
+
+    def body() -> int:
+        res = update_run(args.run, args.capture, bc, cfg)
+        print(f"update {res.update}: {res.seen:,} scene points seen again, {res.carved:,} carved "
+              f"away (gone), {res.kept:,} kept, {res.added:,} added; new labels: "
+              f"{', '.join(res.new_labels) or 'none'}")  # fmt: skip
+        print(f"fine-tuned {res.train.step - res.train.start_step} steps "
+              f"({res.train.stop_reason}); {res.seconds:.0f} s in all")  # fmt: skip
+        print(f"run: {res.run_dir} (what `clipfields query {args.run}` answers from now)")
+        return 0
+
+    def saved() -> str:
+        cur = RunFolder(args.run).current()
+        return f"the memory is still the one at {cur.path}"
+
+    return stopping.guarded(body, saved, lambda: stopping.command_line(args))

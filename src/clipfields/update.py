@@ -1,0 +1,293 @@
+"""Keeping a memory up with a changing home (issue 27): a new capture of the same place added
+to a run, its changes carved in, its field fine-tuned.
+
+:func:`update_run` takes a run folder and a second posed capture:
+
+1. the capture's label frames are labelled (:func:`clipfields.dataset.build_dataset`, with the
+   run's text encoder, CLIP setting and everything-else class) into ``RUN/updates/NNN/new``;
+2. every frame of it is tested against the current scene cloud
+   (:func:`clipfields.geometry.observe_points`): a point seen again gets this capture as its
+   last sighting; a point some frame saw through and no frame saw is *carved*: it leaves the
+   scene and is kept as gone (:class:`~clipfields.runs.Observations`, its label the nearest
+   labelled point's of the run's dataset); a point out of view is kept as it was;
+3. the scene becomes the kept points plus the new capture's cloud where no kept point lies
+   (one voxel of the run's dataset);
+4. the field is fine-tuned from the current weights (:func:`clipfields.train.train` with
+   ``init``) on the new labelled points, a replay sample of the old ones
+   (:attr:`UpdateConfig.replay` per new point, none within two voxels of a carved point) and
+   the carved points as the everything-else class (when the vocabulary has one); labels the
+   run never had join its vocabulary;
+5. the merged dataset and its observations go to ``RUN/updates/NNN/dataset``, the fine-tuned
+   run to ``RUN/updates/NNN/run``.
+
+Crash safety: until the update's run has finished, :meth:`clipfields.runs.RunFolder.current`
+(what :func:`clipfields.memory.load` opens) stays the previous one; calling again resumes (the
+merged dataset is written once, atomically; the run resumes from its last checkpoint).
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import math
+import os
+import shutil
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from clipfields.dataset import BuildConfig, PointDataset, build_dataset, load_dataset, save_dataset
+from clipfields.errors import ClipFieldsError, RunError
+from clipfields.field.model import FieldConfig
+from clipfields.geometry import observe_points
+from clipfields.io import open_capture
+from clipfields.runs import DatasetFolder, Observations, RunFolder, load_field, read_run_config
+from clipfields.train import TrainConfig, TrainResult, train
+
+
+@dataclass
+class UpdateConfig:
+    """How :func:`update_run` folds a new capture in.
+
+    Attributes:
+        replay: old labelled points trained beside each new one (a random sample of the run's
+            dataset), so the fine-tuning does not forget what the new capture did not see.
+        steps: fine-tuning steps at most (the run's own training settings otherwise; its
+            plateau rule may stop sooner).
+        tolerance, relative: the depth agreement of
+            :func:`~clipfields.geometry.observe_points`, ``tolerance + relative * z`` metres.
+    """
+
+    replay: float = 1.0
+    steps: int = 300
+    tolerance: float = 0.03
+    relative: float = 0.02
+
+    def check(self) -> None:
+        """One :class:`ClipFieldsError` naming the field of an absurd value."""
+        for name, v, lo in (("replay", self.replay, 0.0), ("tolerance", self.tolerance, 0.0),
+                            ("relative", self.relative, 0.0)):  # fmt: skip
+            if not (isinstance(v, int | float) and math.isfinite(v) and v >= lo):
+                raise ClipFieldsError(
+                    f"UpdateConfig.{name} must be a finite number >= 0, got {v!r}"
+                )
+        if not (isinstance(self.steps, int) and self.steps >= 1):
+            raise ClipFieldsError(f"UpdateConfig.steps must be an integer >= 1, got {self.steps!r}")
+
+
+@dataclass
+class UpdateResult:
+    """What :func:`update_run` did.
+
+    Attributes:
+        run_dir: the update's fine-tuned run (what the memory opens now).
+        update: its number (1 for the run's first update).
+        seen, carved, kept, added: scene points of the previous memory seen again, carved
+            away and kept, and new points added from the capture.
+        new_labels: labels the vocabulary gained.
+        train: the fine-tuning's :class:`~clipfields.train.TrainResult`.
+        seconds: wall time of the whole update.
+    """
+
+    run_dir: Path
+    update: int
+    seen: int
+    carved: int
+    kept: int
+    added: int
+    new_labels: list
+    train: TrainResult
+    seconds: float
+
+
+def update_run(
+    run_dir: str | Path,
+    capture: str | Path,
+    build: BuildConfig | None = None,
+    config: UpdateConfig | None = None,
+    *,
+    progress: bool = True,
+) -> UpdateResult:
+    """Fold ``capture`` (a second posed capture of the run's place) into the run at
+    ``run_dir`` as its next update (see the module docstring), or finish one that was stopped.
+
+    Args:
+        build: how the new capture is labelled (:class:`~clipfields.dataset.BuildConfig`:
+            ``labels``, ``label_frames``, ...); its text encoder, CLIP model, everything-else
+            class and voxel are the run's own, whatever it says.
+        config: :class:`UpdateConfig`.
+
+    Raises:
+        RunError: not a run, or its dataset is gone; ClipFieldsError: a bad setting.
+    """
+    t0 = time.perf_counter()
+    base = RunFolder(run_dir)
+    if not base.is_run():
+        raise RunError(f"{base.path}: not a clipfields run folder")
+    config = config or UpdateConfig()
+    config.check()
+    done = base.updates()
+    k = done[-1] if done and not base.update_run(done[-1]).is_finished() else len(done) + 1
+    prev = base if k == 1 else base.update_run(k - 1)
+    cfg = read_run_config(prev.path)
+    if not cfg.get("dataset") or not DatasetFolder(cfg["dataset"]).is_dataset():
+        raise RunError(f"{prev.config}: its dataset {cfg.get('dataset')!r} is gone")
+    work = base.update_dir(k)
+    merged_dir = DatasetFolder(work / "dataset")
+    stats: dict = {}
+    if not merged_dir.observations.is_file():  # written last: the merge is not done yet
+        stats = _merge(prev, cfg, Path(capture), build, config, work, k, progress)
+    run = base.update_run(k)
+    tc = TrainConfig.from_dict(cfg["train"])
+    tc.steps, tc.minutes = config.steps, None
+    field, _ = load_field(prev.path)
+    res = train(merged_dir.path, run.path, tc, FieldConfig.from_dict(cfg["field"]),
+                resume=run.is_run(), progress=progress, init=field)  # fmt: skip
+    return UpdateResult(run.path, k, stats.get("seen", 0), stats.get("carved", 0),
+                        stats.get("kept", 0), stats.get("added", 0), stats.get("new_labels", []),
+                        res, time.perf_counter() - t0)  # fmt: skip
+
+
+def observations_of(dataset_dir: str | Path, scene_points: int) -> Observations:
+    """The :class:`~clipfields.runs.Observations` a dataset folder keeps (an update's), else
+    those of a first capture: every one of ``scene_points`` seen in capture 0."""
+    d = DatasetFolder(dataset_dir)
+    if d.observations.is_file():
+        obs = Observations.load(d.observations)
+        if len(obs.first_seen) != scene_points:
+            raise RunError(f"{d.observations}: {len(obs.first_seen)} points for a scene of "
+                           f"{scene_points}")  # fmt: skip
+        return obs
+    meta = d.read_meta()
+    return Observations.first(scene_points, (meta.get("capture") or {}).get("path"))
+
+
+def _merge(prev: RunFolder, cfg: dict, capture: Path, build: BuildConfig | None,
+           config: UpdateConfig, work: Path, k: int, progress: bool) -> dict:  # fmt: skip
+    """Steps 1-3 and the dataset of step 4 (module docstring): write ``work/dataset`` and its
+    observations (last, the sign the merge is done); returns the counts."""
+    from scipy.spatial import cKDTree
+
+    old = load_dataset(cfg["dataset"])
+    if old.scene_xyz is None:
+        raise RunError(f"{cfg['dataset']}: the run's dataset has no scene cloud to update")
+    obs = observations_of(cfg["dataset"], len(old.scene_xyz))
+    voxel = float((old.meta.get("build") or {}).get("voxel_size") or 0.02)
+    bc = replace(build or BuildConfig(), text_encoder=_encoder_name(old.meta.get("text_encoder")),
+                 clip=_encoder_name(old.meta.get("clip")) or "none",
+                 background=old.meta.get("background"), voxel_size=voxel)  # fmt: skip
+    new = build_dataset(capture, work / "new", bc, progress=progress)
+    new_ds = load_dataset(new.path)
+    if new_ds.scene_xyz is None:
+        raise RunError(f"{capture}: the new capture gave no scene cloud")
+    if old.has_visual != new_ds.has_visual:
+        raise ClipFieldsError("the run and the new capture disagree on the visual head (CLIP)")
+
+    # 2. what the new frames say about the scene points
+    seen = np.zeros(len(old.scene_xyz), bool)
+    through = np.zeros(len(old.scene_xyz), bool)
+    cap = open_capture(capture, bc.format, stride=bc.stride, depth_min=bc.depth_min,
+                       depth_max=bc.depth_max)  # fmt: skip
+    for f in cap:
+        s, c = observe_points(old.scene_xyz, f.depth, f.K, f.pose, tolerance=config.tolerance,
+                              relative=config.relative)  # fmt: skip
+        seen |= s
+        through |= c
+    carved = through & ~seen
+    keep = ~carved
+
+    # 3. the scene: kept points, then the new cloud where no kept point's voxel is
+    def keys(xyz):
+        ijk = np.floor(np.asarray(xyz, np.float64) / voxel).astype(np.int64) + (1 << 20)
+        return (ijk[:, 0] << 42) | (ijk[:, 1] << 21) | ijk[:, 2]
+
+    fresh = ~np.isin(keys(new_ds.scene_xyz), keys(old.scene_xyz[keep]))
+    scene_xyz = np.concatenate([old.scene_xyz[keep], new_ds.scene_xyz[fresh]])
+    rgb = [old.scene_rgb, new_ds.scene_rgb]
+    scene_rgb = (None if any(r is None for r in rgb)
+                 else np.concatenate([rgb[0][keep], rgb[1][fresh]]))  # fmt: skip
+    n_new = int(fresh.sum())
+    labelled = cKDTree(old.points["xyz"]) if len(old) else None
+    gone_label = np.full(int(carved.sum()), -1, np.int32)
+    if labelled is not None and carved.any():
+        d, j = labelled.query(old.scene_xyz[carved], distance_upper_bound=2 * voxel)
+        hit = np.isfinite(d)
+        gone_label[hit] = old.points["label"][j[hit]]
+    last = np.where(seen, k, obs.last_seen).astype(np.int32)
+    stamp = _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
+    merged_obs = Observations(
+        first_seen=np.concatenate([obs.first_seen[keep], np.full(n_new, k, np.int32)]),
+        last_seen=np.concatenate([last[keep], np.full(n_new, k, np.int32)]),
+        gone_xyz=np.concatenate([obs.gone_xyz, old.scene_xyz[carved]]).astype(np.float32),
+        gone_label=np.concatenate([obs.gone_label, gone_label]).astype(np.int32),
+        gone_last_seen=np.concatenate([obs.gone_last_seen, obs.last_seen[carved]]).astype(np.int32),
+        gone_in=np.concatenate([obs.gone_in, np.full(int(carved.sum()), k, np.int32)]),
+        captures=[*obs.captures, {"capture": str(capture.resolve()), "time": stamp}],
+    )
+
+    # 4. the points to fine-tune on: the new ones, a replay of the old, the carved as background
+    vocab = list(old.vocabulary)
+    added = [v for v in new_ds.vocabulary if v not in vocab]
+    vocab += added
+    emb = np.concatenate([old.text_embeddings] + [
+        new_ds.text_embeddings[new_ds.vocabulary.index(v)][None] for v in added
+    ]).astype(np.float32)  # fmt: skip
+    lut = np.array([vocab.index(v) for v in new_ds.vocabulary], np.int32)
+    pn = {n: a.copy() for n, a in new_ds.points.items()}
+    pn["label"] = lut[pn["label"]]
+    pn["instance"][:] = -1  # the new capture's ids are not the run's
+    views = 0 if old.view_embeddings is None else len(old.view_embeddings)
+    pn["view"] = np.where(pn["view"] >= 0, pn["view"] + views, -1).astype(np.int32)
+    far = np.ones(len(old), bool)
+    if carved.any() and len(old):
+        d, _ = cKDTree(old.scene_xyz[carved]).query(
+            old.points["xyz"], distance_upper_bound=2 * voxel
+        )
+        far = ~np.isfinite(d)
+    rng = np.random.default_rng(int(cfg["train"].get("seed", 0)) * 1_000_003 + k)
+    pool = np.nonzero(far)[0]
+    take = np.sort(rng.choice(pool, min(len(pool), int(round(config.replay * len(new_ds)))),
+                              replace=False))  # fmt: skip
+    parts = [{n: a[take] for n, a in old.points.items()}, pn]
+    bg = old.meta.get("background")
+    if bg in vocab and carved.any():
+        xyz = old.scene_xyz[carved]
+        m = len(xyz)
+        parts.append({"xyz": xyz.astype(np.float32), "label": np.full(m, vocab.index(bg), np.int32),
+                      "confidence": np.ones(m, np.float32), "instance": np.full(m, -1, np.int32),
+                      "frame": np.full(m, -1, np.int32), "distance": np.ones(m, np.float32),
+                      "view": np.full(m, -1, np.int32), "rgb": np.zeros((m, 3), np.uint8)})  # fmt: skip
+    points = {n: np.concatenate([p[n] for p in parts]) for n in old.points}
+    ve = (None if old.view_embeddings is None
+          else np.concatenate([old.view_embeddings, new_ds.view_embeddings]))  # fmt: skip
+    vf = (None if old.view_frame is None or new_ds.view_frame is None
+          else np.concatenate([old.view_frame, new_ds.view_frame]))  # fmt: skip
+    prompts = list(old.meta.get("text_prompts") or old.vocabulary)
+    prompts += [(new_ds.meta.get("text_prompts") or new_ds.vocabulary)[new_ds.vocabulary.index(v)]
+                for v in added]  # fmt: skip
+    meta = {**old.meta, "vocabulary": vocab, "text_prompts": prompts, "heldout_frames": [],
+            "update": {"number": k, "capture": str(capture.resolve()), "time": stamp,
+                       "replayed": int(len(take)), "new_points": int(len(new_ds)),
+                       "carved": int(carved.sum())}}  # fmt: skip
+    merged = PointDataset(points=points, vocabulary=vocab, text_embeddings=emb, bounds=old.bounds,
+                          view_embeddings=ve, view_frame=vf, scene_xyz=scene_xyz,
+                          scene_rgb=scene_rgb, meta=meta)  # fmt: skip
+    out = work / "dataset"
+    tmp = work / "dataset.partial"
+    shutil.rmtree(tmp, ignore_errors=True)
+    save_dataset(merged, tmp)
+    merged_obs.save(DatasetFolder(tmp).observations)
+    shutil.rmtree(out, ignore_errors=True)  # a partial one of a killed merge
+    os.replace(tmp, out)
+    return {"seen": int(seen.sum()), "carved": int(carved.sum()), "kept": int(keep.sum()),
+            "added": n_new, "new_labels": added}  # fmt: skip
+
+
+def _encoder_name(info) -> str | None:
+    """The spec to build an encoder a dataset recorded (``{"name", "path"}``): the local path
+    when it still exists, else the name."""
+    if not info:
+        return None
+    p = info.get("path")
+    return p if p and Path(p).is_dir() else info.get("name")
