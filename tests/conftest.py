@@ -31,6 +31,23 @@ def apc_path():
 
 
 @pytest.fixture(scope="session")
+def demo_run_dir(tmp_path_factory):
+    """The small real run the server, viewer and fuzz tests share
+    (:func:`clipfields.bench.server_load.ensure_demo_run`, 100 steps): built once per session,
+    for all pytest-xdist workers together (under a lock at the session's root)."""
+    import fcntl
+
+    from clipfields.bench.server_load import ensure_demo_run
+
+    root = tmp_path_factory.getbasetemp()
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        root = root.parent  # the session's, shared by its workers
+    with open(root / "clipfields-demo-run.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        return ensure_demo_run(root / "clipfields-demo-run", steps=100)
+
+
+@pytest.fixture(scope="session")
 def bench_quick(tmp_path_factory):
     """``clipfields bench --quick -o DIR``, run once for the tests that read its output
     (``tests/bench``: the runner's smoke test, the accuracy part's checks):
@@ -45,6 +62,18 @@ def bench_quick(tmp_path_factory):
     with contextlib.redirect_stdout(buf):
         rc = main(["bench", "--quick", "-o", str(out)])
     return rc, out, buf.getvalue()
+
+
+@pytest.fixture(scope="session")
+def bench_quick_result(bench_quick):
+    """``bench.json`` of the shared ``clipfields bench --quick`` run: ``{"limits", "parts":
+    {part: result}, ...}`` (the parts' tests read their quick results here instead of running
+    them again)."""
+    import json
+
+    rc, out, stdout = bench_quick
+    assert rc == 0, stdout[-3000:]
+    return json.loads((out / "bench.json").read_text())
 
 
 def pytest_terminal_summary(terminalreporter):
@@ -98,7 +127,7 @@ def pytest_collection_modifyitems(config, items):
     it; long modules go first (a stable sort: the order within a module is kept)."""
     for item in items:
         group = item.nodeid.split("::")[0]
-        if "bench_quick" in getattr(item, "fixturenames", ()):
+        if {"bench_quick", "bench_quick_result"} & set(getattr(item, "fixturenames", ())):
             group = "bench_quick"
         item.add_marker(pytest.mark.xdist_group(group))
     items.sort(key=lambda it: _rank(it.nodeid))

@@ -27,7 +27,6 @@ from PIL import Image
 from clipfields.bench.server_load import (
     DEMO_VOCABULARY,
     ServerProcess,
-    ensure_demo_run,
     synthetic_scene,
 )
 from clipfields.errors import ClipFieldsError
@@ -574,19 +573,16 @@ def test_bind_socket_errors():
 
 # --------------------------------------------------------------------------- end to end, real run
 
-#: Steps of the tests' demo run: enough for a field whose answers vary across the room (at 30
-#: steps half the points scored within 2% of the best for "tissue box", too flat a heatmap for
-#: the viewer test to tell it from a recolouring); the server must reproduce the Python API's
-#: answers whatever their quality.
-TEST_RUN_STEPS = 100
+# The tests' demo run (``demo_run_dir``, tests/conftest.py) trains 100 steps: enough for a field
+# whose answers vary across the room (at 30 steps half the points scored within 2% of the best
+# for "tissue box", too flat a heatmap for the viewer test to tell it from a recolouring); the
+# server must reproduce the Python API's answers whatever their quality.
 
 
 @pytest.fixture(scope="module")
-def demo_run(tmp_path_factory):
+def demo_run(demo_run_dir):
     """A real run (synthetic room, MiniLM labels, small grid), shared by the session's tests."""
-    return ensure_demo_run(
-        tmp_path_factory.getbasetemp() / "clipfields-demo-run", steps=TEST_RUN_STEPS
-    )
+    return demo_run_dir
 
 
 @pytest.mark.slow

@@ -16,22 +16,18 @@ import schemathesis
 from hypothesis import HealthCheck, given, settings
 from schemathesis import GenerationMode
 
-from clipfields.bench.server_load import ensure_demo_run
 from clipfields.server import create_app, prepare_memory
 
 FUZZ_EXAMPLES = 25
-TEST_RUN_STEPS = 100  # same run as tests/test_server.py's
 STATUS = collections.Counter()
 OPERATIONS = collections.Counter()
 
 
 @pytest.fixture(scope="module")
-def fuzz_schema(tmp_path_factory):
+def fuzz_schema(demo_run_dir):
     import clipfields
 
-    run = ensure_demo_run(
-        tmp_path_factory.getbasetemp() / "clipfields-demo-run", steps=TEST_RUN_STEPS
-    )
+    run = demo_run_dir
     app = create_app(prepare_memory(clipfields.load(run, progress=False)), run_name="fuzz")
     schema = schemathesis.openapi.from_asgi("/openapi.json", app)
     schema.config.generation.update(max_examples=FUZZ_EXAMPLES)

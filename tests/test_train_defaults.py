@@ -157,10 +157,12 @@ def test_training_stops_at_the_plateau_and_says_so(tmp_path):
 
 def test_paper_preset_and_old_runs_train_as_before():
     old = TrainConfig.from_dict({"steps": 10, "lr": 1e-4, "instance_alpha": 100.0})
-    assert old.stop == "steps" and old.instance_normalize is False
+    assert old.stop == "steps" and old.instance_normalize is False and old.label_balance == 0
+    assert TrainConfig().label_balance == 0.5 and TrainConfig.preset("paper").label_balance == 0
     ds = _tiny_dataset()
     tr = Trainer(ds, TrainConfig.preset("paper", batch_size=64), FieldConfig(hidden=16))
     assert len(tr.val_idx) == 0 and len(tr.train_idx) == len(ds)  # nothing kept back
+    assert tr.sampler.weights is None  # every point once an epoch, as the paper samples
 
 
 # ------------------------------------------------------------- the instance term's scale

@@ -174,3 +174,72 @@ def test_update_follows_a_moved_a_gone_and_a_new_object(tmp_path):
     assert shelf.last_seen == 0  # kept as it was: the second capture never looked
     js = mem.query("potted plant").to_json()
     assert js["seen_gone"]["label"] == "potted plant"
+
+
+def _small_run(root):
+    """The two captures at 64x48 and a small first run trained 40 steps, checkpointing every
+    10 (so its update, which trains with the run's settings, checkpoints too)."""
+    from clipfields.dataset import build_dataset
+    from clipfields.field import FieldConfig, HashGridConfig
+    from clipfields.train import TrainConfig, train
+
+    a, b = room(BEFORE), room(AFTER)
+    write_apartment(root / "cap1", width=64, height=48, apt=a, poses=poses(FIRST_YAWS))
+    write_apartment(root / "cap2", width=64, height=48, apt=b, poses=poses(SECOND_YAWS))
+    bc = BuildConfig(labels="gt", clip="none", text_encoder="minilm")
+    ds = build_dataset(root / "cap1", root / "run" / "dataset", bc, progress=False)
+    fc = FieldConfig(grid=HashGridConfig(levels=4, log2_table_size=12), hidden=32,
+                     backend="torch")  # fmt: skip
+    tc = TrainConfig(steps=40, checkpoint_every=10, stop="steps", batch_size=1024,
+                     precision="fp32")  # fmt: skip
+    train(ds.path, root / "run", tc, fc, progress=False)
+    return root / "run"
+
+
+@pytest.mark.slow
+def test_an_update_killed_mid_way_keeps_the_old_memory_and_resumes_to_the_same_weights(tmp_path):
+    """``clipfields update`` SIGKILLed after its fine-tuning's first checkpoint: the memory is
+    still the run's own (the update unfinished), and the same command finishes it with the
+    weights of an update that was never stopped, bit for bit."""
+    import os
+    import shutil
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from safetensors.torch import load_file
+
+    run = _small_run(tmp_path)
+    shutil.copytree(run, tmp_path / "ref")
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+
+    def cli(r):
+        return [sys.executable, "-m", "clipfields", "update", str(r), str(tmp_path / "cap2"),
+                "--labels", "gt", "--steps", "40"]  # fmt: skip
+
+    ref = subprocess.run(cli(tmp_path / "ref"), env=env, capture_output=True, text=True,
+                         timeout=600)  # fmt: skip
+    assert ref.returncode == 0, ref.stderr[-3000:]
+    assert "update 1:" in ref.stdout and "carved" in ref.stdout
+    proc = subprocess.Popen(cli(run), env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    state = RunFolder(run).update_run(1).state
+    t_end = time.monotonic() + 300
+    while proc.poll() is None and not state.exists() and time.monotonic() < t_end:
+        time.sleep(0.05)
+    assert proc.poll() is None, "the update ended before its first checkpoint"
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(60)
+    assert RunFolder(run).current().path == run  # the unfinished update is not what loads
+    from clipfields.memory import load
+
+    assert load(run, progress=False).observations is None
+    again = subprocess.run(cli(run), env=env, capture_output=True, text=True, timeout=600)
+    assert again.returncode == 0, again.stderr[-3000:]
+    done = RunFolder(run).current()
+    assert done.path == RunFolder(run).update_run(1).path
+    a = load_file(str(done.model))
+    b = load_file(str(RunFolder(tmp_path / "ref").update_run(1).model))
+    assert a.keys() == b.keys()
+    for k in a:
+        assert (a[k] == b[k]).all(), k

@@ -16,7 +16,6 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from clipfields.bench.server_load import ensure_demo_run
 from clipfields.server import ServerThread, bind_socket, create_app, prepare_memory
 
 CHROMIUM = os.environ.get("CLIPFIELDS_CHROMIUM", "/usr/bin/chromium")
@@ -35,16 +34,13 @@ FLAGS = [
     "--enable-unsafe-swiftshader",  # software WebGL (no GPU in CI)
     "--window-size=1000,750",
 ]
-TEST_RUN_STEPS = 100  # same run as tests/test_server.py's
 #: Where the screenshot is also copied for people to look at (pytest's tmp folder otherwise).
 SCREENSHOT_COPY = os.environ.get("CLIPFIELDS_SCREENSHOT_COPY")
 
 
 @pytest.fixture(scope="module")
-def demo_run(tmp_path_factory):
-    return ensure_demo_run(
-        tmp_path_factory.getbasetemp() / "clipfields-demo-run", steps=TEST_RUN_STEPS
-    )
+def demo_run(demo_run_dir):
+    return demo_run_dir
 
 
 @pytest.fixture()

@@ -128,25 +128,26 @@ def update_run(
     config = config or UpdateConfig()
     config.check()
     done = base.updates()
-    k = done[-1] if done and not base.update_run(done[-1]).is_finished() else len(done) + 1
+    k = done[-1] if done and not base.update_run(done[-1]).is_finished() else (done or [0])[-1] + 1
     prev = base if k == 1 else base.update_run(k - 1)
     cfg = read_run_config(prev.path)
     if not cfg.get("dataset") or not DatasetFolder(cfg["dataset"]).is_dataset():
         raise RunError(f"{prev.config}: its dataset {cfg.get('dataset')!r} is gone")
     work = base.update_dir(k)
     merged_dir = DatasetFolder(work / "dataset")
-    stats: dict = {}
     if not merged_dir.observations.is_file():  # written last: the merge is not done yet
-        stats = _merge(prev, cfg, Path(capture), build, config, work, k, progress)
+        _merge(prev, cfg, Path(capture), build, config, work, k, progress)
+    stats = merged_dir.read_meta().get("update")
+    if not isinstance(stats, dict) or not {"seen", "carved", "kept", "added"} <= set(stats):
+        raise RunError(f"{merged_dir.meta}: damaged (no update record); delete {work} and rerun")
     run = base.update_run(k)
     tc = TrainConfig.from_dict(cfg["train"])
     tc.steps, tc.minutes = config.steps, None
     field, _ = load_field(prev.path)
     res = train(merged_dir.path, run.path, tc, FieldConfig.from_dict(cfg["field"]),
                 resume=run.is_run(), progress=progress, init=field)  # fmt: skip
-    return UpdateResult(run.path, k, stats.get("seen", 0), stats.get("carved", 0),
-                        stats.get("kept", 0), stats.get("added", 0), stats.get("new_labels", []),
-                        res, time.perf_counter() - t0)  # fmt: skip
+    return UpdateResult(run.path, k, stats["seen"], stats["carved"], stats["kept"],
+                        stats["added"], stats["new_labels"], res, time.perf_counter() - t0)  # fmt: skip
 
 
 def observations_of(dataset_dir: str | Path, scene_points: int) -> Observations:
@@ -164,9 +165,10 @@ def observations_of(dataset_dir: str | Path, scene_points: int) -> Observations:
 
 
 def _merge(prev: RunFolder, cfg: dict, capture: Path, build: BuildConfig | None,
-           config: UpdateConfig, work: Path, k: int, progress: bool) -> dict:  # fmt: skip
-    """Steps 1-3 and the dataset of step 4 (module docstring): write ``work/dataset`` and its
-    observations (last, the sign the merge is done); returns the counts."""
+           config: UpdateConfig, work: Path, k: int, progress: bool) -> None:  # fmt: skip
+    """Steps 1-3 and the dataset of step 4 (module docstring): write ``work/dataset`` (its
+    ``meta.json`` ``"update"``: the counts) and its observations (last, the sign the merge is
+    done)."""
     from scipy.spatial import cKDTree
 
     old = load_dataset(cfg["dataset"])
@@ -268,8 +270,9 @@ def _merge(prev: RunFolder, cfg: dict, capture: Path, build: BuildConfig | None,
                 for v in added]  # fmt: skip
     meta = {**old.meta, "vocabulary": vocab, "text_prompts": prompts, "heldout_frames": [],
             "update": {"number": k, "capture": str(capture.resolve()), "time": stamp,
-                       "replayed": int(len(take)), "new_points": int(len(new_ds)),
-                       "carved": int(carved.sum())}}  # fmt: skip
+                       "seen": int(seen.sum()), "carved": int(carved.sum()),
+                       "kept": int(keep.sum()), "added": n_new, "new_labels": added,
+                       "replayed": int(len(take)), "new_points": int(len(new_ds))}}  # fmt: skip
     merged = PointDataset(points=points, vocabulary=vocab, text_embeddings=emb, bounds=old.bounds,
                           view_embeddings=ve, view_frame=vf, scene_xyz=scene_xyz,
                           scene_rgb=scene_rgb, meta=meta)  # fmt: skip
@@ -280,8 +283,6 @@ def _merge(prev: RunFolder, cfg: dict, capture: Path, build: BuildConfig | None,
     merged_obs.save(DatasetFolder(tmp).observations)
     shutil.rmtree(out, ignore_errors=True)  # a partial one of a killed merge
     os.replace(tmp, out)
-    return {"seen": int(seen.sum()), "carved": int(carved.sum()), "kept": int(keep.sum()),
-            "added": n_new, "new_labels": added}  # fmt: skip
 
 
 def _encoder_name(info) -> str | None:

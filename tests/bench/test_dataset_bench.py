@@ -55,12 +55,13 @@ def _check_entry(r: dict):
 
 
 @pytest.fixture(scope="module")
-def apc_quick(apc_path, tmp_path_factory):
-    tmp = tmp_path_factory.mktemp("bench-ds")
-    res = bench.run_apc(True, str(tmp), capture=str(apc_path))
-    return res, tmp
+def apc_quick(bench_quick, bench_quick_result):
+    """The APC builds of the dataset part of the shared ``clipfields bench --quick`` run
+    (tests/conftest.py: ``bench.run_apc(True, ...)`` in a child) and that run's folder."""
+    return bench_quick_result["parts"]["dataset"]["apc"], bench_quick[1]
 
 
+@pytest.mark.slow  # reads the shared `clipfields bench --quick` run
 def test_apc_quick_structure(apc_quick):
     res, tmp = apc_quick
     assert set(res) == {"gt", "scores", "gt_clip"}

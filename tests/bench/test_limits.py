@@ -62,8 +62,11 @@ def test_hashgrid_floor_counts_distinct_lines_of_a_small_table():
     assert math.isfinite(f["floor_ms"]) and f["floor_ms"] > 0
 
 
-def test_measure_quick_returns_positive_numbers_and_the_gather_method():
-    m = limits.measure(quick=True)
+@pytest.mark.slow  # reads the shared `clipfields bench --quick` run
+def test_measure_quick_returns_positive_numbers_and_the_gather_method(bench_quick_result):
+    """``limits.measure(quick=True)`` as the shared ``clipfields bench --quick`` run measured
+    it (tests/conftest.py; a child process on this machine)."""
+    m = bench_quick_result["limits"]
     for key in ("threads", "memory_bandwidth_Bps", "gather_rows_per_s", "table_rows",
                 "matmul_fp32_flops", "matmul_bf16_flops"):  # fmt: skip
         assert m[key] > 0, key

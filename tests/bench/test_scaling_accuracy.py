@@ -33,8 +33,9 @@ def _check_series(s, min_sizes=3):
 
 
 @pytest.mark.slow
-def test_scaling_quick():
-    r = scaling.run(quick=True)
+def test_scaling_quick(bench_quick_result):
+    """The scaling part of the shared ``clipfields bench --quick`` run (tests/conftest.py)."""
+    r = bench_quick_result["parts"]["scaling"]
     json.dumps(r)
     for name in ("ingest", "dataset", "query"):
         _check_series(r[name])

@@ -30,7 +30,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from clipfields.bench.server_load import DEMO_VOCABULARY, ServerProcess, ensure_demo_run
+from clipfields.bench.server_load import DEMO_VOCABULARY, ServerProcess
 from conftest import count
 
 pytestmark = pytest.mark.slow
@@ -90,8 +90,8 @@ def rss_mb(pid: int) -> float:
 
 
 @pytest.fixture(scope="module")
-def demo_run(tmp_path_factory):
-    return ensure_demo_run(tmp_path_factory.getbasetemp() / "clipfields-demo-run", steps=100)
+def demo_run(demo_run_dir):
+    return demo_run_dir
 
 
 @pytest.fixture(scope="module")
@@ -368,6 +368,19 @@ class Prober:
         self._thread.join(60)
 
 
+def soak_round(srv, out: Path, requests: int, env: dict) -> dict:
+    """``requests`` mixed requests from 20 clients (``soak_client.py``, at most 170 s), then
+    the heavy pool idle again; returns the client's report (written to ``out``)."""
+    p = subprocess.run(
+        [sys.executable, str(SOAK_CLIENT), srv.url, TOKEN, str(out), "--requests", str(requests),
+         "--clients", "20", "--time-limit", "170"],
+        capture_output=True, text=True, timeout=240, env={**os.environ, **env},
+    )  # fmt: skip
+    assert p.returncode == 0, p.stderr[-3000:]
+    _wait_idle(srv, "heavy")
+    return json.loads(out.read_text())
+
+
 @pytest.mark.serial  # p99 latency and RSS while nothing else runs
 def test_soak(demo_run, tmp_path):
     """200 mixed valid/invalid requests from 20 clients (heavy uploads among them) against a
@@ -387,31 +400,16 @@ def test_soak(demo_run, tmp_path):
                 r = c.request(req.pop("method"), req.pop("url"), **req)
                 assert r.status_code in ok, (kind, r.status_code, r.text[:300])
             seq_rss = rss_mb(pid)
-            # ... and one round at the soak's own concurrency (200 requests, 20 clients): what
+            # ... and one round at the soak's own concurrency (100 requests, 20 clients): what
             # 20 clients at once build once (the worker threads' heap arenas, the allocator's
             # high-water pages at that concurrency) is part of the start too; the 200 requests
-            # after it must not add to it. (With batched queries, --batch-queries, a 60-request
-            # round left the start 7-11% below what the next 200 reached, while a 600-request
-            # soak ended below its start; one by one, the server this test starts, 200 give the
-            # start with more margin than 60 did.)
-            w = subprocess.run(
-                [sys.executable, str(SOAK_CLIENT), srv.url, TOKEN, str(tmp_path / "warm.json"),
-                 "--requests", "200", "--clients", "20", "--time-limit", "170"],
-                capture_output=True, text=True, timeout=240, env={**os.environ, **env},
-            )  # fmt: skip
-            assert w.returncode == 0, w.stderr[-3000:]
-            _wait_idle(srv, "heavy")
+            # after it must not add to it, or, when they do, one more round must not again.
+            # (With batched queries, --batch-queries, a 60-request round left the start 7-11%
+            # below what the next 200 reached, while a 600-request soak ended below its start.)
+            soak_round(srv, tmp_path / "warm.json", 100, env)
         start_rss = rss_mb(pid)
-        out = tmp_path / "soak.json"
         with Prober(srv.url, pid) as probe:
-            p = subprocess.run(
-                [sys.executable, str(SOAK_CLIENT), srv.url, TOKEN, str(out), "--requests", "200",
-                 "--clients", "20", "--time-limit", "170"],
-                capture_output=True, text=True, timeout=240, env={**os.environ, **env},
-            )  # fmt: skip
-        assert p.returncode == 0, p.stderr[-3000:]
-        res = json.loads(out.read_text())
-        _wait_idle(srv, "heavy")
+            res = soak_round(srv, tmp_path / "soak.json", 200, env)
         end_rss = rss_mb(pid)
         # A leak grows with every round; what the allocator and oneDNN's primitive cache
         # (keyed by the shapes the uploads bring) fill once stops growing. When the soak ends
@@ -419,13 +417,7 @@ def test_soak(demo_run, tmp_path):
         # that end (a CI run: 459 MB start, 547 MB end, peak 1087 MB).
         again_rss = None
         if end_rss > 1.1 * start_rss:
-            q = subprocess.run(
-                [sys.executable, str(SOAK_CLIENT), srv.url, TOKEN, str(tmp_path / "again.json"),
-                 "--requests", "200", "--clients", "20", "--time-limit", "170"],
-                capture_output=True, text=True, timeout=240, env={**os.environ, **env},
-            )  # fmt: skip
-            assert q.returncode == 0, q.stderr[-3000:]
-            _wait_idle(srv, "heavy")
+            soak_round(srv, tmp_path / "again.json", 200, env)
             again_rss = rss_mb(pid)
         alive = srv.proc.poll() is None
     lat = np.array(probe.latencies) * 1000
@@ -434,7 +426,7 @@ def test_soak(demo_run, tmp_path):
         f"\nsoak: {res['sent']} requests from {res['clients']} clients in {res['seconds']:.1f} s;"
         f" statuses {res['statuses']}; /health: {len(lat)} probes, p50 {p50:.1f} ms, p99 "
         f"{p99:.1f} ms, max {worst:.1f} ms; server RSS {seq_rss:.0f} MB after one request of "
-        f"each kind, {start_rss:.0f} MB after the 200-request round (the start), peak "
+        f"each kind, {start_rss:.0f} MB after the 100-request round (the start), peak "
         f"{probe.peak_rss:.0f} MB, {end_rss:.0f} MB at the end"
         + (f", {again_rss:.0f} MB after one more round" if again_rss is not None else "")
         + f"\nby kind: {res['by_kind']}"

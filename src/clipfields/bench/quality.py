@@ -360,7 +360,7 @@ def _build_s(s: dict) -> float:
 
 
 def summarise(scenes: dict) -> dict:
-    """Means over the test layouts, and the verdicts of the issue's targets per layout."""
+    """Means over the layouts run, and the verdicts of the issue's targets per layout."""
     homes = [s for s in scenes.values() if "layout" in s]
     out: dict = {"layouts": [s["layout"] for s in homes]}
     if not homes:
@@ -401,8 +401,9 @@ def target_rows(res: dict) -> list[list[str]]:
             met = ("yes" if b <= TARGET_BUILD_S else "no") + "; " + (
                 "yes" if f["located"] >= v["located"] else "no")  # fmt: skip
             quick = " (QUICK: a plumbing check, not the target)" if res.get("quick") else ""
+            split = "held out" if s["layout"] in TEST_LAYOUTS else "a calibration layout"
             rows.append([f"default build of a {s['capture']['frames']}-frame home (layout "
-                         f"{s['layout']}, held out) <= {TARGET_BUILD_S:g} s; field locates >= "
+                         f"{s['layout']}, {split}) <= {TARGET_BUILD_S:g} s; field locates >= "
                          f"the voxel map{quick}", measured, met])  # fmt: skip
         else:
             rows.append([f"default build, {s['scene']}: located, field vs voxel map", measured,
@@ -533,7 +534,7 @@ def report(res: dict, machine: dict | None = None) -> str:
         f, v = sm["field"], sm["voxelmap"]
         lines += [
             "",
-            f"== summary over the test layouts {sm['layouts']} (mean per layout):",
+            f"== summary over the layouts {sm['layouts']} (mean per layout):",
             f"field:     located {f['located']}/{f['present']} (mean rate "
             f"{_pct(f['located_rate'])}), recall {_pct(f['recall'])}, FPR {_pct(f['fpr'])}, "
             f"mIoU {_pct(f['miou'])}",

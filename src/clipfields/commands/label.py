@@ -26,14 +26,27 @@ FLAGS = {
 }
 
 
-def _frames(s: str) -> list[int]:
-
+def frames(s: str) -> list[int]:
+    """``--label-frames``' ``I,J,K`` as integers."""
     try:
         return [int(x) for x in s.replace(" ", "").split(",") if x]
     except ValueError:
         raise ClipFieldsError(
             f"--label-frames must be comma-separated integers, got {s!r}"
         ) from None
+
+
+def add_frame_arguments(p):
+    """``--format``, ``--stride``, ``--label-frames`` / ``--num-labelled`` and ``--seed``: which
+    frames of a capture are read and which carry labels (``label`` and ``update``)."""
+    p.add_argument("--format", default=None, help="capture format (default: auto-detect)")
+    p.add_argument("--stride", type=int, default=1, help="keep every N-th frame")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--label-frames", default=None, metavar="I,J,K",
+                   help="frames that carry labels (capture indices)")  # fmt: skip
+    g.add_argument("--num-labelled", type=int, default=None, metavar="K",
+                   help="label K frames drawn with --seed (default: every frame)")  # fmt: skip
+    p.add_argument("--seed", type=int, default=0)
 
 
 def add_arguments(p):
@@ -43,14 +56,7 @@ def add_arguments(p):
     p.add_argument("--labels", required=True, metavar="SOURCE",
                    help="gt | labelme:DIR | scores | owlv2 | owlvit | grounding-dino | detic")  # fmt: skip
     p.add_argument("-o", "--output", required=True, metavar="DATASET_DIR")
-    p.add_argument("--format", default=None, help="capture format (default: auto-detect)")
-    p.add_argument("--stride", type=int, default=1, help="keep every N-th frame")
-    g = p.add_mutually_exclusive_group()
-    g.add_argument("--label-frames", default=None, metavar="I,J,K",
-                   help="frames that carry labels (capture indices)")  # fmt: skip
-    g.add_argument("--num-labelled", type=int, default=None, metavar="K",
-                   help="label K frames drawn with --seed (default: every frame)")  # fmt: skip
-    p.add_argument("--seed", type=int, default=0)
+    add_frame_arguments(p)
     p.add_argument("--vocab", default=None, metavar="FILE|a,b,c",
                    help="label names: detector prompts (default ScanNet200) / allowed labels")  # fmt: skip
     p.add_argument("--text-encoder", default="mpnet", metavar="mpnet|minilm|PATH")
@@ -109,7 +115,7 @@ def config_from_args(args):
         labels=args.labels,
         format=args.format,
         stride=args.stride,
-        label_frames=None if args.label_frames is None else _frames(args.label_frames),
+        label_frames=None if args.label_frames is None else frames(args.label_frames),
         num_labelled=args.num_labelled,
         seed=args.seed,
         vocabulary=load_vocabulary(args.vocab),

@@ -5,7 +5,7 @@ added, the field fine-tuned; ``clipfields query RUN_DIR`` then answers from the 
 from __future__ import annotations
 
 from clipfields.commands import stopping
-from clipfields.commands.label import _frames
+from clipfields.commands.label import add_frame_arguments, frames
 from clipfields.dataset import BuildConfig
 from clipfields.runs import RunFolder
 from clipfields.update import UpdateConfig, update_run
@@ -28,14 +28,7 @@ def add_arguments(p):
     p.add_argument("capture", metavar="CAPTURE", help="the new capture (same place, same world)")
     p.add_argument("--labels", required=True, metavar="SOURCE",
                    help="how the new capture is labelled (as `clipfields label --labels`)")  # fmt: skip
-    p.add_argument("--format", default=None, help="capture format (default: auto-detect)")
-    p.add_argument("--stride", type=int, default=1, help="keep every N-th frame")
-    g = p.add_mutually_exclusive_group()
-    g.add_argument("--label-frames", default=None, metavar="I,J,K",
-                   help="frames that carry labels (capture indices)")  # fmt: skip
-    g.add_argument("--num-labelled", type=int, default=None, metavar="K",
-                   help="label K frames drawn with --seed (default: every frame)")  # fmt: skip
-    p.add_argument("--seed", type=int, default=0)
+    add_frame_arguments(p)
     p.add_argument("--replay", type=float, default=d.replay,
                    help=f"old labelled points trained beside each new one (default {d.replay:g})")  # fmt: skip
     p.add_argument("--steps", type=int, default=d.steps,
@@ -52,7 +45,7 @@ def run(args) -> int:
     resume (:mod:`clipfields.commands.stopping`): the previous memory stays what queries see
     until the update has finished."""
     bc = BuildConfig(labels=args.labels, format=args.format, stride=args.stride,
-                     label_frames=None if args.label_frames is None else _frames(args.label_frames),
+                     label_frames=None if args.label_frames is None else frames(args.label_frames),
                      num_labelled=args.num_labelled, seed=args.seed)  # fmt: skip
     cfg = UpdateConfig(replay=args.replay, steps=args.steps, tolerance=args.tolerance,
                        relative=args.relative)  # fmt: skip

@@ -19,9 +19,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from clipfields.dataset._config import BuildResult
-from clipfields.errors import DatasetError
+from clipfields.errors import DatasetError, RunError
 from clipfields.files import atomic_write_json, sha256_file
-from clipfields.runs import DatasetFolder
+from clipfields.runs import DatasetFolder, read_json
 
 PROGRESS_VERSION = 2  # 2: scene parts hold voxel keys and sums (1: voxel means)
 
@@ -48,8 +48,8 @@ def _finished(out: Path, fp: str) -> BuildResult | None:
     meta_path = DatasetFolder(out).meta
     if meta_path.is_file():
         try:
-            old = json.loads(meta_path.read_text())
-        except ValueError:  # corrupt JSON or not UTF-8
+            old = read_json(meta_path)  # depth-limited: a hostile file is refused, not recursed
+        except RunError:  # corrupt JSON, not UTF-8, not a regular file
             old = {}
         if not isinstance(old, dict):
             old = {}
@@ -91,8 +91,8 @@ def _open_ledger(
     prog = None
     if prog_path.is_file():
         try:
-            prog = json.loads(prog_path.read_text())
-        except ValueError:  # corrupt JSON or not UTF-8: start afresh
+            prog = read_json(prog_path)
+        except RunError:  # corrupt (or hostile) JSON, not UTF-8: start afresh
             prog = None
         if not isinstance(prog, dict):
             prog = None

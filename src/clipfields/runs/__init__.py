@@ -16,6 +16,10 @@ A run folder (``docs/design.md``; written by :func:`clipfields.train.train`)::
     cache/points-<key>.safetensors
                              the feature store (:mod:`clipfields.store`) of the weights and scene
     dataset/                 the dataset of ``clipfields build`` (by default)
+    updates/NNN/             update NNN (:mod:`clipfields.update`): new/ (the new capture's
+                             dataset), dataset/ (the merged one, with observations.safetensors:
+                             :class:`Observations`), run/ (the fine-tuned run, a run folder);
+                             :meth:`RunFolder.current` is the newest finished one
 
 An exported memory (:mod:`clipfields.export`): ``memory.json`` (manifest: sizes and sha256),
 ``config.json``, ``model.safetensors`` (float16), ``scene.safetensors``,
@@ -28,7 +32,8 @@ opens it without them); :func:`load_field` and :func:`check_field_files` import 
 
 The package: :mod:`._json` (:func:`read_json`), :mod:`._folders` (the names, the folder
 objects, the config and state readers), :mod:`._config` (:class:`RunConfig`),
-:mod:`._weights` (reading the weights) and :mod:`._cache` (:func:`run_store`).
+:mod:`._observations` (:class:`Observations`), :mod:`._weights` (reading the weights) and
+:mod:`._cache` (:func:`run_store`).
 """
 
 from clipfields.runs._cache import run_store

@@ -51,9 +51,13 @@ class TrainConfig:
             were trained without it and resume so.
         instance_head: train an instance head when the dataset has instance ids.
         label_balance: how batches weigh the labels: a point is drawn with probability in
-            proportion to ``(training points of its label) ** -label_balance``; 0 (runs saved
-            without this field) takes every point once an epoch, so a label is seen as often
-            as it has points; 1 draws every label equally often.
+            proportion to ``(training points of its label) ** -label_balance``; 0 (the paper's
+            sampling, and runs saved without this field) takes every point once an epoch, so a
+            label is seen as often as it has points; 1 draws every label equally often. The
+            default 0.5 was chosen on the calibration homes (layouts 1-3, the ``quality``
+            bench run with each value): the same queries located as 0, mean
+            held-out mIoU 0.975 against 0.959 (1: 0.90), the plateau reached in 34 s of
+            training against 57 s.
         decay_normalized_heads: apply ``weight_decay`` to the semantic and visual heads too
             (default True, the paper's training). Their losses see only the direction of their
             outputs, so nothing resists the decay: it shrinks those heads, which makes Adam's
@@ -85,7 +89,7 @@ class TrainConfig:
     instance_alpha: float = 1.0
     instance_normalize: bool = True
     instance_head: bool = True
-    label_balance: float = 0.0
+    label_balance: float = 0.5
     decay_normalized_heads: bool = True
     stop: str = "plateau"
     eval_every: int = 25
@@ -164,13 +168,15 @@ class TrainConfig:
 #: Named configurations. ``auto``: the defaults (see :class:`TrainConfig`; the field is sized
 #: from the dataset by :func:`clipfields.train.auto_field_config`). ``paper``: the paper's
 #: hyper-parameters (Adam lr 1e-4, 3000 steps, instance weight 100 on the plain
-#: cross-entropy, no early stop; with the paper's field). ``fast``: ``paper`` with lr 1e-3.
+#: cross-entropy, no early stop, every point once an epoch; with the paper's field). ``fast``:
+#: ``paper`` with lr 1e-3.
 #: Measured on the APC shelf scene (3 ground-truth views trained, 2 held out, paper field and
 #: batch, bf16 heads, seed 0; ``tests/test_train.py::test_apc_three_views_converges`` runs it):
 #: held-out point accuracy after 25/50/75/100 steps was 0.14/0.47/0.98/0.98 with lr 1e-4 and
 #: 0.49/0.99/0.99/0.99 with lr 1e-3, i.e. lr 1e-3 reaches the paper lr's final accuracy in
 #: about 2/3 of the steps and does not end worse (hence the default lr).
-_PAPER = {"lr": 1e-4, "instance_alpha": 100.0, "instance_normalize": False, "stop": "steps"}
+_PAPER = {"lr": 1e-4, "instance_alpha": 100.0, "instance_normalize": False, "stop": "steps",
+          "label_balance": 0.0}  # fmt: skip
 PRESETS: dict[str, dict] = {"auto": {}, "paper": _PAPER, "fast": {**_PAPER, "lr": 1e-3}}
 
 
