@@ -173,8 +173,9 @@ def test_the_instance_head_does_not_cost_semantics(tmp_path):
     """A generated room with real instance ids (ground-truth instance maps), the default
     TrainConfig and field, equal steps with and without the instance head: held-out semantic
     accuracy with the head is at least that without (to 0.1 %), and every object class asked by
-    its name lands on its class with the head. The paper's weighting (alpha 100 on the plain cross-entropy) is the check
-    that the test can fail: it loses semantic accuracy on the same steps."""
+    its name lands on its class with the head. The paper's weighting (alpha 100 on the plain
+    cross-entropy) is the check that the test can fail: it loses semantic accuracy on the same
+    steps."""
     apt = write_apartment(tmp_path / "apt", frames=60, width=160, height=120, seed=1)
     label = list(range(0, 60, 3))
     held = [f for f in range(1, 60, 6)]
@@ -196,9 +197,11 @@ def test_the_instance_head_does_not_cost_semantics(tmp_path):
     print(f"held-out semantic accuracy: with head {with_head:.4f}, without {without:.4f}, "
           f"paper weighting {paper_weight:.4f}")  # fmt: skip
     # with the head at least as good, to within 0.1 % (a clean CI run printed 0.98025 with
-    # against 0.98035 without: 2 of 20,000 held-out points); the paper's weighting costs 2 %+
+    # against 0.98035 without: 2 of 20,000 held-out points); the paper's weighting costs 1 %+
+    # (CI runs: 0.9154 against 0.9804 when every point was drawn once an epoch, 0.9707 against
+    # 0.9839 with the default label_balance 0.5, which draws rare classes more often)
     assert with_head >= without - 1e-3
-    assert paper_weight < without - 0.02  # the unscaled term does cost semantics
+    assert paper_weight < without - 0.01  # the unscaled term does cost semantics
     # every class query lands on its class, with the head (default TrainConfig, equal steps)
     mem = clipfields.load(tmp_path / "head", progress=False)
     assert "instance" in mem.field.heads  # the head was trained (real instance ids)

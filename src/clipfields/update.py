@@ -13,10 +13,12 @@ to a run, its changes carved in, its field fine-tuned.
 3. the scene becomes the kept points plus the new capture's cloud where no kept point lies
    (one voxel of the run's dataset);
 4. the field is fine-tuned from the current weights (:func:`clipfields.train.train` with
-   ``init``) on the new labelled points, a replay sample of the old ones
-   (:attr:`UpdateConfig.replay` per new point, none within two voxels of a carved point) and
-   the carved points as the everything-else class (when the vocabulary has one); labels the
-   run never had join its vocabulary;
+   ``init``, :attr:`UpdateConfig.steps` steps) on the new labelled points, a replay sample of
+   the old ones (:attr:`UpdateConfig.replay` per new point; none within two voxels of a carved
+   point, and none the new capture labels otherwise within a voxel: a gone object's base,
+   which depth cannot tell from the floor it stood on, is not replayed as that object) and the
+   carved points as the everything-else class (when the vocabulary has one); labels the run
+   never had join its vocabulary;
 5. the merged dataset and its observations go to ``RUN/updates/NNN/dataset``, the fine-tuned
    run to ``RUN/updates/NNN/run``.
 
@@ -53,8 +55,8 @@ class UpdateConfig:
     Attributes:
         replay: old labelled points trained beside each new one (a random sample of the run's
             dataset), so the fine-tuning does not forget what the new capture did not see.
-        steps: fine-tuning steps at most (the run's own training settings otherwise; its
-            plateau rule may stop sooner).
+        steps: fine-tuning steps (the run's own training settings otherwise; no plateau
+            stop: its kept-back points cover the whole scene, not the places that changed).
         tolerance, relative: the depth agreement of
             :func:`~clipfields.geometry.observe_points`, ``tolerance + relative * z`` metres.
     """
@@ -142,7 +144,9 @@ def update_run(
         raise RunError(f"{merged_dir.meta}: damaged (no update record); delete {work} and rerun")
     run = base.update_run(k)
     tc = TrainConfig.from_dict(cfg["train"])
-    tc.steps, tc.minutes = config.steps, None
+    # a fixed number of steps: the plateau rule scores kept-back points over the whole scene,
+    # blind to the few places that changed
+    tc.steps, tc.minutes, tc.stop = config.steps, None, "steps"
     field, _ = load_field(prev.path)
     res = train(merged_dir.path, run.path, tc, FieldConfig.from_dict(cfg["field"]),
                 resume=run.is_run(), progress=progress, init=field)  # fmt: skip
@@ -247,6 +251,15 @@ def _merge(prev: RunFolder, cfg: dict, capture: Path, build: BuildConfig | None,
             old.points["xyz"], distance_upper_bound=2 * voxel
         )
         far = ~np.isfinite(d)
+    if len(old) and len(pn["xyz"]):
+        # where the new capture labels the same place (within a voxel) otherwise, its label
+        # wins: a gone object's base, which depth cannot tell from the floor it stood on,
+        # is not replayed as that object
+        d, j = cKDTree(pn["xyz"]).query(old.points["xyz"], distance_upper_bound=voxel)
+        hit = np.isfinite(d)
+        contradicted = np.zeros(len(old), bool)
+        contradicted[hit] = pn["label"][j[hit]] != old.points["label"][hit]
+        far &= ~contradicted
     rng = np.random.default_rng(int(cfg["train"].get("seed", 0)) * 1_000_003 + k)
     pool = np.nonzero(far)[0]
     take = np.sort(rng.choice(pool, min(len(pool), int(round(config.replay * len(new_ds)))),
