@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from clipfields.encoders import ClipEncoder, TextEncoder
 from clipfields.errors import ClipFieldsError, RunError
 from clipfields.memory import _goal, _query, _render, _segment
 from clipfields.memory._result import QueryResult, SegmentResult, l2n
@@ -31,7 +32,7 @@ from clipfields.objects import (
     object_index,
 )
 from clipfields.render import heatmap_ply
-from clipfields.store import FeatureStore
+from clipfields.store import FeatureStore, write_store
 from clipfields.text import DEFAULT_TEMPLATE, TEMPLATES, normalize_text
 
 
@@ -51,8 +52,6 @@ def encoder_loaders(encoders: dict, has_visual: bool) -> tuple:
     def spec(info: dict):
         p = info.get("path")
         return p if p and Path(p).is_dir() else info.get("name")
-
-    from clipfields.encoders import ClipEncoder, TextEncoder
 
     tspec = spec(encoders.get("text") or {})
     cinfo = encoders.get("clip") or None
@@ -201,8 +200,6 @@ class Memory:
             options: further :class:`Memory` arguments (``object_config``, ``found_rule``,
                 ``prompt_template``).
         """
-        from clipfields.store import write_store
-
         if dataset.scene_xyz is None:
             raise RunError("the dataset has no scene cloud (PointDataset.scene_xyz)")
         fstore = write_store(None, field, dataset.scene_xyz, store, progress=progress)
