@@ -118,9 +118,12 @@ def test_random_clip_is_vit_b32_at_real_size(tmp_path):
 
 
 @pytest.mark.slow
-def test_quick_main_prints_both_scenes(capsys):
-    """The whole quick part: the kitchen numbers stay at the top level (published keys), the
-    APC builds under ``apc``; main() prints a line per build."""
+def test_quick_main_prints_both_scenes(bench_quick_result, monkeypatch, capsys):
+    """The whole quick part (the shared ``clipfields bench --quick`` run's, tests/conftest.py,
+    handed to main() instead of running it again): the kitchen numbers stay at the top level
+    (published keys), the APC builds under ``apc``; main() prints a line per build."""
+    part = {k: v for k, v in bench_quick_result["parts"]["dataset"].items() if k != "part_wall_s"}
+    monkeypatch.setattr(bench, "run", lambda quick: part if quick else pytest.fail("not quick"))
     assert bench.main(["--quick"]) == 0
     out = capsys.readouterr().out
     res = json.loads(out[: out.index("\n}\n") + 2])
