@@ -65,11 +65,13 @@ test:
 
 # Two parts: every test but the `serial` ones on all cores (pytest-xdist; a module's tests on one
 # worker, see tests/conftest.py), then the `serial` ones (latency, RSS, timed signals) alone.
+# Both share one folder ($CLIPFIELDS_TEST_SHARED) for what they build alike (the demo run).
 JOBS ?= auto
 test-all: lint setup-browser
-	$(BIN)/python -m pytest -m "not serial" -n $(JOBS) --dist loadgroup --no-loadscope-reorder -q \
-	  --durations=25
-	$(BIN)/python -m pytest -m serial -q --durations=10
+	@shared=$$(mktemp -d); export CLIPFIELDS_TEST_SHARED=$$shared; \
+	$(BIN)/python -m pytest -m "not serial" -n $(JOBS) --dist loadgroup --no-loadscope-reorder \
+	  -q --durations=25 && $(BIN)/python -m pytest -m serial -q --durations=10; \
+	rc=$$?; rm -rf $$shared; exit $$rc
 
 # The fast default set (plain `pytest` runs the same): ~1 min.
 test-fast: lint

@@ -34,13 +34,17 @@ def apc_path():
 def demo_run_dir(tmp_path_factory):
     """The small real run the server, viewer and fuzz tests share
     (:func:`clipfields.bench.server_load.ensure_demo_run`, 100 steps): built once per session,
-    for all pytest-xdist workers together (under a lock at the session's root)."""
+    for all pytest-xdist workers together (under a lock at the session's root), or once for
+    both of ``make test``'s sessions (in ``$CLIPFIELDS_TEST_SHARED``, a folder it makes)."""
     import fcntl
+    from pathlib import Path
 
     from clipfields.bench.server_load import ensure_demo_run
 
     root = tmp_path_factory.getbasetemp()
-    if os.environ.get("PYTEST_XDIST_WORKER"):
+    if os.environ.get("CLIPFIELDS_TEST_SHARED"):
+        root = Path(os.environ["CLIPFIELDS_TEST_SHARED"])
+    elif os.environ.get("PYTEST_XDIST_WORKER"):
         root = root.parent  # the session's, shared by its workers
     with open(root / "clipfields-demo-run.lock", "w") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
