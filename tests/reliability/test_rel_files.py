@@ -179,7 +179,10 @@ def test_a_signal_while_a_command_starts_is_one_line(base, sig):
         proc.send_signal(sig)
         out, err = proc.communicate(timeout=300)
         p = subprocess.CompletedProcess(proc.args, proc.returncode, out, err)
-        if p.returncode == 0:  # it had answered (a fast machine)
+        answered = "top-k points:" in out and not err.strip()
+        if p.returncode == 0 or (answered and p.returncode == -sig):
+            # it had answered (a fast machine), or the signal came as it exited after the
+            # whole answer (the CLI's handler already gone: the default action, no output)
             count("issue 28: start-up signals landing after the answer")
             continue
         one_line(p, "interrupted: ", 128 + sig, signal.Signals(sig).name)
