@@ -32,7 +32,7 @@ lock:
 	test -x .venv-lock/bin/pip-compile || ($(PYTHON) -m venv .venv-lock && \
 	  .venv-lock/bin/python -m pip install --quiet $(PIPTOOLS))
 	CUSTOM_COMPILE_COMMAND="make lock" .venv-lock/bin/pip-compile --quiet --upgrade \
-	  --generate-hashes --allow-unsafe --strip-extras --extra dev \
+	  --generate-hashes --allow-unsafe --strip-extras --extra dev --extra ray \
 	  --no-emit-index-url --no-emit-find-links \
 	  -c requirements/torch-constraint.txt -o requirements/requirements.lock pyproject.toml
 

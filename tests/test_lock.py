@@ -32,10 +32,12 @@ def pins(text: str) -> dict[str, tuple[Version, int]]:
 
 def lock_problems(pyproject: str, lock: str) -> list[str]:
     """Why the lock does not cover ``pyproject``'s requirements (empty when it does): every
-    direct dependency and every dev extra is pinned, with a version the range admits and at
-    least one hash."""
+    direct dependency and every extra's (dev, ray) is pinned, with a version the range admits
+    and at least one hash."""
     project = tomllib.loads(pyproject)["project"]
-    reqs = [*project["dependencies"], *project.get("optional-dependencies", {}).get("dev", [])]
+    reqs = [*project["dependencies"]]
+    for extra in project.get("optional-dependencies", {}).values():
+        reqs += extra
     locked = pins(lock)
     problems = []
     for r in map(Requirement, reqs):
@@ -61,6 +63,11 @@ def test_check_fails_when_a_dependency_is_added_without_relocking():
         "rich-click: in pyproject.toml, not in the lock (run `make lock`)"
     ]
     narrowed = text.replace('"numpy>=1.26"', '"numpy>=99"')
+    extra = text.replace('ray = ["ray>=2.9,<3"]', 'ray = ["ray>=2.9,<3", "rich-click>=1.8"]')
+    assert extra != text
+    assert lock_problems(extra, LOCK.read_text()) == [
+        "rich-click: in pyproject.toml, not in the lock (run `make lock`)"
+    ]
     assert any(p.startswith("numpy: lock has") for p in lock_problems(narrowed, LOCK.read_text()))
 
 
