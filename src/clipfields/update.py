@@ -44,7 +44,15 @@ from clipfields.errors import ClipFieldsError, RunError
 from clipfields.field.model import FieldConfig
 from clipfields.geometry import observe_points
 from clipfields.io import open_capture
-from clipfields.runs import DatasetFolder, Observations, RunFolder, load_field, read_run_config
+from clipfields.runs import (
+    DatasetFolder,
+    Observations,
+    RunFolder,
+    UpdateFolder,
+    load_field,
+    read_observations,
+    read_run_config,
+)
 from clipfields.train import TrainConfig, TrainResult, train
 
 
@@ -135,14 +143,15 @@ def update_run(
     cfg = read_run_config(prev.path)
     if not cfg.get("dataset") or not DatasetFolder(cfg["dataset"]).is_dataset():
         raise RunError(f"{prev.config}: its dataset {cfg.get('dataset')!r} is gone")
-    work = base.update_dir(k)
-    merged_dir = DatasetFolder(work / "dataset")
+    work = base.update(k)
+    merged_dir = work.dataset
     if not merged_dir.observations.is_file():  # written last: the merge is not done yet
         _merge(prev, cfg, Path(capture), build, config, work, k, progress)
     stats = merged_dir.read_meta().get("update")
     if not isinstance(stats, dict) or not {"seen", "carved", "kept", "added"} <= set(stats):
-        raise RunError(f"{merged_dir.meta}: damaged (no update record); delete {work} and rerun")
-    run = base.update_run(k)
+        raise RunError(f"{merged_dir.meta}: damaged (no update record); delete {work.path} and "
+                       "rerun")  # fmt: skip
+    run = work.run
     tc = TrainConfig.from_dict(cfg["train"])
     # a fixed number of steps: the plateau rule scores kept-back points over the whole scene,
     # blind to the few places that changed
@@ -154,23 +163,9 @@ def update_run(
                         stats["added"], stats["new_labels"], res, time.perf_counter() - t0)  # fmt: skip
 
 
-def observations_of(dataset_dir: str | Path, scene_points: int) -> Observations:
-    """The :class:`~clipfields.runs.Observations` a dataset folder keeps (an update's), else
-    those of a first capture: every one of ``scene_points`` seen in capture 0."""
-    d = DatasetFolder(dataset_dir)
-    if d.observations.is_file():
-        obs = Observations.load(d.observations)
-        if len(obs.first_seen) != scene_points:
-            raise RunError(f"{d.observations}: {len(obs.first_seen)} points for a scene of "
-                           f"{scene_points}")  # fmt: skip
-        return obs
-    meta = d.read_meta()
-    return Observations.first(scene_points, (meta.get("capture") or {}).get("path"))
-
-
 def _merge(prev: RunFolder, cfg: dict, capture: Path, build: BuildConfig | None,
-           config: UpdateConfig, work: Path, k: int, progress: bool) -> None:  # fmt: skip
-    """Steps 1-3 and the dataset of step 4 (module docstring): write ``work/dataset`` (its
+           config: UpdateConfig, work: UpdateFolder, k: int, progress: bool) -> None:  # fmt: skip
+    """Steps 1-3 and the dataset of step 4 (module docstring): write ``work.dataset`` (its
     ``meta.json`` ``"update"``: the counts) and its observations (last, the sign the merge is
     done)."""
     from scipy.spatial import cKDTree
@@ -178,12 +173,15 @@ def _merge(prev: RunFolder, cfg: dict, capture: Path, build: BuildConfig | None,
     old = load_dataset(cfg["dataset"])
     if old.scene_xyz is None:
         raise RunError(f"{cfg['dataset']}: the run's dataset has no scene cloud to update")
-    obs = observations_of(cfg["dataset"], len(old.scene_xyz))
+    obs = read_observations(cfg["dataset"], len(old.scene_xyz))
+    if obs is None:  # the run's own capture: every point seen in capture 0
+        first = (DatasetFolder(cfg["dataset"]).read_meta().get("capture") or {}).get("path")
+        obs = Observations.first(len(old.scene_xyz), first)
     voxel = float((old.meta.get("build") or {}).get("voxel_size") or 0.02)
     bc = replace(build or BuildConfig(), text_encoder=_encoder_name(old.meta.get("text_encoder")),
                  clip=_encoder_name(old.meta.get("clip")) or "none",
                  background=old.meta.get("background"), voxel_size=voxel)  # fmt: skip
-    new = build_dataset(capture, work / "new", bc, progress=progress)
+    new = build_dataset(capture, work.new.path, bc, progress=progress)
     new_ds = load_dataset(new.path)
     if new_ds.scene_xyz is None:
         raise RunError(f"{capture}: the new capture gave no scene cloud")
@@ -289,13 +287,12 @@ def _merge(prev: RunFolder, cfg: dict, capture: Path, build: BuildConfig | None,
     merged = PointDataset(points=points, vocabulary=vocab, text_embeddings=emb, bounds=old.bounds,
                           view_embeddings=ve, view_frame=vf, scene_xyz=scene_xyz,
                           scene_rgb=scene_rgb, meta=meta)  # fmt: skip
-    out = work / "dataset"
-    tmp = work / "dataset.partial"
-    shutil.rmtree(tmp, ignore_errors=True)
-    save_dataset(merged, tmp)
-    merged_obs.save(DatasetFolder(tmp).observations)
-    shutil.rmtree(out, ignore_errors=True)  # a partial one of a killed merge
-    os.replace(tmp, out)
+    out, tmp = work.dataset, work.partial
+    shutil.rmtree(tmp.path, ignore_errors=True)
+    save_dataset(merged, tmp.path)
+    merged_obs.save(tmp.observations)
+    shutil.rmtree(out.path, ignore_errors=True)  # a partial one of a killed merge
+    os.replace(tmp.path, out.path)
 
 
 def _encoder_name(info) -> str | None:

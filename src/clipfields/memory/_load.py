@@ -19,11 +19,11 @@ from clipfields.export import is_memory_folder, load_exported_field, open_export
 from clipfields.memory._core import Memory, encoder_loaders
 from clipfields.runs import (
     DatasetFolder,
-    Observations,
     RunFolder,
     check_field_files,
     check_run_state,
     load_field,
+    read_observations,
     read_run_config,
     run_store,
 )
@@ -97,11 +97,8 @@ def load(
         fstore, field = run_store(run_dir, store, backend=backend, progress=progress)
     observations = None
     ds = cfg.get("dataset")
-    if not exported and isinstance(ds, str) and DatasetFolder(ds).observations.is_file():
-        observations = Observations.load(DatasetFolder(ds).observations)
-        if len(observations.first_seen) != len(xyz):
-            raise RunError(f"{DatasetFolder(ds).observations}: {len(observations.first_seen)} "
-                           f"points for a scene of {len(xyz)}")  # fmt: skip
+    if not exported and isinstance(ds, str):
+        observations = read_observations(ds, len(xyz))
     if field is None:
 
         def field():

@@ -16,10 +16,12 @@ A run folder (``docs/design.md``; written by :func:`clipfields.train.train`)::
     cache/points-<key>.safetensors
                              the feature store (:mod:`clipfields.store`) of the weights and scene
     dataset/                 the dataset of ``clipfields build`` (by default)
-    updates/NNN/             update NNN (:mod:`clipfields.update`): new/ (the new capture's
-                             dataset), dataset/ (the merged one, with observations.safetensors:
-                             :class:`Observations`), run/ (the fine-tuned run, a run folder);
-                             :meth:`RunFolder.current` is the newest finished one
+    updates/NNN/             update NNN (:mod:`clipfields.update`, :class:`UpdateFolder`):
+                             frames/ (frames handed over in memory, written as a ScanNet-layout
+                             capture), new/ (the new capture's dataset), dataset/ (the merged
+                             one, with observations.safetensors: :class:`Observations`; written
+                             as dataset.partial/ and renamed), run/ (the fine-tuned run, a run
+                             folder); :meth:`RunFolder.current` is the newest finished one
 
 An exported memory (:mod:`clipfields.export`): ``memory.json`` (manifest: sizes and sha256),
 ``config.json``, ``model.safetensors`` (float16), ``scene.safetensors``,
@@ -32,14 +34,18 @@ opens it without them); :func:`load_field` and :func:`check_field_files` import 
 
 The package: :mod:`._json` (:func:`read_json`), :mod:`._folders` (the names, the folder
 objects, the config and state readers), :mod:`._config` (:class:`RunConfig`),
-:mod:`._observations` (:class:`Observations`), :mod:`._weights` (reading the weights) and
-:mod:`._cache` (:func:`run_store`).
+:mod:`._observations` (:class:`Observations`, :func:`read_observations`), :mod:`._weights`
+(reading the weights) and :mod:`._cache` (:func:`run_store`). Import from here: the private
+modules' names are not API (the trainer's helpers for writing run folders, ``is_temp_name``,
+``saved_shapes``, ``load_safetensors``, ... are re-exported for it).
 """
 
 from clipfields.runs._cache import run_store
 from clipfields.runs._config import RunConfig
 from clipfields.runs._folders import (
+    CACHE_DIR,
     CONFIG_FILE,
+    DATASET_DIR,
     MODEL_FILE,
     OPTIM_FILE,
     RUN_VERSION,
@@ -48,16 +54,28 @@ from clipfields.runs._folders import (
     DatasetFolder,
     MemoryFolder,
     RunFolder,
+    UpdateFolder,
     check_run_state,
     check_version,
+    is_temp_name,
+    is_unstarted,
+    never_checkpointed,
     read_run_config,
 )
 from clipfields.runs._json import JSON_MAX_DEPTH, read_json
-from clipfields.runs._observations import Observations
-from clipfields.runs._weights import check_field_files, load_field
+from clipfields.runs._observations import Observations, read_observations
+from clipfields.runs._weights import (
+    check_field_files,
+    check_shapes,
+    load_field,
+    load_safetensors,
+    saved_shapes,
+)
 
 __all__ = [
+    "CACHE_DIR",
     "CONFIG_FILE",
+    "DATASET_DIR",
     "JSON_MAX_DEPTH",
     "MODEL_FILE",
     "OPTIM_FILE",
@@ -69,11 +87,19 @@ __all__ = [
     "Observations",
     "RunConfig",
     "RunFolder",
+    "UpdateFolder",
     "check_field_files",
     "check_run_state",
+    "check_shapes",
     "check_version",
+    "is_temp_name",
+    "is_unstarted",
     "load_field",
+    "load_safetensors",
+    "never_checkpointed",
     "read_json",
+    "read_observations",
     "read_run_config",
     "run_store",
+    "saved_shapes",
 ]

@@ -25,7 +25,12 @@ DATASET_DIR = "dataset"  # the dataset `clipfields build` writes inside its run 
 _POINTS_CACHE = "points-{}.safetensors"
 # an exported memory (and CONFIG_FILE, MODEL_FILE, SCENE_FILE)
 UPDATES_DIR = "updates"  # a run's updates (clipfields.update): one folder each, 001, 002, ...
-UPDATE_RUN_DIR = "run"  # inside an update's folder: the fine-tuned run
+# inside an update's folder (UpdateFolder)
+UPDATE_FRAMES_DIR = "frames"  # frames handed over in memory, written as a capture
+UPDATE_NEW_DIR = "new"  # the new capture's own labelled dataset
+UPDATE_DATASET_DIR = "dataset"  # the merged dataset (and its observations)
+UPDATE_PARTIAL_DIR = "dataset.partial"  # the merged dataset while it is written
+UPDATE_RUN_DIR = "run"  # the fine-tuned run
 OBSERVATIONS_FILE = "observations.safetensors"  # inside an update's dataset folder
 MEMORY_FILE = "memory.json"
 FEATURES_FILE = "features.safetensors"
@@ -138,9 +143,13 @@ class RunFolder(_Folder):
         except (RunError, KeyError, TypeError):
             return None
 
+    def update(self, k: int) -> UpdateFolder:
+        """The folder of this run's ``k``-th update (``k >= 1``): its datasets and its run."""
+        return UpdateFolder(self.path / UPDATES_DIR / f"{int(k):03d}")
+
     def update_dir(self, k: int) -> Path:
-        """The folder of this run's ``k``-th update (``k >= 1``): its dataset and its run."""
-        return self.path / UPDATES_DIR / f"{int(k):03d}"
+        """The path of :meth:`update` ``k``."""
+        return self.update(k).path
 
     def updates(self) -> list[int]:
         """The numbers of the updates begun in this run (finished or not), ascending."""
@@ -150,8 +159,8 @@ class RunFolder(_Folder):
         return sorted(int(p.name) for p in d.iterdir() if p.name.isdigit() and p.is_dir())
 
     def update_run(self, k: int) -> RunFolder:
-        """The run of update ``k`` (:meth:`update_dir` / ``run``)."""
-        return RunFolder(self.update_dir(k) / UPDATE_RUN_DIR)
+        """The run of update ``k`` (:attr:`UpdateFolder.run`)."""
+        return self.update(k).run
 
     def is_finished(self) -> bool:
         """Whether the run's ``config.json`` says it finished (False when unreadable)."""
@@ -177,6 +186,19 @@ class RunFolder(_Folder):
         except (RunError, KeyError, TypeError):
             return None
         return want if isinstance(want, str) else None
+
+
+class UpdateFolder(_Folder):
+    """One update of a run (:mod:`clipfields.update`, ``RUN/updates/NNN``): the frames it was
+    handed (when they came in memory, written as a capture), the new capture's labelled
+    dataset, the merged dataset (written as :attr:`partial`, then renamed) and the fine-tuned
+    run."""
+
+    frames = property(lambda self: self.path / UPDATE_FRAMES_DIR)
+    new = property(lambda self: DatasetFolder(self.path / UPDATE_NEW_DIR))
+    dataset = property(lambda self: DatasetFolder(self.path / UPDATE_DATASET_DIR))
+    partial = property(lambda self: DatasetFolder(self.path / UPDATE_PARTIAL_DIR))
+    run = property(lambda self: RunFolder(self.path / UPDATE_RUN_DIR))
 
 
 class MemoryFolder(_Folder):

@@ -1,6 +1,7 @@
 """When a memory's scene points were seen, and what later views carved away
 (:mod:`clipfields.update`): :class:`Observations`, kept in an update's dataset folder
-(``observations.safetensors``, :attr:`DatasetFolder.observations`) and read back with it.
+(:attr:`~clipfields.runs.DatasetFolder.observations`) and read back with it by
+:func:`read_observations` (the one reader: the update and the memory both call it).
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ import numpy as np
 
 from clipfields.errors import RunError
 from clipfields.files import atomic_save_safetensors
+from clipfields.runs._folders import DatasetFolder
 
 
 @dataclass
@@ -69,6 +71,23 @@ class Observations:
                 or {len(obs.gone_label), len(obs.gone_last_seen), len(obs.gone_in)} != {g}):  # fmt: skip
             raise RunError(f"{path}: observations of inconsistent lengths")
         return obs
+
+
+def read_observations(dataset_dir: str | Path, scene_points: int) -> Observations | None:
+    """The :class:`Observations` a dataset folder keeps (an update's merged dataset), checked
+    against the scene cloud of ``scene_points`` points they describe; None for a dataset
+    without (a first capture's: every point seen in capture 0, :meth:`Observations.first`).
+
+    Raises:
+        RunError: naming the file, when it is damaged or describes another number of points.
+    """
+    path = DatasetFolder(dataset_dir).observations
+    if not path.is_file():
+        return None
+    obs = Observations.load(path)
+    if len(obs.first_seen) != scene_points:
+        raise RunError(f"{path}: {len(obs.first_seen)} points for a scene of {scene_points}")
+    return obs
 
 
 _ARRAYS = ("first_seen", "last_seen", "gone_xyz", "gone_label", "gone_last_seen", "gone_in")

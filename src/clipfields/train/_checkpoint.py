@@ -27,9 +27,9 @@ from clipfields.runs import (
     RUN_VERSION,
     SCENE_FILE,
     STATE_FILE,
+    load_safetensors,
     read_json,
 )
-from clipfields.runs._weights import load_safetensors
 from clipfields.train._signals import is_disk_full
 from clipfields.train._trainer import Trainer, _opt_kind
 

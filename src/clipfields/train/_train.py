@@ -16,24 +16,23 @@ from clipfields.errors import ClipFieldsError, RunError
 from clipfields.field.model import FieldConfig
 from clipfields.files import atomic_write_json
 from clipfields.runs import (
+    CACHE_DIR,
     CONFIG_FILE,
+    DATASET_DIR,
     MODEL_FILE,
     OPTIM_FILE,
     RUN_VERSION,
     SCENE_FILE,
     STATE_FILE,
+    check_shapes,
     check_version,
-    read_json,
-    read_run_config,
-)
-from clipfields.runs._folders import (
-    CACHE_DIR,
-    DATASET_DIR,
     is_temp_name,
     is_unstarted,
     never_checkpointed,
+    read_json,
+    read_run_config,
+    saved_shapes,
 )
-from clipfields.runs._weights import check_shapes, saved_shapes
 from clipfields.train._auto import auto_field_config
 from clipfields.train._checkpoint import (
     _copy_scene,
