@@ -49,13 +49,13 @@ demo: setup
 
 # ruff, then the import layers ([tool.importlinter] in pyproject.toml: no upward import, no cycle).
 lint: setup
-	$(BIN)/ruff check src tests
-	$(BIN)/ruff format --check src tests
+	$(BIN)/ruff check src tests benchmarks experiments
+	$(BIN)/ruff format --check src tests benchmarks experiments
 	$(BIN)/lint-imports --no-cache
 
 format: setup
-	$(BIN)/ruff format src tests
-	$(BIN)/ruff check --fix src tests
+	$(BIN)/ruff format src tests benchmarks experiments
+	$(BIN)/ruff check --fix src tests benchmarks experiments
 
 # The whole suite, slow real-data tests included (what CI runs; <= 15 min on 2 cores), then
 # its total wall time, lint and setup included ("make test: N s"; printed when it fails too).
@@ -77,8 +77,10 @@ test-all: lint setup-browser
 test-fast: lint
 	$(BIN)/python -m pytest -q
 
+# The performance suite (benchmarks/, beside the package; docs/benchmarks.md): bench.json and
+# bench.md in bench-out/. `python -m benchmarks.runner --help` for its options.
 bench: setup
-	$(BIN)/clipfields bench
+	$(BIN)/python -m benchmarks.runner
 
 clean:
 	rm -rf $(VENV) .venv-lock build *.egg-info

@@ -51,6 +51,7 @@ OPERATION_LIST = [
     ("POST", "/localize"),
     ("GET", "/viewer/points"),
     ("POST", "/viewer/scores"),
+    ("GET", "/viewer/objects"),
 ]
 
 
@@ -60,7 +61,8 @@ def test_the_fuzzed_operations_are_all_of_the_schema(clip_schema):
 
 
 #: Operations that take no input have no schema-violating request to generate.
-NO_INPUT = {("GET", "/health"), ("GET", "/info"), ("GET", "/viewer/points")}
+NO_INPUT = {("GET", "/health"), ("GET", "/info"), ("GET", "/viewer/points"),
+            ("GET", "/viewer/objects")}  # fmt: skip
 CASES = [(m, p, "positive") for m, p in OPERATION_LIST] + [
     (m, p, "negative") for m, p in OPERATION_LIST if (m, p) not in NO_INPUT
 ]

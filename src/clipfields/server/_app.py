@@ -55,7 +55,7 @@ from clipfields.server._schemas import (
     SegmentRequest,
     SegmentResponse,
 )
-from clipfields.viewer import DEFAULT_MAX_POINTS, STATIC_DIR, encode_scores
+from clipfields.viewer import DEFAULT_MAX_POINTS, STATIC_DIR, encode_scores, object_list
 
 
 def create_app(
@@ -347,7 +347,7 @@ def _image_routes(app: FastAPI, memory, run: _RunView, cpu, heavy: WorkPool, max
 
 def _viewer_routes(app: FastAPI, memory, run: _RunView, cpu) -> None:
     """The viewer's page (``/``, ``/viewer``, ``/viewer/``), its data (``/viewer/points``,
-    ``/viewer/scores``) and static files (``/viewer/static/``)."""
+    ``/viewer/scores``, ``/viewer/objects``) and static files (``/viewer/static/``)."""
 
     @app.get("/", include_in_schema=False)
     async def root():
@@ -388,5 +388,11 @@ def _viewer_routes(app: FastAPI, memory, run: _RunView, cpu) -> None:
             return encode_scores(np.asarray(result.scores)[run.viewer_index])
 
         return Response(await cpu(request, work), media_type="application/octet-stream")
+
+    @app.get("/viewer/objects", tags=["viewer"], dependencies=_AUTH)
+    async def viewer_objects(request: Request) -> dict:
+        """The scene's objects (label, point count, box, first and last capture seen) and what
+        the latest update changed (new, moved, gone): :func:`clipfields.viewer.object_list`."""
+        return await cpu(request, object_list, memory)
 
     app.mount("/viewer/static", StaticFiles(directory=STATIC_DIR), name="viewer-static")

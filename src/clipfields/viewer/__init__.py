@@ -9,6 +9,8 @@ server's endpoints:
   :func:`encode_points` (float32 xyz + uint8 rgb);
 - ``POST /viewer/scores`` ``{text, mode}``: one float32 score per served point
   (:func:`encode_scores`), in the same order;
+- ``GET /viewer/objects``: the scene's objects and what the latest update changed
+  (:func:`object_list`), listed beside the cloud; a click frames and outlines one;
 - ``POST /query`` and ``POST /goto`` for the best point, the best object (its label and 3D
   box, outlined) and the look-at goal it marks; a query the memory says is not in the scene is
   shown as "not found" and gets no goal.
@@ -27,6 +29,20 @@ import struct
 from pathlib import Path
 
 import numpy as np
+
+from clipfields.viewer._objects import NEW_FRACTION, object_list
+
+__all__ = [
+    "DEFAULT_MAX_POINTS",
+    "NEW_FRACTION",
+    "STATIC_DIR",
+    "decode_points",
+    "decode_scores",
+    "encode_points",
+    "encode_scores",
+    "object_list",
+    "subsample_indices",
+]
 
 #: Folder of the page's files (HTML, JS, the three.js bundle and its licence).
 STATIC_DIR = Path(__file__).resolve().parent / "static"

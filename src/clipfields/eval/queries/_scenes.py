@@ -84,10 +84,10 @@ APARTMENT_TRAIN = {"preset": "fast", "steps": 400, "seed": 0, "hidden": 128,
 
 
 def apartment_scene() -> QueryScene:
-    """The synthetic apartment (:mod:`clipfields.bench.apartment`, the fixed layout 0): 120
+    """The synthetic apartment (:mod:`benchmarks.apartment`, the fixed layout 0): 120
     views at 192x144, labels from every fourth; the capture is ``$CLIPFIELDS_APARTMENT``
     (default ``cache_dir()/data/apartment-0-120-192x144``), written beforehand with
-    ``python -m clipfields.bench.apartment DIR --frames 120 --width 192 --height 144 --seed 0``
+    ``python -m benchmarks.apartment DIR --frames 120 --width 192 --height 144 --seed 0``
     (the evaluation does not import the benchmarks)."""
     import os
 
@@ -97,7 +97,7 @@ def apartment_scene() -> QueryScene:
     cap = Path(env) if env else cache_dir() / "data" / "apartment-0-120-192x144"
     if not (cap / "apartment.json").is_file():
         raise ClipFieldsError(
-            f"{cap}: no apartment capture; write it with python -m clipfields.bench.apartment "
+            f"{cap}: no apartment capture; write it with python -m benchmarks.apartment "
             f"{cap} --frames 120 --width 192 --height 144 --seed 0 (or set CLIPFIELDS_APARTMENT)"
         )
     return QueryScene(
@@ -117,11 +117,11 @@ HOME_FRAMES, HOME_SIZE = 60, (192, 144)
 
 
 def home_scene(layout: int) -> QueryScene:
-    """Generated home ``layout`` (:func:`clipfields.bench.apartment.build_apartment`; layouts
+    """Generated home ``layout`` (:func:`benchmarks.apartment.build_apartment`; layouts
     1-3 calibrate, 4-7 are held out): 60 views at 192x144, labels from every third view, its
     query file (``home_queries``) beside the capture as ``queries.json``. The capture is
     ``$CLIPFIELDS_HOMES/home-K`` (default ``cache_dir()/data/home-K-60-192x144``), written
-    beforehand with ``python -m clipfields.bench.apartment DIR --layout K --frames 60 --width
+    beforehand with ``python -m benchmarks.apartment DIR --layout K --frames 60 --width
     192 --height 144 --queries DIR/queries.json``."""
     import os
 
@@ -134,7 +134,7 @@ def home_scene(layout: int) -> QueryScene:
     if not (cap / "apartment.json").is_file() or not (cap / "queries.json").is_file():
         raise ClipFieldsError(
             f"{cap}: no home capture with its queries; write it with python -m "
-            f"clipfields.bench.apartment {cap} --layout {layout} --frames {HOME_FRAMES} --width "
+            f"benchmarks.apartment {cap} --layout {layout} --frames {HOME_FRAMES} --width "
             f"{w} --height {h} --queries {cap / 'queries.json'} (or set CLIPFIELDS_HOMES)"
         )
     return QueryScene(
