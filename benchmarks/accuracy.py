@@ -1,7 +1,7 @@
 """Time-to-accuracy benchmark: held-out mIoU against wall-clock training time (APC shelf).
 
-``python -m clipfields.bench.accuracy [--quick] [-o DIR]``; :func:`run` returns the numbers
-(used by ``clipfields bench``).
+``python -m benchmarks.accuracy [--quick] [-o DIR]``; :func:`run` returns the numbers
+(used by ``python -m benchmarks.runner``).
 
 The demo's setting (:mod:`clipfields.demo`): a dataset from the 3 ground-truth-labelled views
 (frames 0, 5, 10; mpnet text, CLIP off), the demo's compact field
@@ -33,7 +33,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from clipfields.bench import save_figure
+from benchmarks import save_figure
 from clipfields.dataset import BuildConfig, build_dataset, load_dataset
 from clipfields.encoders import TextEncoder
 from clipfields.eval.apc import (
@@ -161,7 +161,7 @@ def run(quick: bool = False, limits: dict | None = None, out_dir: str | Path | N
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m clipfields.bench.accuracy", description=__doc__)
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.accuracy", description=__doc__)
     ap.add_argument("--quick", action="store_true", help="a few short chunks only")
     ap.add_argument("-o", "--out", default=None, help="folder for the PNG curve and JSON")
     a = ap.parse_args(argv)

@@ -31,9 +31,9 @@ rooms (deterministic for a ``seed``)::
                                  layout 0's files stay byte for byte what they were)
 
 It lives in the package (not only in the tests) because the room-scale benchmark
-(:mod:`clipfields.bench.room`) builds it too; ``tests/scenes/apartment.py`` re-exports it.
+(:mod:`benchmarks.room`) builds it too; ``tests/scenes/apartment.py`` re-exports it.
 
-CLI: ``python -m clipfields.bench.apartment OUT [--layout K] [--frames N] [--width W] [--height
+CLI: ``python -m benchmarks.apartment OUT [--layout K] [--frames N] [--width W] [--height
 H] [--seed S] [--color-format jpg|png] [--queries FILE]``.
 """
 
@@ -73,7 +73,7 @@ ALL_OBJECT_CLASSES = [c for c in ALL_CLASSES[1:] if c not in STRUCTURE]
 CALIBRATION_LAYOUTS = (1, 2, 3)
 TEST_LAYOUTS = (4, 5, 6, 7)
 #: The fixed query bank :func:`home_queries` draws from.
-HOMES_QUERY_BANK = Path(__file__).resolve().parents[1] / "data" / "queries-homes.json"
+HOMES_QUERY_BANK = Path(__file__).resolve().parent / "data" / "queries-homes.json"
 
 WIDTH_M, DEPTH_M, HEIGHT_M = 8.0, 6.0, 2.6
 WALL = 0.1  # wall thickness, metres
@@ -1025,7 +1025,7 @@ def write_home_queries(path: str | Path, apt: Apartment, bank=None) -> Path:
     doc = {
         "scene": f"home-{apt.layout}",
         "layout": apt.layout,
-        "about": f"Queries for generated home layout {apt.layout} (clipfields.bench.apartment), "
+        "about": f"Queries for generated home layout {apt.layout} (benchmarks.apartment), "
         "drawn from data/queries-homes.json by home_queries: the bank's queries of the classes "
         "the layout has, and as 'absent' its absent things and the queries of the classes it "
         f"lacks. Split '{home_split(apt.layout)}': layouts {list(CALIBRATION_LAYOUTS)} choose "

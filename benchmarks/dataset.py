@@ -1,4 +1,4 @@
-"""Dataset builder benchmark: ``python -m clipfields.bench.dataset [--quick]``.
+"""Dataset builder benchmark: ``python -m benchmarks.dataset [--quick]``.
 
 Times :func:`clipfields.dataset.build_dataset` on the two real scenes, each build in a fresh
 child process so its peak RSS is its own and nothing run before counts:
@@ -29,6 +29,7 @@ import subprocess
 import sys
 import tempfile
 
+from benchmarks import child_env
 from clipfields.dataset import BuildConfig, build_dataset
 from clipfields.labels import LabelInstance, LabelSource
 from clipfields.paths import sample_scene
@@ -107,13 +108,15 @@ def _child(capture: str, out: str, config: dict) -> dict:
 
 
 def _in_child(call: str, what: str) -> dict:
-    """Run ``call`` (a Python expression on ``clipfields.bench``'s modules returning a JSON-able
+    """Run ``call`` (a Python expression on ``benchmarks``'s modules returning a JSON-able
     value) in a fresh interpreter; returns its value."""
     code = (
-        "import json; from clipfields.bench import dataset, models; "
+        "import json; from benchmarks import dataset, models; "
         f"print('RESULT ' + json.dumps({call}))"
     )
-    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    p = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, env=child_env()
+    )
     if p.returncode != 0:
         raise RuntimeError(f"dataset bench child ({what}) failed:\n{p.stderr[-3000:]}")
     line = [ln for ln in p.stdout.splitlines() if ln.startswith("RESULT ")][-1]
@@ -180,7 +183,7 @@ def _line(name: str, r: dict) -> str:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(
-        prog="python -m clipfields.bench.dataset",
+        prog="python -m benchmarks.dataset",
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )

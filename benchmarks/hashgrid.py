@@ -1,7 +1,7 @@
 """Hash grid benchmark: C++ kernel vs the PyTorch reference, and TableAdam, at the paper config.
 
-``python -m clipfields.bench.hashgrid [--quick]`` prints a table; :func:`run` returns the
-numbers (used by ``clipfields bench``). Paper config: 18 levels x 8 features, 2**20 rows per
+``python -m benchmarks.hashgrid [--quick]`` prints a table; :func:`run` returns the numbers
+(used by ``python -m benchmarks.runner``). Paper config: 18 levels x 8 features, 2**20 rows per
 hashed level, base resolution 16, scale 2 (3 dense + 15 hashed levels, 490 MiB float32 table);
 batch 12,544 uniform random points in ``[0,1]^3``.
 
@@ -21,8 +21,7 @@ import time
 
 import torch
 
-from clipfields.field import cpp
-from clipfields.field.hashgrid import HashGrid, HashGridConfig
+from clipfields.field import HashGrid, HashGridConfig, cpp
 from clipfields.field.optim import TableAdam
 
 BATCH = 12544
@@ -204,7 +203,7 @@ def format_table(r: dict) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m clipfields.bench.hashgrid", description=__doc__)
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.hashgrid", description=__doc__)
     ap.add_argument("--quick", action="store_true", help="fewer repetitions")
     ap.add_argument("--json", help="also write the numbers to this JSON file")
     ap.add_argument("--compare-layouts", action="store_true",

@@ -1,6 +1,6 @@
 """Ingest benchmark: decode + unproject + voxel-fuse the 7-Scenes kitchen.
 
-``python -m clipfields.bench.ingest [--quick] [--workers N] [--voxel M]``: all 1000 frames
+``python -m benchmarks.ingest [--quick] [--workers N] [--voxel M]``: all 1000 frames
 (``--quick``: the first 100) at 1 cm voxels. Reports frames/s (wall clock), the process's CPU
 time per frame (user + system, all threads: a load-independent cost), the machine's load
 average at the start (other processes share the cores), peak RSS (``resource.getrusage``,
@@ -96,7 +96,7 @@ def run(quick: bool = False, workers: int | None = None, voxel: float = 0.01) ->
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m clipfields.bench.ingest", description=__doc__)
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.ingest", description=__doc__)
     ap.add_argument("--quick", action="store_true", help="100 frames instead of 1000")
     ap.add_argument("--workers", type=int, default=None, help="decoding threads")
     ap.add_argument("--voxel", type=float, default=0.01, help="voxel size, m")

@@ -1,6 +1,7 @@
 """The machine's own limits, measured in the same run as our numbers.
 
-Every timed number in ``clipfields bench`` is reported next to a floor derived from these:
+Every timed number of ``python -m benchmarks.runner`` is reported next to a floor derived from
+these:
 
 - memory bandwidth (a large ``numpy`` copy, one thread or all, bytes read + written per
   second);
@@ -28,8 +29,7 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 import torch
 
-from clipfields.field import cpp
-from clipfields.field.hashgrid import HashGridConfig
+from clipfields.field import HashGridConfig, cpp
 
 
 def _best_time(fn, repeats: int) -> float:

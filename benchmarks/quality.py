@@ -1,11 +1,11 @@
 """Quality against wall time: the default build's field beside the voxel map (issue 25).
 
-``python -m clipfields.bench.quality [--quick] [--layouts 4,5,6,7] [--no-apc] [-o OUT.json]``;
-:func:`run` returns the numbers (``clipfields bench`` part ``quality``).
+``python -m benchmarks.quality [--quick] [--layouts 4,5,6,7] [--no-apc] [-o OUT.json]``;
+:func:`run` returns the numbers (``python -m benchmarks.runner`` part ``quality``).
 
 Scenes, each in its own child process (so its peak RSS is its own):
 
-- **generated homes**, every layout of :data:`~clipfields.bench.apartment.TEST_LAYOUTS` (4-7:
+- **generated homes**, every layout of :data:`~benchmarks.apartment.TEST_LAYOUTS` (4-7:
   never used to choose a setting; layouts 1-3 calibrate): ``write_apartment(DIR, frames=60,
   width=192, height=144, seed=0, layout=K)``, ground truth on every 3rd frame, then the
   default build, exactly ``clipfields build DIR --labels gt --label-frames 0,3,... --clip none``:
@@ -67,11 +67,11 @@ from types import SimpleNamespace
 import numpy as np
 from scipy.spatial import cKDTree
 
+from benchmarks import save_figure
+from benchmarks.apartment import TEST_LAYOUTS, write_apartment, write_home_queries
+from benchmarks.room import run_child
+from benchmarks.runner import machine_description
 from clipfields import cpu
-from clipfields.bench import save_figure
-from clipfields.bench.apartment import TEST_LAYOUTS, write_apartment, write_home_queries
-from clipfields.bench.room import run_child
-from clipfields.bench.runner import machine_description
 from clipfields.dataset import BuildConfig, build_dataset, load_dataset
 from clipfields.encoders import TextEncoder
 from clipfields.eval.apc import heldout_scores
@@ -551,7 +551,7 @@ def report(res: dict, machine: dict | None = None) -> str:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m clipfields.bench.quality", description=__doc__,
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.quality", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
     ap.add_argument("--quick", action="store_true", help="layout 4, tiny capture, 20 steps")
     ap.add_argument(

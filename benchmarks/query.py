@@ -1,7 +1,7 @@
 """Query benchmark: text query latency, segmentation of a view, look_at.
 
-``python -m clipfields.bench.query [--quick]`` prints a table; :func:`run` returns the numbers
-(used by ``clipfields bench``).
+``python -m benchmarks.query [--quick]`` prints a table; :func:`run` returns the numbers
+(used by ``python -m benchmarks.runner``).
 
 - **text query** on scenes of 50k, 200k and 1M points: :meth:`Memory.query` end to end
   (Sentence-BERT encoding of a query never seen before, the scores of the feature store, the
@@ -35,7 +35,7 @@ import numpy as np
 import torch
 
 from clipfields.encoders import TextEncoder
-from clipfields.field.model import ClipField, FieldConfig
+from clipfields.field import ClipField, FieldConfig
 from clipfields.memory import Memory
 from clipfields.store import FeatureStore, HeadStore
 
@@ -139,7 +139,7 @@ def bench_text_encoding(enc, queries: list[str]) -> dict:
     layers' FLOPs (2 x their parameters x the padded tokens) at the best fp32 rate torch
     measures here, that of a 2048^3 product (or of the feed-forward layer's shape at that many
     tokens, were it higher). Target (issue 19): <= 25 ms for a query's text."""
-    from clipfields.bench.limits import matmul_flops
+    from benchmarks.limits import matmul_flops
     from clipfields.text import DEFAULT_TEMPLATE, template_texts
 
     torch_enc = TextEncoder(enc.enc.path, backend="torch")
@@ -291,7 +291,7 @@ def text_query_floors(text_query: dict, text_encoding: dict, limits: dict | None
 
 def run(quick: bool = False, limits: dict | None = None) -> dict:
     """Run the query benchmark; returns a nested dict of timings. ``limits`` (the machine's,
-    :func:`clipfields.bench.limits.measure`) gives the text queries their floors."""
+    :func:`benchmarks.limits.measure`) gives the text queries their floors."""
     enc = _Encoder()
     sizes = [5_000, 20_000] if quick else [50_000, 200_000, 1_000_000]
     res = {
@@ -313,7 +313,7 @@ def run(quick: bool = False, limits: dict | None = None) -> dict:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m clipfields.bench.query", description=__doc__)
+    p = argparse.ArgumentParser(prog="python -m benchmarks.query", description=__doc__)
     p.add_argument("--quick", action="store_true", help="small sizes (smoke test)")
     args = p.parse_args(argv)
     r = run(args.quick)

@@ -1,11 +1,11 @@
 """Room-scale benchmark: build, export, load and query whole scenes, with the paper's field.
 
-``python -m clipfields.bench.room [--quick] [--only apartment|kitchen] [--keep DIR]``
+``python -m benchmarks.room [--quick] [--only apartment|kitchen] [--keep DIR]``
 (``--requery DIR``: only time the queries and cold starts again on the memories ``--keep``
 left); :func:`run`
-returns the numbers (``clipfields bench`` part ``room``). Two scenes:
+returns the numbers (``python -m benchmarks.runner`` part ``room``). Two scenes:
 
-- ``apartment``: the generated four-room apartment (:mod:`clipfields.bench.apartment`, 25
+- ``apartment``: the generated four-room apartment (:mod:`benchmarks.apartment`, 25
   classes with exact labels; 200 frames at 320x240), ground-truth labels on every 4th frame,
   the scene fused at the default 2 cm. Then ``apartment.dense``: the same run with its scene
   fused again at 1 cm (:func:`child_refuse`, ~2 M points: the size of the load + query memory
@@ -13,7 +13,7 @@ returns the numbers (``clipfields bench`` part ``room``). Two scenes:
   training steps, the dense scene at 1.4 cm, and a compact field (:data:`QUICK_FIELD`, a
   smoke test of the stages: its sizes and times are not the paper field's).
 - ``kitchen``: the 1000-frame 7-Scenes RedKitchen (no labels: three depth-band masks on 20
-  labelled frames, :class:`~clipfields.bench.dataset.DepthBandSource`; a scale test, its
+  labelled frames, :class:`~benchmarks.dataset.DepthBandSource`; a scale test, its
   answers mean nothing), at 2 cm (pinned: the automatic voxel would be 1 cm). ``--quick``: every
   20th frame, the compact field.
 
@@ -55,10 +55,11 @@ import time
 from pathlib import Path
 
 import clipfields
-from clipfields.bench.apartment import APARTMENT_CLASSES, build_apartment, write_apartment
-from clipfields.bench.dataset import DepthBandSource
-from clipfields.bench.limits import memory_bandwidth
-from clipfields.bench.query import QUERIES, _Encoder
+from benchmarks import child_env
+from benchmarks.apartment import APARTMENT_CLASSES, build_apartment, write_apartment
+from benchmarks.dataset import DepthBandSource
+from benchmarks.limits import memory_bandwidth
+from benchmarks.query import QUERIES, _Encoder
 from clipfields.dataset import BuildConfig, build_dataset
 from clipfields.encoders import TextEncoder
 from clipfields.export import export_memory
@@ -68,9 +69,16 @@ from clipfields.ingest import ingest, pixel_stride_for
 from clipfields.io import open_capture
 from clipfields.memory import Memory
 from clipfields.paths import sample_scene
-from clipfields.runs import RunFolder, run_store
+from clipfields.runs import (
+    CACHE_DIR,
+    OPTIM_FILE,
+    RunFolder,
+    load_field,
+    read_run_config,
+    run_store,
+)
 from clipfields.store import FeatureStore, HeadStore, read_scene
-from clipfields.train import TrainConfig, load_field, read_run_config, train
+from clipfields.train import TrainConfig, train
 
 TARGET_LOAD_QUERY_RSS_GB = 2.0
 TARGET_RSS_POINTS = 2_000_000
@@ -317,17 +325,17 @@ def child_query(path: str, n_queries: int) -> dict:
 
 _CODE = """
 import json, sys
-from clipfields.bench import {module}
+from benchmarks import {module}
 sys.stdout.write("\\n@@RESULT@@" + json.dumps({module}.{call}, default=float))
 """
 
 
 def run_child(module: str, call: str) -> dict:
-    """Run ``clipfields.bench.<module>.<call>`` in a fresh interpreter (so its peak RSS is its
+    """Run ``benchmarks.<module>.<call>`` in a fresh interpreter (so its peak RSS is its
     own) and return its JSON value; the bench parts' one way to run a stage apart."""
     # passive OpenMP waiting, as the CLI sets it (clipfields.cli): with the default spinning,
     # an mpnet query ran many times slower on the busy 2-core machine
-    env = {**os.environ, "OMP_WAIT_POLICY": os.environ.get("OMP_WAIT_POLICY", "PASSIVE")}
+    env = child_env(OMP_WAIT_POLICY=os.environ.get("OMP_WAIT_POLICY", "PASSIVE"))
     p = subprocess.run([sys.executable, "-c", _CODE.format(module=module, call=call)],
                        capture_output=True, text=True, env=env)  # fmt: skip
     if p.returncode != 0 or "@@RESULT@@" not in p.stdout:
@@ -346,7 +354,7 @@ def child_refuse(capture: str, src_run: str, dst_run: str, voxel: float) -> dict
     """A copy of a run (no cache) whose scene is the capture fused at ``voxel`` metres with the
     builder's fusion code and pixel stride: the same field over a denser scene."""
 
-    shutil.copytree(src_run, dst_run, ignore=shutil.ignore_patterns("cache", "optimizer.*"))
+    shutil.copytree(src_run, dst_run, ignore=shutil.ignore_patterns(CACHE_DIR, OPTIM_FILE))
     cap = open_capture(capture)
     t0 = time.perf_counter()
     res = ingest(cap, voxel_size=voxel, pixel_stride=pixel_stride_for(cap.read(0), voxel))
@@ -483,7 +491,7 @@ def run(
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m clipfields.bench.room", description=__doc__,
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.room", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
     ap.add_argument(
         "--quick", action="store_true", help="small apartment, every 10th kitchen frame"

@@ -1,7 +1,11 @@
-"""``clipfields bench``: one runner for every benchmark part.
+"""``python -m benchmarks.runner``: one runner for every benchmark part.
 
-Each part is a module ``clipfields.bench.<part>`` with ``run(quick: bool) -> dict``. The runner
-measures the machine's limits first (:mod:`clipfields.bench.limits`), runs the parts, writes
+Run from the repository root: ``python -m benchmarks.runner [--quick] [--only PART]
+[-o DIR]``, or ``--report DIR/bench.json`` to re-render an earlier run's table.
+
+Each part is a module ``benchmarks.<part>`` with ``run(quick: bool) -> dict``, listed in
+:data:`PARTS` (a new part is a module and its name there). The runner
+measures the machine's limits first (:mod:`benchmarks.limits`), runs the parts, writes
 ``bench.json`` and ``bench.md`` to the output folder, and prints the markdown table last.
 Each part runs in its own interpreter (so peak RSS figures are the part's own). A part that
 fails is reported as failed (with its log tail) and makes the exit code non-zero.
@@ -9,6 +13,7 @@ fails is reported as failed (with its log tail) and makes the exit code non-zero
 
 from __future__ import annotations
 
+import argparse
 import datetime as _dt
 import json
 import platform
@@ -17,13 +22,16 @@ import sys
 import time
 from pathlib import Path
 
+from benchmarks import child_env
+from benchmarks import limits as _limits
+from benchmarks import query as _query
+from benchmarks.train import POINTS_PER_S_AIM
 from clipfields import cpu
-from clipfields.bench import limits as _limits
-from clipfields.bench import query as _query
-from clipfields.bench.train import POINTS_PER_S_AIM
+from clipfields.cli import set_threading_policy
 from clipfields.errors import ClipFieldsError
 from clipfields.files import atomic_write_bytes, atomic_write_json
 
+#: The parts, in the order they run: each a module ``benchmarks.<part>`` with ``run(quick)``.
 PARTS = [
     "hashgrid", "train", "ingest", "dataset", "query", "server_load", "scaling", "accuracy", "room",
     "quality",
@@ -79,7 +87,7 @@ def _fmt(v) -> str:
 
 def ratios(result: dict) -> dict:
     """Measured time / the floor the machine's limits allow, measured in the same run (1.0 =
-    at the floor; see :mod:`clipfields.bench.limits` for what each floor assumes)."""
+    at the floor; see :mod:`benchmarks.limits` for what each floor assumes)."""
     lim, parts, out = result["limits"], result["parts"], {}
     h = parts.get("hashgrid", {})
     if "cpp" in h:
@@ -216,7 +224,7 @@ def targets(result: dict) -> list[tuple[str, str, str]]:
             f">= {rate:,} points/s (aim {aim:,})",
             f"{t['step_ms']:.1f} ms, {pts:,.0f} points/s", met,
         ))  # fmt: skip
-        if "step_floor_ms" in t:  # issue 19: the step near its floor (bench/train.py)
+        if "step_floor_ms" in t:  # issue 19: the step near its floor (benchmarks/train.py)
             lim = tg.get("step_over_floor")
             rows.append((f"training step / its floor <= x{lim:g} ({t.get('heads_path')})",
                          f"floor {t['step_floor_ms']:.1f} ms: x{t['step_over_floor']:.2f}",
@@ -429,7 +437,7 @@ def run(quick: bool = False, only: list[str] | None = None, out_dir: str | Path 
 
 _CHILD = """
 import inspect, json, sys
-from clipfields.bench import {part} as mod
+from benchmarks import {part} as mod
 limits = json.loads(sys.stdin.read())
 params = inspect.signature(mod.run).parameters
 kw = {{"limits": limits}} if "limits" in params else {{}}
@@ -445,10 +453,12 @@ def _measure_limits(quick: bool) -> dict:
     otherwise raise this process's peak RSS, which Linux hands on to every part it starts
     (``ru_maxrss`` survives fork and exec), inflating their peak RSS figures."""
     code = (
-        "import json, sys\nfrom clipfields.bench import limits\n"
+        "import json, sys\nfrom benchmarks import limits\n"
         f"sys.stdout.write('\\n@@RESULT@@' + json.dumps(limits.measure(quick={bool(quick)})))\n"
     )
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    proc = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, env=child_env()
+    )
     if proc.returncode != 0 or "@@RESULT@@" not in proc.stdout:
         raise RuntimeError(f"measuring the machine's limits failed: {proc.stderr[-2000:]}")
     return json.loads(proc.stdout.rsplit("@@RESULT@@", 1)[1])
@@ -463,9 +473,55 @@ def _run_part(part: str, quick: bool, limits: dict, out_dir: Path) -> dict:
         input=json.dumps(limits),
         capture_output=True,
         text=True,
+        env=child_env(),
     )
     out = proc.stdout
     if proc.returncode != 0 or "@@RESULT@@" not in out:
         tail = (proc.stderr or out).strip().splitlines()[-15:]
         return {"error": f"exit code {proc.returncode}", "log_tail": tail}
     return json.loads(out.rsplit("@@RESULT@@", 1)[1])
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m benchmarks.runner``: run the suite (writes ``bench.json`` and ``bench.md``,
+    prints the table), or re-render an earlier run's table (``--report``). A user error (an
+    unknown part, an unreadable ``bench.json``) is one ``error:`` line and exit code 2; a part
+    that failed makes it 1."""
+    ap = argparse.ArgumentParser(
+        prog="python -m benchmarks.runner",
+        description="run the performance suite (writes bench.json and bench.md, prints the table)",
+    )
+    ap.add_argument("--quick", action="store_true", help="small sizes; a smoke test for CI")
+    ap.add_argument(
+        "--only", action="append", metavar="PART",
+        help=f"run only this part (repeatable): {', '.join(PARTS)}",
+    )  # fmt: skip
+    ap.add_argument("-o", "--output", default="bench-out", help="output folder")
+    ap.add_argument(
+        "--report",
+        metavar="BENCH_JSON",
+        help="re-render the table (ratios included) of an earlier run's bench.json; runs nothing",
+    )
+    args = ap.parse_args(argv)
+    set_threading_policy()  # the CLI's (passive OpenMP waiting), which every part's child inherits
+    try:
+        if args.report:
+            try:
+                result = json.loads(Path(args.report).read_text())
+            except (OSError, ValueError) as e:
+                raise ClipFieldsError(f"{args.report}: cannot read a bench.json ({e})") from None
+            result["ratios"] = ratios(result)
+            print(to_markdown(result))
+            return 0
+        _, md, ok = run(quick=args.quick, only=args.only, out_dir=args.output)
+    except ClipFieldsError as e:
+        msg = " ".join(part.strip() for part in str(e).splitlines() if part.strip())
+        print(f"error: {msg}", file=sys.stderr)
+        return e.exit_code
+    print(md)
+    print(f"wrote {args.output}/bench.json and {args.output}/bench.md")
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

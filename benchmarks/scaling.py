@@ -1,17 +1,17 @@
 """Scaling benchmark: how ingestion, dataset build and query time grow with the input size.
 
-``python -m clipfields.bench.scaling [--quick]`` prints JSON; :func:`run` returns it (used by
-``clipfields bench``).
+``python -m benchmarks.scaling [--quick]`` prints JSON; :func:`run` returns it (used by
+``python -m benchmarks.runner``).
 
 - **ingest** vs frames: :func:`clipfields.ingest.ingest` (1 cm voxels) on the first N frames of
   the 7-Scenes kitchen, N = 100 / 300 / 1000 (``--quick``: 25 / 50 / 100). Time: the ingest's
   own wall clock (``IngestResult.seconds``).
 - **dataset** vs frames: :func:`clipfields.dataset.build_dataset` on the kitchen with the
-  model-free :class:`~clipfields.bench.dataset.DepthBandSource` and minilm (the settings of
-  :mod:`clipfields.bench.dataset`), frames chosen by ``stride`` (every 10th / 3rd / 1st frame:
+  model-free :class:`~benchmarks.dataset.DepthBandSource` and minilm (the settings of
+  :mod:`benchmarks.dataset`), frames chosen by ``stride`` (every 10th / 3rd / 1st frame:
   100 / 334 / 1000 frames; ``--quick``: 25 / 50 / 100). Time: the builder's own time (total
   minus model loading, model and text encoding), and the total beside it.
-- **query** vs points: :func:`clipfields.bench.query.bench_text_query` (real mpnet encoder,
+- **query** vs points: :func:`benchmarks.query.bench_text_query` (real mpnet encoder,
   random cached features) at 50k / 200k / 1M points (``--quick``: 20k / 50k / 100k): p50 end
   to end, and the search part alone (p50 minus the encoder's time).
 
@@ -36,9 +36,9 @@ from pathlib import Path
 
 import numpy as np
 
-from clipfields.bench import save_figure
-from clipfields.bench.dataset import DepthBandSource, kitchen_config
-from clipfields.bench.query import _Encoder, bench_text_query
+from benchmarks import save_figure
+from benchmarks.dataset import DepthBandSource, kitchen_config
+from benchmarks.query import _Encoder, bench_text_query
 from clipfields.dataset import BuildConfig, build_dataset
 from clipfields.encoders import TextEncoder
 from clipfields.ingest import ingest
@@ -167,7 +167,7 @@ def run(quick: bool = False, limits: dict | None = None, out_dir: str | Path | N
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m clipfields.bench.scaling", description=__doc__)
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.scaling", description=__doc__)
     ap.add_argument("--quick", action="store_true", help="small sizes")
     ap.add_argument("-o", "--out", default=None, help="folder for scaling.png")
     a = ap.parse_args(argv)

@@ -1,6 +1,6 @@
 """Load test of the query server: N concurrent clients send Q ``/query`` requests over loopback.
 
-``python -m clipfields.bench.server_load [--run RUN_DIR] [--quick] [--clients 50]
+``python -m benchmarks.server_load [--run RUN_DIR] [--quick] [--clients 50]
 [--queries 2000] [--time-limit 300]``
 
 Starts ``clipfields serve RUN --port 0`` as a subprocess (its own interpreter, so the clients'
@@ -403,7 +403,7 @@ def run(
 def main(argv: list[str] | None = None) -> int:
     """CLI entry point; prints the results and returns 0 when there were no errors."""
     p = argparse.ArgumentParser(
-        prog="python -m clipfields.bench.server_load", description=__doc__.split("\n")[0]
+        prog="python -m benchmarks.server_load", description=__doc__.split("\n")[0]
     )
     p.add_argument("--run", dest="run_dir", default=None, help="run folder (default: a demo run)")
     p.add_argument("--quick", action="store_true", help="10 clients x 200 queries")

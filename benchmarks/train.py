@@ -20,7 +20,7 @@ in fp32 the trainer fuses the contrastive heads with their losses
 path's on the same trainer (``--plain`` swaps the two), so the two are compared under the same
 load.
 
-The step's floor (:func:`clipfields.bench.limits.train_step_floor`, with the machine's limits
+The step's floor (:func:`benchmarks.limits.train_step_floor`, with the machine's limits
 measured in the same process, or the runner's): the FLOPs of the heads as the trainer computes
 them (:func:`heads_flops`) at the measured matmul rate + the hash grid's floor + the optimisers'
 bytes at the memory bandwidth. The floor of the plain heads' FLOPs is reported beside it.
@@ -37,7 +37,7 @@ load ~3 on 2 cores, ``--threads 1`` was ~2.7x faster in wall time than 2 threads
 burned ~3x the CPU); on a quiet machine 2 threads are ~1.8x faster. The result reports both the
 wall time and the CPU time per thread, with the load average.
 
-Usage: ``python -m clipfields.bench.train [--quick] [--json] [--views V] [--threads T]
+Usage: ``python -m benchmarks.train [--quick] [--json] [--views V] [--threads T]
 [--precision P] [--plain] [--no-compare] [--no-visual] [--no-floor]``.
 """
 
@@ -53,9 +53,9 @@ import time
 import numpy as np
 import torch
 
+from benchmarks import limits as _limits
+from benchmarks.limits import heads_floor_s, train_step_floor
 from clipfields import cpu
-from clipfields.bench import limits as _limits
-from clipfields.bench.limits import heads_floor_s, train_step_floor
 from clipfields.dataset import PointDataset
 from clipfields.eval.apc import demo_field_config
 from clipfields.field import FieldConfig
@@ -128,8 +128,8 @@ def run(
     Args:
         quick: 1 warm-up + 2 timed steps (else 2 + 5) on a smaller synthetic dataset; same
             paper config and batch.
-        limits: the machine limits (:mod:`clipfields.bench.limits`, measured in the same run),
-            to report the step's floor (:func:`~clipfields.bench.limits.train_step_floor`)
+        limits: the machine limits (:mod:`benchmarks.limits`, measured in the same run),
+            to report the step's floor (:func:`~benchmarks.limits.train_step_floor`)
             beside the measured time.
         field_config: override the field (tests use a tiny grid); default: the paper's.
         batch: points per step (default the paper's 12,544).
@@ -504,7 +504,7 @@ def format_result(r: dict) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m clipfields.bench.train", description=__doc__,
+    p = argparse.ArgumentParser(prog="python -m benchmarks.train", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
     p.add_argument("--quick", action="store_true", help="fewer steps (same config and batch)")
     p.add_argument("--json", action="store_true", help="print the result as JSON")

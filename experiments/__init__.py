@@ -1,4 +1,7 @@
-"""The evaluation harness and the paper's experiments on the APC shelf scene.
+"""The evaluation harness and the paper's experiments on the APC shelf scene, beside the package
+(not installed with it): ``python -m experiments EXPERIMENT...`` from the repository root
+(:mod:`experiments.__main__`). It uses the library as a user would (``clipfields.eval``'s
+metrics, baselines and field method); nothing in ``clipfields`` imports it.
 
 Protocol (every experiment, every method):
 
@@ -19,10 +22,17 @@ Methods (:data:`METHODS`): ``field`` (the CLIP-Field, see :mod:`clipfields.eval.
 thresholded maps; only for the ``fcn`` experiment, where no ground truth is used).
 
 The package: :mod:`._scene` (the scene and the labels), :mod:`._methods` (the methods),
-:mod:`._scoring` (:func:`evaluate`) and :mod:`._runs` (the experiments).
+:mod:`._scoring` (:func:`evaluate`), :mod:`._runs` (the experiments) and :mod:`.report` (their
+reports: tables and plots).
 """
 
-from clipfields.eval.experiments._methods import (
+# First, before torch loads (the imports below load it, and `python -m experiments` imports this
+# package before its __main__): the CLI's threading policy, as the old `clipfields eval` ran with.
+from clipfields.cli import set_threading_policy
+
+set_threading_policy()
+
+from experiments._methods import (  # noqa: E402
     METHODS,
     Fitted,
     MethodOptions,
@@ -31,7 +41,7 @@ from clipfields.eval.experiments._methods import (
     fit_reprojection,
     fit_voxelmap,
 )
-from clipfields.eval.experiments._runs import (
+from experiments._runs import (  # noqa: E402
     EXPERIMENTS,
     RUNNERS,
     Config,
@@ -44,7 +54,7 @@ from clipfields.eval.experiments._runs import (
     run_instance,
     run_noise,
 )
-from clipfields.eval.experiments._scene import (
+from experiments._scene import (  # noqa: E402
     LabelSpec,
     Scene,
     View,
@@ -55,7 +65,7 @@ from clipfields.eval.experiments._scene import (
     make_labels,
     subsample_view_arrays,
 )
-from clipfields.eval.experiments._scoring import (
+from experiments._scoring import (  # noqa: E402
     HeldOutError,
     evaluate,
     ground_truth_instances,

@@ -1,12 +1,20 @@
-"""``clipfields eval``: the paper's experiments against training-free baselines."""
+"""``python -m experiments``: the paper's experiments against training-free baselines.
+
+Run from the repository root: ``python -m experiments EXPERIMENT... [--quick] [-o DIR]``
+(``fewshot``, ``instance``, ``fcn``, ``noise`` or ``all``); each writes its report
+(``EXPERIMENT.json``, ``.md``, ``.png``) to ``DIR`` and prints its tables. A user error is one
+``error:`` line and exit code 2.
+"""
 
 from __future__ import annotations
 
+import argparse
 import sys
 import time
 
 from clipfields.errors import ClipFieldsError
-from clipfields.eval.experiments import (
+from clipfields.paths import sample_scene
+from experiments import (
     EXPERIMENTS,
     METHODS,
     Config,
@@ -15,14 +23,12 @@ from clipfields.eval.experiments import (
     quick_config,
     run_experiment,
 )
-from clipfields.eval.report import markdown, write_report
-from clipfields.paths import sample_scene
+from experiments.report import markdown, write_report
 
 HELP = "run an evaluation experiment (fewshot, instance, fcn, noise, all) on the APC scene"
 
 
 def add_arguments(p):
-
     p.add_argument(
         "experiment",
         nargs="+",
@@ -57,7 +63,7 @@ def add_arguments(p):
 
 
 def run(args) -> int:
-
+    """Run the experiments ``args`` name (parsed by :func:`add_arguments`); the exit code."""
     methods = None
     if args.methods:
         methods = tuple(m.strip() for m in args.methods.split(",") if m.strip())
@@ -104,3 +110,21 @@ def run(args) -> int:
         print(f"wrote {', '.join(str(p) for p in paths)}\n", flush=True)
     print(f"total {time.perf_counter() - t:.0f} s")
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m experiments``: parse ``argv`` and :func:`run` it; a
+    :class:`~clipfields.errors.ClipFieldsError` is one ``error:`` line and its exit code."""
+    ap = argparse.ArgumentParser(prog="python -m experiments", description=HELP)
+    add_arguments(ap)
+    args = ap.parse_args(argv)
+    try:
+        return run(args)
+    except ClipFieldsError as e:
+        msg = " ".join(part.strip() for part in str(e).splitlines() if part.strip())
+        print(f"error: {msg}", file=sys.stderr)
+        return e.exit_code
+
+
+if __name__ == "__main__":
+    sys.exit(main())

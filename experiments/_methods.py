@@ -10,9 +10,9 @@ from dataclasses import dataclass, field
 
 from clipfields.errors import ClipFieldsError
 from clipfields.eval.baselines import Reprojection, VoxelMap
-from clipfields.eval.experiments._scene import LabelSpec, Scene, View, make_labels
 from clipfields.eval.field_method import fit_field as _fit
 from clipfields.eval.metrics import Prediction
+from experiments._scene import LabelSpec, Scene, View, make_labels
 
 
 class Fitted:

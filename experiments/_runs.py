@@ -11,9 +11,9 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from clipfields.errors import ClipFieldsError
-from clipfields.eval.experiments._methods import METHODS, Fitted, MethodOptions
-from clipfields.eval.experiments._scene import LabelSpec, Scene
-from clipfields.eval.experiments._scoring import evaluate
+from experiments._methods import METHODS, Fitted, MethodOptions
+from experiments._scene import LabelSpec, Scene
+from experiments._scoring import evaluate
 
 EXPERIMENTS = ("fewshot", "instance", "fcn", "noise")
 

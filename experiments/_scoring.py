@@ -11,9 +11,9 @@ import numpy as np
 
 from clipfields.errors import ClipFieldsError
 from clipfields.eval import metrics as M
-from clipfields.eval.experiments._methods import Fitted
-from clipfields.eval.experiments._scene import Scene, View
 from clipfields.eval.metrics import Prediction
+from experiments._methods import Fitted
+from experiments._scene import Scene, View
 
 
 class HeldOutError(ClipFieldsError):

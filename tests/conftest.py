@@ -33,13 +33,13 @@ def apc_path():
 @pytest.fixture(scope="session")
 def demo_run_dir(tmp_path_factory):
     """The small real run the server, viewer and fuzz tests share
-    (:func:`clipfields.bench.server_load.ensure_demo_run`, 100 steps): built once per session,
+    (:func:`benchmarks.server_load.ensure_demo_run`, 100 steps): built once per session,
     for all pytest-xdist workers together (under a lock at the session's root), or once for
     both of ``make test``'s sessions (in ``$CLIPFIELDS_TEST_SHARED``, a folder it makes)."""
     import fcntl
     from pathlib import Path
 
-    from clipfields.bench.server_load import ensure_demo_run
+    from benchmarks.server_load import ensure_demo_run
 
     root = tmp_path_factory.getbasetemp()
     if os.environ.get("CLIPFIELDS_TEST_SHARED"):
@@ -53,24 +53,24 @@ def demo_run_dir(tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def bench_quick(tmp_path_factory):
-    """``clipfields bench --quick -o DIR``, run once for the tests that read its output
-    (``tests/bench``: the runner's smoke test, the accuracy part's checks):
+    """``python -m benchmarks.runner --quick -o DIR``, run once for the tests that read its
+    output (``tests/bench``: the runner's smoke test, the accuracy part's checks):
     ``(exit code, DIR, stdout)``."""
     import contextlib
     import io
 
-    from clipfields.cli import main
+    from benchmarks.runner import main
 
     out = tmp_path_factory.mktemp("bench-quick")
     buf = io.StringIO()
     with contextlib.redirect_stdout(buf):
-        rc = main(["bench", "--quick", "-o", str(out)])
+        rc = main(["--quick", "-o", str(out)])
     return rc, out, buf.getvalue()
 
 
 @pytest.fixture(scope="session")
 def bench_quick_result(bench_quick):
-    """``bench.json`` of the shared ``clipfields bench --quick`` run: ``{"limits", "parts":
+    """``bench.json`` of the shared ``benchmarks.runner --quick`` run: ``{"limits", "parts":
     {part: result}, ...}`` (the parts' tests read their quick results here instead of running
     them again)."""
     import json
@@ -95,7 +95,7 @@ def pytest_terminal_summary(terminalreporter):
 # Modules whose tests, in a serial run on 2 cores, take minutes: they are handed out first so the
 # workers do not end on them one after the other. Order only; nothing is skipped or selected.
 LONG_FIRST = (
-    "tests/bench/",  # the shared `clipfields bench --quick` run
+    "tests/bench/",  # the shared `benchmarks.runner --quick` run
     "tests/reliability/test_rel_signals.py",
     "tests/test_fusion.py",
     "tests/eval/",

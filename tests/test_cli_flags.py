@@ -19,11 +19,12 @@ from clipfields import cli
 
 SRC = Path(cli.__file__).resolve().parent
 
-#: Modules that are command lines themselves: ``cli.py`` and ``commands/``; and the scripts
-#: with their own argparse ``main`` (``python -m clipfields.bench.NAME``, ``python -m
-#: clipfields.eval.queries``), whose flags are their own (issue 16 moves the benchmarks out of
-#: the package).
-CLI_MODULES = ("cli.py", "__main__.py", "commands/", "bench/", "eval/queries/")
+#: Modules that are command lines themselves: ``cli.py`` and ``commands/``; and the script
+#: with its own argparse ``main`` (``python -m clipfields.eval.queries``), whose flags are its
+#: own. The benchmarks and the experiments (``python -m benchmarks.NAME``, ``python -m
+#: experiments``) live beside the package, outside ``src/clipfields``, so this scan never sees
+#: them (issue 26).
+CLI_MODULES = ("cli.py", "__main__.py", "commands/", "eval/queries/")
 
 FLAG = re.compile(r"(?<![\w-])--[a-z][a-z0-9-]*")
 #: Not a mention: a cited command line of a script (``python -m clipfields.x --flag``, the

@@ -24,7 +24,7 @@ import pytest
 from fastapi.testclient import TestClient
 from PIL import Image
 
-from clipfields.bench.server_load import (
+from benchmarks.server_load import (
     DEMO_VOCABULARY,
     ServerProcess,
     synthetic_scene,
@@ -668,7 +668,7 @@ def test_serve_cli_errors(tmp_path, capsys):
 @pytest.mark.slow
 def test_server_load_quick(demo_run):
     """The load benchmark's quick variant (10 clients, 200 queries, loopback): no errors."""
-    from clipfields.bench.server_load import run
+    from benchmarks.server_load import run
 
     res = run(quick=True, run_dir=demo_run, time_limit=600)
     assert res["queries"] == 200 and res["clients"] == 10

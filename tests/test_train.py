@@ -375,7 +375,7 @@ def test_time_budget_stops_the_run(dataset_dir, tmp_path):
 
 @pytest.mark.serial  # the stages timed apart add up to the timed step
 def test_bench_structure_on_a_tiny_field():
-    from clipfields.bench.train import format_result, run
+    from benchmarks.train import format_result, run
 
     r = run(quick=True, field_config=SMALL_FIELD, batch=512)
     assert r["batch"] == 512 and r["backend"] == "torch"

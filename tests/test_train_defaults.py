@@ -244,7 +244,7 @@ def test_the_default_build_of_an_unseen_home_answers(tmp_path, capsys):
     generated home 8 (used by no setting: defaults were chosen on layouts 0-3, reported on
     4-7): every class asked by its name lands within 5 cm of one of its objects, and the
     bank's absent things (never placed in any home) are not found."""
-    from clipfields.bench.apartment import load_home_bank
+    from benchmarks.apartment import load_home_bank
     from clipfields.cli import main
 
     apt = write_apartment(tmp_path / "home", frames=60, width=192, height=144, seed=0, layout=8)

@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from clipfields.bench.apartment import APARTMENT_CLASSES, Apartment, look_pose, write_apartment
+from benchmarks.apartment import APARTMENT_CLASSES, Apartment, look_pose, write_apartment
 from clipfields.dataset import BuildConfig
 from clipfields.geometry import observe_points
 from clipfields.runs import Observations, RunFolder
@@ -83,7 +83,7 @@ def two_captures(root):
 
 def test_the_second_capture_never_sees_the_bookshelf(tmp_path):
     """The scene's own premise, checked: no second-capture view has a bookshelf pixel."""
-    from clipfields.bench.apartment import make_K, render_view
+    from benchmarks.apartment import make_K, render_view
 
     b = room(AFTER)
     K = make_K(128, 96)
@@ -96,7 +96,7 @@ def test_observe_points_on_the_two_captures_carves_the_moved_and_the_gone_only(t
     """The free-space test over every second-capture view, on the first capture's object
     surfaces: the plant and the chair's old place are carved; the sofa is seen again; the
     bookshelf, never in view, is neither."""
-    from clipfields.bench.apartment import make_K, render_view
+    from benchmarks.apartment import make_K, render_view
 
     b = room(AFTER)
     K = make_K(128, 96)

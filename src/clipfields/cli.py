@@ -43,8 +43,6 @@ COMMANDS = [
     "export",
     "update",
     "demo",
-    "eval",
-    "bench",
     "serve",
     "view",
 ]

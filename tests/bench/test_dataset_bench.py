@@ -6,8 +6,8 @@ import json
 import numpy as np
 import pytest
 
-from clipfields.bench import dataset as bench
-from clipfields.bench.models import random_clip
+from benchmarks import dataset as bench
+from benchmarks.models import random_clip
 
 APC_OBJECTS = {
     "creativity_chenille_stems",
@@ -56,12 +56,12 @@ def _check_entry(r: dict):
 
 @pytest.fixture(scope="module")
 def apc_quick(bench_quick, bench_quick_result):
-    """The APC builds of the dataset part of the shared ``clipfields bench --quick`` run
+    """The APC builds of the dataset part of the shared ``benchmarks.runner --quick`` run
     (tests/conftest.py: ``bench.run_apc(True, ...)`` in a child) and that run's folder."""
     return bench_quick_result["parts"]["dataset"]["apc"], bench_quick[1]
 
 
-@pytest.mark.slow  # reads the shared `clipfields bench --quick` run
+@pytest.mark.slow  # reads the shared `benchmarks.runner --quick` run
 def test_apc_quick_structure(apc_quick):
     res, tmp = apc_quick
     assert set(res) == {"gt", "scores", "gt_clip"}
@@ -119,7 +119,7 @@ def test_random_clip_is_vit_b32_at_real_size(tmp_path):
 
 @pytest.mark.slow
 def test_quick_main_prints_both_scenes(bench_quick_result, monkeypatch, capsys):
-    """The whole quick part (the shared ``clipfields bench --quick`` run's, tests/conftest.py,
+    """The whole quick part (the shared ``benchmarks.runner --quick`` run's, tests/conftest.py,
     handed to main() instead of running it again): the kitchen numbers stay at the top level
     (published keys), the APC builds under ``apc``; main() prints a line per build."""
     part = {k: v for k, v in bench_quick_result["parts"]["dataset"].items() if k != "part_wall_s"}

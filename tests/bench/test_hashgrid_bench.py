@@ -5,7 +5,7 @@ import pytest
 
 @pytest.mark.slow
 def test_compare_layouts_times_both_layouts():
-    from clipfields.bench.hashgrid import compare_layouts
+    from benchmarks.hashgrid import compare_layouts
 
     c = compare_layouts(rounds=1, reps=2)
     assert len(c["aligned"]) == len(c["unaligned"]) == 1

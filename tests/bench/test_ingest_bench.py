@@ -3,7 +3,7 @@ reported side by side (no timing assertions)."""
 
 from __future__ import annotations
 
-from clipfields.bench import ingest as bench_ingest
+from benchmarks import ingest as bench_ingest
 from clipfields.io import open_capture
 
 

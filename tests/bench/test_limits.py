@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from clipfields.bench import limits
+from benchmarks import limits
 from clipfields.field import cpp
 from clipfields.field.hashgrid import HashGridConfig
 
@@ -62,9 +62,9 @@ def test_hashgrid_floor_counts_distinct_lines_of_a_small_table():
     assert math.isfinite(f["floor_ms"]) and f["floor_ms"] > 0
 
 
-@pytest.mark.slow  # reads the shared `clipfields bench --quick` run
+@pytest.mark.slow  # reads the shared `benchmarks.runner --quick` run
 def test_measure_quick_returns_positive_numbers_and_the_gather_method(bench_quick_result):
-    """``limits.measure(quick=True)`` as the shared ``clipfields bench --quick`` run measured
+    """``limits.measure(quick=True)`` as the shared ``benchmarks.runner --quick`` run measured
     it (tests/conftest.py; a child process on this machine)."""
     m = bench_quick_result["limits"]
     for key in ("threads", "memory_bandwidth_Bps", "gather_rows_per_s", "table_rows",

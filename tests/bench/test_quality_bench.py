@@ -8,9 +8,9 @@ import json
 import numpy as np
 import pytest
 
-from clipfields.bench import quality
-from clipfields.bench.apartment import TEST_LAYOUTS, build_apartment
-from clipfields.bench.runner import PARTS, targets
+from benchmarks import quality
+from benchmarks.apartment import TEST_LAYOUTS, build_apartment
+from benchmarks.runner import PARTS, targets
 
 
 def test_quality_is_a_bench_part_on_the_held_out_layouts():
@@ -41,7 +41,7 @@ def test_home_judge_hits_within_5_cm_of_an_expected_box():
 
 @pytest.mark.slow
 def test_quick_part_has_both_methods_and_sane_numbers(bench_quick):
-    """The quality part of the shared ``clipfields bench --quick`` run (tests/conftest.py),
+    """The quality part of the shared ``benchmarks.runner --quick`` run (tests/conftest.py),
     which runs ``quality.run(quick=True, out_dir=...)`` in a child."""
     _, tmp_path, out = bench_quick
     result = json.loads((tmp_path / "bench.json").read_text())

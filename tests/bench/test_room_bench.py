@@ -3,8 +3,8 @@
 
 from __future__ import annotations
 
-from clipfields.bench import room
-from clipfields.bench.runner import PARTS, ratios, targets
+from benchmarks import room
+from benchmarks.runner import PARTS, ratios, targets
 
 
 def scene(points, rss_mb, mb, at_1m=None, dense=None, build=True):

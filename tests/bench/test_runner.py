@@ -1,16 +1,15 @@
-"""`clipfields bench --quick` as a smoke test (no timing assertions)."""
+"""`python -m benchmarks.runner --quick` as a smoke test (no timing assertions)."""
 
 import json
 
 import pytest
 
-from clipfields.bench.runner import PARTS
-from clipfields.cli import main
+from benchmarks.runner import PARTS, main
 
 
 @pytest.mark.slow
 def test_bench_quick_runs_every_part(bench_quick, capsys):
-    rc, tmp_path, out = bench_quick  # `clipfields bench --quick -o tmp_path` (tests/conftest.py)
+    rc, tmp_path, out = bench_quick  # `benchmarks.runner --quick -o tmp_path` (conftest)
     result = json.loads((tmp_path / "bench.json").read_text())
     failed = {k: v for k, v in result["parts"].items() if "error" in v}
     assert rc == 0 and not failed, failed
@@ -31,7 +30,7 @@ def test_bench_quick_runs_every_part(bench_quick, capsys):
     # The targets table leads, one row per target whose part ran, each with a verdict.
     md = (tmp_path / "bench.md").read_text()
     assert md.index("## Targets") < md.index("| part | metric | value |")
-    from clipfields.bench.runner import targets
+    from benchmarks.runner import targets
 
     rows = targets(result)
     assert len(rows) >= 15 and all(met in ("yes", "no", "-") or met.startswith(("yes", "no"))
@@ -40,22 +39,22 @@ def test_bench_quick_runs_every_part(bench_quick, capsys):
     presets = result["parts"]["train"]["faster_presets"]
     assert set(presets) == {"fast", "compact_field"}
     assert all(p["points_per_s"] > 0 for p in presets.values())
-    assert main(["bench", "--report", str(tmp_path / "bench.json")]) == 0
+    assert main(["--report", str(tmp_path / "bench.json")]) == 0
     assert "| ratios | hashgrid_fwd_bwd_over_floor |" in capsys.readouterr().out
 
 
 def test_report_of_a_missing_file_is_a_user_error(tmp_path, capsys):
-    assert main(["bench", "--report", str(tmp_path / "nope.json")]) == 2
+    assert main(["--report", str(tmp_path / "nope.json")]) == 2
     assert "nope.json" in capsys.readouterr().err
 
 
 def test_unknown_part_is_a_user_error(tmp_path, capsys):
-    assert main(["bench", "--only", "nope", "-o", str(tmp_path)]) == 2
+    assert main(["--only", "nope", "-o", str(tmp_path)]) == 2
     assert "unknown bench part" in capsys.readouterr().err
 
 
 def test_targets_give_verdicts_from_the_numbers():
-    from clipfields.bench.runner import targets
+    from benchmarks.runner import targets
 
     def result(step_ms, q200):
         return {
@@ -87,8 +86,8 @@ def test_targets_give_verdicts_from_the_numbers():
 
 
 def test_text_query_rows_of_issue_19_show_the_floor_beside_the_target():
-    from clipfields.bench.query import text_query_floors
-    from clipfields.bench.runner import targets
+    from benchmarks.query import text_query_floors
+    from benchmarks.runner import targets
 
     tq = {k: {"points": n, "p50_ms": p50, "p99_ms": p50 + 9, "encode_p50_ms": 30.0,
               "dtype": "int8", "dims": 32}
@@ -118,7 +117,7 @@ def test_text_query_rows_of_issue_19_show_the_floor_beside_the_target():
 
 
 def test_targets_show_the_training_floor_and_the_visual_head():
-    from clipfields.bench.runner import targets
+    from benchmarks.runner import targets
 
     train = {"config": "paper", "batch": 12544, "step_ms": 300.0, "points_per_s": 41813.0,
              "peak_rss_gb": 2.5, "heads_path": "fp32 fused head+loss", "step_floor_ms": 250.0,
@@ -139,7 +138,7 @@ def test_targets_show_the_training_floor_and_the_visual_head():
 
 
 def test_text_encoding_rows_need_the_time_and_the_cosine():
-    from clipfields.bench.runner import targets
+    from benchmarks.runner import targets
 
     def result(p50, cos):
         row = {"prompts": 1, "tokens_p50": 4, "floor_ms": 5.0, "min_cosine": cos,
@@ -159,7 +158,7 @@ def test_text_encoding_rows_need_the_time_and_the_cosine():
 
 
 def test_ingest_rows_show_the_decode_floor_beside_the_rate():
-    from clipfields.bench.runner import ratios, targets
+    from benchmarks.runner import ratios, targets
 
     g = {"frames": 1000, "frames_per_s": 120.0, "peak_rss_mb": 500.0, "target_frames_per_s": 150,
          "target_peak_rss_mb": 1500, "decode_floor_frames_per_s": 300.0,
@@ -176,7 +175,7 @@ def test_ingest_rows_show_the_decode_floor_beside_the_rate():
 
 
 def test_server_rows_give_both_passes_against_the_targets_and_the_floor():
-    from clipfields.bench.runner import targets
+    from benchmarks.runner import targets
 
     s = {"clients": 50, "queries": 2000, "errors": 0, "throughput_qps": 350.0, "p50_ms": 110.0,
          "p99_ms": 620.0, "again": {"throughput_qps": 400.0, "p99_ms": 290.0, "errors": 0},

@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from clipfields.bench import scaling
+from benchmarks import scaling
 
 
 def test_fit_exponent_verdicts():
@@ -34,7 +34,7 @@ def _check_series(s, min_sizes=3):
 
 @pytest.mark.slow
 def test_scaling_quick(bench_quick_result):
-    """The scaling part of the shared ``clipfields bench --quick`` run (tests/conftest.py)."""
+    """The scaling part of the shared ``benchmarks.runner --quick`` run (tests/conftest.py)."""
     r = bench_quick_result["parts"]["scaling"]
     json.dumps(r)
     for name in ("ingest", "dataset", "query"):
@@ -47,7 +47,7 @@ def test_scaling_quick(bench_quick_result):
 
 @pytest.mark.slow
 def test_accuracy_quick(bench_quick):
-    """The accuracy part of the shared ``clipfields bench --quick`` run (tests/conftest.py),
+    """The accuracy part of the shared ``benchmarks.runner --quick`` run (tests/conftest.py),
     which runs ``accuracy.run(quick=True, out_dir=...)`` in a child."""
     _, tmp_path, _ = bench_quick
     r = json.loads((tmp_path / "bench.json").read_text())["parts"]["accuracy"]

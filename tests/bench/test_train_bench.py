@@ -6,9 +6,9 @@ import json
 
 import pytest
 
+from benchmarks.runner import machine_description, to_markdown
+from benchmarks.train import heads_precision_ms, synthetic_dataset
 from clipfields import cpu
-from clipfields.bench.runner import machine_description, to_markdown
-from clipfields.bench.train import heads_precision_ms, synthetic_dataset
 from clipfields.field import FieldConfig, HashGridConfig
 from clipfields.train import TrainConfig, Trainer
 
@@ -45,7 +45,7 @@ def test_machine_record_names_cpu_isa_and_choices(bf16):
 def test_fp32_bench_alternates_the_paths_and_reports_floors():
     """fp32: the fused and plain steps alternate on one trainer; semantic-only main numbers,
     the visual head's beside them; the floor of the work done is below the plain heads'."""
-    from clipfields.bench.train import format_result, run
+    from benchmarks.train import format_result, run
 
     lim = {"gather_rows_per_s": 1e8, "memory_bandwidth_Bps": 1e10, "matmul_fp32_flops": 1e11,
            "matmul_bf16_flops": 4e11}  # fmt: skip

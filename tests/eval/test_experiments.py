@@ -7,11 +7,11 @@ import json
 import numpy as np
 import pytest
 
-from clipfields.cli import main
+import experiments as E
 from clipfields.errors import ClipFieldsError
-from clipfields.eval import experiments as E
-from clipfields.eval import report as R
 from clipfields.geometry import unproject
+from experiments import report as R
+from experiments.__main__ import main
 
 H, W = 30, 40
 K = np.array([[40.0, 0, 19.5], [0, 40.0, 14.5], [0, 0, 1]])
@@ -201,10 +201,10 @@ def test_report_tables_and_plots(tmp_path):
     assert {r["noise"] for r in noise["rows"]} == {0.0, 0.5}
 
 
-def test_eval_command_rejects_unknown_method():
+def test_eval_command_rejects_unknown_method(capsys):
     import argparse
 
-    from clipfields.commands import eval as cmd
+    from experiments import __main__ as cmd
 
     p = argparse.ArgumentParser()
     cmd.add_arguments(p)
@@ -214,6 +214,10 @@ def test_eval_command_rejects_unknown_method():
         cmd.run(p.parse_args(["fewshot", "--ks", "1,x"]))
     with pytest.raises(ClipFieldsError, match="noise levels"):
         cmd.run(p.parse_args(["noise", "--noise-levels", "0,1.5"]))
+    # `python -m experiments`: one error line and exit code 2, no traceback
+    assert main(["fewshot", "--methods", "nope"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: unknown method") and err.count("\n") == 1
 
 
 def test_apc_scene_loads(apc_path):
@@ -249,7 +253,7 @@ def test_apc_baselines_beat_chance_and_fcn_is_imperfect(apc_path):
 def test_cli_quick_baselines_on_apc(apc_path, tmp_path, capsys):
     out = tmp_path / "rep"
     rc = main(
-        ["eval", "fewshot", "--quick", "--methods", "voxelmap,reprojection", "-o", str(out)]
+        ["fewshot", "--quick", "--methods", "voxelmap,reprojection", "-o", str(out)]
         + ["--scene", str(apc_path)]
     )
     assert rc == 0
@@ -282,7 +286,7 @@ def test_field_method_end_to_end_on_synthetic_scene():
 def test_cli_all_quick_with_the_field_on_apc(apc_path, tmp_path):
     """The CI variant of the full suite: every experiment, the field and both baselines."""
     out = tmp_path / "rep"
-    assert main(["eval", "all", "--quick", "--scene", str(apc_path), "-o", str(out)]) == 0
+    assert main(["all", "--quick", "--scene", str(apc_path), "-o", str(out)]) == 0
     for exp in ("fewshot", "instance", "fcn", "noise"):
         rep = json.loads((out / f"{exp}.json").read_text())
         methods = {r["method"] for r in rep["rows"]}

@@ -10,7 +10,7 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from clipfields.bench.limits import heads_flops
+from benchmarks.limits import heads_flops
 from clipfields.field import fused
 from clipfields.field.fused import choose_form, form_flops, fused_contrastive_loss
 from clipfields.field.losses import contrastive_loss

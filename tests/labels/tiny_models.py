@@ -5,11 +5,11 @@ from __future__ import annotations
 import string
 from pathlib import Path
 
-from clipfields.bench.models import clip_tokenizer, random_clip
+from benchmarks.models import clip_tokenizer, random_clip
 
 
 def tiny_clip(folder: Path, image_size: int = 32) -> Path:
-    """A 2-layer, 32-wide random CLIP (:func:`clipfields.bench.models.random_clip` ``"tiny"``)."""
+    """A 2-layer, 32-wide random CLIP (:func:`benchmarks.models.random_clip` ``"tiny"``)."""
     random_clip(folder, "tiny", image_size)
     return folder
 

@@ -30,7 +30,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from clipfields.bench.server_load import DEMO_VOCABULARY, ServerProcess
+from benchmarks.server_load import DEMO_VOCABULARY, ServerProcess
 from conftest import count
 
 pytestmark = pytest.mark.slow

@@ -1,10 +1,10 @@
-"""The room-scale labelled homes for tests: :mod:`clipfields.bench.apartment` (the benchmark
+"""The room-scale labelled homes for tests: :mod:`benchmarks.apartment` (the benchmark
 builds them too, so they live in the package). ``python tests/scenes/apartment.py OUT
 [--layout K] [--frames N] [--width W] [--height H] [--seed S] [--queries FILE]`` writes one."""
 
 from __future__ import annotations
 
-from clipfields.bench.apartment import (  # noqa: F401
+from benchmarks.apartment import (  # noqa: F401
     ALL_CLASSES,
     ALL_OBJECT_CLASSES,
     APARTMENT_CLASSES,

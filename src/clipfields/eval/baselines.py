@@ -20,7 +20,7 @@ weight of the winning label's votes minus that of the runner-up (0 where unknown
 fraction of the winner is near 1 almost everywhere (most pixels see one label only), so as a
 detection score it ranks masks almost at random; the margin counts how much labelled evidence
 (points in the voxel; agreeing views) backs the label, and ranks. The evaluation harness scores
-the baselines' instance masks both ways (:func:`clipfields.eval.experiments.evaluate`). The
+the baselines' instance masks both ways (:func:`experiments.evaluate`). The
 margin was chosen before any scoring, as the simplest support count that also drops where labels
 disagree; no alternative was tried on the scored views.
 """

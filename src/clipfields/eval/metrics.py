@@ -4,7 +4,7 @@ All functions take per-pixel maps of held-out views. Conventions:
 
 - labels are small non-negative integers ``0..C-1`` (0 = background in clipfields);
 - ``ignore_index`` (default ``-1``) in the ground truth marks pixels that are never scored;
-  pixels without depth are passed as ignore by the harness (:mod:`clipfields.eval.experiments`);
+  pixels without depth are passed as ignore by the harness (:mod:`experiments`);
 - classes that never occur in the ground truth *and* are never predicted have no IoU (NaN) and
   are left out of the mean; a class that is predicted but absent from the ground truth has IoU 0.
 

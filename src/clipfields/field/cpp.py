@@ -165,7 +165,7 @@ def gather_rows(
     """Sum of the rows ``table[idx]`` as ``[F] float64``, computed by a pure random-gather kernel.
 
     A benchmark of the hash grid's memory access pattern (used by
-    :func:`clipfields.bench.limits.gather_rate_cpp`): OpenMP over ``idx`` with the kernel's threads,
+    :func:`benchmarks.limits.gather_rate_cpp`): OpenMP over ``idx`` with the kernel's threads,
     each thread prefetching the row ``prefetch_distance`` indices ahead (the kernel runs 8 points
     x 8 corners = 64 rows ahead) and adding every row into its own accumulators, so that no load
     can be optimized away.

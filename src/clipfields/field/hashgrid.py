@@ -13,7 +13,7 @@ Layout, shared by the PyTorch reference below and the C++ kernel (:mod:`clipfiel
   64-byte cache line of float32 rows (a multiple of ``64 / (4 F)`` rows when ``4 F`` divides 64;
   a few unused padding rows after odd-sized dense levels), so that the x-neighbour corners
   ``h`` and ``h ^ 1`` of a hashed level share one line whenever x is even: forward+backward of the paper
-  config ~9% faster (``python -m clipfields.bench.hashgrid --compare-layouts``). Runs saved before it have no padding
+  config ~9% faster (``python -m benchmarks.hashgrid --compare-layouts``). Runs saved before it have no padding
   (:meth:`FieldConfig.from_dict` reads a missing ``line_align`` as False);
 - an input ``p`` in ``[0,1]^3`` is scaled to ``p * R_l``; the 8 corners of its cell are
   interpolated trilinearly; the output is ``[N, L*F]``, level-major

@@ -8,7 +8,7 @@ float32) they take 3 KB a point: 8 GB for a 2.7 M-point room. The store keeps, p
   the top eigenvectors of ``E[f f^T]``, fitted on up to ``StoreConfig.fit_points`` scene points
   drawn at random). A field trained on L labels puts nearly all of its outputs' energy into
   about L directions (the room benchmark's apartment, 25 labels, the paper's field: 32 of 768
-  dims keep 99.7%, 48 keep 99.9%; ``python -m clipfields.bench.room --only apartment`` prints it under
+  dims keep 99.7%, 48 keep 99.9%; ``python -m benchmarks.room --only apartment`` prints it under
   ``export.store.heads_info``): ``k`` is the fewest multiple of 16 that keeps
   ``StoreConfig.energy`` (default 99.5%) of it, or ``StoreConfig.dims``;
 - the projected rows in ``int8`` with one float32 scale per row (``y_i ~ scale_i * codes_i``,

@@ -1,6 +1,6 @@
 // Instant-NGP multi-resolution hash encoding on the CPU (forward and table gradient), a fused
 // Adam update for the table, and a random-gather microkernel (gather_rows) that measures the
-// machine's rate of the kernel's memory access pattern for clipfields.bench.limits.
+// machine's rate of the kernel's memory access pattern for benchmarks.limits.
 // Layout: see clipfields/field/hashgrid.py (the PyTorch reference); level l owns the rows
 // [offsets[l], offsets[l+1]), line-aligned padding included.
 //
