@@ -21,8 +21,10 @@ complete one.
 
 The package: :mod:`._storage` (the dataset type, saving and loading), :mod:`._config` (the
 builder's settings and their checks), :mod:`._build` (:func:`build_dataset` in stages), with
-:mod:`._points` (point sampling and unprojection) and :mod:`._ledger` (the resume ledger,
-``progress.json``).
+:mod:`._chunks` (labelling one chunk of frames: what a worker does), :mod:`._points` (point
+sampling and unprojection), :mod:`._ledger` (the resume ledger, ``progress.json``) and
+:mod:`._ray` (:class:`RayConfig`: the chunks labelled on Ray workers, the optional
+``clipfields[ray]`` extra; Ray itself is imported only when a build is given one).
 """
 
 from clipfields.dataset._build import build_dataset
@@ -34,6 +36,7 @@ from clipfields.dataset._config import (
     scene_voxel,
 )
 from clipfields.dataset._ledger import PROGRESS_VERSION
+from clipfields.dataset._ray import RayConfig
 from clipfields.dataset._storage import (
     DATASET_VERSION,
     POINT_FIELDS,
@@ -52,6 +55,7 @@ __all__ = [
     "BuildConfig",
     "BuildResult",
     "PointDataset",
+    "RayConfig",
     "build_dataset",
     "check_contents",
     "check_points",

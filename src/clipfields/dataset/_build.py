@@ -1,12 +1,13 @@
 """The streaming builder: capture + label source -> dataset folder, resumable
 (:func:`build_dataset`).
 
-:func:`build_dataset` runs its stages in order: open the inputs (capture, label source,
-encoders: :func:`_open_inputs`), read the resume ledger (:mod:`._ledger`), then per chunk of
-frames label each frame (:func:`_label_chunk`: the CLIP view and region embeddings, the label
-instances, the point sampling and unprojection of :mod:`._points`, the scene cloud fused in
-its own thread) and write the chunk's files before its ledger record (:func:`_write_chunk`),
-and last finalise (:func:`_finalise`: text embeddings, view table, scene cloud, ``meta.json``).
+:func:`build_dataset` runs its stages in order: open the capture (:func:`_open_capture`), the
+labellers (:mod:`._chunks`: the label source and CLIP, in this process or on Ray workers,
+:mod:`._ray`) and the text encoder (:func:`_open_inputs`), read the resume ledger
+(:mod:`._ledger`), then label the chunks of frames (:meth:`ChunkLabeller.label
+<clipfields.dataset._chunks.ChunkLabeller.label>`) and write each, in chunk order, before its
+ledger record (:func:`_write_chunk`), and last finalise (:func:`_finalise`: text embeddings,
+view table, scene cloud, ``meta.json``).
 """
 
 from __future__ import annotations
@@ -14,14 +15,20 @@ from __future__ import annotations
 import shutil
 import time
 import warnings
-from collections import deque
-from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 from safetensors.numpy import load_file
 
+from clipfields.dataset._chunks import (
+    ChunkJob,
+    ChunkLabeller,
+    ChunkResult,
+    LabellerInfo,
+    new_timer,
+)
 from clipfields.dataset._config import (
     BuildConfig,
     BuildResult,
@@ -36,75 +43,63 @@ from clipfields.dataset._ledger import (
     _prepare_out,
     _write_progress,
 )
-from clipfields.dataset._points import _point_rows, _sample_pixels
-from clipfields.dataset._storage import DATASET_VERSION, POINT_FIELDS, check_points
-from clipfields.encoders import TextEncoder, load_clip
-from clipfields.errors import CaptureError, DatasetError
+from clipfields.dataset._storage import DATASET_VERSION, check_points
+from clipfields.encoders import TextEncoder
+from clipfields.errors import DatasetError
 from clipfields.files import atomic_save_safetensors, atomic_write_json
 from clipfields.fusion import VoxelGrid
 from clipfields.geometry import unproject
-from clipfields.ingest import RayCache, pixel_stride_for, reduce_frame
+from clipfields.ingest import pixel_stride_for
 from clipfields.io import open_capture
-from clipfields.labels import check_instance, make_source
-from clipfields.labels.boxes import depth_box_mask
 from clipfields.runs import DatasetFolder
 from clipfields.text import normalize_text
 
-
-class _Timer:
-    def __init__(self):
-        self.t = {
-            "model_load": 0.0,
-            "decode": 0.0,
-            "model": 0.0,
-            "unproject_write": 0.0,
-            "text_encoder": 0.0,
-        }
+if TYPE_CHECKING:
+    from clipfields.dataset._ray import RayConfig
 
 
 @dataclass
 class _Inputs:
-    """What a build reads: the capture (``cap_labels``: opened with its label images when the
-    source needs them), the label source, the frames, the scene pixel stride and the encoders
-    (``visual_reason``: why CLIP is off, or None)."""
+    """What the builder itself reads: the capture (opened with the build's options), its
+    frames and label frames, the scene pixel stride, the text encoder, and what the labellers
+    made of the label source and CLIP (``info``)."""
 
     cap: object
-    cap_labels: object
-    source: object
     frame_ids: list[int]
     label_frames: list[int]
     scene_stride: int
     text_encoder: object
-    clip_encoder: object | None
-    visual_reason: str | None
+    info: LabellerInfo
     config: BuildConfig  # the build's, its voxel chosen (:func:`scene_voxel`) when it was None
 
 
 @dataclass
 class _Run:
-    """The build-wide state the per-chunk stages share: the output folder, the settings and
+    """The build-wide state the chunk writer shares: the output folder, the settings and
     inputs, the timer, the vocabulary so far (``vindex``: name -> row) and the views so far."""
 
     out: Path
     config: BuildConfig
     inp: _Inputs
-    timer: _Timer
+    timer: dict[str, float]
     vocab: list[str]
     vindex: dict[str, int]
-    label_set: set[int]
     n_views: int
 
 
-@dataclass
-class _Chunk:
-    """What one chunk of frames accumulates before it is written: the scene voxel grid (and
-    the fusion jobs filling it), the point rows per field, the view rows and their frames."""
+class _InProcess:
+    """One :class:`~clipfields.dataset._chunks.ChunkLabeller` in the builder's process."""
 
-    grid: VoxelGrid
-    buf: dict[str, list] = field(default_factory=lambda: {k: [] for k in POINT_FIELDS})
-    views_emb: list = field(default_factory=list)
-    views_frame: list = field(default_factory=list)
-    scene_jobs: list = field(default_factory=list)
+    def __init__(self, labeller: ChunkLabeller):
+        self.labeller = labeller
+        self.info = labeller.open()
+
+    def results(self, jobs, bar):
+        for job in jobs:
+            yield self.labeller.label(job, on_frame=lambda: bar.update(1))
+
+    def close(self) -> None:
+        self.labeller.close()
 
 
 def build_dataset(
@@ -117,6 +112,7 @@ def build_dataset(
     clip_encoder=None,
     overwrite: bool = False,
     progress: bool = True,
+    ray: RayConfig | None = None,
 ) -> BuildResult:
     """Build (or resume building) a labelled point dataset from a capture.
 
@@ -134,10 +130,16 @@ def build_dataset(
         clip_encoder: a ready :class:`~clipfields.encoders.ClipEncoder` (else from config).
         overwrite: discard whatever ``out_dir`` holds (an unfinished or finished build).
         progress: show a tqdm bar (stderr; hidden off a TTY).
+        ray: label the chunks on Ray workers (:class:`RayConfig`; the ``clipfields[ray]``
+            extra), each making its own label source and CLIP from ``config`` (so ``source``
+            and ``clip_encoder`` must be None); the capture's path must be readable on every
+            node. The dataset is the one a build in this process writes (embeddings to float
+            tolerance), and either kind of build resumes the other's.
 
     Returns:
         :class:`BuildResult` (``path``, ``summary`` with frames, labelled frames, points, label
-        point counts, views, scene points, seconds per stage).
+        point counts, views, scene points, seconds per stage: summed over the workers with
+        ``ray``, and then ``ray``: workers and restarted workers).
 
     Raises:
         ClipFieldsError: bad settings or input (named file and frame); DatasetError when
@@ -148,87 +150,105 @@ def build_dataset(
     t_start = time.perf_counter()
     config = config or BuildConfig()
     config.check()
+    if ray is not None:
+        ray.check()
+        if source is not None or clip_encoder is not None:
+            raise DatasetError(
+                "build_dataset(ray=...) makes the label source and CLIP on each Ray worker "
+                "from BuildConfig.labels and BuildConfig.clip: pass source=None and "
+                "clip_encoder=None"
+            )
     out = Path(out_dir)
     _prepare_out(out, overwrite)
 
-    timer = _Timer()
-    inp = _open_inputs(capture, config, source, text_encoder, clip_encoder, timer)
-    config = inp.config  # with the voxel chosen from the scene when it was None
-    settings = _settings(capture, config, inp)
-    fp = _fingerprint(settings)
-    finished = _finished(out, fp)
-    if finished is not None:
-        return finished
-    led = _open_ledger(out, fp, settings, inp.frame_ids, config.frames_per_shard,
-                       config.vocabulary)  # fmt: skip
-    chunks, done = led.chunks, led.done
-    resumed_from = chunks[len(done)][0] if len(done) < len(chunks) else None
-    run = _Run(
-        out=out,
-        config=config,
-        inp=inp,
-        timer=timer,
-        vocab=led.vocab,
-        vindex={n: i for i, n in enumerate(led.vocab)},
-        label_set=set(inp.label_frames),
-        n_views=sum(c["views"] for c in done),
-    )
-
-    bar = tqdm(
-        total=len(inp.frame_ids),
-        initial=sum(len(chunks[k]) for k in range(len(done))),
-        desc="label",
-        unit="frame",
-        disable=None if progress else True,
-    )
-    pool = ThreadPoolExecutor(max_workers=2)  # decoding releases the GIL: overlap it
-    scene_pool = ThreadPoolExecutor(max_workers=1)
-    rays = RayCache()  # used by the one scene thread only
-
-    for ci in range(len(done), len(chunks)):
-        chunk = _label_chunk(run, chunks[ci], pool, scene_pool, rays, bar)
-        # --- write the chunk: files first (atomic), then the progress record -----------------
-        t6 = time.perf_counter()
-        done.append(_write_chunk(run, ci, chunks[ci], chunk))
-        del chunk
-        _write_progress(led.path, fp, settings, done)
-        timer.t["unproject_write"] += time.perf_counter() - t6
-    bar.close()
-    pool.shutdown(wait=True)
-    scene_pool.shutdown(wait=True)
-    resumed = resumed_from if led.prog is not None and done else None
-    return _finalise(run, done, capture=capture, fp=fp, resumed_from=resumed, t_start=t_start)
-
-
-def _open_inputs(capture, config, source, text_encoder, clip_encoder, timer) -> _Inputs:
-    """Open the capture, make the label source and load the encoders the caller did not give;
-    choose the label frames and the scene pixel stride (the time goes to ``model_load``)."""
+    timer = new_timer()
     t0 = time.perf_counter()
+    cap, frame_ids, config, scene_stride = _open_capture(capture, config)
+    if ray is None:
+        labellers = _InProcess(ChunkLabeller(capture, config, scene_stride, source=source,
+                                             clip_encoder=clip_encoder, cap=cap))  # fmt: skip
+    else:
+        from clipfields.dataset._ray import RayLabellers  # lazy: Ray only when asked for
+
+        labellers = RayLabellers(ray, capture, config, scene_stride)
+    try:
+        for message in labellers.info.warnings:  # re-emitted at build_dataset's caller's level
+            warnings.warn(message, UserWarning, stacklevel=2)
+        inp = _open_inputs(capture, config, cap, frame_ids, scene_stride, labellers.info,
+                           text_encoder)  # fmt: skip
+        timer["model_load"] += time.perf_counter() - t0  # capture open + model loading
+        settings = _settings(capture, config, inp)
+        fp = _fingerprint(settings)
+        finished = _finished(out, fp)
+        if finished is not None:
+            return finished
+        led = _open_ledger(out, fp, settings, inp.frame_ids, config.frames_per_shard,
+                           config.vocabulary)  # fmt: skip
+        chunks, done = led.chunks, led.done
+        resumed_from = chunks[len(done)][0] if len(done) < len(chunks) else None
+        run = _Run(out=out, config=config, inp=inp, timer=timer, vocab=led.vocab,
+                   vindex={n: i for i, n in enumerate(led.vocab)},
+                   n_views=sum(c["views"] for c in done))  # fmt: skip
+        label_set = set(inp.label_frames)
+        jobs = [
+            ChunkJob(ci, chunks[ci], [i for i in chunks[ci] if i in label_set])
+            for ci in range(len(done), len(chunks))
+        ]
+        if ray is not None and 0 < len(jobs) < ray.workers:
+            warnings.warn(
+                f"{len(jobs)} chunk(s) of BuildConfig.frames_per_shard {config.frames_per_shard} "
+                f"frames to label on RayConfig.workers {ray.workers} workers: some stay idle "
+                "(a smaller BuildConfig.frames_per_shard spreads the frames over more chunks)",
+                UserWarning,
+                stacklevel=2,
+            )
+        bar = tqdm(total=len(inp.frame_ids), initial=sum(len(chunks[k]) for k in range(len(done))),
+                   desc="label", unit="frame", disable=None if progress else True)  # fmt: skip
+        for res in labellers.results(jobs, bar):
+            # --- write the chunk: files first (atomic), then the progress record -------------
+            t6 = time.perf_counter()
+            done.append(_write_chunk(run, res))
+            _write_progress(led.path, fp, settings, done)
+            timer["unproject_write"] += time.perf_counter() - t6
+            for k, v in res.seconds.items():
+                timer[k] += v
+            del res
+        bar.close()
+        extra = None
+        if ray is not None:
+            extra = {"workers": ray.workers, "restarted_workers": labellers.restarted()}
+    finally:
+        labellers.close()
+    resumed = resumed_from if led.prog is not None and done else None
+    res = _finalise(run, done, capture=capture, fp=fp, resumed_from=resumed, t_start=t_start)
+    if extra is not None:
+        res.summary["ray"] = extra
+    return res
+
+
+def _open_capture(capture, config: BuildConfig):
+    """Open the capture with the build's options: ``(capture, frame ids, config with its
+    voxel chosen, scene pixel stride)``."""
     opts = dict(stride=config.stride, depth_min=config.depth_min, depth_max=config.depth_max)
     cap = open_capture(capture, config.format, **opts)
-    if source is None:
-        source = make_source(
-            config.labels,
-            cap,
-            vocabulary=config.vocabulary,
-            detector_model=config.detector_model,
-            sam=config.sam,
-            threshold=config.detector_threshold,
-            background=config.background,
-        )
-    cap_labels = (
-        open_capture(capture, cap.format, load_labels=True, **opts)
-        if getattr(source, "needs_frame_labels", False)
-        else cap
-    )
     frame_ids = cap.frame_ids
     if not frame_ids:
         raise DatasetError(f"{capture}: the capture has no frames (after BuildConfig.stride)")
     if config.voxel_size is None:
         config = replace(config, voxel_size=scene_voxel(_sample_scene(cap, frame_ids)))
-    label_frames = choose_label_frames(frame_ids, config, getattr(source, "frames", None))
+    scene_stride = config.scene_pixel_stride
+    if scene_stride is None:
+        scene_stride = pixel_stride_for(cap.read(frame_ids[0]), config.voxel_size)
+    return cap, frame_ids, config, scene_stride
+
+
+def _open_inputs(capture, config, cap, frame_ids, scene_stride, info: LabellerInfo,
+                 text_encoder) -> _Inputs:  # fmt: skip
+    """Choose the label frames (those the label source annotates, ``info.frames``) and load
+    the text encoder the caller did not give."""
+    label_frames = choose_label_frames(frame_ids, config, info.frames)
     if not label_frames:
-        annotated = getattr(source, "frames", None)
+        annotated = info.frames
         extra = (
             f"; it annotates frames {sorted(annotated)[:10]}, the capture has frames "
             f"{frame_ids[0]}..{frame_ids[-1]}"
@@ -238,22 +258,9 @@ def _open_inputs(capture, config, source, text_encoder, clip_encoder, timer) -> 
         raise DatasetError(
             f"{capture}: no frame to label (the label source annotates none of its frames{extra})"
         )
-    scene_stride = config.scene_pixel_stride
-    if scene_stride is None:
-        scene_stride = pixel_stride_for(cap.read(frame_ids[0]), config.voxel_size)
     if text_encoder is None:
         text_encoder = TextEncoder(config.text_encoder)
-    if clip_encoder is None:
-        with warnings.catch_warnings(record=True) as caught:
-            warnings.simplefilter("always")
-            clip_encoder, visual_reason = load_clip(config.clip)
-        for w in caught:  # re-emit once, at build_dataset's caller's level
-            warnings.warn(str(w.message), w.category, stacklevel=3)
-    else:
-        visual_reason = None
-    timer.t["model_load"] += time.perf_counter() - t0  # capture open + model loading
-    return _Inputs(cap, cap_labels, source, frame_ids, label_frames, scene_stride,
-                   text_encoder, clip_encoder, visual_reason, config)  # fmt: skip
+    return _Inputs(cap, frame_ids, label_frames, scene_stride, text_encoder, info, config)
 
 
 def _sample_scene(cap, frame_ids, frames: int = 16, pixels: int = 4096) -> np.ndarray:
@@ -277,9 +284,9 @@ def _settings(capture, config: BuildConfig, inp: _Inputs) -> dict:
         "format": inp.cap.format,
         "frame_ids": _fingerprint(inp.frame_ids),
         "label_frames": inp.label_frames,
-        "source": inp.source.describe(),
+        "source": inp.info.source,
         "text_encoder": inp.text_encoder.info(),
-        "clip": None if inp.clip_encoder is None else inp.clip_encoder.info(),
+        "clip": inp.info.clip,
         "config": _jsonable(
             {
                 k: v
@@ -290,149 +297,48 @@ def _settings(capture, config: BuildConfig, inp: _Inputs) -> dict:
     }
 
 
-def _fuse(grid, frame, voxel_size, scene_stride, rays) -> None:
-    """Fuse one frame into the chunk's scene grid (run in the one scene thread)."""
-    keys, acc, _ = reduce_frame(frame, voxel_size, scene_stride, rays)
-    grid.add_reduced(keys, acc)
-
-
-def _label_chunk(run: _Run, frame_ids, pool, scene_pool, rays, bar) -> _Chunk:
-    """Read and label one chunk's frames (in order): every frame feeds the scene grid and,
-    with CLIP, one view row; a label frame also gives its instances' region rows and points."""
-    inp, timer = run.inp, run.timer
-    chunk = _Chunk(VoxelGrid(run.config.voxel_size))
-    frames = _prefetch(
-        lambda i: (inp.cap_labels if i in run.label_set else inp.cap).read(i), frame_ids, pool
-    )
-    for i in frame_ids:
-        labelled = i in run.label_set
-        t0 = time.perf_counter()
-        frame = next(frames)
-        t1 = time.perf_counter()
-        timer.t["decode"] += t1 - t0
-        # The scene cloud is fused in its own single thread (FIFO: same order, same
-        # result); numpy releases the GIL in the heavy parts, so it overlaps labelling.
-        chunk.scene_jobs.append(
-            scene_pool.submit(_fuse, chunk.grid, frame, run.config.voxel_size,
-                              inp.scene_stride, rays)
-        )  # fmt: skip
-        t2 = time.perf_counter()
-        timer.t["unproject_write"] += t2 - t1
-        frame_view = -1
-        if inp.clip_encoder is not None:
-            before = inp.clip_encoder.seconds
-            chunk.views_emb.append(inp.clip_encoder.encode_images([frame.rgb]))
-            chunk.views_frame.append(i)
-            frame_view = run.n_views
-            run.n_views += 1
-            timer.t["model"] += inp.clip_encoder.seconds - before
-        if not labelled:
-            bar.update(1)
-            continue
-        insts = _frame_instances(run, frame)
-        region_rows = _region_rows(run, chunk, frame, i, insts, frame_view)
-        t5 = time.perf_counter()
-        cflat, cinst = _sample_pixels(frame.depth, insts, run.config, i)
-        if len(cflat):
-            rows = _point_rows(frame, i, insts, cflat, cinst, region_rows, run.vocab, run.vindex)
-            for k, v in rows.items():
-                chunk.buf[k].append(v)
-        timer.t["unproject_write"] += time.perf_counter() - t5
-        bar.update(1)
-    return chunk
-
-
-def _frame_instances(run: _Run, frame) -> list:
-    """The label source's checked instances of one frame, each with a non-empty mask (a box
-    without one gets the depth-aware box mask)."""
-    source, timer = run.inp.source, run.timer
-    before = getattr(source, "model_seconds", 0.0)
-    t3 = time.perf_counter()
-    raw = source(frame)
-    t4 = time.perf_counter()
-    model_dt = getattr(source, "model_seconds", 0.0) - before
-    timer.t["model"] += model_dt
-    timer.t["unproject_write"] += max(t4 - t3 - model_dt, 0.0)
-    insts = []
-    for inst in raw:
-        inst = check_instance(inst, frame, getattr(source, "origin", None))
-        if inst is None:
-            continue
-        if inst.mask is None:
-            inst.mask = depth_box_mask(frame.depth, inst.box)
-            if not inst.mask.any():
-                continue
-        insts.append(inst)
-    return insts
-
-
-def _region_rows(run: _Run, chunk: _Chunk, frame, i, insts, frame_view) -> list[int]:
-    """The view row of each instance: with CLIP, a new row per instance (its region crop, or
-    the source's own region embedding, L2-normalised); without, ``frame_view`` (-1)."""
-    clip_encoder, timer = run.inp.clip_encoder, run.timer
-    region_rows = [frame_view] * len(insts)
-    if clip_encoder is not None and insts:
-        vdim = clip_encoder.dim
-        need = [k for k, it in enumerate(insts) if it.region_embedding is None]
-        before = clip_encoder.seconds
-        emb = clip_encoder.encode_regions(frame.rgb, [insts[k].bbox() for k in need])
-        timer.t["model"] += clip_encoder.seconds - before
-        regions = {k: e for k, e in zip(need, emb, strict=True)}
-        for k, it in enumerate(insts):
-            e = regions.get(k)
-            if e is None:
-                e = np.asarray(it.region_embedding, np.float32).reshape(-1)
-                if e.shape != (vdim,):
-                    raise CaptureError(
-                        f"label {it.label!r}: region embedding has {e.shape[0]} values, "
-                        f"CLIP has {vdim}",
-                        frame.source or None,
-                        i,
-                    )
-                e = e / max(float(np.linalg.norm(e)), 1e-12)
-            chunk.views_emb.append(e[None].astype(np.float32))
-            chunk.views_frame.append(i)
-            region_rows[k] = run.n_views
-            run.n_views += 1
-    return region_rows
-
-
-def _write_chunk(run: _Run, ci: int, frame_ids, chunk: _Chunk) -> dict:
-    """Write chunk ``ci``'s files (atomically: its points shard when it has points, its scene
-    voxel sums, its view rows) and return its ledger record."""
-    out, vocab = run.out, run.vocab
-    buf, views_emb, views_frame = chunk.buf, chunk.views_emb, chunk.views_frame
+def _write_chunk(run: _Run, res: ChunkResult) -> dict:
+    """Write one labelled chunk's files (atomically: its points shard when it has points, its
+    scene voxel sums, its view rows), its labels and views renumbered into the dataset's
+    (new labels join the vocabulary in the chunk's order, view rows follow the ones before),
+    and return its ledger record."""
+    out, vocab, vindex, ci = run.out, run.vocab, run.vindex, res.index
+    lut = np.empty(len(res.vocabulary), np.int32)
+    for k, name in enumerate(res.vocabulary):
+        if name not in vindex:
+            vindex[name] = len(vocab)
+            vocab.append(name)
+        lut[k] = vindex[name]
     files = {}
     npts = 0
     counts: dict[str, int] = {}
-    if buf["xyz"]:
-        part = {k: np.concatenate(v).astype(POINT_FIELDS[k][0], copy=False) for k, v in buf.items()}
+    if res.points is not None:
+        part = dict(res.points)
+        part["label"] = lut[part["label"]]
+        view = part["view"]
+        part["view"] = np.where(view >= 0, view + run.n_views, -1).astype(np.int32)
         npts = check_points(part)
         rel = DatasetFolder.shard_name(ci)
         files[rel] = atomic_save_safetensors(out / rel, part)
         ids, cnt = np.unique(part["label"], return_counts=True)
         counts = {vocab[a]: int(b) for a, b in zip(ids, cnt, strict=True)}
-    for job in chunk.scene_jobs:
-        job.result()  # re-raises a fusion error here
-    skeys, sacc = chunk.grid.sums()  # exact sums, so the parts merge into the one-pass grid
     rel = DatasetFolder.scene_part_name(ci)
-    files[rel] = atomic_save_safetensors(out / rel, {"keys": skeys, "sums": sacc})
-    chunk.grid = None
-    del skeys, sacc
-    if views_emb:
+    files[rel] = atomic_save_safetensors(out / rel, {"keys": res.scene_keys,
+                                                     "sums": res.scene_sums})  # fmt: skip
+    views = len(res.view_frame)
+    if views:
         rel = DatasetFolder.views_part_name(ci)
         files[rel] = atomic_save_safetensors(
             out / rel,
-            {
-                "view_embeddings": np.concatenate(views_emb).astype(np.float32),
-                "view_frame": np.asarray(views_frame, np.int32),
-            },
-        )
+            {"view_embeddings": res.view_embeddings.astype(np.float32),
+             "view_frame": res.view_frame.astype(np.int32)},
+        )  # fmt: skip
+    run.n_views += views
     return {
         "chunk": ci,
-        "frames": [frame_ids[0], frame_ids[-1]],
+        "frames": [res.frame_ids[0], res.frame_ids[-1]],
         "points": npts,
-        "views": len(views_frame),
+        "views": views,
         "label_counts": counts,
         "vocabulary": list(vocab),
         "files": files,
@@ -443,7 +349,7 @@ def _finalise(run: _Run, done: list[dict], *, capture, fp: str, resumed_from, t_
     """Merge the finished chunks: text embeddings, view table, scene cloud and bounds, then
     ``meta.json`` last; removes ``parts/``. Returns the :class:`BuildResult`."""
     out, config, inp, timer, vocab = run.out, run.config, run.inp, run.timer, run.vocab
-    source, clip_encoder, text_encoder = inp.source, inp.clip_encoder, inp.text_encoder
+    info, text_encoder = inp.info, inp.text_encoder
     label_frames, frame_ids = inp.label_frames, inp.frame_ids
     # --- finalise: text embeddings, view table, scene cloud, meta.json last ------------------
     t7 = time.perf_counter()
@@ -451,7 +357,7 @@ def _finalise(run: _Run, done: list[dict], *, capture, fp: str, resumed_from, t_
     if total_points == 0:
         raise DatasetError(
             f"{capture}: no labelled points in {len(label_frames)} label frame(s) "
-            f"({source.describe().get('name')}): no labels, or none with valid depth in "
+            f"({info.source.get('name')}): no labels, or none with valid depth in "
             f"[{config.depth_min}, {config.depth_max}] m"
         )
     counts: dict[str, int] = {}
@@ -475,8 +381,9 @@ def _finalise(run: _Run, done: list[dict], *, capture, fp: str, resumed_from, t_
     t_text = time.perf_counter()
     prompts = [normalize_text(n) for n in vocab]
     emb["text_embeddings"] = text_encoder.encode(prompts).astype(np.float32)
-    timer.t["text_encoder"] += time.perf_counter() - t_text
-    if clip_encoder is not None:
+    text_seconds = time.perf_counter() - t_text
+    timer["text_encoder"] += text_seconds
+    if info.clip is not None:
         vparts = [load_file(str(ds.views_part(c["chunk"]))) for c in done if c["views"]]
         emb["view_embeddings"] = np.concatenate([v["view_embeddings"] for v in vparts])
         emb["view_frame"] = np.concatenate([v["view_frame"] for v in vparts]).astype(np.int32)
@@ -490,7 +397,7 @@ def _finalise(run: _Run, done: list[dict], *, capture, fp: str, resumed_from, t_
         for f, d in c["files"].items()
         if f.startswith(ds.POINTS + "/")
     ]
-    timer.t["unproject_write"] += time.perf_counter() - t7 - timer.t["text_encoder"]
+    timer["unproject_write"] += time.perf_counter() - t7 - text_seconds
     summary = {
         "frames": len(frame_ids),
         "labelled_frames": len(label_frames),
@@ -500,7 +407,7 @@ def _finalise(run: _Run, done: list[dict], *, capture, fp: str, resumed_from, t_
         "scene_points": int(len(scene_xyz)),
         "scene_pixel_stride": inp.scene_stride,
         "resumed_from_frame": resumed_from,
-        "seconds": {k: round(v, 3) for k, v in timer.t.items()},
+        "seconds": {k: round(v, 3) for k, v in timer.items()},
     }
     summary["seconds"]["total"] = round(time.perf_counter() - t_start, 3)
     meta = {
@@ -509,15 +416,15 @@ def _finalise(run: _Run, done: list[dict], *, capture, fp: str, resumed_from, t_
         "fingerprint": fp,
         "vocabulary": list(vocab),
         "text_prompts": prompts,
-        "background": bg if (bg := getattr(source, "background", None)) in vocab else None,
+        "background": info.background if info.background in vocab else None,
         "bounds": [lo.tolist(), hi.tolist()],
         "num_points": total_points,
         "shards": shards,
         "files": files,
-        "visual": clip_encoder is not None,
+        "visual": info.clip is not None,
         "text_encoder": text_encoder.info(),
-        "clip": None if clip_encoder is None else clip_encoder.info(),
-        "source": source.describe(),
+        "clip": info.clip,
+        "source": info.source,
         "capture": {"path": str(Path(capture).resolve()), "format": inp.cap.format},
         "frames": len(frame_ids),
         "label_frames": label_frames,
@@ -525,24 +432,8 @@ def _finalise(run: _Run, done: list[dict], *, capture, fp: str, resumed_from, t_
         "build": _jsonable(vars(config)),
         "summary": summary,
     }
-    if clip_encoder is None:
-        meta["visual_disabled_reason"] = inp.visual_reason or "no CLIP encoder given"
+    if info.clip is None:
+        meta["visual_disabled_reason"] = info.visual_reason or "no CLIP encoder given"
     atomic_write_json(ds.meta, meta)
     shutil.rmtree(ds.parts_dir, ignore_errors=True)
     return BuildResult(out, summary)
-
-
-def _prefetch(read, ids, pool, ahead: int = 4):
-    """Yield ``read(i)`` for ``ids`` in order, decoding up to ``ahead`` frames in ``pool``."""
-    q = deque()
-    it = iter(ids)
-    for i in it:
-        q.append(pool.submit(read, i))
-        if len(q) >= ahead:
-            break
-    while q:
-        f = q.popleft()
-        nxt = next(it, None)
-        if nxt is not None:
-            q.append(pool.submit(read, nxt))
-        yield f.result()
