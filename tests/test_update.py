@@ -1,90 +1,74 @@
 """A memory that follows a changing home (issue 27, :mod:`clipfields.update`).
 
-A generated room in two captures (:func:`two_captures`): between them the chair moves, the
+A generated room in two captures (:mod:`scenes.room`): between them the chair moves, the
 potted plant is taken away and a lamp appears; the bookshelf stands where the second capture
 never looks. After ``update_run`` with the second capture the memory must find the chair at its
 new place, report the plant as seen gone (with its last place), find the lamp, and still land
-the unchanged objects, the unseen bookshelf included.
+the unchanged objects, the unseen bookshelf included. The slow tests share one first run
+(:func:`first_run`) and each update a copy of it.
 """
 
 from __future__ import annotations
 
+import shutil
+
 import numpy as np
 import pytest
 
-from benchmarks.apartment import APARTMENT_CLASSES, Apartment, look_pose, write_apartment
 from clipfields.dataset import BuildConfig
 from clipfields.geometry import observe_points
 from clipfields.runs import Observations, RunFolder
+from scenes.apartment import APARTMENT_CLASSES, make_K, render_view, write_apartment
+from scenes.room import (
+    AFTER,
+    BEFORE,
+    FIRST_YAWS,
+    SECOND_YAWS,
+    poses,
+    room,
+    two_captures,
+)
 
-W, D, H = 5.0, 4.0, 2.5  # the room, metres
-WALL = 0.1
-
-
-def room(objects: dict[str, list]) -> Apartment:
-    """One ``W x D x H`` room (floor, ceiling, four walls) with ``objects``: ``{class:
-    [lo, hi]}`` boxes, one instance each."""
-    boxes = [([-WALL, -WALL, -WALL], [W + WALL, D + WALL, 0.0], "floor", 0),
-             ([-WALL, -WALL, H], [W + WALL, D + WALL, H + WALL], "ceiling", 0),
-             ([-WALL, -WALL, 0], [0, D + WALL, H], "wall", 0),
-             ([W, -WALL, 0], [W + WALL, D + WALL, H], "wall", 0),
-             ([0, -WALL, 0], [W, 0, H], "wall", 0),
-             ([0, D, 0], [W, D + WALL, H], "wall", 0)]  # fmt: skip
-    objs = []
-    for i, (name, (lo, hi)) in enumerate(objects.items(), 1):
-        boxes.append((lo, hi, name, i))
-        objs.append({"class": name, "instance": i, "boxes": [[lo, hi]]})
-    cls = APARTMENT_CLASSES
-    return Apartment(
-        lo=np.array([b[0] for b in boxes], np.float64),
-        hi=np.array([b[1] for b in boxes], np.float64),
-        cls=np.array([cls.index(b[2]) for b in boxes], np.int32),
-        inst=np.array([b[3] for b in boxes], np.int32),
-        objects=objs,
-        rooms=[("living room", [0.0, 0.0, 0.0], [W, D, H])],
-        size=(W, D, H),
-    )
+BC = BuildConfig(labels="gt", clip="none")
 
 
-BEFORE = {
-    "sofa": ([0.3, 2.8, 0], [2.3, 3.7, 0.8]),
-    "coffee table": ([1.0, 2.2, 0], [1.8, 2.6, 0.45]),
-    "chair": ([3.8, 0.4, 0], [4.3, 0.9, 0.9]),
-    "potted plant": ([0.4, 0.4, 0], [0.8, 0.8, 1.0]),
-    "bookshelf": ([4.55, 2.6, 0], [4.95, 3.8, 1.8]),
-}
-AFTER = {
-    **{k: v for k, v in BEFORE.items() if k not in ("chair", "potted plant")},
-    "chair": ([2.4, 3.1, 0], [2.9, 3.6, 0.9]),  # moved across the room
-    "lamp": ([0.4, 1.8, 0], [0.7, 2.1, 1.5]),  # new
-}
+@pytest.fixture(scope="module")
+def first_run(tmp_path_factory):
+    """The room's two captures at 128x96 and a run of the first with ``clipfields build``'s
+    settings: ``(root, layout before, layout after)``; ``root/run`` is never updated (the tests
+    update copies of it, :func:`copy_run`)."""
+    from clipfields.dataset import build_dataset
+    from clipfields.train import TrainConfig, train
+
+    root = tmp_path_factory.mktemp("room")
+    a, b = two_captures(root)
+    ds = build_dataset(root / "cap1", root / "run" / "dataset", BC, progress=False)
+    train(ds.path, root / "run", TrainConfig(), None, progress=False)
+    return root, a, b
 
 
-def poses(yaws_deg) -> list[np.ndarray]:
-    """From the room's centre at two heights, looking outwards at each yaw, pitched down."""
-    out = []
-    for z, pitch in ((1.5, -30), (1.1, -15)):
-        for y in yaws_deg:
-            out.append(look_pose([W / 2, D / 2, z], np.deg2rad(y), np.deg2rad(pitch)))
+def copy_run(run, out):
+    """A copy of run folder ``run`` to update (its config still names the original's dataset,
+    which an update only reads; no optimizer state or feature cache: an update needs neither)."""
+    shutil.copytree(run, out, ignore=shutil.ignore_patterns("dataset", "cache", "optimizer.*"))
     return out
 
 
-# the second capture never turns towards the bookshelf (in view at yaws 340-80 degrees)
-FIRST_YAWS = range(0, 360, 20)
-SECOND_YAWS = range(90, 330, 20)
+@pytest.fixture(scope="module")
+def updated(first_run, tmp_path_factory):
+    """A copy of the first run updated with the second capture: ``(run, UpdateResult)``."""
+    from clipfields.update import update_run
 
-
-def two_captures(root):
-    a, b = room(BEFORE), room(AFTER)
-    write_apartment(root / "cap1", width=128, height=96, apt=a, poses=poses(FIRST_YAWS))
-    write_apartment(root / "cap2", width=128, height=96, apt=b, poses=poses(SECOND_YAWS))
-    return a, b
+    root, _, _ = first_run
+    run = copy_run(root / "run", tmp_path_factory.mktemp("updated") / "run")
+    res = update_run(run, root / "cap2", BC, progress=False)
+    print(f"update: {res.seen} seen again, {res.carved} carved, {res.kept} kept, {res.added} "
+          f"added, {res.relabelled} relabelled, {res.train.step} steps, {res.seconds:.0f} s")  # fmt: skip
+    return run, res
 
 
 def test_the_second_capture_never_sees_the_bookshelf(tmp_path):
     """The scene's own premise, checked: no second-capture view has a bookshelf pixel."""
-    from benchmarks.apartment import make_K, render_view
-
     b = room(AFTER)
     K = make_K(128, 96)
     shelf = APARTMENT_CLASSES.index("bookshelf")
@@ -96,8 +80,6 @@ def test_observe_points_on_the_two_captures_carves_the_moved_and_the_gone_only(t
     """The free-space test over every second-capture view, on the first capture's object
     surfaces: the plant and the chair's old place are carved; the sofa is seen again; the
     bookshelf, never in view, is neither."""
-    from benchmarks.apartment import make_K, render_view
-
     b = room(AFTER)
     K = make_K(128, 96)
     pts = {}
@@ -126,30 +108,22 @@ def test_observe_points_on_the_two_captures_carves_the_moved_and_the_gone_only(t
 
 
 @pytest.mark.slow
-def test_update_follows_a_moved_a_gone_and_a_new_object(tmp_path):
+def test_update_follows_a_moved_a_gone_and_a_new_object(first_run, updated):
     """The issue's Must-show on the two captures, with the defaults (``clipfields build``'s
     settings for the first run, ``UpdateConfig()`` for the update)."""
-    from clipfields.dataset import build_dataset
     from clipfields.eval.queries import answer_field
     from clipfields.memory import load
-    from clipfields.train import TrainConfig, train
-    from clipfields.update import update_run
 
-    a, b = two_captures(tmp_path)
-    bc = BuildConfig(labels="gt", clip="none")
-    ds = build_dataset(tmp_path / "cap1", tmp_path / "run" / "dataset", bc, progress=False)
-    train(ds.path, tmp_path / "run", TrainConfig(), None, progress=False)
-    before = load(tmp_path / "run", progress=False)
+    root, a, b = first_run
+    run, res = updated
+    before = load(root / "run", progress=False)
     assert before.observations is None
     chair0 = answer_field(before, "chair").point
     assert a.distance_to_class(chair0[None], "chair")[0] < 0.05
 
-    res = update_run(tmp_path / "run", tmp_path / "cap2", bc, progress=False)
-    print(f"update: {res.seen} seen again, {res.carved} carved, {res.kept} kept, {res.added} "
-          f"added, {res.train.step} steps ({res.train.stop_reason}), {res.seconds:.0f} s")  # fmt: skip
     assert res.update == 1 and res.carved > 0 and res.added > 0
-    assert RunFolder(tmp_path / "run").current().path == res.run_dir
-    mem = load(tmp_path / "run", progress=False)
+    assert RunFolder(run).current().path == res.run_dir
+    mem = load(run, progress=False)
     assert isinstance(mem.observations, Observations) and len(mem.observations.captures) == 2
 
     def lands(name, apt):
@@ -176,6 +150,40 @@ def test_update_follows_a_moved_a_gone_and_a_new_object(tmp_path):
     assert js["seen_gone"]["label"] == "potted plant"
 
 
+@pytest.mark.slow
+def test_a_reseen_object_whose_label_changed_answers_with_the_new_label(first_run, tmp_path):
+    """The second capture's labels call the coffee table a desk (same box, seen again): the
+    old points there are replayed as desk (the merged dataset holds more desk points than the
+    new capture gave), none as coffee table, and the memory answers "desk" there, an object
+    labelled desk, where before the update "desk" did not land on it."""
+    from clipfields.dataset import load_dataset
+    from clipfields.memory import load
+    from clipfields.update import update_run
+
+    root, a, _ = first_run
+    after = {("desk" if k == "coffee table" else k): v for k, v in AFTER.items()}
+    b = room(after)
+    write_apartment(tmp_path / "cap2", width=128, height=96, apt=b, poses=poses(SECOND_YAWS))
+    before = load(root / "run", progress=False).query("desk")
+    assert a.distance_to_class(before.best[None], "coffee table")[0] > 0.05  # the premise
+
+    run = copy_run(root / "run", tmp_path / "run")
+    res = update_run(run, tmp_path / "cap2", BC, progress=False)
+    assert "desk" in res.new_labels and res.relabelled > 0
+    up = RunFolder(run).update(1)
+    merged, new = load_dataset(up.dataset.path), load_dataset(up.new.path)
+    near = b.distance_to_class(merged.points["xyz"], "desk") < 0.01
+    names = np.array(merged.vocabulary)[merged.points["label"]]
+    assert (names[near] == "desk").sum() > (np.array(new.vocabulary)[new.points["label"]]
+                                            == "desk").sum()  # fmt: skip
+    assert not (near & (names == "coffee table")).any()
+
+    mem = load(run, progress=False)
+    q = mem.query("desk")
+    assert q.found and b.distance_to_class(q.best[None], "desk")[0] <= 0.05, (q.best, q.found)
+    assert q.object.label == "desk" and q.object.last_seen == 1
+
+
 def _small_run(root):
     """The two captures at 64x48 and a small first run trained 40 steps, checkpointing every
     10 (so its update, which trains with the run's settings, checkpoints too)."""
@@ -183,9 +191,7 @@ def _small_run(root):
     from clipfields.field import FieldConfig, HashGridConfig
     from clipfields.train import TrainConfig, train
 
-    a, b = room(BEFORE), room(AFTER)
-    write_apartment(root / "cap1", width=64, height=48, apt=a, poses=poses(FIRST_YAWS))
-    write_apartment(root / "cap2", width=64, height=48, apt=b, poses=poses(SECOND_YAWS))
+    two_captures(root, 64, 48)
     bc = BuildConfig(labels="gt", clip="none", text_encoder="minilm")
     ds = build_dataset(root / "cap1", root / "run" / "dataset", bc, progress=False)
     fc = FieldConfig(grid=HashGridConfig(levels=4, log2_table_size=12), hidden=32,
@@ -202,7 +208,6 @@ def test_an_update_killed_mid_way_keeps_the_old_memory_and_resumes_to_the_same_w
     still the run's own (the update unfinished), and the same command finishes it with the
     weights of an update that was never stopped, bit for bit."""
     import os
-    import shutil
     import signal
     import subprocess
     import sys

@@ -15,10 +15,12 @@ to a run, its changes carved in, its field fine-tuned.
 4. the field is fine-tuned from the current weights (:func:`clipfields.train.train` with
    ``init``, :attr:`UpdateConfig.steps` steps) on the new labelled points, a replay sample of
    the old ones (:attr:`UpdateConfig.replay` per new point; none within two voxels of a carved
-   point, and none the new capture labels otherwise within a voxel: a gone object's base,
-   which depth cannot tell from the floor it stood on, is not replayed as that object) and the
-   carved points as the everything-else class (when the vocabulary has one); labels the run
-   never had join its vocabulary;
+   point) and the carved points as the everything-else class (when the vocabulary has one);
+   labels the run never had join its vocabulary. Where the new capture labels a place the run
+   labelled otherwise (a new labelled point within a voxel), the new label wins: an old point
+   at a place the capture saw again is replayed with the new label (an object the new labels
+   name otherwise answers with the new name; a gone object's base, which depth cannot tell
+   from the floor it stood on, is replayed as floor), one elsewhere is not replayed;
 5. the merged dataset and its observations go to ``RUN/updates/NNN/dataset``, the fine-tuned
    run to ``RUN/updates/NNN/run``.
 
@@ -29,21 +31,29 @@ merged dataset is written once, atomically; the run resumes from its last checkp
 
 from __future__ import annotations
 
+import csv
 import datetime as _dt
+import itertools
 import math
 import os
 import shutil
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from clipfields.dataset import BuildConfig, PointDataset, build_dataset, load_dataset, save_dataset
-from clipfields.errors import ClipFieldsError, RunError
+from clipfields.errors import CaptureError, ClipFieldsError, RunError
 from clipfields.field.model import FieldConfig
+from clipfields.files import temp_dir_beside
+from clipfields.frame import Frame
+from clipfields.fusion import voxel_coords
 from clipfields.geometry import observe_points
-from clipfields.io import open_capture
+from clipfields.io import open_capture, validate_frame
+from clipfields.io.scannet import LABEL_MAP_NAME
 from clipfields.runs import (
     DatasetFolder,
     Observations,
@@ -95,6 +105,8 @@ class UpdateResult:
         update: its number (1 for the run's first update).
         seen, carved, kept, added: scene points of the previous memory seen again, carved
             away and kept, and new points added from the capture.
+        relabelled: old labelled points that took the new capture's label (module
+            docstring, step 4).
         new_labels: labels the vocabulary gained.
         train: the fine-tuning's :class:`~clipfields.train.TrainResult`.
         seconds: wall time of the whole update.
@@ -106,6 +118,7 @@ class UpdateResult:
     carved: int
     kept: int
     added: int
+    relabelled: int
     new_labels: list
     train: TrainResult
     seconds: float
@@ -113,23 +126,39 @@ class UpdateResult:
 
 def update_run(
     run_dir: str | Path,
-    capture: str | Path,
+    capture: str | Path | Sequence[Frame],
     build: BuildConfig | None = None,
     config: UpdateConfig | None = None,
     *,
+    label_names: Sequence[str] | None = None,
     progress: bool = True,
 ) -> UpdateResult:
     """Fold ``capture`` (a second posed capture of the run's place) into the run at
     ``run_dir`` as its next update (see the module docstring), or finish one that was stopped.
 
     Args:
+        capture: a capture folder or file (any format :func:`clipfields.io.open_capture`
+            reads), or the frames themselves: a sequence of :class:`~clipfields.frame.Frame`
+            (``rgb [H,W,3] uint8``, ``depth [H,W] float32`` metres (0 invalid), one ``K [3,3]``
+            for all, ``pose [4,4]`` camera-to-world; for ``gt`` labels ``labels["semantic"]
+            [H,W]`` ids into ``label_names``), checked before anything is written and then
+            kept with the update (``RUN/updates/NNN/frames``, a ScanNet-layout capture: depth
+            in millimetres, so beyond 65.535 m it is invalid).
         build: how the new capture is labelled (:class:`~clipfields.dataset.BuildConfig`:
             ``labels``, ``label_frames``, ...); its text encoder, CLIP model, everything-else
-            class and voxel are the run's own, whatever it says.
+            class and voxel are the run's own, whatever it says (frames: ``format`` and
+            ``stride`` too; ``label_frames`` are positions in the sequence).
         config: :class:`UpdateConfig`.
+        label_names: with frames, ``label_names[i]`` names label id ``i`` of their
+            ``labels["semantic"]`` (id 0 is the everything-else class, whatever its name).
+
+    An update whose merge is done and whose fine-tuning was stopped is finished whatever
+    ``capture`` is; one stopped before (or refused with a :class:`ClipFieldsError`: its folder
+    is removed again) starts over with ``capture``.
 
     Raises:
-        RunError: not a run, or its dataset is gone; ClipFieldsError: a bad setting.
+        RunError: not a run, or its dataset is gone; ClipFieldsError: a bad setting;
+        CaptureError: a malformed frame (naming it).
     """
     t0 = time.perf_counter()
     base = RunFolder(run_dir)
@@ -137,6 +166,9 @@ def update_run(
         raise RunError(f"{base.path}: not a clipfields run folder")
     config = config or UpdateConfig()
     config.check()
+    frames = None if isinstance(capture, str | os.PathLike) else list(capture)
+    if frames is not None:
+        _check_frames(frames, label_names)
     done = base.updates()
     k = done[-1] if done and not base.update_run(done[-1]).is_finished() else (done or [0])[-1] + 1
     prev = base if k == 1 else base.update_run(k - 1)
@@ -146,7 +178,16 @@ def update_run(
     work = base.update(k)
     merged_dir = work.dataset
     if not merged_dir.observations.is_file():  # written last: the merge is not done yet
-        _merge(prev, cfg, Path(capture), build, config, work, k, progress)
+        fresh = [p for p in (work.path.parent, work.path) if not p.exists()]
+        try:
+            if frames is not None:
+                capture = _write_frames(frames, work, label_names)
+                build = replace(build or BuildConfig(), format="scannet", stride=1)
+            _merge(prev, cfg, Path(capture), build, config, work, k, progress)
+        except ClipFieldsError:  # refused: what this call began goes again
+            for p in reversed(fresh):
+                shutil.rmtree(p, ignore_errors=True)
+            raise
     stats = merged_dir.read_meta().get("update")
     if not isinstance(stats, dict) or not {"seen", "carved", "kept", "added"} <= set(stats):
         raise RunError(f"{merged_dir.meta}: damaged (no update record); delete {work.path} and "
@@ -160,7 +201,76 @@ def update_run(
     res = train(merged_dir.path, run.path, tc, FieldConfig.from_dict(cfg["field"]),
                 resume=run.is_run(), progress=progress, init=field)  # fmt: skip
     return UpdateResult(run.path, k, stats["seen"], stats["carved"], stats["kept"],
-                        stats["added"], stats["new_labels"], res, time.perf_counter() - t0)  # fmt: skip
+                        stats["added"], int(stats.get("relabelled", 0)), stats["new_labels"], res,
+                        time.perf_counter() - t0)  # fmt: skip
+
+
+def _check_frames(frames: list[Frame], label_names: Sequence[str] | None) -> None:
+    """:class:`CaptureError` naming the frame for a malformed one
+    (:func:`clipfields.io.validate_frame`), a second camera (one ``K`` for all frames) or
+    label ids ``label_names`` does not name; :class:`ClipFieldsError` for no frames."""
+    if not frames:
+        raise ClipFieldsError("no frames to add: give a capture or at least one Frame")
+    if label_names is not None and not all(isinstance(n, str) for n in label_names):
+        raise ClipFieldsError("label_names must be a list of strings")
+    for f in frames:
+        if not isinstance(f, Frame):
+            raise ClipFieldsError(f"frames must be clipfields.frame.Frame, got {type(f).__name__}")
+        validate_frame(f)
+        if not np.allclose(f.K, frames[0].K, rtol=0, atol=1e-9):
+            raise CaptureError("its intrinsics K differ from the first frame's: one update takes "
+                               "the frames of one camera", f.source or None, f.index)  # fmt: skip
+        sem = f.labels.get("semantic")
+        if sem is None:
+            continue
+        names = 0 if label_names is None else len(label_names)
+        if sem.size and (sem.min() < 0 or sem.max() >= max(names, 1) or sem.max() > 65535):
+            raise CaptureError(f"labels['semantic'] holds ids {int(sem.min())}..{int(sem.max())}"
+                               f", but label_names names {names}", f.source or None, f.index)  # fmt: skip
+
+
+def _write_frames(frames: list[Frame], work: UpdateFolder, label_names) -> Path:
+    """Write checked ``frames`` as a ScanNet-layout capture (:mod:`clipfields.io.scannet`:
+    colour PNG, depth 16-bit PNG in millimetres (beyond 65.535 m: 0, invalid), pose text,
+    ``labels["semantic"]`` and ``["instance"]`` 16-bit PNGs, the label map of ``label_names``)
+    into ``work.frames``, atomically (a temp folder renamed); the update's earlier labelling of
+    other frames, if any, is dropped. Returns the folder."""
+    shutil.rmtree(work.new.path, ignore_errors=True)
+    tmp = temp_dir_beside(work.frames)
+    try:
+        for d in ("color", "depth", "pose", "intrinsic", "label-filt", "instance-filt"):
+            (tmp / d).mkdir()
+        M = np.eye(4)
+        M[:3, :3] = frames[0].K
+        for name in ("intrinsic_color.txt", "intrinsic_depth.txt"):
+            np.savetxt(tmp / "intrinsic" / name, M)
+        if label_names is not None:
+            with open(tmp / LABEL_MAP_NAME, "w", newline="") as fh:
+                w = csv.writer(fh, delimiter="\t")
+                w.writerow(["id", "raw_category", "category"])
+                w.writerows([i, n, n] for i, n in enumerate(label_names) if i > 0)
+
+        def png(path: Path, img: np.ndarray) -> None:
+            ok, buf = cv2.imencode(".png", img)
+            if not ok:
+                raise OSError(f"cannot encode {path}")
+            path.write_bytes(buf.tobytes())
+
+        for i, f in enumerate(frames):
+            png(tmp / "color" / f"{i}.png", cv2.cvtColor(f.rgb, cv2.COLOR_RGB2BGR))
+            mm = np.rint(f.depth.astype(np.float64) * 1000)
+            png(tmp / "depth" / f"{i}.png", np.where(mm <= 65535, mm, 0).astype(np.uint16))
+            np.savetxt(tmp / "pose" / f"{i}.txt", f.pose)
+            for name, folder in (("semantic", "label-filt"), ("instance", "instance-filt")):
+                if name in f.labels:
+                    ids = np.clip(f.labels[name], 0, 65535).astype(np.uint16)
+                    png(tmp / folder / f"{i}.png", ids)
+        shutil.rmtree(work.frames, ignore_errors=True)
+        os.replace(tmp, work.frames)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return work.frames
 
 
 def _merge(prev: RunFolder, cfg: dict, capture: Path, build: BuildConfig | None,
@@ -202,31 +312,34 @@ def _merge(prev: RunFolder, cfg: dict, capture: Path, build: BuildConfig | None,
     keep = ~carved
 
     # 3. the scene: kept points, then the new cloud where no kept point's voxel is
-    def keys(xyz):
-        ijk = np.floor(np.asarray(xyz, np.float64) / voxel).astype(np.int64) + (1 << 20)
-        return (ijk[:, 0] << 42) | (ijk[:, 1] << 21) | ijk[:, 2]
-
-    fresh = ~np.isin(keys(new_ds.scene_xyz), keys(old.scene_xyz[keep]))
+    fresh = ~np.isin(_keys(new_ds.scene_xyz, voxel), _keys(old.scene_xyz[keep], voxel))
     scene_xyz = np.concatenate([old.scene_xyz[keep], new_ds.scene_xyz[fresh]])
     rgb = [old.scene_rgb, new_ds.scene_rgb]
     scene_rgb = (None if any(r is None for r in rgb)
                  else np.concatenate([rgb[0][keep], rgb[1][fresh]]))  # fmt: skip
     n_new = int(fresh.sum())
+    carved_xyz = old.scene_xyz[carved]
+    # one tree over the old labelled points: the label of each carved point (its nearest
+    # labelled point within two voxels), and the labelled points near a carved one (not replayed)
     labelled = cKDTree(old.points["xyz"]) if len(old) else None
-    gone_label = np.full(int(carved.sum()), -1, np.int32)
-    if labelled is not None and carved.any():
-        d, j = labelled.query(old.scene_xyz[carved], distance_upper_bound=2 * voxel)
+    gone_label = np.full(len(carved_xyz), -1, np.int32)
+    near_carved = np.zeros(len(old), bool)
+    if labelled is not None and len(carved_xyz):
+        d, j = labelled.query(carved_xyz, distance_upper_bound=2 * voxel)
         hit = np.isfinite(d)
         gone_label[hit] = old.points["label"][j[hit]]
+        for a in range(0, len(carved_xyz), 4096):  # bounded: a chunk's neighbours at a time
+            near = labelled.query_ball_point(carved_xyz[a : a + 4096], 2 * voxel)
+            near_carved[np.fromiter(itertools.chain.from_iterable(near), np.intp)] = True
     last = np.where(seen, k, obs.last_seen).astype(np.int32)
     stamp = _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
     merged_obs = Observations(
         first_seen=np.concatenate([obs.first_seen[keep], np.full(n_new, k, np.int32)]),
         last_seen=np.concatenate([last[keep], np.full(n_new, k, np.int32)]),
-        gone_xyz=np.concatenate([obs.gone_xyz, old.scene_xyz[carved]]).astype(np.float32),
+        gone_xyz=np.concatenate([obs.gone_xyz, carved_xyz]).astype(np.float32),
         gone_label=np.concatenate([obs.gone_label, gone_label]).astype(np.int32),
         gone_last_seen=np.concatenate([obs.gone_last_seen, obs.last_seen[carved]]).astype(np.int32),
-        gone_in=np.concatenate([obs.gone_in, np.full(int(carved.sum()), k, np.int32)]),
+        gone_in=np.concatenate([obs.gone_in, np.full(len(carved_xyz), k, np.int32)]),
         captures=[*obs.captures, {"capture": str(capture.resolve()), "time": stamp}],
     )
 
@@ -243,31 +356,19 @@ def _merge(prev: RunFolder, cfg: dict, capture: Path, build: BuildConfig | None,
     pn["instance"][:] = -1  # the new capture's ids are not the run's
     views = 0 if old.view_embeddings is None else len(old.view_embeddings)
     pn["view"] = np.where(pn["view"] >= 0, pn["view"] + views, -1).astype(np.int32)
-    far = np.ones(len(old), bool)
-    if carved.any() and len(old):
-        d, _ = cKDTree(old.scene_xyz[carved]).query(
-            old.points["xyz"], distance_upper_bound=2 * voxel
-        )
-        far = ~np.isfinite(d)
-    if len(old) and len(pn["xyz"]):
-        # where the new capture labels the same place (within a voxel) otherwise, its label
-        # wins: a gone object's base, which depth cannot tell from the floor it stood on,
-        # is not replayed as that object
-        d, j = cKDTree(pn["xyz"]).query(old.points["xyz"], distance_upper_bound=voxel)
-        hit = np.isfinite(d)
-        contradicted = np.zeros(len(old), bool)
-        contradicted[hit] = pn["label"][j[hit]] != old.points["label"][hit]
-        far &= ~contradicted
+    label, relabelled, excluded = _relabel(old, pn, old.scene_xyz[seen], voxel)
     rng = np.random.default_rng(int(cfg["train"].get("seed", 0)) * 1_000_003 + k)
-    pool = np.nonzero(far)[0]
+    pool = np.nonzero(~near_carved & ~excluded)[0]
     take = np.sort(rng.choice(pool, min(len(pool), int(round(config.replay * len(new_ds)))),
                               replace=False))  # fmt: skip
-    parts = [{n: a[take] for n, a in old.points.items()}, pn]
+    replayed = {n: a[take] for n, a in old.points.items()}
+    replayed["label"] = label[take]
+    parts = [replayed, pn]
     bg = old.meta.get("background")
-    if bg in vocab and carved.any():
-        xyz = old.scene_xyz[carved]
-        m = len(xyz)
-        parts.append({"xyz": xyz.astype(np.float32), "label": np.full(m, vocab.index(bg), np.int32),
+    if bg in vocab and len(carved_xyz):
+        m = len(carved_xyz)
+        parts.append({"xyz": carved_xyz.astype(np.float32),
+                      "label": np.full(m, vocab.index(bg), np.int32),
                       "confidence": np.ones(m, np.float32), "instance": np.full(m, -1, np.int32),
                       "frame": np.full(m, -1, np.int32), "distance": np.ones(m, np.float32),
                       "view": np.full(m, -1, np.int32), "rgb": np.zeros((m, 3), np.uint8)})  # fmt: skip
@@ -283,7 +384,8 @@ def _merge(prev: RunFolder, cfg: dict, capture: Path, build: BuildConfig | None,
             "update": {"number": k, "capture": str(capture.resolve()), "time": stamp,
                        "seen": int(seen.sum()), "carved": int(carved.sum()),
                        "kept": int(keep.sum()), "added": n_new, "new_labels": added,
-                       "replayed": int(len(take)), "new_points": int(len(new_ds))}}  # fmt: skip
+                       "replayed": int(len(take)), "relabelled": int(relabelled.sum()),
+                       "new_points": int(len(new_ds))}}  # fmt: skip
     merged = PointDataset(points=points, vocabulary=vocab, text_embeddings=emb, bounds=old.bounds,
                           view_embeddings=ve, view_frame=vf, scene_xyz=scene_xyz,
                           scene_rgb=scene_rgb, meta=meta)  # fmt: skip
@@ -293,6 +395,42 @@ def _merge(prev: RunFolder, cfg: dict, capture: Path, build: BuildConfig | None,
     merged_obs.save(tmp.observations)
     shutil.rmtree(out.path, ignore_errors=True)  # a partial one of a killed merge
     os.replace(tmp.path, out.path)
+
+
+def _keys(xyz: np.ndarray, voxel: float) -> np.ndarray:
+    """``[N] int64``: the voxel of each of ``xyz [N,3]`` (metres) at edge ``voxel``, packed
+    (:func:`clipfields.fusion.voxel_coords`, 21 bits an axis)."""
+    ijk = voxel_coords(xyz, voxel) + (1 << 20)
+    return (ijk[:, 0] << 42) | (ijk[:, 1] << 21) | ijk[:, 2]
+
+
+def _relabel(old: PointDataset, new_points: dict, seen_xyz: np.ndarray, voxel: float):
+    """The labels the old labelled points are replayed with: ``(label [N] int32, relabelled
+    [N] bool, excluded [N] bool)``.
+
+    Where the new capture labels a place (a new labelled point within a voxel) otherwise than
+    the run did, its label wins: at a place it saw again (the voxel of a scene point it saw,
+    ``seen_xyz [S,3]``) the old point takes the new label (*relabelled*: an object the new
+    labels call otherwise answers with the new name, and a gone object's base, which depth
+    cannot tell from the floor it stood on, is replayed as floor); elsewhere neither label is
+    sure and the point is not replayed (*excluded*). ``new_points["label"]`` indexes the
+    merged vocabulary, as ``old.points["label"]`` does.
+    """
+    from scipy.spatial import cKDTree
+
+    label = old.points["label"].copy()
+    none = np.zeros(len(old), bool)
+    if not len(old) or not len(new_points["xyz"]):
+        return label, none, none.copy()
+    d, j = cKDTree(new_points["xyz"]).query(old.points["xyz"], distance_upper_bound=voxel)
+    hit = np.nonzero(np.isfinite(d))[0]
+    other = hit[new_points["label"][j[hit]] != label[hit]]
+    again = np.isin(_keys(old.points["xyz"][other], voxel), _keys(seen_xyz, voxel))
+    relabelled, excluded = none, none.copy()
+    relabelled[other[again]] = True
+    excluded[other[~again]] = True
+    label[other[again]] = new_points["label"][j[other[again]]]
+    return label, relabelled, excluded
 
 
 def _encoder_name(info) -> str | None:

@@ -53,7 +53,8 @@ def run(args) -> int:
     def body() -> int:
         res = update_run(args.run, args.capture, bc, cfg)
         print(f"update {res.update}: {res.seen:,} scene points seen again, {res.carved:,} carved "
-              f"away (gone), {res.kept:,} kept, {res.added:,} added; new labels: "
+              f"away (gone), {res.kept:,} kept, {res.added:,} added; {res.relabelled:,} old "
+              f"labelled points take the new labels; new labels: "
               f"{', '.join(res.new_labels) or 'none'}")  # fmt: skip
         print(f"fine-tuned {res.train.step - res.train.start_step} steps "
               f"({res.train.stop_reason}); {res.seconds:.0f} s in all")  # fmt: skip

@@ -89,6 +89,13 @@ class Memory:
             (default :data:`clipfields.text.DEFAULT_TEMPLATE`).
         observations: the scene's capture history (:class:`clipfields.runs.Observations`:
             when each point was seen, what later views carved away), or None.
+        updater: what :meth:`update` calls: ``updater(memory, capture, **options) ->
+            Memory`` (:func:`~clipfields.memory.load` gives a memory of a run folder one);
+            None: the memory cannot be updated.
+
+    Attributes:
+        last_update: the :class:`clipfields.update.UpdateResult` that made this memory
+            (:meth:`update`), else None.
     """
 
     def __init__(
@@ -109,6 +116,7 @@ class Memory:
         found_rule: FoundRule | None = None,
         prompt_template: str = DEFAULT_TEMPLATE,
         observations=None,
+        updater=None,
     ):
         self.xyz = np.ascontiguousarray(xyz, dtype=np.float32)
         m = len(self.xyz)
@@ -170,6 +178,8 @@ class Memory:
         if observations is not None and len(observations.first_seen) != m:
             raise RunError(f"observations of {len(observations.first_seen)} points for {m}")
         self.observations = observations
+        self._updater = updater
+        self.last_update = None
 
     @classmethod
     def from_field(
@@ -608,6 +618,51 @@ class Memory:
         return _render.render_png(
             self, path, result, pose=pose, K=K, width=width, height=height, up=up, cmap=cmap
         )
+
+    # ----------------------------------------------------------------------------- updates
+    def update(
+        self,
+        capture,
+        *,
+        build=None,
+        config=None,
+        label_names: list[str] | None = None,
+        progress: bool = False,
+    ) -> Memory:
+        """Add observations: fold ``capture`` into the run this memory was loaded from
+        (:func:`clipfields.update.update_run`, the code ``clipfields update`` runs: what is
+        gone carved away, what is new added, the field fine-tuned) and return the memory of
+        the updated run, its :attr:`last_update` the update's
+        :class:`~clipfields.update.UpdateResult`.
+
+        This memory is left as it was and keeps answering from the run's previous state (its
+        files stay: an update only adds ``RUN/updates/NNN``), so a server swaps the returned
+        one in when it is ready and no query ever sees a half-updated memory. The update goes
+        onto the run's newest state (:meth:`clipfields.runs.RunFolder.current`), whichever
+        memory of the run it is called on. The new memory shares this one's encoders.
+
+        Args:
+            capture: a capture folder or file, or a sequence of :class:`clipfields.frame.Frame`
+                (one camera; see :func:`~clipfields.update.update_run`).
+            build: how the new frames are labelled (:class:`clipfields.dataset.BuildConfig`;
+                default ``gt``: the frames' own ``labels["semantic"]``).
+            config: :class:`clipfields.update.UpdateConfig` (fine-tuning steps, replay,
+                depth tolerance).
+            label_names: with frames, ``label_names[i]`` names their label id ``i``.
+            progress: tqdm bars while labelling, fine-tuning and computing the new store.
+
+        Raises:
+            ClipFieldsError: the memory was not loaded from a run folder (an exported memory,
+            or one built in RAM); a malformed frame or setting (nothing is changed then).
+        """
+        if self._updater is None:
+            raise ClipFieldsError(
+                "this memory cannot be updated: it was not loaded from a run folder (an "
+                "exported memory or one built in RAM); update its run and load or export it "
+                "again"
+            )
+        return self._updater(self, capture, build=build, config=config,
+                             label_names=label_names, progress=progress)  # fmt: skip
 
     def info(self) -> dict:
         """Plain summary of the memory (points, heads, vocabulary, encoders)."""

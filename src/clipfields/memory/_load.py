@@ -5,11 +5,14 @@ once into the run's cache) or an exported memory (:func:`clipfields.export.expor
 own store), and builds the :class:`~clipfields.memory.Memory` with lazy loaders for the field
 and the encoders; :func:`label_embeddings` reads the run's label embeddings without loading
 the weights; ``_background`` and ``_clip_reason`` read what the run's config (or its dataset's
-``meta.json``) says about the everything-else class and the missing visual head.
+``meta.json``) says about the everything-else class and the missing visual head; ``_update``
+is :meth:`Memory.update` of a memory of a run folder (:func:`clipfields.update.update_run`,
+then the updated run loaded again).
 """
 
 from __future__ import annotations
 
+import functools
 from pathlib import Path
 
 import numpy as np
@@ -81,7 +84,7 @@ def load(
         RunError: no such folder, not a run, incompatible version, corrupt weights, no scene.
     """
 
-    run_dir = Path(run_dir)
+    run_dir = root = Path(run_dir)
     if not run_dir.is_dir():
         raise RunError(f"{run_dir}: no such run folder")
     exported = is_memory_folder(run_dir)  # (one without its memory.json is refused)
@@ -112,6 +115,7 @@ def load(
     text0, clip0 = encoder_loaders(cfg.get("encoders") or {}, has_visual)
     text_encoder = text_encoder if text_encoder is not None else text0
     clip_encoder = clip_encoder if clip_encoder is not None else clip0
+    reopen = {"backend": backend, "options": options, "store": store}
     return Memory(
         xyz,
         rgb,
@@ -126,8 +130,23 @@ def load(
         clip_reason=None if has_visual else _clip_reason(cfg),
         background=_background(cfg),
         observations=observations,
+        updater=None if exported else functools.partial(_update, root, reopen),
         **(options or {}),
     )
+
+
+def _update(root: Path, reopen: dict, memory: Memory, capture, *, build, config, label_names,
+            progress: bool) -> Memory:  # fmt: skip
+    """:meth:`Memory.update` of a memory :func:`load` opened from run folder ``root``: the
+    update, then the updated run loaded as ``memory`` was (``reopen``: backend, store and
+    memory options), with ``memory``'s encoders."""
+    # lazy: the trainer (torch) loads only when a memory is updated, never for a query
+    from clipfields.update import update_run
+
+    res = update_run(root, capture, build, config, label_names=label_names, progress=progress)
+    new = load(root, memory._text, memory._clip, progress=progress, **reopen)
+    new.last_update = res
+    return new
 
 
 def _dataset_meta(cfg: dict) -> dict:
