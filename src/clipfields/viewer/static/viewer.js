@@ -1,12 +1,17 @@
 // clipfields web viewer: the run's coloured point cloud (three.js + OrbitControls); a query
 // colours every point by its score, marks the best point, outlines the best object's 3D box and
 // marks the look-at goal; a query the memory says is not in the scene is shown as "not found"
-// (no goal is planned for it).
+// (no goal is planned for it). On open the camera frames the scene's bounding box; a panel lists
+// the scene's objects (GET /viewer/objects: label, point count, the capture it was last seen in)
+// and marks what the latest update changed (moved, new, gone: a gone one at its last place);
+// clicking one outlines it and frames it ("scene" frames the whole scene again).
 //
 // State for tests and scripts: window.clipfieldsViewer (status, pointCount, scoredCount, query,
-// best, found, object, goal, scoreRange, error) and body data attributes data-status /
-// data-points / data-scored / data-found. Token: #token=... in the URL fragment (sent as a
-// bearer header, never as a URL).
+// best, found, object, goal, scoreRange, error, objects (the listed rows, in list order),
+// update, selected, project(xyz) -> normalised device coordinates [x, y, z]) and body data
+// attributes data-status / data-points / data-scored / data-found / data-objects /
+// data-selected. Token: #token=... in the URL fragment (sent as a bearer header, never as a
+// URL).
 import * as THREE from "./three.bundle.min.js";
 
 const BASE = new URL("..", location.href); // the server's root, wherever the page is mounted
@@ -38,7 +43,7 @@ function colormap(t) {
 const state = {
   status: "loading", pointCount: 0, scoredCount: 0, query: null, mode: null,
   best: null, found: null, object: null, goal: null, scoreRange: null, error: null,
-  stops: STOPS, colormap,
+  stops: STOPS, colormap, objects: [], update: null, selected: null,
 };
 window.clipfieldsViewer = state;
 
@@ -108,29 +113,50 @@ controls.addEventListener("change", requestRender);
 // screenshot taken on "ready"/"scored" shows what the status says).
 const drawn = () => new Promise((r) => requestAnimationFrame(() => requestAnimationFrame(r)));
 
-let cloud = null, rgbColors = null, heatColors = null, diag = 1, center = new THREE.Vector3();
-const markers = new THREE.Group();
-scene.add(markers);
+let cloud = null, rgbColors = null, heatColors = null, diag = 1;
+let sceneBox = null; // the cloud's bounding box
+let viewBox = null, viewMargin = 1.05; // what the camera frames now: the scene or an object
+const markers = new THREE.Group(); // the query's answer
+const highlight = new THREE.Group(); // the object selected in the list
+scene.add(markers, highlight);
 
 let sceneUp = null; // the server's estimate of the world's up vector (/info "up"), if any
 
-function fitCamera(up) {
+// Frame `box` (a THREE.Box3, metres): look at its centre from a raised oblique viewpoint, far
+// enough that its bounding sphere (so each of its corners) fits the narrower field of view,
+// `margin` times that distance.
+function frameBox(box, margin = 1.05) {
   const axes = { "-y": [0, -1, 0], "+y": [0, 1, 0], "+z": [0, 0, 1], "-z": [0, 0, -1] };
+  const up = $("up").value;
   const u = new THREE.Vector3(...(up === "auto" ? sceneUp || [0, -1, 0] : axes[up])).normalize();
   camera.up.copy(u);
-  // Look from a raised oblique viewpoint; the side direction is any axis not parallel to up.
+  viewBox = box.clone();
+  viewMargin = margin;
+  const center = box.getCenter(new THREE.Vector3());
+  const size = Math.max(box.getSize(new THREE.Vector3()).length(), 1e-3);
+  // the side direction is any axis not parallel to up
   const side = Math.abs(u.x) < 0.9 ? new THREE.Vector3(1, 0, 0) : new THREE.Vector3(0, 1, 0);
   const fwd = new THREE.Vector3().crossVectors(u, side).normalize();
-  const dist = (0.5 * diag) / Math.tan((camera.fov * Math.PI) / 360) * 1.1;
+  const vfov = (camera.fov * Math.PI) / 180;
+  const hfov = 2 * Math.atan(Math.tan(vfov / 2) * camera.aspect);
+  const dist = ((0.5 * size) / Math.sin(Math.min(vfov, hfov) / 2)) * margin;
   const dir = fwd.multiplyScalar(0.8).add(side.multiplyScalar(0.6)).add(u.clone().multiplyScalar(0.7));
   camera.position.copy(center).add(dir.normalize().multiplyScalar(dist));
-  camera.near = diag / 1000;
-  camera.far = diag * 20;
+  camera.near = Math.min(size, diag) / 1000;
+  camera.far = (dist + diag) * 4;
   camera.updateProjectionMatrix();
   controls.target.copy(center);
   controls.update();
   requestRender();
 }
+
+// Where a world point lands on the screen: normalised device coordinates [x, y, z] (x, y in
+// [-1, 1] inside the canvas; z in [-1, 1] between the near and far planes).
+state.project = (p) => {
+  camera.updateMatrixWorld();
+  const v = new THREE.Vector3(...p).project(camera);
+  return [v.x, v.y, v.z];
+};
 
 async function loadCloud() {
   const info = await api("info");
@@ -148,19 +174,119 @@ async function loadCloud() {
   geom.setAttribute("position", new THREE.BufferAttribute(xyz, 3));
   geom.setAttribute("color", new THREE.BufferAttribute(new Uint8Array(rgbColors), 3, true));
   geom.computeBoundingBox();
-  const box = geom.boundingBox;
-  box.getCenter(center);
-  diag = Math.max(box.getSize(new THREE.Vector3()).length(), 1e-3);
+  sceneBox = geom.boundingBox.clone();
+  diag = Math.max(sceneBox.getSize(new THREE.Vector3()).length(), 1e-3);
   const mat = new THREE.PointsMaterial({ size: diag / 250, vertexColors: true, sizeAttenuation: true });
   cloud = new THREE.Points(geom, mat);
   scene.add(cloud);
-  fitCamera($("up").value);
+  frameBox(sceneBox);
   state.pointCount = n;
   document.body.dataset.points = String(n);
   message(`${n.toLocaleString()} points (of ${info.point_count.toLocaleString()})`);
+  try {
+    await loadObjects();
+  } catch (e) {
+    message(`no object list: ${e.message}`, true);
+  }
   requestRender();
   await drawn();
   setStatus("ready");
+}
+
+// ---- the object list
+const CHANGE_ORDER = { moved: 0, new: 1, gone: 2 };
+
+function captureText(k) {
+  if (k === null || k === undefined) return "";
+  const c = (state.captures || [])[k];
+  const t = c && c.time ? ` (${c.time.replace("T", " ").replace("+00:00", " UTC")})` : "";
+  return `capture ${k}${t}`;
+}
+
+async function loadObjects() {
+  const res = await api("viewer/objects");
+  state.update = res.update;
+  state.captures = res.captures;
+  const rows = [
+    ...res.objects.map((o) => ({ ...o, kind: "object" })),
+    ...res.gone.map((g) => ({ ...g, kind: "gone", change: "gone", structure: false })),
+  ];
+  const rank = (o) => (o.change ? CHANGE_ORDER[o.change] : o.structure ? 4 : 3);
+  rows.sort((a, b) => rank(a) - rank(b) || b.point_count - a.point_count);
+  state.objects = rows;
+  const list = $("objects");
+  list.replaceChildren();
+  rows.forEach((o, i) => {
+    const li = document.createElement("li");
+    li.dataset.index = String(i);
+    li.dataset.change = o.change || "";
+    if (o.structure) li.classList.add("structure");
+    if (o.kind === "gone") li.classList.add("gone");
+    const name = document.createElement("span");
+    const label = document.createElement("span");
+    label.className = "label";
+    label.textContent = o.label;
+    name.append(label);
+    if (o.change) {
+      const badge = document.createElement("span");
+      badge.className = `change ${o.change}`;
+      badge.textContent = o.change;
+      name.append(badge);
+    }
+    const count = document.createElement("span");
+    count.className = "count";
+    count.textContent = o.point_count.toLocaleString();
+    const seen = document.createElement("span");
+    seen.className = "seen";
+    seen.textContent = o.kind === "gone"
+      ? `gone in ${captureText(o.gone_in)}; last seen in ${captureText(o.last_seen)}`
+      : o.last_seen === null || o.last_seen === undefined ? "" : `last seen: ${captureText(o.last_seen)}`;
+    li.append(name, count, seen);
+    li.title = o.change === "moved" ? "moved here in the latest update" : "";
+    li.addEventListener("click", () => selectObject(i));
+    list.append(li);
+  });
+  $("objcount").textContent = `(${res.objects.length})`;
+  const n = (c) => rows.filter((o) => o.change === c).length;
+  $("update").textContent = res.update > 0
+    ? `update ${res.update}: ${n("moved")} moved, ${n("new")} new, ${n("gone")} gone`
+    : "no updates";
+  document.body.dataset.objects = String(rows.length);
+}
+
+async function selectObject(i) {
+  const o = state.objects[i];
+  if (!o || !vec3(o.box.min) || !vec3(o.box.max)) return;
+  highlight.clear();
+  const colour = o.kind === "gone" ? rgb(255, 90, 90) : rgb(0, 200, 255);
+  const line = new THREE.Line(new THREE.BufferGeometry().setFromPoints(boxPath(o.box.min, o.box.max)),
+    new THREE.LineBasicMaterial({ color: colour }));
+  line.name = "selected";
+  highlight.add(line);
+  if (o.change === "moved" && vec3(o.moved_from)) { // where it stood: a dot and a line to here
+    const from = new THREE.Mesh(new THREE.SphereGeometry(diag / 120, 12, 8),
+      new THREE.MeshBasicMaterial({ color: rgb(255, 204, 51) }));
+    from.position.set(...o.moved_from);
+    from.name = "moved-from";
+    highlight.add(from);
+    highlight.add(new THREE.Line(new THREE.BufferGeometry().setFromPoints(
+      [new THREE.Vector3(...o.moved_from), new THREE.Vector3(...o.centroid)]),
+      new THREE.LineBasicMaterial({ color: rgb(255, 204, 51) })));
+  }
+  for (const li of $("objects").children) li.classList.toggle("selected", li.dataset.index === String(i));
+  frameBox(new THREE.Box3(new THREE.Vector3(...o.box.min), new THREE.Vector3(...o.box.max)), 1.6);
+  state.selected = { index: i, label: o.label, change: o.change, kind: o.kind, box: o.box,
+    highlight: highlight.children.map((c) => c.name).filter(Boolean) };
+  await drawn();
+  document.body.dataset.selected = String(i);
+}
+
+function frameScene() {
+  highlight.clear();
+  for (const li of $("objects").children) li.classList.remove("selected");
+  state.selected = null;
+  delete document.body.dataset.selected;
+  if (sceneBox) frameBox(sceneBox);
 }
 
 function setColors(src) {
@@ -280,7 +406,8 @@ $("form").addEventListener("submit", (ev) => {
 $("showrgb").addEventListener("change", () => {
   if (cloud) setColors($("showrgb").checked || !state.scoredCount ? rgbColors : heatColors);
 });
-$("up").addEventListener("change", () => cloud && fitCamera($("up").value));
+$("up").addEventListener("change", () => cloud && frameBox(viewBox, viewMargin));
+$("frameall").addEventListener("click", frameScene);
 
 // Legend ramp.
 {
