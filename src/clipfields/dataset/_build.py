@@ -151,7 +151,10 @@ def build_dataset(
     config = config or BuildConfig()
     config.check()
     if ray is not None:
+        from clipfields.dataset._ray import import_ray  # lazy: Ray only when asked for
+
         ray.check()
+        import_ray()  # no Ray installed: the one error, before anything is read or written
         if source is not None or clip_encoder is not None:
             raise DatasetError(
                 "build_dataset(ray=...) makes the label source and CLIP on each Ray worker "

@@ -18,11 +18,13 @@ from __future__ import annotations
 
 import logging
 import math
+import numbers
 import os
 import secrets
 import time
 from collections import deque
 from dataclasses import dataclass
+from pathlib import Path
 
 from clipfields.dataset._chunks import ChunkJob, ChunkLabeller, ChunkResult, LabellerInfo
 from clipfields.errors import ClipFieldsError, DatasetError, bad_option
@@ -60,16 +62,22 @@ class RayConfig:
     start_timeout: float = 600.0
 
     def check(self) -> None:
-        if isinstance(self.workers, bool) or not isinstance(self.workers, int) or self.workers < 1:
-            bad_option("RayConfig.workers", self.workers, "an integer >= 1")
-        if not self.num_cpus > 0:
-            bad_option("RayConfig.num_cpus", self.num_cpus, "> 0")
-        if not self.num_gpus >= 0:
-            bad_option("RayConfig.num_gpus", self.num_gpus, ">= 0")
-        if self.max_restarts < 0:
-            bad_option("RayConfig.max_restarts", self.max_restarts, ">= 0")
-        if not self.start_timeout > 0:
-            bad_option("RayConfig.start_timeout", self.start_timeout, "> 0 s")
+        """One :class:`ClipFieldsError` naming the first bad field."""
+        if self.address is not None and (not isinstance(self.address, str)
+                                         or not self.address.strip()):  # fmt: skip
+            bad_option("RayConfig.address", self.address, "None or a cluster address")
+        for name, lo in (("workers", 1), ("max_restarts", 0)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < lo:
+                bad_option(f"RayConfig.{name}", v, f"an integer >= {lo}")
+        for name, want, ok in (
+            ("num_cpus", "a number > 0", lambda v: v > 0),
+            ("num_gpus", "a number >= 0", lambda v: v >= 0),
+            ("start_timeout", "a number of seconds > 0", lambda v: v > 0),
+        ):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, numbers.Real) or not ok(v):
+                bad_option(f"RayConfig.{name}", v, want)
 
     @property
     def device(self) -> str:
@@ -171,9 +179,11 @@ class RayLabellers:
         )(_Worker)
         token = secrets.token_hex(4)
         self.names = [f"label-{token}-{k}" for k in range(rc.workers)]
+        # an absolute path: the workers' working directory is not this process's
+        path = str(Path(capture).resolve())
         self.actors = [
             actor.options(name=n, namespace=NAMESPACE).remote(
-                str(capture), config, scene_stride, device=rc.device
+                path, config, scene_stride, device=rc.device
             )
             for n in self.names
         ]
