@@ -34,23 +34,42 @@ def add_arguments(p):
     _train.add_training_options(p)
 
 
+def folders(args) -> tuple[Path, Path]:
+    """``(run folder, dataset folder)`` of the parsed options."""
+    run_dir = Path(args.output)
+    return run_dir, Path(args.dataset) if args.dataset else RunFolder(run_dir).dataset_dir
+
+
+def build_and_train(args, progress: bool = True):
+    """What ``clipfields build`` does (``clipfields build-many`` does it per capture): label
+    ``args.capture`` into the dataset folder (resuming), then train or continue the run,
+    printing both summaries; returns ``(BuildResult, TrainResult)``."""
+    run_dir, ds_dir = folders(args)
+    cfg, fc = _train.configs_from_args(args)
+    label_cfg = _label.config_from_args(args)
+    rc = _label.ray_config_from_args(args)
+    res = build_dataset(args.capture, ds_dir, label_cfg, overwrite=False, ray=rc,
+                        progress=progress)  # fmt: skip
+    print(_label.format_summary(res.summary))
+    print(f"dataset: {res.path}")
+    # A run with a checkpoint (or one committed just before a kill): continue it.
+    resume = RunFolder(run_dir).has_checkpoint()
+    tres = train(res.path, run_dir, cfg, fc, resume=resume, progress=progress)
+    print(_train.format_result(tres))
+    return res, tres
+
+
 def run(args) -> int:
     """Label, then train; SIGINT/SIGTERM or a full disk end with what was saved and the same
     command to resume (:mod:`clipfields.commands.stopping`)."""
 
-    run_dir = Path(args.output)
-    ds_dir = Path(args.dataset) if args.dataset else RunFolder(run_dir).dataset_dir
-    cfg, fc = _train.configs_from_args(args)
-    label_cfg = _label.config_from_args(args)
+    run_dir, ds_dir = folders(args)
+    _train.configs_from_args(args)  # bad options: the error before anything starts
+    _label.config_from_args(args)
+    _label.ray_config_from_args(args)
 
     def body():
-        res = build_dataset(args.capture, ds_dir, label_cfg, overwrite=False)
-        print(_label.format_summary(res.summary))
-        print(f"dataset: {res.path}")
-        # A run with a checkpoint (or one committed just before a kill): continue it.
-        resume = RunFolder(run_dir).has_checkpoint()
-        tres = train(res.path, run_dir, cfg, fc, resume=resume)
-        print(_train.format_result(tres))
+        build_and_train(args)
         return 0
 
     def saved():

@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 
 from clipfields.commands import stopping
-from clipfields.dataset import BuildConfig, build_dataset
+from clipfields.dataset import BuildConfig, RayConfig, build_dataset
 from clipfields.errors import ClipFieldsError
 from clipfields.labels.vocab import load_vocabulary
 
@@ -23,6 +23,10 @@ FLAGS = {
     "CaptureOptions.stride": "--stride",
     "open_capture(format=...)": "--format",
     "overwrite=True": "--overwrite",
+    "RayConfig.address": "--ray",
+    "RayConfig.workers": "--ray-workers",
+    "RayConfig.num_cpus": "--ray-num-cpus",
+    "RayConfig.num_gpus": "--ray-num-gpus",
 }
 
 
@@ -82,6 +86,43 @@ def add_arguments(p):
                         "room)")  # fmt: skip
     p.add_argument("--frames-per-shard", type=int, default=d.frames_per_shard)
     p.add_argument("--overwrite", action="store_true", help="discard what DATASET_DIR holds")
+    add_ray_arguments(p)
+
+
+def add_ray_arguments(p):
+    """``--ray [ADDRESS]``, ``--ray-workers``, ``--ray-num-cpus``, ``--ray-num-gpus``: label the
+    chunks on Ray workers (:class:`~clipfields.dataset.RayConfig`; docs/ray.md)."""
+    d = RayConfig()
+    g = p.add_argument_group("labelling on Ray (the clipfields[ray] extra; docs/ray.md)")
+    g.add_argument("--ray", nargs="?", const="", default=None, metavar="ADDRESS",
+                   help="label the chunks of frames on Ray workers; ADDRESS: a running cluster "
+                   "(auto, HOST:6379, ray://HOST:10001), none: a local cluster started for "
+                   "the run and stopped after it. Put it after CAPTURE (or --ray=ADDRESS)")  # fmt: skip
+    g.add_argument("--ray-workers", type=int, default=None, metavar="N",
+                   help=f"Ray workers, each loading the models once (default {d.workers})")  # fmt: skip
+    g.add_argument("--ray-num-cpus", type=float, default=None, metavar="C",
+                   help=f"CPUs each worker reserves (default {d.num_cpus:g})")  # fmt: skip
+    g.add_argument("--ray-num-gpus", type=float, default=None, metavar="G",
+                   help=f"GPUs each worker reserves; > 0: its models on CUDA (default "
+                   f"{d.num_gpus:g})")  # fmt: skip
+
+
+def ray_config_from_args(args) -> RayConfig | None:
+    """The :class:`~clipfields.dataset.RayConfig` of ``--ray`` and its options, or None (no
+    ``--ray``: labelling in this process, Ray never imported)."""
+    given = {
+        k: getattr(args, f"ray_{k}")
+        for k in ("workers", "num_cpus", "num_gpus")
+        if getattr(args, f"ray_{k}") is not None
+    }
+    if args.ray is None:
+        if given:
+            flag = "--ray-" + next(iter(given)).replace("_", "-")
+            raise ClipFieldsError(f"{flag} needs --ray (labelling on Ray workers)")
+        return None
+    rc = RayConfig(address=args.ray.strip() or None, **given)
+    rc.check()
+    return rc
 
 
 def format_summary(s: dict) -> str:
@@ -93,6 +134,9 @@ def format_summary(s: dict) -> str:
     ]
     if s.get("resumed_from_frame") is not None:
         lines.append(f"resumed at frame {s['resumed_from_frame']}")
+    if s.get("ray"):
+        r = s["ray"]
+        lines.append(f"ray: {r['workers']} workers, {r['restarted_workers']} restarted")
     lines.append("labels (points):")
     width = max((len(k) for k in s["labels"]), default=0)
     for k, v in s["labels"].items():
@@ -140,9 +184,10 @@ def run(args) -> int:
     from pathlib import Path
 
     cfg = config_from_args(args)
+    rc = ray_config_from_args(args)
 
     def body():
-        res = build_dataset(args.capture, args.output, cfg, overwrite=args.overwrite)
+        res = build_dataset(args.capture, args.output, cfg, overwrite=args.overwrite, ray=rc)
         print(format_summary(res.summary))
         print(f"wrote {res.path}")
         return 0
