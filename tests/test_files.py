@@ -99,3 +99,34 @@ def test_temp_names_never_take_an_existing_file(tmp_path, monkeypatch):
     got = files.temp_file_beside(tmp_path / "x")
     assert got.endswith(".x.free.tmp")
     assert (tmp_path / ".x.taken.tmp").read_bytes() == b"someone else's"
+
+
+@pytest.mark.parametrize("fallocate", ["native", "unsupported"])
+def test_preallocate_reserves_the_bytes_or_raises_enospc(tmp_path, monkeypatch, fallocate):
+    """``preallocate`` gives the file its full length (natively or, where the filesystem
+    cannot, by writing zeros) and lets a full disk's ENOSPC through as OSError."""
+    import errno
+
+    from clipfields.files import preallocate
+
+    if fallocate == "unsupported":
+
+        def no(fd, offset, length):
+            raise OSError(errno.EOPNOTSUPP, "not supported")
+
+        monkeypatch.setattr(os, "posix_fallocate", no)
+    p = tmp_path / "f"
+    with open(p, "wb") as f:
+        f.write(b"head")
+        f.flush()
+        preallocate(f.fileno(), 4, 9 << 20)  # more than one 8 MiB piece
+    assert p.stat().st_size == 4 + (9 << 20) and p.read_bytes()[:4] == b"head"
+    assert os.stat(p).st_blocks * 512 >= 9 << 20  # allocated, not a sparse hole
+
+    def full(fd, offset, length):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(os, "posix_fallocate", full)
+    with open(tmp_path / "g", "wb") as f, pytest.raises(OSError) as e:
+        preallocate(f.fileno(), 0, 100)
+    assert e.value.errno == errno.ENOSPC

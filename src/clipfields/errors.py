@@ -47,6 +47,11 @@ class RunError(ClipFieldsError):
     """A problem with a run folder (missing/truncated weights, incompatible version...)."""
 
 
+class DiskFullError(ClipFieldsError):
+    """No space left on the device (or quota) for a file being written: raised before any
+    byte of it is mapped (the space is reserved up front), with its temp file removed."""
+
+
 def bad_option(name: str, value, want: str):
     """Raise the one-line :class:`ClipFieldsError` for a bad configuration value, naming its
     Python field (``"TrainConfig.steps"``). The library never names command-line flags; the

@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from clipfields._version import __version__
-from clipfields.errors import ClipFieldsError, RunError
+from clipfields.errors import ClipFieldsError, DiskFullError, RunError
 from clipfields.files import atomic_write_json, sha256_file, temp_dir_beside
 from clipfields.runs import (
     MemoryFolder,
@@ -187,7 +187,7 @@ def export_memory(
         tmp = None
         if aside is not None:
             shutil.rmtree(aside)
-    except BaseException:  # a signal (SIGTERM raises, see clipfields.commands) or an error
+    except BaseException as e:  # a signal (SIGTERM raises, see clipfields.commands) or an error
         if tmp is not None:
             shutil.rmtree(tmp, ignore_errors=True)
         if aside is not None:
@@ -195,6 +195,11 @@ def export_memory(
                 shutil.rmtree(aside, ignore_errors=True)
             else:  # interrupted between the two renames: the old memory goes back
                 os.replace(aside, out)
+        if isinstance(e, DiskFullError):  # named by the memory, not by its temp folder
+            raise DiskFullError(
+                f"{out}: no space left on device for the exported memory (nothing was written, "
+                "the run is unchanged); free some space and export again"
+            ) from None
         raise
     total = sum(p.stat().st_size for p in out.iterdir())
     return {

@@ -43,6 +43,28 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
         raise
 
 
+def preallocate(fd: int, offset: int, length: int) -> None:
+    """Reserve bytes ``[offset, offset + length)`` of open file ``fd`` on its disk, so that a
+    full disk raises ``OSError`` (ENOSPC) here rather than SIGBUS later, when a memory map of
+    the file is written: ``os.posix_fallocate``, or where the filesystem cannot
+    (EOPNOTSUPP, EINVAL), zeros written in 8 MiB pieces."""
+    import errno
+
+    if length <= 0:
+        return
+    try:
+        os.posix_fallocate(fd, offset, length)
+        return
+    except OSError as e:
+        if e.errno not in (errno.EOPNOTSUPP, errno.EINVAL, errno.ENOSYS):
+            raise
+    piece = bytes(min(length, 8 << 20))
+    done = 0
+    while done < length:
+        n = os.pwrite(fd, piece[: min(len(piece), length - done)], offset + done)
+        done += n
+
+
 def _temp_name(path: Path) -> Path:
     """A fresh temp name ``.<name>.XXXXXXXX.tmp`` beside ``path`` (48 random bits)."""
     return path.parent / f".{path.name}.{secrets.token_hex(6)}.tmp"

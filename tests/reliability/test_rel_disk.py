@@ -15,10 +15,12 @@ import errno
 import json
 import os
 import shlex
+import shutil
 import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 from relhelp import labelme_folder
 from safetensors.torch import load_file
@@ -112,7 +114,9 @@ def test_a_full_disk_does_not_throw_the_training_away(ds, reference, tmp_path, m
     assert "the checkpoint of step 10 was not written (it still holds step 5)" in err
     assert "still holds the checkpoint of step 5" in msg and "\n" not in msg
     rescue = Path(msg.split("saved whole to ")[1].split(" instead")[0])
-    assert rescue.parent == tmp_path / "rescue" and f"mv {rescue} {run}" in msg
+    assert rescue.parent == tmp_path / "rescue"
+    advice = msg.split("`")[-2]  # the last `...` in the message: how to move it back
+    assert advice == f"mv -f {rescue}/* {run}/ && rmdir {rescue}", msg
     assert disk.calls == 8  # the rescue's model + optimizer
     assert not temps(run) and not temps(rescue)
     # the rescued folder is a complete, finished run: the same weights as an uninterrupted run
@@ -125,6 +129,14 @@ def test_a_full_disk_does_not_throw_the_training_away(ds, reference, tmp_path, m
     monkeypatch.undo()
     T.train(None, run, *_cfgs(), resume=True, progress=False)
     same_weights(reference, run)
+    # the advice, followed: the rescued run takes the run folder's place and what else the
+    # folder held (a build's dataset, which its config names) stays
+    (run / "dataset").mkdir()
+    (run / "dataset" / "kept.txt").write_text("the dataset")
+    subprocess.run(["bash", "-c", advice], check=True)
+    assert (run / "dataset" / "kept.txt").read_text() == "the dataset" and not rescue.exists()
+    same_weights(reference, run)
+    assert json.loads((run / "config.json").read_text())["rescued_from"] == str(run.resolve())
     count("disk full: cases")
 
 
@@ -244,4 +256,65 @@ def test_label_on_a_real_full_disk_then_resume(small_disk, tmp_path):
     from test_rel_signals import same_dataset
 
     same_dataset(tmp_path / "ref", small_disk / "ds")
+    count("disk full: cases (real tmpfs)")
+
+
+def _fill_to(disk: Path, spare: int) -> None:
+    """Remount tmpfs ``disk`` so that only about ``spare`` bytes stay free."""
+    st = os.statvfs(disk)
+    used = (st.f_blocks - st.f_bfree) * st.f_frsize
+    size_k = max(4, (used + spare) // 1024)
+    subprocess.run(["mount", "-o", f"remount,size={size_k}k", str(disk)], check=True)
+
+
+@pytest.fixture(scope="module")
+def small_run(ds, tmp_path_factory):
+    """A finished small run (``clipfields train`` of :func:`ds`) with its feature cache."""
+    from clipfields.runs import run_store
+
+    run = tmp_path_factory.mktemp("small-run") / "run"
+    assert _cli("train", ds, "-o", run, *SMALL).returncode == 0
+    run_store(run, progress=False)
+    return run
+
+
+@pytest.mark.slow
+def test_export_on_a_real_full_disk(small_run, small_disk, tmp_path):
+    """``clipfields export`` into a tmpfs too small for the memory: one error line (no SIGBUS:
+    the space of every streamed file is reserved before it is mapped), no temp file and no
+    memory folder left on the disk, the run untouched; with room, the same export works."""
+    from conftest import tree_hash
+
+    before = tree_hash(small_run)
+    _fill_to(small_disk, 64 * 1024)  # the float16 weights alone are larger
+    p = _cli("export", small_run, "-o", small_disk / "mem")
+    line = one_line(p)
+    print("\n" + line)
+    assert "no space left on device" in line, line
+    assert not temps(small_disk) and not (small_disk / "mem").exists()
+    assert tree_hash(small_run) == before
+    subprocess.run(["mount", "-o", "remount,size=64m", str(small_disk)], check=True)
+    assert _cli("export", small_run, "-o", small_disk / "mem").returncode == 0
+    assert (small_disk / "mem" / "memory.json").is_file()
+    count("disk full: cases (real tmpfs)")
+
+
+@pytest.mark.slow
+def test_a_query_cache_on_a_real_full_disk_is_kept_in_memory(small_run, small_disk):
+    """A run on a full tmpfs whose feature cache must be written (a copy without ``cache/``):
+    the store is computed in RAM with one warning, no SIGBUS and no temp file, and it equals
+    the cached store of the run with room."""
+    from clipfields.runs import run_store
+
+    run = small_disk / "run"
+    shutil.copytree(small_run, run, ignore=shutil.ignore_patterns("cache", "optimizer.*"))
+    _fill_to(small_disk, 0)
+    with pytest.warns(UserWarning, match="no space left on device.*kept in memory"):
+        store, _ = run_store(run, progress=False)
+    assert not temps(small_disk) and not list((run / "cache").glob("points-*"))
+    ref, _ = run_store(small_run, progress=False)
+    assert store.num_points == ref.num_points
+    for h in ref.heads:
+        q = np.ones((1, ref.heads[h].dim), np.float32)
+        assert np.array_equal(store.heads[h].scores(q), ref.heads[h].scores(q)), h
     count("disk full: cases (real tmpfs)")

@@ -6,6 +6,7 @@ memory-mapped). The layout is in the :mod:`clipfields.store` docstring.
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import json
 import os
@@ -14,8 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
-from clipfields.errors import RunError, bad_option
-from clipfields.files import temp_file_beside
+from clipfields.errors import DiskFullError, RunError, bad_option
+from clipfields.files import preallocate, temp_file_beside
 
 STORE_VERSION = 1
 CACHE_VERSION = 2  # 2: compact feature stores (this module); 1: float16 [M, D] arrays
@@ -120,15 +121,21 @@ class StreamedSafetensors:
             self._tmp = temp_file_beside(self.path)
             with open(self._tmp, "wb") as f:
                 f.write(head)
-                f.truncate(len(head) + total)
+                f.flush()
+                preallocate(f.fileno(), len(head), total)  # a full disk: ENOSPC, not SIGBUS
             self._data = (
                 np.memmap(self._tmp, np.uint8, "r+", offset=len(head), shape=(total,))
                 if total
                 else np.zeros(0, np.uint8)
             )
-        except BaseException:  # a full disk or a signal: no temp file left behind
+        except BaseException as e:  # a full disk or a signal: no temp file left behind
             if self._tmp is not None:
                 Path(self._tmp).unlink(missing_ok=True)
+            if isinstance(e, OSError) and e.errno in (errno.ENOSPC, errno.EDQUOT):
+                raise DiskFullError(
+                    f"{self.path}: no space left on device for its {(len(head) + total) / 1e6:.1f}"
+                    " MB (nothing was written)"
+                ) from None
             raise
 
     def array(self, name: str) -> np.ndarray:

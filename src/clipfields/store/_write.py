@@ -8,13 +8,14 @@ file keyed by the caller (:func:`cached_store`; a run folder's is
 from __future__ import annotations
 
 import json
+import warnings
 from collections.abc import Callable, Iterable
 from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
 
-from clipfields.errors import RunError
+from clipfields.errors import DiskFullError, RunError
 from clipfields.store._format import (
     CACHE_VERSION,
     DTYPES,
@@ -250,19 +251,24 @@ def cached_store(
     field = load_field()
     meta = {"cache_version": str(CACHE_VERSION), **key}
     try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        store = write_store(path, field, xyz, config, meta, progress=progress)
-    except OSError:  # a read-only folder: a temporary store, mapped, then unlinked
-        import os
-        import tempfile
-
-        fd, tmp = tempfile.mkstemp(prefix="clipfields-store-", suffix=".safetensors")
-        os.close(fd)
         try:
-            store = write_store(tmp, field, xyz, config, meta, progress=progress)
-        finally:
-            Path(tmp).unlink(missing_ok=True)
-        return store, field
+            path.parent.mkdir(parents=True, exist_ok=True)
+            store = write_store(path, field, xyz, config, meta, progress=progress)
+        except OSError:  # a read-only folder: a temporary store, mapped, then unlinked
+            import os
+            import tempfile
+
+            fd, tmp = tempfile.mkstemp(prefix="clipfields-store-", suffix=".safetensors")
+            os.close(fd)
+            try:
+                store = write_store(tmp, field, xyz, config, meta, progress=progress)
+            finally:
+                Path(tmp).unlink(missing_ok=True)
+            return store, field
+    except DiskFullError as e:  # no room for the cache: the store in RAM, for this process
+        warnings.warn(f"{e}; the feature store is kept in memory instead (not cached: free "
+                      "some space to cache it)", UserWarning, stacklevel=2)  # fmt: skip
+        return write_store(None, field, xyz, config, meta, progress=progress), field
     for old in stale:
         if old != path:
             old.unlink(missing_ok=True)

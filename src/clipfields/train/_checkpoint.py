@@ -164,7 +164,8 @@ def save_final(tr: Trainer, run_dir: Path, run_cfg: dict, extra_state: dict,
         f"{run_dir}: no space left on device writing the final checkpoint (step {tr.step}), "
         f"tried {len(waits) + 1} times; the run folder {kept}. The {done} run was "
         f"saved whole to {rescue} instead: use it there (e.g. `clipfields query {rescue} ...`), "
-        f"or free space and move it back: `rm -r {run_dir} && mv {rescue} {run_dir}`"
+        f"or free space and move its files back over the run's (the run's dataset, which its "
+        f"config names, stays where it is): `mv -f {rescue}/* {run_dir}/ && rmdir {rescue}`"
     )
 
 
