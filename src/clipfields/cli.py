@@ -1,9 +1,10 @@
 """The ``clipfields`` command line.
 
-Each sub-command lives in ``clipfields.commands.<name>`` and exposes ``HELP`` (one line),
-``add_arguments(parser)`` and ``run(args) -> int``, and optionally ``FLAGS``: the table from
-the library's names (config fields such as ``"TrainConfig.steps"``, keyword arguments such as
-``"overwrite=True"``) to the command's flags (``"--steps"``); commands are thin wrappers over
+Each sub-command lives in ``clipfields.commands.<name>`` (``build-many``: ``build_many``) and
+exposes ``HELP`` (one line), ``add_arguments(parser)`` and ``run(args) -> int``, and optionally
+``FLAGS``: the table from the library's names (config fields such as ``"TrainConfig.steps"``,
+keyword arguments such as ``"overwrite=True"``) to the command's flags (``"--steps"``);
+commands are thin wrappers over
 the library. User errors (:class:`~clipfields.errors.ClipFieldsError`) print one ``error:``
 line, with the library's names rewritten into the flags the user typed (:func:`translate`),
 and exit non-zero with no traceback. The library itself never names a flag
@@ -36,6 +37,7 @@ COMMANDS = [
     "label",
     "train",
     "build",
+    "build-many",
     "query",
     "segment",
     "localize",
@@ -102,7 +104,7 @@ def _load_commands(names=None):
     ``run``)."""
     mods = {}
     for name in names or COMMANDS:
-        modname = f"clipfields.commands.{name}"
+        modname = f"clipfields.commands.{name.replace('-', '_')}"  # build-many: build_many
         try:
             mods[name] = importlib.import_module(modname)
         except Exception as e:
