@@ -62,6 +62,7 @@ from clipfields.runs import (
     load_field,
     read_observations,
     read_run_config,
+    writer_lock,
 )
 from clipfields.train import TrainConfig, TrainResult, train
 
@@ -164,6 +165,12 @@ def update_run(
     base = RunFolder(run_dir)
     if not base.is_run():
         raise RunError(f"{base.path}: not a clipfields run folder")
+    with writer_lock(base.path, "updating it"):
+        return _update(base, capture, build, config, label_names, progress, t0)
+
+
+def _update(base: RunFolder, capture, build, config, label_names, progress, t0) -> UpdateResult:
+    """:func:`update_run`, the run folder's writer lock held."""
     config = config or UpdateConfig()
     config.check()
     frames = None if isinstance(capture, str | os.PathLike) else list(capture)

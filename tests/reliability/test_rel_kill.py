@@ -24,6 +24,7 @@ from safetensors.torch import load_file
 
 from clipfields.dataset import save_dataset
 from clipfields.files import sha256_file
+from clipfields.runs import LOCK_FILE
 from conftest import count
 
 STEPS = 120
@@ -75,10 +76,11 @@ def check_no_partial_file_is_final(run: Path) -> bool:
             with safe_open(str(p), framework="pt") as f:
                 metas[name] = f.metadata() or {}
     for p in run.iterdir():
-        # temp files (ours end in .tmp; safetensors' own start with .tmp) may be partial
+        # temp files (ours end in .tmp; safetensors' own start with .tmp) may be partial; a
+        # killed writer's lock file stays (the kernel released its lock: it blocks no one)
         assert (
             p.name in COMPLETE_NAMES
-            or p.name == "cache"
+            or p.name in ("cache", LOCK_FILE)
             or p.name.endswith(".tmp")
             or p.name.startswith(".tmp")
         ), p

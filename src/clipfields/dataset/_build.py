@@ -51,7 +51,7 @@ from clipfields.fusion import VoxelGrid
 from clipfields.geometry import unproject
 from clipfields.ingest import pixel_stride_for
 from clipfields.io import open_capture
-from clipfields.runs import DatasetFolder
+from clipfields.runs import DatasetFolder, writer_lock
 from clipfields.text import normalize_text
 
 if TYPE_CHECKING:
@@ -145,8 +145,6 @@ def build_dataset(
         ClipFieldsError: bad settings or input (named file and frame); DatasetError when
         ``out_dir`` holds a build with other settings or nothing gets labelled.
     """
-    from tqdm import tqdm  # imported on use: importing clipfields.dataset stays light
-
     t_start = time.perf_counter()
     config = config or BuildConfig()
     config.check()
@@ -163,6 +161,16 @@ def build_dataset(
             )
     out = Path(out_dir)
     _prepare_out(out, overwrite)
+    with writer_lock(out, "building a dataset into it"):
+        return _build_into(out, capture, config, source=source, text_encoder=text_encoder,
+                           clip_encoder=clip_encoder, progress=progress, ray=ray,
+                           t_start=t_start)  # fmt: skip
+
+
+def _build_into(out: Path, capture, config: BuildConfig, *, source, text_encoder, clip_encoder,
+                progress: bool, ray: RayConfig | None, t_start: float) -> BuildResult:  # fmt: skip
+    """:func:`build_dataset` after its checks, ``out``'s writer lock held."""
+    from tqdm import tqdm  # imported on use: importing clipfields.dataset stays light
 
     timer = new_timer()
     t0 = time.perf_counter()

@@ -21,7 +21,7 @@ from pathlib import Path
 from clipfields.dataset._config import BuildResult
 from clipfields.errors import DatasetError, RunError
 from clipfields.files import atomic_write_json, sha256_file
-from clipfields.runs import DatasetFolder, read_json
+from clipfields.runs import LOCK_FILE, DatasetFolder, read_json
 
 PROGRESS_VERSION = 2  # 2: scene parts hold voxel keys and sums (1: voxel means)
 
@@ -102,7 +102,7 @@ def _open_ledger(
                 "options to resume, or pass overwrite=True"
             )
     elif out.is_dir() and any(
-        p.name not in (DatasetFolder.POINTS, DatasetFolder.PARTS) for p in out.iterdir()
+        p.name not in (DatasetFolder.POINTS, DatasetFolder.PARTS, LOCK_FILE) for p in out.iterdir()
     ):
         raise DatasetError(f"{out}: folder is not empty and holds no clipfields build")
 

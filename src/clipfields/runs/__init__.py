@@ -16,6 +16,7 @@ A run folder (``docs/design.md``; written by :func:`clipfields.train.train`)::
     cache/points-<key>.safetensors
                              the feature store (:mod:`clipfields.store`) of the weights and scene
     dataset/                 the dataset of ``clipfields build`` (by default)
+    .clipfields.lock         while a process writes it (:func:`writer_lock`: one writer)
     updates/NNN/             update NNN (:mod:`clipfields.update`, :class:`UpdateFolder`):
                              frames/ (frames handed over in memory, written as a ScanNet-layout
                              capture), new/ (the new capture's dataset), dataset/ (the merged
@@ -35,7 +36,8 @@ opens it without them); :func:`load_field` and :func:`check_field_files` import 
 The package: :mod:`._json` (:func:`read_json`), :mod:`._folders` (the names, the folder
 objects, the config and state readers), :mod:`._config` (:class:`RunConfig`),
 :mod:`._observations` (:class:`Observations`, :func:`read_observations`), :mod:`._weights`
-(reading the weights) and :mod:`._cache` (:func:`run_store`). Import from here: the private
+(reading the weights), :mod:`._cache` (:func:`run_store`) and :mod:`._lock`
+(:func:`writer_lock`, one writer per folder). Import from here: the private
 modules' names are not API (the trainer's helpers for writing run folders, ``is_temp_name``,
 ``saved_shapes``, ``load_safetensors``, ... are re-exported for it).
 """
@@ -63,6 +65,7 @@ from clipfields.runs._folders import (
     read_run_config,
 )
 from clipfields.runs._json import JSON_MAX_DEPTH, read_json
+from clipfields.runs._lock import LOCK_FILE, FolderBusyError, writer_lock
 from clipfields.runs._observations import Observations, read_observations
 from clipfields.runs._weights import (
     check_field_files,
@@ -77,12 +80,14 @@ __all__ = [
     "CONFIG_FILE",
     "DATASET_DIR",
     "JSON_MAX_DEPTH",
+    "LOCK_FILE",
     "MODEL_FILE",
     "OPTIM_FILE",
     "RUN_VERSION",
     "SCENE_FILE",
     "STATE_FILE",
     "DatasetFolder",
+    "FolderBusyError",
     "MemoryFolder",
     "Observations",
     "RunConfig",
@@ -102,4 +107,5 @@ __all__ = [
     "read_run_config",
     "run_store",
     "saved_shapes",
+    "writer_lock",
 ]

@@ -19,6 +19,7 @@ from clipfields.runs import (
     CACHE_DIR,
     CONFIG_FILE,
     DATASET_DIR,
+    LOCK_FILE,
     MODEL_FILE,
     OPTIM_FILE,
     RUN_VERSION,
@@ -32,6 +33,7 @@ from clipfields.runs import (
     read_json,
     read_run_config,
     saved_shapes,
+    writer_lock,
 )
 from clipfields.train._auto import auto_field_config
 from clipfields.train._checkpoint import (
@@ -85,7 +87,13 @@ def train(
     Returns:
         a :class:`TrainResult`.
     """
-    run_dir = Path(run_dir)
+    with writer_lock(run_dir, "training into it"):
+        return _train(dataset_dir, Path(run_dir), config, field_config, resume=resume,
+                      progress=progress, dataset=dataset, init=init)  # fmt: skip
+
+
+def _train(dataset_dir, run_dir: Path, config, field_config, *, resume, progress, dataset, init):
+    """:func:`train`, its run folder's writer lock held."""
     state = run_cfg = None
     if resume and never_checkpointed(run_dir):
         # stopped before its first checkpoint: nothing to resume, so start it afresh with the
@@ -113,7 +121,7 @@ def train(
             # nothing to resume, so it starts afresh without hand cleanup.
             if (run_dir / STATE_FILE).exists() or (run_dir / OPTIM_FILE).exists():
                 raise RunError(f"{run_dir}: already holds a run; pass resume=True or a new folder")
-            left = {p.name for p in run_dir.iterdir()} - {DATASET_DIR}
+            left = {p.name for p in run_dir.iterdir()} - {DATASET_DIR, LOCK_FILE}
             temps = {n for n in left if is_temp_name(n)}
             kept = left - temps
             if kept - {CONFIG_FILE, SCENE_FILE, CACHE_DIR} or (kept and not is_unstarted(run_dir)):
