@@ -52,6 +52,25 @@ def demo_run_dir(tmp_path_factory):
 
 
 @pytest.fixture(scope="session")
+def room_first_run(tmp_path_factory):
+    """The two-capture room and a run of its first capture (:func:`scenes.room.first_run`):
+    ``(root, layout before, layout after)``; built once per session for all pytest-xdist
+    workers together (under a lock at the session's root), shared by ``test_update.py`` and
+    ``test_server_observe.py``, which update copies of ``root/run``."""
+    import fcntl
+
+    from scenes.room import first_run
+
+    root = tmp_path_factory.getbasetemp()
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        root = root.parent  # the session's, shared by its workers
+    with open(root / "clipfields-room-run.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        a, b = first_run(root / "clipfields-room-run")
+    return root / "clipfields-room-run", a, b
+
+
+@pytest.fixture(scope="session")
 def bench_quick(tmp_path_factory):
     """``python -m benchmarks.runner --quick -o DIR``, run once for the tests that read its
     output (``tests/bench``: the runner's smoke test, the accuracy part's checks):

@@ -80,3 +80,24 @@ def two_captures(root: Path, width: int = 128, height: int = 96, after: dict | N
     write_apartment(root / "cap1", width=width, height=height, apt=a, poses=poses(yaws[0]))
     write_apartment(root / "cap2", width=width, height=height, apt=b, poses=poses(yaws[1]))
     return a, b
+
+
+def first_run(root: Path) -> tuple[Apartment, Apartment]:
+    """The room's two captures at 128x96 (``root/cap1``, ``root/cap2``) and a run of the first
+    with ``clipfields build``'s settings (``root/run``: ground-truth labels, no CLIP,
+    ``TrainConfig()``); made once (``root/done`` marks it finished: a stopped one starts over).
+    Returns the two layouts. The tests update copies of the run, never the run itself."""
+    import shutil
+
+    from clipfields.dataset import BuildConfig, build_dataset
+    from clipfields.train import TrainConfig, train
+
+    if not (root / "done").is_file():
+        shutil.rmtree(root, ignore_errors=True)
+        root.mkdir(parents=True)
+        two_captures(root)
+        ds = build_dataset(root / "cap1", root / "run" / "dataset",
+                           BuildConfig(labels="gt", clip="none"), progress=False)  # fmt: skip
+        train(ds.path, root / "run", TrainConfig(), None, progress=False)
+        (root / "done").write_text("ok\n")
+    return room(BEFORE), room(AFTER)

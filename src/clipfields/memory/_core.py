@@ -620,6 +620,12 @@ class Memory:
         )
 
     # ----------------------------------------------------------------------------- updates
+    @property
+    def can_update(self) -> bool:
+        """Whether :meth:`update` can add observations: the memory was loaded from a run
+        folder (not an exported memory, nor one built in RAM)."""
+        return self._updater is not None
+
     def update(
         self,
         capture,
