@@ -49,6 +49,7 @@ OPERATION_LIST = [
     ("POST", "/segment"),
     ("POST", "/segment/upload"),
     ("POST", "/localize"),
+    ("POST", "/observe"),
     ("GET", "/viewer/points"),
     ("POST", "/viewer/scores"),
     ("GET", "/viewer/objects"),

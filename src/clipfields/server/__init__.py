@@ -15,6 +15,9 @@ FastAPI + uvicorn. Endpoints (JSON; the OpenAPI schema is at ``/openapi.json``, 
                   optional labels -> label ids ``[H][W]`` (nested list) and their names
 ``POST /segment/upload``  the same with the depth as a 16-bit PNG in millimetres (multipart)
 ``POST /localize``  an image upload -> the best matching points (needs a run with CLIP)
+``POST /observe``  new posed, labelled frames (one ``.npz`` upload) folded into the served run
+                  (:meth:`Memory.update`), then the updated memory served -> the update's
+                  counts; one at a time (409 while one runs; 409 for an exported memory)
 ``GET /viewer/``  the web viewer (:mod:`clipfields.viewer`), with ``/viewer/points`` and
                   ``/viewer/scores`` serving it binary float32/uint8 data
 ================  ==========================================================================
@@ -39,12 +42,16 @@ Limits (:func:`create_app` arguments; ``clipfields serve`` sets them from its op
 refused with a message that names it:
 
 ============================  =============================================================
-``max_body_bytes`` (32 MiB)   upload bodies (``/segment/upload``, ``/localize``): 413
+``max_body_bytes`` (32 MiB)   upload bodies (``/segment/upload``, ``/localize``,
+                              ``/observe``): 413
 ``max_json_bytes`` (4 MiB)    JSON bodies: 413 (JSON parsing holds the interpreter lock, so
                               this bounds how long one request can stall the others)
 ``max_pixels`` (2048x2048)    pixels of an image or depth map: 413, read from the image
                               header before any pixel is decoded (a decompression bomb, e.g.
                               a 118-byte PNG header claiming 20000x20000, costs nothing)
+``max_observe_frames`` (256)  frames of one ``/observe`` upload: 413
+``max_observe_pixels`` (16.8M) pixels of all frames of one ``/observe`` upload: 413 (read
+                              from the arrays' headers before their data)
 ``request_timeout`` (60 s)    seconds of work once a worker starts a request, checked
                               between stages and before every chunk of network evaluation:
                               503
@@ -105,6 +112,8 @@ from clipfields.server._guard import (
 from clipfields.server._limits import (
     DEFAULT_MAX_BODY_BYTES,
     DEFAULT_MAX_JSON_BYTES,
+    DEFAULT_MAX_OBSERVE_FRAMES,
+    DEFAULT_MAX_OBSERVE_PIXELS,
     DEFAULT_MAX_PIXELS,
     DEFAULT_MAX_QUEUED,
     DEFAULT_REQUEST_TIMEOUT_S,
@@ -112,6 +121,7 @@ from clipfields.server._limits import (
     MAX_DEPTH_M,
     MAX_JSON_SIDE,
     MAX_LABELS,
+    MAX_OBSERVE_LABELS,
     MAX_TEXT_CHARS,
     MAX_TOP_K,
     MODES,
@@ -134,6 +144,7 @@ from clipfields.server._schemas import (
     Label,
     Labels,
     ObjectBox,
+    ObserveResponse,
     PointScore,
     Pose,
     QueryObject,
@@ -160,6 +171,8 @@ __all__ = [
     "CheckedField",
     "DEFAULT_MAX_BODY_BYTES",
     "DEFAULT_MAX_JSON_BYTES",
+    "DEFAULT_MAX_OBSERVE_FRAMES",
+    "DEFAULT_MAX_OBSERVE_PIXELS",
     "DEFAULT_MAX_PIXELS",
     "DEFAULT_MAX_QUEUED",
     "DEFAULT_REQUEST_TIMEOUT_S",
@@ -175,10 +188,12 @@ __all__ = [
     "MAX_DEPTH_M",
     "MAX_JSON_SIDE",
     "MAX_LABELS",
+    "MAX_OBSERVE_LABELS",
     "MAX_TEXT_CHARS",
     "MAX_TOP_K",
     "MODES",
     "ObjectBox",
+    "ObserveResponse",
     "PUBLIC_PATHS",
     "PUBLIC_PREFIXES",
     "PointScore",

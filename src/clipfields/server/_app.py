@@ -1,10 +1,16 @@
 """The FastAPI app (:func:`create_app`): its two worker pools, exception handlers and routes,
-grouped by what they serve (meta, memory queries, image requests, the viewer), wrapped in
-:class:`~clipfields.server._guard.Guard`."""
+grouped by what they serve (meta, memory queries, image requests, observations, the viewer),
+wrapped in :class:`~clipfields.server._guard.Guard`.
+
+The memory served and what the server read from it (:class:`~clipfields.server._adapter._RunView`)
+are one pair, ``app.state.served``: every request reads the pair once when it starts, and
+``POST /observe`` replaces it with the updated memory's in one assignment, so a request in
+flight answers from the memory it started with to its end."""
 
 from __future__ import annotations
 
 import functools
+import time
 from collections.abc import Callable
 from typing import Annotated
 
@@ -16,13 +22,14 @@ from fastapi.staticfiles import StaticFiles
 
 from clipfields._version import __version__
 from clipfields.errors import ClipFieldsError
-from clipfields.server._adapter import _RunView
+from clipfields.server._adapter import _RunView, prepare_memory
 from clipfields.server._batch import MAX_BATCH, QueryBatcher
 from clipfields.server._decode import (
     _decode_image,
     _depth_from_png,
     _http_text,
     _parse_json_field,
+    _parse_observe_npz,
     _parse_segment_body,
     _validation_detail,
 )
@@ -31,6 +38,8 @@ from clipfields.server._guard import Guard, require_token
 from clipfields.server._limits import (
     DEFAULT_MAX_BODY_BYTES,
     DEFAULT_MAX_JSON_BYTES,
+    DEFAULT_MAX_OBSERVE_FRAMES,
+    DEFAULT_MAX_OBSERVE_PIXELS,
     DEFAULT_MAX_PIXELS,
     DEFAULT_MAX_QUEUED,
     DEFAULT_REQUEST_TIMEOUT_S,
@@ -48,6 +57,7 @@ from clipfields.server._schemas import (
     InfoResponse,
     Intrinsics,
     Labels,
+    ObserveResponse,
     Pose,
     QueryRequest,
     QueryResponse,
@@ -72,14 +82,19 @@ def create_app(
     max_viewer_points: int = DEFAULT_MAX_POINTS,
     run_name: str | None = None,
     batch_queries: bool = False,
+    max_observe_frames: int = DEFAULT_MAX_OBSERVE_FRAMES,
+    max_observe_pixels: int = DEFAULT_MAX_OBSERVE_PIXELS,
 ):
     """The ASGI app serving ``memory`` (a :class:`clipfields.memory.Memory` or look-alike).
 
     Args:
-        memory: the loaded memory; shared by all requests (read-only).
+        memory: the loaded memory; shared by all requests (read-only); ``POST /observe``
+            replaces it by its :meth:`~clipfields.memory.Memory.update` (a memory of a run
+            folder only).
         token: bearer token every endpoint but ``/health`` (and the static viewer files,
             schema and docs) requires; None for none. Checked before the body is read.
-        max_body_bytes: upload bodies (``/segment/upload``, ``/localize``) over this get 413.
+        max_body_bytes: upload bodies (``/segment/upload``, ``/localize``, ``/observe``) over
+            this get 413.
         max_json_bytes: JSON bodies over this get 413.
         max_pixels: images/depth maps with more pixels get 413 (checked on the image header,
             before decoding).
@@ -100,6 +115,9 @@ def create_app(
             429s at ~1.6x the rate, but the server's RSS after a mixed soak varied more (up to
             +19% against +6% one by one, not a leak by a 600-request run), so it is off by
             default until that is understood.
+        max_observe_frames: frames one ``/observe`` upload may carry; more get 413.
+        max_observe_pixels: pixels of all frames of one ``/observe`` upload together; more
+            get 413 (each frame also within ``max_pixels``).
 
     Returns:
         The app, wrapped in :class:`Guard` (token and body-size checks before the body is read;
@@ -111,9 +129,8 @@ def create_app(
     heavy_workers = heavy_workers or max(1, workers // 2)
     light = WorkPool("light", workers, max_queued, trim="idle")
     heavy = WorkPool("heavy", heavy_workers, max_queued, trim="each")
+    _check_field(memory)
     run = _RunView(memory, max_viewer_points, run_name)
-    if hasattr(memory, "wrap_field"):  # every forward pass checks for abandonment (lazily)
-        memory.wrap_field(lambda f: f if isinstance(f, CheckedField) else CheckedField(f))
 
     app = FastAPI(
         title="clipfields",
@@ -126,6 +143,9 @@ def create_app(
     )
     app.state.memory = memory
     app.state.run = run
+    app.state.served = (memory, run)  # swapped as one by /observe
+    app.state.updating = False  # one /observe at a time (set and read on the event loop)
+    app.state.viewer = {"max_points": max_viewer_points, "run_name": run_name}
     app.state.token = token
     app.state.pools = {"light": light, "heavy": heavy}
     app.state.limits = {
@@ -133,23 +153,31 @@ def create_app(
         "max_json_bytes": int(max_json_bytes),
         "max_pixels": int(max_pixels),
         "request_timeout_s": request_timeout,
+        "max_observe_frames": int(max_observe_frames),
+        "max_observe_pixels": int(max_observe_pixels),
     }
+
+    def served():
+        """``(memory, run view)`` being served now (one read: a consistent pair)."""
+        return app.state.served
 
     app.state.batcher = None
     if batch_queries and hasattr(memory, "query_many"):  # (a look-alike may answer one by one)
 
         def answer(key, texts):
             mode, top_k = key
-            return [_to_json(r) for r in memory.query_many(texts, mode=mode, top_k=top_k)]
+            mem = served()[0]
+            return [_to_json(r) for r in mem.query_many(texts, mode=mode, top_k=top_k)]
 
         app.state.batcher = QueryBatcher(light, answer, max_waiting=max_queued * MAX_BATCH,
                                          timeout=request_timeout)  # fmt: skip
     cpu = _runner(light, request_timeout)
     _error_handlers(app)
-    _meta_routes(app, run)
-    _query_routes(app, memory, run, cpu)
-    _image_routes(app, memory, run, cpu, heavy, max_pixels)
-    _viewer_routes(app, memory, run, cpu)
+    _meta_routes(app, served)
+    _query_routes(app, served, cpu)
+    _image_routes(app, served, cpu, heavy, max_pixels)
+    _observe_routes(app, served, heavy)
+    _viewer_routes(app, served, cpu)
 
     wrapped = Guard(app, max_body_bytes, max_json_bytes, token=token)
     wrapped.fastapi = app
@@ -164,6 +192,12 @@ class _ClientGone(Exception):
 #: Every endpoint that touches the run depends on the token (documented in the schema; the
 #: check itself happens earlier, in :class:`Guard`).
 _AUTH = [Depends(require_token)]
+
+
+def _check_field(memory) -> None:
+    """Wrap ``memory``'s field so every forward pass checks for abandonment (lazily)."""
+    if hasattr(memory, "wrap_field"):
+        memory.wrap_field(lambda f: f if isinstance(f, CheckedField) else CheckedField(f))
 
 
 def _runner(light: WorkPool, request_timeout: float | None):
@@ -208,7 +242,7 @@ def _error_handlers(app: FastAPI) -> None:
         return JSONResponse({"detail": detail, "errors": errors}, status_code=422)
 
 
-def _meta_routes(app: FastAPI, run: _RunView) -> None:
+def _meta_routes(app: FastAPI, served) -> None:
     """``GET /health`` and ``GET /info``."""
 
     @app.get("/health", tags=["meta"])
@@ -226,10 +260,10 @@ def _meta_routes(app: FastAPI, run: _RunView) -> None:
     @app.get("/info", tags=["meta"], dependencies=_AUTH, response_model=InfoResponse)
     async def info():
         """Run metadata: vocabulary, encoders, bounds, point count, available modes."""
-        return {**run.info, "limits": app.state.limits}
+        return {**served()[1].info, "limits": app.state.limits}
 
 
-def _query_routes(app: FastAPI, memory, run: _RunView, cpu) -> None:
+def _query_routes(app: FastAPI, served, cpu) -> None:
     """``POST /query`` and ``POST /goto`` (light pool)."""
 
     batcher = app.state.batcher
@@ -238,6 +272,7 @@ def _query_routes(app: FastAPI, memory, run: _RunView, cpu) -> None:
     async def query(req: QueryRequest, request: Request):
         """Where is ``text``? The best point (metres, world frame), its score and the top k.
         Concurrent queries are answered in batches (one pass over the store for a batch)."""
+        memory, run = served()
         _need_visual(run, req.mode)
         if batcher is not None:
             return await batcher.submit((req.mode, req.top_k), req.text)
@@ -247,6 +282,7 @@ def _query_routes(app: FastAPI, memory, run: _RunView, cpu) -> None:
     @app.post("/goto", tags=["memory"], dependencies=_AUTH)
     async def goto(req: GotoRequest, request: Request) -> dict:
         """Where to stand to look at ``text`` (or ``xyz``): the memory's look-at goal."""
+        memory, run = served()
         target = req.text if req.text is not None else np.asarray(req.xyz, dtype=np.float64)
         if req.text is not None:
             _need_visual(run, req.mode)
@@ -276,7 +312,7 @@ _SEGMENT_SCHEMA = {
 }
 
 
-def _image_routes(app: FastAPI, memory, run: _RunView, cpu, heavy: WorkPool, max_pixels: int):
+def _image_routes(app: FastAPI, served, cpu, heavy: WorkPool, max_pixels: int):
     """``POST /segment``, ``POST /segment/upload`` and ``POST /localize`` (heavy pool)."""
 
     @app.post(
@@ -289,6 +325,7 @@ def _image_routes(app: FastAPI, memory, run: _RunView, cpu, heavy: WorkPool, max
     async def segment(request: Request):
         """Label every pixel of a depth frame (body: :class:`SegmentRequest`, depth in metres
         as a JSON array). Parsed and checked in a worker thread, not on the event loop."""
+        memory = served()[0]
         body = await request.body()
 
         def work():
@@ -308,6 +345,7 @@ def _image_routes(app: FastAPI, memory, run: _RunView, cpu, heavy: WorkPool, max
         labels: Annotated[str | None, Form(description="JSON list of labels (optional).")] = None,
     ):
         """Label every pixel of a depth frame uploaded as a 16-bit PNG (millimetres)."""
+        memory = served()[0]
         p = _parse_json_field(pose, "pose", Pose)
         k = _parse_json_field(intrinsics, "intrinsics", Intrinsics)
         lab = None
@@ -334,6 +372,7 @@ def _image_routes(app: FastAPI, memory, run: _RunView, cpu, heavy: WorkPool, max
         top_k: Annotated[int, Form(ge=1, le=MAX_TOP_K)] = 5,
     ) -> dict:
         """Where was this picture taken / what does it show? Best matching points (needs CLIP)."""
+        memory, run = served()
         _need_visual(run, "visual")
         data = await image.read()
 
@@ -345,7 +384,77 @@ def _image_routes(app: FastAPI, memory, run: _RunView, cpu, heavy: WorkPool, max
         return await cpu(request, work, pool=heavy)
 
 
-def _viewer_routes(app: FastAPI, memory, run: _RunView, cpu) -> None:
+_OBSERVE_FILE = (
+    "An .npz archive (numpy.savez or savez_compressed; nothing is unpickled) of the new "
+    "frames: rgb [N,H,W,3] uint8; depth [N,H,W] float metres (0 invalid) or uint16 "
+    "millimetres; K [3,3] pinhole intrinsics (pixels) of all frames; pose [N,4,4] "
+    "camera-to-world (metres, OpenCV camera axes); labels [N,H,W] integer ids into "
+    "label_names [L] (strings; id 0: the everything-else class)."
+)
+
+
+def _observe_routes(app: FastAPI, served, heavy: WorkPool) -> None:
+    """``POST /observe`` (heavy pool, one at a time)."""
+
+    @app.post("/observe", tags=["memory"], dependencies=_AUTH, response_model=ObserveResponse)
+    async def observe(
+        request: Request,
+        frames: Annotated[UploadFile, File(description=_OBSERVE_FILE)],
+    ):
+        """Add observations: new posed, labelled frames of the served run's place are folded
+        into it (:meth:`clipfields.memory.Memory.update`: what they see gone is carved away,
+        what is new added, the field fine-tuned; the run folder gains ``updates/NNN``), then
+        the updated memory is served in place of the old one, at once for every new request
+        (requests in flight finish on the old one). The upload is checked whole before
+        anything is written (4xx naming the frame). One update at a time: 409 while one runs;
+        409 for a memory that cannot be updated (an exported one). Not bounded by the
+        server's ``request_timeout`` (an update takes seconds to minutes); once started it
+        finishes, and is served, even if the client leaves."""
+        memory = served()[0]
+        if not getattr(memory, "can_update", False):
+            raise HTTPException(409, "this memory cannot be updated: the server serves an "
+                                     "exported memory (or one built in RAM), not a run "
+                                     "folder; serve the run to add observations")  # fmt: skip
+        if app.state.updating:
+            raise HTTPException(409, "an update is already running (one /observe at a time); "
+                                     "retry when it is done")  # fmt: skip
+        app.state.updating = True
+        try:
+            data = await frames.read()
+            limits = app.state.limits
+
+            def work():
+                t0 = time.perf_counter()
+                fr, names = _parse_observe_npz(data, limits["max_observe_frames"],
+                                               limits["max_pixels"],
+                                               limits["max_observe_pixels"])  # fmt: skip
+                checkpoint()  # the client left while it was parsed: nothing written yet
+                import torch
+
+                with torch.inference_mode(False), torch.enable_grad():  # it trains
+                    new = served()[0].update(fr, label_names=names, progress=False)
+                prepare_memory(new)  # encoders shared (already serialised), KD-tree built
+                _check_field(new)
+                view = _RunView(new, app.state.viewer["max_points"],
+                                app.state.viewer["run_name"])  # fmt: skip
+                app.state.served = (new, view)  # the swap: one assignment
+                app.state.memory, app.state.run = new, view
+                res = new.last_update
+                return {"update": res.update, "seen": res.seen, "carved": res.carved,
+                        "kept": res.kept, "added": res.added, "relabelled": res.relabelled,
+                        "new_labels": list(res.new_labels), "steps": int(res.train.step),
+                        "seconds": round(time.perf_counter() - t0, 3),
+                        "point_count": view.point_count}  # fmt: skip
+
+            try:
+                return await heavy.run(request, work, None)
+            except RequestAbandoned:
+                raise _ClientGone() from None
+        finally:
+            app.state.updating = False
+
+
+def _viewer_routes(app: FastAPI, served, cpu) -> None:
     """The viewer's page (``/``, ``/viewer``, ``/viewer/``), its data (``/viewer/points``,
     ``/viewer/scores``, ``/viewer/objects``) and static files (``/viewer/static/``)."""
 
@@ -370,7 +479,7 @@ def _viewer_routes(app: FastAPI, memory, run: _RunView, cpu) -> None:
     )
     async def viewer_points():
         """The scene cloud for the viewer (binary; see :func:`clipfields.viewer.encode_points`)."""
-        return Response(run.viewer_payload, media_type="application/octet-stream")
+        return Response(served()[1].viewer_payload, media_type="application/octet-stream")
 
     @app.post(
         "/viewer/scores",
@@ -381,6 +490,7 @@ def _viewer_routes(app: FastAPI, memory, run: _RunView, cpu) -> None:
     )
     async def viewer_scores(req: ScoresRequest, request: Request):
         """Per-point scores of a query for the viewer's points (binary float32)."""
+        memory, run = served()
         _need_visual(run, req.mode)
 
         def work():
@@ -393,6 +503,6 @@ def _viewer_routes(app: FastAPI, memory, run: _RunView, cpu) -> None:
     async def viewer_objects(request: Request) -> dict:
         """The scene's objects (label, point count, box, first and last capture seen) and what
         the latest update changed (new, moved, gone): :func:`clipfields.viewer.object_list`."""
-        return await cpu(request, object_list, memory)
+        return await cpu(request, object_list, served()[0])
 
     app.mount("/viewer/static", StaticFiles(directory=STATIC_DIR), name="viewer-static")

@@ -30,7 +30,7 @@ PUBLIC_PATHS = frozenset(
 PUBLIC_PREFIXES = ("/viewer/static/",)
 #: Endpoints whose bodies are multipart uploads (limit ``max_body_bytes``); every other body is
 #: JSON (limit ``max_json_bytes``).
-UPLOAD_PATHS = frozenset({"/segment/upload", "/localize"})
+UPLOAD_PATHS = frozenset({"/segment/upload", "/localize", "/observe"})
 #: Endpoints whose work grows with the request (image-sized arrays and responses).
 HEAVY_PATHS = UPLOAD_PATHS | {"/segment"}
 

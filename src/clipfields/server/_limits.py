@@ -15,6 +15,13 @@ DEFAULT_MAX_JSON_BYTES = 4 * 1024 * 1024
 #: Default limit on the pixels of an uploaded or posted image / depth map (2048 x 2048, above
 #: common depth cameras' resolutions); checked on the image header, before decoding.
 DEFAULT_MAX_PIXELS = 2048 * 2048
+#: Default limit on the frames of one ``/observe`` upload.
+DEFAULT_MAX_OBSERVE_FRAMES = 256
+#: Default limit on the pixels of all frames of one ``/observe`` upload together (16.8 M: 546
+#: frames of 160 x 120, 54 of 640 x 480; about 15 bytes a pixel decoded, so ~250 MB).
+DEFAULT_MAX_OBSERVE_PIXELS = 1 << 24
+#: Most label names one ``/observe`` upload may carry.
+MAX_OBSERVE_LABELS = 4096
 #: Default seconds of work a request may take once a worker starts it.
 DEFAULT_REQUEST_TIMEOUT_S = 60.0
 #: Default number of requests that may wait for a worker of each pool (more get 429).

@@ -226,6 +226,24 @@ class InfoResponse(BaseModel):
     viewer_point_count: int
 
 
+class ObserveResponse(BaseModel):
+    """What ``/observe`` did (:class:`clipfields.update.UpdateResult`): the memory served now
+    is the updated one."""
+
+    update: int = Field(description="The update's number (1: the run's first).")
+    seen: int = Field(description="Scene points of the previous memory seen again.")
+    carved: int = Field(description="Scene points carved away (seen through, not seen).")
+    kept: int = Field(description="Scene points kept (seen again or out of view).")
+    added: int = Field(description="New scene points from the frames.")
+    relabelled: int = Field(description="Old labelled points that took the frames' label.")
+    new_labels: list[str] = Field(description="Labels the vocabulary gained.")
+    steps: int = Field(description="Fine-tuning steps.")
+    seconds: float = Field(
+        description="Wall time (s): the upload checked, the update, the memory reloaded."
+    )
+    point_count: int = Field(description="Scene points of the memory served now.")
+
+
 class SegmentResponse(BaseModel):
     """Per-pixel label ids (``ids[v][u]`` indexes ``labels``) of a segmented frame."""
 
