@@ -19,6 +19,11 @@ from clipfields.field.model import ClipField, FieldConfig
 from clipfields.field.optim import TableAdam
 from clipfields.train._config import TrainConfig, resolve_precision
 
+#: The most categories :func:`torch.multinomial` draws from (2**24); a weighted sampler over
+#: more points draws by inverse CDF instead (a 1,000-frame capture with every frame labelled
+#: has more).
+_MULTINOMIAL_MAX = 1 << 24
+
 
 class BatchSampler:
     """Batches of point indices, a pure function of ``(seed, step)``.
@@ -42,10 +47,16 @@ class BatchSampler:
             if len(self._cache) > 2:
                 self._cache.pop(min(self._cache))
             g = torch.Generator().manual_seed(self.seed * 1_000_003 + epoch)
-            self._cache[epoch] = (
-                torch.randperm(self.n, generator=g) if self.weights is None
-                else torch.multinomial(self.weights, self.n, replacement=True, generator=g)
-            )  # fmt: skip
+            if self.weights is None:
+                self._cache[epoch] = torch.randperm(self.n, generator=g)
+            elif len(self.weights) <= _MULTINOMIAL_MAX:
+                self._cache[epoch] = torch.multinomial(self.weights, self.n, replacement=True,
+                                                       generator=g)  # fmt: skip
+            else:  # torch.multinomial takes at most 2**24 categories: the same draw, by CDF
+                cdf = torch.cumsum(self.weights, 0)
+                u = torch.rand(self.n, generator=g, dtype=torch.float64) * cdf[-1]
+                idx = torch.searchsorted(cdf, u, right=True)
+                self._cache[epoch] = idx.clamp_(max=len(cdf) - 1)
         return self._cache[epoch]
 
     def indices(self, step: int) -> torch.Tensor:
