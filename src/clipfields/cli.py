@@ -82,18 +82,28 @@ def translate(message: str, flags: dict[str, str]) -> str:
 _FIELD = re.compile(r"[A-Z]\w*\.\w+")  # a config field, "TrainConfig.steps"
 
 
-def typed_flags(table: dict[str, str], argv: list[str]) -> dict[str, str]:
+def typed_flags(
+    table: dict[str, str], argv: list[str], aliases: dict[str, str] | None = None
+) -> dict[str, str]:
     """What :func:`translate` rewrites for a command line ``argv``: :data:`COMMON_FLAGS`; the
     suggestions of a command's ``table`` (keyword arguments such as ``"overwrite=True"``); and
     its config fields (``"TrainConfig.steps"``) only where the user typed the flag (or a prefix
     of it, as argparse accepts): a value that came from elsewhere (a run's ``config.json``)
-    keeps its field's name."""
+    keeps its field's name. ``aliases``: ``{flag: older spelling}`` the user typed instead
+    (``{"--voxel-size": "--voxel"}``, the parsed options' ``_aliases_typed``): the field is
+    named as typed."""
     typed = [a.split("=", 1)[0] for a in argv if a.startswith("--") and len(a) > 2]
-    mine = {
-        k: v
-        for k, v in table.items()
-        if not _FIELD.match(k) or any(v.split()[0].startswith(t) for t in typed)
-    }
+    aliases = aliases or {}
+    mine = {}
+    for k, v in table.items():
+        if not _FIELD.match(k):
+            mine[k] = v
+            continue
+        flag, *rest = v.split(" ", 1)
+        if flag in aliases:
+            mine[k] = " ".join([aliases[flag], *rest])
+        elif any(flag.startswith(t) for t in typed):
+            mine[k] = v
     return {**COMMON_FLAGS, **mine}
 
 
@@ -202,7 +212,7 @@ def _main(argv: list[str]) -> int:
     if not getattr(args, "_run", None):
         parser.print_help()
         return 1
-    flags = typed_flags(args._flags, args._argv)
+    flags = typed_flags(args._flags, args._argv, getattr(args, "_aliases_typed", None))
     show = warnings.showwarning
 
     def show_translated(message, category, *rest, **kw):  # library warnings speak flags too

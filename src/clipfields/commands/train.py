@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
-from clipfields.commands import stopping
+import argparse
+
+from clipfields.commands import _flags, stopping
 from clipfields.field import FieldConfig, HashGridConfig
 from clipfields.runs import RunFolder
 from clipfields.train import PRESETS, TrainConfig, auto_field_config, train
@@ -11,136 +13,117 @@ HELP = "train a CLIP-Field on a labelled point dataset and write a run folder"
 
 _DEFAULTS = TrainConfig()
 
-#: The library's names for what the training options set (:func:`clipfields.cli.translate`).
-_TRAIN = (
-    "steps minutes batch_size lr weight_decay checkpoint_every precision seed stop eval_every "
-    "patience min_delta min_steps val_points instance_alpha label_balance"
-)
-_GRID = "levels features log2_table_size base_resolution"
-FLAGS = {
-    **{f"TrainConfig.{k}": "--" + k.replace("_", "-") for k in _TRAIN.split()},
-    "TrainConfig.precision='bf16'": "--precision bf16",
-    "FieldConfig.hidden": "--hidden",
-    "FieldConfig.backend": "--backend",
-    **{f"HashGridConfig.{k}": "--grid-" + k.replace("_", "-") for k in _GRID.split()},
-    "resume=True": "--resume",
+#: Fields with no training flag, and why: ``seed`` is the command's own (``clipfields train
+#: --seed``; ``clipfields build`` takes labelling's ``--seed``); ``betas`` is a pair, set in
+#: Python only.
+TRAIN_SKIP = ("seed", "betas")
+#: The plateau rule's fields, in their own group of the help.
+STOP_FIELDS = ("stop", "eval_every", "patience", "min_delta", "min_steps", "val_points")
+#: ``FieldConfig`` fields with no flag: the grid has its own (``--grid-*``); the heads' output
+#: sizes are set from the dataset (its text encoder's and CLIP's dimensions, its instance ids).
+FIELD_SKIP = ("grid", "text_dim", "clip_dim", "num_instances")
+
+#: Help that says more than the field's docstring: what a preset or another flag changes.
+_HELP = {
+    "steps": f"total optimisation steps (default {_DEFAULTS.steps}, or unlimited when only "
+    "--minutes is given)",
+    "minutes": "time budget for this invocation, minutes",
+    "lr": f"Adam learning rate (default {_DEFAULTS.lr}; the paper preset: 1e-4)",
+    "weight_decay": f"Adam's L2 weight decay (default {_DEFAULTS.weight_decay:g})",
+    "precision": "MLP heads precision (auto: bf16 where the CPU has bf16 units)",
+    "instance_alpha": f"weight of the instance term (default {_DEFAULTS.instance_alpha:g}; "
+    "the paper preset: 100 on the unscaled cross-entropy)",
+    "instance_normalize": "divide the instance term by log(instances + 1), a uniform guess's "
+    "(default on; the paper preset: off)",
+    "label_balance": "draw a point in proportion to its label's count ** -B: 0 every point "
+    f"once an epoch, 1 every label equally often (default {_DEFAULTS.label_balance:g}; the "
+    "paper preset: 0)",
+    "decay_normalized_heads": "apply the weight decay to the semantic and visual heads too "
+    "(default on, the paper's training)",
+    "stop": "plateau: stop when held-out accuracy stops improving; steps: train to "
+    "--steps/--minutes (default: plateau; the paper preset: steps)",
 }
+_METAVAR = {"checkpoint_every": "N", "label_balance": "B", "eval_every": "N", "patience": "K"}
 
 
 def add_arguments(p):
     p.add_argument("dataset", metavar="DATASET_DIR", nargs="?", help="dataset folder "
                    "(`clipfields label`); with --resume, default: the run's own")  # fmt: skip
     p.add_argument("-o", "--output", required=True, metavar="RUN_DIR", help="run folder")
-    p.add_argument("--seed", type=int, default=_DEFAULTS.seed)
+    _flags.add_config_flags(p, TrainConfig, only=["seed"])
     p.add_argument("--resume", action="store_true", help="continue the run in RUN_DIR")
     add_training_options(p)
 
 
-def add_training_options(p):
-    """Training options shared by ``clipfields train`` and ``clipfields build``."""
-    p.add_argument("--steps", type=int, default=None,
-                   help=f"total optimisation steps (default {_DEFAULTS.steps}, or unlimited "
-                   "when only --minutes is given)")  # fmt: skip
-    p.add_argument("--minutes", type=float, default=None, help="time budget for this invocation")
-    p.add_argument("--batch-size", type=int, default=_DEFAULTS.batch_size, help="points per step")
+def add_training_options(p) -> dict[str, str]:
+    """Training options shared by ``clipfields train`` and ``clipfields build``: a flag for
+    each field of :class:`TrainConfig` (but :data:`TRAIN_SKIP`), :class:`FieldConfig` (but
+    :data:`FIELD_SKIP`) and :class:`HashGridConfig` (``--grid-*``), and ``--preset``; returns
+    their :func:`clipfields.cli.translate` table."""
+    kw = {"help": _HELP, "metavar": _METAVAR}
+    flags = _flags.add_config_flags(p, TrainConfig, only=["steps", "minutes", "batch_size"], **kw)
     p.add_argument("--preset", choices=sorted(PRESETS), default="auto",
                    help="auto: a field sized from the dataset, lr 1e-3, stop when held-out "
                    "accuracy stops improving (--steps/--minutes cap it); paper: the paper's "
                    "hyper-parameters and field, fixed steps; fast: paper with lr 1e-3")  # fmt: skip
-    p.add_argument("--lr", type=float, default=None,
-                   help=f"Adam learning rate (default {_DEFAULTS.lr}; fast preset 1e-3)")  # fmt: skip
-    p.add_argument("--weight-decay", type=float, default=_DEFAULTS.weight_decay)
-    p.add_argument("--checkpoint-every", type=int, default=_DEFAULTS.checkpoint_every,
-                   metavar="N", help="steps between checkpoints (0: only at the end)")  # fmt: skip
-    p.add_argument("--precision", choices=["auto", "bf16", "fp32"], default="auto",
-                   help="MLP heads precision (auto: bf16 where the CPU has bf16 units)")  # fmt: skip
-    p.add_argument("--backend", choices=["auto", "cpp", "torch"], default="auto",
-                   help="hash grid implementation")  # fmt: skip
-    p.add_argument("--no-instance", action="store_true", help="no instance head")
-    p.add_argument("--instance-alpha", type=float, default=None,
-                   help=f"weight of the instance term (default {_DEFAULTS.instance_alpha:g}; "
-                   "the paper preset: 100 on the unscaled cross-entropy)")  # fmt: skip
-    p.add_argument("--label-balance", type=float, default=None, metavar="B",
-                   help="draw a point in proportion to its label's count ** -B: 0 every point "
-                   f"once an epoch, 1 every label equally often (default "
-                   f"{_DEFAULTS.label_balance:g})")  # fmt: skip
+    rest = [f for f in _DEFAULTS.__dataclass_fields__
+            if f not in (*TRAIN_SKIP, *STOP_FIELDS, "steps", "minutes", "batch_size")]  # fmt: skip
+    flags |= _flags.add_config_flags(p, TrainConfig, only=rest, **kw)
+    flags |= _flags.add_config_flags(p, FieldConfig, only=["backend"],
+                                     help={"backend": "hash grid implementation"})  # fmt: skip
+    p.add_argument("--no-instance", action="store_true",
+                   help="no instance head (as --no-instance-head)")  # fmt: skip
     s = p.add_argument_group("when to stop (default: at a plateau of held-out accuracy)")
-    s.add_argument("--stop", choices=["plateau", "steps"], default=None,
-                   help="plateau: stop when held-out accuracy stops improving; steps: train to "
-                   "--steps/--minutes (default: plateau; the paper preset: steps)")  # fmt: skip
-    s.add_argument("--eval-every", type=int, default=_DEFAULTS.eval_every, metavar="N",
-                   help="steps between held-out evaluations")  # fmt: skip
-    s.add_argument("--patience", type=int, default=_DEFAULTS.patience, metavar="K",
-                   help="stop after K evaluations without a gain")  # fmt: skip
-    s.add_argument("--min-delta", type=float, default=_DEFAULTS.min_delta,
-                   help="the gain in held-out accuracy that counts")  # fmt: skip
-    s.add_argument("--min-steps", type=int, default=_DEFAULTS.min_steps,
-                   help="never stop at a plateau before this step")  # fmt: skip
-    s.add_argument("--val-points", type=int, default=_DEFAULTS.val_points,
-                   help="labelled points kept back to score (when no frame is held out)")  # fmt: skip
+    flags |= _flags.add_config_flags(s, TrainConfig, only=STOP_FIELDS, **kw)
     g = p.add_argument_group("field shape (default: sized from the dataset; --preset paper: "
                              "the paper's)")  # fmt: skip
-    g.add_argument("--grid-levels", type=int, default=None)
-    g.add_argument("--grid-features", type=int, default=None)
-    g.add_argument("--grid-log2-table-size", type=int, default=None)
-    g.add_argument("--grid-base-resolution", type=int, default=None)
-    g.add_argument("--hidden", type=int, default=None, help="head hidden width")
+    flags |= _flags.add_config_flags(g, HashGridConfig, prefix="grid_", show_default=False)
+    flags |= _flags.add_config_flags(g, FieldConfig, skip=(*FIELD_SKIP, "backend"),
+                                     help={"hidden": "head hidden width"})  # fmt: skip
+    return flags
+
+
+#: The library's names for what the training options set (:func:`clipfields.cli.translate`).
+FLAGS = {
+    **add_training_options(argparse.ArgumentParser(add_help=False)),
+    "TrainConfig.seed": "--seed",
+    "TrainConfig.precision='bf16'": "--precision bf16",
+    "resume=True": "--resume",
+}
 
 
 def configs_from_args(args):
     """``(TrainConfig, FieldConfig)`` from the parsed training options, checked
     (:meth:`TrainConfig.check`, :meth:`FieldConfig.check`: one clear error naming the field,
-    which :data:`FLAGS` turns into the flag)."""
-
-    steps = args.steps
-    if steps is None and args.minutes is None:
-        steps = TrainConfig.preset(args.preset).steps
-    extra = {} if args.lr is None else {"lr": args.lr}
-    if args.stop is not None:
-        extra["stop"] = args.stop
-    if args.instance_alpha is not None:
-        extra["instance_alpha"] = args.instance_alpha
-    if args.label_balance is not None:
-        extra["label_balance"] = args.label_balance
-    cfg = TrainConfig.preset(
-        args.preset,
-        steps=steps,
-        minutes=args.minutes,
-        batch_size=args.batch_size,
-        **extra,
-        weight_decay=args.weight_decay,
-        seed=args.seed,
-        checkpoint_every=args.checkpoint_every,
-        precision=args.precision,
-        instance_head=not args.no_instance,
-        eval_every=args.eval_every,
-        patience=args.patience,
-        min_delta=args.min_delta,
-        min_steps=args.min_steps,
-        val_points=args.val_points,
-    )
-    shape = {n: getattr(args, f"grid_{n}") for n in _GRID.split()}
-    shape = {n: v for n, v in shape.items() if v is not None}
+    which :data:`FLAGS` turns into the flag): the preset's configuration with the fields whose
+    flags were given; the field is sized from the dataset (but the paper preset's) with the
+    shape flags given over it."""
+    over = {}
+    if args.steps is None and args.minutes is not None:
+        over["steps"] = None  # only a time budget: no step limit
+    if getattr(args, "no_instance", False):
+        over["instance_head"] = False
+    cfg = _flags.config_from_args(TrainConfig, args, base=TrainConfig.preset(args.preset),
+                                  skip=("betas",), **over)  # fmt: skip
+    shape = _flags.given(HashGridConfig, args, prefix="grid_")
+    field = _flags.given(FieldConfig, args, skip=FIELD_SKIP)
+    backend = field.get("backend", FieldConfig().backend)
     cfg.check()
     if args.preset != "paper":
         # sized from the dataset (auto_field_config), then the shape flags given
-        def sized(ds, shape=shape, hidden=args.hidden, backend=args.backend):
+        def sized(ds, shape=shape, field=field, backend=backend):
             fc = auto_field_config(ds, backend=backend)
             for n, v in shape.items():
                 setattr(fc.grid, n, v)
-            if hidden is not None:
-                fc.hidden = hidden
+            for n, v in field.items():
+                setattr(fc, n, v)
             return fc
 
-        sized.backend = args.backend  # what a resumed run takes from the flags
-        probe = FieldConfig(grid=HashGridConfig(**shape), backend=args.backend)
-        if args.hidden is not None:
-            probe.hidden = args.hidden
+        sized.backend = backend  # what a resumed run takes from the flags
+        probe = FieldConfig(grid=HashGridConfig(**shape), **field)
         probe.check()  # the flags' values, before any work
         return cfg, sized
-    fc = FieldConfig(grid=HashGridConfig(**shape), backend=args.backend)
-    if args.hidden is not None:
-        fc.hidden = args.hidden
+    fc = FieldConfig(grid=HashGridConfig(**shape), **field)
     fc.check()
     return cfg, fc
 

@@ -40,7 +40,18 @@ MAX_LOG2_TABLE = 26
 
 @dataclass
 class HashGridConfig:
-    """Hash grid hyper-parameters; defaults are the CLIP-Fields paper's."""
+    """Hash grid hyper-parameters; defaults are the CLIP-Fields paper's (see the module
+    docstring for the layout).
+
+    Attributes:
+        levels: resolution levels L.
+        features: features per level F (the encoding is ``[N, L*F]``).
+        log2_table_size: log2 of the table rows a hashed level owns.
+        base_resolution: grid cells per axis of the coarsest level, over the unit cube.
+        per_level_scale: the factor from one level's resolution to the next's.
+        init_scale: table entries start uniform in ``[-init_scale, init_scale]``.
+        line_align: round each level's first row up to a 64-byte cache line.
+    """
 
     levels: int = 18
     features: int = 8

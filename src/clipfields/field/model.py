@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass, field
+from typing import Literal
 
 import torch
 from torch import nn
@@ -96,7 +97,7 @@ class FieldConfig:
     text_dim: int = 768
     clip_dim: int | None = 512
     num_instances: int | None = None
-    backend: str = "auto"
+    backend: Literal["auto", "cpp", "torch"] = "auto"
 
     def to_dict(self) -> dict:
         return asdict(self)

@@ -9,6 +9,7 @@ import math
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Literal
 
 import torch
 
@@ -30,9 +31,11 @@ class TrainConfig:
         minutes: wall-clock budget of this invocation in minutes, or None; training stops at the
             first of ``steps`` / ``minutes`` / the plateau.
         batch_size: points per step.
-        lr, weight_decay, betas, eps: Adam's (L2 weight decay, as torch Adam; not applied to the
-            learned temperatures; ``decay_normalized_heads``: nor to the semantic and visual
-            heads).
+        lr: Adam's learning rate.
+        weight_decay: Adam's L2 weight decay (as torch Adam; not applied to the learned
+            temperatures; ``decay_normalized_heads``: nor to the semantic and visual heads).
+        betas: Adam's moment decays.
+        eps: Adam's epsilon.
         seed: seeds the initialisation, the batch sampler and the validation slice.
         checkpoint_every: steps between checkpoints (one is always written at the end).
         precision: ``"auto"`` (bf16 autocast for the heads when the CPU has AMX-BF16 or
@@ -73,7 +76,11 @@ class TrainConfig:
             has not improved by ``min_delta`` for ``patience`` evaluations (never before
             ``min_steps``); ``"steps"``: train to ``steps`` / ``minutes`` only. Runs saved
             without this field resume with ``"steps"``.
-        eval_every, patience, min_delta, min_steps, val_points: the plateau rule's settings.
+        eval_every: steps between held-out evaluations.
+        patience: stop after this many evaluations without a gain.
+        min_delta: the gain in held-out accuracy that counts.
+        min_steps: never stop at a plateau before this step.
+        val_points: labelled points kept back to score when no frame is held out.
     """
 
     steps: int | None = 3000
@@ -85,13 +92,13 @@ class TrainConfig:
     eps: float = 1e-8
     seed: int = 0
     checkpoint_every: int = 500
-    precision: str = "auto"
+    precision: Literal["auto", "bf16", "fp32"] = "auto"
     instance_alpha: float = 1.0
     instance_normalize: bool = True
     instance_head: bool = True
     label_balance: float = 0.5
     decay_normalized_heads: bool = True
-    stop: str = "plateau"
+    stop: Literal["plateau", "steps"] = "plateau"
     eval_every: int = 25
     patience: int = 6
     min_delta: float = 0.003
