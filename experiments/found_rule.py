@@ -51,7 +51,7 @@ from clipfields.errors import ClipFieldsError
 from clipfields.eval.apc import LABEL_FRAMES, SCENE
 from clipfields.eval.queries._tune import _best_joint_margin
 from clipfields.io import open_capture
-from clipfields.objects import REFERENCE_NAMES, is_structure
+from clipfields.objects import FOUND_NEAR, REFERENCE_NAMES, is_structure
 from clipfields.paths import sample_scene
 from clipfields.text import TEMPLATES, normalize_text
 
@@ -219,6 +219,18 @@ def main(argv=None) -> int:
             f"| {r['template']} | {r['family']} | {r['param']:g} | {r['margin']:+.3f} | "
             f"{r['calibration_j']:.3f} | {cells} | {r['oracle_settings_meeting_target']} |"
         )
+    refs = list(REFERENCE_NAMES)
+    for s in ("apc", "apartment"):  # the shipped rule's view of each test query
+        x = data["plain"][s, "test"]
+        far = x["close"] < FOUND_NEAR
+        cq = np.where(far[None], x["cq"], -1.0)
+        d = x["r"] - cq.max(axis=1)
+        qs = [q for q in sc[s][1] if q["split"] == "test"]
+        print(f"{s} test queries under the shipped rule (template plain, near {FOUND_NEAR}), "
+              "by r - c: present (P) or absent (-), r, c and its reference name")  # fmt: skip
+        for i in np.argsort(d):
+            print(f"  {d[i]:+.3f} {'P' if x['present'][i] else '-'} {qs[i]['text']!r}: r "
+                  f"{x['r'][i]:.3f}, c {cq[i].max():.3f} ({refs[int(cq[i].argmax())]})")  # fmt: skip
     n = sum(r["oracle_settings_meeting_target"] > 0 for r in rows)
     print(
         f"families x templates where some constants meet the target on apc and apartment: "
