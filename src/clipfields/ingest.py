@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from clipfields.errors import CaptureError
+from clipfields.errors import CaptureError, ClipFieldsError
 from clipfields.frame import Frame
 from clipfields.fusion import VoxelGrid, combine_rows, reduce_rows
 from clipfields.io.base import Capture, SkippedFrame
@@ -31,6 +31,36 @@ from clipfields.io.base import Capture, SkippedFrame
 CHUNK_FRAMES = 8
 """Consecutive frames a worker sums into one batch before the grid merges it (8: the merge
 work per frame falls ~4x on the kitchen, while the chunks in flight stay a few MB)."""
+
+
+@dataclass
+class IngestConfig:
+    """How :func:`ingest` fuses a capture (which frames, and their depth filters, are the
+    capture's :class:`~clipfields.io.CaptureOptions`).
+
+    Attributes:
+        voxel_size: the voxel edge the fused cloud is downsampled to, metres.
+        workers: decoding threads (None: ``min(4, os.cpu_count())``).
+        pixel_stride: use every n-th pixel in each image direction (1: all; see
+            :func:`pixel_stride_for` for the stride that gives one sample per voxel).
+    """
+
+    voxel_size: float = 0.01
+    workers: int | None = None
+    pixel_stride: int = 1
+
+    def check(self) -> None:
+        """One :class:`~clipfields.errors.ClipFieldsError` naming the field of a value that
+        cannot work."""
+        v = self.voxel_size
+        if isinstance(v, bool) or not isinstance(v, int | float) or not v > 0:  # NaN fails too
+            raise ClipFieldsError(f"IngestConfig.voxel_size must be > 0 m, got {v}")
+        w = self.workers
+        if w is not None and (isinstance(w, bool) or not isinstance(w, int) or w < 1):
+            raise ClipFieldsError(f"IngestConfig.workers must be >= 1, got {w}")
+        s = self.pixel_stride
+        if isinstance(s, bool) or not isinstance(s, int) or s < 1:
+            raise ClipFieldsError(f"IngestConfig.pixel_stride must be >= 1, got {s}")
 
 
 @dataclass
@@ -203,10 +233,10 @@ def reduce_frame_rows(
 
 def ingest(
     capture: Capture,
-    voxel_size: float = 0.01,
-    workers: int | None = None,
+    voxel_size: float = IngestConfig.voxel_size,
+    workers: int | None = IngestConfig.workers,
     progress: bool = False,
-    pixel_stride: int = 1,
+    pixel_stride: int = IngestConfig.pixel_stride,
 ) -> IngestResult:
     """Fuse every frame of ``capture`` into one voxel-downsampled coloured cloud.
 

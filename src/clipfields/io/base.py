@@ -23,9 +23,12 @@ class CaptureOptions:
 
     Attributes:
         stride: keep every ``stride``-th frame.
-        start, stop: frame range ``[start, stop)`` before the stride (stop None = to the end).
-        depth_min, depth_max: depth outside ``[depth_min, depth_max]`` metres is set to 0.
-        confidence_min: where the format has depth confidence, pixels below it are set to 0.
+        start: the first frame read (the range ``[start, stop)`` is taken before the stride).
+        stop: stop before this frame (None: read to the end).
+        depth_min: depth below this, metres, is set to 0.
+        depth_max: depth above this, metres, is set to 0.
+        confidence_min: where the format has depth confidence (Record3D: 0 low, 1 medium, 2
+            high), pixels below it are set to 0.
         skip_bad_frames: skip frames that fail validation (recorded in ``Capture.skipped``)
             instead of raising.
         load_labels: also load per-pixel label maps (``Frame.labels``) where the format has them.
