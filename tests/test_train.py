@@ -127,6 +127,21 @@ def test_label_balance_draws_rare_labels_as_often_and_stays_a_function_of_the_st
         TrainConfig(label_balance=2).check()
 
 
+def test_weighted_draws_beyond_torch_multinomial_categories(monkeypatch):
+    """Over more points than ``torch.multinomial`` takes (2**24; here the limit lowered to 64),
+    the weighted draw goes by inverse CDF: still in proportion to the weights, never a
+    zero-weight point, a pure function of (seed, step)."""
+    import clipfields.train._trainer as trainer
+
+    monkeypatch.setattr(trainer, "_MULTINOMIAL_MAX", 64)
+    w = np.tile([1.0, 3.0, 0.0, 6.0], 250)  # 1,000 points > 64
+    a, b = BatchSampler(1000, 500, 3, w), BatchSampler(1000, 500, 3, w)
+    stream = torch.cat([a.indices(k) for k in range(40)]).numpy()
+    assert torch.equal(b.indices(29), a.indices(29)) and stream.max() < 1000
+    share = np.bincount(stream % 4, minlength=4) / len(stream)
+    assert share[2] == 0 and np.allclose(share, [0.1, 0.3, 0.0, 0.6], atol=0.01), share
+
+
 def test_run_folder_layout_and_load_field(dataset_dir, tmp_path):
     run = tmp_path / "run"
     res = train(dataset_dir, run, _cfg(), SMALL_FIELD, progress=False)
