@@ -79,8 +79,9 @@ class DemoConfig:
     Attributes:
         out_dir: output folder (created; must not already hold a demo run).
         quick: 40 training steps unless ``steps`` is given (a smoke test).
-        steps, minutes: training length (the first reached stops it); ``steps`` None means
-            :data:`DEMO_TRAIN`'s (40 with ``quick``); ``minutes`` is ignored with ``quick``.
+        steps: training steps (None: :data:`DEMO_TRAIN`'s, 40 with ``quick``); training
+            stops at the first of ``steps`` and ``minutes`` reached.
+        minutes: training time budget, minutes (ignored with ``quick``).
         clip: ``"none"`` or a local CLIP model folder.
         text_encoder: ``mpnet`` (the paper's) or ``minilm``.
         queries: ``(kind, text, expected label or None)`` triples.

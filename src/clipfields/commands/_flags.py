@@ -203,7 +203,7 @@ def add_config_flags(
         text = help.get(name)
         if text is None:
             text = first_sentence(_plain(docs.get(name, ""))).rstrip(".")
-            if show_default and default is not None:
+            if show_default and default is not None and "default" not in text:
                 text += f" (default {_show(default)})"
             text = text.replace("%", "%%")
         kw: dict = {"dest": dest, "default": None, "help": text.strip() or None}

@@ -2,36 +2,38 @@
 
 from __future__ import annotations
 
+import argparse
 from pathlib import Path
 
-from clipfields.demo import DemoConfig, run_demo
+from clipfields.commands import _flags
+from clipfields.demo import DEMO_TRAIN, DemoConfig, run_demo
 
 HELP = "Run the whole pipeline on the APC shelf sample scene and write a report."
+
+#: ``DemoConfig`` fields with no generated flag: ``out_dir`` is ``-o/--output``; ``queries``
+#: (the demo's query table) is set in Python only.
+DEMO_SKIP = ("out_dir", "queries")
+
+
+def _options(p) -> dict[str, str]:
+    """A flag for each :class:`~clipfields.demo.DemoConfig` field but :data:`DEMO_SKIP`;
+    their :func:`clipfields.cli.translate` table."""
+    steps = f"training steps (default {DEMO_TRAIN['steps']}; 40 with --quick)"
+    return _flags.add_config_flags(p, DemoConfig, skip=DEMO_SKIP, help={"steps": steps})
+
+
+#: The library's names for what the options set (:func:`clipfields.cli.translate`).
+FLAGS = {**_options(argparse.ArgumentParser(add_help=False)), "DemoConfig.out_dir": "--output"}
 
 
 def add_arguments(parser) -> None:
     parser.add_argument(
         "-o", "--output", default="clipfields-demo", help="output folder (default clipfields-demo)"
     )
-    parser.add_argument("--quick", action="store_true", help="40 training steps (smoke test)")
-    parser.add_argument(
-        "--steps", type=int, default=None, help="training steps (default 150; 40 with --quick)"
-    )
-    parser.add_argument(
-        "--minutes", type=float, default=6.0, help="training time budget (default 6 min)"
-    )
-    parser.add_argument("--clip", default="none", help="a local CLIP model folder (default none)")
-    parser.add_argument("--text-encoder", default="mpnet", help="mpnet (default) or minilm")
+    _options(parser)
 
 
 def run(args) -> int:
-    cfg = DemoConfig(
-        out_dir=Path(args.output),
-        quick=args.quick,
-        steps=args.steps,
-        minutes=args.minutes,
-        clip=args.clip,
-        text_encoder=args.text_encoder,
-    )
+    cfg = _flags.config_from_args(DemoConfig, args, out_dir=Path(args.output))
     run_demo(cfg)
     return 0

@@ -2,34 +2,44 @@
 
 from __future__ import annotations
 
+import argparse
 from pathlib import Path
 
-from clipfields.commands import stopping
+from clipfields.commands import _flags, stopping
 from clipfields.export import export_memory
 from clipfields.store import DTYPES, StoreConfig
 
 HELP = "export a run as a small memory to deploy (fp16 weights, scene, feature store; no optimizer)"
 
+
+def _options(p) -> dict[str, str]:
+    """A flag for each :class:`~clipfields.store.StoreConfig` field; their
+    :func:`clipfields.cli.translate` table."""
+    d = StoreConfig()
+    keep = f"{d.energy:.1%}".replace("%", "%%")  # argparse formats help strings with %
+    return _flags.add_config_flags(
+        p,
+        StoreConfig,
+        choices={"dtype": sorted(DTYPES)},
+        metavar={"dims": "K"},
+        help={
+            "dtype": f"feature store precision (default {d.dtype}, one scale per point)",
+            "dims": f"projected feature dimensions (default: the fewest keeping {keep} of the "
+            "features' energy)",
+        },
+    )
+
+
 #: The library's names for what the options set (:func:`clipfields.cli.translate`).
-FLAGS = {
-    "StoreConfig.dtype": "--dtype",
-    "StoreConfig.dims": "--dims",
-    "overwrite=True": "--overwrite",
-}
+FLAGS = {**_options(argparse.ArgumentParser(add_help=False)), "overwrite=True": "--overwrite"}
 
 
 def add_arguments(p):
 
-    d = StoreConfig()
     p.add_argument("run", metavar="RUN_DIR", help="run folder (`clipfields train`)")
     p.add_argument("-o", "--output", required=True, metavar="MEMORY_DIR",
                    help="the memory folder to write (must not exist)")  # fmt: skip
-    p.add_argument("--dtype", choices=sorted(DTYPES), default=d.dtype,
-                   help=f"feature store precision (default {d.dtype}, one scale per point)")  # fmt: skip
-    keep = f"{d.energy:.1%}".replace("%", "%%")  # argparse formats help strings with %
-    p.add_argument("--dims", type=int, default=None, metavar="K",
-                   help=f"projected feature dimensions (default: the fewest keeping {keep} of "
-                        "the features' energy)")  # fmt: skip
+    _options(p)
     p.add_argument("--overwrite", action="store_true",
                    help="replace MEMORY_DIR when it holds an exported memory")  # fmt: skip
 
@@ -46,7 +56,7 @@ def run(args) -> int:
     had = out.exists()
 
     def body() -> int:
-        cfg = StoreConfig(dtype=args.dtype, dims=args.dims)
+        cfg = _flags.config_from_args(StoreConfig, args)
         res = export_memory(args.run, args.output, cfg, overwrite=args.overwrite)
         heads = ", ".join(
             f"{n} {h['dims']}/{h['dim']} dims {h['dtype']}"

@@ -4,7 +4,9 @@ added, the field fine-tuned; ``clipfields query RUN_DIR`` then answers from the 
 
 from __future__ import annotations
 
-from clipfields.commands import stopping
+import argparse
+
+from clipfields.commands import _flags, stopping
 from clipfields.commands.label import add_frame_arguments, frames
 from clipfields.dataset import BuildConfig
 from clipfields.runs import RunFolder
@@ -12,32 +14,43 @@ from clipfields.update import UpdateConfig, update_run
 
 HELP = "add a new capture of the same place to a run: carve what is gone, learn what is new"
 
+#: The :class:`~clipfields.dataset.BuildConfig` fields ``update`` takes (the frame flags of
+#: ``clipfields label``: :func:`clipfields.commands.label.add_frame_arguments`); every other
+#: field is the run's own build's.
+BUILD_FIELDS = ("labels", "format", "stride", "label_frames", "num_labelled", "seed")
+
+
+def _options(p) -> dict[str, str]:
+    """A flag for each :class:`~clipfields.update.UpdateConfig` field; their
+    :func:`clipfields.cli.translate` table."""
+    d = UpdateConfig()
+    return _flags.add_config_flags(
+        p,
+        UpdateConfig,
+        metavar={"tolerance": "M"},
+        help={
+            "steps": f"fine-tuning steps at most (default {d.steps})",
+            "tolerance": "depth agreement, metres, plus --relative x depth (default "
+            f"{d.tolerance:g})",
+            "relative": f"depth agreement growing with distance (default {d.relative:g})",
+        },
+    )
+
+
 #: The library's names for what the options set (:func:`clipfields.cli.translate`).
 FLAGS = {
-    "UpdateConfig.replay": "--replay",
-    "UpdateConfig.steps": "--steps",
-    "UpdateConfig.tolerance": "--tolerance",
-    "UpdateConfig.relative": "--relative",
-    "BuildConfig.stride": "--stride",
+    **_options(argparse.ArgumentParser(add_help=False)),
+    **{f"BuildConfig.{k}": "--" + k.replace("_", "-") for k in BUILD_FIELDS},
 }
 
 
 def add_arguments(p):
-    d = UpdateConfig()
     p.add_argument("run", metavar="RUN_DIR", help="run folder (`clipfields build`)")
     p.add_argument("capture", metavar="CAPTURE", help="the new capture (same place, same world)")
     p.add_argument("--labels", required=True, metavar="SOURCE",
                    help="how the new capture is labelled (as `clipfields label --labels`)")  # fmt: skip
     add_frame_arguments(p)
-    p.add_argument("--replay", type=float, default=d.replay,
-                   help=f"old labelled points trained beside each new one (default {d.replay:g})")  # fmt: skip
-    p.add_argument("--steps", type=int, default=d.steps,
-                   help=f"fine-tuning steps at most (default {d.steps})")  # fmt: skip
-    p.add_argument("--tolerance", type=float, default=d.tolerance, metavar="M",
-                   help="depth agreement, metres, plus --relative x depth (default "
-                   f"{d.tolerance:g})")  # fmt: skip
-    p.add_argument("--relative", type=float, default=d.relative,
-                   help=f"depth agreement growing with distance (default {d.relative:g})")  # fmt: skip
+    _options(p)
 
 
 def run(args) -> int:
@@ -47,8 +60,7 @@ def run(args) -> int:
     bc = BuildConfig(labels=args.labels, format=args.format, stride=args.stride,
                      label_frames=None if args.label_frames is None else frames(args.label_frames),
                      num_labelled=args.num_labelled, seed=args.seed)  # fmt: skip
-    cfg = UpdateConfig(replay=args.replay, steps=args.steps, tolerance=args.tolerance,
-                       relative=args.relative)  # fmt: skip
+    cfg = _flags.config_from_args(UpdateConfig, args)
 
     def body() -> int:
         res = update_run(args.run, args.capture, bc, cfg)
