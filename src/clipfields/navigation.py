@@ -29,6 +29,7 @@ farther from obstacles) whose camera, ``camera_height`` above the floor, sees th
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
@@ -39,6 +40,44 @@ from clipfields.errors import ClipFieldsError
 
 if TYPE_CHECKING:  # annotations only; scipy.spatial and ndimage load where a plan needs them
     from scipy.spatial import cKDTree
+
+
+@dataclass
+class LookAtConfig:
+    """How :func:`plan_look_at` chooses where a robot stands to look at a target (lengths in
+    metres): the one source of the defaults of :func:`plan_look_at`, :func:`check_plan_options`,
+    :func:`build_occupancy` and :func:`segment_clear`
+    (``plan_look_at(xyz, target, **dataclasses.asdict(config))``).
+
+    Attributes:
+        min_distance: the nearest a standing position may be to the target, horizontally, m.
+        max_distance: the farthest a standing position may be from the target, horizontally, m.
+        preferred_distance: the distance preferred within ``[min_distance, max_distance]``, m.
+        camera_height: the camera's height above the floor, m.
+        robot_height: occupancy is built from points up to this height above the floor, m.
+        robot_radius: free cells keep this distance from occupied cells, m.
+        cell: occupancy grid cell size, m.
+        margin: a cloud point this close to the line of sight blocks it, m.
+        target_clearance: points this close to the target (the surface it lies on) do not
+            block the view of it, m.
+    """
+
+    min_distance: float = 0.5
+    max_distance: float = 1.5
+    preferred_distance: float = 1.0
+    camera_height: float = 1.3
+    robot_height: float = 1.4
+    robot_radius: float = 0.2
+    cell: float = 0.05
+    margin: float = 0.03
+    target_clearance: float = 0.1
+
+    def check(self) -> None:
+        """:func:`check_plan_options` of these options."""
+        check_plan_options(**dataclasses.asdict(self))
+
+
+_LOOK = LookAtConfig
 
 
 def _unit(v) -> np.ndarray:
@@ -250,9 +289,9 @@ class Occupancy:
 def build_occupancy(
     xyz: np.ndarray,
     frame: FloorFrame,
-    cell: float = 0.05,
-    robot_height: float = 1.4,
-    robot_radius: float = 0.2,
+    cell: float = _LOOK.cell,
+    robot_height: float = _LOOK.robot_height,
+    robot_radius: float = _LOOK.robot_radius,
     step_height: float = 0.06,
     floor_tolerance: float = 0.04,
 ) -> Occupancy:
@@ -289,8 +328,8 @@ def segment_clear(
     tree: cKDTree,
     starts: np.ndarray,
     target: np.ndarray,
-    margin: float = 0.03,
-    target_clearance: float = 0.1,
+    margin: float = _LOOK.margin,
+    target_clearance: float = _LOOK.target_clearance,
     chunk: int = 200_000,
 ) -> np.ndarray:
     """Which segments ``starts[i] -> target`` pass no cloud point.
@@ -365,37 +404,39 @@ def look_at_pose(camera: np.ndarray, target: np.ndarray, up: np.ndarray) -> np.n
 
 
 def check_plan_options(
-    min_distance: float = 0.5,
-    max_distance: float = 1.5,
-    preferred_distance: float = 1.0,
-    robot_height: float = 1.4,
-    robot_radius: float = 0.2,
-    camera_height: float = 1.3,
-    cell: float = 0.05,
-    margin: float = 0.03,
-    target_clearance: float = 0.1,
+    min_distance: float = _LOOK.min_distance,
+    max_distance: float = _LOOK.max_distance,
+    preferred_distance: float = _LOOK.preferred_distance,
+    robot_height: float = _LOOK.robot_height,
+    robot_radius: float = _LOOK.robot_radius,
+    camera_height: float = _LOOK.camera_height,
+    cell: float = _LOOK.cell,
+    margin: float = _LOOK.margin,
+    target_clearance: float = _LOOK.target_clearance,
     **unknown,
 ) -> None:
     """Raise :class:`ClipFieldsError` for :func:`plan_look_at` options that cannot work (before
     any work is done, e.g. before a query is answered)."""
     if unknown:
         raise ClipFieldsError(f"unknown look-at option(s) {sorted(unknown)}")
-    if not 0 <= min_distance < max_distance:
-        raise ClipFieldsError(f"bad distance band [{min_distance}, {max_distance}]")
-    if camera_height <= 0 or robot_height <= 0:
-        raise ClipFieldsError("camera_height and robot_height must be > 0")
     opts = {"min_distance": min_distance, "max_distance": max_distance,
             "preferred_distance": preferred_distance, "robot_height": robot_height,
             "robot_radius": robot_radius, "camera_height": camera_height, "cell": cell,
             "margin": margin, "target_clearance": target_clearance}  # fmt: skip
     for name, v in opts.items():
         if not np.isfinite(v):
-            raise ClipFieldsError(f"{name} must be finite, got {v}")
+            raise ClipFieldsError(f"LookAtConfig.{name} must be finite, got {v}")
+    if not 0 <= min_distance < max_distance:
+        raise ClipFieldsError(
+            f"bad distance band [{min_distance}, {max_distance}]: LookAtConfig.min_distance "
+            "must be >= 0 and below LookAtConfig.max_distance"
+        )
+    for name in ("camera_height", "robot_height", "cell"):
+        if opts[name] <= 0:
+            raise ClipFieldsError(f"LookAtConfig.{name} must be > 0 m, got {opts[name]}")
     for name in ("robot_radius", "margin", "target_clearance"):
         if opts[name] < 0:
-            raise ClipFieldsError(f"{name} must be >= 0, got {opts[name]}")
-    if cell <= 0:
-        raise ClipFieldsError(f"cell must be > 0, got {cell}")
+            raise ClipFieldsError(f"LookAtConfig.{name} must be >= 0 m, got {opts[name]}")
 
 
 def plan_look_at(
@@ -403,15 +444,15 @@ def plan_look_at(
     target,
     up=None,
     frame: FloorFrame | None = None,
-    min_distance: float = 0.5,
-    max_distance: float = 1.5,
-    preferred_distance: float = 1.0,
-    robot_height: float = 1.4,
-    robot_radius: float = 0.2,
-    camera_height: float = 1.3,
-    cell: float = 0.05,
-    margin: float = 0.03,
-    target_clearance: float = 0.1,
+    min_distance: float = _LOOK.min_distance,
+    max_distance: float = _LOOK.max_distance,
+    preferred_distance: float = _LOOK.preferred_distance,
+    robot_height: float = _LOOK.robot_height,
+    robot_radius: float = _LOOK.robot_radius,
+    camera_height: float = _LOOK.camera_height,
+    cell: float = _LOOK.cell,
+    margin: float = _LOOK.margin,
+    target_clearance: float = _LOOK.target_clearance,
     tree: cKDTree | None = None,
     box=None,
 ) -> dict:

@@ -850,7 +850,7 @@ def _(t, b):
 @case("goto-negative-radius")
 def _(t, b):
     return ["goto", str(b["run"]), "label 1", "--robot-radius", "-1", "--up", "0,0,1"], [
-        "robot_radius"
+        "--robot-radius"
     ]
 
 

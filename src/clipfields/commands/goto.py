@@ -2,16 +2,31 @@
 
 from __future__ import annotations
 
+import argparse
+import dataclasses
 import json
 
+from clipfields.commands import _flags
 from clipfields.commands.query import parse_vector
 from clipfields.errors import ClipFieldsError
 from clipfields.memory import load
+from clipfields.navigation import LookAtConfig
 
 HELP = (
     "Plan where a mobile robot should stand and look to see TEXT (its best object's centroid and "
     "box) or a point --xyz; refuses TEXT the memory says is not in the scene unless --anyway."
 )
+
+
+def _options(p) -> dict[str, str]:
+    """A flag for each :class:`~clipfields.navigation.LookAtConfig` field; their
+    :func:`clipfields.cli.translate` table."""
+    metres = {f.name: "M" for f in dataclasses.fields(LookAtConfig)}
+    return _flags.add_config_flags(p, LookAtConfig, metavar=metres)
+
+
+#: The library's names for what the options set (:func:`clipfields.cli.translate`).
+FLAGS = _options(argparse.ArgumentParser(add_help=False))
 
 
 def add_arguments(parser) -> None:
@@ -20,11 +35,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--xyz", help="look at this point instead, e.g. 0.1,0.2,0.9")
     parser.add_argument("--mode", choices=["semantic", "visual", "both"], default="semantic")
     parser.add_argument("--up", help="up vector of the world frame (default: estimated)")
-    parser.add_argument("--min-distance", type=float, default=0.5, help="m (default 0.5)")
-    parser.add_argument("--max-distance", type=float, default=1.5, help="m (default 1.5)")
-    parser.add_argument("--camera-height", type=float, default=1.3, help="m above the floor")
-    parser.add_argument("--robot-height", type=float, default=1.4, help="m (occupancy band)")
-    parser.add_argument("--robot-radius", type=float, default=0.2, help="m")
+    _options(parser)
     parser.add_argument(
         "--anyway",
         action="store_true",
@@ -37,17 +48,14 @@ def run(args) -> int:
     if args.xyz is None and (args.text is None or not args.text.strip()):
         raise ClipFieldsError("the query is empty; give TEXT or --xyz X,Y,Z")
     target = parse_vector(args.xyz, "--xyz") if args.xyz is not None else args.text
+    look = _flags.config_from_args(LookAtConfig, args)
     mem = load(args.run_dir)
     goal = mem.look_at(
         target,
         up=parse_vector(args.up),
         mode=args.mode,
-        min_distance=args.min_distance,
-        max_distance=args.max_distance,
-        camera_height=args.camera_height,
-        robot_height=args.robot_height,
-        robot_radius=args.robot_radius,
         require_found=not args.anyway,
+        **dataclasses.asdict(look),
     )
     if args.json:
         print(json.dumps(goal))
