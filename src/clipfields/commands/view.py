@@ -7,6 +7,7 @@ from clipfields.commands import serve as _serve
 from clipfields.server import resolve_token
 
 HELP = "open a trained run in the web viewer (starts the server and prints the viewer's URL)"
+FLAGS = _serve.FLAGS  # the same options
 
 
 def add_arguments(p) -> None:
