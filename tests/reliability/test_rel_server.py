@@ -327,6 +327,39 @@ def test_heavy_uploads_do_not_starve_queries(server):
     count("server: queries beside heavy uploads", 4)
 
 
+def test_unknown_keys_are_a_small_answer_and_health_goes_on(server):
+    """Four 2.4 MB /query bodies of 200k unknown keys each, at once (issue 28: each was a
+    19 MB 422 after 9.6 s, /health stalled for seconds): each is one small 422 naming the
+    first keys, and /health, probed meanwhile, answers every time within 2 s."""
+    body = json.dumps({"text": "chair", **{str(i): 0 for i in range(200_000)}}).encode()
+    assert 2_000_000 < len(body) < 4 * 2**20  # under the server's JSON limit
+    out: list = []
+
+    def send():
+        with httpx.Client(base_url=server.url, headers=AUTH, timeout=120) as c:
+            r = c.post("query", content=body, headers={"content-type": "application/json"})
+            out.append((r.status_code, len(r.content), r.json()["detail"]))
+
+    senders = [threading.Thread(target=send) for _ in range(4)]
+    with Prober(server.url, server.proc.pid, timeout=2) as probe:
+        for t in senders:
+            t.start()
+        for t in senders:
+            t.join(120)
+        time.sleep(0.2)
+    assert len(out) == 4, out
+    for status, size, detail in out:
+        assert status == 422 and size < 10_000, (status, size, detail[:300])
+        assert "unknown fields '0', '1'" in detail and "and 199995 more" in detail, detail
+    assert probe.latencies and not probe.failures, probe.failures[:5]
+    print(
+        f"\n/health beside four 200k-key bodies: {len(probe.latencies)} probes, max "
+        f"{max(probe.latencies) * 1000:.0f} ms"
+    )
+    assert_healthy(server)
+    count("server: unknown-key bombs", 4)
+
+
 # --------------------------------------------------------------------------- the soak
 
 
@@ -337,8 +370,8 @@ import soak_client  # noqa: E402  (beside this file)
 class Prober:
     """A thread timing ``GET /health`` every ``every`` s and sampling the server's RSS."""
 
-    def __init__(self, url: str, pid: int, every: float = 0.05):
-        self.url, self.pid, self.every = url, pid, every
+    def __init__(self, url: str, pid: int, every: float = 0.05, timeout: float = 30):
+        self.url, self.pid, self.every, self.timeout = url, pid, every, timeout
         self.latencies: list[float] = []
         self.failures: list[str] = []
         self.peak_rss = 0.0
@@ -346,7 +379,7 @@ class Prober:
         self._thread = threading.Thread(target=self._run, daemon=True)
 
     def _run(self):
-        with httpx.Client(timeout=30) as c:
+        with httpx.Client(timeout=self.timeout) as c:
             while not self._stop.is_set():
                 t0 = time.perf_counter()
                 try:

@@ -119,6 +119,8 @@ from clipfields.server._limits import (
     DEFAULT_REQUEST_TIMEOUT_S,
     LOOPBACK_HOSTS,
     MAX_DEPTH_M,
+    MAX_ERROR_CHARS,
+    MAX_ERRORS_REPORTED,
     MAX_JSON_SIDE,
     MAX_LABELS,
     MAX_OBSERVE_LABELS,
@@ -126,6 +128,7 @@ from clipfields.server._limits import (
     MAX_TOP_K,
     MODES,
     TOKEN_ENV,
+    UNKNOWN_FIELDS_NAMED,
 )
 from clipfields.server._pools import (
     CheckedField,
@@ -186,6 +189,8 @@ __all__ = [
     "Label",
     "Labels",
     "MAX_DEPTH_M",
+    "MAX_ERRORS_REPORTED",
+    "MAX_ERROR_CHARS",
     "MAX_JSON_SIDE",
     "MAX_LABELS",
     "MAX_OBSERVE_LABELS",
@@ -211,6 +216,7 @@ __all__ = [
     "SerialEncoder",
     "ServerThread",
     "TOKEN_ENV",
+    "UNKNOWN_FIELDS_NAMED",
     "UPLOAD_PATHS",
     "WorkPool",
     "bind_socket",

@@ -10,14 +10,17 @@ flight answers from the memory it started with to its end."""
 from __future__ import annotations
 
 import functools
+import json
 import time
 from collections.abc import Callable
 from typing import Annotated
 
+import anyio
 import numpy as np
 from fastapi import Depends, FastAPI, File, Form, HTTPException, Request, UploadFile
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, RedirectResponse, Response
+from fastapi.routing import APIRoute
 from fastapi.staticfiles import StaticFiles
 
 from clipfields._version import __version__
@@ -141,6 +144,7 @@ def create_app(
             "request passed the server's time limit)."
         ),
     )
+    app.router.route_class = _json_route_class(light)  # before any route is added
     app.state.memory = memory
     app.state.run = run
     app.state.served = (memory, run)  # swapped as one by /observe
@@ -198,6 +202,44 @@ def _check_field(memory) -> None:
     """Wrap ``memory``'s field so every forward pass checks for abandonment (lazily)."""
     if hasattr(memory, "wrap_field"):
         memory.wrap_field(lambda f: f if isinstance(f, CheckedField) else CheckedField(f))
+
+
+#: JSON bodies at least this long (bytes) are parsed on a light worker thread, not the loop.
+_JSON_OFF_LOOP_BYTES = 64 * 1024
+
+
+def _json_route_class(light: WorkPool) -> type[APIRoute]:
+    """A FastAPI route class whose JSON bodies of :data:`_JSON_OFF_LOOP_BYTES` or more are
+    parsed on one of ``light``'s threads: parsing a 4 MB body takes ~0.1-0.4 s and holds the
+    interpreter lock, but in a thread it yields the lock every few milliseconds, so
+    ``/health`` and the other requests on the event loop go on meanwhile. (FastAPI then finds
+    the parsed body in Starlette's cache; a body that does not parse is left to FastAPI,
+    which refuses it as before.)"""
+
+    class OffLoopJSONRoute(APIRoute):
+        def get_route_handler(self):
+            handler = super().get_route_handler()
+            if self.body_field is None:  # no body FastAPI parses (e.g. /segment parses its own)
+                return handler
+
+            async def parse_then_handle(request: Request):
+                ctype = request.headers.get("content-type", "")
+                if request.method == "POST" and "json" in ctype:
+                    body = await request.body()
+                    if len(body) >= _JSON_OFF_LOOP_BYTES:
+                        try:
+                            value = await anyio.to_thread.run_sync(
+                                json.loads, body, limiter=light.limiter
+                            )
+                        except Exception:  # noqa: BLE001 - FastAPI parses it again and says why
+                            pass
+                        else:
+                            request._json = value  # Starlette's cache of request.json()
+                return await handler(request)
+
+            return parse_then_handle
+
+    return OffLoopJSONRoute
 
 
 def _runner(light: WorkPool, request_timeout: float | None):

@@ -7,12 +7,15 @@ from __future__ import annotations
 
 import io
 import json
+from itertools import islice
 
 import numpy as np
 from fastapi import HTTPException
 
 from clipfields.server._limits import (
     MAX_DEPTH_M,
+    MAX_ERROR_CHARS,
+    MAX_ERRORS_REPORTED,
     MAX_JSON_SIDE,
     MAX_OBSERVE_LABELS,
     MAX_TEXT_CHARS,
@@ -115,13 +118,24 @@ def _depth_from_json(value, max_pixels: int) -> np.ndarray:
     return arr
 
 
-def _validation_detail(errors) -> tuple[str, list[dict]]:
-    """pydantic errors -> (``"invalid request: loc: msg; ..."``, ``[{loc, msg}]``)."""
+def _cut(text: str, limit: int = MAX_ERROR_CHARS) -> str:
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def _validation_detail(errors, what: str | None = None) -> tuple[str, list[dict]]:
+    """pydantic errors -> (``"invalid request: loc: msg; ..."``, ``[{loc, msg}]``), bounded:
+    at most :data:`MAX_ERRORS_REPORTED` errors (then ``"... and K more errors"``), each
+    location and message cut to :data:`MAX_ERROR_CHARS` characters, so the answer stays a few
+    kB and costs O(1) to build whatever the body held. ``what``: the name of a location-less
+    error (default none)."""
     out = []
-    for er in errors:
-        loc = ".".join(str(p) for p in er.get("loc", ()) if p != "body")
-        out.append({"loc": loc, "msg": er.get("msg", "")})
+    for er in islice(errors, MAX_ERRORS_REPORTED):
+        loc = ".".join(str(p) for p in er.get("loc", ()) if p != "body") or (what or "")
+        out.append({"loc": _cut(loc, 100), "msg": _cut(str(er.get("msg", "")))})
     summary = "; ".join(f"{e['loc']}: {e['msg']}" if e["loc"] else e["msg"] for e in out)
+    more = len(errors) - len(out)
+    if more > 0:
+        summary += f"; and {more} more errors"
     return f"invalid request: {summary}", out
 
 
@@ -143,7 +157,9 @@ def _parse_segment_body(body: bytes, max_pixels: int):
     try:
         view = _SegmentView.model_validate(value)
     except ValidationError as e:
-        raise HTTPException(422, _validation_detail(e.errors())[0]) from e
+        raise HTTPException(
+            422, _validation_detail(e.errors(include_input=False, include_url=False))[0]
+        ) from e
     return _depth_from_json(depth, max_pixels), view.pose, view.intrinsics, view.labels
 
 
@@ -160,10 +176,8 @@ def _parse_json_field(raw: str, what: str, model):
     try:
         return TypeAdapter(model).validate_python(value)
     except ValidationError as e:
-        msgs = "; ".join(
-            f"{'.'.join(map(str, er['loc'])) or what}: {er['msg']}" for er in e.errors()
-        )
-        raise HTTPException(422, f"{what}: {msgs}") from e
+        msgs = _validation_detail(e.errors(include_input=False, include_url=False), what)[0]
+        raise HTTPException(422, f"{what}: {msgs.removeprefix('invalid request: ')}") from e
 
 
 def _http_text(s: str, what: str) -> str:

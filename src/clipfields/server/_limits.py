@@ -38,3 +38,9 @@ MODES = ("semantic", "visual", "both")
 LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "::1")
 #: Deepest depth accepted in a JSON depth map (metres); 16-bit PNGs top out at 65.535 m.
 MAX_DEPTH_M = 1000.0
+#: Most validation errors one 4xx answer lists (the rest are counted: "... and K more").
+MAX_ERRORS_REPORTED = 20
+#: Longest message (characters) of one reported validation error; longer ones are cut.
+MAX_ERROR_CHARS = 300
+#: Unknown fields a refused request body's error names (the rest are counted).
+UNKNOWN_FIELDS_NAMED = 5

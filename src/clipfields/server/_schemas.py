@@ -5,6 +5,7 @@
 
 from __future__ import annotations
 
+from itertools import islice
 from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, FiniteFloat, field_validator, model_validator
@@ -15,13 +16,40 @@ from clipfields.server._limits import (
     MAX_LABELS,
     MAX_TEXT_CHARS,
     MAX_TOP_K,
+    UNKNOWN_FIELDS_NAMED,
 )
 
 # --------------------------------------------------------------------------- request models
 
 
+def _short(key, limit: int = 40) -> str:
+    """``repr(key)``, cut to ``limit`` characters (a key may be megabytes long)."""
+    r = repr(key[: limit + 1] if isinstance(key, str) else key)
+    return r if len(r) <= limit else r[: limit - 3] + "..."
+
+
 class _Strict(BaseModel):
+    """A request model that forbids unknown fields, refused with one error naming the first
+    few (a body of 200k unknown keys is one error, found in one set difference, instead of
+    200k errors built and formatted)."""
+
     model_config = ConfigDict(extra="forbid")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _no_unknown_fields(cls, data):
+        if isinstance(data, dict) and len(data) > 0:
+            unknown = data.keys() - cls.model_fields.keys()
+            if unknown:
+                first = list(islice((k for k in data if k in unknown), UNKNOWN_FIELDS_NAMED))
+                more = len(unknown) - len(first)
+                raise ValueError(
+                    "unknown fields "
+                    + ", ".join(_short(k) for k in first)
+                    + (f" and {more} more" if more else "")
+                    + f" (it takes {', '.join(cls.model_fields)})"
+                )
+        return data
 
 
 QueryText = Annotated[
