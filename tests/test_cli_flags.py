@@ -4,7 +4,9 @@ process-wide set-up (threading policy, loading the commands) happens in one plac
 
 from __future__ import annotations
 
+import argparse
 import ast
+import dataclasses
 import io
 import os
 import re
@@ -12,10 +14,12 @@ import subprocess
 import sys
 import tokenize
 from pathlib import Path
+from typing import Literal
 
 import pytest
 
 from clipfields import cli
+from clipfields.dataset import BuildConfig
 
 SRC = Path(cli.__file__).resolve().parent
 
@@ -219,3 +223,189 @@ def test_a_one_shot_command_imports_its_own_command_module_only():
     assert cli.command_of(["query", "run", "x"]) == "query"
     assert cli.command_of(["--help"]) is None and cli.command_of(["qurey", "x"]) is None
     assert set(cli.build_parser()._subparsers._group_actions[0].choices) == set(cli.COMMANDS)
+
+
+# ------------------------------------------------------------------ the flag generator
+@dataclasses.dataclass
+class ToyConfig:
+    """A config.
+
+    Attributes:
+        size_m: the size, metres. What follows the first sentence is not help.
+        mode: how (``a`` or ``b``; :func:`~x.y.z` says more).
+        on: whether.
+        count, label: shared text
+            on two lines.
+        pair: a tuple.
+    """
+
+    size_m: float = 0.5
+    mode: Literal["a", "b"] = "a"
+    on: bool = True
+    count: int | None = None
+    label: str = "x"
+    pair: tuple[int, int] = (1, 2)
+
+
+def test_generated_flags_follow_the_fields_and_only_given_ones_override():
+    from clipfields.commands import _flags
+
+    p = argparse.ArgumentParser()
+    table = _flags.add_config_flags(p, ToyConfig, skip=("pair",), aliases={"size_m": "--size"})
+    assert table == {"ToyConfig.size_m": "--size-m", "ToyConfig.mode": "--mode", "ToyConfig.on": "--on",
+                     "ToyConfig.count": "--count", "ToyConfig.label": "--label"}  # fmt: skip
+    helps = {a.option_strings[0]: a.help for a in p._actions if a.option_strings}
+    assert helps["--size-m"] == "the size, metres (default 0.5)"
+    assert helps["--mode"] == "how (a or b; z says more) (default a)"
+    assert helps["--count"] == "shared text on two lines"
+    assert helps["--on"] == "whether (default on)"
+    args = p.parse_args(["--size", "2", "--no-on", "--mode", "b"])
+    cfg = _flags.config_from_args(
+        ToyConfig, args, base=ToyConfig(label="y", count=3), skip=("pair",)
+    )
+    assert cfg == ToyConfig(size_m=2.0, mode="b", on=False, count=3, label="y")
+    assert _flags.config_from_args(ToyConfig, p.parse_args([]), skip=("pair",)) == ToyConfig()
+    # an error about the field names the spelling typed, the older one included
+    flags = cli.typed_flags(table, ["--size", "2"], args._aliases_typed)
+    assert cli.translate("ToyConfig.size_m must be > 0", flags) == "--size must be > 0"
+    with pytest.raises(SystemExit):
+        p.parse_args(["--mode", "c"])
+    with pytest.raises(TypeError, match="no flag"):
+        _flags.add_config_flags(argparse.ArgumentParser(), ToyConfig)  # pair: skip it or flag it
+
+
+# ------------------------------------------------------------------ flags <-> config fields
+#: For each command, the config classes it takes and the fields of each that have no flag of
+#: that command, with the reason (issue 26: every config field is a flag, every flag a field).
+_FROM_DATASET = "set from the dataset (its encoders' dimensions, its instance ids)"
+_TRAIN_EXEMPT = {
+    "TrainConfig": {"betas": "a pair; set in Python only"},
+    "FieldConfig": {
+        "grid": "a nested config: its fields are the --grid-* flags (HashGridConfig)",
+        "text_dim": _FROM_DATASET,
+        "clip_dim": _FROM_DATASET,
+        "num_instances": _FROM_DATASET,
+    },
+    "HashGridConfig": {},
+}
+_LABEL_EXEMPT = {
+    # label.py's flags are still written by hand (it was being edited when they were
+    # generated): the fields it has no flag for yet
+    "BuildConfig": {"scene_pixel_stride": "no label flag yet (label.py not generated)"},
+    "RayConfig": {
+        "max_restarts": "no label flag yet (label.py not generated)",
+        "start_timeout": "no label flag yet (label.py not generated)",
+    },
+}
+_UPDATE_BUILD = ("labels", "format", "stride", "label_frames", "num_labelled", "seed")
+CONFIGS = {
+    "ingest": {
+        "CaptureOptions": {"load_labels": "ingest fuses no labels"},
+        "IngestConfig": {},
+    },
+    "label": _LABEL_EXEMPT,
+    "train": _TRAIN_EXEMPT,
+    "build": {**_LABEL_EXEMPT, **_TRAIN_EXEMPT},
+    "update": {
+        "UpdateConfig": {},
+        # the new capture's labelling takes the run's own build settings but the frames'
+        "BuildConfig": {
+            f.name: "the run's own build's"
+            for f in dataclasses.fields(BuildConfig)
+            if f.name not in _UPDATE_BUILD
+        },
+    },
+    "export": {"StoreConfig": {}},
+    "demo": {"DemoConfig": {"queries": "the demo's query table, set in Python only"}},
+    "goto": {"LookAtConfig": {}},
+    "serve": {"ServerConfig": {}},
+    "view": {"ServerConfig": {}},
+    # options of one Memory call each (Memory.query, localize, segment), no config class
+    "query": {},
+    "localize": {},
+    "segment": {},
+    "build-many": {},
+}
+
+#: Options of a command that are no config field: where its input and output are, what it
+#: prints, how it treats an existing output; and the arguments of one library call.
+_OUTPUT = {"-o", "--output", "-h", "--help"}
+_QUERY_OUT = {"--top-k", "--nms-radius", "--json", "--heatmap", "--png", "--up", "--clip"}
+COMMAND_LEVEL = {
+    "ingest": {"--format", "--format-option"},  # open_capture(format=), CaptureOptions' dict
+    "label": {"--overwrite", "--no-background"},  # --no-background: BuildConfig.background None
+    "train": {"--resume", "--preset", "--no-instance"},  # a preset is a TrainConfig base
+    # --overwrite: label's, which build inherits and ignores (a build always resumes)
+    "build": {"--dataset", "--no-background", "--preset", "--no-instance", "--overwrite"},
+    "update": set(),
+    "export": {"--overwrite"},
+    "demo": set(),
+    "goto": {"--xyz", "--mode", "--up", "--anyway", "--json"},  # Memory.look_at's
+    "serve": set(),
+    "view": set(),
+    "query": {"--mode", "--weights", *_QUERY_OUT},  # Memory.query's, and what is printed
+    "localize": _QUERY_OUT,
+    "segment": {"--capture", "--frame", "--labels", "--method", "--unknown", "--json"},
+    "build-many": {"--ray", "--parallel", "--num-cpus", "--num-gpus"},  # its Ray cluster
+}
+
+
+def _config_class(name):
+    import clipfields.dataset
+    import clipfields.demo
+    import clipfields.field
+    import clipfields.ingest
+    import clipfields.io
+    import clipfields.navigation
+    import clipfields.server._config
+    import clipfields.store
+    import clipfields.train
+    import clipfields.update
+
+    for mod in (clipfields.train, clipfields.field, clipfields.dataset, clipfields.io,
+                clipfields.ingest, clipfields.update, clipfields.store, clipfields.demo,
+                clipfields.navigation, clipfields.server._config):  # fmt: skip
+        if hasattr(mod, name):
+            return getattr(mod, name)
+    raise AssertionError(f"no config class {name}")
+
+
+def test_every_command_is_listed_for_the_flag_coverage_check():
+    assert set(CONFIGS) == set(cli.COMMANDS) == set(COMMAND_LEVEL)
+
+
+@pytest.mark.parametrize("name", cli.COMMANDS)
+def test_every_config_field_has_a_flag_and_every_flag_a_config_field(name):
+    """Each field of the config classes a command takes is in its ``FLAGS`` table (so its
+    errors name the flag) or exempt with a reason above; each of its options is a ``FLAGS``
+    flag (``--x``/``--no-x`` of a bool field, an older spelling of one) or one of its few
+    command-level options."""
+    from clipfields.commands import _flags
+
+    mod = cli._load_commands([name])[name]
+    parser = cli.build_parser(name)
+    sub = next(a for a in parser._actions if a.dest == "command").choices[name]
+    table = getattr(mod, "FLAGS", {})
+    missing = []
+    for cls_name, exempt in CONFIGS[name].items():
+        cls = _config_class(cls_name)
+        for f in dataclasses.fields(cls):
+            key = f"{cls_name}.{f.name}"
+            if f.name in exempt:
+                assert key not in table, f"{key} has a flag; drop its exemption"
+            elif key not in table:
+                missing.append(key)
+    assert not missing, f"{name}: config fields with no flag: {missing}"
+    flags = {v.split()[0] for v in table.values() if v.startswith("-")}
+    stray = []
+    for action in sub._actions:
+        if not action.option_strings:
+            continue  # a positional argument (where the input is)
+        if isinstance(action, _flags._Alias):
+            assert action.canonical in flags, (name, action.option_strings)
+            assert action.help == argparse.SUPPRESS, (name, action.option_strings)
+            continue
+        if set(action.option_strings) & flags:
+            continue
+        stray += [s for s in action.option_strings if s not in COMMAND_LEVEL[name] | _OUTPUT]
+    assert not stray, f"{name}: options that set no config field and are not listed: {stray}"
