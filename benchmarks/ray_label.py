@@ -33,6 +33,7 @@ import time
 from pathlib import Path
 
 from benchmarks.models import random_clip
+from clipfields.cli import set_threading_policy
 from clipfields.dataset import BuildConfig, RayConfig, build_dataset
 from clipfields.paths import sample_scene
 
@@ -87,7 +88,8 @@ def one_build(capture, out, cfg: BuildConfig, ray: RayConfig | None) -> dict:
     """Build once; its numbers: ``frames``, ``chunks``, ``points``, ``views``,
     ``model_load_s`` (capture open, model loading; on Ray the workers' start), ``label_s``
     (the rest: labelling, writing, finalising), ``frames_per_s`` = frames / label_s,
-    ``wall_s``, ``driver_write_ms_per_chunk``."""
+    ``wall_s``, ``driver_write_ms_per_chunk``, ``load_average_1min`` at its end (the machine
+    is shared: other work slows every figure)."""
     t0 = time.perf_counter()
     with _WriteTimer() as wt:
         res = build_dataset(capture, out, cfg, overwrite=True, progress=False, ray=ray)
@@ -107,6 +109,7 @@ def one_build(capture, out, cfg: BuildConfig, ray: RayConfig | None) -> dict:
         "wall_s": round(wall, 2),
         "driver_write_ms_per_chunk": round(1e3 * wt.seconds / max(wt.chunks, 1), 2),
         "ray": s.get("ray"),
+        "load_average_1min": round(os.getloadavg()[0], 2),
     }
 
 
@@ -182,7 +185,7 @@ def _line(name: str, r: dict) -> str:
     return (f"{name}: {r['frames']} frames in {r['chunks']} chunks, {r['frames_per_s']} "
             f"frames/s after loading ({r['label_s']} s; loading {r['model_load_s']} s; wall "
             f"{r['wall_s']} s), builder write {r['driver_write_ms_per_chunk']} ms/chunk, "
-            f"{r['points']} points, {r['views']} views")  # fmt: skip
+            f"{r['points']} points, {r['views']} views, load average {r['load_average_1min']}")  # fmt: skip
 
 
 def main(argv=None) -> int:
@@ -194,6 +197,7 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, default=200, help="kitchen frames (every 1000//N-th)")
     ap.add_argument("--quick", action="store_true", help="20 frames, tiny random CLIP")
     args = ap.parse_args(argv)
+    set_threading_policy()  # the CLI's (passive OpenMP waiting); the Ray workers inherit it
     if not 1 <= args.frames <= KITCHEN_FRAMES:
         print(f"error: --frames must be in [1, {KITCHEN_FRAMES}]", file=sys.stderr)
         return 2

@@ -135,6 +135,12 @@ def task_result(ray, refs, timeout=None):
         raise
 
 
+def _first_line(e: BaseException) -> str:
+    """The first line of an exception's message (Ray's run over many), or its type's name."""
+    text = str(e).strip()
+    return text.splitlines()[0] if text else type(e).__name__
+
+
 class _Worker(ChunkLabeller):
     """The Ray actor: a :class:`ChunkLabeller` that also tells its process id."""
 
@@ -192,6 +198,11 @@ class RayLabellers:
             infos: list[LabellerInfo] = task_result(
                 ray, [a.open.remote() for a in self.actors], timeout=rc.start_timeout
             )
+        except ray.exceptions.RayActorError as e:  # a worker process died while it started
+            raise DatasetError(
+                f"a Ray worker died opening {path} and loading the models (out of memory? "
+                f"each reserves RayConfig.num_cpus {rc.num_cpus:g}): {_first_line(e)}"
+            ) from None
         except ray.exceptions.GetTimeoutError:
             raise ClipFieldsError(
                 f"the {rc.workers} Ray workers did not start within RayConfig.start_timeout "
@@ -237,7 +248,7 @@ class RayLabellers:
                 try:
                     ready[done.index] = task_result(ray, ref)
                 except ray.exceptions.RayActorError as e:
-                    first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+                    first = _first_line(e)
                     raise DatasetError(
                         f"Ray worker {k} died labelling frames {done.frame_ids[0]}.."
                         f"{done.frame_ids[-1]} and was not restarted (RayConfig.max_restarts "
