@@ -3,9 +3,10 @@
 Each sub-command lives in ``clipfields.commands.<name>`` (``build-many``: ``build_many``) and
 exposes ``HELP`` (one line), ``add_arguments(parser)`` and ``run(args) -> int``, and optionally
 ``FLAGS``: the table from the library's names (config fields such as ``"TrainConfig.steps"``,
-keyword arguments such as ``"overwrite=True"``) to the command's flags (``"--steps"``);
-commands are thin wrappers over
-the library. User errors (:class:`~clipfields.errors.ClipFieldsError`) print one ``error:``
+keyword arguments such as ``"overwrite=True"``) to the command's flags (``"--steps"``),
+made by :func:`clipfields.commands._flags.add_config_flags` as it generates a flag for each
+field of the config dataclasses a command takes (``tests/test_cli_flags.py`` checks that every
+field has a flag and every flag a field); commands are thin wrappers over the library. User errors (:class:`~clipfields.errors.ClipFieldsError`) print one ``error:``
 line, with the library's names rewritten into the flags the user typed (:func:`translate`),
 and exit non-zero with no traceback. The library itself never names a flag
 (``tests/test_cli_flags.py`` checks its sources).
