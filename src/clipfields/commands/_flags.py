@@ -136,9 +136,10 @@ def flag_of(name: str, prefix: str = "", rename: dict | None = None) -> str:
     return (rename or {}).get(name) or "--" + (prefix + name).replace("_", "-")
 
 
-def dest_of(name: str, prefix: str = "") -> str:
-    """The parsed options' attribute of field ``name``."""
-    return (prefix + name).replace("-", "_")
+def dest_of(name: str, prefix: str = "", rename: dict | None = None) -> str:
+    """The parsed options' attribute of field ``name``: its flag's name in snake case
+    (``--grid-levels``: ``grid_levels``; a renamed ``vocabulary``, ``--vocab``: ``vocab``)."""
+    return flag_of(name, prefix, rename).lstrip("-").replace("-", "_")
 
 
 def add_config_flags(
@@ -154,6 +155,7 @@ def add_config_flags(
     help: dict[str, str] | None = None,  # noqa: A002 (argparse's word)
     metavar: dict[str, str] | None = None,
     choices: dict[str, list] | None = None,
+    types: dict | None = None,
     required=(),
     show_default: bool = True,
 ) -> dict[str, str]:
@@ -176,11 +178,14 @@ def add_config_flags(
         help: ``{field: text}`` instead of the docstring's (``%`` is literal in both).
         metavar: ``{field: METAVAR}``.
         choices: ``{field: [values]}`` for a field whose annotation does not list them.
+        types: ``{field: type}`` parsing a field's value where its annotation has no flag
+            (``str`` for a list the command parses itself); :func:`config_from_args` must
+            then be given that field's value.
         required: fields the command line must give.
         show_default: end the docstring's help with the default.
     """
     rename, aliases, defaults = rename or {}, aliases or {}, defaults or {}
-    help, metavar, choices = help or {}, metavar or {}, choices or {}
+    help, metavar, choices, types = help or {}, metavar or {}, choices or {}, types or {}
     hints = typing.get_type_hints(cls)
     docs = attribute_docs(cls)
     fields = {f.name: f for f in dataclasses.fields(cls)}
@@ -188,10 +193,10 @@ def add_config_flags(
     table = {}
     for name in names:
         f = fields[name]
-        tp, opts, is_bool = _base_type(hints[name])
+        tp, opts, is_bool = (types[name], None, False) if name in types else _base_type(hints[name])
         opts = choices.get(name, opts)
         flag = flag_of(name, prefix, rename)
-        dest = dest_of(name, prefix)
+        dest = dest_of(name, prefix, rename)
         if name in defaults:
             default = defaults[name]
         elif f.default is not dataclasses.MISSING:
@@ -234,23 +239,25 @@ def add_config_flags(
     return table
 
 
-def given(cls, args, *, prefix: str = "", skip=()) -> dict:
+def given(cls, args, *, prefix: str = "", rename: dict | None = None, skip=()) -> dict:
     """``{field: value}`` of the fields of ``cls`` whose flag the user gave (not None)."""
     out = {}
     for f in dataclasses.fields(cls):
         if f.name in skip:
             continue
-        v = getattr(args, dest_of(f.name, prefix), None)
+        v = getattr(args, dest_of(f.name, prefix, rename), None)
         if v is not None:
             out[f.name] = v
     return out
 
 
-def config_from_args(cls, args, *, prefix: str = "", base=None, skip=(), **overrides):
+def config_from_args(
+    cls, args, *, prefix: str = "", rename: dict | None = None, base=None, skip=(), **overrides
+):
     """The ``cls`` config of the parsed options ``args``: ``base`` (default ``cls()``) with the
     fields the user gave, then ``overrides``; fields in ``skip`` are never read from
-    ``args``."""
-    values = {**given(cls, args, prefix=prefix, skip=skip), **overrides}
+    ``args`` (``prefix`` and ``rename`` as given to :func:`add_config_flags`)."""
+    values = {**given(cls, args, prefix=prefix, rename=rename, skip=skip), **overrides}
     if base is None:
         return cls(**values)
     return dataclasses.replace(base, **values)

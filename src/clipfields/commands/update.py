@@ -5,6 +5,7 @@ added, the field fine-tuned; ``clipfields query RUN_DIR`` then answers from the 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 
 from clipfields.commands import _flags, stopping
 from clipfields.commands.label import add_frame_arguments, frames
@@ -57,9 +58,11 @@ def run(args) -> int:
     """Update; SIGINT/SIGTERM or a full disk end with what was saved and the same command to
     resume (:mod:`clipfields.commands.stopping`): the previous memory stays what queries see
     until the update has finished."""
-    bc = BuildConfig(labels=args.labels, format=args.format, stride=args.stride,
-                     label_frames=None if args.label_frames is None else frames(args.label_frames),
-                     num_labelled=args.num_labelled, seed=args.seed)  # fmt: skip
+    others = [f.name for f in dataclasses.fields(BuildConfig) if f.name not in BUILD_FIELDS]
+    bc = _flags.config_from_args(
+        BuildConfig, args, skip=(*others, "label_frames"),
+        label_frames=None if args.label_frames is None else frames(args.label_frames),
+    )  # fmt: skip
     cfg = _flags.config_from_args(UpdateConfig, args)
 
     def body() -> int:
