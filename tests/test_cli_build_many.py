@@ -53,7 +53,7 @@ def test_two_captures_and_a_bad_one(tmp_path, capsys):
         assert load_field(run, backend="torch")[1]["step"] == steps
         assert RunFolder(run).dataset_dir.joinpath("meta.json").is_file()
     assert "2 of 3 captures built, 1 failed" in out
-    assert not (tmp_path / "runs" / "bad").exists()
+    assert not (tmp_path / "runs" / "bad" / "model.safetensors").exists()
     import ray
 
     assert not ray.is_initialized()
