@@ -27,7 +27,7 @@ from benchmarks import limits as _limits
 from benchmarks import query as _query
 from benchmarks.train import POINTS_PER_S_AIM
 from clipfields import cpu
-from clipfields.cli import set_threading_policy
+from clipfields.cli import run_script, set_threading_policy
 from clipfields.errors import ClipFieldsError
 from clipfields.files import atomic_write_bytes, atomic_write_json
 
@@ -504,7 +504,8 @@ def main(argv: list[str] | None = None) -> int:
     )
     args = ap.parse_args(argv)
     set_threading_policy()  # the CLI's (passive OpenMP waiting), which every part's child inherits
-    try:
+
+    def body() -> int:
         if args.report:
             try:
                 result = json.loads(Path(args.report).read_text())
@@ -514,13 +515,11 @@ def main(argv: list[str] | None = None) -> int:
             print(to_markdown(result))
             return 0
         _, md, ok = run(quick=args.quick, only=args.only, out_dir=args.output)
-    except ClipFieldsError as e:
-        msg = " ".join(part.strip() for part in str(e).splitlines() if part.strip())
-        print(f"error: {msg}", file=sys.stderr)
-        return e.exit_code
-    print(md)
-    print(f"wrote {args.output}/bench.json and {args.output}/bench.md")
-    return 0 if ok else 1
+        print(md)
+        print(f"wrote {args.output}/bench.json and {args.output}/bench.md")
+        return 0 if ok else 1
+
+    return run_script(body)  # one error:/interrupted: line; SIGTERM ends it as Ctrl-C does
 
 
 if __name__ == "__main__":

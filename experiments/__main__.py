@@ -12,6 +12,7 @@ import argparse
 import sys
 import time
 
+from clipfields.cli import run_script
 from clipfields.errors import ClipFieldsError
 from clipfields.paths import sample_scene
 from experiments import (
@@ -113,17 +114,13 @@ def run(args) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m experiments``: parse ``argv`` and :func:`run` it; a
-    :class:`~clipfields.errors.ClipFieldsError` is one ``error:`` line and its exit code."""
+    """``python -m experiments``: parse ``argv`` and :func:`run` it
+    (:func:`clipfields.cli.run_script`: a :class:`~clipfields.errors.ClipFieldsError` is one
+    ``error:`` line and its exit code, Ctrl-C or SIGTERM one ``interrupted:`` line)."""
     ap = argparse.ArgumentParser(prog="python -m experiments", description=HELP)
     add_arguments(ap)
     args = ap.parse_args(argv)
-    try:
-        return run(args)
-    except ClipFieldsError as e:
-        msg = " ".join(part.strip() for part in str(e).splitlines() if part.strip())
-        print(f"error: {msg}", file=sys.stderr)
-        return e.exit_code
+    return run_script(lambda: run(args))  # one error:/interrupted: line, SIGTERM as Ctrl-C
 
 
 if __name__ == "__main__":

@@ -186,6 +186,30 @@ def _interrupted(e: BaseException, when: str = "") -> int:
     return 128 + int(signum)
 
 
+def run_script(body) -> int:
+    """Run ``body()`` (a script's work: ``python -m benchmarks.runner``, ``python -m
+    experiments``) as a command runs: SIGTERM raises :class:`Terminated` while it runs, a
+    signal ends it with one ``interrupted:`` line and exit 128 + its number (what it wrote is
+    the script's own to clean up: temp folders in ``with`` blocks, children killed by
+    ``subprocess.run`` on the way out), a :class:`~clipfields.errors.ClipFieldsError` with one
+    ``error:`` line and its exit code. Returns the exit code (``body``'s own when it ends)."""
+    old = None
+    if threading.current_thread() is threading.main_thread():
+        old = signal.signal(signal.SIGTERM, _raise_terminated)
+    try:
+        return int(body() or 0)
+    except ClipFieldsError as e:
+        msg = " ".join(part.strip() for part in str(e).splitlines() if part.strip())
+        print(f"error: {msg}", file=sys.stderr)
+        return e.exit_code
+    except KeyboardInterrupt as e:
+        return _interrupted(e)
+    finally:
+        if old is not None:
+            signal.signal(signal.SIGTERM, old)
+        forget_interrupt()
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the command line ``argv``; its exit code. SIGTERM raises :class:`Terminated` while
     it runs, as SIGINT raises KeyboardInterrupt (the handler it replaced is restored after;
