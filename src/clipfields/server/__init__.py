@@ -55,12 +55,21 @@ refused with a message that names it:
 ``request_timeout`` (60 s)    seconds of work once a worker starts a request, checked
                               between stages and before every chunk of network evaluation:
                               503
+``queue_timeout`` (30 s)      seconds a request may wait for a worker of its pool: 503,
+                              with ``Retry-After``
 ``max_queued`` (32)           requests waiting for a worker of each pool: 429, with
                               ``Retry-After``; with ``batch_queries`` text queries wait in
                               batches of up to 64
                               (:class:`~clipfields.server._batch.QueryBatcher`), so up to
                               ``max_queued`` x 64 of them
 ============================  =============================================================
+
+Each connection (:class:`ConnectionLimits`, ``serve(connections=...)``, enforced below the
+app by :func:`guarded_protocol`): its request's headers must arrive within ``header_timeout``
+(10 s) and its body within ``body_timeout`` (60 s) of them, else 408 and the connection
+closed; an idle kept-alive connection closes after ``keep_alive_timeout`` (30 s); a connection
+opened while ``max_connections`` (1000) are open gets 503 and is closed (the open-file limit
+is raised to fit them). Refusals and timeouts are logged as counts, one line per 10 s at most.
 
 A request whose client disconnects is abandoned: while queued it leaves the queue; while
 running it stops at its next check (:func:`checkpoint`).
@@ -81,7 +90,8 @@ after each heavy request, so the server's memory goes back down after a burst of
 The package's private modules, each re-exported here (import from ``clipfields.server``):
 ``_limits`` (constants and default limits), ``_schemas`` (the pydantic request and response
 models), ``_encode`` (JSON encoding of results), ``_pools`` (worker pools, time limits,
-abandonment), ``_guard`` (token and body limits before a body is read), ``_decode`` (images,
+abandonment), ``_guard`` (token and body limits before a body is read), ``_protocol`` (each
+connection's read deadlines and the cap on connections), ``_decode`` (images,
 depth maps and JSON fields from requests), ``_adapter`` (what the server reads from a memory),
 ``_app`` (:func:`create_app` and its routes) and ``_serve`` (sockets, :class:`ServerThread`,
 :func:`serve`).
@@ -116,6 +126,7 @@ from clipfields.server._limits import (
     DEFAULT_MAX_OBSERVE_PIXELS,
     DEFAULT_MAX_PIXELS,
     DEFAULT_MAX_QUEUED,
+    DEFAULT_QUEUE_TIMEOUT_S,
     DEFAULT_REQUEST_TIMEOUT_S,
     LOOPBACK_HOSTS,
     MAX_DEPTH_M,
@@ -129,6 +140,7 @@ from clipfields.server._limits import (
     MODES,
     TOKEN_ENV,
     UNKNOWN_FIELDS_NAMED,
+    ConnectionLimits,
 )
 from clipfields.server._pools import (
     CheckedField,
@@ -138,6 +150,9 @@ from clipfields.server._pools import (
     configure_torch_threads,
     default_workers,
     log,
+)
+from clipfields.server._protocol import (
+    guarded_protocol,
 )
 from clipfields.server._schemas import (
     DepthValue,
@@ -161,25 +176,31 @@ from clipfields.server._schemas import (
     SegmentResponse,
 )
 from clipfields.server._serve import (
+    FD_RESERVE,
     ServerThread,
     bind_socket,
+    fit_open_files,
     load_memory,
     resolve_token,
     serve,
     url_of,
+    uvicorn_config,
 )
 
 __all__ = [
     "BodySizeLimit",
     "CheckedField",
+    "ConnectionLimits",
     "DEFAULT_MAX_BODY_BYTES",
     "DEFAULT_MAX_JSON_BYTES",
     "DEFAULT_MAX_OBSERVE_FRAMES",
     "DEFAULT_MAX_OBSERVE_PIXELS",
     "DEFAULT_MAX_PIXELS",
     "DEFAULT_MAX_QUEUED",
+    "DEFAULT_QUEUE_TIMEOUT_S",
     "DEFAULT_REQUEST_TIMEOUT_S",
     "DepthValue",
+    "FD_RESERVE",
     "GotoRequest",
     "Guard",
     "HEAVY_PATHS",
@@ -224,6 +245,8 @@ __all__ = [
     "configure_torch_threads",
     "create_app",
     "default_workers",
+    "fit_open_files",
+    "guarded_protocol",
     "json_int_matrix",
     "load_memory",
     "log",
@@ -233,4 +256,5 @@ __all__ = [
     "resolve_token",
     "serve",
     "url_of",
+    "uvicorn_config",
 ]

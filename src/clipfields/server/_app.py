@@ -22,6 +22,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, RedirectResponse, Response
 from fastapi.routing import APIRoute
 from fastapi.staticfiles import StaticFiles
+from starlette.requests import ClientDisconnect
 
 from clipfields._version import __version__
 from clipfields.errors import ClipFieldsError
@@ -45,6 +46,7 @@ from clipfields.server._limits import (
     DEFAULT_MAX_OBSERVE_PIXELS,
     DEFAULT_MAX_PIXELS,
     DEFAULT_MAX_QUEUED,
+    DEFAULT_QUEUE_TIMEOUT_S,
     DEFAULT_REQUEST_TIMEOUT_S,
     MAX_TOP_K,
 )
@@ -87,6 +89,7 @@ def create_app(
     batch_queries: bool = False,
     max_observe_frames: int = DEFAULT_MAX_OBSERVE_FRAMES,
     max_observe_pixels: int = DEFAULT_MAX_OBSERVE_PIXELS,
+    queue_timeout: float | None = DEFAULT_QUEUE_TIMEOUT_S,
 ):
     """The ASGI app serving ``memory`` (a :class:`clipfields.memory.Memory` or look-alike).
 
@@ -121,6 +124,8 @@ def create_app(
         max_observe_frames: frames one ``/observe`` upload may carry; more get 413.
         max_observe_pixels: pixels of all frames of one ``/observe`` upload together; more
             get 413 (each frame also within ``max_pixels``).
+        queue_timeout: seconds a request may wait for a worker of its pool; past it 503 with
+            ``Retry-After`` (None: no limit).
 
     Returns:
         The app, wrapped in :class:`Guard` (token and body-size checks before the body is read;
@@ -130,8 +135,8 @@ def create_app(
         raise ClipFieldsError("the bearer token is empty: give a non-empty token or none")
     workers = workers or default_workers()
     heavy_workers = heavy_workers or max(1, workers // 2)
-    light = WorkPool("light", workers, max_queued, trim="idle")
-    heavy = WorkPool("heavy", heavy_workers, max_queued, trim="each")
+    light = WorkPool("light", workers, max_queued, trim="idle", queue_timeout=queue_timeout)
+    heavy = WorkPool("heavy", heavy_workers, max_queued, trim="each", queue_timeout=queue_timeout)
     _check_field(memory)
     run = _RunView(memory, max_viewer_points, run_name)
 
@@ -157,6 +162,7 @@ def create_app(
         "max_json_bytes": int(max_json_bytes),
         "max_pixels": int(max_pixels),
         "request_timeout_s": request_timeout,
+        "queue_timeout_s": queue_timeout,
         "max_observe_frames": int(max_observe_frames),
         "max_observe_pixels": int(max_observe_pixels),
     }
@@ -268,14 +274,16 @@ def _need_visual(run: _RunView, mode: str):
 
 
 def _error_handlers(app: FastAPI) -> None:
-    """A user error from the memory -> 422; a client gone -> 499; validation -> 422 + errors."""
+    """A user error from the memory -> 422; a client gone (while its work waited or ran, or
+    before its body arrived) -> 499; validation -> 422 + errors."""
 
     @app.exception_handler(ClipFieldsError)
     async def _user_error(request: Request, exc: ClipFieldsError):
         return JSONResponse({"detail": str(exc)}, status_code=422)
 
     @app.exception_handler(_ClientGone)
-    async def _gone(request: Request, exc: _ClientGone):
+    @app.exception_handler(ClientDisconnect)  # mid-body, or its body's deadline passed
+    async def _gone(request: Request, exc: Exception):
         return Response(status_code=499)  # nobody reads it: the client left
 
     @app.exception_handler(RequestValidationError)

@@ -13,7 +13,9 @@ from clipfields.server._limits import (
     DEFAULT_MAX_JSON_BYTES,
     DEFAULT_MAX_PIXELS,
     DEFAULT_MAX_QUEUED,
+    DEFAULT_QUEUE_TIMEOUT_S,
     DEFAULT_REQUEST_TIMEOUT_S,
+    ConnectionLimits,
 )
 from clipfields.viewer import DEFAULT_MAX_POINTS
 
@@ -47,6 +49,15 @@ class ServerConfig:
             limit); past it the request is abandoned with 503.
         max_viewer_points: cap on the points sent to the web viewer.
         log_level: uvicorn's log level.
+        queue_timeout: seconds a request may wait for a thread of its pool (0: no limit);
+            past it 503 with Retry-After.
+        header_timeout: seconds a connection may take to send a request's headers; past it
+            408 and the connection closed.
+        body_timeout: seconds a request's whole body may take to arrive after its headers;
+            past it 408 and the connection closed.
+        keep_alive_timeout: seconds an idle kept-alive connection stays open.
+        max_connections: open connections served at once; a new one over it gets 503 (the
+            open-file limit is raised to fit them).
     """
 
     host: str = "127.0.0.1"
@@ -62,6 +73,16 @@ class ServerConfig:
     request_timeout: float = DEFAULT_REQUEST_TIMEOUT_S
     max_viewer_points: int = DEFAULT_MAX_POINTS
     log_level: Literal["critical", "error", "warning", "info", "debug"] = "info"
+    queue_timeout: float = DEFAULT_QUEUE_TIMEOUT_S
+    header_timeout: float = ConnectionLimits.header_timeout
+    body_timeout: float = ConnectionLimits.body_timeout
+    keep_alive_timeout: float = ConnectionLimits.keep_alive_timeout
+    max_connections: int = ConnectionLimits.max_connections
+
+    def connections(self) -> ConnectionLimits:
+        """The :class:`~clipfields.server._limits.ConnectionLimits` these options set."""
+        return ConnectionLimits(self.header_timeout, self.body_timeout,
+                                self.keep_alive_timeout, self.max_connections)  # fmt: skip
 
     def check(self) -> None:
         """One :class:`~clipfields.errors.ClipFieldsError` naming the field of a value out of
@@ -89,6 +110,15 @@ class ServerConfig:
                 "ServerConfig.request_timeout must be in [0, 86400] seconds, got "
                 f"{self.request_timeout}"
             )
+        if not 0 <= self.queue_timeout <= 86400:
+            raise ClipFieldsError(
+                "ServerConfig.queue_timeout must be in [0, 86400] seconds, got "
+                f"{self.queue_timeout}"
+            )
+        try:
+            self.connections().check()
+        except ClipFieldsError as e:
+            raise ClipFieldsError(str(e).replace("ConnectionLimits.", "ServerConfig.")) from None
         if self.max_viewer_points < 1:
             raise ClipFieldsError(
                 f"ServerConfig.max_viewer_points must be >= 1, got {self.max_viewer_points}"
@@ -111,4 +141,6 @@ class ServerConfig:
             "request_timeout": self.request_timeout or None,
             "max_viewer_points": self.max_viewer_points,
             "log_level": self.log_level,
+            "queue_timeout": self.queue_timeout or None,
+            "connections": self.connections(),
         }

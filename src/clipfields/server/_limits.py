@@ -4,6 +4,11 @@ modes and the loopback host names. Each is re-exported by :mod:`clipfields.serve
 
 from __future__ import annotations
 
+import math
+from dataclasses import dataclass
+
+from clipfields.errors import ClipFieldsError
+
 #: Environment variable holding the bearer token when no ``token`` is given.
 TOKEN_ENV = "CLIPFIELDS_TOKEN"
 #: Default limit on a request body (bytes).
@@ -44,3 +49,50 @@ MAX_ERRORS_REPORTED = 20
 MAX_ERROR_CHARS = 300
 #: Unknown fields a refused request body's error names (the rest are counted).
 UNKNOWN_FIELDS_NAMED = 5
+#: Default seconds a request may wait for a worker of its pool (more: 503, ``Retry-After``).
+DEFAULT_QUEUE_TIMEOUT_S = 30.0
+
+
+@dataclass(frozen=True)
+class ConnectionLimits:
+    """Bounds on each HTTP connection, enforced below the app
+    (:mod:`clipfields.server._protocol`), so a client that never finishes a request holds a
+    socket for a bounded time, whatever it sends.
+
+    Attributes:
+        header_timeout: seconds from a connection's start (or a request's first byte on a
+            kept-alive one) to the end of the request's headers; past it the connection gets
+            408 and is closed.
+        body_timeout: seconds from the end of a request's headers to the end of its body
+            (the whole body, not between chunks: a body trickled a byte at a time is bounded
+            too); past it: 408 (or, when the answer already started, the connection closed).
+            The default lets a 32 MiB upload arrive at 0.5 MiB/s.
+        keep_alive_timeout: seconds an idle kept-alive connection stays open after an answer.
+        max_connections: open connections served at once; a connection opened while this
+            many are open gets 503 (JSON, ``Retry-After``) to its first request and is closed.
+            :func:`clipfields.server.serve` raises the process's open-file limit to fit it
+            (or lowers it to fit the limit, with a warning).
+    """
+
+    header_timeout: float = 10.0
+    body_timeout: float = 60.0
+    keep_alive_timeout: float = 30.0
+    max_connections: int = 1000
+
+    def check(self) -> ConnectionLimits:
+        """Raise :class:`~clipfields.errors.ClipFieldsError` naming the field that is out of
+        range; returns ``self``."""
+        for name in ("header_timeout", "body_timeout", "keep_alive_timeout"):
+            v = getattr(self, name)
+            if (
+                isinstance(v, bool)
+                or not isinstance(v, int | float)
+                or not (0 < v <= 86400 and math.isfinite(v))
+            ):
+                raise ClipFieldsError(f"ConnectionLimits.{name} must be in (0, 86400] seconds, "
+                                 f"got {v!r}")  # fmt: skip
+        m = self.max_connections
+        if isinstance(m, bool) or not isinstance(m, int) or not 1 <= m <= 1 << 20:
+            raise ClipFieldsError(f"ConnectionLimits.max_connections must be in 1..{1 << 20}, "
+                             f"got {m!r}")  # fmt: skip
+        return self

@@ -129,11 +129,13 @@ class WorkPool:
     and needs neither.
     """
 
-    def __init__(self, name: str, threads: int, max_queued: int, trim: str | None = None):
+    def __init__(self, name: str, threads: int, max_queued: int, trim: str | None = None,
+                 queue_timeout: float | None = None):  # fmt: skip
         """``trim``: when freed heap goes back to the OS (:func:`_malloc_trim`): ``"each"``
         after every request (uploads: big transient arrays), ``"idle"`` when the pool's last
         running request ends (small requests: no cost under load, a steady RSS after it),
-        None never."""
+        None never. ``queue_timeout``: seconds a request may wait for a worker before it is
+        refused with 503 (None: no limit)."""
         if trim not in (None, "each", "idle"):
             raise ValueError(f"WorkPool trim must be None, 'each' or 'idle', got {trim!r}")
         self.name = name
@@ -141,9 +143,11 @@ class WorkPool:
         self.max_queued = int(max_queued)
         self.limiter = anyio.CapacityLimiter(self.threads)
         self.trim = trim
+        self.queue_timeout = queue_timeout
         self._active = 0
         self._active_lock = threading.Lock()
-        self.stats = {"done": 0, "abandoned": 0, "timed_out": 0, "refused_busy": 0}
+        self.stats = {"done": 0, "abandoned": 0, "timed_out": 0, "refused_busy": 0,
+                      "queue_timed_out": 0}  # fmt: skip
 
     def snapshot(self) -> dict:
         st = self.limiter.statistics()
@@ -196,13 +200,23 @@ class WorkPool:
 
         outcome: dict = {}
 
+        queued_until = math.inf if self.queue_timeout is None else (
+            time.monotonic() + self.queue_timeout)  # fmt: skip
+
         async def watch(scope):
-            while request is not None:
-                await anyio.sleep(poll)
-                if await request.is_disconnected():
+            while request is not None or not math.isinf(queued_until):
+                await anyio.sleep(poll if request is not None
+                                  else max(0.0, queued_until - time.monotonic()))  # fmt: skip
+                if not work.started and time.monotonic() > queued_until:
+                    work.reason = work.reason or "queued"  # a thread that starts it now stops
+                    scope.cancel()
+                    return
+                if request is not None and await request.is_disconnected():
                     work.reason = work.reason or "disconnected"
                     if not work.started:  # still queued: stop waiting now
                         scope.cancel()
+                    return
+                if work.started and request is None:
                     return
 
         async with anyio.create_task_group() as tg:
@@ -213,8 +227,17 @@ class WorkPool:
                 outcome["error"] = e
             tg.cancel_scope.cancel()
         err = outcome.get("error")
-        if "value" not in outcome and err is None:  # cancelled while queued: client gone
-            err = RequestAbandoned("disconnected")
+        if "value" not in outcome and err is None:  # cancelled while queued
+            err = RequestAbandoned(work.reason or "disconnected")
+        if isinstance(err, RequestAbandoned) and err.reason == "queued":
+            self.stats["queue_timed_out"] += 1
+            raise HTTPException(
+                503,
+                f"server busy: the request waited more than the limit of "
+                f"{self.queue_timeout:g} s for a {self.name} worker (the server's "
+                "queue_timeout); retry later",
+                headers={"Retry-After": "1"},
+            ) from err
         if isinstance(err, RequestAbandoned):
             if err.reason == "timeout":
                 self.stats["timed_out"] += 1

@@ -17,9 +17,18 @@ import clipfields
 from clipfields.errors import ClipFieldsError
 from clipfields.server._adapter import prepare_memory
 from clipfields.server._app import create_app
-from clipfields.server._limits import DEFAULT_MAX_BODY_BYTES, LOOPBACK_HOSTS, TOKEN_ENV
+from clipfields.server._limits import (
+    DEFAULT_MAX_BODY_BYTES,
+    LOOPBACK_HOSTS,
+    TOKEN_ENV,
+    ConnectionLimits,
+)
 from clipfields.server._pools import configure_torch_threads, default_workers
+from clipfields.server._protocol import guarded_protocol
 from clipfields.viewer import DEFAULT_MAX_POINTS
+
+#: Open files kept free beside the connections (the run's files, libraries, threads' pipes).
+FD_RESERVE = 256
 
 
 def resolve_token(token: str | None) -> str | None:
@@ -59,6 +68,47 @@ def url_of(sock: socket.socket, path: str = "/") -> str:
     return f"http://{host}:{port}{path}"
 
 
+def uvicorn_config(app, log_level: str, connections: ConnectionLimits | None = None):
+    """The ``uvicorn.Config`` serving ``app``: the h11 protocol with ``connections``' read
+    deadlines and cap (:func:`~clipfields.server._protocol.guarded_protocol`; default
+    :class:`ConnectionLimits`)."""
+    import uvicorn
+
+    connections = (connections or ConnectionLimits()).check()
+    return uvicorn.Config(app, log_level=log_level, lifespan="off",
+                          http=guarded_protocol(connections),
+                          timeout_keep_alive=connections.keep_alive_timeout)  # fmt: skip
+
+
+def fit_open_files(connections: ConnectionLimits) -> ConnectionLimits:
+    """Raise this process's soft open-file limit (``RLIMIT_NOFILE``) so that
+    ``connections.max_connections`` sockets fit beside :data:`FD_RESERVE` other files, up to
+    the hard limit; where even that is too small, the limits with ``max_connections`` lowered
+    to fit (and a warning on stderr). Returns the limits to serve with."""
+    import dataclasses
+
+    try:
+        import resource
+    except ImportError:  # not POSIX
+        return connections
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    want = connections.max_connections + FD_RESERVE
+    if soft != resource.RLIM_INFINITY and soft < want:
+        new = want if hard == resource.RLIM_INFINITY else min(want, hard)
+        try:
+            resource.setrlimit(resource.RLIMIT_NOFILE, (new, hard))
+            soft = new
+        except (ValueError, OSError):
+            pass
+    if soft != resource.RLIM_INFINITY and soft < want:
+        fit = max(1, soft - FD_RESERVE)
+        print(f"warning: the open-file limit is {soft}: serving at most {fit} connections "
+              f"at once, not ConnectionLimits.max_connections = {connections.max_connections} "
+              "(raise it with ulimit -n)", file=sys.stderr)  # fmt: skip
+        return dataclasses.replace(connections, max_connections=fit)
+    return connections
+
+
 class ServerThread:
     """A uvicorn server on an already-bound socket, in a background thread.
 
@@ -68,13 +118,13 @@ class ServerThread:
             httpx.get(srv.url + "health")
     """
 
-    def __init__(self, app, sock: socket.socket, log_level: str = "warning"):
+    def __init__(self, app, sock: socket.socket, log_level: str = "warning",
+                 connections: ConnectionLimits | None = None):  # fmt: skip
         import uvicorn
 
         self.sock = sock
         self.url = url_of(sock)
-        config = uvicorn.Config(app, log_level=log_level, lifespan="off", timeout_keep_alive=30)
-        self.server = uvicorn.Server(config)
+        self.server = uvicorn.Server(uvicorn_config(app, log_level, connections))
         self.thread = threading.Thread(target=self._run, name="clipfields-server", daemon=True)
         self.error: BaseException | None = None
 
@@ -129,6 +179,7 @@ def serve(
     max_viewer_points: int = DEFAULT_MAX_POINTS,
     log_level: str = "info",
     announce: Callable[[str], None] | None = None,
+    connections: ConnectionLimits | None = None,
     **limits,
 ) -> None:
     """Load ``run_dir`` once (:func:`prepare_memory`: encoders serialised and warmed) and serve
@@ -138,9 +189,13 @@ def serve(
     announces ``"http://host:port/"`` through ``announce`` (default: print to stdout), so
     ``port=0`` gives a free port that callers can read. ``limits``: the other keyword
     arguments of :func:`create_app` (``max_json_bytes``, ``max_pixels``, ``heavy_workers``,
-    ``max_queued``, ``request_timeout``).
+    ``max_queued``, ``request_timeout``, ``queue_timeout``). ``connections``: each
+    connection's read deadlines and the cap on open connections (default
+    :class:`ConnectionLimits`; the open-file limit is raised to fit them,
+    :func:`fit_open_files`).
     """
     token = resolve_token(token)
+    connections = fit_open_files((connections or ConnectionLimits()).check())
     workers = workers or default_workers()
     configure_torch_threads(workers)
     sock = bind_socket(host, port)  # fail fast on a busy port, before the slow load
@@ -167,7 +222,7 @@ def serve(
     (announce or functools.partial(print, flush=True))(url_of(sock))
     import uvicorn
 
-    config = uvicorn.Config(app, log_level=log_level, lifespan="off", timeout_keep_alive=30)
+    config = uvicorn_config(app, log_level, connections)
     try:
         uvicorn.Server(config).run(sockets=[sock])
     finally:
