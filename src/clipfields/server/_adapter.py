@@ -4,6 +4,7 @@ start-up (:class:`_RunView`: the viewer's encoded cloud and the ``/info`` payloa
 
 from __future__ import annotations
 
+import os
 import threading
 from pathlib import Path
 
@@ -107,3 +108,92 @@ def prepare_memory(memory, warm: bool = True):
         memory.embed_text([memory.vocabulary[0] if memory.vocabulary else "object"], "text")
         _ = memory.tree
     return memory
+
+
+def folder_stamp(*folders) -> tuple:
+    """What says a served memory's files are the ones it was loaded from: for each folder, its
+    inode (``export --overwrite`` swaps in a new folder) and each file's name, inode, size and
+    modification time (``cp new/* mem/`` rewrites files in place), for the files directly in
+    it and in its ``cache/`` (names starting with ``.``, locks and temp files, left out).
+    About 20 ``stat`` calls: cheap enough for every request. A folder that cannot be read
+    stamps as ``None``."""
+    out = []
+    for folder in folders:
+        folder = Path(folder)
+        try:
+            st = folder.stat()
+            files = []
+            for sub in (folder, folder / "cache"):
+                if sub is not folder and not sub.is_dir():
+                    continue
+                with os.scandir(sub) as it:
+                    for e in it:
+                        if e.name.startswith(".") or not e.is_file(follow_symlinks=False):
+                            continue
+                        s = e.stat(follow_symlinks=False)
+                        files.append((sub.name if sub is not folder else "", e.name, s.st_ino,
+                                      s.st_size, s.st_mtime_ns))  # fmt: skip
+            out.append((str(folder), st.st_ino, tuple(sorted(files))))
+        except OSError:
+            out.append((str(folder), None))
+    return tuple(out)
+
+
+class MemoryWatch:
+    """The folder a server's memory was loaded from, and whether its files are still those:
+    :meth:`check` (on each request, before the memory is touched) raises 503 once they
+    changed, and starts :meth:`reload`'s job (``start_reload``) to load the folder again,
+    whole; until the new memory is served, every request gets 503. A memory is never answered
+    from two sets of files: a request either sees the old memory's files unchanged or is
+    refused.
+
+    The remaining risk: a file rewritten in place *while* a request reads its mapped pages
+    (after :meth:`check` passed) can still give that request mixed data or the process
+    SIGBUS (a mapped file truncated under it); ``clipfields export`` never rewrites a served
+    memory's files (it swaps in a new folder), only an outside ``cp`` into the folder does.
+    """
+
+    #: Seconds between two reload attempts of a folder that does not load.
+    RETRY_S = 1.0
+
+    def __init__(self, root, memory):
+        self.root = Path(root)
+        self.folders = self._folders(memory)
+        self.stamp = folder_stamp(*self.folders)
+        self.reloading = False
+        self.problem: str | None = None
+        self.last_try = -float("inf")
+        self.reloads = 0
+
+    def _folders(self, memory) -> tuple:
+        run = getattr(memory, "run_dir", None)
+        if run is None or Path(run).resolve() == self.root.resolve():
+            return (self.root,)
+        return (self.root, Path(run))
+
+    def served_as(self, memory) -> None:
+        """``memory`` (loaded from the folder as it is now) is the one served from now on."""
+        self.folders = self._folders(memory)
+        self.stamp = folder_stamp(*self.folders)
+        self.problem = None
+        self.reloads += 1
+
+    def check(self, start_reload) -> None:
+        """Raise 503 (``Retry-After``) when the folder's files changed since the memory was
+        loaded; ``start_reload()`` is called once to load it again."""
+        if not self.reloading and folder_stamp(*self.folders) == self.stamp:
+            return
+        import time
+
+        from fastapi import HTTPException
+
+        if not self.reloading and time.monotonic() - self.last_try >= self.RETRY_S:
+            self.reloading, self.last_try = True, time.monotonic()
+            start_reload()
+        why = f" (the last try: {self.problem})" if self.problem else ""
+        raise HTTPException(
+            503,
+            f"the served memory {self.root.name} changed on disk since it was loaded; it is "
+            f"not answered from until it is loaded again, whole{why}; retry in a few seconds",
+            headers={"Retry-After": "2"},
+        )

@@ -26,7 +26,7 @@ from starlette.requests import ClientDisconnect
 
 from clipfields._version import __version__
 from clipfields.errors import ClipFieldsError
-from clipfields.server._adapter import _RunView, prepare_memory
+from clipfields.server._adapter import MemoryWatch, _RunView, folder_stamp, prepare_memory
 from clipfields.server._batch import MAX_BATCH, QueryBatcher
 from clipfields.server._decode import (
     _decode_image,
@@ -90,6 +90,7 @@ def create_app(
     max_observe_frames: int = DEFAULT_MAX_OBSERVE_FRAMES,
     max_observe_pixels: int = DEFAULT_MAX_OBSERVE_PIXELS,
     queue_timeout: float | None = DEFAULT_QUEUE_TIMEOUT_S,
+    watch_folder=None,
 ):
     """The ASGI app serving ``memory`` (a :class:`clipfields.memory.Memory` or look-alike).
 
@@ -126,6 +127,12 @@ def create_app(
             get 413 (each frame also within ``max_pixels``).
         queue_timeout: seconds a request may wait for a worker of its pool; past it 503 with
             ``Retry-After`` (None: no limit).
+        watch_folder: the folder ``memory`` was loaded from (:func:`~clipfields.server.serve`
+            gives it): every request first checks its files are still those
+            (:class:`~clipfields.server._adapter.MemoryWatch`); once they changed (an
+            ``export --overwrite`` onto it, a ``cp`` into it) requests get 503 while the folder
+            is loaded again, whole, on a heavy worker, and then the new memory is served.
+            None: not watched.
 
     Returns:
         The app, wrapped in :class:`Guard` (token and body-size checks before the body is read;
@@ -167,8 +174,41 @@ def create_app(
         "max_observe_pixels": int(max_observe_pixels),
     }
 
-    def served():
-        """``(memory, run view)`` being served now (one read: a consistent pair)."""
+    watch = None if watch_folder is None else MemoryWatch(watch_folder, memory)
+    app.state.watch = watch
+    app.state.reload_task = None
+
+    def reload_work():
+        import clipfields
+
+        before = folder_stamp(watch.root)
+        new = prepare_memory(clipfields.load(watch.root, progress=False))
+        if folder_stamp(watch.root) != before:
+            raise ClipFieldsError("its files changed again while it was loaded")
+        _check_field(new)
+        view = _RunView(new, app.state.viewer["max_points"], app.state.viewer["run_name"])
+        app.state.served = (new, view)  # the swap: one assignment
+        app.state.memory, app.state.run = new, view
+        watch.served_as(new)
+
+    async def reload_job():
+        try:
+            await heavy.run(None, reload_work, None)
+        except Exception as e:  # noqa: BLE001 - said in the next 503s; retried on a request
+            watch.problem = f"{type(e).__name__}: {e}"[:300]
+        finally:
+            watch.reloading = False
+
+    def start_reload():
+        import asyncio
+
+        app.state.reload_task = asyncio.get_running_loop().create_task(reload_job())
+
+    def served(check: bool = True):
+        """``(memory, run view)`` being served now (one read: a consistent pair); on the event
+        loop (``check``) 503 while the memory's files changed (``watch_folder``)."""
+        if check and watch is not None:
+            watch.check(start_reload)
         return app.state.served
 
     app.state.batcher = None
@@ -176,7 +216,7 @@ def create_app(
 
         def answer(key, texts):
             mode, top_k = key
-            mem = served()[0]
+            mem = served(check=False)[0]  # (a worker thread: checked when the query came)
             return [_to_json(r) for r in mem.query_many(texts, mode=mode, top_k=top_k)]
 
         app.state.batcher = QueryBatcher(light, answer, max_waiting=max_queued * MAX_BATCH,
@@ -482,13 +522,16 @@ def _observe_routes(app: FastAPI, served, heavy: WorkPool) -> None:
                 import torch
 
                 with torch.inference_mode(False), torch.enable_grad():  # it trains
-                    new = served()[0].update(fr, label_names=names, progress=False)
+                    new = served(check=False)[0].update(fr, label_names=names,
+                                                        progress=False)  # fmt: skip
                 prepare_memory(new)  # encoders shared (already serialised), KD-tree built
                 _check_field(new)
                 view = _RunView(new, app.state.viewer["max_points"],
                                 app.state.viewer["run_name"])  # fmt: skip
                 app.state.served = (new, view)  # the swap: one assignment
                 app.state.memory, app.state.run = new, view
+                if app.state.watch is not None:
+                    app.state.watch.served_as(new)
                 res = new.last_update
                 return {"update": res.update, "seen": res.seen, "carved": res.carved,
                         "kept": res.kept, "added": res.added, "relabelled": res.relabelled,

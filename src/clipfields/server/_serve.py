@@ -208,6 +208,7 @@ def serve(
             max_body_bytes=max_body_bytes,
             max_viewer_points=max_viewer_points,
             run_name=Path(run_dir).resolve().name,
+            watch_folder=Path(run_dir),
             **limits,
         )
     except BaseException:
