@@ -113,3 +113,33 @@ def test_observe_points_seen_carved_occluded_and_out_of_view():
     assert seen[0] and not carved[0]
     seen, carved = g.observe_points(pts[:1], wall(2.08), K, pose)
     assert carved[0] and not seen[0]
+
+
+def test_observe_points_projects_as_project_does():
+    """The fused projection of ``observe_points`` decides as :func:`project` would: seen and
+    carved recomputed from ``project``'s pixels and depths agree (a fixed random scene seen
+    from a random pose; float32 rounding may flip a point lying on a threshold, none here)."""
+    import cv2
+
+    from clipfields.geometry import observe_points, project
+
+    rng = np.random.default_rng(5)
+    pts = rng.uniform([-2, -2, 0.5], [2, 2, 4], (20000, 3)).astype(np.float32)
+    a = rng.uniform(-0.3, 0.3, 3)
+    R = cv2.Rodrigues(a)[0]
+    pose = np.eye(4)
+    pose[:3, :3], pose[:3, 3] = R, rng.uniform(-0.2, 0.2, 3)
+    K = np.array([[120.0, 0, 80], [0, 118.0, 60], [0, 0, 1]])
+    depth = rng.uniform(0.5, 5.0, (120, 160)).astype(np.float32)
+    depth[rng.random(depth.shape) < 0.1] = 0
+    seen, carved = observe_points(pts, depth, K, pose)
+    uv, z = project(pts, K, pose)
+    u, v = np.rint(uv[:, 0]), np.rint(uv[:, 1])
+    inside = (z > 1e-6) & (u >= 0) & (u < 160) & (v >= 0) & (v < 120)
+    iu, iv = np.where(inside, u, 0).astype(int), np.where(inside, v, 0).astype(int)
+    here = depth[iv, iu]
+    nearest = cv2.erode(depth, np.ones((3, 3), np.uint8), borderType=cv2.BORDER_REPLICATE)[iv, iu]
+    tol = 0.03 + 0.02 * np.maximum(z, 0)
+    assert inside.sum() > 5000 and seen.any() and carved.any()
+    assert np.array_equal(seen, inside & (here > 0) & (np.abs(here - z) <= tol))
+    assert np.array_equal(carved, inside & (nearest > 0) & (nearest > z + tol))

@@ -202,7 +202,14 @@ def observe_points(
     """
     import cv2  # lazy: the rest of this module needs numpy only
 
-    uv, z = project(points, K, pose)
+    # the projection of :func:`project`, fused: one [2,4] and one [4] world-to-pixel map (a
+    # second of a 1,000-frame update went into the intermediate arrays per ten frames)
+    T = invert_pose(pose)
+    A = (np.asarray(K, np.float64)[:2] @ T[:3]).astype(np.float32)
+    pts = np.asarray(points, dtype=np.float32)
+    z = pts @ T[2, :3].astype(np.float32) + np.float32(T[2, 3])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uv = (pts @ A[:, :3].T + A[:, 3]) / np.where(np.abs(z) > 1e-12, z, 1e-12)[:, None]
     h, w = depth.shape
     d = np.asarray(depth, np.float32)
     with np.errstate(invalid="ignore"):

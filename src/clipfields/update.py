@@ -33,7 +33,6 @@ from __future__ import annotations
 
 import csv
 import datetime as _dt
-import itertools
 import math
 import os
 import shutil
@@ -44,6 +43,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from scipy.spatial import cKDTree
 
 from clipfields.dataset import BuildConfig, PointDataset, build_dataset, load_dataset, save_dataset
 from clipfields.errors import CaptureError, ClipFieldsError, RunError
@@ -285,8 +285,6 @@ def _merge(prev: RunFolder, cfg: dict, capture: Path, build: BuildConfig | None,
     """Steps 1-3 and the dataset of step 4 (module docstring): write ``work.dataset`` (its
     ``meta.json`` ``"update"``: the counts) and its observations (last, the sign the merge is
     done)."""
-    from scipy.spatial import cKDTree
-
     old = load_dataset(cfg["dataset"])
     if old.scene_xyz is None:
         raise RunError(f"{cfg['dataset']}: the run's dataset has no scene cloud to update")
@@ -326,18 +324,7 @@ def _merge(prev: RunFolder, cfg: dict, capture: Path, build: BuildConfig | None,
                  else np.concatenate([rgb[0][keep], rgb[1][fresh]]))  # fmt: skip
     n_new = int(fresh.sum())
     carved_xyz = old.scene_xyz[carved]
-    # one tree over the old labelled points: the label of each carved point (its nearest
-    # labelled point within two voxels), and the labelled points near a carved one (not replayed)
-    labelled = cKDTree(old.points["xyz"]) if len(old) else None
-    gone_label = np.full(len(carved_xyz), -1, np.int32)
-    near_carved = np.zeros(len(old), bool)
-    if labelled is not None and len(carved_xyz):
-        d, j = labelled.query(carved_xyz, distance_upper_bound=2 * voxel)
-        hit = np.isfinite(d)
-        gone_label[hit] = old.points["label"][j[hit]]
-        for a in range(0, len(carved_xyz), 4096):  # bounded: a chunk's neighbours at a time
-            near = labelled.query_ball_point(carved_xyz[a : a + 4096], 2 * voxel)
-            near_carved[np.fromiter(itertools.chain.from_iterable(near), np.intp)] = True
+    gone_label = _gone_labels(old, carved_xyz, 2 * voxel)
     last = np.where(seen, k, obs.last_seen).astype(np.int32)
     stamp = _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
     merged_obs = Observations(
@@ -363,13 +350,11 @@ def _merge(prev: RunFolder, cfg: dict, capture: Path, build: BuildConfig | None,
     pn["instance"][:] = -1  # the new capture's ids are not the run's
     views = 0 if old.view_embeddings is None else len(old.view_embeddings)
     pn["view"] = np.where(pn["view"] >= 0, pn["view"] + views, -1).astype(np.int32)
-    label, relabelled, excluded = _relabel(old, pn, old.scene_xyz[seen], voxel)
     rng = np.random.default_rng(int(cfg["train"].get("seed", 0)) * 1_000_003 + k)
-    pool = np.nonzero(~near_carved & ~excluded)[0]
-    take = np.sort(rng.choice(pool, min(len(pool), int(round(config.replay * len(new_ds)))),
-                              replace=False))  # fmt: skip
+    take, label, relabelled = _replay(old, pn, carved_xyz, old.scene_xyz[seen], voxel,
+                                      int(round(config.replay * len(new_ds))), rng)  # fmt: skip
     replayed = {n: a[take] for n, a in old.points.items()}
-    replayed["label"] = label[take]
+    replayed["label"] = label
     parts = [replayed, pn]
     bg = old.meta.get("background")
     if bg in vocab and len(carved_xyz):
@@ -391,7 +376,7 @@ def _merge(prev: RunFolder, cfg: dict, capture: Path, build: BuildConfig | None,
             "update": {"number": k, "capture": str(capture.resolve()), "time": stamp,
                        "seen": int(seen.sum()), "carved": int(carved.sum()),
                        "kept": int(keep.sum()), "added": n_new, "new_labels": added,
-                       "replayed": int(len(take)), "relabelled": int(relabelled.sum()),
+                       "replayed": int(len(take)), "relabelled": int(relabelled),
                        "new_points": int(len(new_ds))}}  # fmt: skip
     merged = PointDataset(points=points, vocabulary=vocab, text_embeddings=emb, bounds=old.bounds,
                           view_embeddings=ve, view_frame=vf, scene_xyz=scene_xyz,
@@ -411,9 +396,72 @@ def _keys(xyz: np.ndarray, voxel: float) -> np.ndarray:
     return (ijk[:, 0] << 42) | (ijk[:, 1] << 21) | ijk[:, 2]
 
 
-def _relabel(old: PointDataset, new_points: dict, seen_xyz: np.ndarray, voxel: float):
-    """The labels the old labelled points are replayed with: ``(label [N] int32, relabelled
-    [N] bool, excluded [N] bool)``.
+def _gone_labels(old: PointDataset, carved_xyz: np.ndarray, radius: float) -> np.ndarray:
+    """``[C] int32``: the label of each carved point (``carved_xyz [C,3]``, metres), its nearest
+    old labelled point within ``radius`` (-1: none). The tree holds only the labelled points
+    in the carved points' bounds (a moved object's place, not the whole scene)."""
+    out = np.full(len(carved_xyz), -1, np.int32)
+    if not len(carved_xyz) or not len(old):
+        return out
+    xyz = old.points["xyz"]
+    lo, hi = carved_xyz.min(axis=0) - radius, carved_xyz.max(axis=0) + radius
+    near = np.nonzero(np.all((xyz >= lo) & (xyz <= hi), axis=1))[0]
+    if len(near):
+        d, j = cKDTree(xyz[near]).query(carved_xyz, distance_upper_bound=radius)
+        hit = np.isfinite(d)
+        out[hit] = old.points["label"][near[j[hit]]]
+    return out
+
+
+def _replay(old: PointDataset, new_points: dict, carved_xyz: np.ndarray, seen_xyz: np.ndarray,
+            voxel: float, n: int, rng: np.random.Generator):  # fmt: skip
+    """The old labelled points replayed: ``(rows [R] sorted, label [R] int32, relabelled)``,
+    ``R <= n`` rows of ``old.points`` drawn at random (``rng``) among those that are not within
+    two voxels of a carved point (``carved_xyz [C,3]``: the carved place trains as the
+    everything-else class) and not *excluded* by :func:`_relabel`, with their labels after it
+    (``relabelled``: how many of them took the new capture's label).
+
+    The candidates are taken in random order, twice as many as still needed at a time, and only
+    they are tested: the cost follows the replay, not the run's whole labelled set (millions of
+    points for a capture of a thousand frames)."""
+    empty = np.zeros(0, np.intp)
+    if n <= 0 or not len(old):
+        return empty, np.zeros(0, np.int32), 0
+    carved_tree = cKDTree(carved_xyz) if len(carved_xyz) else None
+    new_tree = cKDTree(new_points["xyz"]) if len(new_points["xyz"]) else None
+    seen_keys = np.unique(_keys(seen_xyz, voxel))
+    order = rng.permutation(len(old))
+    rows, labels, relabelled, at = [], [], 0, 0
+    while at < len(order) and sum(map(len, rows)) < n:
+        need = n - sum(map(len, rows))
+        cand = order[at : at + 2 * need + 1024]
+        at += len(cand)
+        # tested in row order (neighbours in space: the tree queries stay in cache, 5x faster
+        # than in random order), chosen in random order
+        back = np.argsort(cand)
+        rows_sorted = cand[back]
+        xyz = old.points["xyz"][rows_sorted]
+        ok_s = np.ones(len(cand), bool)
+        if carved_tree is not None:
+            d, _ = carved_tree.query(xyz, distance_upper_bound=2 * voxel)
+            ok_s &= ~np.isfinite(d)
+        label_s, moved_s, excluded_s = _relabel(xyz, old.points["label"][rows_sorted], new_points,
+                                                new_tree, seen_keys, voxel)  # fmt: skip
+        ok_s &= ~excluded_s
+        ok, label, moved = np.empty_like(ok_s), np.empty_like(label_s), np.empty_like(moved_s)
+        ok[back], label[back], moved[back] = ok_s, label_s, moved_s
+        keep = np.nonzero(ok)[0][:need]
+        rows.append(cand[keep])
+        labels.append(label[keep])
+        relabelled += int(moved[keep].sum())
+    rows_a, labels_a = np.concatenate(rows), np.concatenate(labels)
+    o = np.argsort(rows_a)
+    return rows_a[o], labels_a[o].astype(np.int32), relabelled
+
+
+def _relabel(xyz: np.ndarray, label: np.ndarray, new_points: dict, new_tree, seen_keys, voxel):
+    """The labels old labelled points (``xyz [N,3]``, metres; ``label [N]``) are replayed
+    with: ``(label [N] int32, relabelled [N] bool, excluded [N] bool)``.
 
     Where the new capture labels a place (a new labelled point within a voxel) otherwise than
     the run did, its label wins: at a place it saw again (the voxel of a scene point it saw,
@@ -421,18 +469,17 @@ def _relabel(old: PointDataset, new_points: dict, seen_xyz: np.ndarray, voxel: f
     labels call otherwise answers with the new name, and a gone object's base, which depth
     cannot tell from the floor it stood on, is replayed as floor); elsewhere neither label is
     sure and the point is not replayed (*excluded*). ``new_points["label"]`` indexes the
-    merged vocabulary, as ``old.points["label"]`` does.
+    merged vocabulary, as ``label`` does; ``new_tree`` is a KD-tree of its ``xyz`` (None: no
+    new points), ``seen_keys`` the sorted voxel keys (:func:`_keys`) of the seen places.
     """
-    from scipy.spatial import cKDTree
-
-    label = old.points["label"].copy()
-    none = np.zeros(len(old), bool)
-    if not len(old) or not len(new_points["xyz"]):
+    label = np.asarray(label).copy()
+    none = np.zeros(len(xyz), bool)
+    if not len(xyz) or new_tree is None:
         return label, none, none.copy()
-    d, j = cKDTree(new_points["xyz"]).query(old.points["xyz"], distance_upper_bound=voxel)
+    d, j = new_tree.query(xyz, distance_upper_bound=voxel)
     hit = np.nonzero(np.isfinite(d))[0]
     other = hit[new_points["label"][j[hit]] != label[hit]]
-    again = np.isin(_keys(old.points["xyz"][other], voxel), _keys(seen_xyz, voxel))
+    again = np.isin(_keys(xyz[other], voxel), seen_keys)
     relabelled, excluded = none, none.copy()
     relabelled[other[again]] = True
     excluded[other[~again]] = True
