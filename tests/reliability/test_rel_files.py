@@ -251,3 +251,33 @@ def test_a_signal_mid_export_leaves_no_temp_folder(big_run, tmp_path, sig):
     assert _temps(tmp_path) == [], _temps(tmp_path)
     assert tree_hash(big_run) == run_before
     shutil.rmtree(out, ignore_errors=True)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["config.json", "state.json", "model.safetensors",
+                                  "optimizer.safetensors", "scene.safetensors", "cache"])  # fmt: skip
+def test_a_byte_flipped_in_a_run_is_refused_or_changes_nothing(base, tmp_path, name):
+    """A changed byte in each file of a run folder: refused by ``query`` (one error line naming
+    the file, no answer), or, for a file that does not decide the answer (the optimizer's
+    state; the feature cache, derived from verified weights and computed again), the answer of
+    the untampered run."""
+    run = copy(base["run"], tmp_path / "run")
+    ref = _run("query", base["run"], "label 1", "--json")
+    assert ref.returncode == 0, ref.stderr[-2000:]
+    path = run / name if name != "cache" else next((run / "cache").glob("points-*.safetensors"))
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    path.write_bytes(bytes(data))
+    p = _run("query", run, "label 1", "--json")
+    if name in ("optimizer.safetensors", "cache"):
+        assert p.returncode == 0, p.stderr[-2000:]
+        if name == "cache":  # computed again: as a copy without its cache computes it
+            fresh = copy(base["run"], tmp_path / "fresh")
+            shutil.rmtree(fresh / "cache")
+            ref = _run("query", fresh, "label 1", "--json")
+            assert ref.returncode == 0 and path.read_bytes() != bytes(data), ref.stderr[-2000:]
+        assert json.loads(p.stdout) == json.loads(ref.stdout)
+    else:
+        assert not p.stdout.strip(), p.stdout  # never answered
+        refused(p, str(path))
+    count("issue 28: tampered run files")

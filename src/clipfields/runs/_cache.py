@@ -9,7 +9,7 @@ from pathlib import Path
 
 from clipfields.errors import RunError
 from clipfields.files import sha256_file
-from clipfields.runs._folders import STATE_FILE, RunFolder
+from clipfields.runs._folders import SCENE_FILE, STATE_FILE, RunFolder
 from clipfields.runs._weights import load_field
 from clipfields.store import FeatureStore, StoreConfig, cached_store, read_scene
 
@@ -23,6 +23,17 @@ def _verify_model_checksum(run: RunFolder, m_sha: str) -> None:
     if want is not None and want != m_sha:
         raise RunError(
             f"{run.model}: sha256 does not match the one recorded in {STATE_FILE} (the file "
+            "was modified or only partly written); not loading it"
+        )
+
+
+def _verify_scene_checksum(run: RunFolder, s_sha: str) -> None:
+    """The same for the run's scene copy (recorded since checkpoints record it; an older run
+    has no record to verify against)."""
+    want = run.recorded_sha256(SCENE_FILE)
+    if want is not None and want != s_sha:
+        raise RunError(
+            f"{run.scene}: sha256 does not match the one recorded in {STATE_FILE} (the file "
             "was modified or only partly written); not loading it"
         )
 
@@ -49,12 +60,15 @@ def run_store(
     xyz, _ = read_scene(run.scene)
     m_sha, s_sha = sha256_file(run.model), sha256_file(run.scene)
     _verify_model_checksum(run, m_sha)
+    _verify_scene_checksum(run, s_sha)
+    key = f"{m_sha[:16]}-{s_sha[:8]}-{config.key()}"
     return cached_store(
-        run.points_cache(f"{m_sha[:16]}-{s_sha[:8]}-{config.key()}"),
+        run.points_cache(key),
         xyz,
         {"model_sha256": m_sha, "scene_sha256": s_sha},
         lambda: load_field(run.path, backend=backend)[0],
         config,
         stale=run.points_caches(),
+        digest=run.points_digest(key),
         progress=progress,
     )

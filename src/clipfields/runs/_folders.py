@@ -23,6 +23,7 @@ SCENE_FILE = "scene.safetensors"  # (a dataset's scene cloud too, and the run's 
 CACHE_DIR = "cache"
 DATASET_DIR = "dataset"  # the dataset `clipfields build` writes inside its run folder
 _POINTS_CACHE = "points-{}.safetensors"
+_POINTS_DIGEST = "points-{}.sha256"  # the cache file's sha256, written after it
 # an exported memory (and CONFIG_FILE, MODEL_FILE, SCENE_FILE)
 UPDATES_DIR = "updates"  # a run's updates (clipfields.update): one folder each, 001, 002, ...
 # inside an update's folder (UpdateFolder)
@@ -131,9 +132,15 @@ class RunFolder(_Folder):
         """The cached feature store of this run for cache key ``key``."""
         return self.cache_dir / _POINTS_CACHE.format(key)
 
+    def points_digest(self, key: str) -> Path:
+        """The sha256 of :meth:`points_cache` ``key``, written after it (the cache decides
+        answers: a changed byte makes it be computed again)."""
+        return self.cache_dir / _POINTS_DIGEST.format(key)
+
     def points_caches(self) -> list[Path]:
-        """Every cached feature store in ``cache/`` (of any key)."""
-        return sorted(self.cache_dir.glob(_POINTS_CACHE.format("*")))
+        """Every cached feature store in ``cache/`` (of any key), with their digests."""
+        return sorted([*self.cache_dir.glob(_POINTS_CACHE.format("*")),
+                       *self.cache_dir.glob(_POINTS_DIGEST.format("*"))])  # fmt: skip
 
     def checkpoint_step(self) -> int | None:
         """The step of the last checkpoint (``state.json``), None when there is no readable

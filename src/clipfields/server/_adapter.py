@@ -12,6 +12,7 @@ import numpy as np
 
 from clipfields._version import __version__
 from clipfields.errors import ClipFieldsError
+from clipfields.runs import RunFolder
 from clipfields.server._encode import plain
 from clipfields.server._limits import MODES
 from clipfields.viewer import encode_points, subsample_indices
@@ -123,7 +124,7 @@ def folder_stamp(*folders) -> tuple:
         try:
             st = folder.stat()
             files = []
-            for sub in (folder, folder / "cache"):
+            for sub in (folder, RunFolder(folder).cache_dir):
                 if sub is not folder and not sub.is_dir():
                     continue
                 with os.scandir(sub) as it:

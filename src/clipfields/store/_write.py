@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from clipfields.errors import DiskFullError, RunError
+from clipfields.files import atomic_write_bytes, sha256_file
 from clipfields.store._format import (
     CACHE_VERSION,
     DTYPES,
@@ -223,6 +224,7 @@ def cached_store(
     config: StoreConfig | None = None,
     stale: Iterable[Path] = (),
     progress: bool = True,
+    digest: Path | None = None,
 ) -> tuple[FeatureStore, object | None]:
     """The store of the scene points ``xyz [M,3]`` (metres) cached at ``path``: the file when
     its metadata holds ``key`` (e.g. the weights' and scene's sha256), this
@@ -233,9 +235,19 @@ def cached_store(
         ``(store, field)``: the store (memory-mapped) and the field when it had to be loaded,
         else None. Where ``path`` cannot be written (a read-only folder), the store goes to a
         temporary file, unlinked once mapped.
+
+    ``digest``: a file holding the cache's sha256, written after it and checked before the
+    cache is used (a cache whose bytes changed is computed again); None: not checked.
     """
     config = config or StoreConfig()
     path = Path(path)
+    if path.is_file() and digest is not None:
+        try:
+            ok = Path(digest).read_text().strip() == sha256_file(path)
+        except (OSError, UnicodeDecodeError):
+            ok = False
+        if not ok:  # changed, or written before digests were: computed again
+            path.unlink(missing_ok=True)
     if path.is_file():
         try:
             store = open_store(path, config.chunk)
@@ -269,7 +281,9 @@ def cached_store(
         warnings.warn(f"{e}; the feature store is kept in memory instead (not cached: free "
                       "some space to cache it)", UserWarning, stacklevel=2)  # fmt: skip
         return write_store(None, field, xyz, config, meta, progress=progress), field
+    if digest is not None:
+        atomic_write_bytes(Path(digest), (sha256_file(path) + "\n").encode())
     for old in stale:
-        if old != path:
+        if old not in (path, digest):
             old.unlink(missing_ok=True)
     return store, field

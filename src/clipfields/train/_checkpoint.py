@@ -89,7 +89,15 @@ def save_checkpoint(tr: Trainer, run_dir: Path, run_cfg: dict, extra_state: dict
                 "sampler": tr.sampler.state(step),
                 "torch_cpu": base64.b64encode(torch.get_rng_state().numpy().tobytes()).decode(),
             },
-            "sha256": {MODEL_FILE: m_sha},
+            # the scene copy too (written once, at the start): a changed point is refused
+            "sha256": {
+                MODEL_FILE: m_sha,
+                **(
+                    {SCENE_FILE: sha256_file(run_dir / SCENE_FILE)}
+                    if (run_dir / SCENE_FILE).is_file()
+                    else {}
+                ),
+            },  # fmt: skip
             "model_tmp": Path(m_tmp).name,
             **extra_state,
         }
