@@ -93,6 +93,8 @@ def child_build(capture: str, run: str, quick: bool) -> dict:
     res = train(ds.path, run, tc, None, progress=False)
     return {"seconds": round(time.perf_counter() - t0, 2), "label_s": round(label_s, 2),
             "steps": int(res.step), "scene_points": int(ds.summary["scene_points"]),
+            "points": int(ds.summary.get("points", 0)), "stop_reason": res.stop_reason,
+            "losses": {k: round(float(v), 4) for k, v in (res.losses or {}).items()},
             "peak_rss_mb": _hwm_mb()}  # fmt: skip
 
 
@@ -104,7 +106,10 @@ def child_update(run: str, capture: str, quick: bool) -> dict:
     uc = UpdateConfig(steps=QUICK_UPDATE_STEPS) if quick else UpdateConfig()
     t0 = time.perf_counter()
     r = update_run(run, capture, BuildConfig(labels="gt", clip="none"), uc, progress=False)
-    return {"seconds": round(time.perf_counter() - t0, 2), "steps": int(r.train.step),
+    secs = time.perf_counter() - t0
+    return {"seconds": round(secs, 2), "steps": int(r.train.step),
+            "fine_tune_s": round(float(r.train.seconds), 2),
+            "merge_s": round(secs - float(r.train.seconds), 2),  # label, carve, merge, write
             "seen": r.seen, "carved": r.carved, "kept": r.kept, "added": r.added,
             "relabelled": r.relabelled, "new_labels": list(r.new_labels),
             "peak_rss_mb": _hwm_mb()}  # fmt: skip
@@ -183,9 +188,13 @@ def summary(r: dict) -> list[str]:
         f"base build ({r['frames']['base']} frames): {base['seconds']:.1f} s "
         f"(labels {base['label_s']:.1f} s, {base['steps']} steps), peak RSS "
         f"{base['peak_rss_mb']:.0f} MB",
+        f"  {base.get('points', 0):,} labelled points; stop: {base.get('stop_reason')}; final "
+        f"losses {base.get('losses')}",
         f"update (+{r['frames']['more']} frames): {u['seconds']:.1f} s ({u['steps']} steps; "
         f"{u['seen']:,} seen, {u['carved']:,} carved, {u['added']:,} added), peak RSS "
         f"{u['peak_rss_mb']:.0f} MB",
+        f"  fine-tuning {u.get('fine_tune_s', float('nan')):.1f} s; labelling, carving, merging "
+        f"and writing {u.get('merge_s', float('nan')):.1f} s",
         f"rebuild ({r['frames']['base'] + r['frames']['more']} frames): {b['seconds']:.1f} s "
         f"(labels {b['label_s']:.1f} s, {b['steps']} steps), peak RSS {b['peak_rss_mb']:.0f} MB",
         f"update / rebuild: {r['ratio']:.1%} (target <= {r['target_ratio']:.0%}: "
