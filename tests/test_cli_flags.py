@@ -288,15 +288,7 @@ _TRAIN_EXEMPT = {
     },
     "HashGridConfig": {},
 }
-_LABEL_EXEMPT = {
-    # label.py's flags are still written by hand (it was being edited when they were
-    # generated): the fields it has no flag for yet
-    "BuildConfig": {"scene_pixel_stride": "no label flag yet (label.py not generated)"},
-    "RayConfig": {
-        "max_restarts": "no label flag yet (label.py not generated)",
-        "start_timeout": "no label flag yet (label.py not generated)",
-    },
-}
+_LABEL_EXEMPT = {"BuildConfig": {}, "RayConfig": {}}
 _UPDATE_BUILD = ("labels", "format", "stride", "label_frames", "num_labelled", "seed")
 CONFIGS = {
     "ingest": {

@@ -2,32 +2,48 @@
 
 from __future__ import annotations
 
-import math
+import argparse
 
-from clipfields.commands import stopping
+from clipfields.commands import _flags, stopping
 from clipfields.dataset import BuildConfig, RayConfig, build_dataset
 from clipfields.errors import ClipFieldsError
 from clipfields.labels.vocab import load_vocabulary
 
 HELP = "label a capture's pixels (ground truth, score maps, LabelMe, detectors) into a dataset"
 
-#: The library's names for what the options set (:func:`clipfields.cli.translate`).
-_BUILD = (
-    "labels format stride label_frames num_labelled seed text_encoder clip detector_model sam "
-    "detector_threshold background max_points_per_frame subsample depth_min depth_max "
-    "voxel_size frames_per_shard"
-)
-FLAGS = {
-    **{f"BuildConfig.{k}": "--" + k.replace("_", "-") for k in _BUILD.split()},
-    "BuildConfig.vocabulary": "--vocab",
-    "CaptureOptions.stride": "--stride",
-    "open_capture(format=...)": "--format",
-    "overwrite=True": "--overwrite",
-    "RayConfig.address": "--ray",
-    "RayConfig.workers": "--ray-workers",
-    "RayConfig.num_cpus": "--ray-num-cpus",
-    "RayConfig.num_gpus": "--ray-num-gpus",
+#: ``BuildConfig.vocabulary`` is ``--vocab`` (a file or comma-separated names).
+RENAME = {"vocabulary": "--vocab"}
+#: Help that says more than the field's docstring (``%`` is literal).
+_HELP = {
+    "labels": "gt | labelme:DIR | scores | owlv2 | owlvit | grounding-dino | detic",
+    "format": "capture format (default: auto-detect)",
+    "stride": "keep every N-th frame (default 1)",
+    "label_frames": "frames that carry labels (capture indices)",
+    "num_labelled": "label K frames drawn with --seed (default: every frame)",
+    "vocabulary": "label names: detector prompts (default ScanNet200) / allowed labels",
+    "clip": f"CLIP for view/region embeddings (default {BuildConfig.clip}; none: off)",
+    "detector_model": "detector weights: a hub id or a folder (default: the detector's own)",
+    "sam": "SAM turning detector boxes into masks (default: depth-aware box mask)",
+    "detector_threshold": "detector score threshold (default: the detector's own)",
+    "background": "name of the everything-else class (gt id 0, pixels no detection claims; "
+    f"default {BuildConfig.background!r}); --no-background: none",
+    "depth_min": "metres (default 0)",
+    "depth_max": "metres (default inf)",
+    "scene_pixel_stride": "the scene cloud uses every n-th pixel in each image direction "
+    "(default: about one sample per voxel, from the first frame)",
+    "voxel_size": "query resolution: the voxel the scene cloud is fused into, metres "
+    "(default: from the scene's size, 0.005 for a shelf bin, 0.02 for a room)",
 }
+_METAVAR = {"labels": "SOURCE", "label_frames": "I,J,K", "num_labelled": "K",
+            "vocabulary": "FILE|a,b,c", "text_encoder": "mpnet|minilm|PATH",
+            "clip": "NAME|PATH|none", "detector_model": "ID|PATH", "sam": "ID|PATH",
+            "background": "NAME", "voxel_size": "M"}  # fmt: skip
+#: Fields the command parses itself (a list from a string).
+_TYPES = {"label_frames": str, "vocabulary": str}
+_KW = {"help": _HELP, "metavar": _METAVAR, "types": _TYPES, "rename": RENAME}
+#: The frame fields (:func:`add_frame_arguments`, ``label`` and ``update``) and the rest.
+FRAME_FIELDS = ("format", "stride", "label_frames", "num_labelled", "seed")
+_REST = [f for f in BuildConfig.__dataclass_fields__ if f not in ("labels", *FRAME_FIELDS)]
 
 
 def frames(s: str) -> list[int]:
@@ -40,81 +56,68 @@ def frames(s: str) -> list[int]:
         ) from None
 
 
-def add_frame_arguments(p):
+def add_frame_arguments(p) -> dict[str, str]:
     """``--format``, ``--stride``, ``--label-frames`` / ``--num-labelled`` and ``--seed``: which
-    frames of a capture are read and which carry labels (``label`` and ``update``)."""
-    p.add_argument("--format", default=None, help="capture format (default: auto-detect)")
-    p.add_argument("--stride", type=int, default=1, help="keep every N-th frame")
+    frames of a capture are read and which carry labels (``label`` and ``update``); their
+    :func:`clipfields.cli.translate` table."""
+    flags = _flags.add_config_flags(p, BuildConfig, only=["format", "stride"], **_KW)
     g = p.add_mutually_exclusive_group()
-    g.add_argument("--label-frames", default=None, metavar="I,J,K",
-                   help="frames that carry labels (capture indices)")  # fmt: skip
-    g.add_argument("--num-labelled", type=int, default=None, metavar="K",
-                   help="label K frames drawn with --seed (default: every frame)")  # fmt: skip
-    p.add_argument("--seed", type=int, default=0)
+    flags |= _flags.add_config_flags(g, BuildConfig, only=["label_frames", "num_labelled"], **_KW)
+    flags |= _flags.add_config_flags(p, BuildConfig, only=["seed"], **_KW)
+    return flags
+
+
+def _options(p, output=None) -> dict[str, str]:
+    """Every flag of ``label`` but CAPTURE and ``--overwrite``: one per
+    :class:`~clipfields.dataset.BuildConfig` and :class:`~clipfields.dataset.RayConfig` field,
+    and ``--no-background``; ``output(p)`` adds ``-o`` after ``--labels``; their
+    :func:`clipfields.cli.translate` table."""
+    flags = _flags.add_config_flags(p, BuildConfig, only=["labels"], required=("labels",), **_KW)
+    if output is not None:
+        output(p)
+    flags |= add_frame_arguments(p)
+    cut = _REST.index("background") + 1
+    flags |= _flags.add_config_flags(p, BuildConfig, only=_REST[:cut], **_KW)
+    p.add_argument("--no-background", action="store_true",
+                   help="no everything-else class (ground-truth id 0 stays unlabelled)")  # fmt: skip
+    flags |= _flags.add_config_flags(p, BuildConfig, only=_REST[cut:], **_KW)
+    return flags
 
 
 def add_arguments(p):
 
-    d = BuildConfig()
     p.add_argument("capture", metavar="CAPTURE", help="capture folder or file")
-    p.add_argument("--labels", required=True, metavar="SOURCE",
-                   help="gt | labelme:DIR | scores | owlv2 | owlvit | grounding-dino | detic")  # fmt: skip
-    p.add_argument("-o", "--output", required=True, metavar="DATASET_DIR")
-    add_frame_arguments(p)
-    p.add_argument("--vocab", default=None, metavar="FILE|a,b,c",
-                   help="label names: detector prompts (default ScanNet200) / allowed labels")  # fmt: skip
-    p.add_argument("--text-encoder", default="mpnet", metavar="mpnet|minilm|PATH")
-    p.add_argument("--clip", default=d.clip, metavar="NAME|PATH|none",
-                   help=f"CLIP for view/region embeddings (default {d.clip}; none: off)")  # fmt: skip
-    p.add_argument("--detector-model", default=None, metavar="ID|PATH")
-    p.add_argument("--detector-threshold", type=float, default=None)
-    p.add_argument("--sam", default=None, metavar="ID|PATH",
-                   help="SAM turning detector boxes into masks (default: depth-aware box mask)")  # fmt: skip
-    p.add_argument("--background", default=d.background, metavar="NAME",
-                   help="name of the everything-else class (gt id 0, pixels no detection "
-                   f"claims; default {d.background!r}); --no-background: none")  # fmt: skip
-    p.add_argument("--no-background", dest="background", action="store_const", const=None,
-                   help="no everything-else class (ground-truth id 0 stays unlabelled)")  # fmt: skip
-    p.add_argument("--max-points-per-frame", type=int, default=d.max_points_per_frame)
-    p.add_argument("--subsample", type=float, default=d.subsample,
-                   help="keep each labelled pixel with this probability")  # fmt: skip
-    p.add_argument("--depth-min", type=float, default=0.0, help="metres")
-    p.add_argument("--depth-max", type=float, default=math.inf, help="metres")
-    p.add_argument("--voxel-size", type=float, default=d.voxel_size, metavar="M",
-                   help="query resolution: the voxel the scene cloud is fused into, metres "
-                        "(default: from the scene's size, 0.005 for a shelf bin, 0.02 for a "
-                        "room)")  # fmt: skip
-    p.add_argument("--frames-per-shard", type=int, default=d.frames_per_shard)
+    _options(p, lambda p: p.add_argument("-o", "--output", required=True, metavar="DATASET_DIR"))
     p.add_argument("--overwrite", action="store_true", help="discard what DATASET_DIR holds")
     add_ray_arguments(p)
 
 
-def add_ray_arguments(p):
-    """``--ray [ADDRESS]``, ``--ray-workers``, ``--ray-num-cpus``, ``--ray-num-gpus``: label the
-    chunks on Ray workers (:class:`~clipfields.dataset.RayConfig`; docs/ray.md)."""
+def add_ray_arguments(p) -> dict[str, str]:
+    """``--ray [ADDRESS]`` and a ``--ray-*`` flag for each other
+    :class:`~clipfields.dataset.RayConfig` field: label the chunks on Ray workers
+    (docs/ray.md); their :func:`clipfields.cli.translate` table."""
     d = RayConfig()
     g = p.add_argument_group("labelling on Ray (the clipfields[ray] extra; docs/ray.md)")
     g.add_argument("--ray", nargs="?", const="", default=None, metavar="ADDRESS",
                    help="label the chunks of frames on Ray workers; ADDRESS: a running cluster "
                    "(auto, HOST:6379, ray://HOST:10001), none: a local cluster started for "
                    "the run and stopped after it. Put it after CAPTURE (or --ray=ADDRESS)")  # fmt: skip
-    g.add_argument("--ray-workers", type=int, default=None, metavar="N",
-                   help=f"Ray workers, each loading the models once (default {d.workers})")  # fmt: skip
-    g.add_argument("--ray-num-cpus", type=float, default=None, metavar="C",
-                   help=f"CPUs each worker reserves (default {d.num_cpus:g})")  # fmt: skip
-    g.add_argument("--ray-num-gpus", type=float, default=None, metavar="G",
-                   help=f"GPUs each worker reserves; > 0: its models on CUDA (default "
-                   f"{d.num_gpus:g})")  # fmt: skip
+    flags = _flags.add_config_flags(
+        g, RayConfig, prefix="ray_", skip=("address",),
+        metavar={"workers": "N", "num_cpus": "C", "num_gpus": "G", "max_restarts": "N",
+                 "start_timeout": "S"},
+        help={"workers": f"Ray workers, each loading the models once (default {d.workers})",
+              "num_cpus": f"CPUs each worker reserves (default {d.num_cpus:g})",
+              "num_gpus": "GPUs each worker reserves; > 0: its models on CUDA (default "
+              f"{d.num_gpus:g})"},
+    )  # fmt: skip
+    return {"RayConfig.address": "--ray", **flags}
 
 
 def ray_config_from_args(args) -> RayConfig | None:
     """The :class:`~clipfields.dataset.RayConfig` of ``--ray`` and its options, or None (no
     ``--ray``: labelling in this process, Ray never imported)."""
-    given = {
-        k: getattr(args, f"ray_{k}")
-        for k in ("workers", "num_cpus", "num_gpus")
-        if getattr(args, f"ray_{k}") is not None
-    }
+    given = _flags.given(RayConfig, args, prefix="ray_", skip=("address",))
     if args.ray is None:
         if given:
             flag = "--ray-" + next(iter(given)).replace("_", "-")
@@ -123,6 +126,16 @@ def ray_config_from_args(args) -> RayConfig | None:
     rc = RayConfig(address=args.ray.strip() or None, **given)
     rc.check()
     return rc
+
+
+#: The library's names for what the options set (:func:`clipfields.cli.translate`).
+FLAGS = {
+    **_options(argparse.ArgumentParser(add_help=False)),
+    **add_ray_arguments(argparse.ArgumentParser(add_help=False)),
+    "CaptureOptions.stride": "--stride",
+    "open_capture(format=...)": "--format",
+    "overwrite=True": "--overwrite",
+}
 
 
 def format_summary(s: dict) -> str:
@@ -151,31 +164,19 @@ def format_summary(s: dict) -> str:
 
 
 def config_from_args(args):
-    """The :class:`~clipfields.dataset.BuildConfig` the parsed options describe."""
+    """The :class:`~clipfields.dataset.BuildConfig` the parsed options describe: its defaults
+    with the fields whose flags were given."""
 
     if args.background is not None and not args.background.strip():
         raise ClipFieldsError("--background needs a non-empty name (or use --no-background)")
-    return BuildConfig(
-        labels=args.labels,
-        format=args.format,
-        stride=args.stride,
-        label_frames=None if args.label_frames is None else frames(args.label_frames),
-        num_labelled=args.num_labelled,
-        seed=args.seed,
-        vocabulary=load_vocabulary(args.vocab),
-        text_encoder=args.text_encoder,
-        clip=args.clip,
-        detector_model=args.detector_model,
-        sam=args.sam,
-        detector_threshold=args.detector_threshold,
-        background=None if args.background is None else args.background.strip(),
-        max_points_per_frame=args.max_points_per_frame,
-        subsample=args.subsample,
-        depth_min=args.depth_min,
-        depth_max=args.depth_max,
-        voxel_size=args.voxel_size,
-        frames_per_shard=args.frames_per_shard,
-    )
+    over = {"vocabulary": load_vocabulary(args.vocab)}
+    if args.label_frames is not None:
+        over["label_frames"] = frames(args.label_frames)
+    if args.background is not None:
+        over["background"] = args.background.strip()
+    if getattr(args, "no_background", False):
+        over["background"] = None
+    return _flags.config_from_args(BuildConfig, args, rename=RENAME, **over)
 
 
 def run(args) -> int:
