@@ -14,8 +14,9 @@ returns the numbers (``python -m benchmarks.runner`` part ``room``). Two scenes:
   smoke test of the stages: its sizes and times are not the paper field's).
 - ``kitchen``: the 1000-frame 7-Scenes RedKitchen (no labels: three depth-band masks on 20
   labelled frames, :class:`~benchmarks.dataset.DepthBandSource`; a scale test, its
-  answers mean nothing), at 2 cm (pinned: the automatic voxel would be 1 cm). ``--quick``: every
-  20th frame, the compact field.
+  answers mean nothing), at 2 cm (pinned: the automatic voxel would be 1 cm). ``--quick`` leaves
+  it out (the CI smoke test runs the stages on the apartment; the kitchen's are the same code)
+  unless asked for with ``--only kitchen``: then every 20th frame, the compact field.
 
 For each, in its own child process (so each peak RSS is that stage's alone; the figure is
 ``VmHWM`` of ``/proc/self/status``, the peak resident set of the process including the pages
@@ -359,6 +360,7 @@ def child_refuse(capture: str, src_run: str, dst_run: str, voxel: float) -> dict
     t0 = time.perf_counter()
     res = ingest(cap, voxel_size=voxel, pixel_stride=pixel_stride_for(cap.read(0), voxel))
     atomic_save_safetensors(RunFolder(dst_run).scene, {"xyz": res.xyz, "rgb": res.rgb})
+    RunFolder(dst_run).record_scene()  # a scene replaced on purpose: its checksum recorded
     return {"voxel_m": voxel, "scene_points": res.points_out,
             "seconds": round(time.perf_counter() - t0, 2), "peak_rss_mb": _hwm_mb()}  # fmt: skip
 
@@ -475,7 +477,8 @@ def run(
     with tempfile.TemporaryDirectory(prefix="cf-bench-room-") as tmp:
         work = Path(keep) if keep else Path(tmp)
         work.mkdir(parents=True, exist_ok=True)
-        for scene in ("apartment", "kitchen"):
+        # --quick: the apartment alone unless another scene is asked for (CI's time)
+        for scene in ("apartment", "kitchen") if only or not quick else ("apartment",):
             if only in (None, scene):
                 out[scene] = bench_scene(scene, quick, work, limits)
     out["seconds"] = round(time.perf_counter() - t0, 1)

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import re
+from pathlib import Path
 
 import pytest
 
@@ -133,3 +134,20 @@ def test_the_table_has_a_row_per_capture():
     assert lines[0].split() == ["capture", "status", "points", "steps", "seconds", "error"]
     assert lines[2].split() == ["kitchen", "ok", "1200", "50", "3.5"]
     assert lines[3].split() == ["b", "failed", "0.1", "/x:", "no", "such", "capture"]
+
+
+def test_the_docs_manifest_example_is_read(tmp_path):
+    """docs/formats.md's build-many example (TOML) reads as its two captures with the defaults
+    applied and each capture's own options."""
+    import re
+
+    from clipfields.commands.build_many import read_manifest
+
+    text = (Path(__file__).parents[1] / "docs" / "formats.md").read_text()
+    (body,) = [b for b in re.findall(r"```toml\n(.*?)```", text, re.S) if "[[captures]]" in b]
+    (tmp_path / "builds.toml").write_text(body)
+    jobs = read_manifest(tmp_path / "builds.toml")
+    assert [j.name for j in jobs] == ["kitchen", "office-2"]
+    kitchen, office = (" ".join(j.argv) for j in jobs)
+    assert "--labels gt" in kitchen and "--steps 300" in kitchen and "--label-frames" in kitchen
+    assert "--minutes 5" in office and "--no-instance" in office and "--num-labelled 40" in office

@@ -305,10 +305,15 @@ def test_docs_manifest_examples_use_known_keys():
     text = (Path(__file__).parents[2] / "docs" / "formats.md").read_text()
     blocks = re.findall(r"```(json|toml)\n(.*?)```", text, re.S)
     assert {b[0] for b in blocks} == {"json", "toml"}
+    checked = 0
     for kind, body in blocks:
         m = json.loads(body) if kind == "json" else tomllib.loads(body)
+        if "captures" in m:  # build-many's manifest of captures (tests/test_cli_build_many.py)
+            continue
+        checked += 1
         assert set(m) <= KEYS, set(m) - KEYS
         assert {"rgb", "depth", "poses", "intrinsics"} <= set(m)
+    assert checked >= 2
 
 
 def test_docs_json_example_runs(tmp_path):

@@ -11,6 +11,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from clipfields.errors import ClipFieldsError, RunError
+from clipfields.files import atomic_write_json, sha256_file
 from clipfields.runs._json import read_json
 
 RUN_VERSION = 1
@@ -184,6 +185,16 @@ class RunFolder(_Folder):
             if run.is_finished():
                 return run
         return self
+
+    def record_scene(self) -> None:
+        """Record the sha256 of the run's current ``scene.safetensors`` in ``state.json``
+        (atomically), after the scene was replaced on purpose (the same field over another
+        cloud of the same place); loading verifies the scene against this record."""
+        state = read_json(self.state)
+        if not isinstance(state, dict) or not isinstance(state.get("sha256"), dict):
+            raise RunError(f"{self.state}: no checksum record to update")
+        state["sha256"][SCENE_FILE] = sha256_file(self.scene)
+        atomic_write_json(self.state, state)
 
     def recorded_sha256(self, name: str = MODEL_FILE) -> str | None:
         """The sha256 ``state.json`` recorded for file ``name`` when it was saved (None: no

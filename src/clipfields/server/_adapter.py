@@ -113,11 +113,11 @@ def prepare_memory(memory, warm: bool = True):
 
 def folder_stamp(*folders) -> tuple:
     """What says a served memory's files are the ones it was loaded from: for each folder, its
-    inode (``export --overwrite`` swaps in a new folder) and each file's name, inode, size and
-    modification time (``cp new/* mem/`` rewrites files in place), for the files directly in
-    it and in its ``cache/`` (names starting with ``.``, locks and temp files, left out).
-    About 20 ``stat`` calls: cheap enough for every request. A folder that cannot be read
-    stamps as ``None``."""
+    inode (an export with ``overwrite=True`` swaps in a new folder) and each file's name, inode,
+    size and modification time (``cp new/* mem/`` rewrites files in place), for the files
+    directly in it and in its ``cache/`` (names starting with ``.``, locks and temp files,
+    left out). About 20 ``stat`` calls: cheap enough for every request. A folder that cannot be
+    read stamps as ``None``."""
     out = []
     for folder in folders:
         folder = Path(folder)

@@ -130,9 +130,9 @@ def create_app(
         watch_folder: the folder ``memory`` was loaded from (:func:`~clipfields.server.serve`
             gives it): every request first checks its files are still those
             (:class:`~clipfields.server._adapter.MemoryWatch`); once they changed (an
-            ``export --overwrite`` onto it, a ``cp`` into it) requests get 503 while the folder
-            is loaded again, whole, on a heavy worker, and then the new memory is served.
-            None: not watched.
+            export with ``overwrite=True`` onto it, a ``cp`` into it) requests get 503 while
+            the folder is loaded again, whole, on a heavy worker, and then the new memory is
+            served. None: not watched.
 
     Returns:
         The app, wrapped in :class:`Guard` (token and body-size checks before the body is read;
