@@ -146,18 +146,20 @@ def run(quick: bool = False) -> dict:
     return result
 
 
-def compare_layouts(rounds: int = 3, reps: int = 12) -> dict:
-    """Forward+backward of the paper grid with line-aligned level offsets (the default) and
-    without (``line_align=False``, the layout of runs saved before it), interleaved in one
-    process so that both see the same machine; median ms per round, and the mean ratio."""
+def compare_layouts(rounds: int = 3, reps: int = 12, *, grid: dict | None = None,
+                    warmup: int = 3) -> dict:  # fmt: skip
+    """Forward+backward of the paper grid (or ``HashGridConfig(**grid)``) with line-aligned
+    level offsets (the default) and without (``line_align=False``, the layout of runs saved
+    before it), interleaved in one process so that both see the same machine; median ms per
+    round, and the mean ratio."""
 
     out: dict = {"aligned": [], "unaligned": []}
     for _ in range(rounds):
         for name, align in (("unaligned", False), ("aligned", True)):
-            grid = HashGrid(HashGridConfig(line_align=align), backend="cpp")
-            cpp.use_hugepages_(grid.table)
-            out[name].append(_time_grid(grid, reps, warmup=3)["forward_backward"]["median_ms"])
-            del grid
+            g = HashGrid(HashGridConfig(**(grid or {}), line_align=align), backend="cpp")
+            cpp.use_hugepages_(g.table)
+            out[name].append(_time_grid(g, reps, warmup=warmup)["forward_backward"]["median_ms"])
+            del g
     out["aligned_over_unaligned"] = statistics.mean(
         a / u for a, u in zip(out["aligned"], out["unaligned"], strict=True)
     )
