@@ -151,3 +151,14 @@ def test_the_docs_manifest_example_is_read(tmp_path):
     kitchen, office = (" ".join(j.argv) for j in jobs)
     assert "--labels gt" in kitchen and "--steps 300" in kitchen and "--label-frames" in kitchen
     assert "--minutes 5" in office and "--no-instance" in office and "--num-labelled 40" in office
+
+
+def test_false_turns_an_on_by_default_switch_off(tmp_path):
+    """``instance_head = false`` in a manifest is ``--no-instance-head`` (it was dropped, and
+    the head stayed on); ``false`` for a plain switch is its default: no word."""
+    from clipfields.commands.build_many import read_manifest
+
+    (tmp_path / "m.toml").write_text('[[captures]]\ncapture = "c"\nout = "r"\n'
+                                     "labels = \"gt\"\ninstance_head = false\noverwrite = false\n")  # fmt: skip
+    (job,) = read_manifest(tmp_path / "m.toml")
+    assert "--no-instance-head" in job.argv and "--overwrite" not in job.argv

@@ -83,9 +83,13 @@ def add_arguments(p):
                    help="GPUs each capture's task reserves (default 0)")  # fmt: skip
 
 
-def _value_args(flag: str, value, where: str) -> list[str]:
+def _value_args(flag: str, value, where: str, options=frozenset()) -> list[str]:
+    """The command-line words of option ``flag`` set to ``value``; ``options``: the parser's
+    option strings (``false`` for a ``--x/--no-x`` flag is ``--no-x``, for a plain switch
+    nothing)."""
     if isinstance(value, bool):
-        return [flag] if value else []
+        off = "--no-" + flag[2:]
+        return [flag] if value else [off] if off in options else []
     if isinstance(value, (list, tuple)):
         if not all(isinstance(v, (int, float, str)) and not isinstance(v, bool) for v in value):
             raise ClipFieldsError(f"{where}: a list of numbers or names, got {value!r}")
@@ -135,6 +139,7 @@ def read_manifest(path: str | Path) -> list[Job]:
     root = path.resolve().parent
     parser = build_parser()
     known = {a.dest for a in parser._actions if a.option_strings}
+    options = {o for a in parser._actions for o in a.option_strings}
     exclusive = [{a.dest for a in g._group_actions} for g in parser._mutually_exclusive_groups]
     jobs, names = [], set()
     for k, entry in enumerate(caps):
@@ -163,7 +168,7 @@ def read_manifest(path: str | Path) -> list[Job]:
             if key in NOT_OPTIONS or key not in known:
                 raise ClipFieldsError(f"{where}: '{key}' is not an option of clipfields build")
             flag = "--" + key.replace("_", "-")
-            argv += _value_args(flag, v, f"{where}: '{key}'")
+            argv += _value_args(flag, v, f"{where}: '{key}'", options)
         try:
             args = parser.parse_args(argv)
             _train.configs_from_args(args)
