@@ -263,7 +263,7 @@ class ChunkLabeller:
                 for k, v in st.buf.items()
             }
         for j in st.scene_jobs:
-            j.result()  # re-raises a fusion error here
+            _result(j)  # re-raises a fusion error here
         keys, sums = st.grid.sums()  # exact sums: the chunks merge into the one-pass grid
         dim = 0 if self.clip_encoder is None else self.clip_encoder.dim
         emb = np.concatenate(st.views_emb).astype(np.float32) if st.views_emb else None
@@ -339,6 +339,16 @@ def _fuse(grid, frame, voxel_size, scene_stride, rays) -> None:
     grid.add_reduced(keys, acc)
 
 
+def _result(f):
+    """``f.result()``, waited for by polling: a Ctrl-C that lands while ``Future.result`` waits
+    on its condition can leave the condition's lock released and raise "cannot release
+    un-acquired lock" instead of KeyboardInterrupt (a CI run's label signal test did); a sleep
+    is interrupted cleanly."""
+    while not f.done():
+        time.sleep(0.002)
+    return f.result()
+
+
 def _prefetch(read, ids, pool, ahead: int = 4):
     """Yield ``read(i)`` for ``ids`` in order, decoding up to ``ahead`` frames in ``pool``."""
     q = deque()
@@ -352,4 +362,4 @@ def _prefetch(read, ids, pool, ahead: int = 4):
         nxt = next(it, None)
         if nxt is not None:
             q.append(pool.submit(read, nxt))
-        yield f.result()
+        yield _result(f)
