@@ -16,6 +16,29 @@ from pathlib import Path
 #: its path to import ``benchmarks``, whatever its working directory.
 ROOT = Path(__file__).resolve().parent.parent
 
+#: Set to ``"1"`` in a ``--quick`` part's environment by :mod:`benchmarks.runner`: the stages a
+#: part runs each in a fresh interpreter (:func:`benchmarks.room.run_child`,
+#: :func:`benchmarks.dataset.build_in_child`), so that each peak RSS is its own, run in the
+#: part's process instead. A quick run checks the plumbing and its numbers mean nothing; the
+#: ~2.5 s an interpreter takes to import torch and clipfields was most of its time (15 stages
+#: in ``room`` alone). Peak RSS figures are then the part's high-water mark so far.
+INLINE_ENV = "CLIPFIELDS_BENCH_INLINE"
+
+
+def inline_stages() -> bool:
+    """Whether stages run in this process (:data:`INLINE_ENV`)."""
+    return os.environ.get(INLINE_ENV) == "1"
+
+
+def eval_stage(expr: str, modules: tuple[str, ...]):
+    """Evaluate a stage's call ``expr`` (a Python expression over the ``benchmarks`` modules
+    ``modules``) in this process, its value through JSON as a child's comes back."""
+    import importlib
+    import json
+
+    ns = {m: importlib.import_module(f"benchmarks.{m}") for m in modules}
+    return json.loads(json.dumps(eval(expr, ns), default=float))  # noqa: S307 (our own calls)
+
 
 def child_env(**extra: str) -> dict[str, str]:
     """The environment of a child interpreter that imports ``benchmarks`` (a part run apart, so

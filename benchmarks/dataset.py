@@ -29,7 +29,7 @@ import subprocess
 import sys
 import tempfile
 
-from benchmarks import child_env
+from benchmarks import child_env, eval_stage, inline_stages
 from clipfields.dataset import BuildConfig, build_dataset
 from clipfields.labels import LabelInstance, LabelSource
 from clipfields.paths import sample_scene
@@ -109,7 +109,10 @@ def _child(capture: str, out: str, config: dict) -> dict:
 
 def _in_child(call: str, what: str) -> dict:
     """Run ``call`` (a Python expression on ``benchmarks``'s modules returning a JSON-able
-    value) in a fresh interpreter; returns its value."""
+    value) in a fresh interpreter (in this process for a quick run:
+    :func:`benchmarks.inline_stages`); returns its value."""
+    if inline_stages():
+        return eval_stage(call, ("dataset", "models"))
     code = (
         "import json; from benchmarks import dataset, models; "
         f"print('RESULT ' + json.dumps({call}))"

@@ -56,7 +56,7 @@ import time
 from pathlib import Path
 
 import clipfields
-from benchmarks import child_env
+from benchmarks import child_env, eval_stage, inline_stages
 from benchmarks.apartment import APARTMENT_CLASSES, build_apartment, write_apartment
 from benchmarks.dataset import DepthBandSource
 from benchmarks.limits import memory_bandwidth
@@ -333,7 +333,10 @@ sys.stdout.write("\\n@@RESULT@@" + json.dumps({module}.{call}, default=float))
 
 def run_child(module: str, call: str) -> dict:
     """Run ``benchmarks.<module>.<call>`` in a fresh interpreter (so its peak RSS is its
-    own) and return its JSON value; the bench parts' one way to run a stage apart."""
+    own) and return its JSON value; the bench parts' one way to run a stage apart (in this
+    process for a quick run: :func:`benchmarks.inline_stages`)."""
+    if inline_stages():
+        return eval_stage(f"{module}.{call}", (module,))
     # passive OpenMP waiting, as the CLI sets it (clipfields.cli): with the default spinning,
     # an mpnet query ran many times slower on the busy 2-core machine
     env = child_env(OMP_WAIT_POLICY=os.environ.get("OMP_WAIT_POLICY", "PASSIVE"))

@@ -22,7 +22,7 @@ import sys
 import time
 from pathlib import Path
 
-from benchmarks import child_env
+from benchmarks import INLINE_ENV, child_env
 from benchmarks import limits as _limits
 from benchmarks import query as _query
 from benchmarks.train import POINTS_PER_S_AIM
@@ -473,7 +473,7 @@ def _run_part(part: str, quick: bool, limits: dict, out_dir: Path) -> dict:
         input=json.dumps(limits),
         capture_output=True,
         text=True,
-        env=child_env(),
+        env=child_env(**({INLINE_ENV: "1"} if quick else {})),
     )
     out = proc.stdout
     if proc.returncode != 0 or "@@RESULT@@" not in out:

@@ -171,10 +171,11 @@ def landed(line: str) -> str:
     )
 
 
+# Each signal with each checkpoint interval, twice, at random moments (12 trials before the CI
+# time budget of issue 26; the label and build trials below cover the other commands).
 TRAIN_TRIALS = [(s, seed, every) for seed, (s, every) in enumerate(
     [("INT", 25), ("TERM", 25), ("INT", 1000), ("TERM", 1000), ("INT", 25), ("TERM", 25),
-     ("INT", 1000), ("TERM", 1000), ("TERM", 25), ("INT", 25), ("INT", 1000),
-     ("TERM", 1000)])]  # fmt: skip
+     ("INT", 1000), ("TERM", 1000)])]  # fmt: skip
 
 
 @pytest.mark.parametrize("sig_name, seed, every", TRAIN_TRIALS)
