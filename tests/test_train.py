@@ -403,27 +403,39 @@ def test_bench_structure_on_a_tiny_field():
     assert "points/s" in format_result(r)
 
 
-APC_TRAIN = dict(steps=60, checkpoint_every=0)  # with TrainConfig.preset("fast")
+APC_TRAIN = dict(steps=40, checkpoint_every=0)  # with TrainConfig.preset("fast"): 40 steps
+# took the loss from 9.37 to 0.14 and the held-out accuracy to 0.99 (bf16 and fp32, 2026-12-25)
+
+
+@pytest.fixture(scope="module")
+def apc_three_views(apc_path, tmp_path_factory):
+    """The APC dataset of frames 0, 5, 10 (trained) and 3, 12 (held out), ground-truth labels,
+    objects only (no background class: the held-out accuracy is over the 4 objects); built
+    once for both precisions."""
+    from clipfields.dataset import BuildConfig, build_dataset, load_dataset
+
+    tmp = tmp_path_factory.mktemp("apc-three-views")
+    cfg = BuildConfig(labels="gt", label_frames=[0, 5, 10, 3, 12], clip="none", background=None)
+    build_dataset(apc_path, tmp / "built", cfg, progress=False)
+    ds = load_dataset(tmp / "built")
+    ds.meta["heldout_frames"] = [3, 12]
+    save_dataset(ds, tmp / "ds")
+    return tmp / "ds"
 
 
 @pytest.mark.slow
 # ``auto`` is bf16 where the CPU has bf16 units and fp32 elsewhere: there it would train the
 # fp32 run twice (what ``auto`` resolves to is tested in tests/test_cpu.py)
 @pytest.mark.parametrize("precision", ["auto", "fp32"] if cpu.has_bf16() else ["fp32"])
-def test_apc_three_views_converges(apc_path, tmp_path, precision):
+def test_apc_three_views_converges(apc_three_views, tmp_path, precision):
     """The paper's field and losses on 3 ground-truth-labelled APC views (frames 0, 5, 10);
     frames 3 and 12 are held out: their points are never trained on, only scored. ``auto``
     is bf16 where the CPU has bf16 units; ``fp32`` runs the fused heads everywhere."""
-    from clipfields.dataset import BuildConfig, build_dataset, load_dataset
+    from clipfields.dataset import load_dataset
     from clipfields.train import read_run_config
 
-    # objects only (no background class): the held-out accuracy below is over the 4 objects
-    cfg = BuildConfig(labels="gt", label_frames=[0, 5, 10, 3, 12], clip="none", background=None)
-    build_dataset(apc_path, tmp_path / "built", cfg, progress=False)
-    ds = load_dataset(tmp_path / "built")
-    ds.meta["heldout_frames"] = [3, 12]
-    save_dataset(ds, tmp_path / "ds")
-    res = train(tmp_path / "ds", tmp_path / "run",
+    ds = load_dataset(apc_three_views)
+    res = train(apc_three_views, tmp_path / "run",
                 TrainConfig.preset("fast", precision=precision, **APC_TRAIN), FieldConfig(),
                 progress=False)  # fmt: skip
     first, last = np.mean(res.history[:5]), np.mean(res.history[-5:])
