@@ -31,7 +31,7 @@ import threading
 import warnings
 
 from clipfields._version import __version__
-from clipfields.errors import ClipFieldsError
+from clipfields.errors import ClipFieldsError, StoreNotCachedWarning
 
 COMMANDS = [
     "ingest",
@@ -150,7 +150,8 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
             conflict_handler=getattr(mod, "CONFLICT_HANDLER", "error"),
         )
         mod.add_arguments(p)
-        p.set_defaults(_run=mod.run, _flags=getattr(mod, "FLAGS", {}))
+        p.set_defaults(_run=mod.run, _flags=getattr(mod, "FLAGS", {}),
+                       _one_shot=getattr(mod, "ONE_SHOT", False))  # fmt: skip
     return parser
 
 
@@ -249,7 +250,15 @@ def _main(argv: list[str]) -> int:
 
     warnings.showwarning = show_translated
     try:
-        return int(args._run(args) or 0)
+        with warnings.catch_warnings():
+            if args._one_shot:  # without its cache each call would compute the store anew
+                warnings.simplefilter("error", StoreNotCachedWarning)
+            return int(args._run(args) or 0)
+    except StoreNotCachedWarning as e:
+        print(f"error: {e.reason}; the memory's feature cache could not be written: free some "
+              "space and run the command again (without the cache, every call computes the "
+              "whole feature store)", file=sys.stderr)  # fmt: skip
+        return 2
     except ClipFieldsError as e:
         # one line, even when the message quotes a multi-line library error (torch's size
         # mismatch lists, for one)

@@ -52,6 +52,18 @@ class DiskFullError(ClipFieldsError):
     byte of it is mapped (the space is reserved up front), with its temp file removed."""
 
 
+class StoreNotCachedWarning(UserWarning):
+    """A run's feature store could not be written to its cache (no space left on the device):
+    it is computed in RAM for this process, which goes on answering (the server, the viewer,
+    a Python program). ``reason`` is the :class:`DiskFullError`'s message. The one-shot
+    commands (``query``, ``localize``, ``segment``, ``goto``) end with it as their ``error:``
+    line instead: each call would compute the whole store again."""
+
+    def __init__(self, message: str, reason: str = ""):
+        super().__init__(message)
+        self.reason = reason or message
+
+
 def bad_option(name: str, value, want: str):
     """Raise the one-line :class:`ClipFieldsError` for a bad configuration value, naming its
     Python field (``"TrainConfig.steps"``). The library never names command-line flags; the

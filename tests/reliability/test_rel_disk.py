@@ -318,3 +318,24 @@ def test_a_query_cache_on_a_real_full_disk_is_kept_in_memory(small_run, small_di
         q = np.ones((1, ref.heads[h].dim), np.float32)
         assert np.array_equal(store.heads[h].scores(q), ref.heads[h].scores(q)), h
     count("disk full: cases (real tmpfs)")
+
+
+@pytest.mark.slow
+def test_a_query_whose_cache_cannot_be_written_is_one_error(demo_run_dir, small_disk):
+    """``clipfields query`` of a copy of the demo run (without ``cache/``) on a full tmpfs: one
+    error line naming the full disk (a one-shot command would compute the store again on every
+    call; the library, above, and the server answer from RAM), no temp file, no cache left
+    half-written; with room, the same command answers and caches."""
+    subprocess.run(["mount", "-o", "remount,size=512m", str(small_disk)], check=True)
+    run = small_disk / "run"
+    shutil.copytree(demo_run_dir, run, ignore=shutil.ignore_patterns("cache", "optimizer.*"))
+    _fill_to(small_disk, 0)
+    line = one_line(_cli("query", run, "tissue box"))
+    print("\n" + line)
+    assert "no space left on device" in line and "feature cache could not be written" in line
+    assert not temps(small_disk) and not list((run / "cache").glob("points-*"))
+    subprocess.run(["mount", "-o", "remount,size=512m", str(small_disk)], check=True)
+    p = _cli("query", run, "tissue box")
+    assert p.returncode == 0 and "Traceback" not in p.stderr, p.stderr[-3000:]
+    assert list((run / "cache").glob("points-*.safetensors"))
+    count("disk full: cases (real tmpfs)")

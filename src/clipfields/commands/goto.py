@@ -12,6 +12,10 @@ from clipfields.errors import ClipFieldsError
 from clipfields.memory import load
 from clipfields.navigation import LookAtConfig
 
+#: A one-shot command: a feature cache that cannot be written (a full disk) ends it with its
+#: error line (clipfields.cli, StoreNotCachedWarning), not an answer computed in RAM.
+ONE_SHOT = True
+
 HELP = (
     "Plan where a mobile robot should stand and look to see TEXT (its best object's centroid and "
     "box) or a point --xyz; refuses TEXT the memory says is not in the scene unless --anyway."

@@ -5,6 +5,10 @@ from __future__ import annotations
 from clipfields.commands.query import add_output_arguments, clip_factory, emit
 from clipfields.memory import load, load_image
 
+#: A one-shot command: a feature cache that cannot be written (a full disk) ends it with its
+#: error line (clipfields.cli, StoreNotCachedWarning), not an answer computed in RAM.
+ONE_SHOT = True
+
 HELP = "Find what an image shows in a trained run (CLIP image vs the visual head)."
 
 

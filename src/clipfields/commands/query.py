@@ -9,6 +9,10 @@ from clipfields.encoders import ClipEncoder
 from clipfields.errors import ClipFieldsError
 from clipfields.memory import load, not_found_reason
 
+#: A one-shot command: a feature cache that cannot be written (a full disk) ends it with its
+#: error line (clipfields.cli, StoreNotCachedWarning), not an answer computed in RAM.
+ONE_SHOT = True
+
 HELP = (
     "Answer a text query over a trained run: whether it is there, the ranked objects, the best "
     "3D point inside the best object, top-k points, heatmaps."

@@ -12,6 +12,10 @@ from clipfields.io import open_capture
 from clipfields.memory import load
 from clipfields.render import save_png, segmentation_image
 
+#: A one-shot command: a feature cache that cannot be written (a full disk) ends it with its
+#: error line (clipfields.cli, StoreNotCachedWarning), not an answer computed in RAM.
+ONE_SHOT = True
+
 HELP = "Segment one frame of a capture with a trained run (open vocabulary)."
 
 

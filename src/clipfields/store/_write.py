@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from clipfields.errors import DiskFullError, RunError
+from clipfields.errors import DiskFullError, RunError, StoreNotCachedWarning
 from clipfields.files import atomic_write_bytes, sha256_file
 from clipfields.store._format import (
     CACHE_VERSION,
@@ -278,8 +278,9 @@ def cached_store(
                 Path(tmp).unlink(missing_ok=True)
             return store, field
     except DiskFullError as e:  # no room for the cache: the store in RAM, for this process
-        warnings.warn(f"{e}; the feature store is kept in memory instead (not cached: free "
-                      "some space to cache it)", UserWarning, stacklevel=2)  # fmt: skip
+        warnings.warn(StoreNotCachedWarning(
+            f"{e}; the feature store is kept in memory instead (not cached: free some space to "
+            "cache it)", str(e)), stacklevel=2)  # fmt: skip
         return write_store(None, field, xyz, config, meta, progress=progress), field
     if digest is not None:
         atomic_write_bytes(Path(digest), (sha256_file(path) + "\n").encode())
