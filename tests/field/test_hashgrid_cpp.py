@@ -213,6 +213,25 @@ def test_build_dir_is_keyed_by_source(ext):
     assert (d / "clipfields_hashgrid.so").exists()
 
 
+def test_a_baton_left_by_a_killed_build_does_not_hang_the_next_load(ext):
+    """A process killed while torch built or checked the extension leaves torch's ``lock``
+    file in the build folder; torch alone would make every later start wait on it forever (a
+    cancelled CI run did). The next load removes it, under the flock a dead holder cannot keep."""
+    import fcntl
+    import subprocess
+    import sys
+
+    d = cpp.build_dir()
+    with open(d / ".clipfields-build.lock", "a") as f:  # as a builder holding it would, then dies
+        fcntl.flock(f, fcntl.LOCK_EX)
+        (d / cpp.TORCH_BATON).touch()
+    code = "from clipfields.field import cpp; cpp.load_extension(); print('loaded')"
+    # (the timeout only turns a hang into a failure)
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0 and p.stdout.strip() == "loaded", p.stderr[-2000:]
+    assert not (d / cpp.TORCH_BATON).exists()
+
+
 def test_auto_backend_picks_cpp(ext):
     assert HashGrid(SMALL, backend="auto").backend == "cpp"
 

@@ -42,6 +42,7 @@ backend for that).
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import os
 import shutil
@@ -88,6 +89,29 @@ def build_dir() -> Path:
     return cache_dir() / "torch_extensions" / h.hexdigest()[:16]
 
 
+#: torch's own build lock in a build folder (``torch.utils.cpp_extension``'s ``FileBaton``): a
+#: file that exists while a process builds, removed when it is done, waited on by the others.
+TORCH_BATON = "lock"
+
+
+@contextlib.contextmanager
+def _build_lock(d: Path):
+    """Hold ``d/.clipfields-build.lock`` (an ``flock``: the kernel drops it when its holder
+    dies) around torch's build and load. torch's baton file outlives a process killed while it
+    built (SIGKILL, a CI job cancelled): every later start then waited on it forever, silently.
+    Every clipfields process takes this lock first, so a baton found while holding it was left
+    by a dead builder and is removed."""
+    import fcntl
+
+    with open(d / ".clipfields-build.lock", "a") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            (d / TORCH_BATON).unlink(missing_ok=True)
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
 def load_extension():
     """Build (first call) or load the C++ extension; returns the module.
 
@@ -116,14 +140,15 @@ def load_extension():
         d = build_dir()
         d.mkdir(parents=True, exist_ok=True)
         try:
-            _ext = load(
-                name="clipfields_hashgrid",
-                sources=[str(s) for s in _SOURCES],
-                extra_cflags=list(_CFLAGS),  # load() appends to the lists it gets
-                extra_ldflags=list(_LDFLAGS),
-                build_directory=str(d),
-                verbose=False,
-            )
+            with _build_lock(d):
+                _ext = load(
+                    name="clipfields_hashgrid",
+                    sources=[str(s) for s in _SOURCES],
+                    extra_cflags=list(_CFLAGS),  # load() appends to the lists it gets
+                    extra_ldflags=list(_LDFLAGS),
+                    build_directory=str(d),
+                    verbose=False,
+                )
         except Exception as e:  # compiler errors surface as RuntimeError / CalledProcessError
             lines = str(e).strip().splitlines()
             msg = [ln for ln in lines if "error" in ln.lower()][:6] or lines[-8:]
