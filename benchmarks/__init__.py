@@ -12,6 +12,12 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+from clipfields.cli import exit_on_signals_while_starting
+
+# `python -m benchmarks.runner` runs this first: a signal while the runner imports torch and the
+# library is one `interrupted:` line (clipfields.cli.run_script takes over when the work starts)
+exit_on_signals_while_starting("benchmarks.runner")
+
 #: The folder that holds this package (the repository root): what a child interpreter needs on
 #: its path to import ``benchmarks``, whatever its working directory.
 ROOT = Path(__file__).resolve().parent.parent

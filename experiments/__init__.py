@@ -28,9 +28,11 @@ reports: tables and plots).
 
 # First, before torch loads (the imports below load it, and `python -m experiments` imports this
 # package before its __main__): the CLI's threading policy, as the old `clipfields eval` ran with.
-from clipfields.cli import set_threading_policy
+from clipfields.cli import exit_on_signals_while_starting, set_threading_policy
 
 set_threading_policy()
+# and a signal while the imports below run is one `interrupted:` line (run_script takes over)
+exit_on_signals_while_starting("experiments")
 
 from experiments._methods import (  # noqa: E402
     METHODS,

@@ -187,6 +187,28 @@ def _interrupted(e: BaseException, when: str = "") -> int:
     return 128 + int(signum)
 
 
+def exit_on_signals_while_starting(module: str) -> None:
+    """For ``python -m module`` (a script that ends in :func:`run_script`), called first thing
+    in its package: until :func:`run_script` takes over, SIGINT or SIGTERM ends the process at
+    once with one ``interrupted:`` line and exit 128 + its number, as a command's start does.
+    A script's imports (torch, the library: seconds) write nothing, and a KeyboardInterrupt
+    raised among them would be a traceback. Does nothing in any other process (the package
+    imported by a test or another program: ``sys.orig_argv`` names the module run)."""
+    argv = list(getattr(sys, "orig_argv", []))
+    i = argv.index("-m") if "-m" in argv else -1
+    if i < 0 or argv[i + 1 : i + 2] != [module]:
+        return
+    if threading.current_thread() is not threading.main_thread():
+        return
+
+    def stop(signum, frame):
+        os.write(2, f"interrupted: {signal.Signals(signum).name} (while starting)\n".encode())
+        os._exit(128 + signum)
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, stop)
+
+
 def run_script(body) -> int:
     """Run ``body()`` (a script's work: ``python -m benchmarks.runner``, ``python -m
     experiments``) as a command runs: SIGTERM raises :class:`Terminated` while it runs, a
@@ -194,9 +216,11 @@ def run_script(body) -> int:
     the script's own to clean up: temp folders in ``with`` blocks, children killed by
     ``subprocess.run`` on the way out), a :class:`~clipfields.errors.ClipFieldsError` with one
     ``error:`` line and its exit code. Returns the exit code (``body``'s own when it ends)."""
-    old = None
+    old = old_int = None
     if threading.current_thread() is threading.main_thread():
         old = signal.signal(signal.SIGTERM, _raise_terminated)
+        # Ctrl-C is KeyboardInterrupt again (exit_on_signals_while_starting's handler ends here)
+        old_int = signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
         return int(body() or 0)
     except ClipFieldsError as e:
@@ -208,6 +232,7 @@ def run_script(body) -> int:
     finally:
         if old is not None:
             signal.signal(signal.SIGTERM, old)
+            signal.signal(signal.SIGINT, old_int)
         forget_interrupt()
 
 

@@ -189,6 +189,37 @@ def test_a_signal_while_a_command_starts_is_one_line(base, sig):
         count("issue 28: start-up signals")
 
 
+ROOT = Path(__file__).resolve().parents[2]  # the repository: benchmarks/ and experiments/
+SCRIPTS = {
+    "runner": ["-m", "benchmarks.runner", "--quick", "--only", "ingest", "-o"],
+    "experiments": ["-m", "experiments", "fewshot", "--quick", "-o"],
+}
+
+
+@pytest.mark.slow  # (not serial: wherever a signal lands, one line is what is asserted)
+@pytest.mark.parametrize("script", sorted(SCRIPTS))
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_a_signal_while_a_script_starts_is_one_line(tmp_path, script, sig):
+    """The same for ``python -m benchmarks.runner`` and ``python -m experiments``, whose imports
+    (torch, the library) run before :func:`clipfields.cli.run_script`: one ``interrupted:``
+    line, exit 130 / 143, no traceback and no temp file in the output folder, whether the signal
+    lands among the imports or in the work after them."""
+    t0 = _package_import_s()
+    for k, extra in enumerate((0.05, 1.0, 3.0)):
+        out = tmp_path / f"out{k}"
+        proc = subprocess.Popen([sys.executable, *SCRIPTS[script], str(out)], cwd=ROOT,
+                                env=ENV, text=True, stdout=subprocess.PIPE,
+                                stderr=subprocess.PIPE)  # fmt: skip
+        time.sleep(t0 + extra)
+        proc.send_signal(sig)
+        stdout, err = proc.communicate(timeout=300)
+        p = subprocess.CompletedProcess(proc.args, proc.returncode, stdout, err)
+        one_line(p, "interrupted: ", 128 + sig, signal.Signals(sig).name)
+        left = [f for f in out.rglob("*") if ".tmp" in f.name] if out.exists() else []
+        assert not left, left
+        count("issue 28: start-up signals (scripts)")
+
+
 # --- SIGTERM to export --------------------------------------------------------------------------
 
 
