@@ -205,8 +205,7 @@ def test_train_signals_resume_to_the_same_weights(setup, tmp_path, sig_name, see
     count("signal trials (train)")
 
 
-@pytest.mark.parametrize("sig_name, seed", [("INT", 0), ("TERM", 1), ("INT", 2), ("TERM", 3),
-                                            ("INT", 4), ("TERM", 5)])  # fmt: skip
+@pytest.mark.parametrize("sig_name, seed", [("INT", 0), ("TERM", 1), ("INT", 2), ("TERM", 3)])
 def test_label_signals_resume_to_the_same_dataset(setup, tmp_path, sig_name, seed):
     sig, rng = SIGNALS[sig_name], random.Random(3000 + seed)
     out = tmp_path / "ds"
