@@ -211,12 +211,6 @@ def test_build_dir_is_keyed_by_source(ext):
     d = cpp.build_dir()
     assert d.parent.name == "torch_extensions" and len(d.name) == 16
     assert (d / "clipfields_hashgrid.so").exists()
-    # built from a copy of the sources in the build folder: another checkout of the same
-    # sources (another path) finds torch's build file unchanged and does not rebuild
-    for src in cpp._SOURCES:
-        assert (d / "src" / src.name).read_bytes() == src.read_bytes()
-    ninja = (d / "build.ninja").read_text()
-    assert str(d / "src" / "hashgrid.cpp") in ninja and str(cpp._SOURCES[0]) not in ninja
 
 
 def test_a_baton_left_by_a_killed_build_does_not_hang_the_next_load(ext):

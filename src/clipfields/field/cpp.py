@@ -56,7 +56,6 @@ import torch
 
 from clipfields import cpu
 from clipfields.errors import ClipFieldsError
-from clipfields.files import atomic_write_bytes
 from clipfields.paths import cache_dir
 
 if TYPE_CHECKING:  # annotations only: hashgrid imports this kernel, not the other way round
@@ -113,22 +112,6 @@ def _build_lock(d: Path):
             fcntl.flock(f, fcntl.LOCK_UN)
 
 
-def _stable_sources(d: Path) -> list[Path]:
-    """The sources copied into ``d/src`` (rewritten only when their bytes differ) and built from
-    there: torch's build file names each source by its absolute path, so a second checkout or
-    venv of the same sources changed it and rebuilt (~30 s) although ``d`` is keyed by their
-    bytes. Called under :func:`_build_lock`."""
-    out = []
-    for src in _SOURCES:
-        dst = d / "src" / src.name
-        data = src.read_bytes()
-        if not dst.is_file() or dst.read_bytes() != data:
-            dst.parent.mkdir(parents=True, exist_ok=True)
-            atomic_write_bytes(dst, data)
-        out.append(dst)
-    return out
-
-
 def load_extension():
     """Build (first call) or load the C++ extension; returns the module.
 
@@ -160,7 +143,7 @@ def load_extension():
             with _build_lock(d):
                 _ext = load(
                     name="clipfields_hashgrid",
-                    sources=[str(s) for s in _stable_sources(d)],
+                    sources=[str(s) for s in _SOURCES],
                     extra_cflags=list(_CFLAGS),  # load() appends to the lists it gets
                     extra_ldflags=list(_LDFLAGS),
                     build_directory=str(d),
