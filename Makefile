@@ -66,10 +66,9 @@ test:
 # Two parts: every test but the `serial` ones on all cores (pytest-xdist; a module's tests on one
 # worker, see tests/conftest.py), then the `serial` ones (latency, RSS, timed signals) alone.
 # Both share one folder ($CLIPFIELDS_TEST_SHARED) for what they build alike (the demo run).
-# One worker more than cores: a worker waiting on a server, a signal or a child leaves its core
-# idle (CPU use 179% of 200% with 2 workers on 2 cores; 3 workers took the parallel part from
-# 777 s to 733 s). Each worker then runs torch on one thread (tests/conftest.py).
-JOBS ?= $(shell n=$$(nproc 2>/dev/null || echo 1); echo $$((n + 1)))
+# One worker a core (a worker more than cores was tried on 2 cores: 733 s against 777 s for the
+# parallel part in one run, 801 s against 776 s in two clean-clone CI runs; not kept).
+JOBS ?= auto
 test-all: lint setup-browser
 	@shared=$$(mktemp -d); export CLIPFIELDS_TEST_SHARED=$$shared; \
 	$(BIN)/python -m pytest -m "not serial" -n $(JOBS) --dist loadgroup --no-loadscope-reorder \

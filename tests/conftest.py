@@ -109,7 +109,7 @@ def pytest_terminal_summary(terminalreporter):
     terminalreporter.write_line(f"cpu: {info.model} [{' '.join(info.isa)}]; bf16 kernels: {how}")
 
 
-# --- running in parallel (`make test`: pytest-xdist, -n cores+1 --dist loadgroup --no-loadscope-reorder)
+# --- running in parallel (`make test`: pytest-xdist, -n auto --dist loadgroup --no-loadscope-reorder)
 
 # Modules whose tests, in a serial run on 2 cores, take minutes: they are handed out first so the
 # workers do not end on them one after the other. Order only; nothing is skipped or selected.
