@@ -183,8 +183,12 @@ def _interrupted(e: BaseException, when: str = "") -> int:
     commands print a fuller one: :mod:`clipfields.commands.stopping`); the exit code, 128 +
     the signal's number."""
     signum = getattr(e, "signum", None) or signal.SIGINT
-    print(f"interrupted: {signal.Signals(signum).name}{when}", file=sys.stderr)
+    print(_interrupted_line(signum, when), file=sys.stderr)
     return 128 + int(signum)
+
+
+def _interrupted_line(signum: int, when: str = "") -> str:
+    return f"interrupted: {signal.Signals(signum).name}{when}"
 
 
 def exit_on_signals_while_starting(module: str) -> None:
@@ -202,7 +206,7 @@ def exit_on_signals_while_starting(module: str) -> None:
         return
 
     def stop(signum, frame):
-        os.write(2, f"interrupted: {signal.Signals(signum).name} (while starting)\n".encode())
+        os.write(2, (_interrupted_line(signum, " (while starting)") + "\n").encode())
         os._exit(128 + signum)
 
     for sig in (signal.SIGINT, signal.SIGTERM):

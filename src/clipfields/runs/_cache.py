@@ -9,32 +9,22 @@ from pathlib import Path
 
 from clipfields.errors import RunError
 from clipfields.files import sha256_file
-from clipfields.runs._folders import SCENE_FILE, STATE_FILE, RunFolder
+from clipfields.runs._folders import MODEL_FILE, SCENE_FILE, STATE_FILE, RunFolder
 from clipfields.runs._weights import load_field
 from clipfields.store import FeatureStore, StoreConfig, cached_store, read_scene
 
 
-def _verify_model_checksum(run: RunFolder, m_sha: str) -> None:
-    """Refuse weights whose sha256 differs from the one ``state.json`` recorded when they were
-    saved: a bit flip or a partly replaced file still parses as safetensors. No (readable)
-    record: nothing to verify against (load and export refuse a corrupt ``state.json`` before
-    this: :func:`~clipfields.runs.check_run_state`)."""
-    want = run.recorded_sha256()
-    if want is not None and want != m_sha:
+def _verify_checksum(run: RunFolder, name: str, sha: str) -> None:
+    """Refuse the run's file ``name`` (the weights, the scene copy) whose sha256 ``sha``
+    differs from the one ``state.json`` recorded when it was saved: a bit flip or a partly
+    replaced file still parses as safetensors. No (readable) record, as in runs saved before the
+    scene's was recorded: nothing to verify against (load and export refuse a corrupt
+    ``state.json`` before this: :func:`~clipfields.runs.check_run_state`)."""
+    want = run.recorded_sha256(name)
+    if want is not None and want != sha:
         raise RunError(
-            f"{run.model}: sha256 does not match the one recorded in {STATE_FILE} (the file "
-            "was modified or only partly written); not loading it"
-        )
-
-
-def _verify_scene_checksum(run: RunFolder, s_sha: str) -> None:
-    """The same for the run's scene copy (recorded since checkpoints record it; an older run
-    has no record to verify against)."""
-    want = run.recorded_sha256(SCENE_FILE)
-    if want is not None and want != s_sha:
-        raise RunError(
-            f"{run.scene}: sha256 does not match the one recorded in {STATE_FILE} (the file "
-            "was modified or only partly written); not loading it"
+            f"{run.path / name}: sha256 does not match the one recorded in {STATE_FILE} (the "
+            "file was modified or only partly written); not loading it"
         )
 
 
@@ -59,8 +49,8 @@ def run_store(
         raise RunError(f"{run.model}: missing (the run has no saved weights)")
     xyz, _ = read_scene(run.scene)
     m_sha, s_sha = sha256_file(run.model), sha256_file(run.scene)
-    _verify_model_checksum(run, m_sha)
-    _verify_scene_checksum(run, s_sha)
+    _verify_checksum(run, MODEL_FILE, m_sha)
+    _verify_checksum(run, SCENE_FILE, s_sha)
     key = f"{m_sha[:16]}-{s_sha[:8]}-{config.key()}"
     return cached_store(
         run.points_cache(key),
