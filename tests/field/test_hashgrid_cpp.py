@@ -213,6 +213,31 @@ def test_build_dir_is_keyed_by_source(ext):
     assert (d / "clipfields_hashgrid.so").exists()
 
 
+def test_a_built_module_loads_without_torchs_loader(ext):
+    """Once built, the module is imported from its folder as it is: torch's loader, whose build
+    file names the building venv's include paths and so rebuilt for every new venv (~30 s of
+    each clean-clone CI), is not asked again; the kernel it gives computes the same encoding."""
+    import subprocess
+    import sys
+
+    d = cpp.build_dir()
+    assert (d / cpp.BUILT_MARK).is_file()
+    code = (
+        "import torch, torch.utils.cpp_extension as ce\n"
+        "def refuse(*a, **k): raise SystemExit('torch load called')\n"
+        "ce.load = refuse\n"
+        "from clipfields.field import HashGrid, HashGridConfig, cpp\n"
+        "from clipfields.field.hashgrid import hash_encode_reference\n"
+        "cfg = HashGridConfig(levels=4, log2_table_size=10)\n"
+        "g = HashGrid(cfg, backend='cpp'); x = torch.rand(64, 3)\n"
+        "torch.testing.assert_close(g(x), hash_encode_reference(x, g.table, cfg))\n"
+        "print('loaded', cpp.load_extension().__file__)\n"
+    )
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stdout + p.stderr[-2000:]
+    assert p.stdout.split() == ["loaded", str(d / "clipfields_hashgrid.so")], p.stdout
+
+
 def test_a_baton_left_by_a_killed_build_does_not_hang_the_next_load(ext):
     """A process killed while torch built or checked the extension leaves torch's ``lock``
     file in the build folder; torch alone would make every later start wait on it forever (a

@@ -3,8 +3,8 @@
 The extension (``csrc/hashgrid.cpp``) is compiled on first use with
 :func:`torch.utils.cpp_extension.load` (ninja, ``-O3 -march=native -fopenmp -ffp-contract=off``)
 into ``clipfields.paths.cache_dir() / "torch_extensions" / <source hash>``, so an edit of the
-source (or another torch version / CPU) gives a fresh build and an unchanged one loads in
-milliseconds.
+source (or another torch version / Python / CPU) gives a fresh build and an unchanged one loads in
+milliseconds, from any venv (:func:`_load_built`).
 
 Table gradient, and why ``table.grad`` is a view of a reused buffer
 --------------------------------------------------------------------
@@ -46,6 +46,7 @@ import contextlib
 import hashlib
 import os
 import shutil
+import sysconfig
 import threading
 import weakref
 from dataclasses import dataclass, field
@@ -56,6 +57,7 @@ import torch
 
 from clipfields import cpu
 from clipfields.errors import ClipFieldsError
+from clipfields.files import atomic_write_json
 from clipfields.paths import cache_dir
 
 if TYPE_CHECKING:  # annotations only: hashgrid imports this kernel, not the other way round
@@ -85,8 +87,32 @@ def build_dir() -> Path:
         h.update(src.read_bytes())
     h.update(" ".join(_CFLAGS + _LDFLAGS).encode())
     h.update(torch.__version__.encode())
+    h.update(sysconfig.get_config_var("EXT_SUFFIX").encode())  # the Python ABI the module is for
     h.update(cpu.signature().encode())
     return cache_dir() / "torch_extensions" / h.hexdigest()[:16]
+
+
+#: Written into a build folder once torch built and loaded the module there: the module is
+#: whole, and what the folder's hash covers (sources, flags, torch, Python ABI, CPU) is all it
+#: depends on.
+BUILT_MARK = "clipfields-built.json"
+_MODULE = "clipfields_hashgrid"
+
+
+def _load_built(d: Path):
+    """The module built earlier in ``d`` (its :data:`BUILT_MARK` there), imported as it is, or
+    None. torch's loader is not asked: its build file also names the include paths of the
+    venv that built it, so another venv with the same torch (a fresh clone's ``make setup``)
+    would rebuild the same code (~30 s)."""
+    import importlib.util
+
+    so = d / f"{_MODULE}.so"
+    if not (d / BUILT_MARK).is_file() or not so.is_file():
+        return None
+    spec = importlib.util.spec_from_file_location(_MODULE, so)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
 
 
 #: torch's own build lock in a build folder (``torch.utils.cpp_extension``'s ``FileBaton``): a
@@ -141,14 +167,18 @@ def load_extension():
         d.mkdir(parents=True, exist_ok=True)
         try:
             with _build_lock(d):
-                _ext = load(
-                    name="clipfields_hashgrid",
-                    sources=[str(s) for s in _SOURCES],
-                    extra_cflags=list(_CFLAGS),  # load() appends to the lists it gets
-                    extra_ldflags=list(_LDFLAGS),
-                    build_directory=str(d),
-                    verbose=False,
-                )
+                _ext = _load_built(d)
+                if _ext is None:
+                    _ext = load(
+                        name=_MODULE,
+                        sources=[str(s) for s in _SOURCES],
+                        extra_cflags=list(_CFLAGS),  # load() appends to the lists it gets
+                        extra_ldflags=list(_LDFLAGS),
+                        build_directory=str(d),
+                        verbose=False,
+                    )
+                    atomic_write_json(d / BUILT_MARK, {"torch": torch.__version__,
+                                                       "cpu": cpu.signature()})  # fmt: skip
         except Exception as e:  # compiler errors surface as RuntimeError / CalledProcessError
             lines = str(e).strip().splitlines()
             msg = [ln for ln in lines if "error" in ln.lower()][:6] or lines[-8:]
