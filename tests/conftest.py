@@ -147,10 +147,14 @@ def pytest_configure(config):
 def pytest_collection_modifyitems(config, items):
     """Under ``--dist loadgroup`` a module's tests stay on one worker (its module fixtures are
     built once), and the tests that read the shared ``bench_quick`` run share one worker with
-    it; long modules go first (a stable sort: the order within a module is kept)."""
+    it, as do those of the shared two-capture room (``room_first_run``: a worker of their own
+    waited ~30 s on its lock); long modules go first (a stable sort: the order within a module is kept)."""
     for item in items:
         group = item.nodeid.split("::")[0]
-        if {"bench_quick", "bench_quick_result"} & set(getattr(item, "fixturenames", ())):
+        fixtures = set(getattr(item, "fixturenames", ()))
+        if {"bench_quick", "bench_quick_result"} & fixtures:
             group = "bench_quick"
+        elif "room_first_run" in fixtures:  # one worker builds it; no other waits on its lock
+            group = "room_first_run"
         item.add_marker(pytest.mark.xdist_group(group))
     items.sort(key=lambda it: _rank(it.nodeid))

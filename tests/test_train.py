@@ -380,8 +380,9 @@ def _small_grid_args():
 
 
 def test_time_budget_stops_the_run(dataset_dir, tmp_path):
-    res = train(dataset_dir, tmp_path / "run", _cfg(steps=None, minutes=0.02), SMALL_FIELD,
-                progress=False)  # fmt: skip
+    # no step cap and no plateau stop (on this small dataset it can come first): time alone
+    res = train(dataset_dir, tmp_path / "run", _cfg(steps=None, minutes=0.02, stop="steps"),
+                SMALL_FIELD, progress=False)  # fmt: skip
     assert res.stopped_by == "time" and res.finished and res.step >= 1
     cfg = json.loads((tmp_path / "run" / "config.json").read_text())
     assert cfg["step"] == res.step and cfg["finished"]

@@ -5,8 +5,8 @@ no temp file behind; running the command it printed (for training: interrupted a
 twice in all) ends with the same result as an uninterrupted run: the same dataset arrays, the
 same weights and optimizer state bit for bit.
 
-20 trials (12 train, 6 label, 2 build), slow (~13 min on this project's loaded 2-core
-machine: run the three tests separately there). The counts of interruptions, and where they
+10 trials (4 train, 4 label, 2 build), slow (~2.5 min of one worker in ``make test`` on
+this project's 2-core machine). The counts of interruptions, and where they
 landed, are in the reliability summary.
 """
 
@@ -171,11 +171,11 @@ def landed(line: str) -> str:
     )
 
 
-# Each signal with each checkpoint interval, twice, at random moments (12 trials before the CI
-# time budget of issue 26; the label and build trials below cover the other commands).
+# Each signal with each checkpoint interval, at random moments, each trial interrupting up to
+# twice (12 trials, then 8, before the CI time budget of issue 26: ~15 s each under load; the
+# label and build trials below cover the other commands).
 TRAIN_TRIALS = [(s, seed, every) for seed, (s, every) in enumerate(
-    [("INT", 25), ("TERM", 25), ("INT", 1000), ("TERM", 1000), ("INT", 25), ("TERM", 25),
-     ("INT", 1000), ("TERM", 1000)])]  # fmt: skip
+    [("INT", 25), ("TERM", 25), ("INT", 1000), ("TERM", 1000)])]  # fmt: skip
 
 
 @pytest.mark.parametrize("sig_name, seed, every", TRAIN_TRIALS)
