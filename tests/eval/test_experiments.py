@@ -298,3 +298,31 @@ def test_cli_all_quick_with_the_field_on_apc(apc_path, tmp_path):
     # Few-shot with ground truth is far above chance (5 classes) for every method.
     few = json.loads((out / "fewshot.json").read_text())
     assert min(r["miou"] for r in few["rows"]) > 0.5
+
+
+# ---------------------------------------------------------------- experiments.dense_plateau
+
+
+def test_dense_plateau_replays_the_shipped_stop_and_samples_every_label():
+    from clipfields.train import TrainConfig
+    from experiments.dense_plateau import shipped_stop, stratified_sample
+
+    cfg = TrainConfig()  # every 25 steps, patience 6, min_delta 0.003, min_steps 100
+    rising = [[s, 0.5 + s / 1e4] for s in range(25, 1001, 25)]  # +0.0025 an evaluation
+    flat_after_100 = [[s, 0.9 if s >= 100 else 0.5] for s in range(25, 1001, 25)]
+    assert shipped_stop(flat_after_100, cfg) == 100 + cfg.patience * cfg.eval_every
+    # gains under min_delta an evaluation, 0.005 over two: the best moves every second one
+    assert shipped_stop(rising, cfg) is None
+    labels = np.array([0] * 1000 + [1] * 5 + [2] * 300)
+    rows = stratified_sample(labels, 100, seed=1)
+    assert np.bincount(labels[rows]).tolist() == [100, 5, 100]
+    assert np.array_equal(rows, np.unique(rows))
+
+
+def test_dense_plateau_refuses_a_test_layout(capsys):
+    from clipfields.cli import run_script
+    from experiments.dense_plateau import main as dense_main
+
+    assert run_script(lambda: dense_main(["--layouts", "4"])) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: --layouts: [4] are not calibration"), err
