@@ -238,6 +238,16 @@ def test_a_built_module_loads_without_torchs_loader(ext):
     assert p.stdout.split() == ["loaded", str(d / "clipfields_hashgrid.so")], p.stdout
 
 
+def test_a_damaged_built_module_is_built_again(tmp_path):
+    """A marked module that no longer imports (a truncated file) is not taken: the mark goes
+    and torch's loader builds it again."""
+    (tmp_path / "clipfields_hashgrid.so").write_bytes(b"\x7fELF truncated")
+    (tmp_path / cpp.BUILT_MARK).write_text("{}")
+    assert cpp._load_built(tmp_path) is None
+    assert not (tmp_path / cpp.BUILT_MARK).exists()
+    assert cpp._load_built(tmp_path) is None  # unmarked: not taken either
+
+
 def test_a_baton_left_by_a_killed_build_does_not_hang_the_next_load(ext):
     """A process killed while torch built or checked the extension leaves torch's ``lock``
     file in the build folder; torch alone would make every later start wait on it forever (a

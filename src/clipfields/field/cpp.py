@@ -110,8 +110,12 @@ def _load_built(d: Path):
     if not (d / BUILT_MARK).is_file() or not so.is_file():
         return None
     spec = importlib.util.spec_from_file_location(_MODULE, so)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    try:
+        mod = importlib.util.module_from_spec(spec)  # (an extension is opened here)
+        spec.loader.exec_module(mod)
+    except (ImportError, OSError):  # damaged since: torch's loader builds it again
+        (d / BUILT_MARK).unlink(missing_ok=True)
+        return None
     return mod
 
 
