@@ -115,6 +115,20 @@ def child_update(run: str, capture: str, quick: bool) -> dict:
             "peak_rss_mb": _hwm_mb()}  # fmt: skip
 
 
+def memory_shape(mem) -> dict:
+    """What the memory's objects are made of: their number, the labels that have one, and the
+    scene cloud's ``point_spacing`` (which sizes the grouping's cell) with the nearest-neighbour
+    distance quantiles 10/25/50/75/90 % of every 97th point, millimetres."""
+    import numpy as np
+
+    objs, _ = mem.objects()
+    d, _ = mem.tree.query(mem.xyz[::97], k=2)
+    return {"objects": len(objs), "object_labels": len({o.label for o in objs}),
+            "point_spacing_mm": round(1e3 * mem.point_spacing, 2),
+            "nn_quantiles_mm": [round(1e3 * float(v), 2)
+                                for v in np.quantile(d[:, 1], [0.1, 0.25, 0.5, 0.75, 0.9])]}  # fmt: skip
+
+
 def child_score(runs: list[str], queries: str, quick: bool) -> dict:
     """Located and false-positive rate of each run's memory on the home's queries."""
     from benchmarks.apartment import build_apartment
@@ -134,7 +148,7 @@ def child_score(runs: list[str], queries: str, quick: bool) -> dict:
     for run in runs:
         mem = load(run, progress=False)
         rows = evaluate(scene, mem, qs, capture=cap, judge=HomeJudge(apt), methods=("field",))
-        out[run] = _rates(rows, "field") | {"points": mem.num_points}
+        out[run] = _rates(rows, "field") | {"points": mem.num_points} | memory_shape(mem)
     return out
 
 
@@ -179,7 +193,9 @@ def summary(r: dict) -> list[str]:
     def a(k):
         s = acc[k]
         return (f"located {s['located']}/{s['present']} ({s['located_rate']:.1%}), "
-                f"FPR {s['fpr']:.1%} over {s['absent']} absent, {s['points']:,} points")  # fmt: skip
+                f"FPR {s['fpr']:.1%} over {s['absent']} absent, {s['points']:,} points; "
+                f"{s.get('objects')} objects of {s.get('object_labels')} labels, point spacing "
+                f"{s.get('point_spacing_mm')} mm (nearest neighbour {s.get('nn_quantiles_mm')} mm)")  # fmt: skip
 
     u, b, base = r["update"], r["rebuild"], r["base"]
     return [

@@ -44,11 +44,13 @@ def _score(run: Path, queries: Path, capture: Path, apt, layout: int) -> dict:
 
     scene = QueryScene(name=f"home{layout}", capture=capture, label_frames=[], test_frames=[],
                        queries=queries)  # fmt: skip
+    from benchmarks.update import memory_shape
+
     mem = load(run, progress=False)
     rows = evaluate(scene, mem, load_queries(queries), capture=open_capture(capture),
                     judge=HomeJudge(apt), methods=("field",))  # fmt: skip
     missed = [r["text"] for r in rows if r["kind"] != "absent" and not r["field"]["hit"]]
-    return _rates(rows, "field") | {"missed": missed}
+    return _rates(rows, "field") | {"missed": missed} | memory_shape(mem)
 
 
 def stratified_sample(labels, per_label: int, seed: int = 0):
@@ -134,7 +136,9 @@ def run_layout(
                             "stratified": round(strat_acc, 4), **rates})  # fmt: skip
         print(f"home {layout}: {n} steps ({trained_s:.0f} s): held-out {out['rows'][-1]['heldout']}"
               f", stratified {strat_acc:.3f}, located {rates['located']}/{rates['present']}, "
-              f"FPR {rates['fpr']:.2f}", flush=True)  # fmt: skip
+              f"FPR {rates['fpr']:.2f}; {rates['objects']} objects of {rates['object_labels']} "
+              f"labels, point spacing {rates['point_spacing_mm']} mm (nearest neighbour "
+              f"{rates['nn_quantiles_mm']} mm)", flush=True)  # fmt: skip
     out["curve"] = curve
     out["shipped_stop"] = shipped_stop(curve, default)
     return out
