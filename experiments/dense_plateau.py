@@ -4,11 +4,11 @@ present queries, from 60 frames 55)?
 
 On a generated home (:mod:`benchmarks.apartment`, *calibration* layouts only: 1-3, never a test
 layout) captured as ``--frames`` views at 160x120 pixels (as ``benchmarks.update``), the
-dataset is built as ``clipfields build --labels gt`` builds it, then trained with
-``TrainConfig()``'s settings except that the plateau rule never stops (``patience`` huge), up to
-each of ``--steps`` in turn (``train(..., resume=True)`` continues the same run, so the
-trajectory is the default build's). At each of them the memory is loaded and asked the home's
-query bank (:class:`benchmarks.quality.HomeJudge`: located = within 5 cm of a box of an
+dataset is built as ``clipfields build --labels gt`` builds it, then fitted once
+(:func:`clipfields.train.fit`, what ``clipfields build`` trains with) with ``TrainConfig()``'s
+settings except that the plateau rule never stops (``patience`` huge), so its trajectory is the
+default build's, up to the last of ``--steps``. At each of them a memory of the field as it is
+(:meth:`clipfields.memory.Memory.from_field`, in RAM) is asked the home's query bank (:class:`benchmarks.quality.HomeJudge`: located = within 5 cm of a box of an
 expected class), beside the plateau rule's own held-out score at that step and the mean
 per-label accuracy on a stratified sample (256 labelled points of each label); then the step at
 which the shipped rule (``TrainConfig().patience``, ``min_delta``, ``min_steps``) stops on that
@@ -36,17 +36,14 @@ from clipfields.errors import ClipFieldsError
 STEPS = (100, 250, 500, 1000, 1500)
 
 
-def _score(run: Path, queries: Path, capture: Path, apt, layout: int) -> dict:
+def _score(mem, queries: Path, capture: Path, apt, layout: int) -> dict:
     from benchmarks.quality import HomeJudge, _rates
+    from benchmarks.update import memory_shape
     from clipfields.eval.queries import QueryScene, evaluate, load_queries
     from clipfields.io import open_capture
-    from clipfields.memory import load
 
     scene = QueryScene(name=f"home{layout}", capture=capture, label_frames=[], test_frames=[],
                        queries=queries)  # fmt: skip
-    from benchmarks.update import memory_shape
-
-    mem = load(run, progress=False)
     rows = evaluate(scene, mem, load_queries(queries), capture=open_capture(capture),
                     judge=HomeJudge(apt), methods=("field",))  # fmt: skip
     missed = [r["text"] for r in rows if r["kind"] != "absent" and not r["field"]["hit"]]
@@ -65,16 +62,13 @@ def stratified_sample(labels, per_label: int, seed: int = 0):
     return np.sort(np.concatenate(rows))
 
 
-def per_label_accuracy(run: Path, xyz, labels) -> float:
-    """Mean per-label accuracy of the run's semantic head on the points ``xyz [N,3]`` (metres)
-    with labels ``labels [N]``: argmax of the cosine to the vocabulary's embeddings."""
+def per_label_accuracy(field, label_embeddings, xyz, labels) -> float:
+    """Mean per-label accuracy of ``field``'s semantic head on the points ``xyz [N,3]``
+    (metres) with labels ``labels [N]``: argmax of the cosine to ``label_embeddings [L,D]``."""
     import numpy as np
     import torch
 
-    from clipfields.runs import load_field
-
-    field, cfg = load_field(run)
-    bank = torch.nn.functional.normalize(cfg["label_embeddings"], dim=-1)
+    bank = torch.nn.functional.normalize(torch.as_tensor(label_embeddings), dim=-1)
     with torch.no_grad():
         sem = field(torch.from_numpy(np.ascontiguousarray(xyz, np.float32)),
                     heads=["semantic"])["semantic"]  # fmt: skip
@@ -98,7 +92,7 @@ def run_layout(
     layout: int, frames: int, steps: tuple[int, ...], work: Path, size: tuple[int, int] = (160, 120)
 ) -> dict:
     from clipfields.dataset import BuildConfig, build_dataset
-    from clipfields.train import TrainConfig, train
+    from clipfields.train import TrainConfig
 
     apt = build_apartment(layout)
     cap, queries = work / "capture", work / "queries.json"
@@ -113,32 +107,43 @@ def run_layout(
            "points": int(ds.summary.get("points", 0)),
            "scene_points": int(ds.summary.get("scene_points", 0)),
            "voxel": None, "rows": []}  # fmt: skip
+    from benchmarks.quality import _CachedText
     from clipfields.dataset import load_dataset
+    from clipfields.encoders import TextEncoder
+    from clipfields.memory import Memory
+    from clipfields.train import fit
 
     d = load_dataset(ds.path)
     out["voxel"] = (d.meta.get("build") or {}).get("voxel_size")
-    P = d.points
-    strat = stratified_sample(P["label"], 256)
-    sx, sl = P["xyz"][strat], P["label"][strat]
-    del P, d
+    strat = stratified_sample(d.points["label"], 256)
+    sx, sl = d.points["xyz"][strat], d.points["label"][strat]
+    enc = _CachedText(TextEncoder("mpnet"))
     default = TrainConfig()
-    run, trained_s = work / "run", 0.0
-    for k, n in enumerate(steps):
-        tc = TrainConfig(steps=n, patience=10**9)
-        t1 = time.perf_counter()
-        res = train(ds.path, run, tc, None, resume=k > 0, progress=False)
-        trained_s += time.perf_counter() - t1
-        rates = _score(run, queries, cap, apt, layout)
-        curve = res.curve or []
-        strat_acc = per_label_accuracy(run, sx, sl)
-        out["rows"].append({"steps": n, "train_s": round(trained_s, 1),
+    clock = {"start": time.perf_counter(), "eval": 0.0}
+    curve: list = []
+
+    def on_step(p) -> None:
+        if p.trainer.step not in steps:
+            return
+        t0 = time.perf_counter()
+        train_s = t0 - clock["start"] - clock["eval"]
+        curve[:] = [list(c) for c in p.plateau.curve] if p.plateau is not None else []
+        with p.field_as_fitted() as field:
+            strat_acc = per_label_accuracy(field, p.trainer.label_embeddings, sx, sl)
+            mem = Memory.from_field(field, d, text_encoder=enc)
+            rates = _score(mem, queries, cap, apt, layout)
+        n = p.trainer.step
+        out["rows"].append({"steps": n, "train_s": round(train_s, 1),
                             "heldout": curve[-1][1] if curve else None,
                             "stratified": round(strat_acc, 4), **rates})  # fmt: skip
-        print(f"home {layout}: {n} steps ({trained_s:.0f} s): held-out {out['rows'][-1]['heldout']}"
+        print(f"home {layout}: {n} steps ({train_s:.0f} s): held-out {out['rows'][-1]['heldout']}"
               f", stratified {strat_acc:.3f}, located {rates['located']}/{rates['present']}, "
               f"FPR {rates['fpr']:.2f}; {rates['objects']} objects of {rates['object_labels']} "
               f"labels, point spacing {rates['point_spacing_mm']} mm (nearest neighbour "
               f"{rates['nn_quantiles_mm']} mm)", flush=True)  # fmt: skip
+        clock["eval"] += time.perf_counter() - t0
+
+    fit(d, TrainConfig(steps=max(steps), patience=10**9), None, on_step=on_step)
     out["curve"] = curve
     out["shipped_stop"] = shipped_stop(curve, default)
     return out
