@@ -21,8 +21,10 @@ from clipfields.objects import (
     names_structure,
     object_index,
     object_means,
+    point_spacing,
     rank_objects,
     reference_near,
+    remains_of_gone,
 )
 
 
@@ -91,6 +93,41 @@ def test_two_same_class_instances_are_two_objects_by_clustering():
     j = books[0].to_json()
     assert set(j) >= {"id", "label", "score", "centroid", "box", "point_count"}
     assert set(j["box"]) == {"min", "max"}
+
+
+def twin_layers(xyz, gap=0.001):
+    """``xyz`` and its twin ``gap`` m above: a surface on a voxel boundary, fused into the
+    voxel layers on both sides (each layer's mean points a millimetre apart)."""
+    return np.concatenate([xyz, xyz + np.float32([0.0, 0.0, gap])])
+
+
+@pytest.mark.parametrize("step", [0.005, 0.02])
+def test_point_spacing_is_the_spacing_along_a_surface_with_or_without_twin_layers(step):
+    from scipy.spatial import cKDTree
+
+    grid = slab(0.0, 1.0, 0.0, 1.0, step=step)
+    assert point_spacing(grid) == pytest.approx(step, rel=1e-3)
+    twins = twin_layers(grid)
+    # the premise: each point's nearest neighbour is its twin, 1 mm away
+    d, _ = cKDTree(twins).query(twins[:500], k=2)
+    np.testing.assert_allclose(d[:, 1], 0.001, rtol=1e-3)
+    assert point_spacing(twins) == pytest.approx(step, rel=1e-3)
+    assert point_spacing(twins[:2]) == 0.01  # too few points to say
+
+
+def test_objects_on_twin_voxel_layers_are_whole_objects():
+    """Two books 10 cm apart on a 2 cm grid, each in two voxel layers 1 mm apart (a dense
+    capture of surfaces on a voxel boundary): grouping at the cloud's own spacing gives two
+    whole books, not crumbs under the sliver floors."""
+    books = [slab(0.0, 0.2, 0.0, 0.3, step=0.02), slab(0.3, 0.5, 0.0, 0.3, step=0.02)]
+    xyz = np.concatenate([twin_layers(b) for b in books])
+    part = np.concatenate([np.full(2 * len(b), k) for k, b in enumerate(books)])
+    ids = np.zeros(len(xyz), np.int64)
+    best = np.ones(len(xyz), np.float32)
+    objs = group_objects(xyz, ids, best, ["book"], point_spacing=point_spacing(xyz))
+    assert len(objs) == 2
+    for o, k in zip(sorted(objs, key=lambda o: o.centroid[0]), (0, 1), strict=True):
+        assert o.point_count == int((part == k).sum())
 
 
 def test_touching_instances_need_the_instance_head():
@@ -315,3 +352,46 @@ def test_a_labels_own_name_is_never_its_reference():
     near = reference_near(E, L[:0], names, ["Lamp"], near=0.99)
     assert near.tolist() == [True, False, False]  # ... is no reference, even with no objects
     assert reference_near(E, L, names, ["kleenex tissue box"], 0.9).tolist() == [False, False, True]
+
+
+def test_the_base_of_a_carved_object_is_its_remains_and_a_new_one_there_is_not():
+    """A plant carved away in capture 1 leaves its foot (depth cannot tell it from the floor):
+    that foot, seen first in capture 0, is remains; a plant seen first in capture 1 at the same
+    place is not, nor a plant elsewhere, nor a chair at the foot, nor an object larger than
+    what was carved."""
+    vocab = ["floor", "plant", "chair"]
+    # the carved plant: its four sides from 5 cm up to 1 m, 2 cm apart
+    g = np.arange(0.0, 0.41, 0.02)
+    zs = np.arange(0.05, 1.0, 0.02)
+    sides = [np.stack(np.meshgrid(g, [y], zs), -1).reshape(-1, 3) for y in (0.0, 0.4)]
+    sides += [np.stack(np.meshgrid([x], g, zs), -1).reshape(-1, 3) for x in (0.0, 0.4)]
+    gone_xyz = np.concatenate(sides).astype(np.float32)
+    gone_label = np.full(len(gone_xyz), 1)
+    gone_in = np.full(len(gone_xyz), 1)
+    foot = slab(0.0, 0.4, 0.0, 0.1, z=0.03, step=0.02)  # 100 points
+    far = slab(3.0, 3.4, 0.0, 0.1, z=0.03, step=0.02)
+    chair = slab(0.0, 0.4, 0.2, 0.3, z=0.03, step=0.02)
+    xyz = np.concatenate([foot, far, chair])
+    ids = np.repeat([1, 1, 2], [len(foot), len(far), len(chair)])
+    objs = group_objects(xyz, ids, np.ones(len(xyz), np.float32), vocab, point_spacing=0.02)
+    assert sorted((o.label, o.point_count) for o in objs) == [("chair", 100), ("plant", 100),
+                                                              ("plant", 100)]  # fmt: skip
+    assert len(gone_xyz) > 100
+    first = np.zeros(len(xyz), np.int64)
+    gone = remains_of_gone(objs, first, gone_xyz, gone_label, gone_in, cell=0.05)
+    at_foot = {o.id for o in objs if o.label == "plant" and o.centroid[0] < 1}
+    assert {o.id for o, g in zip(objs, gone, strict=True) if g} == at_foot
+    # seen first when the plant was carved (a new plant in its place): not remains
+    first[: len(foot)] = 1
+    assert not remains_of_gone(objs, first, gone_xyz, gone_label, gone_in, cell=0.05).any()
+    # fewer carved points than the object has (a low ring around it: 84), or none: not remains
+    first[:] = 0
+    ring = gone_xyz[:, 2] < 0.06
+    assert ring.sum() == 84
+    assert not remains_of_gone(objs, first, gone_xyz[ring], gone_label[ring], gone_in[ring],
+                               cell=0.05).any()  # fmt: skip
+    two = gone_xyz[:, 2] < 0.08  # two rings: 168 points, more than the foot's 100
+    rem = remains_of_gone(objs, first, gone_xyz[two], gone_label[two], gone_in[two], 0.05)
+    assert rem.sum() == 1
+    none = np.zeros(0, np.int64)
+    assert not remains_of_gone(objs, first, gone_xyz[:0], none, none, cell=0.05).any()

@@ -15,7 +15,8 @@ how far a given loss pushes features towards their labels. Then:
   is left to the spatial clustering;
 - **otherwise**, and for the points no instance claims, the confident points of each label are
   split into connected components on a voxel grid (``cell`` m, default 2.5 x the cloud's point
-  spacing; 26-connectivity; :func:`connected_components`): each component is an object.
+  spacing, :func:`point_spacing`; 26-connectivity; :func:`connected_components`): each
+  component is an object.
 
 **No slivers.** A part is dropped when it has fewer than ``min_points`` points (an absolute
 noise floor, 30), fewer than ``min_label_fraction`` (0.05) of the points of its label's largest
@@ -26,6 +27,11 @@ optionally (``min_label_score``) when its score is low beside its label's larges
 centroid, axis-aligned 3D box (world frame, metres) and point count; ``background`` marks
 objects of the run's everything-else class, ``structure`` those of a structure class
 (:data:`STRUCTURE_LABELS`: wall, floor, ceiling, and the background class).
+
+**No remains.** In a memory with a history (:mod:`clipfields.update`), an object that lies at a
+place where a larger part of its label was carved away, all its points older than that carving,
+is what carving could not remove of a gone object (its base on the floor) and is dropped
+(:func:`remains_of_gone`).
 
 **Answering** (:func:`rank_objects`). A query's per-point scores ``s`` (from
 :meth:`~clipfields.memory.Memory.query`) are averaged over each object's points. In the semantic
@@ -335,6 +341,45 @@ def connected_components(xyz: np.ndarray, cell: float) -> np.ndarray:
     return rank[comp].astype(np.int64)
 
 
+def point_spacing(xyz: np.ndarray, *, tree=None, sample: int = 2000, seed: int = 0) -> float:
+    """The typical distance (m) between neighbouring points of a scene cloud, what the
+    grouping's default ``cell`` is sized by: the median, over ``sample`` points drawn with
+    ``seed``, of each one's distance to its **second**-nearest other point.
+
+    The second, not the first: a surface that lies on a voxel boundary (a floor at z = 0, walls
+    on round coordinates, noisy depth about a boundary) fills two voxel layers whose mean points
+    are a millimetre or so apart, so most of its points' nearest neighbour is a twin across the
+    boundary, and the nearest-neighbour median (3.4 mm on a 1,000-frame generated home fused at
+    2 cm) says nothing of the spacing along the surface (2 cm) that a connected part must
+    bridge. On a grid without twins the second-nearest neighbour is as near as the first.
+
+    Args:
+        xyz: ``[M,3]`` points, metres.
+        tree: a ``scipy.spatial.cKDTree`` over ``xyz`` to reuse, or None to build one.
+        sample: how many points to measure at (all when ``M`` is smaller).
+        seed: the sample's seed.
+
+    Returns:
+        the spacing in metres; 0.01 for a cloud of fewer than 3 points.
+    """
+    xyz = np.asarray(xyz, np.float32)
+    if len(xyz) < 3:
+        return 0.01
+    if tree is None:
+        from scipy.spatial import cKDTree  # lazy: scipy.spatial only where a cloud is measured
+
+        tree = cKDTree(xyz)
+    idx = np.random.default_rng(seed).choice(len(xyz), min(sample, len(xyz)), replace=False)
+    d, _ = tree.query(xyz[idx], k=3)
+    return float(np.median(d[:, 2]))
+
+
+def grouping_cell(config: ObjectConfig, spacing: float | None) -> float:
+    """The grouping's cell (m): ``config.cell``, or by default 2.5 x ``spacing``
+    (:func:`point_spacing`; 5 mm when None)."""
+    return config.cell if config.cell is not None else 2.5 * float(spacing or 0.005)
+
+
 def confident_points(ids: np.ndarray, best: np.ndarray, min_relative: float) -> np.ndarray:
     """``[M] bool``: points whose cosine ``best`` to their label ``ids`` is at least
     ``min_relative`` x the median cosine of the points that label wins."""
@@ -405,7 +450,7 @@ def group_objects(
     xyz = np.asarray(xyz, np.float32)
     ids = np.asarray(ids, np.int64)
     best = np.asarray(best, np.float32)
-    cell = cfg.cell if cfg.cell is not None else 2.5 * float(point_spacing or 0.005)
+    cell = grouping_cell(cfg, point_spacing)
     ok = confident_points(ids, best, cfg.min_relative)
     is_bg = np.array([n in background for n in vocabulary], bool)
     parts: list[tuple[np.ndarray, int, str]] = []  # (points, label, source)
@@ -444,6 +489,44 @@ def group_objects(
     out.sort(key=lambda o: (o.label_index, -o.point_count))
     for i, o in enumerate(out):
         o.id = i
+    return out
+
+
+def remains_of_gone(objects: list[SceneObject], first_seen: np.ndarray, gone_xyz: np.ndarray,
+                    gone_label: np.ndarray, gone_in: np.ndarray, cell: float) -> np.ndarray:  # fmt: skip
+    """Which objects are the remains of a gone object: ``[K] bool``, one per object.
+
+    Carving (:mod:`clipfields.update`) removes the points a later view saw through, but not an
+    object's base, which depth cannot tell from the floor it stood on: there the field may
+    still answer with the gone object's label (a ~90-point "potted plant" at the plant's foot).
+    An object is such remains when its points all predate a carving (``first_seen`` of every
+    one before its capture) and its centroid lies in the box, grown by ``cell``, of a connected
+    part (at ``cell``) of the points of its label that carving removed, a part with more points
+    than the object.
+
+    Args:
+        objects: the grouped objects (:func:`group_objects`).
+        first_seen: ``[M] int`` the capture each scene point was first seen in.
+        gone_xyz, gone_label, gone_in: ``[G,3]`` the carved points (metres, world frame),
+            ``[G]`` their labels (vocabulary rows, -1 none) and the capture that carved them.
+        cell: the grouping's cell, metres.
+    """
+    out = np.zeros(len(objects), bool)
+    if not len(objects) or not len(gone_label):
+        return out
+    gone_label, gone_in = np.asarray(gone_label), np.asarray(gone_in)
+    for j in {o.label_index for o in objects} & set(np.unique(gone_label).tolist()):
+        for k in np.unique(gone_in[gone_label == j]):
+            sel = np.flatnonzero((gone_label == j) & (gone_in == k))
+            comp = connected_components(np.asarray(gone_xyz)[sel], cell)
+            for c in range(int(comp.max()) + 1):
+                pts = np.asarray(gone_xyz)[sel[comp == c]]
+                lo, hi = pts.min(0) - cell, pts.max(0) + cell
+                for i, o in enumerate(objects):
+                    if (o.label_index == j and o.point_count < len(pts)
+                            and int(np.max(first_seen[o.indices])) < k
+                            and bool(np.all((o.centroid >= lo) & (o.centroid <= hi)))):  # fmt: skip
+                        out[i] = True
     return out
 
 
@@ -638,12 +721,15 @@ __all__ = [
     "confident_points",
     "connected_components",
     "group_objects",
+    "grouping_cell",
     "instances_are_real",
     "is_structure",
     "names_structure",
     "object_index",
     "mean_operator",
     "object_means",
+    "point_spacing",
     "rank_objects",
     "reference_near",
+    "remains_of_gone",
 ]

@@ -326,3 +326,29 @@ def test_dense_plateau_refuses_a_test_layout(capsys):
     assert run_script(lambda: dense_main(["--layouts", "4"])) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error: --layouts: [4] are not calibration"), err
+
+
+# ---------------------------------------------------------------- experiments.grouping_cell
+
+
+def test_grouping_cell_compares_the_rule_before_with_each_factor():
+    from experiments.grouping_cell import _cells, nearest_spacing
+
+    xyz = np.stack(np.meshgrid(np.arange(0, 1, 0.02), np.arange(0, 1, 0.02), [0.0]), -1)
+    xyz = xyz.reshape(-1, 3).astype(np.float32)
+    twins = np.concatenate([xyz, xyz + np.float32([0, 0, 0.001])])
+    assert nearest_spacing(xyz) == pytest.approx(0.02, rel=1e-4)
+    assert nearest_spacing(twins) == pytest.approx(0.001, rel=1e-3)  # what the rule saw
+    cells = _cells({"nearest_mm": 1.0, "spacing_mm": 20.0}, (1.5, 2.5))
+    assert cells == [("2.5 x nearest (before)", pytest.approx(0.0025)),
+                     ("1.5 x spacing", pytest.approx(0.03)),
+                     ("2.5 x spacing", pytest.approx(0.05))]  # fmt: skip
+
+
+def test_grouping_cell_refuses_a_test_layout(capsys):
+    from clipfields.cli import run_script
+    from experiments.grouping_cell import main as cell_main
+
+    assert run_script(lambda: cell_main(["--layouts", "1", "5"])) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: --layouts: [5] are not calibration"), err

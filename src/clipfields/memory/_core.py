@@ -27,9 +27,12 @@ from clipfields.objects import (
     ObjectConfig,
     SceneObject,
     group_objects,
+    grouping_cell,
     instances_are_real,
     mean_operator,
     object_index,
+    point_spacing,
+    remains_of_gone,
 )
 from clipfields.render import heatmap_ply
 from clipfields.store import FeatureStore, write_store
@@ -393,12 +396,11 @@ class Memory:
 
     @property
     def point_spacing(self) -> float:
-        """Median distance (m) between a scene point and its nearest neighbour."""
+        """The scene cloud's typical point spacing (m): :func:`clipfields.objects.point_spacing`
+        (the median distance to a point's second-nearest neighbour, blind to the twin voxel
+        layers of a surface on a voxel boundary)."""
         if self._spacing is None:
-            rng = np.random.default_rng(0)
-            idx = rng.choice(self.num_points, min(2000, self.num_points), replace=False)
-            d, _ = self.tree.query(self.xyz[idx], k=2)
-            self._spacing = float(np.median(d[:, 1])) if self.num_points > 1 else 0.01
+            self._spacing = point_spacing(self.xyz, tree=self.tree if self.num_points else None)
         return self._spacing
 
     # ----------------------------------------------------------------------------- queries
@@ -464,9 +466,15 @@ class Memory:
                     instance=inst, config=self.object_config, point_spacing=self.point_spacing,
                 )  # fmt: skip
                 if self.observations is not None:
-                    for o in self._objects:
-                        o.first_seen = int(self.observations.first_seen[o.indices].min())
-                        o.last_seen = int(self.observations.last_seen[o.indices].max())
+                    obs = self.observations
+                    cell = grouping_cell(self.object_config, self.point_spacing)
+                    gone = remains_of_gone(self._objects, obs.first_seen, obs.gone_xyz,
+                                           obs.gone_label, obs.gone_in, cell)  # fmt: skip
+                    self._objects = [o for o, g in zip(self._objects, gone, strict=True) if not g]
+                    for i, o in enumerate(self._objects):
+                        o.id = i
+                        o.first_seen = int(obs.first_seen[o.indices].min())
+                        o.last_seen = int(obs.last_seen[o.indices].max())
                 self._owner = object_index(self._objects, self.num_points)
                 self._means = mean_operator(self._owner, len(self._objects))
             return self._objects, self._owner

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from clipfields.objects import connected_components, is_structure
+from clipfields.objects import connected_components, grouping_cell, is_structure
 
 #: An object is new in the latest update when at least this fraction of its points were first
 #: seen in it (a few floor points under a moved object's legs, which the field also labels as
@@ -38,7 +38,7 @@ def _gone_groups(memory, obs, k: int) -> list[dict]:
     if not sel.any():
         return []
     cfg = memory.object_config
-    cell = cfg.cell or 2.5 * float(memory.point_spacing)
+    cell = grouping_cell(cfg, memory.point_spacing)
     bg = set(memory.background)
     out = []
     for lab in np.unique(obs.gone_label[sel]):
