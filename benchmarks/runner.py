@@ -7,8 +7,11 @@ Each part is a module ``benchmarks.<part>`` with ``run(quick: bool) -> dict``, l
 :data:`PARTS` (a new part is a module and its name there). The runner
 measures the machine's limits first (:mod:`benchmarks.limits`), runs the parts, writes
 ``bench.json`` and ``bench.md`` to the output folder, and prints the markdown table last.
-Each part runs in its own interpreter (so peak RSS figures are the part's own). A part that
-fails is reported as failed (with its log tail) and makes the exit code non-zero.
+Each part runs in its own interpreter (so peak RSS figures are the part's own); with
+``--quick``, whose numbers only check the plumbing, all of them run one after the other in one
+interpreter (about 4 s a part spent importing torch, clipfields and the part again: CI's time),
+so a part's peak RSS there is the high-water mark so far. A part that fails is reported as
+failed (with its log tail) and makes the exit code non-zero.
 """
 
 from __future__ import annotations
@@ -418,15 +421,16 @@ def run(quick: bool = False, only: list[str] | None = None, out_dir: str | Path 
         "limits": _measure_limits(quick),
         "parts": {},
     }
-    ok = True
-    for part in parts:
-        if part == "limits":
-            continue
-        t0 = time.perf_counter()
-        res = _run_part(part, quick, result["limits"], Path(out_dir).resolve())
-        ok &= "error" not in res
-        res["part_wall_s"] = round(time.perf_counter() - t0, 2)
-        result["parts"][part] = res
+    todo = [p for p in parts if p != "limits"]
+    if quick:
+        result["parts"] = _run_parts_together(todo, result["limits"], Path(out_dir).resolve())
+    else:
+        for part in todo:
+            t0 = time.perf_counter()
+            res = _run_part(part, quick, result["limits"], Path(out_dir).resolve())
+            res["part_wall_s"] = round(time.perf_counter() - t0, 2)
+            result["parts"][part] = res
+    ok = all("error" not in r for r in result["parts"].values())
     result["ratios"] = ratios(result)
     md = to_markdown(result)
     out = Path(out_dir)
@@ -446,6 +450,46 @@ if "out_dir" in params:
 res = mod.run(quick={quick}, **kw)
 sys.stdout.write("\\n@@RESULT@@" + json.dumps(res, default=float))
 """
+
+
+_CHILD_ALL = """
+import importlib, inspect, json, sys, time, traceback
+job = json.loads(sys.stdin.read())
+out = {}
+for part in job["parts"]:
+    t0 = time.perf_counter()
+    try:
+        mod = importlib.import_module("benchmarks." + part)
+        params = inspect.signature(mod.run).parameters
+        kw = {"limits": job["limits"]} if "limits" in params else {}
+        if "out_dir" in params:
+            kw["out_dir"] = job["out_dir"]
+        res = json.loads(json.dumps(mod.run(quick=True, **kw), default=float))
+    except (Exception, SystemExit) as e:  # one part failing is its own row
+        res = {"error": f"{type(e).__name__}: {e}",
+               "log_tail": traceback.format_exc().strip().splitlines()[-15:]}
+    res["part_wall_s"] = round(time.perf_counter() - t0, 2)
+    out[part] = res
+sys.stdout.write("\\n@@RESULT@@" + json.dumps(out, default=float))
+"""
+
+
+def _run_parts_together(parts: list[str], limits: dict, out_dir: Path) -> dict:
+    """``--quick``: every part in one fresh interpreter, one after the other (stages inline):
+    ``{part: result}``; a part that raised has ``error`` and ``log_tail``, and when the
+    interpreter itself died every part has."""
+    proc = subprocess.run(
+        [sys.executable, "-c", _CHILD_ALL],
+        input=json.dumps({"parts": parts, "limits": limits, "out_dir": str(out_dir)}),
+        capture_output=True,
+        text=True,
+        env=child_env(**{INLINE_ENV: "1"}),
+    )
+    out = proc.stdout
+    if proc.returncode != 0 or "@@RESULT@@" not in out:
+        tail = (proc.stderr or out).strip().splitlines()[-15:]
+        return {p: {"error": f"exit code {proc.returncode}", "log_tail": tail} for p in parts}
+    return json.loads(out.rsplit("@@RESULT@@", 1)[1])
 
 
 def _measure_limits(quick: bool) -> dict:

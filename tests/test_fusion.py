@@ -18,7 +18,7 @@ from clipfields.fusion import (
     write_ply,
 )
 from clipfields.geometry import unproject
-from clipfields.ingest import frame_columns, frame_points, ingest
+from clipfields.ingest import frame_columns, frame_points, ingest, pixel_stride_for
 from clipfields.io import open_capture
 
 
@@ -247,7 +247,10 @@ def test_kitchen_full_sequence_consistency(kitchen_path):
         assert np.median(m) < 0.007, (gap, np.median(m))
         assert m.max() < (0.01 if gap == 10 else 0.0125), (gap, m.max())
         assert (m < 0.01).mean() >= (1.0 if gap == 10 else 0.95), (gap, m)
-    res = ingest(cap, voxel_size=0.01)
+    # every 2nd pixel each way: denser than the one sample a voxel that `clipfields build`
+    # fuses its scene at (pixel_stride_for: 3 on this capture at 1 cm)
+    assert pixel_stride_for(cap.read(0), 0.01) >= 2
+    res = ingest(cap, voxel_size=0.01, pixel_stride=2)
     assert res.frames_read == 1000
     fused = cKDTree(res.xyz)  # once, not once per checked frame
     for i in range(0, 1000, 50):
