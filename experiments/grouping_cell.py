@@ -55,12 +55,7 @@ def nearest_spacing(xyz, sample: int = 2000, seed: int = 0) -> float:
 def run_capture(layout: int, frames: int, factors: tuple[float, ...], work: Path,
                 size: tuple[int, int] = (160, 120)) -> dict:  # fmt: skip
     """Build, fit and score one capture of calibration home ``layout`` at each cell."""
-    from benchmarks.quality import _CachedText
     from clipfields.dataset import BuildConfig, build_dataset, load_dataset
-    from clipfields.encoders import TextEncoder
-    from clipfields.memory import Memory
-    from clipfields.objects import ObjectConfig, point_spacing
-    from clipfields.train import TrainConfig, fit
     from experiments.dense_plateau import _score
 
     apt = build_apartment(layout)
@@ -70,56 +65,60 @@ def run_capture(layout: int, frames: int, factors: tuple[float, ...], work: Path
     write_home_queries(queries, apt)
     ds = build_dataset(cap, work / "dataset", BuildConfig(labels="gt", clip="none"),
                        progress=False)  # fmt: skip
-    d = load_dataset(ds.path)
-    t0 = time.perf_counter()
-    field = fit(d, TrainConfig(), None)
-    out = {"layout": layout, "frames": frames, "image": f"{size[0]}x{size[1]}",
-           "scene_points": len(d.scene_xyz), "voxel": (d.meta.get("build") or {}).get("voxel_size"),
-           "fit_s": round(time.perf_counter() - t0, 1),
-           "spacing_mm": round(1e3 * point_spacing(d.scene_xyz), 2),
-           "nearest_mm": round(1e3 * nearest_spacing(d.scene_xyz), 2), "rows": []}  # fmt: skip
-    enc = _CachedText(TextEncoder("mpnet"))
-    for name, cell in _cells(out, factors):
-        mem = Memory.from_field(field, d, text_encoder=enc, object_config=ObjectConfig(cell=cell))
-        r = _score(mem, queries, cap, apt, layout)
-        out["rows"].append({"rule": name, "cell_mm": round(1e3 * cell, 1)} | r)
-    return out
+
+    def score(mem) -> dict:
+        return _score(mem, queries, cap, apt, layout)
+
+    return _sweep(load_dataset(ds.path), factors, score, layout=layout, frames=frames,
+                  image=f"{size[0]}x{size[1]}")  # fmt: skip
 
 
 def run_apc(factors: tuple[float, ...], work: Path) -> dict:
     """The APC shelf, built and fitted as ``benchmarks.quality`` does (ground truth on its label
     frames, ``TrainConfig()``), scored on its *calibration* queries at each cell."""
-    from benchmarks.quality import _CachedText, _rates
+    from benchmarks.quality import _rates
     from clipfields.dataset import BuildConfig, build_dataset, load_dataset
-    from clipfields.encoders import TextEncoder
     from clipfields.eval.queries import Judge, apc_scene, evaluate, load_queries
     from clipfields.io import open_capture
-    from clipfields.memory import Memory
-    from clipfields.objects import ObjectConfig, point_spacing
-    from clipfields.train import TrainConfig, fit
 
     scene = apc_scene()
     bc = BuildConfig(labels="gt", label_frames=list(scene.label_frames), clip="none")
     ds = build_dataset(scene.capture, work / "apc-dataset", bc, progress=False)
-    d = load_dataset(ds.path)
     cap = open_capture(scene.capture, scene.format, load_labels=True)
     judge = Judge(cap, scene.background, scene.hit_radius, scene.gt_stride)
     queries = load_queries(scene.queries, split="calibration")
+    h, w = cap.read(scene.label_frames[0]).depth.shape
+
+    def score(mem) -> dict:
+        rows = evaluate(scene, mem, queries, capture=cap, judge=judge, methods=("field",))
+        objs, _ = mem.objects()
+        return _rates(rows, "field") | {"objects": len(objs),
+                                        "object_labels": len({o.label for o in objs})}  # fmt: skip
+
+    return _sweep(load_dataset(ds.path), factors, score, layout="apc", frames=len(cap),
+                  image=f"{w}x{h}")  # fmt: skip
+
+
+def _sweep(d, factors: tuple[float, ...], score, **info) -> dict:
+    """Fit the dataset ``d`` once with ``TrainConfig()``, then ``score(memory)`` a memory of
+    that field at each cell (:func:`_cells`): ``info`` and the numbers, one row a cell."""
+    from benchmarks.quality import _CachedText
+    from clipfields.encoders import TextEncoder
+    from clipfields.memory import Memory
+    from clipfields.objects import ObjectConfig, point_spacing
+    from clipfields.train import TrainConfig, fit
+
     t0 = time.perf_counter()
     field = fit(d, TrainConfig(), None)
-    out = {"layout": "apc", "frames": len(cap), "image": "640x480",
-           "scene_points": len(d.scene_xyz), "voxel": (d.meta.get("build") or {}).get("voxel_size"),
-           "fit_s": round(time.perf_counter() - t0, 1),
-           "spacing_mm": round(1e3 * point_spacing(d.scene_xyz), 2),
-           "nearest_mm": round(1e3 * nearest_spacing(d.scene_xyz), 2), "rows": []}  # fmt: skip
+    out = info | {"scene_points": len(d.scene_xyz),
+                  "voxel": (d.meta.get("build") or {}).get("voxel_size"),
+                  "fit_s": round(time.perf_counter() - t0, 1),
+                  "spacing_mm": round(1e3 * point_spacing(d.scene_xyz), 2),
+                  "nearest_mm": round(1e3 * nearest_spacing(d.scene_xyz), 2), "rows": []}  # fmt: skip
     enc = _CachedText(TextEncoder("mpnet"))
     for name, cell in _cells(out, factors):
         mem = Memory.from_field(field, d, text_encoder=enc, object_config=ObjectConfig(cell=cell))
-        rows = evaluate(scene, mem, queries, capture=cap, judge=judge, methods=("field",))
-        objs, _ = mem.objects()
-        r = _rates(rows, "field") | {"objects": len(objs),
-                                     "object_labels": len({o.label for o in objs})}  # fmt: skip
-        out["rows"].append({"rule": name, "cell_mm": round(1e3 * cell, 1)} | r)
+        out["rows"].append({"rule": name, "cell_mm": round(1e3 * cell, 1)} | score(mem))
     return out
 
 

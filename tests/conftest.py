@@ -115,14 +115,21 @@ def pytest_terminal_summary(terminalreporter):
 # workers do not end on them one after the other. Order only; nothing is skipped or selected.
 LONG_FIRST = (
     "tests/bench/",  # the shared `benchmarks.runner --quick` run
+    # the shared two-capture room's group (~200 s on one worker), which came near the end
+    "tests/test_update.py",
+    "tests/test_server_observe.py",
     "tests/reliability/test_rel_signals.py",
     "tests/test_fusion.py",
     "tests/eval/",
     "tests/reliability/test_rel_server.py",
     "tests/test_room_scale.py",
     "tests/test_train",
+    "tests/test_ray.py",
+    "tests/test_onnx_text.py",
     "tests/reliability/",
     "tests/test_server",
+    "tests/test_cli_build_many.py",
+    "tests/test_viewer_browser.py",
 )
 
 
