@@ -166,8 +166,20 @@ class Terminated(KeyboardInterrupt):
         self.signum = signum
 
 
+#: The signals :func:`main` turned into exceptions in this process, in order: a command whose
+#: work turned the exception into another (a C extension whose initialisation it interrupted
+#: raises ImportError) still ends with the ``interrupted:`` line.
+_SIGNALLED: list[int] = []
+
+
 def _raise_terminated(signum, frame):
+    _SIGNALLED.append(signum)
     raise Terminated(signum)
+
+
+def _raise_interrupt(signum, frame):
+    _SIGNALLED.append(signum)
+    raise KeyboardInterrupt
 
 
 def forget_interrupt() -> None:
@@ -183,6 +195,15 @@ def _interrupted(e: BaseException, when: str = "") -> int:
     commands print a fuller one: :mod:`clipfields.commands.stopping`); the exit code, 128 +
     the signal's number."""
     signum = getattr(e, "signum", None) or signal.SIGINT
+    print(_interrupted_line(signum, when), file=sys.stderr)
+    return 128 + int(signum)
+
+
+def _signalled(when: str = "") -> int:
+    """The ``interrupted:`` line of the last signal :func:`main` raised, for an exception that
+    the interrupted work made of it (an ImportError from a C extension whose initialisation
+    the signal broke off); the exit code."""
+    signum = _SIGNALLED[-1]
     print(_interrupted_line(signum, when), file=sys.stderr)
     return 128 + int(signum)
 
@@ -246,14 +267,17 @@ def main(argv: list[str] | None = None) -> int:
     commands that report more install their own inside)."""
     set_threading_policy()
     argv = list(sys.argv[1:] if argv is None else argv)
-    old = None
+    old = old_int = None
+    del _SIGNALLED[:]
     if threading.current_thread() is threading.main_thread():
         old = signal.signal(signal.SIGTERM, _raise_terminated)
+        old_int = signal.signal(signal.SIGINT, _raise_interrupt)
     try:
         return _main(argv)
     finally:
         if old is not None:
             signal.signal(signal.SIGTERM, old)
+            signal.signal(signal.SIGINT, old_int)
         forget_interrupt()  # a signal the command reported (one line) stays reported
 
 
@@ -263,6 +287,10 @@ def _main(argv: list[str]) -> int:
         args = parser.parse_args(argv)
     except KeyboardInterrupt as e:  # SIGINT, SIGTERM while starting: nothing was done yet
         return _interrupted(e, " (while starting; nothing was done)")
+    except Exception:
+        if not _SIGNALLED:
+            raise
+        return _signalled(" (while starting; nothing was done)")
     args._argv = argv  # for "resume with:" lines
     if not getattr(args, "_run", None):
         parser.print_help()
@@ -299,6 +327,10 @@ def _main(argv: list[str]) -> int:
     except BrokenPipeError:
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 1
+    except Exception:
+        if not _SIGNALLED:
+            raise
+        return _signalled()
     finally:
         if warnings.showwarning is show_translated:
             warnings.showwarning = show

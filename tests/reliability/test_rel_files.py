@@ -163,6 +163,36 @@ def _package_import_s() -> float:
     return time.monotonic() - t
 
 
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_a_signal_the_work_turns_into_another_error_is_one_line(monkeypatch, capsys, sig):
+    """A signal that lands inside a C extension's initialisation comes out of the import as an
+    ImportError (onnxruntime's "initialization failed", on a CI run whose SIGTERM landed while
+    `clipfields query` first loaded the text encoder): still one ``interrupted:`` line and
+    128 + its number. An error with no signal behind it is not one."""
+    import clipfields.commands.goto as goto
+    from clipfields.cli import main
+
+    def interrupted_import(args):
+        try:
+            os.kill(os.getpid(), sig)  # the handler raises at the next bytecode
+            time.sleep(10)
+        except KeyboardInterrupt:
+            raise ImportError("initialization failed") from None
+        return 0
+
+    monkeypatch.setattr(goto, "run", interrupted_import)
+    assert main(["goto", "RUN", "a chair"]) == 128 + sig
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"interrupted: {signal.Signals(sig).name}"], err
+
+    def broken(args):
+        raise ImportError("a module that is not there")
+
+    monkeypatch.setattr(goto, "run", broken)
+    with pytest.raises(ImportError):
+        main(["goto", "RUN", "a chair"])
+
+
 @pytest.mark.slow
 @pytest.mark.serial  # the signal lands at a time measured from an import
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
