@@ -422,12 +422,13 @@ def run(quick: bool = False, only: list[str] | None = None, out_dir: str | Path 
         "parts": {},
     }
     todo = [p for p in parts if p != "limits"]
+    folder = Path(out_dir).resolve()
     if quick:
-        result["parts"] = _run_parts_together(todo, result["limits"], Path(out_dir).resolve())
-    else:
+        result["parts"] = _run_parts(todo, result["limits"], folder, quick=True)
+    else:  # one interpreter a part, so its peak RSS is its own
         for part in todo:
             t0 = time.perf_counter()
-            res = _run_part(part, quick, result["limits"], Path(out_dir).resolve())
+            res = _run_parts([part], result["limits"], folder, quick=False)[part]
             res["part_wall_s"] = round(time.perf_counter() - t0, 2)
             result["parts"][part] = res
     ok = all("error" not in r for r in result["parts"].values())
@@ -437,19 +438,6 @@ def run(quick: bool = False, only: list[str] | None = None, out_dir: str | Path 
     atomic_write_json(out / "bench.json", result)
     atomic_write_bytes(out / "bench.md", md.encode())
     return result, md, ok
-
-
-_CHILD = """
-import inspect, json, sys
-from benchmarks import {part} as mod
-limits = json.loads(sys.stdin.read())
-params = inspect.signature(mod.run).parameters
-kw = {{"limits": limits}} if "limits" in params else {{}}
-if "out_dir" in params:
-    kw["out_dir"] = {out_dir!r}
-res = mod.run(quick={quick}, **kw)
-sys.stdout.write("\\n@@RESULT@@" + json.dumps(res, default=float))
-"""
 
 
 _CHILD_ALL = """
@@ -464,7 +452,7 @@ for part in job["parts"]:
         kw = {"limits": job["limits"]} if "limits" in params else {}
         if "out_dir" in params:
             kw["out_dir"] = job["out_dir"]
-        res = json.loads(json.dumps(mod.run(quick=True, **kw), default=float))
+        res = json.loads(json.dumps(mod.run(quick=job["quick"], **kw), default=float))
     except (Exception, SystemExit) as e:  # one part failing is its own row
         res = {"error": f"{type(e).__name__}: {e}",
                "log_tail": traceback.format_exc().strip().splitlines()[-15:]}
@@ -474,16 +462,18 @@ sys.stdout.write("\\n@@RESULT@@" + json.dumps(out, default=float))
 """
 
 
-def _run_parts_together(parts: list[str], limits: dict, out_dir: Path) -> dict:
-    """``--quick``: every part in one fresh interpreter, one after the other (stages inline):
-    ``{part: result}``; a part that raised has ``error`` and ``log_tail``, and when the
-    interpreter itself died every part has."""
+def _run_parts(parts: list[str], limits: dict, out_dir: Path, *, quick: bool) -> dict:
+    """``parts`` in one fresh interpreter, one after the other (``quick``: every part, its
+    stages inline; otherwise :func:`run` gives one part a call): ``{part: result}``; a part
+    that raised has ``error`` and ``log_tail``, and when the interpreter itself died every
+    part has. Parts whose ``run`` takes ``out_dir`` write their pictures (PNG) there."""
+    job = {"parts": parts, "limits": limits, "out_dir": str(out_dir), "quick": bool(quick)}
     proc = subprocess.run(
         [sys.executable, "-c", _CHILD_ALL],
-        input=json.dumps({"parts": parts, "limits": limits, "out_dir": str(out_dir)}),
+        input=json.dumps(job),
         capture_output=True,
         text=True,
-        env=child_env(**{INLINE_ENV: "1"}),
+        env=child_env(**({INLINE_ENV: "1"} if quick else {})),
     )
     out = proc.stdout
     if proc.returncode != 0 or "@@RESULT@@" not in out:
@@ -506,24 +496,6 @@ def _measure_limits(quick: bool) -> dict:
     if proc.returncode != 0 or "@@RESULT@@" not in proc.stdout:
         raise RuntimeError(f"measuring the machine's limits failed: {proc.stderr[-2000:]}")
     return json.loads(proc.stdout.rsplit("@@RESULT@@", 1)[1])
-
-
-def _run_part(part: str, quick: bool, limits: dict, out_dir: Path) -> dict:
-    """Run one part in a fresh interpreter, so its peak RSS is its own. Parts whose ``run``
-    takes ``out_dir`` write their pictures (PNG) there."""
-    code = _CHILD.format(part=part, quick=bool(quick), out_dir=str(out_dir))
-    proc = subprocess.run(
-        [sys.executable, "-c", code],
-        input=json.dumps(limits),
-        capture_output=True,
-        text=True,
-        env=child_env(**({INLINE_ENV: "1"} if quick else {})),
-    )
-    out = proc.stdout
-    if proc.returncode != 0 or "@@RESULT@@" not in out:
-        tail = (proc.stderr or out).strip().splitlines()[-15:]
-        return {"error": f"exit code {proc.returncode}", "log_tail": tail}
-    return json.loads(out.rsplit("@@RESULT@@", 1)[1])
 
 
 def main(argv: list[str] | None = None) -> int:

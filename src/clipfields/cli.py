@@ -194,16 +194,17 @@ def _interrupted(e: BaseException, when: str = "") -> int:
     """The ``interrupted:`` line of a signal the command did not report itself (the long
     commands print a fuller one: :mod:`clipfields.commands.stopping`); the exit code, 128 +
     the signal's number."""
-    signum = getattr(e, "signum", None) or signal.SIGINT
-    print(_interrupted_line(signum, when), file=sys.stderr)
-    return 128 + int(signum)
+    return _report_signal(getattr(e, "signum", None) or signal.SIGINT, when)
 
 
 def _signalled(when: str = "") -> int:
     """The ``interrupted:`` line of the last signal :func:`main` raised, for an exception that
     the interrupted work made of it (an ImportError from a C extension whose initialisation
     the signal broke off); the exit code."""
-    signum = _SIGNALLED[-1]
+    return _report_signal(_SIGNALLED[-1], when)
+
+
+def _report_signal(signum: int, when: str) -> int:
     print(_interrupted_line(signum, when), file=sys.stderr)
     return 128 + int(signum)
 

@@ -492,6 +492,32 @@ def group_objects(
     return out
 
 
+def carved_parts(gone_xyz: np.ndarray, gone_label: np.ndarray, gone_in: np.ndarray, cell: float,
+                 *, capture: int | None = None) -> list[tuple[int, int, np.ndarray]]:  # fmt: skip
+    """The points carving removed (:class:`clipfields.runs.Observations` ``gone_*``), grouped
+    as the scene's objects are: for each label and capture that carved them, the 26-connected
+    parts at ``cell`` (:func:`connected_components`), largest first.
+
+    Args:
+        gone_xyz, gone_label, gone_in: ``[G,3]`` the carved points (metres, world frame),
+            ``[G]`` their labels (vocabulary rows; -1, none, are left out) and the capture
+            that carved them.
+        cell: the grouping's cell, metres (:func:`grouping_cell`).
+        capture: only the points this capture carved (None: every capture's).
+
+    Returns:
+        ``(label, capture, rows [n] int64 of the gone arrays)``, one per part.
+    """
+    label, where = np.asarray(gone_label), np.asarray(gone_in)
+    ok = (label >= 0) if capture is None else (label >= 0) & (where == capture)
+    out = []
+    for j, k in sorted(set(zip(label[ok].tolist(), where[ok].tolist(), strict=True))):
+        idx = np.flatnonzero(ok & (label == j) & (where == k))
+        comp = connected_components(np.asarray(gone_xyz)[idx], cell)
+        out += [(j, k, idx[comp == c]) for c in range(int(comp.max()) + 1)]
+    return out
+
+
 def remains_of_gone(objects: list[SceneObject], first_seen: np.ndarray, gone_xyz: np.ndarray,
                     gone_label: np.ndarray, gone_in: np.ndarray, cell: float) -> np.ndarray:  # fmt: skip
     """Which objects are the remains of a gone object: ``[K] bool``, one per object.
@@ -500,33 +526,29 @@ def remains_of_gone(objects: list[SceneObject], first_seen: np.ndarray, gone_xyz
     object's base, which depth cannot tell from the floor it stood on: there the field may
     still answer with the gone object's label (a ~90-point "potted plant" at the plant's foot).
     An object is such remains when its points all predate a carving (``first_seen`` of every
-    one before its capture) and its centroid lies in the box, grown by ``cell``, of a connected
-    part (at ``cell``) of the points of its label that carving removed, a part with more points
-    than the object.
+    one before its capture) and its centroid lies in the box, grown by ``cell``, of a part
+    (:func:`carved_parts`) of the points of its label that carving removed, a part with more
+    points than the object.
 
     Args:
         objects: the grouped objects (:func:`group_objects`).
         first_seen: ``[M] int`` the capture each scene point was first seen in.
-        gone_xyz, gone_label, gone_in: ``[G,3]`` the carved points (metres, world frame),
-            ``[G]`` their labels (vocabulary rows, -1 none) and the capture that carved them.
+        gone_xyz, gone_label, gone_in: the carved points, as :func:`carved_parts` takes them.
         cell: the grouping's cell, metres.
     """
     out = np.zeros(len(objects), bool)
-    if not len(objects) or not len(gone_label):
+    gone_label = np.asarray(gone_label)
+    mine = np.isin(gone_label, [o.label_index for o in objects])  # labels no object has: none
+    if not mine.any():
         return out
-    gone_label, gone_in = np.asarray(gone_label), np.asarray(gone_in)
-    for j in {o.label_index for o in objects} & set(np.unique(gone_label).tolist()):
-        for k in np.unique(gone_in[gone_label == j]):
-            sel = np.flatnonzero((gone_label == j) & (gone_in == k))
-            comp = connected_components(np.asarray(gone_xyz)[sel], cell)
-            for c in range(int(comp.max()) + 1):
-                pts = np.asarray(gone_xyz)[sel[comp == c]]
-                lo, hi = pts.min(0) - cell, pts.max(0) + cell
-                for i, o in enumerate(objects):
-                    if (o.label_index == j and o.point_count < len(pts)
-                            and int(np.max(first_seen[o.indices])) < k
-                            and bool(np.all((o.centroid >= lo) & (o.centroid <= hi)))):  # fmt: skip
-                        out[i] = True
+    xyz = np.asarray(gone_xyz)[mine]
+    newest = [int(np.max(first_seen[o.indices])) for o in objects]
+    for j, k, part in carved_parts(xyz, gone_label[mine], np.asarray(gone_in)[mine], cell):
+        lo, hi = xyz[part].min(0) - cell, xyz[part].max(0) + cell
+        for i, o in enumerate(objects):
+            if (o.label_index == j and o.point_count < len(part) and newest[i] < k
+                    and bool(np.all((o.centroid >= lo) & (o.centroid <= hi)))):  # fmt: skip
+                out[i] = True
     return out
 
 
@@ -718,6 +740,7 @@ __all__ = [
     "ObjectAnswer",
     "ObjectConfig",
     "SceneObject",
+    "carved_parts",
     "confident_points",
     "connected_components",
     "group_objects",

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from clipfields.objects import connected_components, grouping_cell, is_structure
+from clipfields.objects import carved_parts, grouping_cell, is_structure
 
 #: An object is new in the latest update when at least this fraction of its points were first
 #: seen in it (a few floor points under a moved object's legs, which the field also labels as
@@ -34,32 +34,23 @@ def _box(xyz: np.ndarray) -> dict:
 
 def _gone_groups(memory, obs, k: int) -> list[dict]:
     """The carved groups of capture ``k`` (module docstring), largest first."""
-    sel = (obs.gone_in == k) & (obs.gone_label >= 0)
-    if not sel.any():
-        return []
     cfg = memory.object_config
     cell = grouping_cell(cfg, memory.point_spacing)
     bg = set(memory.background)
     out = []
-    for lab in np.unique(obs.gone_label[sel]):
-        name = memory.vocabulary[int(lab)]
-        if is_structure(name, bg):
+    for lab, _, part in carved_parts(obs.gone_xyz, obs.gone_label, obs.gone_in, cell, capture=k):
+        name = memory.vocabulary[lab]
+        if is_structure(name, bg) or len(part) < cfg.min_points:
             continue
-        idx = np.flatnonzero(sel & (obs.gone_label == lab))
-        comp = connected_components(obs.gone_xyz[idx], cell)
-        for c in range(int(comp.max()) + 1 if len(comp) else 0):
-            part = idx[comp == c]
-            if len(part) < cfg.min_points:
-                break  # numbered by decreasing size
-            xyz = obs.gone_xyz[part].astype(np.float64)
-            out.append({
-                "label": name,
-                "point_count": int(len(part)),
-                "centroid": [float(v) for v in xyz.mean(0)],
-                "box": _box(xyz),
-                "last_seen": int(obs.gone_last_seen[part].max()),
-                "gone_in": k,
-            })  # fmt: skip
+        xyz = obs.gone_xyz[part].astype(np.float64)
+        out.append({
+            "label": name,
+            "point_count": int(len(part)),
+            "centroid": [float(v) for v in xyz.mean(0)],
+            "box": _box(xyz),
+            "last_seen": int(obs.gone_last_seen[part].max()),
+            "gone_in": k,
+        })  # fmt: skip
     return sorted(out, key=lambda g: -g["point_count"])
 
 
