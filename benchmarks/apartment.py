@@ -766,6 +766,124 @@ def build_apartment(layout: int = 0) -> Apartment:
     raise RuntimeError(f"layout {layout}: no try gave a complete home")  # pragma: no cover
 
 
+def rearranged(apt: Apartment, seed: int = 0, clearance: float = 0.15
+               ) -> tuple[Apartment, dict[str, dict]]:  # fmt: skip
+    """``apt`` after someone tidied up: one object **moved** (slid across the floor of its room
+    to a free place), one **gone** and one **new** (a copy of an object of another class,
+    set down at a free place of another room), chosen at random from ``seed`` among the
+    objects that stand on the floor and are small enough to carry (footprint <= 1 m^2, at
+    most 1.3 m high). A free place keeps ``clearance`` metres from every other object's boxes
+    and from its room's walls, and stays out of the camera walk's ring around the room's
+    centre (:func:`trajectory`). Returns ``(after, changes)``: ``changes["moved"|"gone"|
+    "new"]`` = ``{"class", "instance", "before": [lo, hi] | None, "after": [lo, hi] |
+    None}`` (the object's bounding box, metres, world frame). The new object's instance id
+    is one past the largest."""
+    rng = np.random.default_rng([apt.layout, seed, 0x7D1])
+
+    def extent(o):
+        b = np.asarray(o["boxes"], np.float64)
+        return b[:, 0].min(0), b[:, 1].max(0)
+
+    def room_of(lo, hi):
+        c = (lo + hi) / 2
+        for r in apt.rooms:
+            if r[1][0] <= c[0] <= r[2][0] and r[1][1] <= c[1] <= r[2][1]:
+                return r
+        return None
+
+    def small(o):
+        lo, hi = extent(o)
+        d = hi - lo
+        return abs(lo[2]) < 1e-6 and d[0] * d[1] <= 1.0 and d[2] <= 1.3 and room_of(lo, hi)
+
+    movable = [o for o in apt.objects if small(o)]
+    if len(movable) < 3:
+        raise ValueError(f"layout {apt.layout}: fewer than 3 objects to rearrange")
+    for _ in range(20):  # a triple whose moved and new objects find a free place
+        i_move, i_gone, i_copy = rng.choice(len(movable), 3, replace=False)
+        try:
+            return _rearrange(apt, rng, movable[i_move], movable[i_gone], movable[i_copy],
+                              clearance, extent, room_of)  # fmt: skip
+        except ValueError:
+            continue
+    raise ValueError(f"layout {apt.layout}: no free places to rearrange it")
+
+
+def _rearrange(apt, rng, moved, gone, copied, clearance, extent, room_of):
+    """:func:`rearranged` with its three objects chosen (ValueError: no free place)."""
+    keep = ~np.isin(apt.inst, [gone["instance"]])
+    lo_b, hi_b, cls, inst = apt.lo[keep], apt.hi[keep], apt.cls[keep], apt.inst[keep]
+    objects = [dict(o) for o in apt.objects if o["instance"] != gone["instance"]]
+    structure = np.isin(cls, [apt.classes.index(c) for c in STRUCTURE])
+
+    def place(o, room, ignore: int):
+        """A shift (dx, dy) putting object ``o`` at a free place of ``room``, or None."""
+        lo, hi = extent(o)
+        size = hi - lo
+        (_, rlo, rhi) = room
+        rlo, rhi = np.asarray(rlo, float), np.asarray(rhi, float)
+        c, half = (rlo[:2] + rhi[:2]) / 2, (rhi[:2] - rlo[:2]) / 2
+        others = ~structure & (inst != ignore)
+        for _ in range(400):
+            at = rng.uniform(rlo[:2] + clearance + 0.1, rhi[:2] - clearance - 0.1 - size[:2])
+            nlo, nhi = np.r_[at, 0.0], np.r_[at + size[:2], size[2]]
+            if np.all(np.abs((nlo[:2] + nhi[:2]) / 2 - c) < 0.45 * half + size[:2] / 2):
+                continue  # the camera walks a ring of 0.3 x the half-extent round the centre
+            hits = np.all((lo_b[others] < nhi + clearance) & (hi_b[others] > nlo - clearance),
+                          axis=1)  # fmt: skip
+            if not hits.any():
+                return nlo[:2] - lo[:2]
+        return None
+
+    shift = place(moved, room_of(*extent(moved)), moved["instance"])
+    if shift is None:
+        raise ValueError(f"layout {apt.layout}: no free place to move a {moved['class']} to")
+    sel = inst == moved["instance"]
+    d3 = np.r_[shift, 0.0]
+    lo_b, hi_b = lo_b.copy(), hi_b.copy()
+    lo_b[sel] += d3
+    hi_b[sel] += d3
+    for o in objects:
+        if o["instance"] == moved["instance"]:
+            o["boxes"] = [[list(np.asarray(a) + d3), list(np.asarray(b) + d3)]
+                          for a, b in o["boxes"]]  # fmt: skip
+    other_rooms = [r for r in apt.rooms if r is not room_of(*extent(copied))] or apt.rooms
+    new_id = int(apt.inst.max()) + 1
+    shift2 = None
+    for r in rng.permutation(len(other_rooms)):
+        shift2 = place(copied, other_rooms[r], -1)
+        if shift2 is not None:
+            break
+    if shift2 is None:
+        raise ValueError(f"layout {apt.layout}: no free place for a new {copied['class']}")
+    d3b = np.r_[shift2, 0.0]
+    src = apt.inst == copied["instance"]
+    lo_b = np.concatenate([lo_b, apt.lo[src] + d3b])
+    hi_b = np.concatenate([hi_b, apt.hi[src] + d3b])
+    cls = np.concatenate([cls, apt.cls[src]])
+    inst = np.concatenate([inst, np.full(src.sum(), new_id, inst.dtype)])
+    objects.append({"class": copied["class"], "instance": new_id,
+                    "boxes": [[list(np.asarray(a) + d3b), list(np.asarray(b) + d3b)]
+                              for a, b in copied["boxes"]]})  # fmt: skip
+    after = Apartment(lo=lo_b, hi=hi_b, cls=cls, inst=inst, objects=objects, rooms=apt.rooms,
+                      classes=apt.classes, size=apt.size, layout=apt.layout)  # fmt: skip
+
+    def box(o, d=None):
+        lo, hi = extent(o)
+        d = np.zeros(3) if d is None else d
+        return [(lo + d).tolist(), (hi + d).tolist()]
+
+    changes = {
+        "moved": {"class": moved["class"], "instance": moved["instance"],
+                  "before": box(moved), "after": box(moved, d3)},
+        "gone": {"class": gone["class"], "instance": gone["instance"], "before": box(gone),
+                 "after": None},
+        "new": {"class": copied["class"], "instance": new_id, "before": None,
+                "after": box(copied, d3b)},
+    }  # fmt: skip
+    return after, changes
+
+
 def make_K(width: int, height: int) -> np.ndarray:
     """Pinhole intrinsics with a ~70 degree horizontal field of view (pixels)."""
     f = 0.7 * width

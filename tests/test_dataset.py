@@ -202,6 +202,42 @@ def test_save_load_roundtrip_unchanged(tmp_path):
     np.testing.assert_array_equal(back.points["xyz"], pts["xyz"])
 
 
+def test_mapped_points_take_rows_across_shards_as_loaded(tmp_path):
+    """:class:`MappedPoints` of a dataset's shards gives the rows ``load_dataset`` loads, for
+    any sorted rows over several shards; ``load_dataset(points=False)`` leaves them on disk;
+    a truncated shard is refused naming the file."""
+    from clipfields.dataset import MappedPoints
+
+    n = 23
+    rng = np.random.default_rng(1)
+    pts = {
+        "xyz": rng.random((n, 3), np.float32),
+        "label": (np.arange(n) % 3).astype(np.int32),
+        "confidence": rng.random(n, np.float32),
+        "instance": np.arange(n, dtype=np.int32) - 1,
+        "frame": np.arange(n, dtype=np.int32) // 4,
+        "distance": rng.random(n, np.float32),
+        "view": np.full(n, -1, np.int32),
+        "rgb": rng.integers(0, 255, (n, 3), dtype=np.uint8),
+    }
+    ds = PointDataset(pts, ["a", "b", "c"], np.eye(3, 4, dtype=np.float32),
+                      np.array([[0.0] * 3, [1.0] * 3]))  # fmt: skip
+    save_dataset(ds, tmp_path / "x", shard_size=5)
+    lazy = load_dataset(tmp_path / "x", points=False)
+    assert len(lazy) == 0 and lazy.meta["num_points"] == n and lazy.vocabulary == ds.vocabulary
+    mp = MappedPoints(tmp_path / "x", lazy.meta["shards"])
+    assert len(mp) == n and len(lazy.meta["shards"]) == 5
+    for rows in (np.arange(n), np.array([0, 4, 5, 9, 10, 22]), np.array([7]), np.zeros(0, int)):
+        got = mp.take(rows)
+        for name, a in pts.items():
+            np.testing.assert_array_equal(got[name], a[rows], err_msg=name)
+    assert set(mp.take([3], ["xyz", "label"])) == {"xyz", "label"}
+    shard = tmp_path / "x" / lazy.meta["shards"][2]["file"]
+    shard.write_bytes(shard.read_bytes()[:-7])
+    with pytest.raises(DatasetError, match=shard.name):
+        MappedPoints(tmp_path / "x", lazy.meta["shards"])
+
+
 def test_labelme_build_labels_annotated_frames(cap, tmp_path, minilm):
     d = tmp_path / "lm"
     d.mkdir()

@@ -143,3 +143,62 @@ def test_observe_points_projects_as_project_does():
     assert inside.sum() > 5000 and seen.any() and carved.any()
     assert np.array_equal(seen, inside & (here > 0) & (np.abs(here - z) <= tol))
     assert np.array_equal(carved, inside & (nearest > 0) & (nearest > z + tol))
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_observe_frames_answers_as_every_frame_on_every_point(seed):
+    """:func:`observe_frames` (blocks culled, seen points skipped) gives what testing every
+    point in every frame with :func:`observe_points` gives: seen by some frame; carved by
+    some frame and seen by none. The scene: random points plus each frame's own surface
+    (seen by it), frames looking every way from near the origin at walls of random depth
+    (some nearer than the points: carving; some with holes), blocks of several sizes."""
+    from clipfields.geometry import observe_frames, observe_points, unproject
+
+    rng = np.random.default_rng(seed)
+    K = np.array([[50.0, 0, 31.5], [0, 52.0, 23.5], [0, 0, 1]])
+    frames, cloud = [], [rng.uniform(-4, 4, (20000, 3))]
+    for i in range(12):
+        pose = _pose(seed * 100 + i)
+        pose[:3, 3] *= 0.3
+        depth = rng.uniform(0.5, 4.0) + rng.uniform(-0.2, 0.2, (48, 64))
+        depth[rng.random(depth.shape) < 0.05] = 0
+        frames.append((depth.astype(np.float32), K, pose))
+        if i % 2 == 0:  # surfaces a frame saw: seen by it, carved by farther views
+            pts, _ = unproject(depth.astype(np.float32) * 0.9, K, pose)
+            cloud.append(pts[::7])
+    pts = np.concatenate(cloud).astype(np.float32)
+    seen_any = np.zeros(len(pts), bool)
+    through = np.zeros(len(pts), bool)
+    for depth, K_, pose in frames:
+        s, c = observe_points(pts, depth, K_, pose)
+        seen_any |= s
+        through |= c
+    carved_ref = through & ~seen_any
+    assert seen_any.sum() > 100 and carved_ref.sum() > 100  # the scene tests both
+    for cell in (0.3, 1.0, 5.0):
+        seen, carved = observe_frames(pts, iter(frames), cell=cell)
+        np.testing.assert_array_equal(seen, seen_any)
+        np.testing.assert_array_equal(carved, carved_ref)
+    seen, carved = observe_frames(np.zeros((0, 3)), iter(frames))
+    assert seen.shape == carved.shape == (0,)
+
+
+def test_blocks_in_view_keeps_what_a_camera_may_see_and_drops_the_rest():
+    """A camera at the origin looking down +z (64x48): a box ahead in the image is kept; boxes
+    behind, beside the image, or beyond ``far`` are dropped; one reaching from behind the
+    camera to before it is kept (its projection is unbounded)."""
+    from clipfields.geometry import blocks_in_view
+
+    K = np.array([[50.0, 0, 31.5], [0, 50.0, 23.5], [0, 0, 1]])
+    boxes = {
+        "ahead": ([-0.1, -0.1, 2.0], [0.1, 0.1, 2.2]),
+        "behind": ([-0.1, -0.1, -2.2], [0.1, 0.1, -2.0]),
+        "beside": ([5.0, -0.1, 2.0], [5.2, 0.1, 2.2]),
+        "far": ([-0.1, -0.1, 9.0], [0.1, 0.1, 9.2]),
+        "around the camera": ([-0.5, -0.5, -0.5], [0.5, 0.5, 0.5]),
+    }
+    lo = np.array([b[0] for b in boxes.values()])
+    hi = np.array([b[1] for b in boxes.values()])
+    got = dict(zip(boxes, blocks_in_view(lo, hi, K, np.eye(4), (48, 64), far=5.0), strict=True))
+    assert got == {"ahead": True, "behind": False, "beside": False, "far": False,
+                   "around the camera": True}  # fmt: skip

@@ -21,6 +21,7 @@ import pytest
 from fastapi.testclient import TestClient
 
 from clipfields.server import create_app, prepare_memory
+from clipfields.update import UpdateConfig
 
 TOKEN = "observe-secret"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
@@ -142,7 +143,7 @@ def test_an_upload_of_the_second_capture_updates_the_served_memory(served):
     assert second.status_code == 409 and "already running" in second.json()["detail"]
     res = r.json()
     assert res["update"] == 1 and res["carved"] > 0 and res["added"] > 0
-    assert res["steps"] == 300 and res["seconds"] > 0
+    assert 0 < res["steps"] <= UpdateConfig().steps and res["seconds"] > 0  # it learnt
     assert res["kept"] + res["added"] == res["point_count"]
     assert client.get("/info", headers=AUTH).json()["point_count"] == res["point_count"]
     assert (run / "updates").is_dir()

@@ -133,6 +133,36 @@ def test_validation_split_is_seeded_disjoint_and_prefers_heldout_frames():
     v, t = validation_split(train_idx, np.arange(1000, 1300), 100, seed=0)
     assert len(v) == 100 and set(v) <= set(range(1000, 1300)) and len(t) == 1000
     assert validation_split(np.arange(5), np.zeros(0, np.int64), 50, 0)[0].size == 0
+    # drawn from given rows only (an update's news): a tenth of them at most
+    v, t = validation_split(train_idx, np.zeros(0, np.int64), 50, 3, rows=[600, 900])
+    assert len(v) == 30 and set(v) <= set(range(600, 900)) and len(t) == 970
+    assert not np.intersect1d(v, t).size
+    np.testing.assert_array_equal(  # rows covering everything: the plain draw, bit for bit
+        validation_split(train_idx, np.zeros(0, np.int64), 50, 3, rows=[0, 1000])[0], v1
+    )
+
+
+def test_a_fine_tune_scores_its_start_and_a_fresh_field_does_not(tmp_path):
+    """The plateau rule of a run started from a field (``train(init=...)``) scores before the
+    first step, on the dataset's ``validate_rows`` when it names them; a fresh run's curve
+    starts at ``eval_every``."""
+    ds = _tiny_dataset(n=6000)
+    cfg = TrainConfig(steps=30, batch_size=512, eval_every=10, patience=5, min_steps=0,
+                      checkpoint_every=0, precision="fp32")  # fmt: skip
+    fc = FieldConfig(hidden=32)
+    fc.grid.levels, fc.grid.features, fc.grid.log2_table_size = 4, 2, 12
+    first = train(None, tmp_path / "a", cfg, fc, dataset=ds, progress=False)
+    assert [s for s, _ in first.curve] == [10, 20, 30]
+    from clipfields.runs import load_field
+
+    field, _ = load_field(tmp_path / "a")
+    ds.meta["validate_rows"] = [4000, 6000]
+    again = train(None, tmp_path / "b", cfg, fc, dataset=ds, progress=False, init=field)
+    assert [s for s, _ in again.curve] == [0, 10, 20, 30]
+    tr = Trainer(ds, TrainConfig(**{**cfg.__dict__, "stop": "plateau"}), fc)
+    tr.model.load_state_dict(field.state_dict())
+    assert set(tr.val_idx) <= set(range(4000, 6000))  # the named rows
+    assert again.curve[0][1] == tr.label_accuracy(tr.val_idx)  # the trained field's start
 
 
 def test_training_stops_at_the_plateau_and_says_so(tmp_path):

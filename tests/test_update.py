@@ -147,8 +147,9 @@ def test_update_follows_a_moved_a_gone_and_a_new_object(first_run, updated):
 @pytest.mark.slow
 def test_a_reseen_object_whose_label_changed_answers_with_the_new_label(first_run, tmp_path):
     """The second capture's labels call the coffee table a desk (same box, seen again): the
-    old points there are replayed as desk (the merged dataset holds more desk points than the
-    new capture gave), hardly any as coffee table, and the memory answers "desk" there, an object
+    old points there are replayed as desk (the merged dataset's replayed rows, before its
+    news, hold desk points there), hardly any as coffee table, and the memory answers "desk"
+    there, an object
     labelled desk, where before the update the run had no desk (the text encoder may still
     place "desk" near the coffee table: the object there was the coffee table)."""
     from clipfields.dataset import load_dataset
@@ -168,11 +169,12 @@ def test_a_reseen_object_whose_label_changed_answers_with_the_new_label(first_ru
     res = update_run(run, tmp_path / "cap2", BC, progress=False)
     assert "desk" in res.new_labels and res.relabelled > 0
     up = RunFolder(run).update(1)
-    merged, new = load_dataset(up.dataset.path), load_dataset(up.new.path)
+    merged = load_dataset(up.dataset.path)
     near = b.distance_to_class(merged.points["xyz"], "desk") < 0.01
     names = np.array(merged.vocabulary)[merged.points["label"]]
-    assert (names[near] == "desk").sum() > (np.array(new.vocabulary)[new.points["label"]]
-                                            == "desk").sum()  # fmt: skip
+    old_rows = np.arange(len(merged)) < merged.meta["validate_rows"][0]  # replayed, not news
+    old_near = near & old_rows
+    assert old_near.sum() > 100 and (names[old_near] == "desk").mean() > 0.9
     # a seen face the new capture's sparse samples missed by more than a voxel (a grazing
     # one) keeps its old label: a few points, not the object (CI: 22 of 19460)
     assert (near & (names == "coffee table")).sum() <= 0.01 * near.sum()
@@ -181,6 +183,34 @@ def test_a_reseen_object_whose_label_changed_answers_with_the_new_label(first_ru
     q = mem.query("desk")
     assert q.found and b.distance_to_class(q.best[None], "desk")[0] <= 0.05, (q.best, q.found)
     assert q.object.label == "desk" and q.object.last_seen == 1
+
+
+@pytest.mark.slow
+def test_an_update_that_changes_nothing_keeps_the_field(first_run, tmp_path):
+    """The first capture again as the update: nothing carved, no label gained, and the field
+    labels the news as they are labelled (``news_accuracy >= 1 - min_delta``): no fine-tuning
+    step, the update's weights are the first run's, and the memory answers as it did, every
+    point seen again in the update."""
+    from safetensors.torch import load_file
+
+    from clipfields.memory import load
+    from clipfields.train import TrainConfig
+    from clipfields.update import update_run
+
+    root, a, _ = first_run
+    run = copy_run(root / "run", tmp_path / "run")
+    res = update_run(run, root / "cap1", BC, progress=False)
+    assert res.carved == 0 and res.new_labels == [] and res.added == 0
+    assert res.news_accuracy >= 1 - TrainConfig().min_delta and res.train.step == 0
+    before = load_file(str(RunFolder(root / "run").model))
+    after = load_file(str(RunFolder(run).current().model))
+    assert before.keys() == after.keys() and all((before[k] == after[k]).all() for k in before)
+    mem, first = load(run, progress=False), load(root / "run", progress=False)
+    for name in ("sofa", "chair", "potted plant"):
+        q = mem.query(name)
+        assert q.found and a.distance_to_class(q.best[None], name)[0] <= 0.05, name
+        np.testing.assert_allclose(q.best, first.query(name).best, atol=1e-6)
+    assert (mem.observations.last_seen == 1).all()
 
 
 @pytest.fixture(scope="module")
@@ -302,3 +332,24 @@ def test_an_update_killed_mid_way_keeps_the_old_memory_and_resumes_to_the_same_w
     assert a.keys() == b.keys()
     for k in a:
         assert (a[k] == b[k]).all(), k
+
+
+def test_the_runs_text_embeddings_stand_in_for_its_encoder():
+    """The new capture's labelling asks the run's embeddings of the prompts the run has and
+    loads the encoder only for one it lacks (a label the run never had)."""
+    from clipfields.dataset import PointDataset
+    from clipfields.update import _KnownText
+
+    emb = np.eye(2, 384, dtype=np.float32)
+    old = PointDataset(points={}, vocabulary=["sofa", "chair"], text_embeddings=emb,
+                       bounds=np.zeros((2, 3)),
+                       meta={"text_prompts": ["sofa", "chair"],
+                             "text_encoder": {"name": "all-MiniLM-L6-v2", "dim": 384}})  # fmt: skip
+    t = _KnownText("minilm", old)
+    np.testing.assert_array_equal(t.encode(["chair", "sofa", "chair"]), emb[[1, 0, 1]])
+    assert t.encoder is None and t.info() == {"name": "all-MiniLM-L6-v2", "dim": 384}
+    got = t.encode(["sofa", "lamp"])
+    assert t.encoder is not None  # loaded for the new label only
+    np.testing.assert_array_equal(got[0], emb[0])
+    np.testing.assert_allclose(got[1], t.encoder.encode(["lamp"])[0], atol=1e-6)
+    assert t.encode([]).shape == (0, 384)

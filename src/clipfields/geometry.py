@@ -226,6 +226,96 @@ def observe_points(
     return seen, carved
 
 
+def observe_frames(
+    points: np.ndarray,
+    frames,
+    *,
+    tolerance: float = 0.03,
+    relative: float = 0.02,
+    cell: float = 0.5,
+) -> tuple[np.ndarray, np.ndarray]:
+    """What a sequence of posed depth frames says about known points: seen again by a frame,
+    or seen through by one and seen by none (:func:`observe_points` of every frame, combined).
+
+    The same answer as testing every point in every frame, for a few of the points' cost:
+    each frame tests only the points not yet seen (a seen point stays seen and is never
+    carved) of the ``cell``-metre blocks its view can reach (:func:`blocks_in_view`: in front
+    of the camera, inside the image, no farther than its deepest measurement allows).
+
+    Args:
+        points: ``[N,3]`` metres, world frame.
+        frames: an iterable of ``(depth [H,W] metres, K [3,3], pose [4,4] camera-to-world)``.
+        tolerance, relative: as :func:`observe_points`.
+        cell: the blocks' edge, metres.
+
+    Returns:
+        ``(seen, carved)``: ``[N] bool`` each, never both true: seen by some frame; seen
+        through by some frame and seen by none.
+    """
+    pts = np.asarray(points, dtype=np.float32)
+    seen = np.zeros(len(pts), bool)
+    carved = np.zeros(len(pts), bool)
+    if not len(pts):
+        for _ in frames:
+            pass
+        return seen, carved
+    block = np.floor(pts / np.float32(cell)).astype(np.int64)
+    block -= block.min(axis=0)
+    key = np.ravel_multi_index(block.T, tuple(block.max(axis=0) + 1))
+    order = np.argsort(key, kind="stable")
+    P, key = pts[order], key[order]
+    starts = np.r_[0, np.nonzero(key[1:] != key[:-1])[0] + 1, len(P)]
+    block_of = np.repeat(np.arange(len(starts) - 1), np.diff(starts))
+    lo = np.minimum.reduceat(P, starts[:-1], axis=0)
+    hi = np.maximum.reduceat(P, starts[:-1], axis=0)
+    unseen = np.diff(starts)  # points of each block no frame has seen yet
+    s_sorted = np.zeros(len(P), bool)
+    c_sorted = np.zeros(len(P), bool)
+    for depth, K, pose in frames:
+        d = np.asarray(depth, np.float32)
+        dmax = float(d.max(initial=0.0))
+        # beyond this no point can be seen (|depth - z| <= tol) nor carved (depth > z + tol)
+        far = (dmax + tolerance) / (1.0 - relative) if relative < 1 else np.inf
+        vis = np.nonzero((unseen > 0) & blocks_in_view(lo, hi, K, pose, d.shape, far))[0]
+        if not len(vis):
+            continue
+        a, n = starts[vis], starts[vis + 1] - starts[vis]
+        idx = np.repeat(a - np.cumsum(np.r_[0, n[:-1]]), n) + np.arange(n.sum())
+        idx = idx[~s_sorted[idx]]
+        sn, cv = observe_points(P[idx], d, K, pose, tolerance=tolerance, relative=relative)
+        s_sorted[idx[sn]] = True
+        c_sorted[idx[cv]] = True
+        unseen -= np.bincount(block_of[idx[sn]], minlength=len(unseen))
+    seen[order] = s_sorted
+    carved[order] = c_sorted & ~s_sorted
+    return seen, carved
+
+
+def blocks_in_view(lo: np.ndarray, hi: np.ndarray, K: np.ndarray, pose: np.ndarray,
+                   shape: tuple[int, int], far: float = np.inf) -> np.ndarray:  # fmt: skip
+    """``[B] bool``: which axis-aligned boxes (``lo, hi [B,3]``, metres, world frame) a camera
+    (``K [3,3]``, ``pose [4,4]`` camera-to-world, image ``shape (H, W)``) may see a point of
+    within depth ``far`` (metres): conservative, a box it cannot see is False, one it may is
+    True (one reaching from behind the camera to before it always is)."""
+    lo, hi = np.asarray(lo, np.float64), np.asarray(hi, np.float64)
+    corners = np.stack([np.where(np.array(m)[None, :] > 0, hi, lo)
+                        for m in np.ndindex(2, 2, 2)], axis=1)  # [B,8,3]  # fmt: skip
+    T = invert_pose(pose)
+    c = corners @ T[:3, :3].T + T[:3, 3]
+    z = c[..., 2]
+    front = z > 1e-6
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uvw = c @ np.asarray(K, np.float64).T
+        u = uvw[..., 0] / z
+        v = uvw[..., 1] / z
+    h, w = shape
+    # pixel centres at integers: [-0.5, w - 0.5) is inside; a pixel's margin more for rounding
+    overlap = ((u.max(axis=1) >= -1.5) & (u.min(axis=1) < w + 0.5)
+               & (v.max(axis=1) >= -1.5) & (v.min(axis=1) < h + 0.5))  # fmt: skip
+    straddles = front.any(axis=1) & ~front.all(axis=1)  # its projection is unbounded
+    return front.any(axis=1) & (z.min(axis=1) <= far * 1.001 + 1e-3) & (straddles | overlap)
+
+
 def bounds(points: np.ndarray, padding: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """Axis-aligned bounds ``(min [3], max [3])`` of ``[N,3]`` points, grown by ``padding`` m."""
     pts = np.asarray(points)

@@ -46,3 +46,57 @@ def test_the_summary_reports_the_ratio_and_the_target(ratio):
     text = "\n".join(bench.summary(r))
     assert f"update / rebuild: {ratio:.1%}" in text
     assert ("met" if ratio <= 0.1 else "missed") in text and "located 3/4" in text
+
+
+def test_a_rearranged_home_moves_one_object_removes_one_and_adds_one():
+    """:func:`benchmarks.apartment.rearranged`: the moved object's boxes slid on the floor, the
+    gone one's removed, a new one of another object's shape added with a new instance id, none
+    overlapping another object; the same for the same seed."""
+    from benchmarks.apartment import build_apartment, rearranged
+
+    apt = build_apartment(bench.LAYOUT)
+    after, ch = rearranged(apt, seed=0)
+    again, ch2 = rearranged(apt, seed=0)
+    assert ch == ch2 and np.array_equal(after.lo, again.lo)
+    mv, gn, nw = ch["moved"], ch["gone"], ch["new"]
+    assert gn["instance"] not in after.inst and gn["instance"] in apt.inst
+    assert nw["instance"] == apt.inst.max() + 1 and nw["instance"] in after.inst
+    shift = np.asarray(mv["after"][0]) - np.asarray(mv["before"][0])
+    assert shift[2] == 0 and np.linalg.norm(shift[:2]) > 0.05
+    np.testing.assert_allclose(after.lo[after.inst == mv["instance"]],
+                               apt.lo[apt.inst == mv["instance"]] + shift)  # fmt: skip
+    structure = np.isin(after.cls, [after.classes.index(c) for c in ("wall", "floor", "ceiling")])
+    for who in (mv, nw):
+        lo, hi = (np.asarray(b) for b in who["after"])
+        others = ~structure & (after.inst != who["instance"])
+        inside = np.all((after.lo[others] < hi - 1e-9) & (after.hi[others] > lo + 1e-9), axis=1)
+        assert not inside.any(), who
+
+
+def test_judge_changes_reads_the_objects_at_each_place():
+    """An object of the moved label at its new place and none at its old, none of the gone
+    label at its place (its query not found and seen gone: the last of its class), one of the
+    new label at its place: all True; an object left at the gone one's place: gone False."""
+    from types import SimpleNamespace as NS
+
+    changes = {"moved": {"class": "chair", "before": [[0, 0, 0], [1, 1, 1]],
+                         "after": [[5, 5, 0], [6, 6, 1]]},
+               "gone": {"class": "plant", "before": [[2, 2, 0], [3, 3, 1]]},
+               "new": {"class": "lamp", "after": [[8, 8, 0], [9, 9, 1]]}}  # fmt: skip
+
+    class Mem:
+        def __init__(self, objs):
+            self.objs = objs
+
+        def objects(self):
+            return self.objs, None
+
+        def query(self, text):
+            return NS(found=False, seen_gone={"label": text})
+
+    after = NS(objects_of_class=lambda name: [])
+    good = [NS(label="chair", centroid=[5.5, 5.5, 0.5]), NS(label="lamp", centroid=[8.5, 8.5, 1])]
+    assert bench.judge_changes(Mem(good), changes, after) == {
+        "moved": True, "moved_old": True, "gone": True, "new": True}  # fmt: skip
+    ghost = [*good, NS(label="plant", centroid=[2.5, 2.5, 0.2])]
+    assert bench.judge_changes(Mem(ghost), changes, after)["gone"] is False

@@ -119,6 +119,19 @@ def test_predict_chunks_and_normalises():
     assert f.predict(torch.zeros(0, 3), heads=["visual"])["visual"].shape == (0, 5)
 
 
+def test_predict_labels_is_the_argmax_of_the_cosines():
+    """``predict_labels`` (the last layer folded into the labels) picks what the cosines of
+    ``predict``'s semantic outputs with the label embeddings pick, chunked or not."""
+    torch.manual_seed(2)
+    f = ClipField(SMALL)
+    xyz = torch.rand(500, 3)
+    bank = torch.randn(4, 6)
+    ref = (f.predict(xyz)["semantic"] @ torch.nn.functional.normalize(bank, dim=-1).T).argmax(1)
+    assert torch.equal(f.predict_labels(xyz, bank), ref)
+    assert torch.equal(f.predict_labels(xyz.numpy(), bank.numpy(), chunk=33), ref)
+    assert f.predict_labels(torch.zeros(0, 3), bank).shape == (0,)
+
+
 def test_decode_train_bf16_matches_autocast_values_and_gradients():
     """The fused bf16 heads (training path) compute what autocast computes, in bf16."""
     torch.manual_seed(0)

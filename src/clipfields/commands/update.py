@@ -31,6 +31,12 @@ def _options(p) -> dict[str, str]:
         metavar={"tolerance": "M"},
         help={
             "steps": f"fine-tuning steps at most (default {d.steps})",
+            "points": f"new labelled points the fine-tuning trains on at most (default "
+            f"{d.points:,})",
+            "eval_every": "steps between scorings of the news by the fine-tuning's stop "
+            f"(default {d.eval_every})",
+            "patience": f"stop after this many scorings without a gain (default {d.patience})",
+            "replay": f"old labelled points replayed per new one (default {d.replay:g})",
             "tolerance": "depth agreement, metres, plus --relative x depth (default "
             f"{d.tolerance:g})",
             "relative": f"depth agreement growing with distance (default {d.relative:g})",
@@ -71,8 +77,12 @@ def run(args) -> int:
               f"away (gone), {res.kept:,} kept, {res.added:,} added; {res.relabelled:,} old "
               f"labelled points take the new labels; new labels: "
               f"{', '.join(res.new_labels) or 'none'}")  # fmt: skip
-        print(f"fine-tuned {res.train.step - res.train.start_step} steps "
-              f"({res.train.stop_reason}); {res.seconds:.0f} s in all")  # fmt: skip
+        steps = res.train.step - res.train.start_step
+        why = res.train.stop_reason
+        if res.train.step == 0 and res.news_accuracy is not None:
+            why = (f"nothing to learn: the field labels the new capture's points at "
+                   f"{res.news_accuracy:.3f} already")  # fmt: skip
+        print(f"fine-tuned {steps} steps ({why}); {res.seconds:.0f} s in all")
         print(f"run: {res.run_dir} (what `clipfields query {args.run}` answers from now)")
         return 0
 

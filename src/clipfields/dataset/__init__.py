@@ -40,6 +40,7 @@ from clipfields.dataset._ray import RayConfig
 from clipfields.dataset._storage import (
     DATASET_VERSION,
     POINT_FIELDS,
+    MappedPoints,
     PointDataset,
     check_contents,
     check_points,
@@ -54,6 +55,7 @@ __all__ = [
     "SCENE_VOXELS",
     "BuildConfig",
     "BuildResult",
+    "MappedPoints",
     "PointDataset",
     "RayConfig",
     "build_dataset",

@@ -120,8 +120,84 @@ def save_dataset(ds: PointDataset, out_dir: str | Path, shard_size: int = 1 << 2
     atomic_write_json(out.meta, meta)
 
 
-def load_dataset(path: str | Path, verify: bool = True) -> PointDataset:
-    """Load a dataset folder, verifying version, completeness and file checksums."""
+class MappedPoints:
+    """The labelled points of a dataset folder, memory-mapped: rows are read when taken
+    (:meth:`take`), so drawing some of millions reads neither the rest nor a copy of them all.
+
+    Each shard's safetensors header is read and checked (its arrays the :data:`POINT_FIELDS`,
+    inside the file, their row counts ``meta.json``'s); its sha256 is not (a second reading
+    of every byte): :meth:`take` checks the values of the rows it returns instead.
+
+    Args:
+        root: the dataset folder; shards: ``meta.json``'s ``"shards"`` list.
+
+    Raises:
+        DatasetError: a missing, truncated or malformed shard, naming it.
+    """
+
+    def __init__(self, root: Path, shards: list):
+        self.arrays: list[dict[str, np.ndarray]] = []
+        starts = [0]
+        for s in shards:
+            p = Path(root) / str(s["file"])
+            self.arrays.append(_map_safetensors(p, int(s["points"])))
+            starts.append(starts[-1] + int(s["points"]))
+        self.starts = np.asarray(starts, np.int64)
+
+    def __len__(self) -> int:
+        return int(self.starts[-1])
+
+    def take(self, rows: np.ndarray, names=None) -> dict[str, np.ndarray]:
+        """``{name: [R, ...]}`` of the points at ``rows`` (``[R]`` sorted indices) for
+        ``names`` (default: every :data:`POINT_FIELDS` one)."""
+        rows = np.asarray(rows, np.int64)
+        names = list(POINT_FIELDS) if names is None else list(names)
+        shard = np.searchsorted(self.starts, rows, side="right") - 1
+        cut = np.searchsorted(shard, np.arange(len(self.arrays) + 1))
+        out = {}
+        for n in names:
+            dtype, tail = POINT_FIELDS[n]
+            parts = [self.arrays[k][n][rows[cut[k] : cut[k + 1]] - self.starts[k]]
+                     for k in range(len(self.arrays)) if cut[k + 1] > cut[k]]  # fmt: skip
+            out[n] = np.concatenate(parts) if parts else np.zeros((0, *tail), dtype)
+        return out
+
+
+def _map_safetensors(path: Path, rows: int) -> dict[str, np.ndarray]:
+    """The :data:`POINT_FIELDS` arrays of a points shard, read-only ``np.memmap`` views of its
+    file (the safetensors layout: an 8-byte little-endian header length, the JSON header of
+    each array's dtype, shape and byte range, then the data)."""
+    dtypes = {"F32": np.float32, "I32": np.int32, "U8": np.uint8}
+    try:
+        with open(path, "rb") as fh:
+            n = int.from_bytes(fh.read(8), "little")
+            header = json.loads(fh.read(n)) if 0 < n < (1 << 24) else None
+        size = path.stat().st_size
+    except FileNotFoundError:
+        raise DatasetError(f"{path}: missing") from None
+    except (OSError, ValueError) as e:
+        raise DatasetError(f"{path}: unreadable ({e})") from None
+    out = {}
+    for name, (dtype, tail) in POINT_FIELDS.items():
+        h = (header or {}).get(name) or {}
+        lo, hi = (h.get("data_offsets") or [0, -1])[:2]
+        shape = (rows, *tail)
+        if (dtypes.get(h.get("dtype")) is not dtype or list(h.get("shape") or []) != list(shape)
+                or hi - lo != rows * np.dtype(dtype).itemsize * int(np.prod(tail))
+                or 8 + n + hi > size):  # fmt: skip
+            raise DatasetError(f"{path}: unreadable (point field {name!r} missing, malformed "
+                               "or past the end of the file)")  # fmt: skip
+        out[name] = (np.memmap(path, dtype=dtype, mode="r", offset=8 + n + lo, shape=shape)
+                     if rows else np.zeros(shape, dtype))  # fmt: skip
+    return out
+
+
+def load_dataset(path: str | Path, verify: bool = True, *, points: bool = True) -> PointDataset:
+    """Load a dataset folder, verifying version, completeness and file checksums.
+
+    ``points=False``: the labelled points are left on disk (``points`` holds none of them;
+    ``meta["num_points"]`` counts them; :class:`MappedPoints` of ``meta["shards"]`` reads
+    them): the vocabulary, embeddings and scene cloud of a big dataset without its points."""
     root = Path(path)
     folder = DatasetFolder(root)
     mpath = folder.meta
@@ -166,7 +242,7 @@ def load_dataset(path: str | Path, verify: bool = True) -> PointDataset:
         raise DatasetError(f"{mpath}: malformed ({type(e).__name__}: {e})") from None
     if not all(isinstance(v, str) for v in vocabulary):
         raise DatasetError(f"{mpath}: vocabulary must be a list of label names")
-    parts = [_load(f, d) for f, d in shard_files]
+    parts = [_load(f, d) for f, d in shard_files] if points else []
     try:
         points = {
             name: np.concatenate([p[name] for p in parts]) if parts else np.zeros((0, *tail), dtype)

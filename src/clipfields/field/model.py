@@ -376,6 +376,26 @@ class ClipField(nn.Module):
         return self.decode(self.encode(xyz_world), heads)
 
     @torch.no_grad()
+    def predict_labels(self, xyz_world, label_embeddings, chunk: int = 65536) -> torch.Tensor:
+        """``[N] int64``: for each of ``xyz_world [N,3]`` (metres) the label whose embedding
+        (``label_embeddings [L, Dt]``) is nearest in cosine to the semantic head's output,
+        as ``predict(...)["semantic"] @ normalize(label_embeddings).T`` argmaxes, without the
+        ``[N, Dt]`` outputs: the head's last layer is folded into the ``L`` labels (the
+        output's norm scales every label's cosine alike), ``Dt / L`` times less work there."""
+        xyz = torch.as_tensor(xyz_world, dtype=torch.float32)
+        bank = torch.nn.functional.normalize(
+            torch.as_tensor(label_embeddings, dtype=torch.float32), dim=-1
+        )
+        head = self.heads["semantic"]
+        W = head[2].weight.T @ bank.T  # [H, L]
+        b = head[2].bias @ bank.T  # [L]
+        out = [
+            torch.addmm(b, head[1](head[0](self.encode(xyz[s : s + chunk]))), W).argmax(1)
+            for s in range(0, xyz.shape[0], chunk)
+        ]
+        return torch.cat(out) if out else torch.zeros(0, dtype=torch.int64)
+
+    @torch.no_grad()
     def predict(
         self,
         xyz_world,

@@ -263,10 +263,25 @@ def deterministic_mode():
         torch.is_deterministic_algorithms_warn_only_enabled(),
         tud.fill_uninitialized_memory,
     )
-    torch.use_deterministic_algorithms(True, warn_only=True)
+    _set_deterministic(True, warn_only=True)
     tud.fill_uninitialized_memory = False
     try:
         yield
     finally:
-        torch.use_deterministic_algorithms(prev[0], warn_only=prev[1])
+        _set_deterministic(prev[0], warn_only=prev[1])
         tud.fill_uninitialized_memory = prev[2]
+
+
+def _set_deterministic(mode: bool, *, warn_only: bool) -> None:
+    """``torch.use_deterministic_algorithms(mode, warn_only=warn_only)``, without importing
+    ``torch._inductor`` only to set its ``deterministic`` flag (2.4 s of a fine-tune's 3 s of
+    start-up on a 2-core EPYC; nothing here compiles) when it is not imported yet: then the
+    flag is torch's own (``torch._C._set_deterministic_algorithms``), what the public call sets
+    beside the inductor's."""
+    import sys
+
+    setter = getattr(torch._C, "_set_deterministic_algorithms", None)
+    if "torch._inductor.config" in sys.modules or setter is None:
+        torch.use_deterministic_algorithms(mode, warn_only=warn_only)
+    else:
+        setter(mode, warn_only=warn_only)

@@ -25,7 +25,7 @@ from clipfields.train._trainer import Trainer
 @dataclass
 class Plateau:
     """The early stop of ``TrainConfig.stop == "plateau"``: held-out quality scored every
-    ``every`` steps; stop once no score has risen more than ``min_delta`` above the best for
+    ``every`` steps (and before the first, for a fine-tuned field); stop once no score has risen more than ``min_delta`` above the best for
     ``patience`` evaluations, never before ``min_steps``.
 
     Attributes:
@@ -181,6 +181,7 @@ def fit_loop(
     should_stop: Callable[[], bool] | None = None,
     progress: bool = True,
     plateau_state: dict | None = None,
+    score_first: bool = False,
 ) -> FitProgress:
     """Run optimisation steps of ``tr`` from ``tr.step`` until ``TrainConfig.steps`` is reached,
     ``TrainConfig.minutes`` is spent (counted from this call), the :class:`Plateau` rule stops
@@ -195,6 +196,9 @@ def fit_loop(
         should_stop: asked before each step; true ends the loop between steps.
         progress: show a tqdm bar on stderr (hidden off a TTY).
         plateau_state: a saved :meth:`Plateau.state` to continue (a resumed run).
+        score_first: the :class:`Plateau` rule scores the field before the first step too (a
+            fine-tuned field: a gain must beat what it started with, and a field with nothing
+            to learn stops ``patience`` evaluations in); not when continuing a saved rule.
 
     Returns:
         the :class:`FitProgress` at the end (``stopped_by`` set).
@@ -216,6 +220,8 @@ def fit_loop(
         dynamic_ncols=True,
     )
     stopped = False
+    if score_first and p.plateau is not None and not p.plateau.curve:
+        p.plateau.update(tr.step, tr.label_accuracy(tr.val_idx))
     plateaued = p.plateau is not None and p.plateau.done(tr.step)
     with bar:
         while not plateaued and tr.step < target and time.monotonic() < deadline:
@@ -262,6 +268,7 @@ def fit(
     should_stop: Callable[[], bool] | None = None,
     progress: bool = False,
     plateau_state: dict | None = None,
+    score_first: bool = False,
 ) -> ClipField:
     """Train a field on an in-memory dataset and return it; nothing is read or written.
 
@@ -282,7 +289,8 @@ def fit(
             step (a resumed run loads its checkpoint into it and moves ``trainer.step``).
         on_end: called with the loop's :class:`FitProgress` when it ends, before the field is
             returned (``train()`` writes its last checkpoint there).
-        on_step, on_checkpoint, should_stop, progress, plateau_state: see :func:`fit_loop`.
+        on_step, on_checkpoint, should_stop, progress, plateau_state, score_first: see
+            :func:`fit_loop`.
 
     Returns:
         the :class:`~clipfields.field.model.ClipField` in eval mode with ``bf16`` False, as
@@ -299,7 +307,7 @@ def fit(
             on_start(tr)
         p = fit_loop(
             tr, on_step=on_step, on_checkpoint=on_checkpoint, should_stop=should_stop,
-            progress=progress, plateau_state=plateau_state,
+            progress=progress, plateau_state=plateau_state, score_first=score_first,
         )  # fmt: skip
         if on_end is not None:
             on_end(p)

@@ -225,7 +225,7 @@ def _train(dataset_dir, run_dir: Path, config, field_config, *, resume, progress
         fit(
             dataset, cfg, fc, on_start=start, on_checkpoint=checkpoint, on_end=end,
             should_stop=lambda: bool(stop.signum), progress=progress,
-            plateau_state=plateau_state,
+            plateau_state=plateau_state, score_first=init is not None,
         )  # fmt: skip
     return out["result"]
 

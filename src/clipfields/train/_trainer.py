@@ -221,12 +221,15 @@ class Trainer:
         self.heldout_idx = np.nonzero(is_held)[0]
         #: the points the plateau rule scores (``TrainConfig.stop == "plateau"``): the held-out
         #: frames' points when the dataset has them, else ``val_points`` labelled points kept
-        #: back from training (a seeded draw, at most 1/10 of them); empty otherwise
+        #: back from training (a seeded draw, at most 1/10 of them; drawn from the rows of
+        #: the dataset's ``meta["validate_rows"]`` ``[first, end)`` when it names them: an
+        #: update's news, :mod:`clipfields.update`); empty otherwise
         self.val_idx = np.zeros(0, np.int64)
         if cfg.stop == "plateau":
             self.val_idx, self.train_idx = validation_split(
-                self.train_idx, self.heldout_idx, cfg.val_points, cfg.seed
-            )
+                self.train_idx, self.heldout_idx, cfg.val_points, cfg.seed,
+                rows=ds.meta.get("validate_rows"),
+            )  # fmt: skip
         P = ds.points
         self.data = {
             "xyz": torch.from_numpy(np.ascontiguousarray(P["xyz"], dtype=np.float32)),
@@ -406,22 +409,28 @@ class Trainer:
 
 
 def validation_split(
-    train_idx: np.ndarray, heldout_idx: np.ndarray, val_points: int, seed: int
-) -> tuple[np.ndarray, np.ndarray]:
+    train_idx: np.ndarray, heldout_idx: np.ndarray, val_points: int, seed: int,
+    rows=None,
+) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
     """``(val_idx, train_idx)``: the points the plateau rule scores and those left to train.
 
     With held-out points (the dataset's held-out frames) they are scored, evenly thinned to
-    ``val_points``, and training keeps every other point. Without, ``min(val_points,
-    len(train_idx) // 10)`` training points (a draw seeded by ``seed``, sorted) are kept back.
+    ``val_points``, and training keeps every other point. Without, ``min(val_points, n // 10)``
+    of the ``n`` training points with an index in ``rows`` (``[first, end)``; None: all of
+    them) are kept back (a draw seeded by ``seed``, sorted).
     """
     if len(heldout_idx):
         k = min(val_points, len(heldout_idx))
         pick = np.linspace(0, len(heldout_idx) - 1, k).round().astype(np.int64)
         return np.unique(heldout_idx[pick]), train_idx
-    k = min(val_points, len(train_idx) // 10)
+    pool = np.arange(len(train_idx))
+    if rows is not None:
+        lo, hi = (int(v) for v in rows)
+        pool = pool[(train_idx >= lo) & (train_idx < hi)]
+    k = min(val_points, len(pool) // 10)
     if k == 0:
         return np.zeros(0, np.int64), train_idx
     rng = np.random.default_rng([seed, 0x7A1])
     sel = np.zeros(len(train_idx), bool)
-    sel[rng.choice(len(train_idx), k, replace=False)] = True
+    sel[pool[rng.choice(len(pool), k, replace=False)]] = True
     return train_idx[sel], train_idx[~sel]
