@@ -72,6 +72,20 @@ ALL_OBJECT_CLASSES = [c for c in ALL_CLASSES[1:] if c not in STRUCTURE]
 #: Generated layouts whose queries choose settings, and the held-out ones results report.
 CALIBRATION_LAYOUTS = (1, 2, 3)
 TEST_LAYOUTS = (4, 5, 6, 7)
+
+
+def calibration_only(layouts, flag: str = "--layouts") -> list[int]:
+    """``layouts`` as a list, refused (one :class:`~clipfields.errors.ClipFieldsError` naming
+    ``flag``) when one is not a calibration layout: what chooses a setting never sees a test
+    layout."""
+    from clipfields.errors import ClipFieldsError
+
+    bad = [k for k in layouts if k not in CALIBRATION_LAYOUTS]
+    if bad:
+        raise ClipFieldsError(f"{flag}: {bad} are not calibration layouts {CALIBRATION_LAYOUTS}")
+    return list(layouts)
+
+
 #: The fixed query bank :func:`home_queries` draws from.
 HOMES_QUERY_BANK = Path(__file__).resolve().parent / "data" / "queries-homes.json"
 

@@ -25,13 +25,12 @@ import time
 from pathlib import Path
 
 from benchmarks.apartment import (
-    CALIBRATION_LAYOUTS,
     build_apartment,
+    calibration_only,
     trajectory,
     write_apartment,
     write_home_queries,
 )
-from clipfields.errors import ClipFieldsError
 
 STEPS = (100, 250, 500, 1000, 1500)
 
@@ -160,9 +159,7 @@ def main(argv=None) -> int:
                     help="comma-separated step counts to score at")  # fmt: skip
     ap.add_argument("--json", metavar="PATH", default=None, help="also write the numbers")
     a = ap.parse_args(argv)
-    bad = [k for k in a.layouts if k not in CALIBRATION_LAYOUTS]
-    if bad:
-        raise ClipFieldsError(f"--layouts: {bad} are not calibration layouts {CALIBRATION_LAYOUTS}")
+    calibration_only(a.layouts)
     steps = tuple(sorted(int(s) for s in a.steps.split(",")))
     results = []
     for layout in a.layouts:

@@ -31,11 +31,11 @@ from pathlib import Path
 from benchmarks.apartment import (
     CALIBRATION_LAYOUTS,
     build_apartment,
+    calibration_only,
     trajectory,
     write_apartment,
     write_home_queries,
 )
-from clipfields.errors import ClipFieldsError
 
 FACTORS = (1.5, 1.75, 2.0, 2.5)
 
@@ -141,9 +141,7 @@ def main(argv=None) -> int:
     ap.add_argument("--no-apc", action="store_true", help="skip the APC shelf")
     ap.add_argument("--json", metavar="PATH", default=None, help="also write the numbers")
     a = ap.parse_args(argv)
-    bad = [k for k in a.layouts if k not in CALIBRATION_LAYOUTS]
-    if bad:
-        raise ClipFieldsError(f"--layouts: {bad} are not calibration layouts {CALIBRATION_LAYOUTS}")
+    calibration_only(a.layouts)
     results = []
     runs = [(k, f) for k in a.layouts for f in a.frames] + ([] if a.no_apc else [("apc", 0)])
     for layout, frames in runs:

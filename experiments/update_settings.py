@@ -36,12 +36,12 @@ from pathlib import Path
 from benchmarks.apartment import (
     CALIBRATION_LAYOUTS,
     build_apartment,
+    calibration_only,
     rearranged,
     trajectory,
     write_apartment,
     write_home_queries,
 )
-from clipfields.errors import ClipFieldsError
 
 #: The settings tried: ``UpdateConfig`` fields (the rest default).
 SETTINGS = (
@@ -101,9 +101,7 @@ def main(argv=None) -> int:
     ap.add_argument("--more", type=int, default=100, help="views of the second capture")
     ap.add_argument("--json", metavar="PATH", default=None, help="also write the numbers")
     a = ap.parse_args(argv)
-    bad = [k for k in a.layouts if k not in CALIBRATION_LAYOUTS]
-    if bad:
-        raise ClipFieldsError(f"--layouts: {bad} are not calibration layouts {CALIBRATION_LAYOUTS}")
+    calibration_only(a.layouts)
     results = []
     for layout in a.layouts:
         with tempfile.TemporaryDirectory(prefix=f"cf-upd-{layout}-") as tmp:
