@@ -102,7 +102,7 @@ def child_generate(work: str, quick: bool) -> dict:
 
 def _imports() -> None:
     """What both timed stages import before their clock starts: the modules, and
-    ``torch._dynamo``, which torch imports on an optimiser's first use (1.5-2.5 s on a 2-core
+    ``torch._dynamo``, which torch imports on an optimiser's first use (seconds on the 2-core
     EPYC, once a process: a server or a Python session pays it once, not every update)."""
     import torch._dynamo  # noqa: F401
 

@@ -489,7 +489,7 @@ def _gone_labels(old: MappedPoints, carved_xyz: np.ndarray, radius: float) -> np
 
 def _member(keys: np.ndarray, ref: np.ndarray) -> np.ndarray:
     """``[N] bool``: which of ``keys [N] int64`` are among ``ref [M] int64`` (``np.isin``, by
-    sorting and binary search: 5-10x faster than its hash path on voxel keys)."""
+    sorting and binary search: faster than its hash path on voxel keys)."""
     ref = np.sort(ref)
     if not len(ref):
         return np.zeros(len(keys), bool)
@@ -553,7 +553,7 @@ def _replay(old: MappedPoints, new_points: dict, carved_xyz: np.ndarray, seen_xy
 def _draw(n: int, k: int, rng: np.random.Generator) -> np.ndarray:
     """``[<= k]`` sorted distinct indices into ``n``: ``k`` draws with replacement, made
     distinct (all of them when ``k >= n``): cheaper than ``rng.choice(replace=False)``, which
-    shuffles all ``n`` when ``k`` is not tiny against it (19 million rows: a second)."""
+    shuffles all ``n`` when ``k`` is not tiny against it (a thousand-frame run's millions)."""
     if k >= n:
         return np.arange(n)
     x = np.sort(rng.integers(0, n, k))
@@ -573,7 +573,7 @@ def _one_a_voxel(points: dict, voxel: float) -> dict:
     dims = (*(ijk.max(axis=0) + 1), int(label.max()) + 1)
     if np.prod(np.asarray(dims, np.float64)) < 2.0**62:
         key = ((ijk[:, 0] * dims[1] + ijk[:, 1]) * dims[2] + ijk[:, 2]) * dims[3] + label
-        o = np.argsort(key, kind="stable")  # (np.unique's hash path is 5x slower here)
+        o = np.argsort(key, kind="stable")  # (np.unique's hash path is slower here)
         first = np.sort(o[np.r_[True, key[o[1:]] != key[o[:-1]]]])
     else:  # an absurd extent: sort the pairs
         _, first = np.unique(np.c_[ijk, label], axis=0, return_index=True)
@@ -614,7 +614,7 @@ class _KnownText:
     the run's dataset has an embedding of is answered from there, and the encoder itself
     (:class:`~clipfields.encoders.TextEncoder` of ``spec``) is loaded only for one it lacks
     (a label the run never had): a new capture of the same place mostly names the same
-    things, and loading the encoder is a second of an update's few."""
+    things, and loading the encoder is a good part of an update's few seconds."""
 
     def __init__(self, spec: str | None, old: PointDataset):
         self.spec = spec

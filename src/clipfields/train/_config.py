@@ -274,8 +274,8 @@ def deterministic_mode():
 
 def _set_deterministic(mode: bool, *, warn_only: bool) -> None:
     """``torch.use_deterministic_algorithms(mode, warn_only=warn_only)``, without importing
-    ``torch._inductor`` only to set its ``deterministic`` flag (2.4 s of a fine-tune's 3 s of
-    start-up on a 2-core EPYC; nothing here compiles) when it is not imported yet: then the
+    ``torch._inductor`` only to set its ``deterministic`` flag (most of a fine-tune's start-up
+    on the 2-core EPYC, by cProfile; nothing here compiles) when it is not imported yet: then the
     flag is torch's own (``torch._C._set_deterministic_algorithms``), what the public call sets
     beside the inductor's."""
     import sys

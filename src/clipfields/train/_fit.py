@@ -25,7 +25,8 @@ from clipfields.train._trainer import Trainer
 @dataclass
 class Plateau:
     """The early stop of ``TrainConfig.stop == "plateau"``: held-out quality scored every
-    ``every`` steps (and before the first, for a fine-tuned field); stop once no score has risen more than ``min_delta`` above the best for
+    ``every`` steps (and before the first, for a fine-tuned field); stop once no score has
+    risen more than ``min_delta`` above the best for
     ``patience`` evaluations, never before ``min_steps``.
 
     Attributes:
