@@ -13,10 +13,14 @@ to a run, its changes carved in, its field fine-tuned.
 3. the scene becomes the kept points plus the new capture's cloud where no kept point lies
    (one voxel of the run's dataset);
 4. the field is fine-tuned from the current weights (:func:`clipfields.train.train` with
-   ``init``, :attr:`UpdateConfig.steps` steps) on the new labelled points, a replay sample of
-   the old ones (:attr:`UpdateConfig.replay` per new point; none within two voxels of a carved
-   point) and the carved points as the everything-else class (when the vocabulary has one);
-   labels the run never had join its vocabulary. Where the new capture labels a place the run
+   ``init``; at most :attr:`UpdateConfig.steps` steps, stopped by the plateau rule on the
+   news, :attr:`UpdateConfig.eval_every`) on a draw of the new labelled points
+   (:attr:`UpdateConfig.points`), a replay sample of the old ones (:attr:`UpdateConfig.replay`
+   per new point, read from the run's memory-mapped dataset; none within two voxels of a
+   carved point) and the carved points as the everything-else class (when the vocabulary has
+   one); with nothing carved, no new label and the field already labelling the news as they
+   are labelled, it takes no step (:attr:`UpdateResult.news_accuracy`). Labels the run never
+   had join its vocabulary. Where the new capture labels a place the run
    labelled otherwise (a new labelled point within a voxel), the new label wins: an old point
    at a place the capture saw again is replayed with the new label (an object the new labels
    name otherwise answers with the new name; a gone object's base, which depth cannot tell
