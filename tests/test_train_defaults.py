@@ -142,6 +142,13 @@ def test_validation_split_is_seeded_disjoint_and_prefers_heldout_frames():
     )
 
 
+def _tiny_field() -> FieldConfig:
+    """A field small enough to train in a second (4 levels, 2 features, 2**12 rows)."""
+    fc = FieldConfig(hidden=32)
+    fc.grid.levels, fc.grid.features, fc.grid.log2_table_size = 4, 2, 12
+    return fc
+
+
 def test_a_fine_tune_scores_its_start_and_a_fresh_field_does_not(tmp_path):
     """The plateau rule of a run started from a field (``train(init=...)``) scores before the
     first step, on the dataset's ``validate_rows`` when it names them; a fresh run's curve
@@ -149,8 +156,7 @@ def test_a_fine_tune_scores_its_start_and_a_fresh_field_does_not(tmp_path):
     ds = _tiny_dataset(n=6000)
     cfg = TrainConfig(steps=30, batch_size=512, eval_every=10, patience=5, min_steps=0,
                       checkpoint_every=0, precision="fp32")  # fmt: skip
-    fc = FieldConfig(hidden=32)
-    fc.grid.levels, fc.grid.features, fc.grid.log2_table_size = 4, 2, 12
+    fc = _tiny_field()
     first = train(None, tmp_path / "a", cfg, fc, dataset=ds, progress=False)
     assert [s for s, _ in first.curve] == [10, 20, 30]
     from clipfields.runs import load_field
@@ -159,7 +165,7 @@ def test_a_fine_tune_scores_its_start_and_a_fresh_field_does_not(tmp_path):
     ds.meta["validate_rows"] = [4000, 6000]
     again = train(None, tmp_path / "b", cfg, fc, dataset=ds, progress=False, init=field)
     assert [s for s, _ in again.curve] == [0, 10, 20, 30]
-    tr = Trainer(ds, TrainConfig(**{**cfg.__dict__, "stop": "plateau"}), fc)
+    tr = Trainer(ds, cfg, fc)  # the default stop, "plateau": it draws the validation points
     tr.model.load_state_dict(field.state_dict())
     assert set(tr.val_idx) <= set(range(4000, 6000))  # the named rows
     assert again.curve[0][1] == tr.label_accuracy(tr.val_idx)  # the trained field's start
@@ -169,8 +175,7 @@ def test_training_stops_at_the_plateau_and_says_so(tmp_path):
     ds = _tiny_dataset(n=6000)
     cfg = TrainConfig(steps=2000, batch_size=512, eval_every=10, patience=3, min_steps=20,
                       checkpoint_every=0, precision="fp32")  # fmt: skip
-    fc = FieldConfig(hidden=32)
-    fc.grid.levels, fc.grid.features, fc.grid.log2_table_size = 4, 2, 12
+    fc = _tiny_field()
     res = train(None, tmp_path / "run", cfg, fc, dataset=ds, progress=False)
     assert res.stopped_by == "plateau" and res.step < 2000
     assert res.stop_reason.startswith("plateau: held-out accuracy")

@@ -52,6 +52,12 @@ def _pack(ijk: np.ndarray) -> np.ndarray:
     return (ijk[:, 0] << (2 * _BITS)) | (ijk[:, 1] << _BITS) | ijk[:, 2]
 
 
+def voxel_keys(points: np.ndarray, voxel_size: float) -> np.ndarray:
+    """``[N] int64`` voxel keys of ``[N,3]`` points (metres) at edge ``voxel_size`` (the
+    module's key layout: equal keys, equal voxels; raises when out of range)."""
+    return _pack(voxel_coords(points, voxel_size))
+
+
 def voxel_coords(points: np.ndarray, voxel_size: float) -> np.ndarray:
     """``[N,3] int64`` integer voxel coordinates ``floor(p / voxel_size)`` of ``[N,3]`` points."""
     f = np.asarray(points, dtype=np.float32) * np.float32(1.0 / voxel_size)
@@ -357,7 +363,7 @@ class VoxelGrid:
 
     def keys(self, points: np.ndarray) -> np.ndarray:
         """``[N] int64`` voxel keys of ``[N,3]`` points (see the module's key layout)."""
-        return _pack(voxel_coords(points, self.voxel_size))
+        return voxel_keys(points, self.voxel_size)
 
     def add(self, points: np.ndarray, rgb: np.ndarray | None = None) -> None:
         """Add ``[N,3]`` float points (metres) with optional ``[N,3] uint8`` colours."""

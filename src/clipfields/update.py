@@ -62,7 +62,7 @@ from clipfields.errors import CaptureError, ClipFieldsError, RunError
 from clipfields.field.model import FieldConfig
 from clipfields.files import temp_dir_beside
 from clipfields.frame import Frame
-from clipfields.fusion import voxel_coords
+from clipfields.fusion import voxel_coords, voxel_keys
 from clipfields.geometry import observe_frames
 from clipfields.io import open_capture, validate_frame
 from clipfields.io.scannet import LABEL_MAP_NAME
@@ -372,7 +372,8 @@ def _merge(prev: RunFolder, cfg: dict, capture: Path, build: BuildConfig | None,
     keep = ~carved
 
     # 3. the scene: kept points, then the new cloud where no kept point's voxel is
-    fresh = ~_member(_keys(new_ds.scene_xyz, voxel), _keys(old.scene_xyz[keep], voxel))
+    fresh = ~_member(voxel_keys(new_ds.scene_xyz, voxel),
+                     np.sort(voxel_keys(old.scene_xyz[keep], voxel)))  # fmt: skip
     scene_xyz = np.concatenate([old.scene_xyz[keep], new_ds.scene_xyz[fresh]])
     rgb = [old.scene_rgb, new_ds.scene_rgb]
     scene_rgb = (None if any(r is None for r in rgb)
@@ -466,13 +467,6 @@ def _merge(prev: RunFolder, cfg: dict, capture: Path, build: BuildConfig | None,
     return merged
 
 
-def _keys(xyz: np.ndarray, voxel: float) -> np.ndarray:
-    """``[N] int64``: the voxel of each of ``xyz [N,3]`` (metres) at edge ``voxel``, packed
-    (:func:`clipfields.fusion.voxel_coords`, 21 bits an axis)."""
-    ijk = voxel_coords(xyz, voxel) + (1 << 20)
-    return (ijk[:, 0] << 42) | (ijk[:, 1] << 21) | ijk[:, 2]
-
-
 def _gone_labels(old: MappedPoints, carved_xyz: np.ndarray, radius: float) -> np.ndarray:
     """``[C] int32``: the label of each carved point (``carved_xyz [C,3]``, metres), its nearest
     old labelled point within ``radius`` (-1: none). The tree holds only the labelled points
@@ -492,9 +486,9 @@ def _gone_labels(old: MappedPoints, carved_xyz: np.ndarray, radius: float) -> np
 
 
 def _member(keys: np.ndarray, ref: np.ndarray) -> np.ndarray:
-    """``[N] bool``: which of ``keys [N] int64`` are among ``ref [M] int64`` (``np.isin``, by
-    sorting and binary search: faster than its hash path on voxel keys)."""
-    ref = np.sort(ref)
+    """``[N] bool``: which of ``keys [N] int64`` are among ``ref [M] int64``, **sorted**
+    (``np.isin`` by binary search: on voxel keys many times faster than its hash path, and
+    than its ``kind="sort"``, which sorts both every call)."""
     if not len(ref):
         return np.zeros(len(keys), bool)
     i = np.minimum(np.searchsorted(ref, keys), len(ref) - 1)
@@ -518,7 +512,7 @@ def _replay(old: MappedPoints, new_points: dict, carved_xyz: np.ndarray, seen_xy
     carved_tree = cKDTree(carved_xyz) if len(carved_xyz) else None
     new_points = _one_a_voxel(new_points, voxel)
     new_tree = cKDTree(new_points["xyz"]) if len(new_points["xyz"]) else None
-    seen_keys = np.sort(_keys(seen_xyz, voxel))
+    seen_keys = np.sort(voxel_keys(seen_xyz, voxel))
     N = len(old)
     order = rng.permutation(_draw(N, 2 * n + 1024, rng))  # the first candidates
     rows, labels, relabelled, at = [], [], 0, 0
@@ -596,7 +590,8 @@ def _relabel(xyz: np.ndarray, label: np.ndarray, new_points: dict, new_tree, see
     cannot tell from the floor it stood on, is replayed as floor); elsewhere neither label is
     sure and the point is not replayed (*excluded*). ``new_points["label"]`` indexes the
     merged vocabulary, as ``label`` does; ``new_tree`` is a KD-tree of its ``xyz`` (None: no
-    new points), ``seen_keys`` the sorted voxel keys (:func:`_keys`) of the seen places.
+    new points), ``seen_keys`` the sorted voxel keys (:func:`clipfields.fusion.voxel_keys`) of
+    the seen places.
     """
     label = np.asarray(label).copy()
     none = np.zeros(len(xyz), bool)
@@ -605,7 +600,7 @@ def _relabel(xyz: np.ndarray, label: np.ndarray, new_points: dict, new_tree, see
     d, j = new_tree.query(xyz, distance_upper_bound=voxel, workers=-1)
     hit = np.nonzero(np.isfinite(d))[0]
     other = hit[new_points["label"][j[hit]] != label[hit]]
-    again = _member(_keys(xyz[other], voxel), seen_keys)
+    again = _member(voxel_keys(xyz[other], voxel), seen_keys)
     relabelled, excluded = none, none.copy()
     relabelled[other[again]] = True
     excluded[other[~again]] = True
